@@ -1,0 +1,15 @@
+# The truck's cab and the vehicles' dimensions, published once.
+
+float64 stamp  # time since the session start [s]
+float64 lane_width  # lane width c [m]
+float64 hv_length  # HV length [m]
+float64 hv_width  # HV width [m]
+float64 av_length  # AV length [m]
+float64 av_width  # AV width [m]
+float64 cab_w  # cab width w [m]
+float64 cab_w_e  # eye to the cab's left side [m]
+float64 cab_l_e  # eye to the cab front [m]
+float64 cab_h_e  # eye height [m]
+float64 cab_h_sm  # side-window sill height [m]
+float64 cab_h_fm  # windshield lower edge height [m]
+float64 cab_length  # cab length [m]

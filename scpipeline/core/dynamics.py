@@ -1,0 +1,60 @@
+"""AV dynamics with the lower-level lag (MODEL.md section 5) and AEB (section 7)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scpipeline.core.params import AEBParams, AVParams
+
+__all__ = ["aeb_command", "aeb_trigger", "av_step", "constant_speed_arrival", "integrate"]
+
+
+def av_step(
+    v: np.ndarray, a: np.ndarray, a_cmd: np.ndarray, dt: float, av: AVParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Actual acceleration follows the command through a first-order lag ``tau``.
+
+    Returns ``(a_new, v_new)``: ``a_new`` is the lag state after one step (exact
+    discretisation), bounded to ``[accel_min, accel_max]``; ``v_new = max(v + a_new dt, 0)``.
+    A stopped vehicle does not reverse: its acceleration is held at >= 0.
+    """
+    gain = 1.0 - np.exp(-dt / av.tau_s)
+    a_new = np.clip(a + (a_cmd - a) * gain, av.accel_min, av.accel_max)
+    v_new = np.maximum(v + a_new * dt, 0.0)
+    a_new = np.where(v_new <= 0.0, np.maximum(a_new, 0.0), a_new)
+    return a_new, v_new
+
+
+def integrate(
+    s: np.ndarray, v: np.ndarray, a: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Explicit update of a point mass: ``v += a dt`` (clamped at 0), then ``s += v dt``."""
+    v_new = np.maximum(v + a * dt, 0.0)
+    return s + v_new * dt, v_new
+
+
+def constant_speed_arrival(dist: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``L / v``: 0 once inside, ``inf`` when stopped short of the area."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(v > 1e-9, np.maximum(dist, 0.0) / v, np.inf)
+    return np.where(dist <= 0, 0.0, t)
+
+
+def aeb_trigger(
+    av_dist: np.ndarray,
+    av_speed: np.ndarray,
+    hv_dist: np.ndarray,
+    hv_speed: np.ndarray,
+    aeb: AEBParams,
+) -> np.ndarray:
+    """AEB engages when ``min(t_AV, t_HV) <= horizon`` and ``|t_AV - t_HV| < threshold``."""
+    t_av = constant_speed_arrival(av_dist, av_speed)
+    t_hv = constant_speed_arrival(hv_dist, hv_speed)
+    with np.errstate(invalid="ignore"):
+        close = np.abs(t_av - t_hv) < aeb.tta_threshold_s
+    return (np.minimum(t_av, t_hv) <= aeb.horizon_s) & close
+
+
+def aeb_command(av_speed: np.ndarray, aeb: AEBParams) -> np.ndarray:
+    """The AEB command: full braking, 0 once stopped."""
+    return np.where(av_speed > 0.0, aeb.decel, 0.0)

@@ -1,0 +1,341 @@
+"""The decision game (Table 1, Eqs. 5-13, Appendix A; MODEL.md section 4).
+
+Players AV and HV, strategies Yield (index 1) and Not Yield (index 0), as in the paper's
+``U_mn`` notation: ``U[..., m, n]`` is the utility when the AV plays ``m`` and the HV ``n``.
+The static 2x2 game is solved afresh at every decision step. SC and noSC are two presets of
+one decider (:func:`preset`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from scpipeline.core.params import GameParams
+
+__all__ = [
+    "GameInputs",
+    "GameResult",
+    "arrival_time",
+    "decide",
+    "efficiency_utility",
+    "hv_safety_utility",
+    "predicted_travel",
+    "preset",
+    "safety_utility",
+    "solve",
+]
+
+YIELD = 1
+NOT_YIELD = 0
+
+#: Below this speed a vehicle counts as stopped (never arrives), m/s.
+STOPPED = 1e-6
+
+
+def preset(game: GameParams, algorithm: str) -> tuple[GameParams, bool]:
+    """Parameters and whether the visibility model is used, for ``sc`` or ``nosc``.
+
+    noSC is the same game with ``gamma = lambda = lambda_HV = 0`` and ``F = 1`` in every
+    term (Sec. 4.2: it "cannot consider the influence of HV visual limitations").
+    """
+    if algorithm == "sc":
+        return game, True
+    if algorithm == "nosc":
+        return dataclasses.replace(game, gamma=0.0, lambda_=0.0), False
+    raise ValueError(f"unknown game algorithm {algorithm!r} (expected sc or nosc)")
+
+
+def arrival_time(
+    dist: np.ndarray, v: np.ndarray, a: float | np.ndarray, horizon: float, v_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Time until ``dist`` reaches 0 and the speed then (MODEL.md section 4, closed form).
+
+    Constant acceleration ``a`` for ``horizon`` s (or until ``v_max`` or a stop), then
+    constant speed. A vehicle that stops never arrives (``t = inf``); one already inside
+    (``dist <= 0``) has ``t = 0``. Speeds above ``v_max`` are held, not reduced.
+    """
+    dist = np.asarray(dist, dtype=float)
+    v = np.asarray(v, dtype=float)
+    a = np.broadcast_to(np.asarray(a, dtype=float), np.broadcast(dist, v).shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_bound = np.where(
+            a > 0, (v_max - v) / a, np.where(a < 0, v / np.where(a < 0, -a, 1.0), np.inf)
+        )
+        t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
+        d1 = v * t1 + 0.5 * a * t1 * t1
+        v1 = np.maximum(v + a * t1, 0.0)
+        # Arrival inside phase 1: the smallest root of v t + a t^2/2 = dist, in the form
+        # 2 dist / (v + sqrt(v^2 + 2 a dist)) that has no cancellation for small a.
+        disc = np.maximum(v * v + 2 * a * dist, 0.0)
+        den = v + np.sqrt(disc)
+        t_in = 2 * dist / np.where(den > 0, den, 1.0)
+        t_cruise = t1 + (dist - d1) / np.where(v1 > STOPPED, v1, 1.0)
+    in_phase1 = d1 >= dist
+    t = np.where(in_phase1, t_in, np.where(v1 > STOPPED, t_cruise, np.inf))
+    t = np.where(dist <= 0, 0.0, t)
+    t = np.where((dist > 0) & (v <= STOPPED) & (a <= 0), np.inf, t)
+    v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
+    v_arr = np.where(dist <= 0, v, v_arr)
+    return t, v_arr
+
+
+def predicted_travel(
+    v: np.ndarray, a: float | np.ndarray, horizon: float, v_max: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """Distance covered in ``tau`` s under the motion of :func:`arrival_time`."""
+    v = np.asarray(v, dtype=float)
+    a = np.broadcast_to(np.asarray(a, dtype=float), v.shape)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_bound = np.where(
+            a > 0, (v_max - v) / a, np.where(a < 0, v / np.where(a < 0, -a, 1.0), np.inf)
+        )
+    t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
+    ta = np.minimum(tau, t1)
+    d = v * ta + 0.5 * a * ta * ta
+    v1 = np.maximum(v + a * t1, 0.0)
+    return d + v1 * np.maximum(tau - t1, 0.0)
+
+
+def safety_utility(dt: np.ndarray, dt_rsk: np.ndarray, dt_saf: np.ndarray) -> np.ndarray:
+    """Eq. 7: ``dt/dt_rsk - 1`` up to ``dt_rsk``, linear to 1 at ``dt_saf``, then 1."""
+    dt = np.asarray(dt, dtype=float)
+    dt_rsk = np.asarray(dt_rsk, dtype=float)
+    dt_saf = np.asarray(dt_saf, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        low = dt / dt_rsk - 1.0
+        mid = (dt - dt_rsk) / (dt_saf - dt_rsk)
+    return np.where(dt <= dt_rsk, low, np.where(dt < dt_saf, mid, 1.0))
+
+
+def efficiency_utility(
+    t: np.ndarray, t_eff: np.ndarray, form: str = "intended"
+) -> np.ndarray:
+    """Eqs. 9 / 12: the efficiency utility of arrival time ``t`` against ``t_eff = L/v_max``.
+
+    ``intended`` (the erratum decision): 1 up to ``t_eff``, then
+    ``max(-1, 1 - (t - t_eff)/t_eff)`` (``t = inf`` gives -1). ``paper``: as printed
+    (``1 - (t - t_eff)/t_eff`` up to ``t_eff``, 1 beyond), which is constant in practice.
+    """
+    t = np.asarray(t, dtype=float)
+    t_eff = np.asarray(t_eff, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = (t - t_eff) / t_eff
+    if form == "paper":
+        return np.where(t <= t_eff, np.where(t_eff > 0, 1.0 - rel, 1.0), 1.0)
+    if form != "intended":
+        raise ValueError(f"unknown efficiency form {form!r}")
+    late = np.where(np.isinf(t), -1.0, np.maximum(-1.0, 1.0 - rel))
+    return np.where(t <= t_eff, 1.0, np.where(t_eff > 0, late, 1.0))
+
+
+def hv_safety_utility(u_s: np.ndarray, f: np.ndarray, form: str = "blend") -> np.ndarray:
+    """Eq. 11: the HV's perceived safety given visibility ``F``.
+
+    ``paper``: ``u_s ** F`` for ``u_s >= 0``, ``(-u_s) ** F`` otherwise (as printed).
+    ``blend`` (default; sign-consistent): ``F u_s + (1 - F)``; both give 1 at ``F = 0``
+    and ``u_s`` at ``F = 1`` (for ``u_s >= 0``).
+    """
+    if form == "blend":
+        return f * u_s + (1.0 - f)
+    if form == "paper":
+        return np.where(u_s >= 0, np.abs(u_s) ** f, (-u_s) ** f)
+    raise ValueError(f"unknown hv_safety_form {form!r}")
+
+
+@dataclass(frozen=True)
+class GameInputs:
+    """The situation at one decision step, all arrays (B,).
+
+    ``*_dist``: distance to the conflict-area entry (m); ``*_speed`` m/s; ``*_vmax`` m/s;
+    ``*_conflict``: conflict-area extent along each path (m); ``*_length`` m;
+    ``*_cleared``: the vehicle has cleared the conflict area.
+    """
+
+    av_dist: np.ndarray
+    av_speed: np.ndarray
+    hv_dist: np.ndarray
+    hv_speed: np.ndarray
+    av_vmax: np.ndarray
+    hv_vmax: np.ndarray
+    av_conflict: np.ndarray
+    hv_conflict: np.ndarray
+    av_length: np.ndarray
+    hv_length: np.ndarray
+    av_cleared: np.ndarray
+    hv_cleared: np.ndarray
+
+
+#: visibility(av_dist, hv_dist) -> F (B,): F at the positions with those distances.
+VisibilityFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class GameResult:
+    """Outcome of one decision step (B,) and the bimatrix (B, 2, 2)."""
+
+    av_yields: np.ndarray
+    hv_yields: np.ndarray
+    accel_cmd: np.ndarray
+    u_go: np.ndarray
+    u_av: np.ndarray
+    u_hv: np.ndarray
+    pure_equilibria: np.ndarray  # number of pure NE (B,)
+
+
+def _remaining(dist: np.ndarray, conflict: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Distance the leader still has to cover to clear the area (c + l before entry)."""
+    return np.maximum(conflict + length + np.minimum(dist, 0.0), 0.0)
+
+
+def utilities(
+    inp: GameInputs,
+    game: GameParams,
+    use_visibility: bool,
+    visibility: VisibilityFn | None,
+    f_now: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The bimatrix ``(U_AV, U_HV)`` (B, 2, 2) (Eqs. 5-13) and ``u_s`` (B, 2, 2)."""
+    b = inp.av_dist.shape[0]
+    a_av = {YIELD: game.av_yield_accel, NOT_YIELD: game.av_go_accel}
+    a_hv = {YIELD: game.hv_yield_accel, NOT_YIELD: game.hv_go_accel}
+    t_av, v_av_arr, t_hv, v_hv_arr = {}, {}, {}, {}
+    for m in (YIELD, NOT_YIELD):
+        t_av[m], v_av_arr[m] = arrival_time(
+            inp.av_dist, inp.av_speed, a_av[m], game.horizon_s, inp.av_vmax
+        )
+        t_hv[m], v_hv_arr[m] = arrival_time(
+            inp.hv_dist, inp.hv_speed, a_hv[m], game.horizon_s, inp.hv_vmax
+        )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        av_teff = np.maximum(inp.av_dist, 0.0) / inp.av_vmax
+        hv_teff = np.maximum(inp.hv_dist, 0.0) / inp.hv_vmax
+    u_t_av = {m: efficiency_utility(t_av[m], av_teff, game.efficiency_form) for m in t_av}
+    u_t_hv = {n: efficiency_utility(t_hv[n], hv_teff, game.efficiency_form) for n in t_hv}
+    no_conflict = inp.av_cleared | inp.hv_cleared
+    av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
+    hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
+
+    u_av = np.empty((b, 2, 2))
+    u_hv = np.empty((b, 2, 2))
+    u_s_all = np.empty((b, 2, 2))
+    for m in (YIELD, NOT_YIELD):
+        for n in (YIELD, NOT_YIELD):
+            ta, th = t_av[m], t_hv[n]
+            av_leads = ta <= th
+            with np.errstate(invalid="ignore"):
+                dt = np.abs(ta - th)
+            both_never = np.isinf(ta) & np.isinf(th)
+            dt = np.where(np.isnan(dt), np.inf, dt)
+            v_lead = np.maximum(np.where(av_leads, v_av_arr[m], v_hv_arr[n]), game.v_lead_floor)
+            rem = np.where(av_leads, av_rem, hv_rem)
+            dt_rsk = rem / v_lead
+            dt_saf = (rem + game.d_safe) / v_lead
+            u_s = safety_utility(dt, dt_rsk, dt_saf)
+            u_s = np.where(both_never | no_conflict, 1.0, u_s)
+            if not use_visibility:
+                f = np.ones(b)
+            elif game.visibility_at == "current" or visibility is None:
+                f = f_now if f_now is not None else np.ones(b)
+            else:
+                first = np.minimum(ta, th)
+                tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
+                av_pred = inp.av_dist - predicted_travel(
+                    inp.av_speed, a_av[m], game.horizon_s, inp.av_vmax, tau
+                )
+                hv_pred = inp.hv_dist - predicted_travel(
+                    inp.hv_speed, a_hv[n], game.horizon_s, inp.hv_vmax, tau
+                )
+                f = visibility(av_pred, hv_pred)
+            f_tacit = 1.0 if m != n else 0.0
+            u_sf_av = f * f_tacit
+            u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
+            u_altr = f * u_t_av[m]
+            lam_hv = game.lambda_ if n == YIELD else 0.0
+            uh = game.alpha * u_s_hv + game.beta * u_t_hv[n] + lam_hv * u_altr
+            ua = (1 - game.lambda_) * (
+                game.alpha * u_s + game.beta * u_t_av[m] + game.gamma * u_sf_av
+            ) + game.lambda_ * uh
+            u_av[:, m, n] = ua
+            u_hv[:, m, n] = uh
+            u_s_all[:, m, n] = u_s
+    if game.table1_form == "paper":
+        # Table 1 as printed repeats (U_11) in the cell (AV Yield, HV Not Yield).
+        u_av[:, YIELD, NOT_YIELD] = u_av[:, YIELD, YIELD]
+        u_hv[:, YIELD, NOT_YIELD] = u_hv[:, YIELD, YIELD]
+    return u_av, u_hv, u_s_all
+
+
+def solve(
+    u_av: np.ndarray, u_hv: np.ndarray, mixed_threshold: float = 0.5
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Equilibrium selection (MODEL.md section 4, "Solving the game").
+
+    Pure Nash equilibria of the bimatrix; with several, the larger ``U_AV``, then the
+    larger ``U_HV``, then AV Yield. With none, the mixed equilibrium: the AV yields when
+    its Yield probability is at least ``mixed_threshold``, and the HV strategy taken for
+    the command is the one it plays with probability >= 0.5.
+    Returns ``(av_yields, hv_yields, n_pure)``, each (B,).
+    """
+    b = u_av.shape[0]
+    best_found = np.zeros(b, dtype=bool)
+    best_ua = np.full(b, -np.inf)
+    best_uh = np.full(b, -np.inf)
+    best_m = np.zeros(b, dtype=np.intp)
+    best_n = np.zeros(b, dtype=np.intp)
+    n_pure = np.zeros(b, dtype=np.intp)
+    # AV Yield cells first, so exact ties keep AV Yield.
+    for m, n in ((YIELD, YIELD), (YIELD, NOT_YIELD), (NOT_YIELD, YIELD), (NOT_YIELD, NOT_YIELD)):
+        ua = u_av[:, m, n]
+        uh = u_hv[:, m, n]
+        is_ne = (ua >= u_av[:, 1 - m, n]) & (uh >= u_hv[:, m, 1 - n])
+        n_pure += is_ne
+        better = is_ne & (~best_found | (ua > best_ua) | ((ua == best_ua) & (uh > best_uh)))
+        best_ua = np.where(better, ua, best_ua)
+        best_uh = np.where(better, uh, best_uh)
+        best_m = np.where(better, m, best_m)
+        best_n = np.where(better, n, best_n)
+        best_found |= is_ne
+    # Mixed equilibrium where no pure one exists.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den_p = u_hv[:, 1, 1] - u_hv[:, 0, 1] - u_hv[:, 1, 0] + u_hv[:, 0, 0]
+        p_yield = (u_hv[:, 0, 0] - u_hv[:, 0, 1]) / den_p
+        den_q = u_av[:, 1, 1] - u_av[:, 1, 0] - u_av[:, 0, 1] + u_av[:, 0, 0]
+        q_yield = (u_av[:, 0, 0] - u_av[:, 1, 0]) / den_q
+    p_yield = np.where(np.isfinite(p_yield), p_yield, 0.5)
+    q_yield = np.where(np.isfinite(q_yield), q_yield, 0.5)
+    av_y = np.where(best_found, best_m == YIELD, p_yield >= mixed_threshold)
+    hv_y = np.where(best_found, best_n == YIELD, q_yield >= 0.5)
+    return av_y, hv_y, n_pure
+
+
+def decide(
+    inp: GameInputs,
+    game: GameParams,
+    use_visibility: bool,
+    visibility: VisibilityFn | None = None,
+    f_now: np.ndarray | None = None,
+) -> GameResult:
+    """One decision step: utilities, equilibrium, and the acceleration command (Fig. 7).
+
+    With ``n*`` the HV's equilibrium strategy and ``u_go = u_s(AV Not Yield, HV n*)``:
+    Yield -> ``min(yield_cmd_min, -gain (1 - u_go)/2)``; Not Yield ->
+    ``go_gain (1 + u_go)/2``, and 0 once the AV is at ``v_max``.
+    """
+    u_av, u_hv, u_s = utilities(inp, game, use_visibility, visibility, f_now)
+    av_y, hv_y, n_pure = solve(u_av, u_hv, game.mixed_yield_threshold)
+    u_go = np.where(hv_y, u_s[:, NOT_YIELD, YIELD], u_s[:, NOT_YIELD, NOT_YIELD])
+    yield_cmd = np.minimum(game.yield_cmd_min, -game.yield_cmd_gain * (1 - u_go) / 2)
+    go_cmd = np.where(inp.av_speed >= inp.av_vmax, 0.0, game.go_cmd_gain * (1 + u_go) / 2)
+    return GameResult(
+        av_yields=av_y,
+        hv_yields=hv_y,
+        accel_cmd=np.where(av_y, yield_cmd, go_cmd),
+        u_go=u_go,
+        u_av=u_av,
+        u_hv=u_hv,
+        pure_equilibria=n_pure,
+    )

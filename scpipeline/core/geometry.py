@@ -1,0 +1,361 @@
+"""Geometry in path coordinates (MODEL.md section 1).
+
+Each vehicle moves by arc length ``s`` (its front bumper) along a polyline path. A crossing
+is described per episode by the two paths and, on each, the arc lengths at which the front
+bumper enters the conflict area (``entry_s``) and reaches its far edge (``exit_s``). The
+distance to the conflict area is ``L = entry_s - s``; a vehicle *reaches* the area when
+``L <= 0`` and *clears* it when ``s >= exit_s + length`` (its rear has passed the far edge).
+
+The paper's scenario (two straight perpendicular roads, :func:`paper_crossing`) is one case;
+crossings at other angles and curved paths use :func:`crossing_from_paths`.
+All arrays are batched over episodes: shape ``(B,)`` or ``(B, P)`` for ``P`` path points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from scpipeline.core.params import ScenarioParams
+
+__all__ = [
+    "Crossing",
+    "Paths",
+    "crossing_from_paths",
+    "paper_crossing",
+    "rectangles_overlap",
+]
+
+#: Half-length of the straight roads of the paper scenario, m (far beyond any protocol).
+ROAD_HALF_LENGTH = 2000.0
+
+
+@dataclass(frozen=True)
+class Paths:
+    """A batch of polyline paths: ``xy`` (B, P, 2) in m, ``s`` (B, P) cumulative arc length."""
+
+    xy: np.ndarray
+    s: np.ndarray
+
+    @staticmethod
+    def from_points(xy: np.ndarray) -> Paths:
+        """Build from points (B, P, 2) or (P, 2); consecutive duplicates are not allowed."""
+        xy = np.asarray(xy, dtype=float)
+        if xy.ndim == 2:
+            xy = xy[None]
+        seg = np.linalg.norm(np.diff(xy, axis=1), axis=2)
+        if np.any(seg <= 0):
+            raise ValueError("path has repeated consecutive points (zero-length segment)")
+        s = np.concatenate([np.zeros((xy.shape[0], 1)), np.cumsum(seg, axis=1)], axis=1)
+        return Paths(xy=xy, s=s)
+
+    @property
+    def n(self) -> int:
+        return int(self.xy.shape[0])
+
+    def take(self, idx: np.ndarray) -> Paths:
+        return Paths(self.xy[idx], self.s[idx])
+
+    def _segment(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segment index containing ``s`` (clamped to the end segments) and the row index,
+        both shaped like ``s`` ((B,) or (B, T))."""
+        rows = np.broadcast_to(np.arange(self.n).reshape((-1,) + (1,) * (s.ndim - 1)), s.shape)
+        if self.s.shape[1] == 2:
+            return np.zeros(s.shape, dtype=np.intp), rows
+        inner = self.s[:, 1:-1]  # interior breakpoints (B, P-2)
+        if s.ndim == 1:
+            idx = np.sum(inner <= s[:, None], axis=1)
+        else:
+            idx = np.sum(inner[:, None, :] <= s[:, :, None], axis=2)
+        return idx.astype(np.intp), rows
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position and heading at arc length ``s`` (shape (B,) or (B, T)).
+
+        Beyond either end the path is extended along its end segment. Heading is
+        counter-clockwise from +x, rad.
+        """
+        s = np.asarray(s, dtype=float)
+        idx, rows = self._segment(s)
+        s0 = self.s[rows, idx]
+        s1 = self.s[rows, idx + 1]
+        p0 = self.xy[rows, idx]
+        p1 = self.xy[rows, idx + 1]
+        frac = (s - s0) / (s1 - s0)
+        d = p1 - p0
+        x = p0[..., 0] + frac * d[..., 0]
+        y = p0[..., 1] + frac * d[..., 1]
+        heading = np.arctan2(d[..., 1], d[..., 0])
+        return x, y, heading
+
+    def project(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length of the nearest path point and the lateral offset, for (B,) or (B, T).
+
+        The lateral offset is positive to the left of the path.
+        """
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        squeeze = x.ndim == 1
+        if squeeze:
+            x, y = x[:, None], y[:, None]
+        p0 = self.xy[:, None, :-1, :]  # (B, 1, S, 2)
+        d = np.diff(self.xy, axis=1)[:, None]  # (B, 1, S, 2)
+        seg_len2 = np.sum(d * d, axis=-1)
+        q = np.stack([x, y], axis=-1)[:, :, None, :]  # (B, T, 1, 2)
+        t = np.sum((q - p0) * d, axis=-1) / seg_len2
+        n_seg = d.shape[2]
+        lo = np.zeros(n_seg)
+        hi = np.ones(n_seg)
+        lo[0] = -np.inf  # extend the first and last segments
+        hi[-1] = np.inf
+        t = np.clip(t, lo, hi)
+        foot = p0 + t[..., None] * d
+        dist2 = np.sum((q - foot) ** 2, axis=-1)
+        k = np.argmin(dist2, axis=2)  # (B, T)
+        tk = np.take_along_axis(t, k[..., None], axis=2)[..., 0]
+        rows = np.arange(self.n)[:, None]
+        s = self.s[rows, k] + tk * np.sqrt(seg_len2[:, 0][rows, k])
+        dk = d[:, 0][rows, k]
+        rel = q[:, :, 0, :] - np.take_along_axis(foot, k[..., None, None], axis=2)[:, :, 0, :]
+        lateral = (dk[..., 0] * rel[..., 1] - dk[..., 1] * rel[..., 0]) / np.linalg.norm(
+            dk, axis=-1
+        )
+        if squeeze:
+            return s[:, 0], lateral[:, 0]
+        return s, lateral
+
+
+@dataclass(frozen=True)
+class Crossing:
+    """One crossing per episode: the two paths and the conflict area on each.
+
+    ``*_entry_s``: arc length at which the front bumper reaches the conflict area, m (B,).
+    ``*_exit_s``: arc length at which the front bumper reaches its far edge, m (B,).
+    Vehicle dimensions are per episode (B,) in m.
+    """
+
+    av_path: Paths
+    hv_path: Paths
+    av_entry_s: np.ndarray
+    av_exit_s: np.ndarray
+    hv_entry_s: np.ndarray
+    hv_exit_s: np.ndarray
+    av_length: np.ndarray
+    av_width: np.ndarray
+    hv_length: np.ndarray
+    hv_width: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.av_entry_s.shape[0])
+
+    @property
+    def av_conflict_length(self) -> np.ndarray:
+        return self.av_exit_s - self.av_entry_s
+
+    @property
+    def hv_conflict_length(self) -> np.ndarray:
+        return self.hv_exit_s - self.hv_entry_s
+
+    def take(self, idx: np.ndarray) -> Crossing:
+        """The sub-batch of episodes ``idx``."""
+        return Crossing(
+            av_path=self.av_path.take(idx),
+            hv_path=self.hv_path.take(idx),
+            av_entry_s=self.av_entry_s[idx],
+            av_exit_s=self.av_exit_s[idx],
+            hv_entry_s=self.hv_entry_s[idx],
+            hv_exit_s=self.hv_exit_s[idx],
+            av_length=self.av_length[idx],
+            av_width=self.av_width[idx],
+            hv_length=self.hv_length[idx],
+            hv_width=self.hv_width[idx],
+        )
+
+    def av_distance(self, s: np.ndarray) -> np.ndarray:
+        """L_AV: AV front bumper to the conflict-area entry, m (negative once inside)."""
+        return _col(self.av_entry_s, s) - s
+
+    def hv_distance(self, s: np.ndarray) -> np.ndarray:
+        """L_HV: HV front bumper to the conflict-area entry, m (negative once inside)."""
+        return _col(self.hv_entry_s, s) - s
+
+    def av_cleared(self, s: np.ndarray) -> np.ndarray:
+        return s >= _col(self.av_exit_s + self.av_length, s)
+
+    def hv_cleared(self, s: np.ndarray) -> np.ndarray:
+        return s >= _col(self.hv_exit_s + self.hv_length, s)
+
+
+def _col(per_episode: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """Broadcast a (B,) array against (B,) or (B, T)."""
+    return per_episode if like.ndim == 1 else per_episode[:, None]
+
+
+def paper_crossing(n: int, scenario: ScenarioParams | None = None) -> Crossing:
+    """The paper's crossing (MODEL.md section 1), repeated for ``n`` episodes.
+
+    HV along +x on ``y = -c/2``, AV along +y on ``x = +c/2``; conflict area
+    ``x in [0, c], y in [-c, 0]``. Arc length 0 is ``ROAD_HALF_LENGTH`` before the centre.
+    """
+    sc = scenario or ScenarioParams()
+    c = sc.lane_width
+    r = ROAD_HALF_LENGTH
+    hv_xy = np.array([[-r, -c / 2], [r, -c / 2]])
+    av_xy = np.array([[c / 2, -r], [c / 2, r]])
+    ones = np.ones(n)
+    return Crossing(
+        av_path=Paths.from_points(np.broadcast_to(av_xy, (n, 2, 2)).copy()),
+        hv_path=Paths.from_points(np.broadcast_to(hv_xy, (n, 2, 2)).copy()),
+        av_entry_s=ones * (r - c),
+        av_exit_s=ones * r,
+        hv_entry_s=ones * r,
+        hv_exit_s=ones * (r + c),
+        av_length=ones * sc.av_length,
+        av_width=ones * sc.av_width,
+        hv_length=ones * sc.hv_length,
+        hv_width=ones * sc.hv_width,
+    )
+
+
+def _swept_interval(
+    path: Paths, other: Paths, half_width_self: float, half_width_other: float, step: float
+) -> tuple[float, float] | None:
+    """Arc-length interval of ``path`` (front bumper) in which its swept corridor of half
+    width ``half_width_self`` overlaps the corridor of ``other`` (half width
+    ``half_width_other``). ``None`` if the corridors never overlap.
+    """
+    total = float(path.s[0, -1])
+    s = np.arange(0.0, total + step / 2, step)
+    x, y, h = path.pose(s[None, :])
+    # The front edge's two corners and centre sample the corridor across its width.
+    offsets = np.array([-half_width_self, 0.0, half_width_self])
+    px = x[0][:, None] - np.sin(h[0])[:, None] * offsets
+    py = y[0][:, None] + np.cos(h[0])[:, None] * offsets
+    n_pts = px.size
+    so, lat = other.project(px.reshape(1, n_pts), py.reshape(1, n_pts))
+    inside = (np.abs(lat[0]) <= half_width_other) & (so[0] >= 0) & (so[0] <= other.s[0, -1])
+    hit = inside.reshape(px.shape).any(axis=1)
+    if not hit.any():
+        return None
+    idx = np.flatnonzero(hit)
+    return float(s[idx[0]]), float(s[idx[-1]])
+
+
+def crossing_from_paths(
+    av_xy: np.ndarray,
+    hv_xy: np.ndarray,
+    *,
+    av_length: float,
+    av_width: float,
+    hv_length: float,
+    hv_width: float,
+    step: float = 0.05,
+) -> Crossing | None:
+    """A crossing of two arbitrary polyline paths (P, 2), at any angle, curved included.
+
+    The conflict area on each path is the arc-length interval in which the vehicle's front
+    edge lies inside the corridor swept by the other vehicle (its path widened by half its
+    width): entry = first such front position, exit = last. Returns ``None`` when the
+    corridors never overlap. Resolution ``step`` m.
+    """
+    av = Paths.from_points(av_xy)
+    hv = Paths.from_points(hv_xy)
+    av_iv = _swept_interval(av, hv, av_width / 2, hv_width / 2, step)
+    hv_iv = _swept_interval(hv, av, hv_width / 2, av_width / 2, step)
+    if av_iv is None or hv_iv is None:
+        return None
+    one = np.ones(1)
+    return Crossing(
+        av_path=av,
+        hv_path=hv,
+        av_entry_s=one * av_iv[0],
+        av_exit_s=one * max(av_iv[1], av_iv[0] + step),
+        hv_entry_s=one * hv_iv[0],
+        hv_exit_s=one * max(hv_iv[1], hv_iv[0] + step),
+        av_length=one * av_length,
+        av_width=one * av_width,
+        hv_length=one * hv_length,
+        hv_width=one * hv_width,
+    )
+
+
+def concat(crossings: list[Crossing]) -> Crossing:
+    """Stack crossings into one batch (paths padded to the same number of points)."""
+    n_pts = max(c.av_path.xy.shape[1] for c in crossings)
+    n_pts_h = max(c.hv_path.xy.shape[1] for c in crossings)
+
+    def pad(p: Paths, n: int) -> Paths:
+        k = p.xy.shape[1]
+        if k == n:
+            return p
+        # Extend the last segment in equal small steps beyond the end: keeps the shape exact.
+        d = p.xy[:, -1] - p.xy[:, -2]
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        extra = p.xy[:, -1:, :] + d[:, None, :] * np.arange(1, n - k + 1)[None, :, None] * 1e-3
+        return Paths.from_points(np.concatenate([p.xy, extra], axis=1))
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(c, name) for c in crossings])
+
+    return Crossing(
+        av_path=Paths(
+            np.concatenate([pad(c.av_path, n_pts).xy for c in crossings]),
+            np.concatenate([pad(c.av_path, n_pts).s for c in crossings]),
+        ),
+        hv_path=Paths(
+            np.concatenate([pad(c.hv_path, n_pts_h).xy for c in crossings]),
+            np.concatenate([pad(c.hv_path, n_pts_h).s for c in crossings]),
+        ),
+        av_entry_s=cat("av_entry_s"),
+        av_exit_s=cat("av_exit_s"),
+        hv_entry_s=cat("hv_entry_s"),
+        hv_exit_s=cat("hv_exit_s"),
+        av_length=cat("av_length"),
+        av_width=cat("av_width"),
+        hv_length=cat("hv_length"),
+        hv_width=cat("hv_width"),
+    )
+
+
+def rectangles_overlap(
+    ax: np.ndarray,
+    ay: np.ndarray,
+    ah: np.ndarray,
+    a_len: np.ndarray,
+    a_wid: np.ndarray,
+    bx: np.ndarray,
+    by: np.ndarray,
+    bh: np.ndarray,
+    b_len: np.ndarray,
+    b_wid: np.ndarray,
+) -> np.ndarray:
+    """Footprint overlap of two vehicles given their FRONT-bumper centres and headings.
+
+    Separating-axis test for oriented rectangles; any broadcastable shapes.
+    """
+    # centres
+    acx = ax - np.cos(ah) * a_len / 2
+    acy = ay - np.sin(ah) * a_len / 2
+    bcx = bx - np.cos(bh) * b_len / 2
+    bcy = by - np.sin(bh) * b_len / 2
+    dx = bcx - acx
+    dy = bcy - acy
+    axes = [
+        (np.cos(ah), np.sin(ah)),
+        (-np.sin(ah), np.cos(ah)),
+        (np.cos(bh), np.sin(bh)),
+        (-np.sin(bh), np.cos(bh)),
+    ]
+    sep = np.zeros(np.broadcast(ax, bx, dx).shape, dtype=bool)
+    for ux, uy in axes:
+        dist = np.abs(dx * ux + dy * uy)
+        ra = a_len / 2 * np.abs(np.cos(ah) * ux + np.sin(ah) * uy) + a_wid / 2 * np.abs(
+            -np.sin(ah) * ux + np.cos(ah) * uy
+        )
+        rb = b_len / 2 * np.abs(np.cos(bh) * ux + np.sin(bh) * uy) + b_wid / 2 * np.abs(
+            -np.sin(bh) * ux + np.cos(bh) * uy
+        )
+        sep |= dist > ra + rb
+    return ~sep

@@ -1,0 +1,517 @@
+"""The rollout loop every command uses (PIPELINE.md, "One core, three uses").
+
+State arrays are batched over episodes ``(B,)``; the loop advances all episodes by one
+integration step at a time and records per-step arrays ``(B, T)``. The AV is driven by a
+decider (``sc``, ``nosc``, ``rss``, or ``log``: follow a given trajectory); the HV by a
+source (``log``: its logged trajectory, non-reactive; ``reactive``: the truck-driver model;
+``constant``: constant speed). A single episode is a batch of one.
+
+Protocol (MODEL.md section 7): before switch-on the AV holds its speed; the decider switches
+on when the HV is ``switch_on_distance_m`` from the conflict area (or at the start, for a
+replay that starts there); the interaction ends when either vehicle reaches the area; the
+rollout goes on ``post_end_s`` after that, then the episode is done.
+
+Order within one step ``k -> k+1``: observe state ``k``; AEB check; decision (every
+``decision_period_s`` from switch-on); HV and AV update; end check on state ``k+1``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from scpipeline.core import driver as drv
+from scpipeline.core import dynamics, game, rss, visibility
+from scpipeline.core.geometry import Crossing
+from scpipeline.core.params import Params
+
+__all__ = [
+    "ALGORITHMS",
+    "HV_MODES",
+    "Rollout",
+    "Start",
+    "Trajectory",
+    "kmh",
+    "rollout",
+]
+
+ALGORITHMS = ("sc", "nosc", "rss", "log")
+HV_MODES = ("log", "reactive", "constant")
+
+#: Decision codes in the per-step ``decision`` array.
+DEC_NONE, DEC_GO, DEC_YIELD, DEC_AEB = -1, 0, 1, 2
+DECISION_NAMES = {DEC_GO: "go", DEC_YIELD: "yield", DEC_AEB: "aeb"}
+
+
+def kmh(v_kmh: np.ndarray | float) -> np.ndarray:
+    """km/h to m/s."""
+    return np.asarray(v_kmh, dtype=float) / 3.6
+
+
+@dataclass(frozen=True)
+class Start:
+    """Initial state per episode (B,): arc lengths (m), speeds (m/s), accelerations (m/s^2).
+
+    ``switched_on``: the decider is already on at the start (a replay from switch-on).
+    """
+
+    av_s: np.ndarray
+    av_v: np.ndarray
+    av_a: np.ndarray
+    hv_s: np.ndarray
+    hv_v: np.ndarray
+    hv_a: np.ndarray
+    speed_limit_kmh: np.ndarray
+    switched_on: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.av_s.shape[0])
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A given trajectory (B, T) at the rollout's step: arc length, speed, acceleration and
+    a validity mask (False beyond the end of the log)."""
+
+    s: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    valid: np.ndarray
+
+
+class Decider(Protocol):
+    """An AV decision algorithm: ``init`` its memory, then ``select`` at decision steps."""
+
+    def init(self, n: int) -> object: ...
+
+    def select(
+        self, memory: object, obs: _Obs
+    ) -> tuple[object, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray]:
+        """Returns (memory, accel_cmd, decision code, u_av (B,4) or None, u_hv or None,
+        rss rule code (-1 for the game))."""
+        ...
+
+
+@dataclass(frozen=True)
+class _Obs:
+    """What a decider sees at one decision step (B,)."""
+
+    av_dist: np.ndarray
+    av_speed: np.ndarray
+    hv_dist: np.ndarray
+    hv_speed: np.ndarray
+    av_vmax: np.ndarray
+    hv_vmax: np.ndarray
+    f_now: np.ndarray
+    crossing: Crossing
+    av_cleared: np.ndarray
+    hv_cleared: np.ndarray
+    visibility_fn: game.VisibilityFn
+
+
+def _flat(u: np.ndarray) -> np.ndarray:
+    """(B, 2, 2) -> (B, 4) in the order (Y,Y), (Y,N), (N,Y), (N,N)."""
+    return np.stack([u[:, 1, 1], u[:, 1, 0], u[:, 0, 1], u[:, 0, 0]], axis=1)
+
+
+class GameDecider:
+    """SC or noSC: the game of :mod:`scpipeline.core.game` with one preset."""
+
+    def __init__(self, algorithm: str, params: Params) -> None:
+        self.game, self.use_visibility = game.preset(params.game, algorithm)
+
+    def init(self, n: int) -> object:
+        return None
+
+    def select(
+        self, memory: object, obs: _Obs
+    ) -> tuple[object, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray]:
+        c = obs.crossing
+        inp = game.GameInputs(
+            av_dist=obs.av_dist,
+            av_speed=obs.av_speed,
+            hv_dist=obs.hv_dist,
+            hv_speed=obs.hv_speed,
+            av_vmax=obs.av_vmax,
+            hv_vmax=obs.hv_vmax,
+            av_conflict=c.av_conflict_length,
+            hv_conflict=c.hv_conflict_length,
+            av_length=c.av_length,
+            hv_length=c.hv_length,
+            av_cleared=obs.av_cleared,
+            hv_cleared=obs.hv_cleared,
+        )
+        res = game.decide(inp, self.game, self.use_visibility, obs.visibility_fn, obs.f_now)
+        code = np.where(res.av_yields, DEC_YIELD, DEC_GO)
+        n = obs.av_dist.shape[0]
+        return memory, res.accel_cmd, code, _flat(res.u_av), _flat(res.u_hv), np.full(n, -1)
+
+
+class RSSDecider:
+    """RSS with ad-rss-lib's intersection semantics and proper response (section 6)."""
+
+    def __init__(self, params: Params) -> None:
+        self.params = params.rss
+
+    def init(self, n: int) -> object:
+        return rss.initial_memory(n)
+
+    def select(
+        self, memory: object, obs: _Obs
+    ) -> tuple[object, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray]:
+        c = obs.crossing
+        assert isinstance(memory, rss.RSSMemory)
+        memory, check, must_brake = rss.step(
+            memory,
+            obs.av_dist,
+            obs.av_speed,
+            obs.hv_dist,
+            obs.hv_speed,
+            self.params,
+            av_length=c.av_length,
+            hv_length=c.hv_length,
+            av_conflict_length=c.av_conflict_length,
+            hv_conflict_length=c.hv_conflict_length,
+        )
+        cmd = rss.decide(must_brake, obs.av_speed, obs.av_vmax, self.params)
+        code = np.where(must_brake, DEC_YIELD, DEC_GO)
+        return memory, cmd, code, None, None, np.asarray(check.rule_code)
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Per-step arrays (B, T) and per-episode markers (B,) of one batched rollout.
+
+    ``valid[b, k]``: step ``k`` belongs to episode ``b`` (up to and including the step at
+    which it is done). ``k_switch``/``k_end``/``k_done``: step indices (-1 if never).
+    ``ended``: the interaction ended (either vehicle reached the conflict area).
+    ``hv_t_aware``: when the reactive driver noticed the AV (nan if never / not reactive).
+    Decision arrays ``dec_*`` are filled on decision steps only (``dec_step``).
+    """
+
+    dt: float
+    av_s: np.ndarray
+    av_v: np.ndarray
+    av_a: np.ndarray
+    av_cmd: np.ndarray
+    hv_s: np.ndarray
+    hv_v: np.ndarray
+    hv_a: np.ndarray
+    decision: np.ndarray
+    aeb: np.ndarray
+    valid: np.ndarray
+    k_switch: np.ndarray
+    k_end: np.ndarray
+    k_done: np.ndarray
+    ended: np.ndarray
+    log_exhausted: np.ndarray
+    hv_t_aware: np.ndarray
+    dec_step: np.ndarray
+    dec_u_av: np.ndarray | None = None
+    dec_u_hv: np.ndarray | None = None
+    dec_rule: np.ndarray | None = None
+    dec_f: np.ndarray | None = None
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.av_s.shape[1])
+
+    @property
+    def t(self) -> np.ndarray:
+        return np.arange(self.n_steps) * self.dt
+
+
+def _make_decider(algorithm: str, params: Params) -> Decider | None:
+    if algorithm in ("sc", "nosc"):
+        return GameDecider(algorithm, params)
+    if algorithm == "rss":
+        return RSSDecider(params)
+    if algorithm == "log":
+        return None
+    raise ValueError(f"unknown algorithm {algorithm!r} (expected one of {ALGORITHMS})")
+
+
+def visibility_now(
+    crossing: Crossing, av_s: np.ndarray, hv_s: np.ndarray, params: Params
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(F, theta, in_blind_zone)`` for AV/HV arc lengths (B,) or (B, T)."""
+    ax, ay, ah = crossing.av_path.pose(av_s)
+    hx, hy, hh = crossing.hv_path.pose(hv_s)
+    al = crossing.av_length if av_s.ndim == 1 else crossing.av_length[:, None]
+    aw = crossing.av_width if av_s.ndim == 1 else crossing.av_width[:, None]
+    return visibility.observe(ax, ay, ah, al, aw, hx, hy, hh, params.cab, params.visibility)
+
+
+def rollout(
+    crossing: Crossing,
+    start: Start,
+    *,
+    algorithm: str,
+    hv_mode: str,
+    params: Params,
+    hv_log: Trajectory | None = None,
+    av_log: Trajectory | None = None,
+    traits: drv.DriverTraits | None = None,
+    seeds: np.ndarray | None = None,
+    record_decisions: bool = False,
+    max_steps: int | None = None,
+) -> Rollout:
+    """Run all episodes of the batch until each is done (or ``max_steps``).
+
+    ``hv_log`` is required for ``hv_mode="log"``, ``av_log`` for ``algorithm="log"``
+    (both indexed from this rollout's step 0). ``traits`` and ``seeds`` (one integer per
+    episode) drive the reactive HV; defaults: mid-range traits with ``v_des`` the start
+    speed, seeds ``0..B-1``.
+    """
+    if hv_mode not in HV_MODES:
+        raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
+    decider = _make_decider(algorithm, params)
+    if hv_mode == "log" and hv_log is None:
+        raise ValueError("hv_mode='log' needs hv_log")
+    if algorithm == "log" and av_log is None:
+        raise ValueError("algorithm='log' needs av_log")
+    sc = params.scenario
+    dt = sc.dt
+    every = sc.decision_period_s / dt
+    every_i = round(every)
+    n = start.n
+    if max_steps is None:
+        max_steps = int(round(sc.max_duration_s / dt)) + 1
+    if hv_log is not None:
+        max_steps = min(max_steps, hv_log.s.shape[1])
+    if av_log is not None:
+        max_steps = min(max_steps, av_log.s.shape[1])
+    perception_every = max(1, round(params.driver.perception_period_s / dt))
+    lag_steps = round(params.driver.perceived_lag_s / dt)
+    post_steps = round(sc.post_end_s / dt)
+
+    av_vmax = kmh(start.speed_limit_kmh) * np.ones(n)
+    hv_vmax = kmh(start.speed_limit_kmh + sc.hv_vmax_margin_kmh) * np.ones(n)
+
+    if hv_mode == "reactive":
+        if traits is None:
+            traits = drv.default_traits(start.hv_v, params.driver)
+        noise = drv.EpisodeNoise(np.arange(n) if seeds is None else seeds)
+        dmem = drv.initial_memory(n)
+    av_hist = np.repeat(start.av_a[:, None], lag_steps + 1, axis=1)
+
+    av_s, av_v, av_a = start.av_s.astype(float), start.av_v.astype(float), start.av_a.astype(float)
+    hv_s, hv_v, hv_a = start.hv_s.astype(float), start.hv_v.astype(float), start.hv_a.astype(float)
+    switched = start.switched_on.astype(bool).copy()
+    k_switch = np.where(switched, 0, -1)
+    ended = np.zeros(n, dtype=bool)
+    k_end = np.full(n, -1)
+    done = np.zeros(n, dtype=bool)
+    k_done = np.full(n, -1)
+    exhausted = np.zeros(n, dtype=bool)
+    aeb_on = np.zeros(n, dtype=bool)
+    cmd = np.zeros(n)
+    code = np.full(n, DEC_NONE, dtype=np.int8)
+    memory = decider.init(n) if decider is not None else None
+
+    def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
+        return visibility_now(
+            crossing, crossing.av_entry_s - av_dist, crossing.hv_entry_s - hv_dist, params
+        )[0]
+
+    rec: dict[str, list[np.ndarray]] = {
+        k: [] for k in ("av_s", "av_v", "av_a", "av_cmd", "hv_s", "hv_v", "hv_a", "dec", "aeb")
+    }
+    n_rec = 0
+    rec_dec_step: list[np.ndarray] = []
+    rec_u_av: list[np.ndarray] = []
+    rec_u_hv: list[np.ndarray] = []
+    rec_rule: list[np.ndarray] = []
+    rec_f: list[np.ndarray] = []
+    nan4 = np.full((n, 4), np.nan)
+
+    for k in range(max_steps):
+        t = k * dt
+        live = ~done
+        av_dist = crossing.av_distance(av_s)
+        hv_dist = crossing.hv_distance(hv_s)
+        newly_on = live & ~switched & (hv_dist <= sc.switch_on_distance_m)
+        switched = switched | newly_on
+        k_switch = np.where(newly_on, k, k_switch)
+        active = live & switched & ~ended
+        aeb_on = aeb_on | (
+            active & dynamics.aeb_trigger(av_dist, av_v, hv_dist, hv_v, params.aeb)
+        )
+        aeb_on &= ~ended  # AEB overrides the decider until the interaction ends
+
+        dec_now = live & switched & ((k - k_switch) % every_i == 0)
+        need_f = bool(dec_now.any()) or (hv_mode == "reactive" and k % perception_every == 0)
+        f_now = visibility_now(crossing, av_s, hv_s, params)[0] if need_f else None
+        av_cleared = crossing.av_cleared(av_s)
+        hv_cleared = crossing.hv_cleared(hv_s)
+        u_av_k = u_hv_k = None
+        rule_k = None
+        if decider is not None and dec_now.any():
+            assert f_now is not None
+            obs = _Obs(
+                av_dist=av_dist,
+                av_speed=av_v,
+                hv_dist=hv_dist,
+                hv_speed=hv_v,
+                av_vmax=av_vmax,
+                hv_vmax=hv_vmax,
+                f_now=f_now,
+                crossing=crossing,
+                av_cleared=av_cleared,
+                hv_cleared=hv_cleared,
+                visibility_fn=vis_fn,
+            )
+            # Deciders with memory (RSS) must only advance on their own decision steps.
+            if isinstance(decider, RSSDecider) and not dec_now.all():
+                assert isinstance(memory, rss.RSSMemory)
+                new_mem, new_cmd, new_code, u_av_k, u_hv_k, rule_k = decider.select(memory, obs)
+                assert isinstance(new_mem, rss.RSSMemory)
+                memory = rss.RSSMemory(
+                    last_safe_rule=np.where(dec_now, new_mem.last_safe_rule, memory.last_safe_rule),
+                    av_in_front_at_last_safe=np.where(
+                        dec_now, new_mem.av_in_front_at_last_safe, memory.av_in_front_at_last_safe
+                    ),
+                )
+            else:
+                memory, new_cmd, new_code, u_av_k, u_hv_k, rule_k = decider.select(memory, obs)
+            cmd = np.where(dec_now, new_cmd, cmd)
+            code = np.where(dec_now, new_code, code).astype(np.int8)
+        if algorithm == "log":
+            code = np.where(switched, code, DEC_NONE).astype(np.int8)
+        applied = np.where(switched, cmd, 0.0)
+        applied = np.where(aeb_on, dynamics.aeb_command(av_v, params.aeb), applied)
+        shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
+
+        rec["av_s"].append(av_s)
+        rec["av_v"].append(av_v)
+        rec["av_a"].append(av_a)
+        rec["av_cmd"].append(applied)
+        rec["hv_s"].append(hv_s)
+        rec["hv_v"].append(hv_v)
+        rec["hv_a"].append(hv_a)
+        rec["dec"].append(shown)
+        rec["aeb"].append(aeb_on.copy())
+        n_rec += 1
+        if record_decisions:
+            rec_dec_step.append(dec_now)
+            rec_u_av.append(u_av_k if u_av_k is not None else nan4)
+            rec_u_hv.append(u_hv_k if u_hv_k is not None else nan4)
+            rec_rule.append(rule_k if rule_k is not None else np.full(n, -1))
+            rec_f.append(f_now if f_now is not None else np.full(n, np.nan))
+
+        if k == max_steps - 1:
+            break
+
+        # --- HV update -------------------------------------------------------------
+        if hv_mode == "log":
+            assert hv_log is not None
+            n_hv_s, n_hv_v, n_hv_a = hv_log.s[:, k + 1], hv_log.v[:, k + 1], hv_log.a[:, k + 1]
+            exhausted |= live & ~hv_log.valid[:, k + 1]
+        elif hv_mode == "reactive":
+            assert traits is not None
+            normal, uniform = noise.at(k)
+            perceive = k % perception_every == 0
+            dmem, a_new = drv.step(
+                dmem,
+                t,
+                k,
+                dt,
+                hv_dist,
+                hv_v,
+                av_dist,
+                av_v,
+                av_hist[:, 0],
+                av_cleared,
+                f_now if f_now is not None else np.zeros(n),
+                traits,
+                params.driver,
+                normal,
+                uniform,
+                perceive,
+                np.ones(n, dtype=bool),
+            )
+            n_hv_s, n_hv_v = dynamics.integrate(hv_s, hv_v, a_new, dt)
+            n_hv_a = np.where(n_hv_v <= 0, np.maximum(a_new, 0.0), a_new)
+        else:  # constant speed
+            n_hv_s, n_hv_v, n_hv_a = hv_s + hv_v * dt, hv_v, np.zeros(n)
+
+        # --- AV update -------------------------------------------------------------
+        if algorithm == "log":
+            assert av_log is not None
+            n_av_s, n_av_v, n_av_a = av_log.s[:, k + 1], av_log.v[:, k + 1], av_log.a[:, k + 1]
+            exhausted |= live & ~av_log.valid[:, k + 1]
+        else:
+            n_av_a, n_av_v = dynamics.av_step(av_v, av_a, applied, dt, params.av)
+            n_av_s = av_s + n_av_v * dt
+        av_hist = np.concatenate([av_hist[:, 1:], n_av_a[:, None]], axis=1)
+
+        # Done episodes are frozen.
+        av_s = np.where(live, n_av_s, av_s)
+        av_v = np.where(live, n_av_v, av_v)
+        av_a = np.where(live, n_av_a, av_a)
+        hv_s = np.where(live, n_hv_s, hv_s)
+        hv_v = np.where(live, n_hv_v, hv_v)
+        hv_a = np.where(live, n_hv_a, hv_a)
+
+        reached = (crossing.av_distance(av_s) <= 0) | (crossing.hv_distance(hv_s) <= 0)
+        newly_end = live & ~ended & reached & ~exhausted
+        ended |= newly_end
+        k_end = np.where(newly_end, k + 1, k_end)
+        finish = live & ((ended & (k + 1 - k_end >= post_steps)) | exhausted)
+        done |= finish
+        k_done = np.where(finish, np.where(exhausted, k, k + 1), k_done)
+        if done.all():
+            # Record the final state of the episodes that just finished.
+            rec["av_s"].append(av_s)
+            rec["av_v"].append(av_v)
+            rec["av_a"].append(av_a)
+            rec["av_cmd"].append(applied)
+            rec["hv_s"].append(hv_s)
+            rec["hv_v"].append(hv_v)
+            rec["hv_a"].append(hv_a)
+            rec["dec"].append(shown)
+            rec["aeb"].append(aeb_on.copy())
+            n_rec += 1
+            if record_decisions:
+                rec_dec_step.append(np.zeros(n, dtype=bool))
+                rec_u_av.append(nan4)
+                rec_u_hv.append(nan4)
+                rec_rule.append(np.full(n, -1))
+                rec_f.append(np.full(n, np.nan))
+            break
+
+    k_done = np.where(k_done < 0, n_rec - 1, k_done)
+    valid = np.arange(n_rec)[None, :] <= k_done[:, None]
+
+    def stack(xs: list[np.ndarray]) -> np.ndarray:
+        return np.stack(xs, axis=1)
+
+    t_aware = dmem.t_aware if hv_mode == "reactive" else np.full(n, np.nan)
+    return Rollout(
+        dt=dt,
+        av_s=stack(rec["av_s"]),
+        av_v=stack(rec["av_v"]),
+        av_a=stack(rec["av_a"]),
+        av_cmd=stack(rec["av_cmd"]),
+        hv_s=stack(rec["hv_s"]),
+        hv_v=stack(rec["hv_v"]),
+        hv_a=stack(rec["hv_a"]),
+        decision=stack(rec["dec"]),
+        aeb=stack(rec["aeb"]),
+        valid=valid,
+        k_switch=k_switch,
+        k_end=k_end,
+        k_done=k_done,
+        ended=ended,
+        log_exhausted=exhausted,
+        hv_t_aware=t_aware,
+        dec_step=stack(rec_dec_step) if record_decisions else np.zeros((n, 0), dtype=bool),
+        dec_u_av=stack(rec_u_av) if record_decisions else None,
+        dec_u_hv=stack(rec_u_hv) if record_decisions else None,
+        dec_rule=stack(rec_rule) if record_decisions else None,
+        dec_f=stack(rec_f) if record_decisions else None,
+    )

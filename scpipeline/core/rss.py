@@ -1,0 +1,390 @@
+"""RSS baseline at the unsignalized intersection, batched over episodes (MODEL.md section 6).
+
+Responsibility-Sensitive Safety (Shalev-Shwartz, Shammah, Shashua, arXiv 1708.06374,
+definitions 16-18) with the intersection semantics of Intel's reference library ad-rss-lib
+5.0.0, which the test suite uses as an oracle (this module never imports it).
+
+Geometry, per vehicle (MODEL.md section 1): ``dist`` is the distance from the front bumper to
+the conflict-area entry along the vehicle's path (m; negative once inside), ``speed`` >= 0
+(m/s), ``length`` (m), ``conflict_length`` the conflict area's extent along the path (m; the
+lane width 3.5 for the right-angle crossing). Then
+
+    d_enter = max(0, dist)
+    d_leave = max(0, dist + conflict_length + length)      (0 once the vehicle has cleared)
+
+All functions take numpy arrays of shape ``(n,)`` (or anything that broadcasts) and return
+arrays of the broadcast shape; a single situation is a batch of one.
+
+Comparisons at the rule bounds carry ad-physics' tolerance (``RSSParams.tolerance_m`` /
+``tolerance_s``, 1 mm / 1 ms): ``x < y`` holds only if ``y - x >= tol``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from scpipeline.core.params import RSSParams
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
+
+# Rule codes: the first rule that holds makes the situation safe (MODEL.md section 6).
+NON_PRIO_ABLE_TO_BREAK = 0
+SAFE_LONGITUDINAL_DISTANCE = 1
+NO_TIME_OVERLAP = 2
+DANGEROUS = 3
+NOT_CHECKED = 4
+NO_SAFE_HISTORY = -1  # RSSMemory.last_safe_rule before the first safe step
+
+RULE_NAMES: tuple[str, ...] = (
+    "NonPrioAbleToBreak",
+    "SafeLongitudinalDistance",
+    "NoTimeOverlap",
+    "Dangerous",
+    "NotChecked",
+)
+_RULE_NAME_ARRAY = np.array(RULE_NAMES)
+
+PRIORITIES = ("av", "hv", "same")
+
+STOPPED_SPEED = 1e-9  # m/s: at or below this the AV counts as stopped in decide()
+
+
+def _f(x: ArrayLike) -> FloatArray:
+    return np.asarray(x, dtype=np.float64)
+
+
+def stated_braking_distance(v: ArrayLike, rho: float, a: float, b: float) -> FloatArray:
+    """RSS stated braking distance (arXiv 1708.06374, definition 1 as used in defs. 16-18).
+
+    The vehicle accelerates with ``a`` during the response time ``rho``, then brakes with
+    ``b`` to a stop: ``s(v) = v*rho + a*rho^2/2 + (v + a*rho)^2 / (2b)`` (m). (ad-rss caps the
+    speed after ``rho`` at its ``max_speed_on_acceleration``, 100 m/s, far above this
+    scenario's speeds, so no cap is applied.)
+    """
+    v = _f(v)
+    v_rho = v + a * rho
+    return np.asarray(v * rho + 0.5 * a * rho**2 + v_rho**2 / (2.0 * b), dtype=np.float64)
+
+
+def _time_braking(d: FloatArray, v: FloatArray, decel: float, tol_m: float) -> FloatArray:
+    """Time to cover ``d >= 0`` from speed ``v`` braking with ``decel > 0``.
+
+    ``inf`` unless the stopping distance exceeds ``d`` by at least ``tol_m``: ad-physics'
+    strict ``stop > d``, so a vehicle that stops within 1 mm of the bound counts as stopping
+    first (checked against ad-rss' calculateTimeToCoverDistance).
+    """
+    stop = v**2 / (2.0 * decel)
+    stops_first = stop - d < tol_m
+    disc = np.maximum(v**2 - 2.0 * decel * d, 0.0)
+    t = (v - np.sqrt(disc)) / decel
+    t = np.where(d <= 0.0, 0.0, t)
+    return np.where(stops_first & (d > 0.0), np.inf, t)
+
+
+def time_to_reach(
+    d: ArrayLike, v: ArrayLike, rho: float, a: float, b: float, tol_m: float = 1e-3
+) -> FloatArray:
+    """Earliest time to cover ``d`` (m) for the RSS worst case of definition 16-18.
+
+    Accelerate with ``a`` for ``rho`` s, then brake with ``b``; ``inf`` if the vehicle stops
+    before covering ``d``, i.e. unless the distance it needs to stop exceeds ``d`` by at least
+    ``tol_m`` (a vehicle that stops at the entry never reaches it). ``d <= 0`` gives 0.
+    """
+    d_arr, v_arr = np.broadcast_arrays(_f(d), _f(v))
+    dd = np.maximum(d_arr, 0.0)
+    s_rho = v_arr * rho + 0.5 * a * rho**2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # Phase 1: v t + a t^2 / 2 = d within the response time.
+        if a > 0.0:
+            t1 = (np.sqrt(v_arr**2 + 2.0 * a * dd) - v_arr) / a
+        else:
+            t1 = np.where(v_arr > 0.0, dd / v_arr, np.inf)
+        t2 = rho + _time_braking(dd - s_rho, v_arr + a * rho, b, tol_m)
+    t = np.where(dd <= s_rho, t1, t2)
+    return np.asarray(np.where(dd <= 0.0, 0.0, t), dtype=np.float64)
+
+
+def time_to_leave(d: ArrayLike, v: ArrayLike, big_b: float, tol_m: float = 1e-3) -> FloatArray:
+    """Latest time to cover ``d`` (m): braking with the maximum braking ``B`` from now.
+
+    ``inf`` if the vehicle stops before covering ``d`` (it may stay in the conflict area
+    forever), i.e. unless ``v^2 / (2B)`` exceeds ``d`` by at least ``tol_m``. ``d <= 0``
+    (cleared) gives 0 (ad-rss returns ``2v/B`` there, a quirk; cleared pairs are NotChecked).
+    """
+    d_arr, v_arr = np.broadcast_arrays(_f(d), _f(v))
+    with np.errstate(invalid="ignore"):
+        return _time_braking(np.maximum(d_arr, 0.0), v_arr, big_b, tol_m)
+
+
+@dataclass(frozen=True)
+class RSSCheck:
+    """One RSS step for a batch of situations (AV = ego, HV = the truck). Shapes ``(n,)``.
+
+    ``rule`` / ``rule_code``: the first rule that held (safe), ``Dangerous``, or
+    ``NotChecked`` (a vehicle has cleared the conflict area: safe). ``av_in_front`` /
+    ``hv_in_front``: the projected relative position of the safe-longitudinal-distance rule
+    (both False when the projections overlap; the HV then counts as leader).
+    """
+
+    is_safe: BoolArray
+    rule: NDArray[np.str_]
+    rule_code: IntArray
+    checked: BoolArray
+    d_enter_av: FloatArray
+    d_leave_av: FloatArray
+    d_enter_hv: FloatArray
+    d_leave_hv: FloatArray
+    braking_distance_av: FloatArray
+    braking_distance_hv: FloatArray
+    t_reach_av: FloatArray
+    t_reach_hv: FloatArray
+    t_leave_av: FloatArray
+    t_leave_hv: FloatArray
+    av_in_front: BoolArray
+    hv_in_front: BoolArray
+    gap: FloatArray
+    safe_gap: FloatArray
+
+
+def _priorities(priority: str) -> tuple[bool, bool]:
+    """(av_has_priority, hv_has_priority)."""
+    if priority not in PRIORITIES:
+        raise ValueError(f"priority must be one of {', '.join(PRIORITIES)}, got {priority!r}")
+    return priority == "av", priority == "hv"
+
+
+def check(
+    av_dist: ArrayLike,
+    av_speed: ArrayLike,
+    hv_dist: ArrayLike,
+    hv_speed: ArrayLike,
+    priority: str = "av",
+    params: RSSParams | None = None,
+    *,
+    av_length: ArrayLike = 4.6,
+    hv_length: ArrayLike = 12.0,
+    av_conflict_length: ArrayLike = 3.5,
+    hv_conflict_length: ArrayLike = 3.5,
+) -> RSSCheck:
+    """RSS intersection check for a batch of situations (MODEL.md section 6, RSS defs. 16-18).
+
+    Rules, in order; the first that holds makes the situation safe:
+    1. NonPrioAbleToBreak: every vehicle without priority can stop before the entry,
+       ``s(v) < d_enter`` (``priority="same"``: both are tested).
+    2. SafeLongitudinalDistance: both projected on "distance to entry" as intervals
+       ``[dist, dist + length]`` (signed ``dist``, as ad-rss projects; MODEL.md writes
+       ``d_enter``, which differs only once a vehicle is inside); leader l (overlap: the
+       HV), follower f:
+       ``gap > max(0, s_f(v_f) - v_l^2 / (2 B_l))``.
+    3. NoTimeOverlap: ``t_reach_AV > t_leave_HV`` or ``t_reach_HV > t_leave_AV`` or both
+       ``t_reach`` infinite.
+    Otherwise Dangerous. A pair in which a vehicle has cleared (``d_leave == 0``) is
+    NotChecked and safe. ``priority`` ("av", "hv", "same") is the right of way and takes
+    precedence over ``params.priority``. Distances in m, speeds in m/s.
+    """
+    p = params or RSSParams()
+    av_prio, hv_prio = _priorities(priority)
+    tol_m, tol_s = p.tolerance_m, p.tolerance_s
+    (x_av, v_av, x_hv, v_hv, l_av, l_hv, c_av, c_hv) = np.broadcast_arrays(
+        *(
+            _f(x)
+            for x in (
+                av_dist,
+                av_speed,
+                hv_dist,
+                hv_speed,
+                av_length,
+                hv_length,
+                av_conflict_length,
+                hv_conflict_length,
+            )
+        )
+    )
+
+    d_enter_av = np.maximum(0.0, x_av)
+    d_enter_hv = np.maximum(0.0, x_hv)
+    d_leave_av = np.maximum(0.0, x_av + c_av + l_av)
+    d_leave_hv = np.maximum(0.0, x_hv + c_hv + l_hv)
+    checked = (d_leave_av > 0.0) & (d_leave_hv > 0.0)
+
+    s_av = stated_braking_distance(v_av, p.rho_av, p.a_av, p.b_av)
+    s_hv = stated_braking_distance(v_hv, p.rho_hv, p.a_hv, p.b_hv)
+
+    # Rule 1: the non-priority vehicle(s) can stop in front of the conflict area.
+    av_can_stop = d_enter_av - s_av >= tol_m
+    hv_can_stop = d_enter_hv - s_hv >= tol_m
+    if av_prio:
+        rule1 = hv_can_stop
+    elif hv_prio:
+        rule1 = av_can_stop
+    else:
+        rule1 = av_can_stop | hv_can_stop
+
+    # Rule 2: safe longitudinal distance as if both drove in one lane. The projection uses
+    # the signed distance of the front bumper (negative inside), as ad-rss does: a vehicle
+    # inside the area is that much further "ahead" than one clamped at the entry.
+    av_in_front = x_av + l_av < x_hv
+    hv_in_front = ~av_in_front & (x_hv + l_hv < x_av)
+    gap = np.where(
+        av_in_front,
+        x_hv - (x_av + l_av),
+        np.where(hv_in_front, x_av - (x_hv + l_hv), 0.0),
+    )
+    # Follower's stated braking distance minus the leader's braking distance at B.
+    safe_gap = np.where(
+        av_in_front,
+        np.maximum(0.0, s_hv - v_av**2 / (2.0 * p.B_av)),
+        np.maximum(0.0, s_av - v_hv**2 / (2.0 * p.B_hv)),
+    )
+    rule2 = gap - safe_gap >= tol_m
+
+    # Rule 3: no overlap of the time intervals in the conflict area.
+    t_reach_av = time_to_reach(d_enter_av, v_av, p.rho_av, p.a_av, p.b_av, tol_m)
+    t_reach_hv = time_to_reach(d_enter_hv, v_hv, p.rho_hv, p.a_hv, p.b_hv, tol_m)
+    t_leave_av = time_to_leave(d_leave_av, v_av, p.B_av, tol_m)
+    t_leave_hv = time_to_leave(d_leave_hv, v_hv, p.B_hv, tol_m)
+    with np.errstate(invalid="ignore"):  # inf - inf: the interval never ends, no rule
+        rule3 = (
+            (t_reach_av - t_leave_hv >= tol_s)
+            | (t_reach_hv - t_leave_av >= tol_s)
+            | (np.isinf(t_reach_av) & np.isinf(t_reach_hv))
+        )
+
+    code = np.select(
+        [~checked, rule1, rule2, rule3],
+        [NOT_CHECKED, NON_PRIO_ABLE_TO_BREAK, SAFE_LONGITUDINAL_DISTANCE, NO_TIME_OVERLAP],
+        default=DANGEROUS,
+    ).astype(np.int64)
+    return RSSCheck(
+        is_safe=code != DANGEROUS,
+        rule=_RULE_NAME_ARRAY[code],
+        rule_code=code,
+        checked=checked,
+        d_enter_av=d_enter_av,
+        d_leave_av=d_leave_av,
+        d_enter_hv=d_enter_hv,
+        d_leave_hv=d_leave_hv,
+        braking_distance_av=s_av,
+        braking_distance_hv=s_hv,
+        t_reach_av=t_reach_av,
+        t_reach_hv=t_reach_hv,
+        t_leave_av=t_leave_av,
+        t_leave_hv=t_leave_hv,
+        av_in_front=av_in_front,
+        hv_in_front=hv_in_front,
+        gap=gap,
+        safe_gap=safe_gap,
+    )
+
+
+@dataclass(frozen=True)
+class RSSMemory:
+    """Per-episode RSS history (the blame time of MODEL.md section 6). Shapes ``(n,)``.
+
+    ``last_safe_rule``: the rule code that held at the last *checked* safe step
+    (``NO_SAFE_HISTORY`` = -1 before the first one). ``av_in_front_at_last_safe``: whether
+    the AV was the projected leader then (kept for reports; the response uses the relative
+    position *now*, as ad-rss does).
+    """
+
+    last_safe_rule: IntArray
+    av_in_front_at_last_safe: BoolArray
+
+
+def initial_memory(n: int) -> RSSMemory:
+    """Fresh memory for ``n`` episodes: no safe step yet (a dangerous first step: brake)."""
+    return RSSMemory(
+        last_safe_rule=np.full(n, NO_SAFE_HISTORY, dtype=np.int64),
+        av_in_front_at_last_safe=np.zeros(n, dtype=np.bool_),
+    )
+
+
+def step(
+    memory: RSSMemory,
+    av_dist: ArrayLike,
+    av_speed: ArrayLike,
+    hv_dist: ArrayLike,
+    hv_speed: ArrayLike,
+    params: RSSParams | None = None,
+    *,
+    priority: str | None = None,
+    av_length: ArrayLike = 4.6,
+    hv_length: ArrayLike = 12.0,
+    av_conflict_length: ArrayLike = 3.5,
+    hv_conflict_length: ArrayLike = 3.5,
+) -> tuple[RSSMemory, RSSCheck, BoolArray]:
+    """One RSS step with the proper response for the AV (MODEL.md section 6, RSS def. 18).
+
+    Returns ``(new_memory, check, av_must_brake)``. Safe: the AV is free. Dangerous: the rule
+    that held at the last safe step decides:
+    - NonPrioAbleToBreak: the priority vehicle may continue, a vehicle without priority brakes
+      (AV brakes iff priority is "hv" or "same");
+    - SafeLongitudinalDistance: the vehicle in front *now* continues, the other brakes (with
+      overlapping projections neither is in front: the AV brakes);
+    - NoTimeOverlap, or no safe step yet: both brake.
+    The memory is updated at checked safe steps only. NotChecked steps (a vehicle has
+    cleared; irreversible without reversing) leave it unchanged, as ad-rss stops tracking a
+    constellation once it is gone; they are safe, so the AV is free.
+    ``priority`` None means ``params.priority``.
+    """
+    p = params or RSSParams()
+    prio = p.priority if priority is None else priority
+    res = check(
+        av_dist,
+        av_speed,
+        hv_dist,
+        hv_speed,
+        prio,
+        p,
+        av_length=av_length,
+        hv_length=hv_length,
+        av_conflict_length=av_conflict_length,
+        hv_conflict_length=hv_conflict_length,
+    )
+    last, last_front = np.broadcast_arrays(
+        memory.last_safe_rule, memory.av_in_front_at_last_safe, res.rule_code
+    )[:2]
+    av_prio = prio == "av"
+    brake_when_dangerous = np.select(
+        [last == NON_PRIO_ABLE_TO_BREAK, last == SAFE_LONGITUDINAL_DISTANCE],
+        [np.full(last.shape, not av_prio), ~res.av_in_front],
+        default=True,
+    )
+    must_brake = ~res.is_safe & brake_when_dangerous
+
+    update = res.is_safe & res.checked
+    new_memory = RSSMemory(
+        last_safe_rule=np.where(update, res.rule_code, last).astype(np.int64),
+        av_in_front_at_last_safe=np.where(update, res.av_in_front, last_front).astype(np.bool_),
+    )
+    return new_memory, res, np.asarray(must_brake, dtype=np.bool_)
+
+
+def decide(
+    must_brake: ArrayLike, av_speed: ArrayLike, v_max: ArrayLike, params: RSSParams | None = None
+) -> FloatArray:
+    """The RSS decider's acceleration command, m/s^2 (MODEL.md section 6, proper response).
+
+    Must brake: ``params.brake_accel`` (-3, inside ``[-B, -b]``), or 0 once stopped (speed
+    <= 1e-9 m/s: "stay stopped"). Otherwise drive on towards ``v_max`` at ``params.go_accel``
+    (+1.5), 0 once ``speed >= v_max``. RSS has no evasive action against a truck that fails to
+    yield, so a free AV never brakes here.
+    """
+    p = params or RSSParams()
+    brake, v, vmax = np.broadcast_arrays(
+        np.asarray(must_brake, dtype=np.bool_), _f(av_speed), _f(v_max)
+    )
+    braking = np.where(v <= STOPPED_SPEED, 0.0, p.brake_accel)
+    going = np.where(v >= vmax, 0.0, p.go_accel)
+    return np.asarray(np.where(brake, braking, going), dtype=np.float64)
+
+
+def rule_name(code: ArrayLike) -> NDArray[Any]:
+    """Rule names for rule codes (``NotChecked`` etc.)."""
+    return np.asarray(_RULE_NAME_ARRAY[np.asarray(code, dtype=np.int64)])

@@ -1,0 +1,167 @@
+"""The truck driver's blind zone and the AV's visibility probability F(theta).
+
+Eq. 1 (blind-zone extents), the blind-zone region (MODEL.md section 2, Decision) and
+Eqs. 2-4 (F(theta), MODEL.md section 3). Bearings are in degrees, 0 straight ahead,
+positive to the driver's right, in (-180, 180].
+
+Truck frame: ``u`` forward from the front bumper plane, ``v`` to the left of the centreline.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scpipeline.core.params import CabParams, VisibilityParams
+
+__all__ = [
+    "av_reference_point",
+    "bearing_deg",
+    "blind_zone",
+    "in_blind_zone",
+    "observe",
+    "probability",
+    "truck_frame",
+]
+
+
+def blind_zone(cab: CabParams | None = None) -> tuple[float, float, float]:
+    """Eq. 1: blind-zone extents ``(L_left, L_right, L_front)`` in m.
+
+    ``L_left = h_sm w_e / (h_e - h_sm)``, ``L_right = h_sm (w - w_e) / (h_e - h_sm)``,
+    ``L_front = h_fm l_e / (h_e - h_fm)``; the cab is validated when it is built.
+    """
+    cab = cab or CabParams()
+    l_left = cab.h_sm * cab.w_e / (cab.h_e - cab.h_sm)
+    l_right = cab.h_sm * (cab.w - cab.w_e) / (cab.h_e - cab.h_sm)
+    l_front = cab.h_fm * cab.l_e / (cab.h_e - cab.h_fm)
+    return l_left, l_right, l_front
+
+
+def in_blind_zone(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> np.ndarray:
+    """Whether truck-frame points ``(u, v)`` (m) lie in the blind zone (area 1, Fig. 3).
+
+    The union of the front band ``0 <= u <= L_front`` across
+    ``-(w/2 + L_right) <= v <= w/2 + L_left`` and the two side bands beside the cab
+    (``-cab_length <= u < 0``) reaching ``L_left`` / ``L_right`` beyond the cab's sides.
+    """
+    cab = cab or CabParams()
+    l_left, l_right, l_front = blind_zone(cab)
+    half = cab.w / 2
+    front = (u >= 0) & (u <= l_front) & (v >= -(half + l_right)) & (v <= half + l_left)
+    beside = (u >= -cab.cab_length) & (u < 0)
+    left = beside & (v >= half) & (v <= half + l_left)
+    right = beside & (v >= -(half + l_right)) & (v <= -half)
+    return front | left | right
+
+
+def probability(theta_deg: np.ndarray | float, params: VisibilityParams | None = None) -> np.ndarray:
+    """Eqs. 2-4: F(theta) for bearings in degrees (the blind zone is NOT applied here).
+
+    ``F = sum_i omega_i f_i``, ``f_i = xi`` within ``A_c/2`` of the head angle ``mu_i``,
+    ``xi * p_min ** (((2d - A_c) / (A_max - A_c)) ** 2)`` out to ``A_max/2``, else 0,
+    with ``d = |theta - mu_i|`` (angles wrapped). Returns an array shaped like the input.
+    """
+    vis = params or VisibilityParams()
+    theta = np.asarray(theta_deg, dtype=float)
+    total = np.zeros_like(theta)
+    half_c = vis.a_c_deg / 2
+    half_max = vis.a_max_deg / 2
+    width = vis.a_max_deg - vis.a_c_deg
+    for omega, mu in zip(vis.omega, vis.mu_deg, strict=True):
+        if omega == 0:
+            continue
+        d = np.abs((theta - mu + 180.0) % 360.0 - 180.0)
+        periph = vis.xi * vis.p_min ** (((2 * d - vis.a_c_deg) / width) ** 2)
+        f = np.where(d <= half_c, vis.xi, np.where(d <= half_max, periph, 0.0))
+        total = total + omega * f
+    return total
+
+
+def truck_frame(
+    hv_x: np.ndarray, hv_y: np.ndarray, hv_heading: np.ndarray, px: np.ndarray, py: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points ``(px, py)`` in the truck frame of an HV whose front-bumper centre is
+    ``(hv_x, hv_y)`` with ``hv_heading`` (rad)."""
+    dx = px - hv_x
+    dy = py - hv_y
+    c = np.cos(hv_heading)
+    s = np.sin(hv_heading)
+    return dx * c + dy * s, -dx * s + dy * c
+
+
+def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> np.ndarray:
+    """Bearing (deg, positive to the right) of truck-frame points from the driver's eye.
+
+    The eye sits at ``u = -l_e``, ``v = w/2 - w_e`` (left-hand drive).
+    """
+    cab = cab or CabParams()
+    du = u + cab.l_e
+    dv = v - (cab.w / 2 - cab.w_e)
+    return np.degrees(np.arctan2(-dv, du))
+
+
+def av_reference_point(
+    av_x: np.ndarray,
+    av_y: np.ndarray,
+    av_heading: np.ndarray,
+    av_length: np.ndarray,
+    av_width: np.ndarray,
+    hv_x: np.ndarray,
+    hv_y: np.ndarray,
+    hv_heading: np.ndarray,
+    cab: CabParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The AV point that decides visibility, in the truck frame (MODEL.md section 2).
+
+    ``front_center``: centre of the front bumper; ``center``: the footprint centre;
+    ``nearest_corner``: the footprint corner nearest to the driver's eye.
+    """
+    ch, sh = np.cos(av_heading), np.sin(av_heading)
+    if cab.reference_point == "front_center":
+        return truck_frame(hv_x, hv_y, hv_heading, av_x, av_y)
+    if cab.reference_point == "center":
+        return truck_frame(
+            hv_x, hv_y, hv_heading, av_x - ch * av_length / 2, av_y - sh * av_length / 2
+        )
+    best_u = best_v = best_d = None
+    eye_u, eye_v = -cab.l_e, cab.w / 2 - cab.w_e
+    for along in (0.0, 1.0):
+        for side in (-0.5, 0.5):
+            px = av_x - ch * av_length * along - sh * av_width * side
+            py = av_y - sh * av_length * along + ch * av_width * side
+            u, v = truck_frame(hv_x, hv_y, hv_heading, px, py)
+            d = (u - eye_u) ** 2 + (v - eye_v) ** 2
+            if best_d is None:
+                best_u, best_v, best_d = u, v, d
+            else:
+                closer = d < best_d
+                best_u = np.where(closer, u, best_u)
+                best_v = np.where(closer, v, best_v)
+                best_d = np.where(closer, d, best_d)
+    assert best_u is not None and best_v is not None
+    return best_u, best_v
+
+
+def observe(
+    av_x: np.ndarray,
+    av_y: np.ndarray,
+    av_heading: np.ndarray,
+    av_length: np.ndarray,
+    av_width: np.ndarray,
+    hv_x: np.ndarray,
+    hv_y: np.ndarray,
+    hv_heading: np.ndarray,
+    cab: CabParams,
+    vis: VisibilityParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Visibility of the AV to the truck driver: ``(F, theta_deg, in_blind_zone)``.
+
+    F is 0 when the AV's reference point is in the blind zone (paper, Sec. 2.3).
+    """
+    u, v = av_reference_point(
+        av_x, av_y, av_heading, av_length, av_width, hv_x, hv_y, hv_heading, cab
+    )
+    theta = bearing_deg(u, v, cab)
+    hidden = in_blind_zone(u, v, cab)
+    f = np.where(hidden, 0.0, probability(theta, vis))
+    return f, theta, hidden

@@ -1,0 +1,351 @@
+"""EEG band power at Fz and Cz per study stage (MODEL.md section 8).
+
+Recipe (design/notes-stats-airflow.md, "EEG band power"):
+
+1. ``preprocess``: 0.5-45 Hz Butterworth band-pass (order 4, zero-phase ``sosfiltfilt``, so
+   the effective magnitude response is the square of an order-4 filter) plus an
+   ``iirnotch`` (Q = 30, about 1.7 Hz wide at 50 Hz) at the mains frequency. The whole
+   record is filtered once, before the stages are cut, so the stage edges carry no filter
+   transients.
+2. ``band_power``: Welch's method (periodic Hann window, ``nperseg = window_s * fs``, 50 %
+   overlap, constant detrend per segment, one-sided density in uV^2/Hz). The segment loop is
+   done here rather than inside ``scipy.signal.welch`` so that segments can be rejected
+   before averaging: a segment whose peak-to-peak amplitude on a channel exceeds
+   ``artefact_uv`` (a blink or other EOG artefact, typically 100-300 uV at Fz) or that
+   holds a non-finite sample is dropped *for that channel only*. Each segment's spectrum is
+   ``scipy.signal.periodogram`` with the same window, so with nothing rejected the result
+   equals ``scipy.signal.welch`` on the same data (tested).
+3. Band power is the trapezoid integral (``np.trapezoid``) of the averaged PSD over the
+   frequency bins in the half-open band ``[lo, hi)``, so a bin on a shared edge (8 Hz,
+   13 Hz) belongs to exactly one band. Trapezoid, not Simpson: Simpson's 4/2 weights
+   under-count a narrow peak on an even bin by ~11 %.
+
+   Known bias of this rule: the trapezoid over the bins ``lo .. hi - df`` spans
+   ``hi - lo - df``, so a *flat* spectrum is under-counted by ``df / (hi - lo)`` (at the
+   default 0.5 Hz resolution: theta 12.5 %, alpha 10 %, beta 3 %). A narrow peak inside
+   the band is exact. The bias is the same in every stage, so it cancels in
+   ``GR = (P_base - P_int) / P_base``; compare absolute powers only with the same rule.
+
+Powers are in uV^2 when the input is in microvolts. A result is invalid (power NaN, with a
+reason) when the signal is shorter than one window, when every segment of a channel was
+rejected, or when a band does not fit below Nyquist at the frequency resolution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import signal
+
+BANDS: dict[str, tuple[float, float]] = {
+    "theta": (4.0, 8.0),
+    "alpha": (8.0, 13.0),
+    "beta": (13.0, 30.0),
+}
+"""EEG bands in Hz, half-open ``[lo, hi)`` (MODEL.md section 8)."""
+
+BANDPASS_HZ: tuple[float, float] = (0.5, 45.0)
+"""Pass band of the pre-filter, Hz."""
+
+BANDPASS_ORDER = 4
+"""Butterworth order of the pre-filter (doubled in effect by the forward-backward pass)."""
+
+NOTCH_Q = 30.0
+"""Quality factor of the mains notch: -3 dB width = line_hz / Q (1.7 Hz at 50 Hz)."""
+
+WINDOW = "hann_periodic"
+"""Welch window; the scipy 1.17 name of the default (periodic) Hann window."""
+
+FloatArray = NDArray[np.float64]
+
+
+def _as_2d(x: np.ndarray, name: str = "x") -> FloatArray:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must have shape (n_channels, n_samples), got {arr.shape}")
+    return arr
+
+
+def _check_fs(fs: float) -> None:
+    if not np.isfinite(fs) or fs <= 0:
+        raise ValueError(f"fs must be a positive sampling rate in Hz, got {fs}")
+
+
+def _prefilter_sos(fs: float, line_hz: float | None) -> FloatArray:
+    """Second-order sections of band-pass (or high-pass) and optional notch."""
+    nyq = fs / 2.0
+    lo, hi = BANDPASS_HZ
+    if lo >= nyq:
+        raise ValueError(f"fs = {fs} Hz is too low for a {lo} Hz high-pass")
+    if hi < nyq:
+        sos = signal.butter(BANDPASS_ORDER, [lo, hi], btype="bandpass", fs=fs, output="sos")
+    else:
+        # The upper edge is at or above Nyquist: nothing to cut there, high-pass only.
+        sos = signal.butter(BANDPASS_ORDER, lo, btype="highpass", fs=fs, output="sos")
+    if line_hz is not None and 0.0 < line_hz < nyq:
+        b, a = signal.iirnotch(line_hz, NOTCH_Q, fs=fs)
+        sos = np.vstack([sos, signal.tf2sos(b, a)])
+    return np.asarray(sos, dtype=np.float64)
+
+
+def preprocess(x: np.ndarray, fs: float, line_hz: float | None = 50.0) -> FloatArray:
+    """Band-pass 0.5-45 Hz and notch the mains frequency, zero phase.
+
+    Args:
+        x: EEG, shape ``(n_channels, n_samples)``, microvolts. Must be finite.
+        fs: sampling rate, Hz.
+        line_hz: mains frequency (50 or 60 Hz). ``None``, or a value at or above Nyquist
+            (``fs / 2``), skips the notch. If 45 Hz is at or above Nyquist the band-pass
+            becomes a 0.5 Hz high-pass.
+
+    Returns:
+        Filtered EEG, same shape, microvolts. Signals shorter than scipy's default pad
+        length are filtered with a shorter pad (``n - 1`` samples) instead of failing; their
+        edges then carry filter transients (``band_power`` marks anything shorter than one
+        window invalid anyway). An empty signal is returned as an empty copy.
+    """
+    _check_fs(fs)
+    arr = _as_2d(x)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("x contains NaN or inf; interpolate or split the record first")
+    n = arr.shape[1]
+    if n < 2:
+        return arr.copy()
+    sos = _prefilter_sos(fs, line_hz)
+    # scipy's default padlen for sosfiltfilt; it must be smaller than the signal.
+    n_zeros = min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
+    default_padlen = 3 * (2 * len(sos) + 1 - n_zeros)
+    padlen = min(default_padlen, n - 1)
+    return np.asarray(signal.sosfiltfilt(sos, arr, axis=-1, padlen=padlen), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class BandPowerResult:
+    """Band power per channel and band, with the segment bookkeeping.
+
+    Shapes: ``power`` and ``valid`` ``(n_channels, n_bands)`` (uV^2; NaN where invalid);
+    ``n_segments`` / ``n_rejected`` ``(n_channels,)`` (segments averaged / dropped as
+    artefacts); ``reason[c][b]`` is ``""`` where valid, else why not; ``freqs``
+    ``(n_freqs,)`` Hz and ``psd`` ``(n_channels, n_freqs)`` uV^2/Hz, the averaged spectrum
+    (NaN for a channel with no clean segment; empty when the signal is shorter than one
+    window).
+    """
+
+    bands: tuple[str, ...]
+    edges: tuple[tuple[float, float], ...]
+    power: FloatArray
+    valid: NDArray[np.bool_]
+    n_segments: NDArray[np.int64]
+    n_rejected: NDArray[np.int64]
+    reason: tuple[tuple[str, ...], ...]
+    freqs: FloatArray
+    psd: FloatArray
+    fs: float
+    nperseg: int
+    noverlap: int
+
+    def band(self, name: str) -> FloatArray:
+        """Power of one band for every channel, shape ``(n_channels,)``, uV^2."""
+        return self.power[:, self.bands.index(name)]
+
+
+def _check_bands(bands: Mapping[str, tuple[float, float]]) -> None:
+    if not bands:
+        raise ValueError("bands must not be empty")
+    for name, (lo, hi) in bands.items():
+        if not (0.0 <= lo < hi):
+            raise ValueError(f"band {name!r} must satisfy 0 <= lo < hi, got ({lo}, {hi})")
+
+
+def band_power(
+    x: np.ndarray,
+    fs: float,
+    bands: Mapping[str, tuple[float, float]] = BANDS,
+    *,
+    window_s: float = 2.0,
+    overlap: float = 0.5,
+    artefact_uv: float = 100.0,
+) -> BandPowerResult:
+    """Welch band power with per-channel, per-segment artefact rejection.
+
+    Args:
+        x: EEG, shape ``(n_channels, n_samples)``, microvolts, normally ``preprocess``-ed.
+        fs: sampling rate, Hz.
+        bands: name -> ``(lo, hi)`` Hz, half-open.
+        window_s: Welch segment length, s (2 s gives 0.5 Hz resolution, two cycles at 1 Hz).
+        overlap: fraction of a segment shared with the next, in ``[0, 1)``.
+        artefact_uv: a segment whose peak-to-peak amplitude on a channel is above this
+            (uV) is dropped for that channel; ``np.inf`` disables rejection.
+
+    Returns:
+        A ``BandPowerResult``; see the module docstring for the integration rule.
+    """
+    _check_fs(fs)
+    _check_bands(bands)
+    if not 0.0 <= overlap < 1.0:
+        raise ValueError(f"overlap must be in [0, 1), got {overlap}")
+    arr = _as_2d(x)
+    n_ch, n = arr.shape
+    nperseg = round(window_s * fs)
+    if nperseg < 2:
+        raise ValueError(f"window_s * fs must give at least 2 samples, got {nperseg}")
+    noverlap = round(overlap * nperseg)
+    step = nperseg - noverlap
+    names = tuple(bands)
+    edges = tuple((float(lo), float(hi)) for lo, hi in bands.values())
+    power = np.full((n_ch, len(names)), np.nan)
+    common: dict[str, Any] = {"bands": names, "edges": edges, "fs": float(fs)}
+    common.update(nperseg=nperseg, noverlap=noverlap)
+
+    if n < nperseg:
+        why = (
+            f"signal shorter than one window: {n} samples < nperseg {nperseg} "
+            f"({window_s} s at {fs} Hz)"
+        )
+        return BandPowerResult(
+            power=power,
+            valid=np.zeros((n_ch, len(names)), dtype=bool),
+            n_segments=np.zeros(n_ch, dtype=np.int64),
+            n_rejected=np.zeros(n_ch, dtype=np.int64),
+            reason=tuple(tuple(why for _ in names) for _ in range(n_ch)),
+            freqs=np.zeros(0),
+            psd=np.zeros((n_ch, 0)),
+            **common,
+        )
+
+    # Same segment starts as scipy.signal.welch: 0, step, 2 step, ... while a full one fits.
+    segs = np.lib.stride_tricks.sliding_window_view(arr, nperseg, axis=-1)[:, ::step, :]
+    finite = np.all(np.isfinite(segs), axis=-1)  # (n_ch, n_seg)
+    clean_segs = np.where(finite[..., None], segs, 0.0)
+    ptp = np.ptp(clean_segs, axis=-1)
+    keep = finite & (ptp <= artefact_uv)
+    n_seg_total = segs.shape[1]
+    n_used = keep.sum(axis=1).astype(np.int64)
+    n_rej = (n_seg_total - n_used).astype(np.int64)
+
+    window = signal.get_window(WINDOW, nperseg)
+    freqs, pxx = signal.periodogram(
+        clean_segs, fs=fs, window=window, detrend="constant", scaling="density", axis=-1
+    )
+    summed = np.einsum("csf,cs->cf", pxx, keep.astype(np.float64))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        psd = np.where(n_used[:, None] > 0, summed / n_used[:, None], np.nan)
+
+    nyq = fs / 2.0
+    df = fs / nperseg
+    band_reason: list[str] = []
+    masks: list[NDArray[np.bool_]] = []
+    for name, (lo, hi) in zip(names, edges, strict=True):
+        mask = (freqs >= lo) & (freqs < hi)
+        masks.append(mask)
+        if hi > nyq:
+            band_reason.append(f"band {name!r} upper edge {hi} Hz is above Nyquist {nyq} Hz")
+        elif mask.sum() < 2:
+            band_reason.append(f"band {name!r} holds fewer than 2 bins at df = {df:.3g} Hz")
+        else:
+            band_reason.append("")
+
+    reasons: list[tuple[str, ...]] = []
+    valid = np.zeros((n_ch, len(names)), dtype=bool)
+    for c in range(n_ch):
+        row: list[str] = []
+        for b, mask in enumerate(masks):
+            if n_used[c] == 0:
+                row.append(
+                    f"no clean segment: all {n_seg_total} rejected "
+                    f"(peak-to-peak > {artefact_uv} uV or non-finite)"
+                )
+            elif band_reason[b]:
+                row.append(band_reason[b])
+            else:
+                power[c, b] = np.trapezoid(psd[c, mask], freqs[mask])
+                valid[c, b] = True
+                row.append("")
+        reasons.append(tuple(row))
+
+    return BandPowerResult(
+        power=power,
+        valid=valid,
+        n_segments=n_used,
+        n_rejected=n_rej,
+        reason=tuple(reasons),
+        freqs=np.asarray(freqs, dtype=np.float64),
+        psd=np.asarray(psd, dtype=np.float64),
+        **common,
+    )
+
+
+def stage_band_power(
+    times_s: np.ndarray,
+    x: np.ndarray,
+    fs: float,
+    stages: Mapping[str, tuple[float, float]],
+    channels: Sequence[str],
+    line_hz: float | None = 50.0,
+    *,
+    bands: Mapping[str, tuple[float, float]] = BANDS,
+    window_s: float = 2.0,
+    overlap: float = 0.5,
+    artefact_uv: float = 100.0,
+) -> list[dict[str, Any]]:
+    """Band power per stage, channel and band, long format.
+
+    The whole record is preprocessed once, then each stage is cut as the samples with
+    ``t_start <= t < t_end`` (``times_s`` strictly increasing, uniformly sampled at ``fs``;
+    a gap inside a stage is not detected) and passed to ``band_power``.
+
+    Args:
+        times_s: sample times, shape ``(n_samples,)``, s.
+        x: EEG, shape ``(n_channels, n_samples)``, microvolts.
+        fs: sampling rate, Hz.
+        stages: stage name (Baseline, Interaction, After) -> ``(t_start, t_end)``, s.
+        channels: channel names in row order of ``x`` (Fz, Cz).
+        line_hz: mains frequency for the notch (``None`` skips it).
+
+    Returns:
+        One dict per (stage, channel, band) with keys ``stage, channel, band, power``
+        (uV^2, NaN if invalid), ``n_segments, n_rejected, valid, reason`` (``""`` if valid).
+    """
+    arr = _as_2d(x)
+    t = np.asarray(times_s, dtype=np.float64)
+    if t.ndim != 1 or t.shape[0] != arr.shape[1]:
+        raise ValueError(f"times_s must have shape ({arr.shape[1]},), got {t.shape}")
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("times_s must be strictly increasing")
+    if len(channels) != arr.shape[0]:
+        raise ValueError(f"{len(channels)} channel names for {arr.shape[0]} channels")
+    for name, (t0, t1) in stages.items():
+        if not t1 > t0:
+            raise ValueError(f"stage {name!r} must have t_end > t_start, got ({t0}, {t1})")
+
+    filtered = preprocess(arr, fs, line_hz)
+    rows: list[dict[str, Any]] = []
+    for stage, (t0, t1) in stages.items():
+        in_stage = (t >= t0) & (t < t1)
+        res = band_power(
+            filtered[:, in_stage],
+            fs,
+            bands,
+            window_s=window_s,
+            overlap=overlap,
+            artefact_uv=artefact_uv,
+        )
+        for c, channel in enumerate(channels):
+            for b, band in enumerate(res.bands):
+                rows.append(
+                    {
+                        "stage": stage,
+                        "channel": channel,
+                        "band": band,
+                        "power": float(res.power[c, b]),
+                        "n_segments": int(res.n_segments[c]),
+                        "n_rejected": int(res.n_rejected[c]),
+                        "valid": bool(res.valid[c, b]),
+                        "reason": res.reason[c][b],
+                    }
+                )
+    return rows

@@ -1,0 +1,1 @@
+"""Synthetic study (the demo data): subjects, protocol, ratings, EEG and log writers."""
