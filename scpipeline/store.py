@@ -505,7 +505,7 @@ class Store:
             new = _parquet_schema(data)
         for column in [*old, *(c for c in new if c not in old)]:
             old_type, new_type = old.get(column), new.get(column)
-            if False:
+            if old_type != new_type:
                 raise StoreError(
                     f"schema conflict in table {table!r}, column {column!r}: part {key!r} has "
                     f"{new_type if new_type is not None else '<absent>'}, existing parts have "

@@ -269,9 +269,7 @@ def test_each_component_moves_its_items(population24: dict[str, pop.Subject]) ->
     assert mean(_paired(base, decision_switches=4), "confused") > mean(base, "confused") + 1.0
     assert mean(_paired(base, av_yielded=True), "satisfied") > mean(base, "satisfied") + 0.5
     assert mean(_paired(base, late_seen_s=np.nan), "worried") > mean(base, "worried") + 0.5
-    assert mean(_paired(base, hv_peak_decel_mps2=7.0), "comfortable") < mean(
-        base, "comfortable"
-    )
+    assert mean(_paired(base, hv_peak_decel_mps2=7.0), "comfortable") < mean(base, "comfortable")
     collided = _paired(base, danger=True, collision=True, tta_s=0.0, pet_s=0.0)
     assert mean(collided, "safe") < mean(base, "safe") - 2.0
 
@@ -295,9 +293,9 @@ def test_group_a_ratings_vary_more_with_experience() -> None:
     g = r["subject_id"].map(group_of).to_numpy()
     d = exp["danger"].to_numpy()
     # composite: positive items plus reversed negative items
-    comp = sum(
-        (10 - r[i]) if i in rt.NEGATIVE_ITEMS else r[i] for i in rt.ITEMS
-    ).to_numpy() / len(rt.ITEMS)
+    comp = sum((10 - r[i]) if i in rt.NEGATIVE_ITEMS else r[i] for i in rt.ITEMS).to_numpy() / len(
+        rt.ITEMS
+    )
 
     def effect(group: str) -> float:
         sel = g == group
@@ -345,8 +343,6 @@ def test_components_handle_full_stop_inf_and_nan() -> None:
 def test_rate_interactions_rejects_bad_input(population24: dict[str, pop.Subject]) -> None:
     exp = _experience(np.random.default_rng(0), list(population24), 10)
     with pytest.raises(ValueError, match="S99"):
-        rt.rate_interactions(
-            exp.assign(subject_id="S99"), population24, np.random.default_rng(0)
-        )
+        rt.rate_interactions(exp.assign(subject_id="S99"), population24, np.random.default_rng(0))
     with pytest.raises(ValueError, match="pet_s"):
         rt.rate_interactions(exp.drop(columns="pet_s"), population24, np.random.default_rng(0))

@@ -229,7 +229,9 @@ def test_truncated_unchunked_mcap(tmp_path: Path, fraction: float) -> None:
 
 @pytest.mark.parametrize("compression", [CompressionType.NONE, CompressionType.ZSTD])
 @pytest.mark.parametrize("fraction", [0.1, 0.4, 0.66, 0.9])
-def test_truncated_chunked_mcap(tmp_path: Path, compression: CompressionType, fraction: float) -> None:
+def test_truncated_chunked_mcap(
+    tmp_path: Path, compression: CompressionType, fraction: float
+) -> None:
     full = tmp_path / "full.mcap"
     written = write_json_mcap(full, n=200, chunk_size=2000, compression=compression)
     data = full.read_bytes()
@@ -324,7 +326,9 @@ def test_ros1_bag_roundtrip(tmp_path: Path) -> None:
         c1 = w.add_connection("/hv/state", SIMPLE_TYPE, typestore=ts)
         c2 = w.add_connection("/av/state", SIMPLE_TYPE, typestore=ts)
         for i in range(7):
-            w.write(c1, 1000 + 2 * i, ts.serialize_ros1(cls(stamp=i * 0.1, x=float(i)), SIMPLE_TYPE))
+            w.write(
+                c1, 1000 + 2 * i, ts.serialize_ros1(cls(stamp=i * 0.1, x=float(i)), SIMPLE_TYPE)
+            )
             w.write(c2, 1001 + 2 * i, ts.serialize_ros1(cls(stamp=i * 0.1, x=-i), SIMPLE_TYPE))
     assert detect(p) == "ros1"
     with open_log(p) as log:
@@ -437,3 +441,23 @@ def test_to_plain() -> None:
 
     out = to_plain({"k": Slotted(), "raw": b"\x01\x02", "n": np.int32(4)})
     assert out == {"k": {"a": [0.0, 1.0, 2.0], "b": [1.5]}, "raw": [1, 2], "n": 4}
+
+
+@pytest.mark.parametrize("fraction", [0.3, 0.8])
+def test_truncated_ros1_bag_does_not_raise(tmp_path: Path, fraction: float) -> None:
+    from rosbags.rosbag1 import Writer as Writer1
+
+    ts = _simple_typestore()
+    cls = ts.types[SIMPLE_TYPE]
+    full = tmp_path / "full.bag"
+    with Writer1(full) as w:
+        c = w.add_connection("/hv/state", SIMPLE_TYPE, typestore=ts)
+        for i in range(50):
+            w.write(c, 1000 + i, ts.serialize_ros1(cls(stamp=i * 0.1, x=float(i)), SIMPLE_TYPE))
+    data = full.read_bytes()
+    p = tmp_path / "cut.bag"
+    p.write_bytes(data[: int(len(data) * fraction)])
+    with open_log(p) as log:
+        msgs = list(log.messages())
+        assert log.problems  # the index at the end is gone: reported, not raised
+    assert len(msgs) <= 50

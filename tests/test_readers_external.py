@@ -109,9 +109,9 @@ def _targets() -> list[Path]:
     if not EXTERNAL.is_dir():
         return []
     out: list[Path] = []
-    bag_dirs = {
-        d for d in EXTERNAL.rglob("*") if d.is_dir() and detect(d) == "ros2-dir"
-    } - {EXTERNAL / b for b in BARE_STORAGE_DIRS}
+    bag_dirs = {d for d in EXTERNAL.rglob("*") if d.is_dir() and detect(d) == "ros2-dir"} - {
+        EXTERNAL / b for b in BARE_STORAGE_DIRS
+    }
     out.extend(sorted(bag_dirs))
     for p in sorted(EXTERNAL.rglob("*")):
         if p.is_file() and not any(parent in bag_dirs for parent in p.parents):
@@ -179,7 +179,10 @@ def test_external_reads_without_exceptions(
 @pytest.mark.skipif(not TARGETS, reason=SKIP_REASON)
 def test_bare_storage_files_of_bag_dirs_also_read() -> None:
     """The storage files inside bag directories read bare too (talker: 20 each)."""
-    for rel in ("rosbag2-fixtures/mcap/talker/talker.mcap", "rosbag2-fixtures/sqlite3/talker/talker.db3"):
+    for rel in (
+        "rosbag2-fixtures/mcap/talker/talker.mcap",
+        "rosbag2-fixtures/sqlite3/talker/talker.db3",
+    ):
         with open_log(EXTERNAL / rel) as log:
             assert len(list(log.messages())) == 20, (rel, log.problems)
 

@@ -111,9 +111,7 @@ def safety_utility(dt: np.ndarray, dt_rsk: np.ndarray, dt_saf: np.ndarray) -> np
     return np.where(dt <= dt_rsk, low, np.where(dt < dt_saf, mid, 1.0))
 
 
-def efficiency_utility(
-    t: np.ndarray, t_eff: np.ndarray, form: str = "intended"
-) -> np.ndarray:
+def efficiency_utility(t: np.ndarray, t_eff: np.ndarray, form: str = "intended") -> np.ndarray:
     """Eqs. 9 / 12: the efficiency utility of arrival time ``t`` against ``t_eff = L/v_max``.
 
     ``intended`` (the erratum decision): 1 up to ``t_eff``, then

@@ -13,7 +13,7 @@ All arrays are batched over episodes: shape ``(B,)`` or ``(B, P)`` for ``P`` pat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -33,10 +33,24 @@ ROAD_HALF_LENGTH = 2000.0
 
 @dataclass(frozen=True)
 class Paths:
-    """A batch of polyline paths: ``xy`` (B, P, 2) in m, ``s`` (B, P) cumulative arc length."""
+    """A batch of polyline paths: ``xy`` (B, P, 2) in m, ``s`` (B, P) cumulative arc length.
+
+    Per-segment unit vectors and headings are precomputed once, so that :meth:`pose` costs
+    a few array operations per call (it runs at every step of a rollout).
+    """
 
     xy: np.ndarray
     s: np.ndarray
+    _ux: np.ndarray = field(init=False, repr=False)
+    _uy: np.ndarray = field(init=False, repr=False)
+    _heading: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        d = np.diff(self.xy, axis=1)
+        length = np.linalg.norm(d, axis=2)
+        object.__setattr__(self, "_ux", d[..., 0] / length)
+        object.__setattr__(self, "_uy", d[..., 1] / length)
+        object.__setattr__(self, "_heading", np.arctan2(d[..., 1], d[..., 0]))
 
     @staticmethod
     def from_points(xy: np.ndarray) -> Paths:
@@ -57,37 +71,43 @@ class Paths:
     def take(self, idx: np.ndarray) -> Paths:
         return Paths(self.xy[idx], self.s[idx])
 
-    def _segment(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Segment index containing ``s`` (clamped to the end segments) and the row index,
-        both shaped like ``s`` ((B,) or (B, T))."""
-        rows = np.broadcast_to(np.arange(self.n).reshape((-1,) + (1,) * (s.ndim - 1)), s.shape)
-        if self.s.shape[1] == 2:
-            return np.zeros(s.shape, dtype=np.intp), rows
-        inner = self.s[:, 1:-1]  # interior breakpoints (B, P-2)
-        if s.ndim == 1:
-            idx = np.sum(inner <= s[:, None], axis=1)
-        else:
-            idx = np.sum(inner[:, None, :] <= s[:, :, None], axis=2)
-        return idx.astype(np.intp), rows
+    def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Position and unit direction ``(x, y, cos h, sin h)`` at arc length ``s``.
 
-    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Position and heading at arc length ``s`` (shape (B,) or (B, T)).
-
-        Beyond either end the path is extended along its end segment. Heading is
-        counter-clockwise from +x, rad.
+        ``s`` has shape (B,) or (B, T). Beyond either end the path is extended along its end
+        segment.
         """
         s = np.asarray(s, dtype=float)
-        idx, rows = self._segment(s)
-        s0 = self.s[rows, idx]
-        s1 = self.s[rows, idx + 1]
-        p0 = self.xy[rows, idx]
-        p1 = self.xy[rows, idx + 1]
-        frac = (s - s0) / (s1 - s0)
-        d = p1 - p0
-        x = p0[..., 0] + frac * d[..., 0]
-        y = p0[..., 1] + frac * d[..., 1]
-        heading = np.arctan2(d[..., 1], d[..., 0])
-        return x, y, heading
+        if self.s.shape[1] == 2:  # one straight segment: no lookup needed
+            shape = (-1,) + (1,) * (s.ndim - 1)
+            ux = self._ux[:, 0].reshape(shape)
+            uy = self._uy[:, 0].reshape(shape)
+            ds = s - self.s[:, 0].reshape(shape)
+            x = self.xy[:, 0, 0].reshape(shape) + ds * ux
+            y = self.xy[:, 0, 1].reshape(shape) + ds * uy
+            return x, y, np.broadcast_to(ux, s.shape), np.broadcast_to(uy, s.shape)
+        inner = self.s[:, 1:-1]
+        if s.ndim == 1:
+            idx = np.sum(inner <= s[:, None], axis=1)[:, None]
+
+            def pick(a: np.ndarray) -> np.ndarray:
+                return np.take_along_axis(a, idx, axis=1)[:, 0]
+        else:
+            idx = np.sum(inner[:, None, :] <= s[:, :, None], axis=2)
+
+            def pick(a: np.ndarray) -> np.ndarray:
+                return np.take_along_axis(a, idx, axis=1)
+
+        ux, uy = pick(self._ux), pick(self._uy)
+        ds = s - pick(self.s[:, :-1])
+        x = pick(self.xy[:, :-1, 0]) + ds * ux
+        y = pick(self.xy[:, :-1, 1]) + ds * uy
+        return x, y, ux, uy
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Position and heading (rad, counter-clockwise from +x) at arc length ``s``."""
+        x, y, ux, uy = self.frame(s)
+        return x, y, np.arctan2(uy, ux)
 
     def project(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Arc length of the nearest path point and the lateral offset, for (B,) or (B, T).
@@ -322,40 +342,28 @@ def concat(crossings: list[Crossing]) -> Crossing:
 def rectangles_overlap(
     ax: np.ndarray,
     ay: np.ndarray,
-    ah: np.ndarray,
+    a_cos: np.ndarray,
+    a_sin: np.ndarray,
     a_len: np.ndarray,
     a_wid: np.ndarray,
     bx: np.ndarray,
     by: np.ndarray,
-    bh: np.ndarray,
+    b_cos: np.ndarray,
+    b_sin: np.ndarray,
     b_len: np.ndarray,
     b_wid: np.ndarray,
 ) -> np.ndarray:
-    """Footprint overlap of two vehicles given their FRONT-bumper centres and headings.
-
-    Separating-axis test for oriented rectangles; any broadcastable shapes.
-    """
-    # centres
-    acx = ax - np.cos(ah) * a_len / 2
-    acy = ay - np.sin(ah) * a_len / 2
-    bcx = bx - np.cos(bh) * b_len / 2
-    bcy = by - np.sin(bh) * b_len / 2
-    dx = bcx - acx
-    dy = bcy - acy
-    axes = [
-        (np.cos(ah), np.sin(ah)),
-        (-np.sin(ah), np.cos(ah)),
-        (np.cos(bh), np.sin(bh)),
-        (-np.sin(bh), np.cos(bh)),
-    ]
+    """Footprint overlap of two vehicles given their FRONT-bumper centres and unit heading
+    vectors. Separating-axis test for oriented rectangles; any broadcastable shapes."""
+    dx = (bx - b_cos * b_len / 2) - (ax - a_cos * a_len / 2)
+    dy = (by - b_sin * b_len / 2) - (ay - a_sin * a_len / 2)
     sep = np.zeros(np.broadcast(ax, bx, dx).shape, dtype=bool)
-    for ux, uy in axes:
-        dist = np.abs(dx * ux + dy * uy)
-        ra = a_len / 2 * np.abs(np.cos(ah) * ux + np.sin(ah) * uy) + a_wid / 2 * np.abs(
-            -np.sin(ah) * ux + np.cos(ah) * uy
+    for ux, uy in ((a_cos, a_sin), (-a_sin, a_cos), (b_cos, b_sin), (-b_sin, b_cos)):
+        ra = a_len / 2 * np.abs(a_cos * ux + a_sin * uy) + a_wid / 2 * np.abs(
+            -a_sin * ux + a_cos * uy
         )
-        rb = b_len / 2 * np.abs(np.cos(bh) * ux + np.sin(bh) * uy) + b_wid / 2 * np.abs(
-            -np.sin(bh) * ux + np.cos(bh) * uy
+        rb = b_len / 2 * np.abs(b_cos * ux + b_sin * uy) + b_wid / 2 * np.abs(
+            -b_sin * ux + b_cos * uy
         )
-        sep |= dist > ra + rb
+        sep |= np.abs(dx * ux + dy * uy) > ra + rb
     return ~sep

@@ -256,21 +256,45 @@ def _min_ta(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
 
 @metric("collision")
 def _collision(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    ax, ay, ah = ctx.c.av_path.pose(ctx.r.av_s)
-    hx, hy, hh = ctx.c.hv_path.pose(ctx.r.hv_s)
-    hit = geometry.rectangles_overlap(
-        ax,
-        ay,
-        ah,
-        ctx.c.av_length[:, None],
-        ctx.c.av_width[:, None],
-        hx,
-        hy,
-        hh,
-        ctx.c.hv_length[:, None],
-        ctx.c.hv_width[:, None],
+    """Footprints overlap at any valid step.
+
+    Footprints on two crossing paths can only touch while each vehicle is within its
+    conflict range (front past the entry, rear not past the far edge); the separating-axis
+    test runs on those steps only, with 1 m of slack for the sampling of the area.
+    """
+    c, r = ctx.c, ctx.r
+    slack = 1.0
+    near = (
+        r.valid
+        & (r.av_s >= (c.av_entry_s - slack)[:, None])
+        & (r.av_s <= (c.av_exit_s + c.av_length + slack)[:, None])
+        & (r.hv_s >= (c.hv_entry_s - slack)[:, None])
+        & (r.hv_s <= (c.hv_exit_s + c.hv_length + slack)[:, None])
     )
-    return (hit & ctx.r.valid).any(axis=1), np.ones(ctx.n, dtype=bool)
+    hit = np.zeros(ctx.n, dtype=bool)
+    rows_with = np.flatnonzero(near.any(axis=1))
+    if rows_with.size:
+        sub = c.take(rows_with)
+        av_s = r.av_s[rows_with]
+        hv_s = r.hv_s[rows_with]
+        ax, ay, ac, as_ = sub.av_path.frame(av_s)
+        hx, hy, hc, hs = sub.hv_path.frame(hv_s)
+        over = geometry.rectangles_overlap(
+            ax,
+            ay,
+            ac,
+            as_,
+            sub.av_length[:, None],
+            sub.av_width[:, None],
+            hx,
+            hy,
+            hc,
+            hs,
+            sub.hv_length[:, None],
+            sub.hv_width[:, None],
+        )
+        hit[rows_with] = (over & near[rows_with]).any(axis=1)
+    return hit, np.ones(ctx.n, dtype=bool)
 
 
 @metric("blind_zone_time_s")
@@ -282,9 +306,7 @@ def _bz_time(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
 @metric("f_min")
 def _f_min(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
     f = np.where(ctx.interaction, ctx.visibility[0], np.inf)
-    return np.where(ctx.interaction.any(axis=1), f.min(axis=1), np.nan), ctx.interaction.any(
-        axis=1
-    )
+    return np.where(ctx.interaction.any(axis=1), f.min(axis=1), np.nan), ctx.interaction.any(axis=1)
 
 
 @metric("f_mean")
@@ -393,5 +415,3 @@ def compute(
     bins = speed_bin(values["initial_speed_kmh"], params)
     bins = np.where(valid["initial_speed_kmh"], bins, "")
     return Outcomes(values=values, valid=valid, speed_bin=bins)
-
-

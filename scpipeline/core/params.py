@@ -77,10 +77,7 @@ def _one_of(*options: str) -> Check:
 
 def _range_pair(x: Any) -> bool:
     return (
-        isinstance(x, list | tuple)
-        and len(x) == 2
-        and all(_finite(v) for v in x)
-        and x[0] <= x[1]
+        isinstance(x, list | tuple) and len(x) == 2 and all(_finite(v) for v in x) and x[0] <= x[1]
     )
 
 
@@ -143,9 +140,7 @@ class ScenarioParams(_Section):
             )
         ratio = self.decision_period_s / self.dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ParamError(
-                "decision_period_s", "a whole multiple of dt", self.decision_period_s
-            )
+            raise ParamError("decision_period_s", "a whole multiple of dt", self.decision_period_s)
 
     @property
     def decision_every(self) -> int:
@@ -206,7 +201,9 @@ class VisibilityParams(_Section):
         if self.p_min > 1:
             raise ParamError("p_min", "in (0, 1]", self.p_min)
         if not self.a_c_deg < self.a_max_deg <= 360:
-            raise ParamError("a_max_deg", f"in (a_c_deg, 360] = ({self.a_c_deg}, 360]", self.a_max_deg)
+            raise ParamError(
+                "a_max_deg", f"in (a_c_deg, 360] = ({self.a_c_deg}, 360]", self.a_max_deg
+            )
 
     @property
     def omega(self) -> tuple[float, float, float]:
@@ -352,10 +349,12 @@ class MetricsParams(_Section):
     full_stop_speed: float = _p(0.1, *NONNEG, doc="lagging speed below this is a full stop, m/s")
     speed_bin_edges_kmh: tuple[float, ...] = _p(
         (10.0, 30.0, 40.0, 50.0, 70.0),
-        lambda x: isinstance(x, tuple | list)
-        and len(x) == 5
-        and all(_finite(v) for v in x)
-        and all(a < b for a, b in zip(x, x[1:], strict=False)),
+        lambda x: (
+            isinstance(x, tuple | list)
+            and len(x) == 5
+            and all(_finite(v) for v in x)
+            and all(a < b for a, b in zip(x, x[1:], strict=False))
+        ),
         "five increasing edges (Low, LowMid, Mid, High)",
         doc="bin edges of the initial speed, km/h",
     )
@@ -418,7 +417,9 @@ def _coerce(section: str, key: str, default: Any, value: Any) -> Any:
     if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if isinstance(default, tuple) and isinstance(value, list):
-        return tuple(float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value)
+        return tuple(
+            float(v) if isinstance(v, int) and not isinstance(v, bool) else v for v in value
+        )
     return value
 
 
@@ -443,7 +444,9 @@ def from_dict(data: Mapping[str, Any], base: Params | None = None) -> Params:
             attr = _ALIASES.get(key, key)
             if attr not in known:
                 names = ", ".join(_REVERSE_ALIASES.get(n, n) for n in known)
-                raise ParamError(f"{sec_name}.{key}", f"a known key of [{sec_name}] ({names})", value)
+                raise ParamError(
+                    f"{sec_name}.{key}", f"a known key of [{sec_name}] ({names})", value
+                )
             changes[attr] = _coerce(sec_name, key, getattr(current, attr), value)
         try:
             new_sections[sec_name] = dataclasses.replace(current, **changes)

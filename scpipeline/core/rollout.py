@@ -17,7 +17,7 @@ Order within one step ``k -> k+1``: observe state ``k``; AEB check; decision (ev
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Protocol
 
 import numpy as np
@@ -225,6 +225,25 @@ class Rollout:
         return np.arange(self.n_steps) * self.dt
 
 
+def _take_memory(memory: object, idx: np.ndarray) -> object:
+    """The memory of a sub-batch (a dataclass of (B,) arrays, or None)."""
+    if memory is None:
+        return None
+    return type(memory)(**{f.name: getattr(memory, f.name)[idx] for f in fields(memory)})  # type: ignore[arg-type]
+
+
+def _put_memory(memory: object, idx: np.ndarray, sub: object) -> object:
+    """``memory`` with the sub-batch ``idx`` replaced by ``sub``."""
+    if memory is None:
+        return None
+    out = {}
+    for f in fields(memory):  # type: ignore[arg-type]
+        a = getattr(memory, f.name).copy()
+        a[idx] = getattr(sub, f.name)
+        out[f.name] = a
+    return type(memory)(**out)
+
+
 def _make_decider(algorithm: str, params: Params) -> Decider | None:
     if algorithm in ("sc", "nosc"):
         return GameDecider(algorithm, params)
@@ -239,11 +258,13 @@ def visibility_now(
     crossing: Crossing, av_s: np.ndarray, hv_s: np.ndarray, params: Params
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(F, theta, in_blind_zone)`` for AV/HV arc lengths (B,) or (B, T)."""
-    ax, ay, ah = crossing.av_path.pose(av_s)
-    hx, hy, hh = crossing.hv_path.pose(hv_s)
+    ax, ay, ac, as_ = crossing.av_path.frame(av_s)
+    hx, hy, hc, hs = crossing.hv_path.frame(hv_s)
     al = crossing.av_length if av_s.ndim == 1 else crossing.av_length[:, None]
     aw = crossing.av_width if av_s.ndim == 1 else crossing.av_width[:, None]
-    return visibility.observe(ax, ay, ah, al, aw, hx, hy, hh, params.cab, params.visibility)
+    return visibility.observe(
+        ax, ay, ac, as_, al, aw, hx, hy, hc, hs, params.cab, params.visibility
+    )
 
 
 def rollout(
@@ -297,6 +318,7 @@ def rollout(
             traits = drv.default_traits(start.hv_v, params.driver)
         noise = drv.EpisodeNoise(np.arange(n) if seeds is None else seeds)
         dmem = drv.initial_memory(n)
+    # Ring buffer of the AV's acceleration for the driver's lagged perception of it.
     av_hist = np.repeat(start.av_a[:, None], lag_steps + 1, axis=1)
 
     av_s, av_v, av_a = start.av_s.astype(float), start.av_v.astype(float), start.av_a.astype(float)
@@ -312,11 +334,6 @@ def rollout(
     cmd = np.zeros(n)
     code = np.full(n, DEC_NONE, dtype=np.int8)
     memory = decider.init(n) if decider is not None else None
-
-    def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
-        return visibility_now(
-            crossing, crossing.av_entry_s - av_dist, crossing.hv_entry_s - hv_dist, params
-        )[0]
 
     rec: dict[str, list[np.ndarray]] = {
         k: [] for k in ("av_s", "av_v", "av_a", "av_cmd", "hv_s", "hv_v", "hv_a", "dec", "aeb")
@@ -338,48 +355,66 @@ def rollout(
         switched = switched | newly_on
         k_switch = np.where(newly_on, k, k_switch)
         active = live & switched & ~ended
-        aeb_on = aeb_on | (
-            active & dynamics.aeb_trigger(av_dist, av_v, hv_dist, hv_v, params.aeb)
-        )
+        aeb_on = aeb_on | (active & dynamics.aeb_trigger(av_dist, av_v, hv_dist, hv_v, params.aeb))
         aeb_on &= ~ended  # AEB overrides the decider until the interaction ends
 
         dec_now = live & switched & ((k - k_switch) % every_i == 0)
-        need_f = bool(dec_now.any()) or (hv_mode == "reactive" and k % perception_every == 0)
-        f_now = visibility_now(crossing, av_s, hv_s, params)[0] if need_f else None
+        perceive = hv_mode == "reactive" and k % perception_every == 0
+        f_now = visibility_now(crossing, av_s, hv_s, params)[0] if perceive else None
         av_cleared = crossing.av_cleared(av_s)
         hv_cleared = crossing.hv_cleared(hv_s)
         u_av_k = u_hv_k = None
         rule_k = None
-        if decider is not None and dec_now.any():
-            assert f_now is not None
+        idx = np.flatnonzero(dec_now) if decider is not None else np.empty(0, dtype=np.intp)
+        if idx.size:
+            # Episodes switch on at different steps: decide for this step's sub-batch only.
+            whole = idx.size == n
+            sub = crossing if whole else crossing.take(idx)
+
+            def pick(a: np.ndarray, whole: bool = whole, idx: np.ndarray = idx) -> np.ndarray:
+                return a if whole else a[idx]
+
+            def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray, sub: Crossing = sub) -> np.ndarray:
+                return visibility_now(
+                    sub, sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist, params
+                )[0]
+
+            f_sub = (
+                pick(f_now)
+                if f_now is not None
+                else visibility_now(sub, pick(av_s), pick(hv_s), params)[0]
+            )
             obs = _Obs(
-                av_dist=av_dist,
-                av_speed=av_v,
-                hv_dist=hv_dist,
-                hv_speed=hv_v,
-                av_vmax=av_vmax,
-                hv_vmax=hv_vmax,
-                f_now=f_now,
-                crossing=crossing,
-                av_cleared=av_cleared,
-                hv_cleared=hv_cleared,
+                av_dist=pick(av_dist),
+                av_speed=pick(av_v),
+                hv_dist=pick(hv_dist),
+                hv_speed=pick(hv_v),
+                av_vmax=pick(av_vmax),
+                hv_vmax=pick(hv_vmax),
+                f_now=f_sub,
+                crossing=sub,
+                av_cleared=pick(av_cleared),
+                hv_cleared=pick(hv_cleared),
                 visibility_fn=vis_fn,
             )
-            # Deciders with memory (RSS) must only advance on their own decision steps.
-            if isinstance(decider, RSSDecider) and not dec_now.all():
-                assert isinstance(memory, rss.RSSMemory)
-                new_mem, new_cmd, new_code, u_av_k, u_hv_k, rule_k = decider.select(memory, obs)
-                assert isinstance(new_mem, rss.RSSMemory)
-                memory = rss.RSSMemory(
-                    last_safe_rule=np.where(dec_now, new_mem.last_safe_rule, memory.last_safe_rule),
-                    av_in_front_at_last_safe=np.where(
-                        dec_now, new_mem.av_in_front_at_last_safe, memory.av_in_front_at_last_safe
-                    ),
-                )
-            else:
-                memory, new_cmd, new_code, u_av_k, u_hv_k, rule_k = decider.select(memory, obs)
-            cmd = np.where(dec_now, new_cmd, cmd)
-            code = np.where(dec_now, new_code, code).astype(np.int8)
+            assert decider is not None
+            sub_mem = memory if whole else _take_memory(memory, idx)
+            sub_mem, new_cmd, new_code, u_sub_av, u_sub_hv, rule_sub = decider.select(sub_mem, obs)
+            memory = sub_mem if whole else _put_memory(memory, idx, sub_mem)
+            cmd = cmd.copy()
+            cmd[idx] = new_cmd
+            code = code.copy()
+            code[idx] = new_code
+            if record_decisions:
+                u_av_k = nan4.copy()
+                u_hv_k = nan4.copy()
+                rule_k = np.full(n, -1)
+                if u_sub_av is not None and u_sub_hv is not None:
+                    u_av_k[idx] = u_sub_av
+                    u_hv_k[idx] = u_sub_hv
+                rule_k[idx] = rule_sub
+                f_rec = np.full(n, np.nan)
+                f_rec[idx] = f_sub
         if algorithm == "log":
             code = np.where(switched, code, DEC_NONE).astype(np.int8)
         applied = np.where(switched, cmd, 0.0)
@@ -401,7 +436,7 @@ def rollout(
             rec_u_av.append(u_av_k if u_av_k is not None else nan4)
             rec_u_hv.append(u_hv_k if u_hv_k is not None else nan4)
             rec_rule.append(rule_k if rule_k is not None else np.full(n, -1))
-            rec_f.append(f_now if f_now is not None else np.full(n, np.nan))
+            rec_f.append(f_rec if idx.size else np.full(n, np.nan))
 
         if k == max_steps - 1:
             break
@@ -424,9 +459,9 @@ def rollout(
                 hv_v,
                 av_dist,
                 av_v,
-                av_hist[:, 0],
+                av_hist[:, (k + 1) % (lag_steps + 1)],
                 av_cleared,
-                f_now if f_now is not None else np.zeros(n),
+                f_now if f_now is not None else np.zeros(n),  # used on perception steps
                 traits,
                 params.driver,
                 normal,
@@ -447,7 +482,7 @@ def rollout(
         else:
             n_av_a, n_av_v = dynamics.av_step(av_v, av_a, applied, dt, params.av)
             n_av_s = av_s + n_av_v * dt
-        av_hist = np.concatenate([av_hist[:, 1:], n_av_a[:, None]], axis=1)
+        av_hist[:, (k + 1) % (lag_steps + 1)] = np.where(live, n_av_a, av_a)
 
         # Done episodes are frozen.
         av_s = np.where(live, n_av_s, av_s)

@@ -54,7 +54,9 @@ def in_blind_zone(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) ->
     return front | left | right
 
 
-def probability(theta_deg: np.ndarray | float, params: VisibilityParams | None = None) -> np.ndarray:
+def probability(
+    theta_deg: np.ndarray | float, params: VisibilityParams | None = None
+) -> np.ndarray:
     """Eqs. 2-4: F(theta) for bearings in degrees (the blind zone is NOT applied here).
 
     ``F = sum_i omega_i f_i``, ``f_i = xi`` within ``A_c/2`` of the head angle ``mu_i``,
@@ -67,26 +69,32 @@ def probability(theta_deg: np.ndarray | float, params: VisibilityParams | None =
     half_c = vis.a_c_deg / 2
     half_max = vis.a_max_deg / 2
     width = vis.a_max_deg - vis.a_c_deg
+    log_p = np.log(vis.p_min)
     for omega, mu in zip(vis.omega, vis.mu_deg, strict=True):
         if omega == 0:
             continue
-        d = np.abs((theta - mu + 180.0) % 360.0 - 180.0)
-        periph = vis.xi * vis.p_min ** (((2 * d - vis.a_c_deg) / width) ** 2)
+        d = np.abs(theta - mu)
+        d = np.where(d > 180.0, np.abs(360.0 - d % 360.0), d)  # wrapped angular distance
+        z = (2 * d - vis.a_c_deg) / width
+        periph = vis.xi * np.exp(log_p * z * z)  # xi * p_min ** z^2, Eq. 4
         f = np.where(d <= half_c, vis.xi, np.where(d <= half_max, periph, 0.0))
-        total = total + omega * f
+        total += omega * f
     return total
 
 
 def truck_frame(
-    hv_x: np.ndarray, hv_y: np.ndarray, hv_heading: np.ndarray, px: np.ndarray, py: np.ndarray
+    hv_x: np.ndarray,
+    hv_y: np.ndarray,
+    hv_cos: np.ndarray,
+    hv_sin: np.ndarray,
+    px: np.ndarray,
+    py: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
     """World points ``(px, py)`` in the truck frame of an HV whose front-bumper centre is
-    ``(hv_x, hv_y)`` with ``hv_heading`` (rad)."""
+    ``(hv_x, hv_y)`` with unit heading vector ``(hv_cos, hv_sin)``."""
     dx = px - hv_x
     dy = py - hv_y
-    c = np.cos(hv_heading)
-    s = np.sin(hv_heading)
-    return dx * c + dy * s, -dx * s + dy * c
+    return dx * hv_cos + dy * hv_sin, -dx * hv_sin + dy * hv_cos
 
 
 def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> np.ndarray:
@@ -103,12 +111,14 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
 def av_reference_point(
     av_x: np.ndarray,
     av_y: np.ndarray,
-    av_heading: np.ndarray,
+    av_cos: np.ndarray,
+    av_sin: np.ndarray,
     av_length: np.ndarray,
     av_width: np.ndarray,
     hv_x: np.ndarray,
     hv_y: np.ndarray,
-    hv_heading: np.ndarray,
+    hv_cos: np.ndarray,
+    hv_sin: np.ndarray,
     cab: CabParams,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The AV point that decides visibility, in the truck frame (MODEL.md section 2).
@@ -116,12 +126,12 @@ def av_reference_point(
     ``front_center``: centre of the front bumper; ``center``: the footprint centre;
     ``nearest_corner``: the footprint corner nearest to the driver's eye.
     """
-    ch, sh = np.cos(av_heading), np.sin(av_heading)
+    ch, sh = av_cos, av_sin
     if cab.reference_point == "front_center":
-        return truck_frame(hv_x, hv_y, hv_heading, av_x, av_y)
+        return truck_frame(hv_x, hv_y, hv_cos, hv_sin, av_x, av_y)
     if cab.reference_point == "center":
         return truck_frame(
-            hv_x, hv_y, hv_heading, av_x - ch * av_length / 2, av_y - sh * av_length / 2
+            hv_x, hv_y, hv_cos, hv_sin, av_x - ch * av_length / 2, av_y - sh * av_length / 2
         )
     best_u = best_v = best_d = None
     eye_u, eye_v = -cab.l_e, cab.w / 2 - cab.w_e
@@ -129,7 +139,7 @@ def av_reference_point(
         for side in (-0.5, 0.5):
             px = av_x - ch * av_length * along - sh * av_width * side
             py = av_y - sh * av_length * along + ch * av_width * side
-            u, v = truck_frame(hv_x, hv_y, hv_heading, px, py)
+            u, v = truck_frame(hv_x, hv_y, hv_cos, hv_sin, px, py)
             d = (u - eye_u) ** 2 + (v - eye_v) ** 2
             if best_d is None:
                 best_u, best_v, best_d = u, v, d
@@ -145,21 +155,24 @@ def av_reference_point(
 def observe(
     av_x: np.ndarray,
     av_y: np.ndarray,
-    av_heading: np.ndarray,
+    av_cos: np.ndarray,
+    av_sin: np.ndarray,
     av_length: np.ndarray,
     av_width: np.ndarray,
     hv_x: np.ndarray,
     hv_y: np.ndarray,
-    hv_heading: np.ndarray,
+    hv_cos: np.ndarray,
+    hv_sin: np.ndarray,
     cab: CabParams,
     vis: VisibilityParams,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Visibility of the AV to the truck driver: ``(F, theta_deg, in_blind_zone)``.
 
-    F is 0 when the AV's reference point is in the blind zone (paper, Sec. 2.3).
+    Poses are front-bumper centres with unit heading vectors. F is 0 when the AV's
+    reference point is in the blind zone (paper, Sec. 2.3).
     """
     u, v = av_reference_point(
-        av_x, av_y, av_heading, av_length, av_width, hv_x, hv_y, hv_heading, cab
+        av_x, av_y, av_cos, av_sin, av_length, av_width, hv_x, hv_y, hv_cos, hv_sin, cab
     )
     theta = bearing_deg(u, v, cab)
     hidden = in_blind_zone(u, v, cab)
