@@ -1,0 +1,108 @@
+"""Columns of the store's tables (PIPELINE.md, "Store"): the contract between ingest,
+replay and report.
+
+Times are seconds; ``t_*_s`` columns of ``episodes`` are session times (seconds since the
+start of the recording); per-step tables use ``t_s`` relative to the episode's switch-on.
+``episode_id`` is ``"<session_id>/<episode_index:02d>"``.
+"""
+
+from __future__ import annotations
+
+from scpipeline.core.metrics import METRIC_NAMES
+
+ITEMS = ("safe", "comfortable", "worried", "satisfied", "relaxed", "confused", "calm", "happy")
+NEGATIVE_ITEMS = ("worried", "confused")
+
+#: Identification and protocol columns of ``episodes`` (metric columns follow).
+EPISODE_KEYS = (
+    "episode_id",
+    "session_id",
+    "subject_id",
+    "episode_index",
+    "algorithm",
+    "speed_limit_kmh",
+    "source",
+    "t_spawn_s",
+    "t_switch_on_s",
+    "t_end_s",
+    "t_done_s",
+    "speed_bin",
+)
+
+#: Outcome columns shared by ``episodes`` and ``replays``: every metric and its flag.
+OUTCOME_COLUMNS = tuple(METRIC_NAMES) + tuple(f"{m}_valid" for m in METRIC_NAMES)
+
+SAMPLE_COLUMNS = (
+    "episode_id",
+    "k",
+    "t_s",
+    "av_x",
+    "av_y",
+    "av_speed",
+    "av_accel",
+    "hv_x",
+    "hv_y",
+    "hv_speed",
+    "hv_accel",
+    "av_dist",
+    "hv_dist",
+    "visibility",
+    "in_blind_zone",
+    "hv_throttle",
+    "hv_brake",
+    "hv_steering",
+)
+
+DECISION_COLUMNS = (
+    "episode_id",
+    "t_s",
+    "decision",
+    "accel_cmd",
+    "visibility",
+    "rule",
+    "u_av_yy",
+    "u_av_yn",
+    "u_av_ny",
+    "u_av_nn",
+    "u_hv_yy",
+    "u_hv_yn",
+    "u_hv_ny",
+    "u_hv_nn",
+)
+
+EEG_COLUMNS = (
+    "subject_id",
+    "episode_id",
+    "algorithm",
+    "channel",
+    "band",
+    "stage",
+    "power",
+    "n_segments",
+    "n_rejected",
+    "valid",
+)
+
+RATING_COLUMNS = ("subject_id", "episode_id", *ITEMS)
+
+SUBJECT_COLUMNS = (
+    "subject_id",
+    "driving_ability",
+    "aggressive_style",
+    "anger_proneness",
+    "careless_driving",
+    "group",
+)
+
+REPLAY_KEYS = (
+    "episode_id",
+    "algorithm",
+    "hv_mode",
+    "logged_algorithm",
+    "fidelity_m",
+    "invalid_reason",
+    "params_hash",
+    "version",
+)
+
+QUARANTINE_COLUMNS = ("source", "location", "reason")
