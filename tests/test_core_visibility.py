@@ -197,8 +197,8 @@ EYE_U, EYE_V = -1.3, 1.25 - 0.75
 
 
 def test_bearing_sign_convention() -> None:
-    u = np.array([10.0, 10.0, 10.0, EYE_U, EYE_U, 10.0])
-    v = np.array([EYE_V, EYE_V - 10.0, EYE_V + 10.0, EYE_V - 5.0, EYE_V + 5.0, EYE_V - 11.3 * 0])
+    u = np.array([10.0, 10.0, 10.0, EYE_U, EYE_U])
+    v = np.array([EYE_V, EYE_V - 11.3, EYE_V + 11.3, EYE_V - 5.0, EYE_V + 5.0])
     th = vis.bearing_deg(u, v)
     assert th[0] == pytest.approx(0.0)
     assert th[1] == pytest.approx(45.0)  # right of the truck: positive
@@ -295,16 +295,10 @@ def test_observe_check_value_in_the_paper_scenario() -> None:
 
 
 def test_reference_point_settings() -> None:
-    # AV heading +y with its front bumper centre just outside the front band's right edge
-    # laterally ... its body reaches back into it: only "center"/"nearest_corner" may differ.
-    # Front bumper at u = 8 (beyond L_front), body centre at u = 8 - 0 (heading +y): same u.
-    # Use an AV heading -x (towards the truck) with its front at u = 7: the rear is at 11.6.
-    heading = math.pi  # AV points back at the truck
-    f_fc, _, hid_fc = _observe_at(7.0, 0.0, heading)
-    assert not hid_fc[0]  # front bumper at u = 7 > L_front
-    # AV heading +x (away) with the front at u = 7: the centre is at 4.7, in the front band.
-    f_fc2, _, hid_fc2 = _observe_at(7.0, 0.0, 0.0)
-    assert not hid_fc2[0]
+    # AV heading +x (away from the truck) with its front bumper at u = 7 > L_front: the
+    # front_center reference is visible, the footprint centre (u = 4.7) is in the front band.
+    f_fc, _, hid_fc = _observe_at(7.0, 0.0, 0.0)
+    assert not hid_fc[0] and f_fc[0] > 0
     cen = from_dict({"cab": {"reference_point": "center"}}).cab
     f_c, _, hid_c = _observe_at(7.0, 0.0, 0.0, cen)
     assert hid_c[0] and f_c[0] == 0.0

@@ -335,9 +335,31 @@ def rollout(
     code = np.full(n, DEC_NONE, dtype=np.int8)
     memory = decider.init(n) if decider is not None else None
 
-    rec: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("av_s", "av_v", "av_a", "av_cmd", "hv_s", "hv_v", "hv_a", "dec", "aeb")
+    # Per-step records go straight into preallocated (B, block) arrays, one column per step
+    # (np.stack of hundreds of (B,) arrays at the end was a large share of the run time).
+    # Blocks bound the memory when max_steps is large but episodes finish early.
+    rec_block = max_steps if max_steps <= 1024 else 256
+    rec_dtypes = {
+        "av_s": float,
+        "av_v": float,
+        "av_a": float,
+        "av_cmd": float,
+        "hv_s": float,
+        "hv_v": float,
+        "hv_a": float,
+        "dec": np.int8,
+        "aeb": bool,
     }
+    rec_blocks: dict[str, list[np.ndarray]] = {key: [] for key in rec_dtypes}
+
+    def record(n_rec: int, values: dict[str, np.ndarray]) -> None:
+        col = n_rec % rec_block
+        if col == 0:
+            for key, dtype in rec_dtypes.items():
+                rec_blocks[key].append(np.empty((n, rec_block), dtype=dtype))
+        for key, x in values.items():
+            rec_blocks[key][-1][:, col] = x
+
     n_rec = 0
     rec_dec_step: list[np.ndarray] = []
     rec_u_av: list[np.ndarray] = []
@@ -349,6 +371,7 @@ def rollout(
     for k in range(max_steps):
         t = k * dt
         live = ~done
+        all_live = not done.any()
         av_dist = crossing.av_distance(av_s)
         hv_dist = crossing.hv_distance(hv_s)
         newly_on = live & ~switched & (hv_dist <= sc.switch_on_distance_m)
@@ -421,15 +444,18 @@ def rollout(
         applied = np.where(aeb_on, dynamics.aeb_command(av_v, params.aeb), applied)
         shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
 
-        rec["av_s"].append(av_s)
-        rec["av_v"].append(av_v)
-        rec["av_a"].append(av_a)
-        rec["av_cmd"].append(applied)
-        rec["hv_s"].append(hv_s)
-        rec["hv_v"].append(hv_v)
-        rec["hv_a"].append(hv_a)
-        rec["dec"].append(shown)
-        rec["aeb"].append(aeb_on.copy())
+        step_rec = {
+            "av_s": av_s,
+            "av_v": av_v,
+            "av_a": av_a,
+            "av_cmd": applied,
+            "hv_s": hv_s,
+            "hv_v": hv_v,
+            "hv_a": hv_a,
+            "dec": shown,
+            "aeb": aeb_on,
+        }
+        record(n_rec, step_rec)
         n_rec += 1
         if record_decisions:
             rec_dec_step.append(dec_now)
@@ -444,7 +470,10 @@ def rollout(
         # --- HV update -------------------------------------------------------------
         if hv_mode == "log":
             assert hv_log is not None
-            n_hv_s, n_hv_v, n_hv_a = hv_log.s[:, k + 1], hv_log.v[:, k + 1], hv_log.a[:, k + 1]
+            # Contiguous copies (not column views of the log), as np.where used to give.
+            n_hv_s, n_hv_v, n_hv_a = (
+                np.ascontiguousarray(x[:, k + 1], dtype=float) for x in (hv_log.s, hv_log.v, hv_log.a)
+            )
             exhausted |= live & ~hv_log.valid[:, k + 1]
         elif hv_mode == "reactive":
             assert traits is not None
@@ -477,20 +506,27 @@ def rollout(
         # --- AV update -------------------------------------------------------------
         if algorithm == "log":
             assert av_log is not None
-            n_av_s, n_av_v, n_av_a = av_log.s[:, k + 1], av_log.v[:, k + 1], av_log.a[:, k + 1]
+            n_av_s, n_av_v, n_av_a = (
+                np.ascontiguousarray(x[:, k + 1], dtype=float) for x in (av_log.s, av_log.v, av_log.a)
+            )
             exhausted |= live & ~av_log.valid[:, k + 1]
         else:
             n_av_a, n_av_v = dynamics.av_step(av_v, av_a, applied, dt, params.av)
             n_av_s = av_s + n_av_v * dt
-        av_hist[:, (k + 1) % (lag_steps + 1)] = np.where(live, n_av_a, av_a)
-
-        # Done episodes are frozen.
-        av_s = np.where(live, n_av_s, av_s)
-        av_v = np.where(live, n_av_v, av_v)
-        av_a = np.where(live, n_av_a, av_a)
-        hv_s = np.where(live, n_hv_s, hv_s)
-        hv_v = np.where(live, n_hv_v, hv_v)
-        hv_a = np.where(live, n_hv_a, hv_a)
+        if all_live:
+            # Nothing to freeze: np.where(True, new, old) would just copy ``new``.
+            av_hist[:, (k + 1) % (lag_steps + 1)] = n_av_a
+            av_s, av_v, av_a = n_av_s, n_av_v, n_av_a
+            hv_s, hv_v, hv_a = n_hv_s, n_hv_v, n_hv_a
+        else:
+            av_hist[:, (k + 1) % (lag_steps + 1)] = np.where(live, n_av_a, av_a)
+            # Done episodes are frozen.
+            av_s = np.where(live, n_av_s, av_s)
+            av_v = np.where(live, n_av_v, av_v)
+            av_a = np.where(live, n_av_a, av_a)
+            hv_s = np.where(live, n_hv_s, hv_s)
+            hv_v = np.where(live, n_hv_v, hv_v)
+            hv_a = np.where(live, n_hv_a, hv_a)
 
         reached = (crossing.av_distance(av_s) <= 0) | (crossing.hv_distance(hv_s) <= 0)
         newly_end = live & ~ended & reached & ~exhausted
@@ -501,15 +537,8 @@ def rollout(
         k_done = np.where(finish, np.where(exhausted, k, k + 1), k_done)
         if done.all():
             # Record the final state of the episodes that just finished.
-            rec["av_s"].append(av_s)
-            rec["av_v"].append(av_v)
-            rec["av_a"].append(av_a)
-            rec["av_cmd"].append(applied)
-            rec["hv_s"].append(hv_s)
-            rec["hv_v"].append(hv_v)
-            rec["hv_a"].append(hv_a)
-            rec["dec"].append(shown)
-            rec["aeb"].append(aeb_on.copy())
+            step_rec.update(av_s=av_s, av_v=av_v, av_a=av_a, hv_s=hv_s, hv_v=hv_v, hv_a=hv_a)
+            record(n_rec, step_rec)
             n_rec += 1
             if record_decisions:
                 rec_dec_step.append(np.zeros(n, dtype=bool))
@@ -525,18 +554,24 @@ def rollout(
     def stack(xs: list[np.ndarray]) -> np.ndarray:
         return np.stack(xs, axis=1)
 
+    def recorded(key: str) -> np.ndarray:
+        blocks = rec_blocks[key]
+        out = blocks[0] if len(blocks) == 1 else np.concatenate(blocks, axis=1)
+        # A C-contiguous (B, n_rec) array, as np.stack gave (later reductions depend on it).
+        return out if out.shape[1] == n_rec else np.ascontiguousarray(out[:, :n_rec])
+
     t_aware = dmem.t_aware if hv_mode == "reactive" else np.full(n, np.nan)
     return Rollout(
         dt=dt,
-        av_s=stack(rec["av_s"]),
-        av_v=stack(rec["av_v"]),
-        av_a=stack(rec["av_a"]),
-        av_cmd=stack(rec["av_cmd"]),
-        hv_s=stack(rec["hv_s"]),
-        hv_v=stack(rec["hv_v"]),
-        hv_a=stack(rec["hv_a"]),
-        decision=stack(rec["dec"]),
-        aeb=stack(rec["aeb"]),
+        av_s=recorded("av_s"),
+        av_v=recorded("av_v"),
+        av_a=recorded("av_a"),
+        av_cmd=recorded("av_cmd"),
+        hv_s=recorded("hv_s"),
+        hv_v=recorded("hv_v"),
+        hv_a=recorded("hv_a"),
+        decision=recorded("dec"),
+        aeb=recorded("aeb"),
         valid=valid,
         k_switch=k_switch,
         k_end=k_end,

@@ -1,0 +1,475 @@
+"""Outcome tables of the report: Table 3, Fig. 10's lagging-vehicle statistics, and the
+counterfactual tables (logged vs replayed outcomes, transitions, fidelity, invalid replays).
+
+Pure functions of pandas (or polars) frames with the columns of :mod:`scpipeline.tables`.
+Statistics come from :mod:`scpipeline.report.stats`; nothing here re-derives a test.
+
+Conventions
+-----------
+- *Failed* interactions (``failed`` true) are counted apart and excluded from everything
+  else (the paper's "effective cases").
+- A metric whose ``<name>_valid`` flag is false counts as missing (``danger`` and
+  ``full_stop``: as not happened; they are counted in ``n_outcome_invalid``).
+- ``tta_s == -1`` marks a full stop: it is never averaged.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import polars as pl
+
+from scpipeline.core.metrics import SPEED_BINS
+from scpipeline.report import stats
+
+OUTCOME_CLASSES: tuple[str, ...] = ("danger", "full_stop", "safe")
+OUTCOME_CLASS_RULE = (
+    "Outcome class of an interaction: 'danger' if danger (AEB engaged or 0 <= TTA < 0.83 s), "
+    "else 'full_stop' if the lagging vehicle stopped (TTA = -1), else 'safe'; 'unknown' when "
+    "neither the danger nor the full-stop flag is valid."
+)
+
+_BIN_KEYS = {"Low": "low", "LowMid": "lowmid", "Mid": "mid", "High": "high"}
+
+
+def _pd(df: pd.DataFrame | pl.DataFrame | None) -> pd.DataFrame:
+    if df is None:
+        return pd.DataFrame()
+    if isinstance(df, pl.DataFrame):
+        return df.to_pandas() if df.width else pd.DataFrame()
+    return df
+
+
+def algorithm_levels(values: Sequence[Any] | pd.Series) -> list[str]:
+    """Algorithms in report order (sc, rss, nosc, then any other, sorted)."""
+    present = {str(v) for v in values}
+    first = [a for a in stats.ALGORITHM_ORDER if a in present]
+    return first + sorted(present - set(first))
+
+
+def flag(df: pd.DataFrame, name: str) -> pd.Series:
+    """Boolean metric ``name`` as a bool Series: null or invalid (``<name>_valid``) is False."""
+    if name not in df.columns:
+        return pd.Series(False, index=df.index, dtype=bool)
+    v = df[name].astype("boolean").fillna(False).astype(bool)
+    ok = f"{name}_valid"
+    if ok in df.columns:
+        v = v & df[ok].astype("boolean").fillna(False).astype(bool)
+    return v
+
+
+def value(df: pd.DataFrame, name: str) -> pd.Series:
+    """Numeric metric ``name`` as float, NaN where missing or invalid."""
+    if name not in df.columns:
+        return pd.Series(np.nan, index=df.index, dtype=float)
+    v = pd.to_numeric(df[name], errors="coerce").astype(float)
+    ok = f"{name}_valid"
+    if ok in df.columns:
+        v = v.where(df[ok].astype("boolean").fillna(False).astype(bool))
+    return v
+
+
+def effective(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """The non-failed interactions (``failed`` false or missing)."""
+    ep = _pd(episodes)
+    if ep.empty:
+        return ep
+    return ep[~flag(ep, "failed")].copy()
+
+
+def outcome_class(df: pd.DataFrame | pl.DataFrame) -> pd.Series:
+    """Outcome class per row (``OUTCOME_CLASS_RULE``): danger, full_stop, safe or unknown.
+
+    Works on ``episodes`` and on ``replays`` (both have the outcome columns and flags).
+    """
+    d = _pd(df)
+    danger, stop = flag(d, "danger"), flag(d, "full_stop")
+    out = pd.Series("safe", index=d.index, dtype=object)
+    out[stop] = "full_stop"
+    out[danger] = "danger"
+    valid_any = pd.Series(False, index=d.index, dtype=bool)
+    for name in ("danger", "full_stop"):
+        if name in d.columns:
+            ok = f"{name}_valid"
+            if ok in d.columns:
+                valid_any |= d[ok].astype("boolean").fillna(False).astype(bool)
+            else:
+                valid_any |= d[name].notna()
+    out[~valid_any] = "unknown"
+    return out.rename("outcome_class")
+
+
+# --------------------------------------------------------------------------------------------
+# Table 3
+# --------------------------------------------------------------------------------------------
+
+TABLE3_METHOD = (
+    "Per algorithm: interactions per speed bin (initial speed = HV speed at switch-on; bins "
+    "Low [10, 30), LowMid [30, 40), Mid [40, 50), High [50, 70] km/h), danger cases (AEB "
+    "engaged or 0 <= TTA < 0.83 s) per bin and for Low+LowMid / Mid+High, full stops (lagging "
+    "vehicle below 0.1 m/s at the end). Failed interactions (HV more than 15 km/h over the "
+    "limit) are counted apart and excluded from every other column; n_effective = non-failed "
+    "interactions (including any outside the bins, column total_unbinned). Rates are over "
+    "n_effective with Wilson score 95 % intervals."
+)
+
+
+def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Table 3: one row per algorithm (see ``TABLE3_METHOD``)."""
+    ep = _pd(episodes)
+    cols = [
+        "algorithm", "total_low", "total_lowmid", "total_mid", "total_high", "total_unbinned",
+        "danger_low_lowmid", "danger_mid_high", "danger_low", "danger_lowmid", "danger_mid",
+        "danger_high", "danger", "full_stop", "failed", "n_effective", "n_outcome_invalid",
+        "danger_rate", "danger_ci_low", "danger_ci_high", "full_stop_rate", "full_stop_ci_low",
+        "full_stop_ci_high",
+    ]  # fmt: skip
+    if ep.empty or "algorithm" not in ep.columns:
+        return pd.DataFrame(columns=cols)
+    rows = []
+    failed_all = flag(ep, "failed")
+    for alg in algorithm_levels(ep["algorithm"].astype(str)):
+        sel = ep[ep["algorithm"].astype(str) == alg]
+        failed = failed_all.loc[sel.index]
+        e = sel[~failed]
+        bins = e["speed_bin"].fillna("").astype(str) if "speed_bin" in e else pd.Series("", e.index)
+        danger, stop = flag(e, "danger"), flag(e, "full_stop")
+        invalid = pd.Series(False, index=e.index, dtype=bool)
+        for name in ("danger", "full_stop"):
+            ok = f"{name}_valid"
+            if ok in e.columns:
+                invalid |= ~e[ok].astype("boolean").fillna(False).astype(bool)
+        r: dict[str, Any] = {"algorithm": alg}
+        for b in SPEED_BINS:
+            key = _BIN_KEYS[b]
+            r[f"total_{key}"] = int((bins == b).sum())
+            r[f"danger_{key}"] = int((danger & (bins == b)).sum())
+        r["total_unbinned"] = int((~bins.isin(SPEED_BINS)).sum())
+        r["danger_low_lowmid"] = r["danger_low"] + r["danger_lowmid"]
+        r["danger_mid_high"] = r["danger_mid"] + r["danger_high"]
+        n = len(e)
+        kd, ks = int(danger.sum()), int(stop.sum())
+        r.update(
+            danger=kd,
+            full_stop=ks,
+            failed=int(failed.sum()),
+            n_effective=n,
+            n_outcome_invalid=int(invalid.sum()),
+        )
+        dlo, dhi = stats.wilson_interval(kd, n)
+        slo, shi = stats.wilson_interval(ks, n)
+        r.update(
+            danger_rate=kd / n if n else math.nan,
+            danger_ci_low=dlo,
+            danger_ci_high=dhi,
+            full_stop_rate=ks / n if n else math.nan,
+            full_stop_ci_low=slo,
+            full_stop_ci_high=shi,
+        )
+        rows.append(r)
+    return pd.DataFrame(rows, columns=cols)
+
+
+def table3_tests(t3: pd.DataFrame, reference: str = "sc") -> pd.DataFrame:
+    """Exact tests (``stats.compare_proportions``, Fisher) of ``reference`` vs every other
+    algorithm, for danger and full stop; Holm over the comparisons of one outcome."""
+    cols = [
+        "outcome", "a", "b", "k_a", "n_a", "k_b", "n_b", "rate_a", "rate_b", "p_value", "p_holm",
+        "odds_ratio", "odds_ratio_ci_low", "odds_ratio_ci_high", "sample_odds_ratio", "method",
+    ]  # fmt: skip
+    if t3.empty or reference not in set(t3["algorithm"]):
+        return pd.DataFrame(columns=cols)
+    ref = t3[t3["algorithm"] == reference].iloc[0]
+    frames = []
+    for outcome in ("danger", "full_stop"):
+        rows = []
+        for _, other in t3[t3["algorithm"] != reference].iterrows():
+            res = stats.compare_proportions(
+                int(ref[outcome]), int(ref["n_effective"]), int(other[outcome]),
+                int(other["n_effective"]),
+            )  # fmt: skip
+            rows.append(
+                {
+                    "outcome": outcome,
+                    "a": reference,
+                    "b": str(other["algorithm"]),
+                    "k_a": res.k1,
+                    "n_a": res.n1,
+                    "k_b": res.k2,
+                    "n_b": res.n2,
+                    "rate_a": res.p1,
+                    "rate_b": res.p2,
+                    "p_value": res.p_value,
+                    "odds_ratio": res.odds_ratio,
+                    "odds_ratio_ci_low": res.odds_ratio_ci[0],
+                    "odds_ratio_ci_high": res.odds_ratio_ci[1],
+                    "sample_odds_ratio": res.sample_odds_ratio,
+                    "method": res.description,
+                }
+            )
+        f = pd.DataFrame(rows)
+        if not f.empty:
+            f["p_holm"] = stats.holm(f["p_value"].to_numpy())
+            frames.append(f)
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(frames, ignore_index=True)[cols]
+
+
+# --------------------------------------------------------------------------------------------
+# Fig. 10: the lagging vehicle at the end
+# --------------------------------------------------------------------------------------------
+
+LAGGING_CASES: tuple[tuple[str, str, str], ...] = (
+    ("av", "AV first", "HV"),
+    ("hv", "HV first", "AV"),
+)
+
+
+def lagging_frame(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Effective interactions that ended with a leader: algorithm, leader, case, lagger, L, v,
+    tta (NaN for full stops) and full_stop."""
+    ep = effective(episodes)
+    cols = ["episode_id", "algorithm", "leader", "case", "lagger", "L", "v", "tta", "full_stop"]
+    if ep.empty or "leader" not in ep.columns:
+        return pd.DataFrame(columns=cols)
+    leader = ep["leader"].fillna("none").astype(str)
+    if "leader_valid" in ep.columns:
+        leader = leader.where(ep["leader_valid"].astype("boolean").fillna(False), "none")
+    ep = ep.assign(leader=leader)
+    ep = ep[ep["leader"].isin(["av", "hv"])]
+    names = {k: (case, lag) for k, case, lag in LAGGING_CASES}
+    stop = flag(ep, "full_stop")
+    tta = value(ep, "tta_s")
+    tta = tta.where(~stop & (tta >= 0))
+    return pd.DataFrame(
+        {
+            "episode_id": ep["episode_id"].astype(str),
+            "algorithm": ep["algorithm"].astype(str),
+            "leader": ep["leader"],
+            "case": ep["leader"].map(lambda x: names[x][0]),
+            "lagger": ep["leader"].map(lambda x: names[x][1]),
+            "L": value(ep, "lag_distance_m"),
+            "v": value(ep, "lag_speed_mps"),
+            "tta": tta,
+            "full_stop": stop,
+        },
+        columns=cols,
+    ).reset_index(drop=True)
+
+
+def lagging_stats(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Fig. 10 numbers per case (AV first / HV first) x algorithm: counts, full stops, and
+    mean / median / min of L, v and TTA (TTA over the non-full-stop cases only)."""
+    lf = lagging_frame(episodes)
+    rows = []
+    for key, case, lagger in LAGGING_CASES:
+        sub = lf[lf["leader"] == key]
+        for alg in algorithm_levels(lf["algorithm"]):
+            s = sub[sub["algorithm"] == alg]
+            r: dict[str, Any] = {
+                "case": case,
+                "lagging_vehicle": lagger,
+                "algorithm": alg,
+                "n": len(s),
+                "n_full_stop": int(s["full_stop"].sum()),
+            }
+            for col in ("L", "v", "tta"):
+                x = s[col].dropna()
+                r[f"{col}_mean"] = float(x.mean()) if len(x) else math.nan
+                r[f"{col}_median"] = float(x.median()) if len(x) else math.nan
+                r[f"{col}_min"] = float(x.min()) if len(x) else math.nan
+            rows.append(r)
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------------------------
+# Counterfactuals
+# --------------------------------------------------------------------------------------------
+
+
+def valid_replays(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Replays whose ``invalid_reason`` is empty."""
+    rp = _pd(replays)
+    if rp.empty:
+        return rp
+    reason = rp["invalid_reason"].fillna("").astype(str) if "invalid_reason" in rp else None
+    return rp if reason is None else rp[reason == ""].copy()
+
+
+def transition_table(
+    episodes: pd.DataFrame | pl.DataFrame,
+    replays: pd.DataFrame | pl.DataFrame,
+    *,
+    exclude_failed: bool = True,
+) -> pd.DataFrame:
+    """Logged outcome class -> replayed outcome class, per replayed algorithm x hv_mode x
+    logged algorithm (long form, every class pair present with its count, zeros included).
+
+    Only valid replays (``invalid_reason == ""``) of episodes present in ``episodes`` count;
+    with ``exclude_failed`` the failed logged interactions are left out. Columns: algorithm,
+    hv_mode, logged_algorithm, logged_class, replayed_class, n, share (of the logged class's
+    replays in that algorithm x hv_mode x logged algorithm).
+    """
+    cols = [
+        "algorithm", "hv_mode", "logged_algorithm", "logged_class", "replayed_class", "n",
+        "share",
+    ]  # fmt: skip
+    ep = effective(episodes) if exclude_failed else _pd(episodes)
+    rp = valid_replays(replays)
+    if ep.empty or rp.empty:
+        return pd.DataFrame(columns=cols)
+    logged = pd.DataFrame(
+        {
+            "episode_id": ep["episode_id"].astype(str),
+            "logged_algorithm_ep": ep["algorithm"].astype(str),
+            "logged_class": outcome_class(ep).to_numpy(),
+        }
+    ).drop_duplicates("episode_id")
+    r = pd.DataFrame(
+        {
+            "episode_id": rp["episode_id"].astype(str),
+            "algorithm": rp["algorithm"].astype(str),
+            "hv_mode": rp["hv_mode"].astype(str),
+            "replayed_class": outcome_class(rp).to_numpy(),
+        }
+    )
+    m = r.merge(logged, on="episode_id", how="inner")
+    m["logged_algorithm"] = m["logged_algorithm_ep"]
+    if m.empty:
+        return pd.DataFrame(columns=cols)
+    classes = list(OUTCOME_CLASSES)
+    extra = sorted((set(m["logged_class"]) | set(m["replayed_class"])) - set(classes))
+    classes += extra
+    counts = m.groupby(
+        ["algorithm", "hv_mode", "logged_algorithm", "logged_class", "replayed_class"]
+    ).size()
+    rows = []
+    combos = m[["algorithm", "hv_mode", "logged_algorithm"]].drop_duplicates()
+    combos = combos.assign(
+        _a=combos["algorithm"].map({a: i for i, a in enumerate(algorithm_levels(m["algorithm"]))}),
+        _l=combos["logged_algorithm"].map(
+            {a: i for i, a in enumerate(algorithm_levels(m["logged_algorithm"]))}
+        ),
+    ).sort_values(["_a", "hv_mode", "_l"])
+    for a, h, la in combos[["algorithm", "hv_mode", "logged_algorithm"]].itertuples(index=False):
+        for lc in classes:
+            tot = sum(int(counts.get((a, h, la, lc, rc), 0)) for rc in classes)
+            for rc in classes:
+                n = int(counts.get((a, h, la, lc, rc), 0))
+                rows.append((a, h, la, lc, rc, n, n / tot if tot else math.nan))
+    return pd.DataFrame(rows, columns=cols)
+
+
+def _rates(df: pd.DataFrame) -> dict[str, Any]:
+    n = len(df)
+    tta = value(df, "tta_s")
+    tta = tta.where(~flag(df, "full_stop") & (tta >= 0))
+    coll = flag(df, "collision")
+    return {
+        "n": n,
+        "danger_rate": float(flag(df, "danger").mean()) if n else math.nan,
+        "full_stop_rate": float(flag(df, "full_stop").mean()) if n else math.nan,
+        "collision_rate": float(coll.mean()) if n else math.nan,
+        "n_tta": int(tta.notna().sum()),
+        "mean_tta_s": float(tta.mean()) if tta.notna().any() else math.nan,
+    }
+
+
+def counterfactual_summary(
+    episodes: pd.DataFrame | pl.DataFrame, replays: pd.DataFrame | pl.DataFrame
+) -> pd.DataFrame:
+    """Logged vs replayed outcome rates per algorithm (and HV mode for replays).
+
+    Logged rows: the effective interactions per logged algorithm. Replayed rows: the valid
+    replays of effective interactions per replayed algorithm x hv_mode. Mean TTA skips full
+    stops. Columns: source, algorithm, hv_mode, n, danger_rate, full_stop_rate,
+    collision_rate, n_tta, mean_tta_s.
+    """
+    ep = effective(episodes)
+    rp = valid_replays(replays)
+    rows = []
+    if not ep.empty:
+        for alg in algorithm_levels(ep["algorithm"].astype(str)):
+            s = ep[ep["algorithm"].astype(str) == alg]
+            rows.append({"source": "logged", "algorithm": alg, "hv_mode": "", **_rates(s)})
+    if not rp.empty and not ep.empty:
+        rp = rp[rp["episode_id"].astype(str).isin(set(ep["episode_id"].astype(str)))]
+        for alg in algorithm_levels(rp["algorithm"].astype(str)):
+            for mode in sorted(set(rp["hv_mode"].astype(str))):
+                s = rp[(rp["algorithm"].astype(str) == alg) & (rp["hv_mode"].astype(str) == mode)]
+                if len(s):
+                    rows.append(
+                        {"source": "replay", "algorithm": alg, "hv_mode": mode, **_rates(s)}
+                    )
+    return pd.DataFrame(
+        rows,
+        columns=[
+            "source", "algorithm", "hv_mode", "n", "danger_rate", "full_stop_rate",
+            "collision_rate", "n_tta", "mean_tta_s",
+        ],
+    )  # fmt: skip
+
+
+FIDELITY_QUANTILES: tuple[float, ...] = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
+
+
+def self_replays(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Replays of an episode under its own logged algorithm with the logged HV."""
+    rp = _pd(replays)
+    need = {"algorithm", "logged_algorithm", "hv_mode", "fidelity_m"}
+    if rp.empty or not need <= set(rp.columns):
+        return pd.DataFrame()
+    sel = (rp["algorithm"].astype(str) == rp["logged_algorithm"].astype(str)) & (
+        rp["hv_mode"].astype(str) == "log"
+    )
+    return rp[sel].copy()
+
+
+def fidelity_summary(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Quantiles of ``fidelity_m`` of the self-replays (hv_mode log), per algorithm and
+    overall; ``subset`` = all self-replays, or only the valid ones."""
+    sr = self_replays(replays)
+    rows = []
+    if sr.empty:
+        return pd.DataFrame()
+    reason = sr["invalid_reason"].fillna("").astype(str) if "invalid_reason" in sr else ""
+    for subset, mask in (("all", pd.Series(True, index=sr.index)), ("valid", reason == "")):
+        s = sr[mask]
+        for alg in ["all", *algorithm_levels(s["logged_algorithm"].astype(str))]:
+            ss = s if alg == "all" else s[s["logged_algorithm"].astype(str) == alg]
+            f = pd.to_numeric(ss["fidelity_m"], errors="coerce").astype(float)
+            f = f[np.isfinite(f)]
+            r: dict[str, Any] = {"subset": subset, "algorithm": alg, "n": len(f)}
+            for q in FIDELITY_QUANTILES:
+                r[f"q{round(q * 100):02d}"] = float(f.quantile(q)) if len(f) else math.nan
+            r["mean"] = float(f.mean()) if len(f) else math.nan
+            rows.append(r)
+    return pd.DataFrame(rows)
+
+
+def invalid_replay_counts(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
+    """Invalid replays counted by reason (and by hv_mode), most frequent first."""
+    rp = _pd(replays)
+    cols = ["invalid_reason", "hv_mode", "n"]
+    if rp.empty or "invalid_reason" not in rp.columns:
+        return pd.DataFrame(columns=cols)
+    reason = rp["invalid_reason"].fillna("").astype(str)
+    bad = rp[reason != ""]
+    if bad.empty:
+        return pd.DataFrame(columns=cols)
+    mode = bad["hv_mode"].astype(str) if "hv_mode" in bad.columns else ""
+    c = (
+        pd.DataFrame({"invalid_reason": reason[reason != ""], "hv_mode": mode})
+        .groupby(["invalid_reason", "hv_mode"])
+        .size()
+        .rename("n")
+        .reset_index()
+    )
+    return c.sort_values(["n", "invalid_reason", "hv_mode"], ascending=[False, True, True])[
+        cols
+    ].reset_index(drop=True)

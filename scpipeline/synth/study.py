@@ -1,0 +1,602 @@
+"""A synthetic study written as real logs (`scpipe simulate`): the demo data.
+
+The paper's study is the template: every subject drives one session of 9 interactions
+(3 algorithms x speed limits 20, 45 and 70 km/h). The blocks follow the paper's order
+(Lowspd, Midspd, Highspd); within a block the algorithm order is counterbalanced across
+subjects (the six permutations of sc, nosc, rss, shifted by subject and block).
+
+Per interaction (MODEL.md section 7): free driving of the truck alone (compact: 20 s; full:
+180-300 s), starting from rest with the speed-keeping model of MODEL.md section 9, ending at
+spawn (HV 120 m from the conflict area; the AV appears 120 m away with the truck's speed);
+the algorithm switches on at 100 m; the interaction ends when a vehicle reaches the conflict
+area; the log goes on 6 s; then a 30 s questionnaire pause with no messages. The whole
+study's interactions run as ONE batch of the core's rollout with the reactive truck driver
+(per-subject traits from :mod:`scpipeline.synth.population`, a per-episode seed), so the
+synthetic data are produced by the same core that replays them.
+
+Per-episode desired speed: ``v_des = limit * (1 + delta_subject + N(0, 0.03))`` (a small
+block-to-block variation around the subject's overspeed tendency); interactions fail
+naturally when the truck exceeds the limit by more than 15 km/h.
+
+EEG (Fz, Cz, 250 Hz) follows a strain signal: 0.1 while driving freely; during an
+interaction ``0.15 + 0.45 danger + 0.25 exp(-max(TTA, 0)/1.5) + 0.15 min(switches, 3)/3 +
+0.2 (AV braking > 2 m/s^2)``, times the subject's sensitivity, clipped to [0, 1]; it decays
+back to 0.1 with a 4 s time constant after the end.
+
+Files: ``<session>.mcap`` etc. (see :func:`scpipeline.synth.writers.output_path`),
+``ratings.csv``, ``subjects.csv`` and ``truth.parquet`` (the simulator's own per-episode
+outcomes, for tests only: the pipeline never reads it).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from scpipeline import schema
+from scpipeline.core import driver as drv
+from scpipeline.core import geometry, metrics, rollout, rss, scenario
+from scpipeline.core.params import Params
+from scpipeline.core.rollout import DECISION_NAMES
+from scpipeline.ingest import questionnaires
+from scpipeline.synth import eeg as synth_eeg
+from scpipeline.synth import population, ratings, writers
+
+__all__ = ["PROTOCOLS", "SPEED_LIMITS", "StudyFiles", "simulate_study"]
+
+SPEED_LIMITS = (20.0, 45.0, 70.0)
+ALGORITHMS = ("sc", "nosc", "rss")
+PROTOCOLS = ("compact", "full")
+EEG_FS = 250.0
+EEG_CHUNK_S = 0.2
+PAUSE_S = 30.0
+STRAIN_FREE = 0.1
+STRAIN_DECAY_S = 4.0
+
+
+@dataclass(frozen=True)
+class StudyFiles:
+    """What :func:`simulate_study` wrote."""
+
+    out_dir: Path
+    recordings: dict[str, list[Path]]
+    ratings: Path
+    subjects: Path
+    truth: Path
+    n_episodes: int
+    sizes: dict[str, int] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """The schedule and the per-episode draws of a study (B = subjects x 9)."""
+
+    subjects: list[population.Subject]
+    subject_idx: np.ndarray
+    episode_index: np.ndarray
+    algorithm: np.ndarray
+    limit_kmh: np.ndarray
+    v_des: np.ndarray
+    free_s: np.ndarray
+    seeds: np.ndarray
+
+
+def _plan(n_subjects: int, seed: int, protocol: str, params: Params) -> _Plan:
+    root = np.random.SeedSequence(seed)
+    pop_seq, plan_seq, ep_seq = root.spawn(3)
+    subjects = population.draw_population(
+        np.random.default_rng(pop_seq),
+        n_subjects,
+        population.DriverRanges.from_params(params.driver),
+    )
+    rng = np.random.default_rng(plan_seq)
+    perms = list(itertools.permutations(ALGORITHMS))
+    subj, idx, alg, lim = [], [], [], []
+    for i in range(n_subjects):
+        k = 0
+        for b, limit in enumerate(SPEED_LIMITS):
+            for a in perms[(i + 2 * b) % len(perms)]:
+                subj.append(i)
+                idx.append(k)
+                alg.append(a)
+                lim.append(limit)
+                k += 1
+    n = len(subj)
+    subj_a = np.array(subj)
+    delta = np.array([subjects[i].overspeed_tendency for i in subj]) + rng.normal(0, 0.03, n)
+    limit_a = np.array(lim)
+    free = np.full(n, 20.0) if protocol == "compact" else np.round(rng.uniform(180, 300, n), 0)
+    seeds = np.array([int(s.generate_state(1)[0]) for s in ep_seq.spawn(n)], dtype=np.int64)
+    return _Plan(
+        subjects=subjects,
+        subject_idx=subj_a,
+        episode_index=np.array(idx),
+        algorithm=np.array(alg),
+        limit_kmh=limit_a,
+        v_des=limit_a / 3.6 * (1 + delta),
+        free_s=free,
+        seeds=seeds,
+    )
+
+
+def _free_drive(plan: _Plan, params: Params) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Speed-keeping from rest for each episode's free-driving time: (speeds, accels)."""
+    d = params.driver
+    dt = params.scenario.dt
+    speeds, accels = [], []
+    for j in range(plan.v_des.size):
+        rng = np.random.default_rng([int(plan.seeds[j]), 1])
+        n = round(plan.free_s[j] / dt)
+        v = np.zeros(n + 1)
+        a = np.zeros(n + 1)
+        noise = 0.0
+        normals = rng.standard_normal(n)
+        for k in range(n):
+            noise = float(drv.ou_update(np.array(noise), normals[k], dt, d))
+            a[k] = float(drv.speed_keeping(np.array(v[k]), plan.v_des[j], np.array(noise), d))
+            v[k + 1] = max(v[k] + a[k] * dt, 0.0)
+        a[n] = a[n - 1]
+        speeds.append(v)
+        accels.append(a)
+    return speeds, accels
+
+
+def _strain(out: metrics.Outcomes, sensitivity: np.ndarray) -> np.ndarray:
+    v = out.values
+    tta = np.where(out.valid["tta_s"], v["tta_s"], 5.0)
+    base = (
+        0.15
+        + 0.45 * v["danger"].astype(float)
+        + 0.25 * np.exp(-np.maximum(tta, 0.0) / 1.5) * (tta >= 0)
+        + 0.15 * np.minimum(v["decision_switches"], 3) / 3
+        + 0.2 * (v["av_peak_decel_mps2"] > 2.0)
+    )
+    return np.clip(base * sensitivity, 0.0, 1.0)
+
+
+def _experience(ids: pd.DataFrame, out: metrics.Outcomes) -> pd.DataFrame:
+    v, ok = out.values, out.valid
+
+    def masked(name: str) -> np.ndarray:
+        return np.where(ok[name], v[name].astype(float), np.nan)
+
+    return ids.assign(
+        failed=v["failed"].astype(bool),
+        danger=v["danger"].astype(bool),
+        collision=v["collision"].astype(bool),
+        full_stop=v["full_stop"].astype(bool),
+        leader=v["leader"].astype(str),
+        tta_s=masked("tta_s"),
+        pet_s=masked("pet_s"),
+        av_peak_decel_mps2=masked("av_peak_decel_mps2"),
+        hv_peak_decel_mps2=masked("hv_peak_decel_mps2"),
+        decision_switches=v["decision_switches"].astype(int),
+        min_visibility=masked("f_min"),
+        late_seen_s=masked("late_seen_s"),
+        av_yielded=v["av_yielded"].astype(bool),
+    )
+
+
+def _session_messages(
+    js: Sequence[int],
+    plan: _Plan,
+    episodes: dict[int, dict[str, Any]],
+    crossing: Any,
+    free: tuple[list[np.ndarray], list[np.ndarray]],
+    strain: np.ndarray,
+    params: Params,
+    session_id: str,
+    subject_id: str,
+) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """All messages of one session (episodes ``js`` in order); EEG follows at the end and
+    is merged into time order by :func:`_merge`."""
+    sc = params.scenario
+    dt = sc.dt
+    c = sc.lane_width
+    cab = params.cab
+    rng = np.random.default_rng([int(plan.seeds[js[0]]), 2])
+    yield (
+        "/hv/geometry",
+        0,
+        {
+            "stamp": 0.0,
+            "lane_width": c,
+            "hv_length": sc.hv_length,
+            "hv_width": sc.hv_width,
+            "av_length": sc.av_length,
+            "av_width": sc.av_width,
+            "cab_w": cab.w,
+            "cab_w_e": cab.w_e,
+            "cab_l_e": cab.l_e,
+            "cab_h_e": cab.h_e,
+            "cab_h_sm": cab.h_sm,
+            "cab_h_fm": cab.h_fm,
+            "cab_length": cab.cab_length,
+        },
+    )
+    step = 1  # session step counter; stamp = step * dt
+    eeg_windows: list[tuple[int, int, np.ndarray]] = []  # (first step, n steps, strain)
+    for j in js:
+        ep = episodes[j]
+        v_free, a_free = free[0][j], free[1][j]
+        n_free = v_free.size - 1
+        # Positions of the free drive, placed so that it ends at spawn.
+        s_rel = np.concatenate([[0.0], np.cumsum(v_free[1:] * dt)])
+        x_free = -sc.spawn_distance_m - (s_rel[-1] - s_rel)
+        alg = str(plan.algorithm[j])
+        limit = float(plan.limit_kmh[j])
+        event = {
+            "session_id": session_id,
+            "subject_id": subject_id,
+            "episode_index": int(plan.episode_index[j]),
+            "algorithm": alg,
+            "speed_limit_kmh": limit,
+        }
+        ep_first = step
+        for k in range(n_free):
+            yield from _hv_msgs(step, dt, x_free[k], -c / 2, v_free[k], a_free[k], rng, params)
+            step += 1
+        k_valid = ep["hv_s"].size - 1
+        hv_x, hv_y, _ = crossing.hv_path.pose(ep["hv_s"][None])
+        av_x, av_y, _ = crossing.av_path.pose(ep["av_s"][None])
+        k_switch, k_end = ep["k_switch"], ep["k_end"]
+        for k in range(k_valid + 1):
+            t = step * dt
+            if k == 0:
+                yield _event(step, dt, event, "spawn")
+            if k == k_switch:
+                yield _event(step, dt, event, "switch_on")
+            if k == k_end:
+                yield _event(step, dt, event, "end")
+            yield from _hv_msgs(
+                step, dt, hv_x[0, k], hv_y[0, k], ep["hv_v"][k], ep["hv_a"][k], rng, params
+            )
+            yield (
+                "/av/state",
+                _ns(step, dt),
+                {
+                    "stamp": t,
+                    "x": float(av_x[0, k]),
+                    "y": float(av_y[0, k]),
+                    "heading": float(np.pi / 2),
+                    "speed": float(ep["av_v"][k]),
+                    "accel": float(ep["av_a"][k]),
+                },
+            )
+            if ep["dec_step"][k]:
+                yield _decision(step, dt, alg, ep, k)
+            if k == k_valid:
+                yield _event(step, dt, event, "done")
+            step += 1
+        eeg_windows.append(
+            (ep_first, step - ep_first, _strain_trace(n_free, k_end, k_valid, strain[j], dt))
+        )
+        step += round(PAUSE_S / dt)
+    yield from _eeg_msgs(eeg_windows, dt, rng, plan, js)
+
+
+def _strain_trace(n_free: int, k_end: int, k_valid: int, level: float, dt: float) -> np.ndarray:
+    """Strain per integration step of one episode block (free drive + interaction)."""
+    s = np.full(n_free + k_valid + 1, STRAIN_FREE)
+    s[n_free : n_free + k_end + 1] = level
+    after = np.arange(k_valid - k_end) * dt
+    s[n_free + k_end + 1 :] = STRAIN_FREE + (level - STRAIN_FREE) * np.exp(-after / STRAIN_DECAY_S)
+    return s
+
+
+def _ns(step: int, dt: float) -> int:
+    return round(step * dt * 1e9)
+
+
+def _event(
+    step: int, dt: float, base: dict[str, Any], kind: str
+) -> tuple[str, int, dict[str, Any]]:
+    return "/episode/event", _ns(step, dt), {"stamp": step * dt, **base, "kind": kind}
+
+
+def _hv_msgs(
+    step: int,
+    dt: float,
+    x: float,
+    y: float,
+    v: float,
+    a: float,
+    rng: np.random.Generator,
+    params: Params,
+) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    t = step * dt
+    ns = _ns(step, dt)
+    yield (
+        "/hv/state",
+        ns,
+        {
+            "stamp": t,
+            "x": float(x),
+            "y": float(y),
+            "heading": 0.0,
+            "speed": float(v),
+            "accel": float(a),
+        },
+    )
+    d = params.driver
+    yield (
+        "/hv/controls",
+        ns,
+        {
+            "stamp": t,
+            "steering": float(rng.normal(0.0, 0.01)),
+            "throttle": float(np.clip(a / d.accel_max, 0.0, 1.0)) if a > 0 else 0.0,
+            "brake": float(np.clip(-a / d.hard_decel, 0.0, 1.0)) if a < 0 else 0.0,
+        },
+    )
+
+
+def _decision(
+    step: int, dt: float, alg: str, ep: dict[str, Any], k: int
+) -> tuple[str, int, dict[str, Any]]:
+    u_av = ep["u_av"][k]
+    u_hv = ep["u_hv"][k]
+    rule = int(ep["rule"][k])
+
+    return (
+        "/av/decision",
+        _ns(step, dt),
+        {
+            "stamp": step * dt,
+            "algorithm": alg,
+            "decision": DECISION_NAMES.get(int(ep["decision"][k]), "go"),
+            "accel_cmd": float(ep["av_cmd"][k]),
+            "visibility": float(ep["f"][k]),
+            "rule": str(rss.RULE_NAMES[rule]) if rule >= 0 else "",
+            "u_av": [] if np.isnan(u_av).all() else [float(x) for x in u_av],
+            "u_hv": [] if np.isnan(u_hv).all() else [float(x) for x in u_hv],
+        },
+    )
+
+
+def _eeg_msgs(
+    windows: list[tuple[int, int, np.ndarray]],
+    dt: float,
+    rng: np.random.Generator,
+    plan: _Plan,
+    js: Sequence[int],
+) -> Iterator[tuple[str, int, dict[str, Any]]]:
+    """EEG chunks of 0.2 s over each episode block, after the block's other messages.
+
+    The writers need nondecreasing log times, so EEG is produced per block and merged by
+    the caller (:func:`_merge`).
+    """
+    per_chunk = round(EEG_CHUNK_S * EEG_FS)
+    for (first, n_steps, strain), j in zip(windows, js, strict=True):
+        dur = n_steps * dt
+        n = int(dur * EEG_FS) // per_chunk * per_chunk
+        t_step = np.arange(n) / EEG_FS
+        strain_s = np.interp(t_step, np.arange(strain.size) * dt, strain)
+        gain = float(np.exp(np.random.default_rng([int(plan.seeds[j]), 3]).normal(0, 0.15)))
+        x = synth_eeg.synth_eeg(rng, EEG_FS, n / EEG_FS, strain_s, subject_gain=gain)
+        for c0 in range(0, n, per_chunk):
+            t = first * dt + c0 / EEG_FS
+            yield (
+                "/eeg",
+                round(t * 1e9),
+                {
+                    "stamp": t,
+                    "fs": EEG_FS,
+                    "channels": ["Fz", "Cz"],
+                    "samples": [float(v) for v in x[:, c0 : c0 + per_chunk].ravel()],
+                },
+            )
+
+
+def _merge(
+    messages: Iterator[tuple[str, int, dict[str, Any]]],
+) -> list[tuple[str, int, dict[str, Any]]]:
+    """Stable sort by log time (EEG interleaved with the 50 Hz topics)."""
+    out = list(messages)
+    out.sort(key=lambda m: m[1])
+    return out
+
+
+def _write_session(args: tuple[Any, ...]) -> dict[str, Path]:
+    out_dir, session_id, formats, msgs = args
+    written: dict[str, Path] = {}
+    for fmt in formats:
+        path = writers.output_path(out_dir / session_id, fmt)
+        written[fmt] = writers.write_recording(path, fmt, msgs)
+    return written
+
+
+def simulate_study(
+    out_dir: Path,
+    *,
+    n_subjects: int = 24,
+    seed: int = 0,
+    formats: Sequence[str] = ("mcap",),
+    protocol: str = "compact",
+    workers: int = 1,
+    params: Params | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> StudyFiles:
+    """Simulate a whole study and write it as real logs into ``out_dir`` (must not exist
+    or be empty). Deterministic for a seed and parameters, whatever ``workers``."""
+    params = params or Params()
+    for fmt in formats:
+        if fmt not in schema.FORMATS:
+            raise ValueError(f"unknown format {fmt!r} (expected one of {schema.FORMATS})")
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r} (expected compact or full)")
+    if n_subjects < 1:
+        raise ValueError("--subjects must be at least 1")
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise FileExistsError(f"{out_dir} exists and is not empty")
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    plan = _plan(n_subjects, seed, protocol, params)
+    free = _free_drive(plan, params)
+    v0_kmh = np.array([v[-1] for v in free[0]]) * 3.6
+    crossing, start = scenario.paper_start(v0_kmh, plan.limit_kmh, params)
+    s = plan.subjects
+    traits = drv.DriverTraits(
+        v_des=plan.v_des,
+        tau_detect=np.array([s[i].tau_detect_s for i in plan.subject_idx]),
+        rho=np.array([s[i].rho_s for i in plan.subject_idx]),
+        g_crit=np.array([s[i].g_crit_s for i in plan.subject_idx]),
+        g_0=np.array([s[i].g_0_s for i in plan.subject_idx]),
+    )
+    # The AV starts at the truck's speed; its v_max is the block's limit.
+    start = rollout.Start(
+        av_s=start.av_s,
+        av_v=start.av_v,
+        av_a=start.av_a,
+        hv_s=start.hv_s,
+        hv_v=start.hv_v,
+        hv_a=np.array([a[-1] for a in free[1]]),
+        speed_limit_kmh=plan.limit_kmh,
+        switched_on=start.switched_on,
+    )
+    outs = []
+    runs = []
+    for alg in ALGORITHMS:  # one batch per algorithm (the decider differs)
+        sel = np.flatnonzero(plan.algorithm == alg)
+        sub = crossing.take(sel)
+        st = rollout.Start(**{k: getattr(start, k)[sel] for k in start.__dataclass_fields__})
+        r = rollout.rollout(
+            sub,
+            st,
+            algorithm=alg,
+            hv_mode="reactive",
+            params=params,
+            traits=traits.take(sel),
+            seeds=plan.seeds[sel],
+            record_decisions=True,
+        )
+        runs.append((sel, r, sub))
+        outs.append((sel, metrics.compute(r, sub, params, st.speed_limit_kmh)))
+
+    n = plan.v_des.size
+    session_ids = [f"session-{plan.subjects[i].subject_id}" for i in plan.subject_idx]
+    ids = pd.DataFrame(
+        {
+            "episode_id": [f"{session_ids[j]}/{int(plan.episode_index[j]):02d}" for j in range(n)],
+            "session_id": session_ids,
+            "subject_id": [plan.subjects[i].subject_id for i in plan.subject_idx],
+            "episode_index": plan.episode_index,
+            "algorithm": plan.algorithm,
+            "speed_limit_kmh": plan.limit_kmh,
+        }
+    )
+    truth = ids.copy()
+    sensitivity = np.array([plan.subjects[i].sensitivity for i in plan.subject_idx])
+    strain = np.zeros(n)
+    exp_parts = []
+    for sel, out in outs:
+        for name, vals in out.values.items():
+            if name not in truth:
+                truth[name] = pd.Series([None] * n, dtype=object)
+            truth.loc[sel, name] = pd.Series(list(vals), index=sel, dtype=object)
+            truth.loc[sel, f"{name}_valid"] = out.valid[name]
+        truth.loc[sel, "speed_bin"] = out.speed_bin
+        strain[sel] = _strain(out, sensitivity[sel])
+        exp_parts.append(_experience(ids.iloc[sel].reset_index(drop=True), out))
+    truth["strain"] = strain
+    truth = _typed(truth)
+    truth_path = out_dir / "truth.parquet"
+    truth.to_parquet(truth_path, index=False)
+
+    experience = pd.concat(exp_parts).sort_values("episode_id").reset_index(drop=True)
+    rng_q = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    rated = ratings.rate_interactions(experience, {x.subject_id: x for x in plan.subjects}, rng_q)
+    ratings_path = out_dir / "ratings.csv"
+    questionnaires.write_ratings_csv(rated, ratings_path)
+    subj_df = population.subjects_frame(plan.subjects, np.random.default_rng([seed, 8]))
+    subjects_path = out_dir / "subjects.csv"
+    questionnaires.write_subjects_csv(subj_df, subjects_path)
+
+    # Per-session messages, from each episode's row of its algorithm's batch.
+    episodes: dict[int, dict[str, Any]] = {}
+    for sel, r, _sub in runs:
+        for row, j in enumerate(sel):
+            episodes[int(j)] = _episode_arrays(r, row)
+    recordings: dict[str, list[Path]] = {f: [] for f in formats}
+    one = geometry.paper_crossing(1, params.scenario)  # every episode's crossing
+    jobs = []
+    for i, subj in enumerate(plan.subjects):
+        js = [int(j) for j in np.flatnonzero(plan.subject_idx == i)]
+        js.sort(key=lambda j: int(plan.episode_index[j]))
+        session_id = f"session-{subj.subject_id}"
+        msgs = _merge(
+            _session_messages(
+                js, plan, episodes, one, free, strain, params, session_id, subj.subject_id
+            )
+        )
+        jobs.append((out_dir, session_id, tuple(formats), msgs))
+        if progress:
+            progress("simulate", i + 1, len(plan.subjects))
+    total = len(jobs)
+    if workers > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for done, written in enumerate(pool.map(_write_session, jobs), start=1):
+                for f, p in written.items():
+                    recordings[f].append(p)
+                if progress:
+                    progress("write", done, total)
+    else:
+        for done, job in enumerate(jobs, start=1):
+            for f, p in _write_session(job).items():
+                recordings[f].append(p)
+            if progress:
+                progress("write", done, total)
+    sizes = {f: sum(_size(p) for p in ps) for f, ps in recordings.items()}
+    return StudyFiles(out_dir, recordings, ratings_path, subjects_path, truth_path, n, sizes)
+
+
+def _episode_arrays(r: rollout.Rollout, row: int) -> dict[str, Any]:
+    """One episode's per-step arrays (up to its last valid step) and markers."""
+    k = int(r.k_done[row]) + 1
+    assert r.dec_u_av is not None and r.dec_u_hv is not None
+    assert r.dec_rule is not None and r.dec_f is not None
+    return {
+        "hv_s": r.hv_s[row, :k],
+        "hv_v": r.hv_v[row, :k],
+        "hv_a": r.hv_a[row, :k],
+        "av_s": r.av_s[row, :k],
+        "av_v": r.av_v[row, :k],
+        "av_a": r.av_a[row, :k],
+        "av_cmd": r.av_cmd[row, :k],
+        "decision": r.decision[row, :k],
+        "dec_step": r.dec_step[row, :k],
+        "u_av": r.dec_u_av[row, :k],
+        "u_hv": r.dec_u_hv[row, :k],
+        "rule": r.dec_rule[row, :k],
+        "f": r.dec_f[row, :k],
+        "k_switch": int(r.k_switch[row]),
+        "k_end": int(r.k_end[row]),
+    }
+
+
+def _typed(df: pd.DataFrame) -> pd.DataFrame:
+    """Object columns of metric values to proper dtypes (bool / float / str)."""
+    for col in df.columns:
+        if df[col].dtype == object:
+            vals = df[col].dropna()
+            if len(vals) and all(isinstance(v, bool | np.bool_) for v in vals):
+                df[col] = df[col].astype(bool)
+            elif len(vals) and all(isinstance(v, int | float | np.number) for v in vals):
+                df[col] = df[col].astype(float)
+            else:
+                df[col] = df[col].astype(str)
+    return df
+
+
+def _size(p: Path) -> int:
+    if p.is_dir():
+        return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+    return p.stat().st_size
