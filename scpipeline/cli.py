@@ -106,6 +106,184 @@ def sim(
         typer.echo(f"figure: {plot}")
 
 
+class _Bar:
+    """A one-line progress bar on stderr (silent when stderr is not a terminal)."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        if not self.tty:
+            if done == total:
+                typer.echo(f"{self.label}: {stage} {done}/{total}", err=True)
+            return
+        width = 30
+        fill = int(width * done / max(total, 1))
+        bar = "#" * fill + "-" * (width - fill)
+        end = "\n" if done == total else ""
+        sys.stderr.write(f"\r{self.label}: {stage} [{bar}] {done}/{total}{end}")
+        sys.stderr.flush()
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option(help="Folder to write the study into (new or empty).")],
+    subjects: Annotated[int, typer.Option(help="Number of subjects.")] = 24,
+    seed: Annotated[int, typer.Option(help="Seed of the whole study.")] = 0,
+    format: Annotated[
+        list[str] | None,
+        typer.Option(help="mcap, mcap-ros2, ros1 or ros2; repeat for several (default mcap)."),
+    ] = None,
+    protocol: Annotated[
+        str, typer.Option(help="compact (20 s free driving) or full (3-5 min, as the paper).")
+    ] = "compact",
+    workers: Annotated[int, typer.Option(help="Worker processes for writing.")] = 1,
+    params: ParamsOpt = None,
+) -> None:
+    """Synthesise a whole study (sessions as logs, ratings.csv, subjects.csv, truth.parquet)."""
+    from scpipeline.synth.study import simulate_study
+
+    p = load_params(params)
+    formats = format or ["mcap"]
+    try:
+        files = simulate_study(
+            out,
+            n_subjects=subjects,
+            seed=seed,
+            formats=formats,
+            protocol=protocol,
+            workers=workers,
+            params=p,
+            progress=_Bar("simulate"),
+        )
+    except (ValueError, FileExistsError) as err:
+        fail(str(err))
+    typer.echo(f"{files.n_episodes} interactions of {subjects} subjects in {files.out_dir}")
+    for fmt, paths in files.recordings.items():
+        typer.echo(f"  {fmt}: {len(paths)} recordings, {files.sizes[fmt] / 1e6:.1f} MB")
+    typer.echo(f"  {files.ratings.name}, {files.subjects.name}, {files.truth.name}")
+
+
+StoreOpt = Annotated[Path, typer.Option("--store", help="The store folder.")]
+
+
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        fail(f"--shard must look like I/N (e.g. 0/4), not {text!r}")
+    if not (n >= 1 and 0 <= i < n):
+        fail(f"--shard {text}: need 0 <= I < N")
+    return i, n
+
+
+@app.command()
+def replay(
+    store: StoreOpt,
+    algorithms: Annotated[str, typer.Option(help="Comma-separated: sc,nosc,rss.")] = "sc,nosc,rss",
+    hv: Annotated[
+        str, typer.Option(help="Comma-separated HV modes: log,reactive.")
+    ] = "log,reactive",
+    params: ParamsOpt = None,
+    shard: Annotated[str, typer.Option(help="This process's share I/N of the episodes.")] = "0/1",
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Re-run the algorithms on every logged episode (counterfactuals) into `replays`."""
+    from scpipeline.replay import replay as run_replay
+    from scpipeline.store import StoreError
+
+    p = load_params(params)
+    try:
+        summary = run_replay(
+            store,
+            algorithms=[a.strip() for a in algorithms.split(",") if a.strip()],
+            hv_modes=[m.strip() for m in hv.split(",") if m.strip()],
+            params=p,
+            shard=_parse_shard(shard),
+            workers=workers,
+            progress=_Bar("replay"),
+        )
+    except (ValueError, StoreError) as err:
+        fail(str(err))
+    if json_out:
+        typer.echo(json.dumps(summary.to_dict(), indent=2))
+        return
+    typer.echo(
+        f"{summary.replays} replays of {summary.episodes} episodes "
+        f"(shard {summary.shard[0]}/{summary.shard[1]}), {summary.invalid} flagged invalid; "
+        f"largest self-replay deviation {summary.fidelity_max_m:.3g} m; "
+        f"parameters {summary.params_hash}"
+    )
+
+
+@app.command()
+def whatif(
+    store: StoreOpt,
+    episode_id: Annotated[str | None, typer.Argument(help="The episode to answer for.")] = None,
+    where: Annotated[
+        str | None,
+        typer.Option(help="SQL condition on episodes, e.g. \"algorithm = 'rss' AND danger\"."),
+    ] = None,
+    plot: Annotated[Path | None, typer.Option(help="Draw Fig. 11 (logged + replays).")] = None,
+    params: ParamsOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the answer as JSON.")] = False,
+) -> None:
+    """What would each algorithm have done? For one episode, or a set (--where)."""
+    from scpipeline.replay import whatif as W
+    from scpipeline.store import StoreError
+
+    if (episode_id is None) == (where is None):
+        fail("give either an EPISODE_ID or --where CONDITION")
+    try:
+        if episode_id is not None:
+            answer = W.episode_whatif(store, episode_id)
+            if plot is not None:
+                W.plot_episode(store, episode_id, plot, load_params(params))
+        else:
+            assert where is not None
+            answer = W.set_whatif(store, where)
+    except (W.WhatIfError, StoreError) as err:
+        fail(str(err))
+    if json_out:
+        typer.echo(json.dumps(answer, indent=2, default=str))
+    elif episode_id is not None:
+        _print_whatif(answer)
+    else:
+        _print_transitions(answer)
+    if plot is not None and not json_out:
+        typer.echo(f"figure: {plot}")
+
+
+def _print_whatif(answer: dict[str, Any]) -> None:
+    from scpipeline.replay.whatif import SHOWN as KEYS
+
+    cols = [("logged", answer["logged"])] + [
+        (f"{r['algorithm']}/{r['hv_mode']}", r) for r in answer["replays"]
+    ]
+    typer.echo(
+        f"episode {answer['episode_id']} (logged algorithm {answer['logged'].get('algorithm')})"
+    )
+    width = max(len(k) for k in KEYS) + 2
+    typer.echo("".ljust(width) + "".join(name.rjust(14) for name, _ in cols))
+    for key in KEYS:
+        typer.echo(key.ljust(width) + "".join(_cell(c.get(key)).rjust(14) for _, c in cols))
+
+
+def _print_transitions(answer: dict[str, Any]) -> None:
+    typer.echo(f"{answer['n_episodes']} episodes where {answer['where']}")
+    rows = answer["transitions"]
+    if rows:
+        keys = list(rows[0])
+        typer.echo("  ".join(k.rjust(12) for k in keys))
+        for r in rows:
+            typer.echo("  ".join(_cell(r[k]).rjust(12) for k in keys))
+    typer.echo("episodes:")
+    for e in answer["episodes"]:
+        typer.echo(f"  {e['episode_id']}  {e['algorithm']}  {e['logged_class']}")
+
+
 SHOWN = (
     ("leader", "leader"),
     ("tta_s", "TTA (s)"),

@@ -1,0 +1,127 @@
+"""`scpipe whatif`: the logged outcome of an episode beside each algorithm's replay."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+
+from scpipeline.core.params import Params
+from scpipeline.plots import InteractionTrace, interaction_figure
+from scpipeline.replay import HV_MODES, load_inputs, replay_batch
+from scpipeline.sim import trace_of
+from scpipeline.store import Store
+
+__all__ = ["WhatIfError", "episode_whatif", "plot_episode", "set_whatif"]
+
+SHOWN = (
+    "leader",
+    "tta_s",
+    "full_stop",
+    "danger",
+    "aeb",
+    "collision",
+    "pet_s",
+    "lag_distance_m",
+    "lag_speed_mps",
+    "fidelity_m",
+    "invalid_reason",
+)
+
+
+class WhatIfError(ValueError):
+    """A question the store cannot answer (unknown episode, bad condition, no replays)."""
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    return v
+
+
+def episode_whatif(store_dir: Path, episode_id: str) -> dict[str, Any]:
+    """Logged outcome and every replay of one episode, as plain values."""
+    store = Store(store_dir)
+    eps = store.read("episodes")
+    if eps.height == 0 or "episode_id" not in eps.columns:
+        raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    row = eps.filter(pl.col("episode_id") == episode_id)
+    if row.height == 0:
+        raise WhatIfError(f"no episode {episode_id!r} in {store_dir}")
+    logged = {k: _clean(v) for k, v in row.row(0, named=True).items()}
+    reps = store.read("replays")
+    replays: list[dict[str, Any]] = []
+    if reps.height:
+        sel = reps.filter(pl.col("episode_id") == episode_id).sort(["algorithm", "hv_mode"])
+        replays = [{k: _clean(v) for k, v in r.items()} for r in sel.iter_rows(named=True)]
+    return {"episode_id": episode_id, "logged": logged, "replays": replays}
+
+
+def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
+    """Transitions (logged class -> replayed class) for the episodes matching ``where``,
+    an SQL condition on the ``episodes`` table (e.g. ``algorithm = 'rss' AND danger``)."""
+    from scpipeline.report.tables3 import outcome_class, transition_table
+
+    store = Store(store_dir)
+    eps = store.read("episodes")
+    if eps.height == 0:
+        raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    try:
+        chosen = pl.SQLContext(episodes=eps).execute(
+            f"SELECT * FROM episodes WHERE {where}", eager=True
+        )
+    except Exception as err:  # polars raises several error types for bad SQL
+        raise WhatIfError(f"cannot evaluate --where {where!r}: {err}") from None
+    reps = store.read("replays")
+    if reps.height == 0:
+        raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")
+    ids = chosen["episode_id"].to_list()
+    reps = reps.filter(pl.col("episode_id").is_in(ids))
+    table = transition_table(chosen.to_pandas(), reps.to_pandas())
+    classes = outcome_class(chosen.to_pandas())
+    episodes = [
+        {"episode_id": e, "algorithm": a, "logged_class": c}
+        for e, a, c in zip(ids, chosen["algorithm"].to_list(), list(classes), strict=True)
+    ]
+    return {
+        "where": where,
+        "n_episodes": len(ids),
+        "transitions": table.to_dict(orient="records"),
+        "episodes": episodes,
+    }
+
+
+def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -> Path:
+    """Fig. 11 for the logged run and the replays of each algorithm (both HV modes)."""
+    store = Store(store_dir)
+    samples = store.read("samples")
+    if samples.height == 0:
+        raise WhatIfError(f"store {store_dir} has no samples")
+    s = samples.filter(pl.col("episode_id") == episode_id).sort("k")
+    if s.height == 0:
+        raise WhatIfError(f"no samples for episode {episode_id!r}")
+    s = s.filter(pl.col("t_s") >= -1e-9)
+    traces = [
+        InteractionTrace(
+            title=f"logged {episode_id}",
+            t=s["t_s"].to_numpy(),
+            av_dist=s["av_dist"].to_numpy(),
+            hv_dist=s["hv_dist"].to_numpy(),
+            av_speed=s["av_speed"].to_numpy(),
+            hv_speed=s["hv_speed"].to_numpy(),
+            av_cmd=s["av_accel"].to_numpy(),
+            av_accel=s["av_accel"].to_numpy(),
+            visibility=s["visibility"].to_numpy(),
+            hidden=s["in_blind_zone"].to_numpy().astype(bool),
+        )
+    ]
+    eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
+    one = load_inputs(store, params, only=[episode_id])
+    if one.n and eps.height:
+        for alg in ("sc", "nosc", "rss"):
+            for mode in HV_MODES:
+                r, _, crossing = replay_batch(one, alg, mode, params)
+                traces.append(trace_of(r, 0, crossing, params, f"{alg} replay, HV {mode}"))
+    return interaction_figure(traces, path)
