@@ -51,7 +51,9 @@ def arrival_fine(L: float, v: float, a: float, horizon: float, v_max: float) -> 
     return t + (L - s) / v, v
 
 
-def arrival_closed(L: float, v: float, a: float, horizon: float, v_max: float) -> tuple[float, float]:
+def arrival_closed(
+    L: float, v: float, a: float, horizon: float, v_max: float
+) -> tuple[float, float]:
     """A scalar closed form of the same motion (written from MODEL.md)."""
     if L <= 0:
         return 0.0, v
@@ -160,7 +162,7 @@ def test_arrival_time_matches_fine_integration(
     v = frac * v_max
     if a < 0 and v / -a <= horizon:  # stops within the horizon: avoid stopping right at L
         assume(abs(v * v / (2 * -a) - L) > 1e-3)
-    assume(v > 1e-3 or a > 0)
+    assume(v > 1e-3 or a > 1e-3)  # (not creeping at micrometres per second)
     t_ref, v_ref = arrival_fine(L, v, a, horizon, v_max)
     t, v_arr = game.arrival_time(np.array([L]), np.array([v]), a, horizon, np.array([v_max]))
     if math.isinf(t_ref):
@@ -411,9 +413,7 @@ def test_utilities_match_the_scalar_oracle(s: dict[str, float], algorithm: str) 
     # decide(): equilibrium and command (Fig. 7)
     res = game.decide(inp, g, use_vis, None, np.array([s["f"]]))
     exp_av, exp_hv = solve_oracle(ua, uh, g.mixed_yield_threshold)
-    near_tie = (
-        np.min(np.abs(ua[0] - ua[1])) < 1e-7 or np.min(np.abs(uh[:, 0] - uh[:, 1])) < 1e-7
-    )
+    near_tie = np.min(np.abs(ua[0] - ua[1])) < 1e-7 or np.min(np.abs(uh[:, 0] - uh[:, 1])) < 1e-7
     if not near_tie:
         assert bool(res.av_yields[0]) is exp_av
         if exp_hv is not None and len(exp_hv) == 1:
@@ -445,6 +445,7 @@ def test_nosc_ignores_visibility(s: dict[str, float], f2: float) -> None:
     np.testing.assert_array_equal(ua1, ua2)
     np.testing.assert_array_equal(uh1, uh2)
     np.testing.assert_allclose(ua1, ua3, atol=1e-12)  # F = 1 in every term
+    np.testing.assert_allclose(uh1, uh3, atol=1e-12)
     assert not calls
 
 
@@ -475,9 +476,10 @@ def test_predicted_visibility_uses_positions_at_the_first_arrival(s: dict[str, f
                 )
             )
     for exp in expected:  # every profile's predicted positions were asked for
-        assert any(
-            abs(g[0] - exp[0]) < 1e-6 and abs(g[1] - exp[1]) < 1e-6 for g in seen
-        ), (exp, seen)
+        assert any(abs(g[0] - exp[0]) < 1e-6 and abs(g[1] - exp[1]) < 1e-6 for g in seen), (
+            exp,
+            seen,
+        )
 
 
 def _travel(v: float, a: float, v_max: float, tau: float, h: float = 2.0) -> float:

@@ -195,8 +195,11 @@ def _err(data: dict[str, dict[str, Any]]) -> ParamError:
         ({"scenario": {"decision_period_s": 0.03}}, "scenario.decision_period_s", "multiple"),
         ({"driver": {"confirmations": 1.5}}, "driver.confirmations", "integer"),
         ({"driver": {"rho_s": [2.0, 1.0]}}, "driver.rho_s", "low <= high"),
-        ({"metrics": {"speed_bin_edges_kmh": [10, 40, 30, 50, 70]}}, "metrics.speed_bin_edges_kmh",
-         "increasing"),
+        (
+            {"metrics": {"speed_bin_edges_kmh": [10, 40, 30, 50, 70]}},
+            "metrics.speed_bin_edges_kmh",
+            "increasing",
+        ),
         ({"metrics": {"bins_open_ended": 1}}, "metrics.bins_open_ended", "true or false"),
     ],
 )
@@ -244,9 +247,7 @@ def test_partial_override_changes_only_the_given_fields() -> None:
     assert q.game.lambda_ == 0.4
     assert q.game.alpha == 1.0 and isinstance(q.game.alpha, float)  # int accepted for float
     d_new, d_old = to_dict(q), to_dict(P)
-    changed = {
-        (s, k) for s in d_old for k in d_old[s] if d_old[s][k] != d_new[s][k]
-    }
+    changed = {(s, k) for s in d_old for k in d_old[s] if d_old[s][k] != d_new[s][k]}
     assert changed == {("visibility", "p_min"), ("game", "lambda"), ("game", "alpha")}
 
 

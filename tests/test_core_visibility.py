@@ -234,8 +234,12 @@ def test_bearing_straight_behind_is_plus_180() -> None:
 def test_truck_frame_rotation() -> None:
     # A truck heading +y at (1, 2): a point 3 m ahead and 1 m to its right.
     u, v = vis.truck_frame(
-        np.array([1.0]), np.array([2.0]), np.array([0.0]), np.array([1.0]),
-        np.array([2.0]), np.array([5.0]),
+        np.array([1.0]),
+        np.array([2.0]),
+        np.array([0.0]),
+        np.array([1.0]),
+        np.array([2.0]),
+        np.array([5.0]),
     )
     assert u[0] == pytest.approx(3.0) and v[0] == pytest.approx(-1.0)
 
@@ -247,8 +251,18 @@ def _observe_at(u: float, v: float, heading: float = math.pi / 2, cab: CabParams
     """HV at the origin heading +x; AV front-bumper centre at truck-frame (u, v)."""
     one = np.ones(1)
     return vis.observe(
-        np.array([u]), np.array([v]), one * math.cos(heading), one * math.sin(heading),
-        one * 4.6, one * 1.8, np.zeros(1), np.zeros(1), one, np.zeros(1), cab, VIS,
+        np.array([u]),
+        np.array([v]),
+        one * math.cos(heading),
+        one * math.sin(heading),
+        one * 4.6,
+        one * 1.8,
+        np.zeros(1),
+        np.zeros(1),
+        one,
+        np.zeros(1),
+        cab,
+        VIS,
     )
 
 
@@ -308,7 +322,16 @@ def test_reference_point_settings() -> None:
     f_n, _, hid_n = _observe_at(7.0, 0.0, 0.0, corner)
     assert hid_n[0] and f_n[0] == 0.0
     u, v = vis.av_reference_point(
-        np.array([7.0]), np.array([0.0]), np.ones(1), np.zeros(1), np.ones(1) * 4.6,
-        np.ones(1) * 1.8, np.zeros(1), np.zeros(1), np.ones(1), np.zeros(1), corner,
+        np.array([7.0]),
+        np.array([0.0]),
+        np.ones(1),
+        np.zeros(1),
+        np.ones(1) * 4.6,
+        np.ones(1) * 1.8,
+        np.zeros(1),
+        np.zeros(1),
+        np.ones(1),
+        np.zeros(1),
+        corner,
     )
     assert u[0] == pytest.approx(2.4) and v[0] == pytest.approx(0.9)

@@ -1,0 +1,378 @@
+"""The rollout loop and AV dynamics (scpipeline.core.rollout / dynamics), MODEL.md 4, 5, 7, 9."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
+
+from scpipeline.core import dynamics, metrics, scenario
+from scpipeline.core import rollout as ro
+from scpipeline.core.params import AVParams, Params, from_dict
+
+#: Rollouts are slow to shrink: report the failing example as generated.
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
+
+P_FAST = from_dict({"scenario": {"post_end_s": 1.0}})
+P_DEFAULT = Params()
+
+ARRAYS = ("av_s", "av_v", "av_a", "av_cmd", "hv_s", "hv_v", "hv_a", "decision", "aeb")
+MARKERS = ("k_switch", "k_end", "k_done", "ended", "log_exhausted")
+
+
+def _run(
+    speeds: list[float],
+    limit: float,
+    algorithm: str,
+    hv_mode: str,
+    params: Params = P_FAST,
+    seeds: list[int] | None = None,
+    **kw: object,
+) -> tuple[ro.Rollout, object, ro.Start]:
+    crossing, start = scenario.paper_start(np.array(speeds), limit, params)
+    r = ro.rollout(
+        crossing,
+        start,
+        algorithm=algorithm,
+        hv_mode=hv_mode,
+        params=params,
+        seeds=None if seeds is None else np.array(seeds),
+        **kw,  # type: ignore[arg-type]
+    )
+    return r, crossing, start
+
+
+def _episode(r: ro.Rollout, i: int, name: str) -> np.ndarray:
+    return getattr(r, name)[i, : r.k_done[i] + 1]
+
+
+speeds_st = st.lists(st.floats(10.0, 75.0), min_size=1, max_size=3)
+limit_st = st.sampled_from([30.0, 40.0, 50.0, 60.0, 70.0])
+alg_st = st.sampled_from(["sc", "nosc", "rss"])
+mode_st = st.sampled_from(["constant", "reactive"])
+
+
+# --- dynamics unit tests ----------------------------------------------------------------------
+
+
+def test_av_step_first_order_lag_and_bounds() -> None:
+    av = AVParams()
+    gain = 1 - math.exp(-0.02 / 0.2)
+    a, v = dynamics.av_step(np.array([10.0]), np.array([0.0]), np.array([1.0]), 0.02, av)
+    assert a[0] == pytest.approx(gain) and v[0] == pytest.approx(10.0 + gain * 0.02)
+    # a command beyond the bounds is reached only up to the bound
+    a = np.zeros(1)
+    v = np.array([30.0])
+    for _ in range(200):
+        a, v = dynamics.av_step(v, a, np.array([-20.0]), 0.02, av)
+        assert a[0] >= -5.0 and v[0] >= 0
+    a = np.zeros(1)
+    v = np.array([1.0])
+    for _ in range(200):
+        a, v = dynamics.av_step(v, a, np.array([20.0]), 0.02, av)
+        assert a[0] <= 3.5
+    assert a[0] == pytest.approx(3.5)
+    # no reversing: braking at standstill leaves v = 0 and a >= 0
+    a, v = dynamics.av_step(np.array([0.01]), np.array([-5.0]), np.array([-5.0]), 0.02, av)
+    assert v[0] == 0.0 and a[0] >= 0.0
+
+
+def test_aeb_trigger_rule() -> None:
+    aeb = P_DEFAULT.aeb
+    # t_av = 1.9, t_hv = 2.5: min <= 2 and |diff| = 0.6 < 0.83 -> engage
+    assert dynamics.aeb_trigger(
+        np.array([19.0]), np.array([10.0]), np.array([25.0]), np.array([10.0]), aeb
+    )[0]
+    # |diff| = 0.9 -> no
+    assert not dynamics.aeb_trigger(
+        np.array([19.0]), np.array([10.0]), np.array([28.0]), np.array([10.0]), aeb
+    )[0]
+    # min > 2 -> no
+    assert not dynamics.aeb_trigger(
+        np.array([21.0]), np.array([10.0]), np.array([22.0]), np.array([10.0]), aeb
+    )[0]
+    # a stopped vehicle has t = inf: no engagement
+    assert not dynamics.aeb_trigger(
+        np.array([10.0]), np.array([0.0]), np.array([15.0]), np.array([10.0]), aeb
+    )[0]
+    np.testing.assert_array_equal(dynamics.aeb_command(np.array([3.0, 0.0]), aeb), [-5.0, 0.0])
+
+
+# --- rollout properties -----------------------------------------------------------------------
+
+
+def _aeb_oracle(av_d: float, av_v: float, hv_d: float, hv_v: float) -> bool:
+    def t(d: float, v: float) -> float:
+        if d <= 0:
+            return 0.0
+        return d / v if v > 0 else math.inf
+
+    ta, th = t(av_d, av_v), t(hv_d, hv_v)
+    if math.isinf(ta) and math.isinf(th):
+        return False
+    return min(ta, th) <= 2.0 and abs(ta - th) < 0.83
+
+
+def _check_protocol(r: ro.Rollout, crossing: object, start: ro.Start, limit: float) -> None:
+    post = round(P_FAST.scenario.post_end_s / 0.02)
+    for i in range(start.n):
+        kd = r.k_done[i]
+        av_s, av_v, av_a = (_episode(r, i, x) for x in ("av_s", "av_v", "av_a"))
+        hv_s, hv_v = _episode(r, i, "hv_s"), _episode(r, i, "hv_v")
+        cmd, dec, aeb = (_episode(r, i, x) for x in ("av_cmd", "decision", "aeb"))
+        assert r.valid[i].sum() == kd + 1
+        # speeds never negative, actual accelerations and commands within [-5, 3.5]
+        assert (av_v >= 0).all() and (hv_v >= 0).all()
+        assert (av_a >= -5.0 - 1e-12).all() and (av_a <= 3.5 + 1e-12).all()
+        assert (cmd >= -5.0 - 1e-12).all() and (cmd <= 3.5 + 1e-12).all()
+        # kinematics: s += v dt with the new speed
+        np.testing.assert_allclose(np.diff(av_s), av_v[1:] * 0.02, rtol=0, atol=1e-9)
+        # switch-on at the first step with L_HV <= 100
+        l_hv = crossing.hv_entry_s[i] - hv_s  # type: ignore[attr-defined]
+        l_av = crossing.av_entry_s[i] - av_s  # type: ignore[attr-defined]
+        ks = int(np.argmax(l_hv <= 100.0))
+        assert l_hv[ks] <= 100.0 and (l_hv[:ks] > 100.0).all()
+        assert r.k_switch[i] == ks
+        # before switch-on the AV holds its speed and no decision is shown
+        assert (av_v[: ks + 1] == start.av_v[i]).all()
+        assert (cmd[:ks] == 0.0).all() and (dec[:ks] == ro.DEC_NONE).all()
+        # decisions only every 5 steps after switch-on
+        steps = np.arange(kd + 1)
+        dec_steps = r.dec_step[i, : kd + 1]
+        # (the last recorded step is the final state: nothing is decided there)
+        expected = (steps >= ks) & ((steps - ks) % 5 == 0)
+        np.testing.assert_array_equal(dec_steps[:kd], expected[:kd])
+        assert not dec_steps[kd] or expected[kd]
+        for k in range(ks + 1, kd + 1):
+            if not dec_steps[k] and not aeb[k] and not aeb[k - 1]:
+                assert cmd[k] == cmd[k - 1] and dec[k] == dec[k - 1]
+        # the end: first step a vehicle reaches the conflict area, then 6 s (here 1 s) more
+        reached = (l_av <= 0) | (l_hv <= 0)
+        assert reached.any()
+        ke = int(np.argmax(reached))
+        assert r.ended[i] and r.k_end[i] == ke
+        assert kd == ke + post
+        # AEB: engages at the first step the rule holds, then commands -5 (0 once stopped)
+        trig = [_aeb_oracle(l_av[k], av_v[k], l_hv[k], hv_v[k]) for k in range(ks, ke)]
+        if any(trig):
+            k0 = ks + trig.index(True)
+            assert not aeb[:k0].any()
+            assert aeb[k0:ke].all()
+            expected = np.where(av_v[k0:ke] > 0, -5.0, 0.0)
+            np.testing.assert_array_equal(cmd[k0:ke], expected)
+            assert (dec[k0:ke] == ro.DEC_AEB).all()
+        else:
+            assert not aeb.any()
+        assert not aeb[ke:].any()
+
+
+@settings(max_examples=10, deadline=None, phases=NO_SHRINK)
+@given(speeds=speeds_st, limit=limit_st, algorithm=alg_st, hv_mode=mode_st)
+def test_protocol_properties(
+    speeds: list[float], limit: float, algorithm: str, hv_mode: str
+) -> None:
+    r, crossing, start = _run(speeds, limit, algorithm, hv_mode, record_decisions=True)
+    _check_protocol(r, crossing, start, limit)
+
+
+@settings(max_examples=5, deadline=None, phases=NO_SHRINK)
+@given(
+    speeds=st.lists(st.floats(10.0, 75.0), min_size=2, max_size=3),
+    limit=limit_st,
+    algorithm=alg_st,
+    hv_mode=mode_st,
+    seed0=st.integers(0, 2**31),
+)
+def test_batch_of_n_equals_n_batches_of_one(
+    speeds: list[float], limit: float, algorithm: str, hv_mode: str, seed0: int
+) -> None:
+    seeds = [seed0 + 7 * i for i in range(len(speeds))]
+    rb, cb, sb = _run(speeds, limit, algorithm, hv_mode, seeds=seeds)
+    ob = metrics.compute(rb, cb, P_FAST, sb.speed_limit_kmh)
+    for i, v in enumerate(speeds):
+        r1, c1, s1 = _run([v], limit, algorithm, hv_mode, seeds=[seeds[i]])
+        o1 = metrics.compute(r1, c1, P_FAST, s1.speed_limit_kmh)
+        for name in MARKERS:
+            assert getattr(rb, name)[i] == getattr(r1, name)[0], name
+        for name in ARRAYS:
+            np.testing.assert_array_equal(_episode(rb, i, name), _episode(r1, 0, name), name)
+        for name in ob.values:
+            a, b = ob.values[name][i], o1.values[name][0]
+            assert ob.valid[name][i] == o1.valid[name][0], name
+            if name in SUMMED:  # see test_f_mean_is_bit_identical_in_any_batch
+                assert a == pytest.approx(b, rel=1e-12, nan_ok=True), name
+                continue
+            assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), name
+        assert ob.speed_bin[i] == o1.speed_bin[0]
+
+
+#: metrics that are sums over the padded (B, T) step axis
+SUMMED = {"f_mean"}
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="bug: metrics f_mean sums over the padded step axis, so an episode's value "
+    "depends (last bit) on the lengths of the other episodes in its batch",
+)
+def test_f_mean_is_bit_identical_in_any_batch() -> None:
+    rb, cb, sb = _run([20.0, 60.0], 40.0, "sc", "constant")
+    ob = metrics.compute(rb, cb, P_FAST, sb.speed_limit_kmh)
+    r1, c1, s1 = _run([60.0], 40.0, "sc", "constant")
+    o1 = metrics.compute(r1, c1, P_FAST, s1.speed_limit_kmh)
+    for name in ARRAYS:  # the episode itself is bit-identical ...
+        np.testing.assert_array_equal(_episode(rb, 1, name), _episode(r1, 0, name))
+    assert ob.values["f_mean"][1] == o1.values["f_mean"][0]  # ... its f_mean is not
+
+
+def test_same_seed_same_result_different_seed_different_trajectory() -> None:
+    r1, _, _ = _run([40.0, 55.0], 50.0, "sc", "reactive", seeds=[11, 12])
+    r2, _, _ = _run([40.0, 55.0], 50.0, "sc", "reactive", seeds=[11, 12])
+    r3, _, _ = _run([40.0, 55.0], 50.0, "sc", "reactive", seeds=[13, 14])
+    for name in ARRAYS:
+        np.testing.assert_array_equal(getattr(r1, name), getattr(r2, name))
+    np.testing.assert_array_equal(r1.hv_t_aware, r2.hv_t_aware, strict=False)
+    n = min(r1.k_done[0], r3.k_done[0])
+    assert not np.array_equal(r1.hv_a[0, :n], r3.hv_a[0, :n])
+
+
+def test_episode_runs_six_seconds_after_the_end() -> None:
+    r, crossing, _ = _run([45.0], 50.0, "sc", "constant", params=P_DEFAULT)
+    assert r.ended[0]
+    assert r.k_done[0] - r.k_end[0] == 300
+    assert r.n_steps == r.k_done[0] + 1
+    ke = r.k_end[0]
+    l_av = crossing.av_entry_s[0] - r.av_s[0]
+    l_hv = crossing.hv_entry_s[0] - r.hv_s[0]
+    assert min(l_av[ke], l_hv[ke]) <= 0 < min(l_av[ke - 1], l_hv[ke - 1])
+
+
+def test_constant_hv_holds_its_speed() -> None:
+    r, _, start = _run([33.0], 50.0, "rss", "constant")
+    np.testing.assert_array_equal(r.hv_v[0], start.hv_v[0])
+    np.testing.assert_allclose(np.diff(r.hv_s[0]), start.hv_v[0] * 0.02, atol=1e-9)
+
+
+def _trajectory(r: ro.Rollout, who: str) -> ro.Trajectory:
+    return ro.Trajectory(
+        s=getattr(r, f"{who}_s").copy(),
+        v=getattr(r, f"{who}_v").copy(),
+        a=getattr(r, f"{who}_a").copy(),
+        valid=r.valid.copy(),
+    )
+
+
+def test_log_algorithm_reproduces_the_given_av_trajectory() -> None:
+    crossing, start = scenario.paper_start(np.array([30.0, 50.0]), 50.0, P_FAST)
+    n_t = 800
+    t = np.arange(n_t) * 0.02
+    # an arbitrary (not self-consistent) trajectory: the log is followed as given
+    v = start.av_v[:, None] * (1 + 0.2 * np.sin(t)[None, :])
+    s = start.av_s[:, None] + np.cumsum(v, axis=1) * 0.02 - v[:, :1] * 0.02
+    a = np.gradient(v, 0.02, axis=1)
+    log = ro.Trajectory(s=s, v=v, a=a, valid=np.ones((2, n_t), dtype=bool))
+    start = ro.Start(**{**start.__dict__, "av_s": s[:, 0], "av_v": v[:, 0], "av_a": a[:, 0]})
+    r = ro.rollout(crossing, start, algorithm="log", hv_mode="constant", params=P_FAST, av_log=log)
+    for i in range(2):
+        kd = r.k_done[i]
+        np.testing.assert_array_equal(r.av_s[i, : kd + 1], s[i, : kd + 1])
+        np.testing.assert_array_equal(r.av_v[i, : kd + 1], v[i, : kd + 1])
+        np.testing.assert_array_equal(r.av_a[i, : kd + 1], a[i, : kd + 1])
+
+
+def test_log_algorithm_replays_a_game_rollout_exactly() -> None:
+    r, crossing, start = _run([25.0, 48.0, 66.0], 50.0, "sc", "constant")
+    r2 = ro.rollout(
+        crossing,
+        start,
+        algorithm="log",
+        hv_mode="constant",
+        params=P_FAST,
+        av_log=_trajectory(r, "av"),
+    )
+    for name in ("av_s", "av_v", "av_a", "hv_s", "hv_v"):
+        for i in range(3):
+            np.testing.assert_array_equal(_episode(r2, i, name), _episode(r, i, name))
+    np.testing.assert_array_equal(r2.k_end, r.k_end)
+
+
+def test_hv_log_mode_follows_the_given_trajectory() -> None:
+    crossing, start = scenario.paper_start(np.array([40.0, 60.0]), 50.0, P_FAST)
+    n_t = 1500
+    t = np.arange(n_t) * 0.02
+    # the truck brakes gently then accelerates: v = v0 (1 - 0.3 sin(t/4)), never negative
+    v = start.hv_v[:, None] * (1 - 0.3 * np.sin(t / 4)[None, :])
+    s = start.hv_s[:, None] + np.concatenate(
+        [np.zeros((2, 1)), np.cumsum(v[:, 1:], axis=1) * 0.02], axis=1
+    )
+    a = np.gradient(v, 0.02, axis=1)
+    log = ro.Trajectory(s=s, v=v, a=a, valid=np.ones((2, n_t), dtype=bool))
+    start = ro.Start(**{**start.__dict__, "hv_a": a[:, 0]})
+    for alg in ("sc", "rss"):
+        r = ro.rollout(crossing, start, algorithm=alg, hv_mode="log", params=P_FAST, hv_log=log)
+        for i in range(2):
+            kd = r.k_done[i]
+            assert r.ended[i] and not r.log_exhausted[i]
+            np.testing.assert_array_equal(r.hv_s[i, : kd + 1], s[i, : kd + 1])
+            np.testing.assert_array_equal(r.hv_v[i, : kd + 1], v[i, : kd + 1])
+            np.testing.assert_array_equal(r.hv_a[i, : kd + 1], a[i, : kd + 1])
+
+
+def test_hv_log_shorter_than_the_episode_is_exhausted() -> None:
+    crossing, start = scenario.paper_start(np.array([40.0]), 50.0, P_FAST)
+    n_t = 200  # 4 s: nobody reaches the area
+    t = np.arange(n_t) * 0.02
+    v = np.full((1, n_t), start.hv_v[0])
+    s = start.hv_s[:, None] + v * t[None, :]
+    valid = np.ones((1, n_t), dtype=bool)
+    valid[:, 150:] = False
+    log = ro.Trajectory(s=s, v=v, a=np.zeros((1, n_t)), valid=valid)
+    r = ro.rollout(crossing, start, algorithm="sc", hv_mode="log", params=P_FAST, hv_log=log)
+    assert r.log_exhausted[0] and not r.ended[0]
+    assert r.k_done[0] < 150
+
+
+@settings(max_examples=5, deadline=None, phases=NO_SHRINK)
+@given(speeds=speeds_st, limit=limit_st, algorithm=alg_st, seed0=st.integers(0, 2**31))
+def test_replaying_the_reactive_hv_reproduces_the_av(
+    speeds: list[float], limit: float, algorithm: str, seed0: int
+) -> None:
+    seeds = [seed0 + i for i in range(len(speeds))]
+    r, crossing, start = _run(speeds, limit, algorithm, "reactive", seeds=seeds)
+    r2 = ro.rollout(
+        crossing,
+        start,
+        algorithm=algorithm,
+        hv_mode="log",
+        params=P_FAST,
+        hv_log=_trajectory(r, "hv"),
+    )
+    for i in range(len(speeds)):
+        for name in MARKERS[:4]:
+            assert getattr(r2, name)[i] == getattr(r, name)[i], name
+        for name in ARRAYS:
+            np.testing.assert_array_equal(_episode(r2, i, name), _episode(r, i, name), name)
+
+
+def test_unknown_algorithm_and_mode_and_missing_logs_are_refused() -> None:
+    crossing, start = scenario.paper_start(np.array([40.0]), 50.0, P_FAST)
+    with pytest.raises(ValueError):
+        ro.rollout(crossing, start, algorithm="x", hv_mode="constant", params=P_FAST)
+    with pytest.raises(ValueError):
+        ro.rollout(crossing, start, algorithm="sc", hv_mode="x", params=P_FAST)
+    with pytest.raises(ValueError):
+        ro.rollout(crossing, start, algorithm="sc", hv_mode="log", params=P_FAST)
+    with pytest.raises(ValueError):
+        ro.rollout(crossing, start, algorithm="log", hv_mode="constant", params=P_FAST)
+
+
+def test_reactive_driver_never_notices_a_hidden_av() -> None:
+    # A far AV that is always in view is noticed; with xi tiny F ~ 0 and it is (almost) never.
+    r, _, _ = _run([40.0], 50.0, "sc", "reactive", seeds=[3])
+    assert np.isfinite(r.hv_t_aware[0])
+    p = from_dict({"scenario": {"post_end_s": 1.0}, "visibility": {"xi": 1e-12}})
+    r2, _, _ = _run([40.0], 50.0, "sc", "reactive", params=p, seeds=[3])
+    assert np.isnan(r2.hv_t_aware[0])
