@@ -138,9 +138,12 @@ def _episode(
                 "accel_cmd": float(cmd[k]),
                 "visibility": float(f[k]),
                 "rule": alg,
-                **{f"u_{p}_{c}": float(rng.normal()) for p in ("av", "hv") for c in
-                   ("yy", "yn", "ny", "nn")},
-            }  # fmt: skip
+                **{
+                    f"u_{p}_{c}": float(rng.normal())
+                    for p in ("av", "hv")
+                    for c in ("yy", "yn", "ny", "nn")
+                },
+            }
         )
     return out, samples, decisions
 
@@ -258,9 +261,7 @@ def make_fake_store(
             tables,
             {"sha256": f"{si:064x}", "kind": "mcap", "episodes": len(eps)},
         )
-    store.write_part(
-        "ratings.csv", {"ratings": pl.DataFrame(all_ratings)}, {"sha256": "1" * 64}
-    )
+    store.write_part("ratings.csv", {"ratings": pl.DataFrame(all_ratings)}, {"sha256": "1" * 64})
     if with_replays:
         _write_replays(store, rng)
     if with_quarantine:

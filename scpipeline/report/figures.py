@@ -11,21 +11,21 @@ import io
 import math
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, cast
 
 import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib as mpl  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+import matplotlib as mpl
+import numpy as np
+import pandas as pd
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
-from scpipeline.report import stats  # noqa: E402
-from scpipeline.report.tables3 import LAGGING_CASES, algorithm_levels  # noqa: E402
+from scpipeline.report import stats
+from scpipeline.report.tables3 import LAGGING_CASES, algorithm_levels
 
 DPI = 100
 RC: dict[str, Any] = {
@@ -64,7 +64,7 @@ def label(alg: str) -> str:
 
 @contextmanager
 def _figure(w: float, h: float) -> Iterator[Figure]:
-    with mpl.rc_context(RC):
+    with mpl.rc_context(cast(Any, RC)):
         fig = Figure(figsize=(w, h), dpi=DPI)
         FigureCanvasAgg(fig)
         yield fig
@@ -73,7 +73,7 @@ def _figure(w: float, h: float) -> Iterator[Figure]:
 def to_png(fig: Figure) -> bytes:
     """Deterministic PNG bytes of ``fig`` (no Software tag, fixed DPI)."""
     buf = io.BytesIO()
-    with mpl.rc_context(RC):
+    with mpl.rc_context(cast(Any, RC)):
         fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
     return buf.getvalue()
 
@@ -97,9 +97,13 @@ def _box_strip(ax: Axes, groups: Sequence[tuple[str, np.ndarray]], seed: int = 0
         v = vals[np.isfinite(vals)]
         if v.size:
             bp = ax.boxplot(
-                [v], positions=[i], widths=0.55, showfliers=False, patch_artist=True,
+                [v],
+                positions=[i],
+                widths=0.55,
+                showfliers=False,
+                patch_artist=True,
                 medianprops={"color": "black"},
-            )  # fmt: skip
+            )
             for patch in bp["boxes"]:
                 patch.set_facecolor(color(alg))
                 patch.set_alpha(0.35)
@@ -217,8 +221,14 @@ def fig11(cases: Sequence[Mapping[str, Any]]) -> bytes:
             ax.plot(t, s["av_accel"], color=color(alg), label="AV accel")
             if len(d) and "accel_cmd" in d.columns:
                 dd = d.sort_values("t_s")
-                ax.step(dd["t_s"], dd["accel_cmd"], where="post", color="black", lw=0.8,
-                        label="AV command")  # fmt: skip
+                ax.step(
+                    dd["t_s"],
+                    dd["accel_cmd"],
+                    where="post",
+                    color="black",
+                    lw=0.8,
+                    label="AV command",
+                )
             ax.set_ylabel("AV accel (m/s²)")
             ax.legend(loc="lower left")
             ax = axes[3, j]
@@ -258,15 +268,33 @@ def _bars(
                 err = None
                 if np.isfinite(lo) and np.isfinite(hi):
                     err = [[max(m - lo, 0.0)], [max(hi - m, 0.0)]]
-                ax.bar(x, m, width * 0.95, color=color(a), yerr=err, capsize=2,
-                       error_kw={"lw": 0.8}, label=label(a) if gi == 0 else None)  # fmt: skip
+                ax.bar(
+                    x,
+                    m,
+                    width * 0.95,
+                    color=color(a),
+                    yerr=err,
+                    capsize=2,
+                    error_kw={"lw": 0.8},
+                    label=label(a) if gi == 0 else None,
+                )
         level = top + 0.3
         for a, b, p in sig.get(g, ()):
             if a in xs and b in xs:
-                ax.plot([xs[a], xs[a], xs[b], xs[b]], [level, level + 0.2, level + 0.2, level],
-                        color="black", lw=0.7)  # fmt: skip
-                ax.text((xs[a] + xs[b]) / 2, level + 0.2, _stars(p), ha="center", va="bottom",
-                        fontsize=7)  # fmt: skip
+                ax.plot(
+                    [xs[a], xs[a], xs[b], xs[b]],
+                    [level, level + 0.2, level + 0.2, level],
+                    color="black",
+                    lw=0.7,
+                )
+                ax.text(
+                    (xs[a] + xs[b]) / 2,
+                    level + 0.2,
+                    _stars(p),
+                    ha="center",
+                    va="bottom",
+                    fontsize=7,
+                )
                 level += 0.8
     ax.set_xticks(range(len(groups)))
     ax.set_xticklabels(list(groups))
@@ -399,12 +427,8 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
 
 def fig_counterfactual(summary: pd.DataFrame) -> bytes:
     """Danger / full-stop / collision rates: logged vs replayed per algorithm x HV mode."""
-    sources = [("logged", "")] + sorted(
-        {
-            ("replay", str(m))
-            for m in summary.loc[summary["source"] == "replay", "hv_mode"].astype(str)
-        }
-    )
+    modes = summary.loc[summary["source"] == "replay", "hv_mode"].astype(str)
+    sources = [("logged", ""), *sorted({("replay", str(m)) for m in modes})]
     algs = algorithm_levels(summary["algorithm"]) if len(summary) else []
     hatches = ["", "//", "..", "xx"]
     with _figure(11.0, 3.6) as fig:
@@ -430,9 +454,16 @@ def fig_counterfactual(summary: pd.DataFrame) -> bytes:
                         continue
                     x = ai - 0.4 + width * (si + 0.5)
                     name = "logged" if src == "logged" else f"replay, HV {mode}"
-                    ax.bar(x, float(r[col].iloc[0]), width * 0.95, color=color(a),
-                           hatch=hatches[si % len(hatches)], edgecolor="black", lw=0.4,
-                           label=name if ai == 0 else None)  # fmt: skip
+                    ax.bar(
+                        x,
+                        float(r[col].iloc[0]),
+                        width * 0.95,
+                        color=color(a),
+                        hatch=hatches[si % len(hatches)],
+                        edgecolor="black",
+                        lw=0.4,
+                        label=name if ai == 0 else None,
+                    )
             ax.set_xticks(range(len(algs)))
             ax.set_xticklabels([label(a) for a in algs])
             ax.set_title(title)
@@ -451,9 +482,9 @@ def fig_fidelity(values: np.ndarray) -> bytes:
         if v.size:
             pos = np.maximum(v, 1e-6)
             lo, hi = math.log10(pos.min()), math.log10(max(pos.max(), pos.min() * 10))
-            ax.hist(pos, bins=np.logspace(lo, hi, 30), color="#555555")
+            ax.hist(pos, bins=[float(b) for b in np.logspace(lo, hi, 30)], color="#555555")
             ax.set_xscale("log")
-        ax.set_xlabel("fidelity_m (max position error of the self-replay, m)")
+        ax.set_xlabel("fidelity_m (m, as recorded by replay)")
         ax.set_ylabel("replays")
         ax.set_title("Self-replay fidelity (algorithm = logged, HV log)")
         fig.tight_layout()

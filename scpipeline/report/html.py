@@ -82,9 +82,7 @@ def table(
     d = df.reset_index() if index else df
     shown = d if max_rows is None else d.head(max_rows)
     text_cols = {c for c in d.columns if d[c].dtype == object or str(d[c].dtype) == "str"}
-    head = "".join(
-        f'<th class="{"s" if c in text_cols else ""}">{esc(c)}</th>' for c in d.columns
-    )
+    head = "".join(f'<th class="{"s" if c in text_cols else ""}">{esc(c)}</th>' for c in d.columns)
     body = []
     for row in shown.itertuples(index=False):
         cells = "".join(

@@ -122,12 +122,30 @@ def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     """Table 3: one row per algorithm (see ``TABLE3_METHOD``)."""
     ep = _pd(episodes)
     cols = [
-        "algorithm", "total_low", "total_lowmid", "total_mid", "total_high", "total_unbinned",
-        "danger_low_lowmid", "danger_mid_high", "danger_low", "danger_lowmid", "danger_mid",
-        "danger_high", "danger", "full_stop", "failed", "n_effective", "n_outcome_invalid",
-        "danger_rate", "danger_ci_low", "danger_ci_high", "full_stop_rate", "full_stop_ci_low",
+        "algorithm",
+        "total_low",
+        "total_lowmid",
+        "total_mid",
+        "total_high",
+        "total_unbinned",
+        "danger_low_lowmid",
+        "danger_mid_high",
+        "danger_low",
+        "danger_lowmid",
+        "danger_mid",
+        "danger_high",
+        "danger",
+        "full_stop",
+        "failed",
+        "n_effective",
+        "n_outcome_invalid",
+        "danger_rate",
+        "danger_ci_low",
+        "danger_ci_high",
+        "full_stop_rate",
+        "full_stop_ci_low",
         "full_stop_ci_high",
-    ]  # fmt: skip
+    ]
     if ep.empty or "algorithm" not in ep.columns:
         return pd.DataFrame(columns=cols)
     rows = []
@@ -178,9 +196,23 @@ def table3_tests(t3: pd.DataFrame, reference: str = "sc") -> pd.DataFrame:
     """Exact tests (``stats.compare_proportions``, Fisher) of ``reference`` vs every other
     algorithm, for danger and full stop; Holm over the comparisons of one outcome."""
     cols = [
-        "outcome", "a", "b", "k_a", "n_a", "k_b", "n_b", "rate_a", "rate_b", "p_value", "p_holm",
-        "odds_ratio", "odds_ratio_ci_low", "odds_ratio_ci_high", "sample_odds_ratio", "method",
-    ]  # fmt: skip
+        "outcome",
+        "a",
+        "b",
+        "k_a",
+        "n_a",
+        "k_b",
+        "n_b",
+        "rate_a",
+        "rate_b",
+        "p_value",
+        "p_holm",
+        "odds_ratio",
+        "odds_ratio_ci_low",
+        "odds_ratio_ci_high",
+        "sample_odds_ratio",
+        "method",
+    ]
     if t3.empty or reference not in set(t3["algorithm"]):
         return pd.DataFrame(columns=cols)
     ref = t3[t3["algorithm"] == reference].iloc[0]
@@ -189,9 +221,11 @@ def table3_tests(t3: pd.DataFrame, reference: str = "sc") -> pd.DataFrame:
         rows = []
         for _, other in t3[t3["algorithm"] != reference].iterrows():
             res = stats.compare_proportions(
-                int(ref[outcome]), int(ref["n_effective"]), int(other[outcome]),
+                int(ref[outcome]),
+                int(ref["n_effective"]),
+                int(other[outcome]),
                 int(other["n_effective"]),
-            )  # fmt: skip
+            )
             rows.append(
                 {
                     "outcome": outcome,
@@ -316,9 +350,14 @@ def transition_table(
     replays in that algorithm x hv_mode x logged algorithm).
     """
     cols = [
-        "algorithm", "hv_mode", "logged_algorithm", "logged_class", "replayed_class", "n",
+        "algorithm",
+        "hv_mode",
+        "logged_algorithm",
+        "logged_class",
+        "replayed_class",
+        "n",
         "share",
-    ]  # fmt: skip
+    ]
     ep = effective(episodes) if exclude_failed else _pd(episodes)
     rp = valid_replays(replays)
     if ep.empty or rp.empty:
@@ -409,10 +448,17 @@ def counterfactual_summary(
     return pd.DataFrame(
         rows,
         columns=[
-            "source", "algorithm", "hv_mode", "n", "danger_rate", "full_stop_rate",
-            "collision_rate", "n_tta", "mean_tta_s",
+            "source",
+            "algorithm",
+            "hv_mode",
+            "n",
+            "danger_rate",
+            "full_stop_rate",
+            "collision_rate",
+            "n_tta",
+            "mean_tta_s",
         ],
-    )  # fmt: skip
+    )
 
 
 FIDELITY_QUANTILES: tuple[float, ...] = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)

@@ -1,0 +1,243 @@
+"""Tests of the report builder (scpipeline.report.build / tables3 / figures / html)."""
+
+from __future__ import annotations
+
+import html
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _fake_store import make_fake_store
+
+from scpipeline.report import tables3 as T
+from scpipeline.report.build import ReportResult, build_report
+from scpipeline.store import Store
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+XSS = "<script>alert(1)</script>"
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.fixture(scope="module")
+def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_fake_store(tmp_path_factory.mktemp("store") / "fake")
+
+
+@pytest.fixture(scope="module")
+def report(fake_store: Path, tmp_path_factory: pytest.TempPathFactory) -> ReportResult:
+    return build_report(fake_store, tmp_path_factory.mktemp("out") / "r1")
+
+
+def _valid_png(path: Path) -> bool:
+    data = path.read_bytes()
+    if not data.startswith(PNG_MAGIC) or data[12:16] != b"IHDR":
+        return False
+    w, h = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return w > 0 and h > 0 and data.endswith(b"IEND\xaeB`\x82")
+
+
+# ------------------------------------------------------------------------------ Table 3
+
+
+def test_table3_equals_independent_recount(fake_store: Path, report: ReportResult) -> None:
+    ep = Store(fake_store).read("episodes").to_pandas()
+    got = pd.read_csv(report.out_dir / "tables" / "table3.csv").set_index("algorithm")
+    assert list(got.index) == ["sc", "rss", "nosc"]
+    failed = ep["failed"].astype(bool)
+    n_failed = ep[failed].groupby("algorithm").size().reindex(got.index, fill_value=0)
+    assert (got["failed"] == n_failed).all()
+    got = got.reindex(sorted(got.index))
+    e = ep[~failed]
+    totals = e.groupby(["algorithm", "speed_bin"]).size().unstack(fill_value=0)
+    danger = e[e["danger"].astype(bool)].groupby(["algorithm", "speed_bin"]).size()
+    danger = danger.unstack(fill_value=0).reindex(index=totals.index, columns=totals.columns)
+    danger = danger.fillna(0).astype(int)
+    for b, key in (("Low", "low"), ("LowMid", "lowmid"), ("Mid", "mid"), ("High", "high")):
+        assert (got[f"total_{key}"] == totals[b]).all()
+        assert (got[f"danger_{key}"] == danger[b]).all()
+    assert (got["danger_low_lowmid"] == danger["Low"] + danger["LowMid"]).all()
+    assert (got["danger_mid_high"] == danger["Mid"] + danger["High"]).all()
+    stops = e.groupby("algorithm")["full_stop"].sum()
+    assert (got["full_stop"] == stops.reindex(got.index)).all()
+    assert (got["n_effective"] == e.groupby("algorithm").size().reindex(got.index)).all()
+    rate = e.groupby("algorithm")["danger"].mean().reindex(got.index)
+    assert np.allclose(got["danger_rate"], rate)
+    assert (got["danger_ci_low"] <= got["danger_rate"]).all()
+    assert (got["danger_rate"] <= got["danger_ci_high"]).all()
+    tests = pd.read_csv(report.out_dir / "tables" / "table3_tests.csv")
+    assert set(zip(tests["outcome"], tests["b"], strict=True)) == {
+        ("danger", "rss"), ("danger", "nosc"), ("full_stop", "rss"), ("full_stop", "nosc"),
+    }  # fmt: skip
+    assert tests["p_value"].between(0, 1).all()
+
+
+def test_outcome_class_and_transitions() -> None:
+    ep = pd.DataFrame(
+        {
+            "episode_id": ["a", "b", "c", "d"],
+            "algorithm": ["rss", "rss", "sc", "nosc"],
+            "danger": [True, False, False, True],
+            "full_stop": [False, True, False, True],
+            "failed": [False, False, False, True],
+        }
+    )
+    assert list(T.outcome_class(ep)) == ["danger", "full_stop", "safe", "danger"]
+    rp = pd.DataFrame(
+        {
+            "episode_id": ["a", "a", "b", "c", "d"],
+            "algorithm": ["sc", "sc", "sc", "sc", "sc"],
+            "hv_mode": ["log", "reactive", "log", "log", "log"],
+            "invalid_reason": ["", "", "", "bad", ""],
+            "danger": [False, True, False, False, False],
+            "full_stop": [False, False, False, False, False],
+        }
+    )
+    tr = T.transition_table(ep, rp)
+    pos = tr[tr["n"] > 0]
+    got = set(
+        zip(pos["hv_mode"], pos["logged_algorithm"], pos["logged_class"], pos["replayed_class"],
+            pos["n"], strict=True)
+    )  # fmt: skip
+    # c is invalid, d is a failed interaction: both excluded
+    assert got == {
+        ("log", "rss", "danger", "safe", 1),
+        ("log", "rss", "full_stop", "safe", 1),
+        ("reactive", "rss", "danger", "danger", 1),
+    }
+    # every class pair present per (algorithm, hv_mode, logged algorithm)
+    assert len(tr) == 2 * 9
+
+
+# ------------------------------------------------------------------------------ full build
+
+
+def test_report_builds_with_every_section(report: ReportResult) -> None:
+    assert report.errors == ()
+    assert report.index_html.is_file() and report.summary_md.is_file()
+    names = {p.name for p in report.figures}
+    for f in ("fig10", "fig11", "fig12", "fig13", "fig14", "counterfactuals", "fidelity"):
+        assert f"{f}.png" in names
+    for p in report.figures:
+        assert p.is_file() and _valid_png(p), p
+    tables = {p.name for p in report.tables}
+    for t in ("table3", "lmm", "rank_tests", "group_lmm", "means_by_bin", "transitions", "eeg"):
+        assert f"{t}.csv" in tables
+    text = report.index_html.read_text()
+    assert "This section failed" not in text
+    assert "Not available" not in text
+    assert text.count('src="data:image/png;base64,') == len(report.figures)
+    assert len(report.cases) == 3
+    assert "Agreement rate" in text and "scpipeline version" in text
+    assert "hv_safety_form" in text and "table1_form" in text
+    # convergence stated for every model
+    conv = pd.read_csv(report.out_dir / "tables" / "convergence.csv")
+    assert len(conv) == 3 * 8 and "converged" in conv.columns
+    # the known rating effect shows: SC above noSC on 'safe'
+    lmm = pd.read_csv(report.out_dir / "tables" / "lmm.csv")
+    row = lmm[(lmm["item"] == "safe") & (lmm["contrast"] == "sc-nosc")].iloc[0]
+    assert row["estimate"] > 0.5 and row["p_holm"] < 0.05
+    # transitions sum to the valid replays of effective episodes
+    tr = pd.read_csv(report.out_dir / "tables" / "transitions.csv")
+    assert (tr["n"] >= 0).all()
+    # html escaping of quarantine reasons from the data
+    assert "non-monotonic stamp &lt;b&gt;" in text
+
+
+def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
+    ep = Store(fake_store).read("episodes").to_pandas()
+    ids = [*ep["episode_id"][:2], "no/such"]
+    r = build_report(fake_store, tmp_path / "r", cases=ids)
+    assert r.cases == tuple(ids[:2])
+    assert "requested case no/such is not in the episodes table" in r.index_html.read_text()
+
+
+def test_byte_identical_builds(fake_store: Path, report: ReportResult, tmp_path: Path) -> None:
+    r2 = build_report(fake_store, tmp_path / "again")
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+
+    a, b = files(report.out_dir), files(r2.out_dir)
+    assert sorted(a) == sorted(b)
+    for k in a:
+        assert a[k] == b[k], k
+
+
+def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
+    store = make_fake_store(
+        tmp_path / "s", seed=3, drop_rss_for=("S05",), with_eeg=False, with_replays=False,
+        with_quarantine=False,
+    )  # fmt: skip
+    r = build_report(store, tmp_path / "out")
+    assert r.errors == ()
+    text = r.index_html.read_text()
+    assert "eeg_bandpower: missing" in " ".join(r.missing)
+    assert "replays: missing" in " ".join(r.missing)
+    assert "Not available: table &#x27;eeg_bandpower&#x27; is missing" in text
+    assert "Not available: table &#x27;replays&#x27; is missing" in text
+    assert "Subjects missing an algorithm: S05" in text
+    assert "Missing inputs" in r.summary_md.read_text()
+    t3 = pd.read_csv(r.out_dir / "tables" / "table3.csv")
+    assert len(t3) == 3
+    for p in r.figures:
+        assert _valid_png(p)
+    assert "fig14.png" not in {p.name for p in r.figures}
+    # every embedded <img> has a file counterpart
+    assert text.count("<img ") == len(r.figures)
+
+
+def test_empty_store_builds(tmp_path: Path) -> None:
+    Store.create(tmp_path / "empty")
+    r = build_report(tmp_path / "empty", tmp_path / "out")
+    assert r.errors == ()
+    assert "episodes: missing" in r.missing
+    assert r.index_html.read_text().count("Not available") >= 5
+
+
+def test_html_escaping(tmp_path: Path) -> None:
+    ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
+    store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
+    r = build_report(store, tmp_path / "out")
+    text = r.index_html.read_text()
+    assert XSS not in text
+    assert html.escape(XSS) in text
+    assert "<script" not in text.lower()
+    assert r.errors == ()
+
+
+# ------------------------------------------------------------------------------ browser
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+def test_images_load_in_headless_chromium(report: ReportResult, tmp_path: Path) -> None:
+    # A copy of the page with a script that records each image's naturalWidth in the DOM.
+    probe = tmp_path / "probe.html"
+    script = (
+        "<script>window.addEventListener('load',function(){var o=[];"
+        "document.querySelectorAll('img').forEach(function(i){o.push(i.complete&&"
+        "i.naturalWidth>0?'ok':'bad')});document.body.setAttribute('data-imgs',o.join(','));"
+        "});</script>"
+    )
+    probe.write_text(report.index_html.read_text().replace("</body>", script + "</body>"))
+    profile = tmp_path / "profile"
+    cmd = [
+        str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        "--no-first-run", f"--user-data-dir={profile}", "--virtual-time-budget=10000",
+        "--dump-dom", probe.as_uri(),
+    ]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    m = re.search(r'data-imgs="([^"]*)"', out.stdout)
+    assert m is not None, out.stderr[-2000:]
+    states = m.group(1).split(",")
+    assert len(states) == len(report.figures)
+    assert all(s == "ok" for s in states), states
+    shutil.rmtree(profile, ignore_errors=True)
