@@ -233,7 +233,7 @@ class _FieldTrouble(Exception):
 
 
 def _is_number(x: Any) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool) or _time_dict(x) is not None
+    return (isinstance(x, int | float) and not isinstance(x, bool)) or _time_dict(x) is not None
 
 
 def _time_dict(x: Any) -> float | None:
@@ -361,9 +361,7 @@ def parse_mapping(data: AbcMapping[str, Any], source: str = "<mapping>") -> Mapp
     return Mapping(rules, origin, source)
 
 
-def _field_rule(
-    name: str, spec: Any, our_unit: str, key: str, err: Any
-) -> FieldRule:
+def _field_rule(name: str, spec: Any, our_unit: str, key: str, err: Any) -> FieldRule:
     if isinstance(spec, str):
         spec = {"from": spec}
     if not isinstance(spec, dict):
@@ -390,7 +388,7 @@ def _field_rule(
         unit = spec["unit"]
         if not isinstance(unit, str):
             raise err(f"{key}.unit", "must be a string")
-        if our_unit in ("", ):
+        if our_unit in ("",):
             raise err(f"{key}.unit", f"field {name!r} has no unit")
         if our_unit == "km/h":
             if unit not in _KMH_UNITS:

@@ -1,0 +1,706 @@
+"""Cut a recording's message stream into episodes and derive their rows with the core.
+
+:class:`EpisodeCutter` consumes messages in log-time order (topics and fields of
+``scpipeline.schema``, after any mapping) and yields, per interaction, either an
+:class:`EpisodeRows` (rows for ``episodes``, ``samples``, ``decisions``, ``eeg_bandpower``) or
+a :class:`Quarantined` (an incomplete or unusable episode, with the reason). Memory is
+bounded: only the current episode's buffers and the EEG since the previous ``done`` are held.
+
+Per episode everything is computed by the core's own functions:
+
+- the crossing from ``/hv/geometry`` (``geometry.paper_crossing``; defaults if absent);
+- arc lengths by ``Paths.project`` (lateral offset > 1 m flags ``*_off_path``);
+- the logged states on the core's step grid (on-grid stamps are taken as they are, other
+  rates are linearly interpolated), then ``rollout.rollout(algorithm="log", hv_mode="log")``
+  from spawn, so the core finds switch-on, end, AEB and done itself;
+- outcomes by ``metrics.compute``; ``samples`` signals by ``rollout.visibility_now`` and the
+  crossing's distances; EEG stage band power by ``eeg.stage_band_power``.
+
+The per-step ``decision`` array of a log replay is filled from the logged ``/av/decision``
+(held between decision steps, ``aeb`` where the core's AEB check fires), so that
+``decision_switches`` counts the logged algorithm's decisions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from scpipeline import eeg as eeg_mod
+from scpipeline import tables
+from scpipeline.core import geometry, metrics
+from scpipeline.core import params as params_mod
+from scpipeline.core.params import ParamError, Params
+from scpipeline.core.rollout import (
+    DEC_AEB,
+    DEC_GO,
+    DEC_NONE,
+    DEC_YIELD,
+    Start,
+    Trajectory,
+    rollout,
+    visibility_now,
+)
+from scpipeline.ingest.readers import Message, Problem
+
+__all__ = [
+    "OFF_PATH_M",
+    "EpisodeCutter",
+    "EpisodeRows",
+    "Quarantined",
+    "episode_columns",
+]
+
+#: A lateral offset from the path above this (m) means the vehicle left its path.
+OFF_PATH_M = 1.0
+#: An episode is finalised once the stream is this far (s) past its ``done`` marker.
+_SETTLE_S = 0.5
+#: Stamps within this many steps of a grid point count as on the grid.
+_GRID_TOL = 1e-6
+_LINE_HZ = 50.0
+_EVENT_FIELDS = ("session_id", "subject_id", "episode_index", "algorithm", "speed_limit_kmh")
+_GEOMETRY_TO_PARAMS = {
+    "lane_width": "scenario.lane_width",
+    "hv_length": "scenario.hv_length",
+    "hv_width": "scenario.hv_width",
+    "av_length": "scenario.av_length",
+    "av_width": "scenario.av_width",
+    "cab_w": "cab.w",
+    "cab_w_e": "cab.w_e",
+    "cab_l_e": "cab.l_e",
+    "cab_h_e": "cab.h_e",
+    "cab_h_sm": "cab.h_sm",
+    "cab_h_fm": "cab.h_fm",
+    "cab_length": "cab.cab_length",
+}
+_STATE_FIELDS = ("x", "y", "speed", "accel")
+_CONTROL_FIELDS = ("throttle", "brake", "steering")
+_DECISION_CODES = {"go": DEC_GO, "yield": DEC_YIELD}
+
+
+def episode_columns() -> tuple[str, ...]:
+    """Columns of ``episodes``: keys, outcomes, then the two path flags."""
+    return (
+        *tables.EPISODE_KEYS,
+        *tables.OUTCOME_COLUMNS,
+        "hv_off_path",
+        "av_off_path",
+    )
+
+
+@dataclass
+class EpisodeRows:
+    """The rows one complete episode contributes to each table."""
+
+    episode_id: str
+    episode: dict[str, Any]
+    samples: dict[str, np.ndarray]
+    decisions: list[dict[str, Any]]
+    eeg: list[dict[str, Any]]
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Quarantined:
+    """An episode that cannot go into ``episodes``: where and why."""
+
+    location: str
+    reason: str
+
+
+@dataclass
+class _Episode:
+    """Buffers of the open episode."""
+
+    events: dict[str, tuple[float, dict[str, Any]]] = field(default_factory=dict)
+    hv: list[tuple[float, ...]] = field(default_factory=list)
+    ctrl: list[tuple[float, ...]] = field(default_factory=list)
+    av: list[tuple[float, ...]] = field(default_factory=list)
+    dec: list[dict[str, Any]] = field(default_factory=list)
+    baseline_start: float = 0.0
+    geometry: dict[str, Any] | None = None
+
+    @property
+    def info(self) -> dict[str, Any]:
+        return self.events["spawn"][1]
+
+    @property
+    def label(self) -> str:
+        info = self.info
+        try:
+            return f"{info['session_id']}/{int(info['episode_index']):02d}"
+        except (KeyError, TypeError, ValueError):
+            return f"episode at t={self.events['spawn'][0]:.2f} s"
+
+
+@dataclass
+class _Chunk:
+    t0: float
+    fs: float
+    channels: tuple[str, ...]
+    x: np.ndarray  # (n_channels, n)
+
+    @property
+    def t1(self) -> float:
+        return self.t0 + self.x.shape[1] / self.fs
+
+
+def _num(data: dict[str, Any], name: str) -> float:
+    v = data.get(name)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise _BadMessage(f"field {name!r} missing or not a number")
+    f = float(v)
+    if not math.isfinite(f):
+        raise _BadMessage(f"field {name!r} is not finite ({f})")
+    return f
+
+
+class _BadMessage(Exception):
+    pass
+
+
+class EpisodeCutter:
+    """Streaming cutter for one recording; see the module docstring.
+
+    ``source`` is written to the ``source`` column; ``name`` prefixes nothing (locations are
+    relative to the file). After :meth:`run` is exhausted, ``problems`` holds message-level
+    trouble (undecodable fields) and ``warnings`` non-fatal notes (e.g. missing geometry,
+    event-time mismatches).
+    """
+
+    def __init__(self, source: str, params: Params | None = None) -> None:
+        self.source = source
+        self.params = params or Params()
+        self.problems: list[Problem] = []
+        self.warnings: list[str] = []
+        self._trouble: dict[tuple[str, str], int] = {}
+        self._geometry: dict[str, Any] | None = None
+        self._geometry_warned = False
+        self._open: _Episode | None = None
+        self._pending: _Episode | None = None
+        self._tail_hv: deque[tuple[float, ...]] = deque(maxlen=4)
+        self._tail_ctrl: deque[tuple[float, ...]] = deque(maxlen=4)
+        self._eeg: list[_Chunk] = []
+        self._eeg_warned: set[str] = set()
+        self._last_done: float | None = None
+        self._first_stamp: float | None = None
+        self._last_stamp = 0.0
+
+    # ------------------------------------------------------------------ streaming
+
+    def run(self, messages: Iterable[Message]) -> Iterator[EpisodeRows | Quarantined]:
+        for msg in messages:
+            yield from self.feed(msg)
+        yield from self.finish()
+
+    def feed(self, msg: Message) -> Iterator[EpisodeRows | Quarantined]:
+        data = msg.data
+        stamp = data.get("stamp")
+        if isinstance(stamp, bool) or not isinstance(stamp, int | float):
+            t = msg.log_time_ns / 1e9
+        else:
+            t = float(stamp)
+        if self._first_stamp is None:
+            self._first_stamp = t
+        self._last_stamp = max(self._last_stamp, t)
+        if self._pending is not None and t > self._pending.events["done"][0] + _SETTLE_S:
+            yield self._finalise(self._pending)
+            self._pending = None
+        try:
+            topic = msg.topic
+            if topic == "/hv/state":
+                row = (t, *(_num(data, f) for f in _STATE_FIELDS))
+                (self._open.hv if self._open is not None else self._tail_hv).append(row)
+                if self._pending is not None:
+                    self._pending.hv.append(row)
+            elif topic == "/av/state":
+                row = (t, *(_num(data, f) for f in _STATE_FIELDS))
+                target = self._open or self._pending
+                if target is not None:
+                    target.av.append(row)
+            elif topic == "/hv/controls":
+                row = (t, *(_num(data, f) for f in _CONTROL_FIELDS))
+                (self._open.ctrl if self._open is not None else self._tail_ctrl).append(row)
+                if self._pending is not None:
+                    self._pending.ctrl.append(row)
+            elif topic == "/av/decision":
+                target = self._open or self._pending
+                if target is not None:
+                    target.dec.append({**data, "stamp": t})
+            elif topic == "/eeg":
+                self._add_eeg(t, data)
+            elif topic == "/episode/event":
+                yield from self._event(t, data)
+            elif topic == "/hv/geometry":
+                self._geometry = dict(data)
+        except _BadMessage as exc:
+            self._count(msg.topic, str(exc))
+
+    def finish(self) -> Iterator[EpisodeRows | Quarantined]:
+        if self._pending is not None:
+            yield self._finalise(self._pending)
+            self._pending = None
+        if self._open is not None:
+            ep, self._open = self._open, None
+            missing = [k for k in ("switch_on", "end", "done") if k not in ep.events]
+            yield Quarantined(
+                f"episode {ep.label} (t={ep.events['spawn'][0]:.2f} s)",
+                f"incomplete: the recording ends at t={self._last_stamp:.2f} s before its "
+                f"{'/'.join(repr(m) for m in missing)} marker",
+            )
+        for (topic, reason), n in sorted(self._trouble.items()):
+            self.problems.append(Problem(f"topic {topic} ({n} messages)", reason))
+        self._trouble.clear()
+
+    def _count(self, topic: str, reason: str) -> None:
+        key = (topic, reason)
+        self._trouble[key] = self._trouble.get(key, 0) + 1
+
+    def _add_eeg(self, t: float, data: dict[str, Any]) -> None:
+        fs = _num(data, "fs")
+        channels = data.get("channels")
+        samples = data.get("samples")
+        if not isinstance(channels, list) or not channels or not isinstance(samples, list):
+            raise _BadMessage("fields 'channels'/'samples' missing or not lists")
+        n_ch = len(channels)
+        if fs <= 0 or len(samples) % n_ch:
+            raise _BadMessage(f"{len(samples)} samples do not divide into {n_ch} channels")
+        try:
+            x = np.asarray(samples, dtype=np.float64).reshape(n_ch, -1)
+        except (TypeError, ValueError):
+            raise _BadMessage("samples are not numbers") from None
+        if x.shape[1] == 0:
+            return
+        self._eeg.append(_Chunk(t, fs, tuple(str(c) for c in channels), x))
+        if self._open is None and self._pending is None and len(self._eeg) > 1:
+            # Free driving: the chunks before the previous done are no one's baseline.
+            keep_from = self._last_done if self._last_done is not None else -math.inf
+            self._eeg = [c for c in self._eeg if c.t1 > keep_from]
+
+    def _event(self, t: float, data: dict[str, Any]) -> Iterator[EpisodeRows | Quarantined]:
+        kind = data.get("kind")
+        if kind == "spawn":
+            if self._pending is not None:
+                yield self._finalise(self._pending)
+                self._pending = None
+            if self._open is not None:
+                old = self._open
+                missing = [k for k in ("end", "done") if k not in old.events]
+                yield Quarantined(
+                    f"episode {old.label} (t={old.events['spawn'][0]:.2f} s)",
+                    f"incomplete: no {'/'.join(repr(m) for m in missing)} marker before the "
+                    f"next spawn at t={t:.2f} s",
+                )
+            ep = _Episode()
+            ep.events["spawn"] = (t, dict(data))
+            ep.hv.extend(self._tail_hv)
+            ep.ctrl.extend(self._tail_ctrl)
+            self._tail_hv.clear()
+            self._tail_ctrl.clear()
+            start = self._last_done if self._last_done is not None else self._first_stamp
+            ep.baseline_start = float(start if start is not None else t)
+            ep.geometry = self._geometry
+            self._open = ep
+        elif kind in ("switch_on", "end", "done"):
+            cur = self._open
+            if cur is None:
+                self.warnings.append(f"event {kind!r} at t={t:.2f} s outside any episode: ignored")
+                return
+            if kind in cur.events:
+                self.warnings.append(
+                    f"episode {cur.label}: second {kind!r} event at t={t:.2f} s ignored"
+                )
+                return
+            cur.events[kind] = (t, dict(data))
+            for name in _EVENT_FIELDS:
+                if name in data and name in cur.info and data[name] != cur.info[name]:
+                    self.warnings.append(
+                        f"episode {cur.label}: {kind!r} event has {name}={data[name]!r}, "
+                        f"spawn had {cur.info[name]!r}"
+                    )
+            if kind == "done":
+                self._open = None
+                self._pending = cur
+                self._last_done = t
+        else:
+            self._count("/episode/event", f"unknown event kind {kind!r}")
+
+    # ------------------------------------------------------------------ one episode
+
+    def _finalise(self, ep: _Episode) -> EpisodeRows | Quarantined:
+        where = f"episode {ep.label} (t={ep.events['spawn'][0]:.2f} s)"
+        if "end" not in ep.events:
+            return Quarantined(where, "incomplete: no 'end' marker before its 'done' marker")
+        try:
+            return self._derive(ep)
+        except _Unusable as exc:
+            return Quarantined(where, str(exc))
+        except (ValueError, ArithmeticError, IndexError, KeyError, TypeError) as exc:
+            text = " ".join(str(exc).split())[:200]
+            return Quarantined(where, f"cannot derive the episode: {type(exc).__name__} {text}")
+        finally:
+            self._trim_eeg(ep)
+
+    def _trim_eeg(self, ep: _Episode) -> None:
+        done = ep.events["done"][0]
+        self._eeg = [c for c in self._eeg if c.t1 > done]
+
+    def _episode_params(self, ep: _Episode, warnings: list[str]) -> Params:
+        geo = ep.geometry
+        if geo is None:
+            if not self._geometry_warned:
+                self._geometry_warned = True
+                self.warnings.append(
+                    "no /hv/geometry message: using the default lane width, vehicle and cab "
+                    "dimensions (ScenarioParams/CabParams defaults)"
+                )
+            return self.params
+        overrides: dict[str, Any] = {}
+        absent = []
+        for name, dotted in _GEOMETRY_TO_PARAMS.items():
+            v = geo.get(name)
+            if isinstance(v, int | float) and not isinstance(v, bool):
+                overrides[dotted] = float(v)
+            else:
+                absent.append(name)
+        if absent and not self._geometry_warned:
+            self._geometry_warned = True
+            self.warnings.append(
+                f"/hv/geometry lacks {', '.join(absent)}: using the defaults for them"
+            )
+        try:
+            return params_mod.replace(self.params, overrides)
+        except ParamError as exc:
+            raise _Unusable(f"invalid /hv/geometry: {exc}") from None
+
+    def _derive(self, ep: _Episode) -> EpisodeRows:
+        warnings: list[str] = []
+        info = ep.info
+        try:
+            session_id = str(info["session_id"])
+            subject_id = str(info["subject_id"])
+            index = int(info["episode_index"])
+            algorithm = str(info["algorithm"])
+            limit = float(info["speed_limit_kmh"])
+        except (KeyError, TypeError, ValueError):
+            raise _Unusable(
+                "the spawn event lacks session_id/subject_id/episode_index/algorithm/"
+                "speed_limit_kmh"
+            ) from None
+        episode_id = f"{session_id}/{index:02d}"
+        p = self._episode_params(ep, warnings)
+        dt = p.scenario.dt
+        crossing = geometry.paper_crossing(1, p.scenario)
+
+        t_spawn = ep.events["spawn"][0]
+        t_done_logged = ep.events["done"][0]
+        g = t_spawn / dt
+        t0 = round(g) * dt if abs(g - round(g)) < 1e-6 else t_spawn
+        hv = _prepare(ep.hv, t0 - 1.0, t_done_logged + dt, "/hv/state")
+        av = _prepare(ep.av, t0 - 1.0, t_done_logged + dt, "/av/state")
+        t_last = min(hv[-1, 0], av[-1, 0])
+        n = math.floor((t_last - t0) / dt + 1e-6) + 1
+        if n < 2:
+            raise _Unusable("fewer than two steps of /hv/state and /av/state after spawn")
+        t_grid = t0 + np.arange(n) * dt
+        hv_g, hv_ok = _on_grid(hv, t0, dt, n)
+        av_g, av_ok = _on_grid(av, t0, dt, n)
+        if not (hv_ok[0] and av_ok[0]):
+            raise _Unusable(
+                f"no /hv/state or /av/state at spawn (t={t_spawn:.2f} s): cannot start the replay"
+            )
+        hv_s, hv_lat = crossing.hv_path.project(hv_g[None, :, 0], hv_g[None, :, 1])
+        av_s, av_lat = crossing.av_path.project(av_g[None, :, 0], av_g[None, :, 1])
+        hv_off = bool(np.any(np.abs(hv_lat[0][hv_ok]) > OFF_PATH_M))
+        av_off = bool(np.any(np.abs(av_lat[0][av_ok]) > OFF_PATH_M))
+        if hv_off:
+            warnings.append(f"episode {episode_id}: the HV left its path (> {OFF_PATH_M} m)")
+        if av_off:
+            warnings.append(f"episode {episode_id}: the AV left its path (> {OFF_PATH_M} m)")
+
+        start = Start(
+            av_s=av_s[:, 0].copy(),
+            av_v=av_g[None, 0, 2].copy(),
+            av_a=av_g[None, 0, 3].copy(),
+            hv_s=hv_s[:, 0].copy(),
+            hv_v=hv_g[None, 0, 2].copy(),
+            hv_a=hv_g[None, 0, 3].copy(),
+            speed_limit_kmh=np.array([limit]),
+            switched_on=np.zeros(1, dtype=bool),
+        )
+        r = rollout(
+            crossing,
+            start,
+            algorithm="log",
+            hv_mode="log",
+            params=p,
+            hv_log=Trajectory(hv_s, hv_g[None, :, 2], hv_g[None, :, 3], hv_ok[None, :]),
+            av_log=Trajectory(av_s, av_g[None, :, 2], av_g[None, :, 3], av_ok[None, :]),
+        )
+        n_steps = r.n_steps
+        decisions = sorted(
+            (d for d in ep.dec if t0 - dt / 2 <= d["stamp"] <= t_grid[-1] + dt / 2),
+            key=lambda d: float(d["stamp"]),
+        )
+        held = np.full(n_steps, DEC_NONE, dtype=np.int8)
+        current = DEC_NONE
+        marks: dict[int, int] = {}
+        for d in decisions:
+            code = _DECISION_CODES.get(str(d.get("decision", "")))
+            if code is not None:
+                marks[round((float(d["stamp"]) - t0) / dt)] = code
+        for k in range(n_steps):
+            current = marks.get(k, current)
+            held[k] = current
+        decision = np.where(r.aeb[0], DEC_AEB, held).astype(np.int8)[None, :]
+        r = dataclasses.replace(r, decision=decision)
+        outcomes = metrics.compute(r, crossing, p, np.array([limit]))
+
+        k_switch, k_end, k_done = int(r.k_switch[0]), int(r.k_end[0]), int(r.k_done[0])
+        t_switch = t0 + k_switch * dt if k_switch >= 0 else None
+        t_end = t0 + k_end * dt if k_end >= 0 else None
+        t_done = t0 + k_done * dt
+        for kind, core_t in (("switch_on", t_switch), ("end", t_end)):
+            logged = ep.events.get(kind)
+            if core_t is None:
+                warnings.append(f"episode {episode_id}: the core finds no {kind!r}")
+            elif logged is not None and abs(logged[0] - core_t) > dt * (1 + 1e-6):
+                warnings.append(
+                    f"episode {episode_id}: logged {kind!r} at {logged[0]:.3f} s, the core "
+                    f"finds {core_t:.3f} s ({abs(logged[0] - core_t):.3f} s apart)"
+                )
+        if bool(r.log_exhausted[0]) and not bool(r.ended[0]):
+            warnings.append(f"episode {episode_id}: the log ends before the interaction ends")
+
+        values = outcomes.values
+        row: dict[str, Any] = {
+            "episode_id": episode_id,
+            "session_id": session_id,
+            "subject_id": subject_id,
+            "episode_index": index,
+            "algorithm": algorithm,
+            "speed_limit_kmh": limit,
+            "source": self.source,
+            "t_spawn_s": t_spawn,
+            "t_switch_on_s": t_switch,
+            "t_end_s": t_end,
+            "t_done_s": t_done,
+            "speed_bin": outcomes.speed_bin[0] or None,
+        }
+        for name in metrics.METRIC_NAMES:
+            ok = bool(outcomes.valid[name][0])
+            v = values[name][0]
+            row[name] = (v.item() if isinstance(v, np.generic) else v) if ok else None
+            row[f"{name}_valid"] = ok
+        row["hv_off_path"] = hv_off
+        row["av_off_path"] = av_off
+
+        # samples
+        valid = r.valid[0]
+        ks = np.flatnonzero(valid)
+        t_ref = t_switch if t_switch is not None else t0
+        f, _, hidden = visibility_now(crossing, r.av_s, r.hv_s, p)
+        ctrl = _controls(ep.ctrl, t_grid[:n_steps])
+        samples = {
+            "episode_id": np.full(ks.size, episode_id, dtype=object),
+            "k": ks.astype(np.int32),
+            "t_s": t0 + ks * dt - t_ref,
+            "av_x": av_g[ks, 0],
+            "av_y": av_g[ks, 1],
+            "av_speed": r.av_v[0, ks],
+            "av_accel": r.av_a[0, ks],
+            "hv_x": hv_g[ks, 0],
+            "hv_y": hv_g[ks, 1],
+            "hv_speed": r.hv_v[0, ks],
+            "hv_accel": r.hv_a[0, ks],
+            "av_dist": crossing.av_distance(r.av_s)[0, ks],
+            "hv_dist": crossing.hv_distance(r.hv_s)[0, ks],
+            "visibility": f[0, ks],
+            "in_blind_zone": hidden[0, ks].astype(bool),
+            "hv_throttle": ctrl[ks, 0],
+            "hv_brake": ctrl[ks, 1],
+            "hv_steering": ctrl[ks, 2],
+        }
+        dec_rows = [_decision_row(episode_id, d, t_ref) for d in decisions]
+        eeg_rows = self._eeg_rows(
+            ep, episode_id, subject_id, algorithm, t_spawn, t_switch, t_end, p, warnings
+        )
+        self.warnings.extend(warnings)
+        return EpisodeRows(episode_id, row, samples, dec_rows, eeg_rows, warnings)
+
+    def _eeg_rows(
+        self,
+        ep: _Episode,
+        episode_id: str,
+        subject_id: str,
+        algorithm: str,
+        t_spawn: float,
+        t_switch: float | None,
+        t_end: float | None,
+        p: Params,
+        warnings: list[str],
+    ) -> list[dict[str, Any]]:
+        if t_end is None:
+            return []
+        t_after = t_end + p.scenario.post_end_s
+        chunks = sorted(
+            (c for c in self._eeg if c.t1 > ep.baseline_start and c.t0 < t_after),
+            key=lambda c: c.t0,
+        )
+        if not chunks:
+            if "none" not in self._eeg_warned:
+                self._eeg_warned.add("none")
+                warnings.append(f"episode {episode_id}: no /eeg data: no EEG band power")
+            return []
+        first = chunks[0]
+        use = [first]
+        for c in chunks[1:]:
+            if c.fs != first.fs or c.channels != first.channels:
+                warnings.append(
+                    f"episode {episode_id}: EEG chunk at t={c.t0:.2f} s has another rate or "
+                    "channel set: left out"
+                )
+                continue
+            if c.t0 < use[-1].t1 - 0.5 / first.fs:
+                warnings.append(
+                    f"episode {episode_id}: EEG chunk at t={c.t0:.2f} s overlaps: left out"
+                )
+                continue
+            if c.t0 > use[-1].t1 + 1.5 / first.fs:
+                if c.t0 <= t_spawn:
+                    # A pause before this interaction's free driving (no EEG by protocol):
+                    # the baseline is the contiguous record after it.
+                    use = [c]
+                    continue
+                warnings.append(
+                    f"episode {episode_id}: EEG gap of {c.t0 - use[-1].t1:.2f} s at "
+                    f"t={use[-1].t1:.2f} s"
+                )
+            use.append(c)
+        first = use[0]
+        times = np.concatenate([c.t0 + np.arange(c.x.shape[1]) / c.fs for c in use])
+        x = np.concatenate([c.x for c in use], axis=1)
+        if not np.all(np.isfinite(x)):
+            warnings.append(f"episode {episode_id}: non-finite EEG samples: no EEG band power")
+            return []
+        stages: dict[str, tuple[float, float]] = {}
+        if t_switch is not None and t_switch > ep.baseline_start:
+            stages["Baseline"] = (ep.baseline_start, t_switch)
+        if t_end > t_spawn:
+            stages["Interaction"] = (t_spawn, t_end)
+        stages["After"] = (t_end, t_after)
+        rows = eeg_mod.stage_band_power(
+            times, x, first.fs, stages, list(first.channels), line_hz=_LINE_HZ
+        )
+        return [
+            {
+                "subject_id": subject_id,
+                "episode_id": episode_id,
+                "algorithm": algorithm,
+                "channel": rw["channel"],
+                "band": rw["band"],
+                "stage": rw["stage"],
+                "power": rw["power"] if rw["valid"] else None,
+                "n_segments": rw["n_segments"],
+                "n_rejected": rw["n_rejected"],
+                "valid": rw["valid"],
+            }
+            for rw in rows
+        ]
+
+
+class _Unusable(Exception):
+    """The episode cannot be derived (the message says why)."""
+
+
+def _prepare(rows: list[tuple[float, ...]], t_min: float, t_max: float, topic: str) -> np.ndarray:
+    """Rows in [t_min, t_max], sorted by stamp, one per stamp (the last wins)."""
+    arr = np.asarray([r for r in rows if t_min <= r[0] <= t_max], dtype=np.float64)
+    if arr.shape[0] < 2:
+        raise _Unusable(f"fewer than two {topic} messages in the episode")
+    arr = arr[np.argsort(arr[:, 0], kind="stable")]
+    keep = np.append(np.diff(arr[:, 0]) > 0, True)
+    return np.asarray(arr[keep])
+
+
+def _on_grid(arr: np.ndarray, t0: float, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Columns 1.. of ``arr`` at ``t0 + k dt``, k < n, and a validity mask.
+
+    Stamps on the grid are used as they are (no arithmetic on the values); otherwise the
+    values are interpolated linearly, and extrapolated by at most one sample interval.
+    """
+    t = arr[:, 0]
+    vals = arr[:, 1:]
+    idx = (t - t0) / dt
+    near = np.round(idx)
+    out = np.full((n, vals.shape[1]), np.nan)
+    if np.all(np.abs(idx - near) < _GRID_TOL):
+        k = near.astype(np.int64)
+        inside = (k >= 0) & (k < n)
+        out[k[inside]] = vals[inside]
+        ok = ~np.isnan(out[:, 0])
+        first = int(np.argmax(ok)) if ok.any() else n
+        last = n - 1 - int(np.argmax(ok[::-1])) if ok.any() else -1
+        if ok[first : last + 1].all():
+            valid = np.zeros(n, dtype=bool)
+            valid[first : last + 1] = True
+            return np.where(valid[:, None], out, 0.0), valid
+    grid = t0 + np.arange(n) * dt
+    step = float(np.median(np.diff(t))) if t.size > 1 else dt
+    valid = (grid >= t[0] - step) & (grid <= t[-1] + step)
+    for j in range(vals.shape[1]):
+        y = np.interp(grid, t, vals[:, j])
+        lo = grid < t[0]
+        hi = grid > t[-1]
+        if lo.any():
+            slope = (vals[1, j] - vals[0, j]) / (t[1] - t[0])
+            y[lo] = vals[0, j] + slope * (grid[lo] - t[0])
+        if hi.any():
+            slope = (vals[-1, j] - vals[-2, j]) / (t[-1] - t[-2])
+            y[hi] = vals[-1, j] + slope * (grid[hi] - t[-1])
+        out[:, j] = y
+    return np.where(valid[:, None], out, 0.0), valid
+
+
+def _controls(rows: list[tuple[float, ...]], grid: np.ndarray) -> np.ndarray:
+    """HV controls at the grid times (NaN where not logged)."""
+    n = grid.size
+    if len(rows) < 1:
+        return np.full((n, 3), np.nan)
+    arr = np.asarray(rows, dtype=np.float64)
+    arr = arr[np.argsort(arr[:, 0], kind="stable")]
+    keep = np.append(np.diff(arr[:, 0]) > 0, True)
+    arr = arr[keep]
+    if arr.shape[0] < 2:
+        return np.full((n, 3), np.nan)
+    vals, ok = _on_grid(arr, float(grid[0]), float(grid[1] - grid[0]) if n > 1 else 0.02, n)
+    return np.where(ok[:, None], vals, np.nan)
+
+
+def _float_or_none(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    return float(v)
+
+
+def _decision_row(episode_id: str, d: dict[str, Any], t_ref: float) -> dict[str, Any]:
+    row: dict[str, Any] = {
+        "episode_id": episode_id,
+        "t_s": float(d["stamp"]) - t_ref,
+        "decision": str(d.get("decision", "")),
+        "accel_cmd": _float_or_none(d.get("accel_cmd")),
+        "visibility": _float_or_none(d.get("visibility")),
+        "rule": str(d.get("rule", "") or ""),
+    }
+    for who in ("av", "hv"):
+        u = d.get(f"u_{who}")
+        ok = isinstance(u, list) and len(u) == 4
+        for i, cell in enumerate(("yy", "yn", "ny", "nn")):
+            row[f"u_{who}_{cell}"] = _float_or_none(u[i]) if ok and u is not None else None
+    return row

@@ -1,0 +1,721 @@
+"""``scpipe ingest``: recordings and questionnaire CSVs into the store (PIPELINE.md).
+
+:func:`ingest` expands the given paths (folders are walked, hidden entries skipped; a rosbag2
+folder is one source), detects each format from its content, cuts every study recording
+into episodes (:mod:`scpipeline.ingest.episodes`) and writes one store part per source:
+
+- part key ``log:<absolute path>`` (``ratings:<path>``, ``subjects:<path>`` for the CSVs);
+- manifest entry: path, sha256, size, format, rows per table, episodes, problems, warnings
+  and the hash of the configuration (mapping + parameters + ingest version);
+- an unchanged source (same sha256, same configuration) is not read again and reported as
+  ``unchanged``; a changed one replaces exactly its own rows (``Store.write_part``).
+
+Bad input never raises: each problem becomes one line ``file: location: reason`` in the
+summary and a ``quarantine`` row; complete episodes of a damaged file are kept. Files that are
+not study logs are reported as ``skipped`` with what they are (and nothing is written). The
+store's writer lock is held for the whole run; a second ingest fails fast with
+:class:`IngestLocked`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+from collections import Counter
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pandas as pd
+import polars as pl
+
+from scpipeline import tables
+from scpipeline.core.params import Params, to_dict
+from scpipeline.ingest import questionnaires
+from scpipeline.ingest.episodes import (
+    EpisodeCutter,
+    EpisodeRows,
+    Quarantined,
+    episode_columns,
+)
+from scpipeline.ingest.mapping import Mapping, identity, load_mapping
+from scpipeline.ingest.readers import NotALog, Problem, detect, open_log
+from scpipeline.store import Store, StoreError, StoreLocked
+
+__all__ = [
+    "INGEST_VERSION",
+    "FileReport",
+    "IngestError",
+    "IngestLocked",
+    "IngestSummary",
+    "ProgressEvent",
+    "expand_paths",
+    "ingest",
+]
+
+#: Bumped whenever ingest derives rows differently (part of the configuration hash).
+INGEST_VERSION = "1"
+_LOG_TABLES = ("episodes", "samples", "decisions", "eeg_bandpower", "quarantine")
+_HASH_BLOCK = 1 << 20
+
+Status = Literal["ingested", "unchanged", "skipped", "failed"]
+
+
+class IngestError(Exception):
+    """An ingest that cannot run at all (bad mapping file, store unusable or locked)."""
+
+
+class IngestLocked(IngestError):
+    """Another writer holds the store's lock."""
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    """``kind`` is ``start`` or ``end`` of one file; byte counts are for a progress bar."""
+
+    kind: Literal["start", "end"]
+    path: str
+    index: int  # 0-based among ``n_files``
+    n_files: int
+    bytes: int  # this file's size
+    bytes_done: int  # all files finished before this event (including this one at "end")
+    bytes_total: int
+    status: str | None = None  # at "end"
+
+
+@dataclass
+class FileReport:
+    path: str
+    kind: str  # log, ratings, subjects
+    status: Status
+    format: str | None = None
+    size: int = 0
+    episodes: int = 0
+    failed: int = 0
+    quarantined: int = 0
+    algorithms: dict[str, int] = field(default_factory=dict)
+    rows: dict[str, int] = field(default_factory=dict)
+    reason: str = ""  # why skipped / failed
+    problems: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass
+class IngestSummary:
+    store: str
+    dry_run: bool
+    files: list[FileReport] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # run-wide
+
+    @property
+    def episodes(self) -> int:
+        return sum(f.episodes for f in self.files)
+
+    @property
+    def failed_interactions(self) -> int:
+        return sum(f.failed for f in self.files)
+
+    @property
+    def quarantined(self) -> int:
+        return sum(f.quarantined for f in self.files)
+
+    @property
+    def per_algorithm(self) -> dict[str, int]:
+        c: Counter[str] = Counter()
+        for f in self.files:
+            c.update(f.algorithms)
+        return dict(sorted(c.items()))
+
+    @property
+    def problems(self) -> list[str]:
+        return [p for f in self.files for p in f.problems]
+
+    @property
+    def all_warnings(self) -> list[str]:
+        return self.warnings + [f"{f.path}: {w}" for f in self.files for w in f.warnings]
+
+    def count(self, status: Status) -> int:
+        return sum(f.status == status for f in self.files)
+
+    @property
+    def exit_code(self) -> int:
+        """0 when every file went in cleanly; 1 if anything was quarantined or failed."""
+        return 1 if (self.problems or self.quarantined or self.count("failed")) else 0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "store": self.store,
+            "dry_run": self.dry_run,
+            "exit_code": self.exit_code,
+            "episodes": self.episodes,
+            "failed_interactions": self.failed_interactions,
+            "quarantined": self.quarantined,
+            "per_algorithm": self.per_algorithm,
+            "status_counts": {
+                s: self.count(s) for s in ("ingested", "unchanged", "skipped", "failed")
+            },
+            "files": [dataclasses.asdict(f) for f in self.files],
+            "problems": self.problems,
+            "warnings": self.all_warnings,
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.as_dict(), indent=2, sort_keys=True, default=str)
+
+    def lines(self) -> list[str]:
+        """A human summary: one line per file, then problems and warnings."""
+        out = []
+        for f in self.files:
+            what = f"{f.status:9s} {f.path}"
+            if f.status in ("ingested", "unchanged") and f.kind == "log":
+                algos = ", ".join(f"{a} {n}" for a, n in sorted(f.algorithms.items()))
+                what += f": {f.episodes} episodes ({algos}), {f.failed} failed"
+                if f.quarantined:
+                    what += f", {f.quarantined} quarantined"
+            elif f.status in ("ingested", "unchanged"):
+                what += f": {sum(f.rows.values())} rows"
+                if f.quarantined:
+                    what += f", {f.quarantined} quarantined"
+            elif f.reason:
+                what += f": {f.reason}"
+            out.append(what)
+        out += self.problems
+        out += [f"warning: {w}" for w in self.all_warnings]
+        return out
+
+
+# ------------------------------------------------------------------------------ sources
+
+
+_SPLIT_RE = re.compile(r"^(.*)_[0-9]+\.(mcap|db3)$")
+
+
+def is_bag_dir(path: Path) -> bool:
+    """A rosbag2 bag folder: ``metadata.yaml``, or nothing but split storage files
+    ``<name>_<n>.mcap|db3`` of one ``<name>``.
+
+    ``readers.detect`` calls any folder holding ``.mcap``/``.db3`` files a ``ros2-dir``; a
+    folder of separate recordings (``S01-1.mcap``, ``S02-1.mcap``) is walked instead.
+    """
+    if not path.is_dir() or detect(path) != "ros2-dir":
+        return False
+    if (path / "metadata.yaml").is_file():
+        return True
+    entries = [q for q in path.iterdir() if not q.name.startswith(".")]
+    if not entries or not all(q.is_file() for q in entries):
+        return False
+    prefixes = {m.group(1) if (m := _SPLIT_RE.match(q.name)) else None for q in entries}
+    return None not in prefixes and len(prefixes) == 1
+
+
+def expand_paths(paths: Iterable[Path], exclude: Iterable[Path] = ()) -> list[Path]:
+    """Sources in order: files as given, folders walked (sorted, hidden entries skipped).
+
+    A folder that is a rosbag2 bag (:func:`is_bag_dir`) is one source.
+    Paths are made absolute and resolved; duplicates are dropped; ``exclude`` is left out.
+    """
+    skip = {Path(p).resolve() for p in exclude}
+    out: list[Path] = []
+    seen: set[Path] = set()
+
+    def add(p: Path) -> None:
+        rp = p.resolve()
+        if rp not in seen and rp not in skip:
+            seen.add(rp)
+            out.append(rp)
+
+    for raw in paths:
+        p = Path(raw)
+        if p.is_dir() and not is_bag_dir(p):
+            for root, dirs, files in os.walk(p):
+                rootp = Path(root)
+                dirs.sort()
+                keep = []
+                for d in dirs:
+                    if d.startswith("."):
+                        continue
+                    if is_bag_dir(rootp / d):
+                        add(rootp / d)
+                    else:
+                        keep.append(d)
+                dirs[:] = keep
+                for name in sorted(files):
+                    if not name.startswith("."):
+                        add(rootp / name)
+        else:
+            add(p)
+    return out
+
+
+def _sha256(path: Path) -> tuple[str, int]:
+    """Content hash and size; a folder hashes its files' relative names and contents."""
+    h = hashlib.sha256()
+    size = 0
+    files = sorted(q for q in path.rglob("*") if q.is_file()) if path.is_dir() else [path]
+    for q in files:
+        if path.is_dir():
+            h.update(str(q.relative_to(path)).encode("utf-8", "surrogateescape") + b"\0")
+        with q.open("rb") as f:
+            while block := f.read(_HASH_BLOCK):
+                h.update(block)
+                size += len(block)
+    return h.hexdigest(), size
+
+
+def _size(path: Path) -> int:
+    try:
+        if path.is_dir():
+            return sum(q.stat().st_size for q in path.rglob("*") if q.is_file())
+        return path.stat().st_size
+    except OSError:
+        return 0
+
+
+def _config_hash(mapping: Mapping, params: Params) -> str:
+    text = json.dumps(
+        {"version": INGEST_VERSION, "mapping": mapping.canonical, "params": to_dict(params)},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    if len(text) > 300:
+        text = text[:297] + "..."
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+# ------------------------------------------------------------------------------ frames
+
+
+def _episode_schema() -> dict[str, Any]:
+    s: dict[str, Any] = {
+        "episode_id": pl.String,
+        "session_id": pl.String,
+        "subject_id": pl.String,
+        "episode_index": pl.Int32,
+        "algorithm": pl.String,
+        "speed_limit_kmh": pl.Float64,
+        "source": pl.String,
+        "t_spawn_s": pl.Float64,
+        "t_switch_on_s": pl.Float64,
+        "t_end_s": pl.Float64,
+        "t_done_s": pl.Float64,
+        "speed_bin": pl.String,
+    }
+    for name in tables.OUTCOME_COLUMNS:
+        if name.endswith("_valid"):
+            s[name] = pl.Boolean
+        elif name == "leader":
+            s[name] = pl.String
+        elif name in ("full_stop", "aeb", "danger", "failed", "collision", "av_yielded"):
+            s[name] = pl.Boolean
+        elif name == "decision_switches":
+            s[name] = pl.Int64
+        else:
+            s[name] = pl.Float64
+    s["hv_off_path"] = pl.Boolean
+    s["av_off_path"] = pl.Boolean
+    assert tuple(s) == episode_columns()
+    return s
+
+
+_SAMPLE_SCHEMA: dict[str, Any] = {
+    c: (pl.String if c == "episode_id" else pl.Int32 if c == "k" else pl.Float64)
+    for c in tables.SAMPLE_COLUMNS
+}
+_SAMPLE_SCHEMA["in_blind_zone"] = pl.Boolean
+_DECISION_SCHEMA: dict[str, Any] = {
+    c: (pl.String if c in ("episode_id", "decision", "rule") else pl.Float64)
+    for c in tables.DECISION_COLUMNS
+}
+_EEG_SCHEMA: dict[str, Any] = {
+    "subject_id": pl.String,
+    "episode_id": pl.String,
+    "algorithm": pl.String,
+    "channel": pl.String,
+    "band": pl.String,
+    "stage": pl.String,
+    "power": pl.Float64,
+    "n_segments": pl.Int64,
+    "n_rejected": pl.Int64,
+    "valid": pl.Boolean,
+}
+_QUARANTINE_SCHEMA: dict[str, Any] = {c: pl.String for c in tables.QUARANTINE_COLUMNS}
+_RATING_SCHEMA: dict[str, Any] = {
+    c: (pl.String if c in ("subject_id", "episode_id") else pl.Int64) for c in tables.RATING_COLUMNS
+}
+_SUBJECT_SCHEMA: dict[str, Any] = {
+    c: (pl.String if c in ("subject_id", "group") else pl.Int64) for c in tables.SUBJECT_COLUMNS
+}
+
+
+def _frame(rows: list[dict[str, Any]], schema: dict[str, Any]) -> pl.DataFrame:
+    return pl.DataFrame({c: [r.get(c) for r in rows] for c in schema}, schema=schema, strict=False)
+
+
+def _sample_frame(parts: list[dict[str, np.ndarray]]) -> pl.DataFrame:
+    if not parts:
+        return pl.DataFrame(schema=_SAMPLE_SCHEMA)
+    cols = {c: np.concatenate([p[c] for p in parts]) for c in _SAMPLE_SCHEMA}
+    return pl.DataFrame(
+        {c: pl.Series(c, cols[c], dtype=t, strict=False) for c, t in _SAMPLE_SCHEMA.items()}
+    ).with_columns(pl.col(pl.Float64).fill_nan(None))
+
+
+# ------------------------------------------------------------------------------ ingest
+
+
+@dataclass
+class _Run:
+    store: Store | None
+    manifest: dict[str, Any]
+    summary: IngestSummary
+    mapping: Mapping
+    params: Params
+    config_hash: str
+    dry_run: bool
+    known_subjects: set[str] = field(default_factory=set)
+    known_episodes: dict[str, str] = field(default_factory=dict)  # episode_id -> source
+
+
+def ingest(
+    paths: Sequence[Path],
+    store_dir: Path,
+    *,
+    ratings: Path | None = None,
+    subjects: Path | None = None,
+    mapping: Path | None = None,
+    dry_run: bool = False,
+    params: Params | None = None,
+    progress: Callable[[ProgressEvent], None] | None = None,
+) -> IngestSummary:
+    """Ingest recordings (files or folders) and the questionnaire CSVs into ``store_dir``.
+
+    Raises :class:`IngestError` (or :class:`IngestLocked`) only when nothing can be ingested:
+    an invalid mapping file, an unusable store, or another writer holding the lock. Every
+    problem with the input itself is reported in the returned :class:`IngestSummary`.
+    ``dry_run`` reads and derives everything but writes nothing (the store is not created).
+    """
+    p = params or Params()
+    try:
+        mp = load_mapping(mapping) if mapping is not None else identity()
+    except ValueError as exc:
+        raise IngestError(f"invalid mapping file: {exc}") from None
+    store_dir = Path(store_dir).absolute()
+    summary = IngestSummary(str(store_dir), dry_run)
+    extra = [q for q in (ratings, subjects) if q is not None]
+    sources = expand_paths(paths, exclude=extra)
+    try:
+        if dry_run:
+            store = Store(store_dir) if (store_dir / "manifest.json").is_file() else None
+        else:
+            store = Store.create(store_dir)
+    except StoreError as exc:
+        raise IngestError(f"cannot open the store: {exc}") from None
+    run = _Run(
+        store,
+        store.manifest() if store is not None else {"parts": {}},
+        summary,
+        mp,
+        p,
+        _config_hash(mp, p),
+        dry_run,
+    )
+    if store is None:
+        return _ingest_all(run, sources, ratings, subjects, progress)
+    try:
+        with store.lock("ingest"):
+            run.manifest = store.manifest()
+            return _ingest_all(run, sources, ratings, subjects, progress)
+    except StoreLocked as exc:
+        raise IngestLocked(
+            f"{exc}; another ingest (or writer) is running on this store: wait for it to "
+            "finish and run again"
+        ) from None
+
+
+def _ingest_all(
+    run: _Run,
+    sources: list[Path],
+    ratings: Path | None,
+    subjects: Path | None,
+    progress: Callable[[ProgressEvent], None] | None,
+) -> IngestSummary:
+    _load_known(run)
+    csvs = [(q, kind) for q, kind in ((subjects, "subjects"), (ratings, "ratings")) if q]
+    all_files = [*sources, *(Path(q).absolute() for q, _ in csvs)]
+    sizes = [_size(q) for q in all_files]
+    total = sum(sizes)
+    done = 0
+    for i, src in enumerate(all_files):
+        if progress is not None:
+            progress(ProgressEvent("start", str(src), i, len(all_files), sizes[i], done, total))
+        if i < len(sources):
+            report = _ingest_log(run, src)
+        else:
+            report = _ingest_csv(run, src, csvs[i - len(sources)][1])
+        run.summary.files.append(report)
+        done += sizes[i]
+        if progress is not None:
+            progress(
+                ProgressEvent(
+                    "end", str(src), i, len(all_files), sizes[i], done, total, report.status
+                )
+            )
+    return run.summary
+
+
+def _load_known(run: _Run) -> None:
+    if run.store is None:
+        return
+    try:
+        eps = run.store.read("episodes")
+    except (StoreError, pl.exceptions.PolarsError):
+        return
+    if eps.height and {"episode_id", "subject_id", "source"} <= set(eps.columns):
+        for eid, sid, src in eps.select("episode_id", "subject_id", "source").iter_rows():
+            run.known_episodes[str(eid)] = str(src)
+            run.known_subjects.add(str(sid))
+
+
+def _entry_report(path: Path, kind: str, entry: dict[str, Any]) -> FileReport:
+    return FileReport(
+        path=str(path),
+        kind=kind,
+        status="unchanged",
+        format=entry.get("format"),
+        size=int(entry.get("size", 0)),
+        episodes=int(entry.get("episodes", 0)),
+        failed=int(entry.get("failed", 0)),
+        quarantined=int(entry.get("quarantined", 0)),
+        algorithms=dict(entry.get("algorithms", {})),
+        rows=dict(entry.get("rows", {})),
+        problems=list(entry.get("problems", [])),
+        warnings=list(entry.get("warnings", [])),
+    )
+
+
+def _strip_name(location: str, name: str) -> str:
+    prefix = f"{name}: "
+    return location[len(prefix) :] if location.startswith(prefix) else location
+
+
+def _ingest_log(run: _Run, path: Path) -> FileReport:
+    key = f"log:{path}"
+    report = FileReport(str(path), "log", "failed")
+    try:
+        if not path.exists():
+            report.reason = "no such file or directory"
+            report.problems.append(f"{path}: {report.reason}")
+            return report
+        sha, size = _sha256(path)
+        report.size = size
+        old = run.manifest["parts"].get(key)
+        if (
+            old is not None
+            and old.get("sha256") == sha
+            and old.get("config_hash") == run.config_hash
+        ):
+            return _entry_report(path, "log", old)
+        return _read_log(run, path, key, sha, size, report)
+    except OSError as exc:
+        report.status = "failed"
+        report.reason = f"cannot read: {exc.strerror or exc}"
+        report.problems.append(f"{path}: {report.reason}")
+        return report
+    except StoreError as exc:
+        report.status = "failed"
+        report.reason = f"cannot write to the store: {_one_line(exc)}"
+        report.problems.append(f"{path}: {report.reason}")
+        return report
+    except Exception as exc:  # never a traceback for one bad file: record and go on
+        report.status = "failed"
+        report.reason = f"unexpected error: {_one_line(exc)}"
+        report.problems.append(f"{path}: {report.reason}")
+        return report
+
+
+def _skip(run: _Run, key: str, report: FileReport, reason: str) -> FileReport:
+    report.status = "skipped"
+    report.reason = reason
+    if key in run.manifest["parts"] and run.store is not None and not run.dry_run:
+        # The path held a study log before; it no longer does: its rows go.
+        run.store.remove_part(key)
+        run.manifest["parts"].pop(key)
+        report.warnings.append("was a study log before: its old rows were removed")
+    return report
+
+
+def _read_log(
+    run: _Run, path: Path, key: str, sha: str, size: int, report: FileReport
+) -> FileReport:
+    try:
+        log = open_log(path)
+    except NotALog as exc:
+        return _skip(run, key, report, f"not a log: {exc.kind} ({exc.reason})")
+    with log:
+        report.format = log.format
+        topics = log.topics()
+        sources = run.mapping.source_topics()
+        event_src = run.mapping.source_for("/episode/event") or "/episode/event"
+        if event_src not in topics:
+            found = ", ".join(sorted(topics)) or "none"
+            what = "/episode/event topic"
+            if event_src != "/episode/event":
+                what += f" (mapped from {event_src})"
+            return _skip(run, key, report, f"not a study log: no {what}; topics found: {found}")
+        mapper = run.mapping.mapper()
+        cutter = EpisodeCutter(str(path), run.params)
+
+        def stream() -> Iterable[Any]:
+            for msg in log.messages(set(sources) & set(topics)):
+                yield from mapper.apply(msg)
+
+        good: list[EpisodeRows] = []
+        bad: list[Quarantined] = []
+        for item in cutter.run(stream()):
+            if isinstance(item, EpisodeRows):
+                good.append(item)
+            else:
+                bad.append(item)
+        problems: list[Problem] = [
+            Problem(_strip_name(pr.location, path.name), pr.reason) for pr in log.problems
+        ]
+        problems += [
+            Problem(f"topic {t} ({n} messages)", r) for (t, r), n in mapper.trouble.items()
+        ]
+        problems += cutter.problems
+    # duplicate episode ids (within the file, or from another source in the store)
+    seen: dict[str, int] = {}
+    kept: list[EpisodeRows] = []
+    for ep in good:
+        if ep.episode_id in seen:
+            bad.append(
+                Quarantined(f"episode {ep.episode_id}", "duplicate episode id in this recording")
+            )
+            continue
+        seen[ep.episode_id] = 1
+        other = run.known_episodes.get(ep.episode_id)
+        if other is not None and other != str(path):
+            report.warnings.append(f"episode {ep.episode_id} is also in the store from {other}")
+        kept.append(ep)
+    quarantine = [
+        {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
+    ] + [{"source": str(path), "location": q.location, "reason": q.reason} for q in bad]
+    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+    report.warnings += cutter.warnings
+    report.quarantined = len(quarantine)
+    report.episodes = len(kept)
+    report.failed = sum(bool(ep.episode["failed"]) for ep in kept)
+    report.algorithms = dict(sorted(Counter(str(ep.episode["algorithm"]) for ep in kept).items()))
+    frames = {
+        "episodes": _frame([ep.episode for ep in kept], _episode_schema()),
+        "samples": _sample_frame([ep.samples for ep in kept]),
+        "decisions": _frame([d for ep in kept for d in ep.decisions], _DECISION_SCHEMA),
+        "eeg_bandpower": _frame([r for ep in kept for r in ep.eeg], _EEG_SCHEMA),
+        "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA),
+    }
+    report.rows = {t: df.height for t, df in frames.items() if df.height}
+    entry = {
+        "kind": "log",
+        "path": str(path),
+        "sha256": sha,
+        "size": size,
+        "format": report.format,
+        "config_hash": run.config_hash,
+        "episodes": report.episodes,
+        "failed": report.failed,
+        "quarantined": report.quarantined,
+        "algorithms": report.algorithms,
+        "problems": report.problems,
+        "warnings": report.warnings,
+    }
+    if run.store is not None and not run.dry_run:
+        run.store.write_part(key, frames, entry)
+    for ep in kept:
+        run.known_episodes[ep.episode_id] = str(path)
+        run.known_subjects.add(str(ep.episode["subject_id"]))
+    report.status = "ingested"
+    return report
+
+
+def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
+    key = f"{kind}:{path}"
+    report = FileReport(str(path), kind, "failed", format="csv")
+    try:
+        if not path.is_file():
+            report.reason = "no such file"
+            report.problems.append(f"{path}: {report.reason}")
+            return report
+        sha, size = _sha256(path)
+        report.size = size
+        if kind == "ratings":
+            known_s = sorted(run.known_subjects) if run.known_subjects else None
+            known_e = sorted(run.known_episodes) if run.known_episodes else None
+            if known_e is None:
+                report.warnings.append(
+                    "no episodes in the store: subjects and episodes of the ratings not checked"
+                )
+            df, csv_problems = questionnaires.read_ratings(
+                path, known_subjects=known_s, known_episodes=known_e
+            )
+            known_hash = hashlib.sha256(json.dumps([known_s, known_e]).encode()).hexdigest()
+            frame = _csv_frame(df, _RATING_SCHEMA)
+        else:
+            df, csv_problems = questionnaires.read_subjects(path)
+            known_hash = ""
+            frame = _csv_frame(df, _SUBJECT_SCHEMA)
+        quarantine = []
+        for cp in csv_problems:
+            loc = []
+            if cp.row is not None:
+                loc.append(f"row {cp.row}")
+            if cp.column is not None:
+                loc.append(f"column {cp.column}")
+            location = ", ".join(loc) or "file"
+            quarantine.append({"source": str(path), "location": location, "reason": cp.reason})
+        report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+        report.quarantined = len(quarantine)
+        frames = {kind: frame, "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA)}
+        report.rows = {t: df.height for t, df in frames.items() if df.height}
+        entry = {
+            "kind": kind,
+            "path": str(path),
+            "sha256": sha,
+            "size": size,
+            "format": "csv",
+            "config_hash": run.config_hash,
+            "known_hash": known_hash,
+            "quarantined": report.quarantined,
+            "problems": report.problems,
+            "warnings": report.warnings,
+        }
+        old = run.manifest["parts"].get(key)
+        unchanged = old is not None and all(old.get(k) == v for k, v in entry.items())
+        if run.store is not None and not run.dry_run and not unchanged:
+            run.store.write_part(key, frames, entry)
+        if kind == "subjects":
+            run.known_subjects.update(str(s) for s in frame["subject_id"].to_list())
+        report.status = "unchanged" if unchanged else "ingested"
+        return report
+    except Exception as exc:  # never a traceback for one bad file: record and go on
+        report.status = "failed"
+        report.reason = f"unexpected error: {_one_line(exc)}"
+        report.problems.append(f"{path}: {report.reason}")
+        return report
+
+
+def _csv_frame(df: pd.DataFrame, schema: dict[str, Any]) -> pl.DataFrame:
+    rows = [
+        {c: (None if pd.isna(v) else v) for c, v in rec.items()}
+        for rec in df.reindex(columns=list(schema)).to_dict("records")
+    ]
+    return _frame(rows, schema)

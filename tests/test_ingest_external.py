@@ -1,0 +1,62 @@
+"""Ingest over every file and bag folder of /work/shared/data/external (none is a study log).
+
+No exception may escape; each file is reported (skipped: not a log / not a study log with the
+topics found, or failed with a one-line reason); nothing is written for them; the store stays
+valid.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+from scpipeline.ingest.pipeline import expand_paths, ingest
+from scpipeline.ingest.readers import detect
+from scpipeline.store import Store
+
+EXTERNAL = Path(os.environ.get("SCPIPE_EXTERNAL_DATA", "/work/shared/data/external"))
+
+pytestmark = pytest.mark.skipif(
+    not EXTERNAL.is_dir(), reason=f"external test data not present at {EXTERNAL}"
+)
+
+
+def test_expansion_finds_every_file_and_bag() -> None:
+    sources = expand_paths([EXTERNAL])
+    assert sources
+    bags = [s for s in sources if s.is_dir()]
+    # the rosbag2 folders are single sources, their storage files are not listed again
+    assert all(detect(b) == "ros2-dir" for b in bags)
+    for b in bags:
+        assert not any(s.parent == b for s in sources)
+    files = {p.resolve() for p in EXTERNAL.rglob("*") if p.is_file() and not p.name.startswith(".")}
+    covered = {s for s in sources if s.is_file()} | {
+        f for f in files if any(b in f.parents for b in bags)
+    }
+    assert covered == files
+    # a folder of separate recordings is walked, not taken for a split bag
+    names = {s.name for s in sources}
+    assert {"out.bag", "test_sample_0_6.mcap", "rosbag2_test", "reindex_multiple_files"} <= names
+
+
+def test_external_files_are_reported_not_ingested(tmp_path: Path) -> None:
+    root = tmp_path / "store"
+    summary = ingest([EXTERNAL], root)
+    assert summary.files
+    for f in summary.files:
+        assert f.status in ("skipped", "failed"), (f.path, f.status)
+        assert f.reason
+        if f.status == "skipped" and f.reason.startswith("not a study log"):
+            assert "no /episode/event topic; topics found: " in f.reason
+        if f.status == "failed":
+            assert all(p.startswith(f"{f.path}: ") for p in f.problems)
+    assert summary.episodes == 0
+    store = Store(root)
+    assert store.parts() == {}
+    assert store.tables() == []
+    assert sorted(p.name for p in root.iterdir()) == [".lock", "manifest.json"]
+    print()
+    for line in summary.lines():
+        print(line)
