@@ -18,7 +18,7 @@ $(STAMP): requirements.lock pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/scpipe sim --compare --speed-kmh 50 --seed 1 --plot $(DEMO_OUT)/fig11.png
+	$(BIN)/scpipe demo --out $(DEMO_OUT)
 
 lint: $(STAMP)
 	$(BIN)/ruff check scpipeline tests benchmarks

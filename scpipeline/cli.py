@@ -179,6 +179,52 @@ def _parse_shard(text: str) -> tuple[int, int]:
 
 
 @app.command()
+def ingest(
+    paths: Annotated[list[Path], typer.Argument(help="Log files or folders (walked).")],
+    store: StoreOpt,
+    ratings: Annotated[Path | None, typer.Option(help="Questionnaire ratings CSV.")] = None,
+    subjects: Annotated[Path | None, typer.Option(help="Subjects (self-assessment) CSV.")] = None,
+    mapping: Annotated[
+        Path | None, typer.Option(help="TOML mapping of a lab's own topic/field names.")
+    ] = None,
+    dry_run: Annotated[
+        bool, typer.Option("--dry-run", help="Read and check everything; write nothing.")
+    ] = False,
+    params: ParamsOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+) -> None:
+    """Read logged episodes (MCAP, ROS 1/2 bags) and questionnaires into the store."""
+    from scpipeline.ingest.pipeline import IngestError, ProgressEvent
+    from scpipeline.ingest.pipeline import ingest as run_ingest
+
+    p = load_params(params)
+    bar = _Bar("ingest")
+
+    def progress(ev: ProgressEvent) -> None:
+        if not json_out and ev.kind == "end":
+            bar("files", ev.index + 1, ev.n_files)
+
+    try:
+        summary = run_ingest(
+            paths,
+            store,
+            ratings=ratings,
+            subjects=subjects,
+            mapping=mapping,
+            dry_run=dry_run,
+            params=p,
+            progress=progress,
+        )
+    except IngestError as err:
+        fail(str(err))
+    if json_out:
+        typer.echo(summary.to_json())
+    else:
+        typer.echo("\n".join(summary.lines()))
+    raise typer.Exit(summary.exit_code)
+
+
+@app.command()
 def replay(
     store: StoreOpt,
     algorithms: Annotated[str, typer.Option(help="Comma-separated: sc,nosc,rss.")] = "sc,nosc,rss",
@@ -256,6 +302,75 @@ def whatif(
         typer.echo(f"figure: {plot}")
 
 
+@app.command()
+def report(
+    store: StoreOpt,
+    out: Annotated[Path, typer.Option(help="Output folder, e.g. reports/NAME.")],
+    case: Annotated[
+        list[str] | None, typer.Option(help="Episode id for Fig. 11 (repeat; default: automatic).")
+    ] = None,
+    params: ParamsOpt = None,
+) -> None:
+    """Build the paper's tables, figures and statistics from the store (index.html ...)."""
+    from scpipeline.report.build import build_report
+    from scpipeline.store import StoreError
+
+    p = load_params(params)
+    if not store.is_dir():
+        fail(f"no store at {store}")
+    try:
+        result = build_report(store, out, cases=case or None, params=p, progress=_echo_err)
+    except StoreError as err:
+        fail(str(err))
+    for what in result.missing:
+        typer.echo(f"missing: {what}")
+    for err in result.errors:
+        typer.echo(f"section failed: {err}", err=True)
+    typer.echo(f"report: {result.index_html}")
+    if result.errors:
+        raise typer.Exit(1)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option(help="Output folder (study/, store/, report/).")] = Path(
+        "demo-out"
+    ),
+    subjects: Annotated[int, typer.Option(help="Number of subjects.")] = 24,
+    seed: Annotated[int, typer.Option(help="Seed of the synthetic study.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    params: ParamsOpt = None,
+) -> None:
+    """The whole pipeline on a synthetic study: simulate -> ingest -> replay -> report."""
+    from scpipeline.demo import run_demo
+
+    p = load_params(params)
+    try:
+        res = run_demo(
+            out,
+            subjects=subjects,
+            seed=seed,
+            workers=workers,
+            params=p,
+            say=typer.echo,
+            progress=_Bar("demo"),
+        )
+    except FileExistsError as err:
+        fail(str(err))
+    for line in res.problems:
+        typer.echo(f"problem: {line}", err=True)
+    times = ", ".join(f"{k} {v:.0f} s" for k, v in res.seconds.items())
+    typer.echo(f"{res.episodes} episodes, {res.replays} replays ({times})")
+    typer.echo(f"largest self-replay deviation: {res.fidelity_max_m:.3g} m")
+    typer.echo(f"report: {res.index_html.resolve()}")
+    if res.problems:
+        raise typer.Exit(1)
+
+
+def _echo_err(message: str) -> None:
+    typer.echo(message, err=True)
+
+
 def _print_whatif(answer: dict[str, Any]) -> None:
     from scpipeline.replay.whatif import SHOWN as KEYS
 
@@ -273,7 +388,7 @@ def _print_whatif(answer: dict[str, Any]) -> None:
 
 def _print_transitions(answer: dict[str, Any]) -> None:
     typer.echo(f"{answer['n_episodes']} episodes where {answer['where']}")
-    rows = answer["transitions"]
+    rows = [r for r in answer["transitions"] if r.get("n")]  # the transitions that occur
     if rows:
         keys = list(rows[0])
         typer.echo("  ".join(k.rjust(12) for k in keys))
@@ -309,6 +424,8 @@ def _cell(v: Any) -> str:
     if isinstance(v, bool):
         return "yes" if v else "no"
     if isinstance(v, float):
+        if math.isnan(v):
+            return "-"
         return f"{v:.2f}" if math.isfinite(v) else ("inf" if v > 0 else "-inf")
     return str(v)
 
