@@ -367,6 +367,78 @@ def demo(
         raise typer.Exit(1)
 
 
+@app.command()
+def calibrate(
+    samples: Annotated[int, typer.Option(help="Sampled scenarios per candidate.")] = 2000,
+    seed: Annotated[int, typer.Option(help="Seed of scenarios and candidates.")] = 0,
+    out: Annotated[Path, typer.Option(help="Parameter file to write (TOML).")] = Path(
+        "params.toml"
+    ),
+    candidates: Annotated[int, typer.Option(help="Candidates of the random search.")] = 32,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    plot: Annotated[
+        Path | None, typer.Option(help="Pareto plot PNG (default: next to --out).")
+    ] = None,
+    params: ParamsOpt = None,
+) -> None:
+    """Calibrate the SC weights by randomly sampled simulations (Pareto front, chosen set)."""
+    from scpipeline import calibrate as C
+
+    if samples < 1 or candidates < 1:
+        fail("--samples and --candidates must be at least 1")
+    base = load_params(params)
+    result = C.calibrate(
+        samples=samples,
+        seed=seed,
+        candidates=candidates,
+        base=base,
+        workers=workers,
+        progress=_Bar("calibrate"),
+        out=out,
+    )
+    png = plot or out.with_suffix(".pareto.png")
+    C.plot_pareto(result, png)
+    typer.echo(result.table.to_string(index=False))
+    typer.echo(f"Pareto front: {len(result.front)} of {len(result.scores)} candidates")
+    typer.echo(f"chosen candidate {result.chosen}: written to {out}; plot {png}")
+
+
+@app.command()
+def sensitivity(
+    specs: Annotated[
+        list[str], typer.Argument(help="PARAM=LOW:HIGH[:STEPS], e.g. visibility.p_min=0.1:0.9")
+    ],
+    samples: Annotated[int, typer.Option(help="Sampled scenarios per value.")] = 500,
+    seed: Annotated[int, typer.Option(help="Seed of the scenarios.")] = 0,
+    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    plot: Annotated[Path | None, typer.Option(help="Plot PNG.")] = None,
+    csv: Annotated[Path | None, typer.Option(help="Write the table as CSV.")] = None,
+    params: ParamsOpt = None,
+) -> None:
+    """Outcome rates per algorithm across parameter ranges (a table and a plot)."""
+    from scpipeline import calibrate as C
+    from scpipeline.core.params import ParamError
+
+    base = load_params(params)
+    try:
+        df = C.sensitivity(
+            specs,
+            samples=samples,
+            seed=seed,
+            base=base,
+            workers=workers,
+            progress=_Bar("sensitivity"),
+        )
+    except (C.SpecError, ParamError) as err:
+        fail(str(err))
+    typer.echo(df.to_string(index=False))
+    if csv is not None:
+        df.to_csv(csv, index=False, lineterminator="\n")
+    if plot is not None:
+        C.plot_sensitivity(df, plot)
+        typer.echo(f"plot: {plot}")
+
+
 def _echo_err(message: str) -> None:
     typer.echo(message, err=True)
 
