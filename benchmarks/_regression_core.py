@@ -37,9 +37,7 @@ def _paper_inputs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return speeds, limits
 
 
-def _curved_case(
-    n: int, p: P.Params, seed: int
-) -> tuple[geometry.Crossing, R.Start, np.ndarray]:
+def _curved_case(n: int, p: P.Params, seed: int) -> tuple[geometry.Crossing, R.Start, np.ndarray]:
     """A 60-degree crossing with a curved (multi-segment) AV path and mixed start states."""
     ang = np.radians(np.linspace(0.0, 30.0, 25))
     arc = np.stack([60.0 * np.sin(ang), -150.0 + 60.0 * (1 - np.cos(ang))], axis=1)
@@ -173,9 +171,7 @@ def main() -> int:
             bad.append(f"{key}: shape/dtype {a.shape}/{a.dtype} vs {b.shape}/{b.dtype}")
             continue
         same = (
-            np.array_equal(a, b, equal_nan=True)
-            if a.dtype.kind in "fc"
-            else np.array_equal(a, b)
+            np.array_equal(a, b, equal_nan=True) if a.dtype.kind in "fc" else np.array_equal(a, b)
         )
         if not same:
             bad.append(f"{key}: values differ")

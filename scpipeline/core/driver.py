@@ -73,12 +73,20 @@ class EpisodeNoise:
     which other episodes share its batch.
     """
 
+    #: Steps per slab: the draws are read step by step, so each slab of ``SLAB`` steps is
+    #: copied once into step-major (SLAB, n) rows (a column of the (n, block) draws is a
+    #: 4 kB-strided gather; a slab reads each episode's 128 contiguous bytes once).
+    SLAB = 16
+
     def __init__(self, seeds: np.ndarray, block: int = 512) -> None:
         self._rngs = [np.random.default_rng(int(s)) for s in np.asarray(seeds)]
         self._block = block
         self._normals = np.empty((len(self._rngs), 0))
         self._uniforms = np.empty((len(self._rngs), 0))
         self._start = 0
+        self._slab_start = -1
+        self._slab_normals = np.empty((0, len(self._rngs)))
+        self._slab_uniforms = np.empty((0, len(self._rngs)))
 
     def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Normals and uniforms for step ``k`` (steps are requested in increasing order)."""
@@ -92,7 +100,15 @@ class EpisodeNoise:
                 self._normals[i] = rng.standard_normal(self._block)
                 self._uniforms[i] = rng.random(self._block)
             off = 0
-        return self._normals[:, off], self._uniforms[:, off]
+            self._slab_start = -1
+        row = off - self._slab_start
+        if self._slab_start < 0 or not 0 <= row < self._slab_normals.shape[0]:
+            self._slab_start = off
+            hi = min(off + self.SLAB, self._block)
+            self._slab_normals = np.ascontiguousarray(self._normals[:, off:hi].T)
+            self._slab_uniforms = np.ascontiguousarray(self._uniforms[:, off:hi].T)
+            row = 0
+        return self._slab_normals[row], self._slab_uniforms[row]
 
 
 @dataclass(frozen=True)
@@ -135,6 +151,29 @@ def ou_update(noise: np.ndarray, normal: np.ndarray, dt: float, driver: DriverPa
     return noise * decay + driver.noise_sigma * np.sqrt(1 - decay * decay) * normal
 
 
+def _gap_decision(
+    hv_dist: np.ndarray,
+    hv_speed: np.ndarray,
+    av_dist: np.ndarray,
+    av_speed: np.ndarray,
+    av_accel_perceived: np.ndarray,
+    g_crit: np.ndarray,
+    g_0: np.ndarray,
+    driver: DriverParams,
+) -> np.ndarray:
+    """The result of one evaluation, GO or YIELD (int8), per driver."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hv = np.where(hv_dist <= 0, 0.0, np.where(hv_speed > 1e-6, hv_dist / hv_speed, np.inf))
+        t_av = np.where(av_dist <= 0, 0.0, np.where(av_speed > 1e-6, av_dist / av_speed, np.inf))
+    gap = np.where(np.isinf(t_av), np.inf, np.where(np.isinf(t_hv), -np.inf, t_av - t_hv))
+    cannot_stop = hv_speed**2 / (2 * driver.comfortable_decel) > hv_dist
+    sees_yield = av_accel_perceived <= driver.seen_yield_accel
+    go = cannot_stop | sees_yield | (gap >= g_crit)
+    yld = ~go & (gap <= -g_crit)
+    contested_go = ~go & ~yld & (gap > g_0)
+    return np.where(go | contested_go, GO, YIELD).astype(np.int8)
+
+
 def step(
     mem: DriverMemory,
     t: float,
@@ -171,25 +210,35 @@ def step(
         next_eval = np.where(newly, t + traits.rho, next_eval)
 
     evaluate = aware & (t >= next_eval - 1e-9)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_hv = np.where(hv_dist <= 0, 0.0, np.where(hv_speed > 1e-6, hv_dist / hv_speed, np.inf))
-        t_av = np.where(av_dist <= 0, 0.0, np.where(av_speed > 1e-6, av_dist / av_speed, np.inf))
-    gap = np.where(np.isinf(t_av), np.inf, np.where(np.isinf(t_hv), -np.inf, t_av - t_hv))
-    cannot_stop = hv_speed**2 / (2 * driver.comfortable_decel) > hv_dist
-    sees_yield = av_accel_perceived <= driver.seen_yield_accel
-    go = cannot_stop | sees_yield | (gap >= traits.g_crit)
-    yld = ~go & (gap <= -traits.g_crit)
-    contested_go = ~go & ~yld & (gap > traits.g_0)
-    result = np.where(go | contested_go, GO, YIELD).astype(np.int8)
-
-    same = result == mem.pending
-    count = np.where(evaluate, np.where(same, mem.pending_count + 1, 1), mem.pending_count)
-    pending = np.where(evaluate, result, mem.pending)
-    first = evaluate & ~mem.decided
-    change = evaluate & mem.decided & (result != mem.decision) & (count >= driver.confirmations)
-    decision = np.where(first | change, result, mem.decision).astype(np.int8)
+    # Only the drivers that evaluate at this step (a few per cent: every reevaluate_s
+    # each) need the gap-acceptance result: it is computed on that sub-batch only, with
+    # the same element-wise arithmetic, and scattered into copies of the memory.
+    count, pending, decision = mem.pending_count, mem.pending, mem.decision
+    ev = np.flatnonzero(evaluate)
+    if ev.size:
+        result = _gap_decision(
+            hv_dist[ev],
+            hv_speed[ev],
+            av_dist[ev],
+            av_speed[ev],
+            av_accel_perceived[ev],
+            traits.g_crit[ev],
+            traits.g_0[ev],
+            driver,
+        )
+        same = result == mem.pending[ev]
+        count = count.copy()
+        count[ev] = np.where(same, mem.pending_count[ev] + 1, 1)
+        pending = pending.copy()
+        pending[ev] = result
+        decided_ev = mem.decided[ev]
+        first = ~decided_ev
+        change = decided_ev & (result != mem.decision[ev]) & (count[ev] >= driver.confirmations)
+        decision = decision.copy()
+        decision[ev[first | change]] = result[first | change]
+        next_eval = next_eval.copy()
+        next_eval[ev] = next_eval[ev] + driver.reevaluate_s
     decided = mem.decided | evaluate
-    next_eval = np.where(evaluate, next_eval + driver.reevaluate_s, next_eval)
     # Inside the conflict area, or once the AV has cleared it, the question is settled.
     decision = np.where((hv_dist <= 0) | av_cleared, GO, decision).astype(np.int8)
 

@@ -189,6 +189,56 @@ def _remaining(dist: np.ndarray, conflict: np.ndarray, length: np.ndarray) -> np
     return np.maximum(conflict + length + np.minimum(dist, 0.0), 0.0)
 
 
+@dataclass(frozen=True)
+class _Motion:
+    """:func:`arrival_time` of one vehicle under one (scalar) acceleration, with the
+    phase-1 quantities that :func:`predicted_travel` recomputes from the same formulas."""
+
+    t: np.ndarray
+    v_arr: np.ndarray
+    t1: np.ndarray
+    v1: np.ndarray
+
+
+def _motion(
+    dist: np.ndarray, v: np.ndarray, a: float, horizon: float, v_max: np.ndarray
+) -> _Motion:
+    """:func:`arrival_time` for a scalar ``a``, operation for operation the same arithmetic
+    (the branches on the sign of ``a`` are taken in Python instead of by np.where over all
+    elements, which gives the same values)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if a > 0:
+            t_bound = (v_max - v) / a
+        elif a < 0:
+            t_bound = v / (-a)
+        else:
+            t_bound = np.full(np.broadcast(dist, v).shape, np.inf)
+        t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
+        d1 = v * t1 + 0.5 * a * t1 * t1
+        v1 = np.maximum(v + a * t1, 0.0)
+        disc = np.maximum(v * v + 2 * a * dist, 0.0)
+        den = v + np.sqrt(disc)
+        t_in = 2 * dist / np.where(den > 0, den, 1.0)
+        moving = v1 > STOPPED
+        t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
+    t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
+    inside = dist <= 0
+    t = np.where(inside, 0.0, t)
+    if a <= 0:
+        t = np.where((dist > 0) & (v <= STOPPED), np.inf, t)
+    v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
+    v_arr = np.where(inside, v, v_arr)
+    return _Motion(t, v_arr, t1, v1)
+
+
+def _travel(v: np.ndarray, a: float, mo: _Motion, tau: np.ndarray) -> np.ndarray:
+    """:func:`predicted_travel` reusing ``t1``/``v1`` of :func:`_motion` (same formulas,
+    same inputs, so the same values)."""
+    ta = np.minimum(tau, mo.t1)
+    d = v * ta + 0.5 * a * ta * ta
+    return d + mo.v1 * np.maximum(tau - mo.t1, 0.0)
+
+
 def utilities(
     inp: GameInputs,
     game: GameParams,
@@ -197,56 +247,81 @@ def utilities(
     f_now: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The bimatrix ``(U_AV, U_HV)`` (B, 2, 2) (Eqs. 5-13) and ``u_s`` (B, 2, 2)."""
+    u_av, u_hv, u_s_all, _ = _utility_cells(inp, game, use_visibility, visibility, f_now)
+    return u_av, u_hv, u_s_all
+
+
+Cells = dict[tuple[int, int], np.ndarray]
+
+
+def _utility_cells(
+    inp: GameInputs,
+    game: GameParams,
+    use_visibility: bool,
+    visibility: VisibilityFn | None,
+    f_now: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[Cells, Cells]]:
+    """:func:`utilities`, plus the cells of ``(U_AV, U_HV)`` as contiguous (B,) arrays
+    (for :func:`_solve_cells`: the (B, 2, 2) column views are strided)."""
     b = inp.av_dist.shape[0]
     a_av = {YIELD: game.av_yield_accel, NOT_YIELD: game.av_go_accel}
     a_hv = {YIELD: game.hv_yield_accel, NOT_YIELD: game.hv_go_accel}
-    t_av, v_av_arr, t_hv, v_hv_arr = {}, {}, {}, {}
-    for m in (YIELD, NOT_YIELD):
-        t_av[m], v_av_arr[m] = arrival_time(
-            inp.av_dist, inp.av_speed, a_av[m], game.horizon_s, inp.av_vmax
-        )
-        t_hv[m], v_hv_arr[m] = arrival_time(
-            inp.hv_dist, inp.hv_speed, a_hv[m], game.horizon_s, inp.hv_vmax
-        )
+    # Each vehicle's motion under each of its two accelerations, shared by the profiles.
+    mo_av = {
+        m: _motion(inp.av_dist, inp.av_speed, a_av[m], game.horizon_s, inp.av_vmax)
+        for m in (YIELD, NOT_YIELD)
+    }
+    mo_hv = {
+        m: _motion(inp.hv_dist, inp.hv_speed, a_hv[m], game.horizon_s, inp.hv_vmax)
+        for m in (YIELD, NOT_YIELD)
+    }
     with np.errstate(divide="ignore", invalid="ignore"):
         av_teff = np.maximum(inp.av_dist, 0.0) / inp.av_vmax
         hv_teff = np.maximum(inp.hv_dist, 0.0) / inp.hv_vmax
-    u_t_av = {m: efficiency_utility(t_av[m], av_teff, game.efficiency_form) for m in t_av}
-    u_t_hv = {n: efficiency_utility(t_hv[n], hv_teff, game.efficiency_form) for n in t_hv}
+    u_t_av = {m: efficiency_utility(mo_av[m].t, av_teff, game.efficiency_form) for m in mo_av}
+    u_t_hv = {n: efficiency_utility(mo_hv[n].t, hv_teff, game.efficiency_form) for n in mo_hv}
+    inf_av = {m: np.isinf(mo_av[m].t) for m in mo_av}
+    inf_hv = {n: np.isinf(mo_hv[n].t) for n in mo_hv}
     no_conflict = inp.av_cleared | inp.hv_cleared
     av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
     hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
+    predicted = use_visibility and game.visibility_at != "current" and visibility is not None
+    if not use_visibility:
+        f_fixed: np.ndarray | None = np.ones(b)
+    elif not predicted:
+        f_fixed = f_now if f_now is not None else np.ones(b)
+    else:
+        f_fixed = None
 
     u_av = np.empty((b, 2, 2))
     u_hv = np.empty((b, 2, 2))
     u_s_all = np.empty((b, 2, 2))
+    cells_av: Cells = {}
+    cells_hv: Cells = {}
     for m in (YIELD, NOT_YIELD):
         for n in (YIELD, NOT_YIELD):
-            ta, th = t_av[m], t_hv[n]
+            ta, th = mo_av[m].t, mo_hv[n].t
             av_leads = ta <= th
             with np.errstate(invalid="ignore"):
                 dt = np.abs(ta - th)
-            both_never = np.isinf(ta) & np.isinf(th)
+            both_never = inf_av[m] & inf_hv[n]
             dt = np.where(np.isnan(dt), np.inf, dt)
-            v_lead = np.maximum(np.where(av_leads, v_av_arr[m], v_hv_arr[n]), game.v_lead_floor)
+            v_lead = np.maximum(
+                np.where(av_leads, mo_av[m].v_arr, mo_hv[n].v_arr), game.v_lead_floor
+            )
             rem = np.where(av_leads, av_rem, hv_rem)
             dt_rsk = rem / v_lead
             dt_saf = (rem + game.d_safe) / v_lead
             u_s = safety_utility(dt, dt_rsk, dt_saf)
             u_s = np.where(both_never | no_conflict, 1.0, u_s)
-            if not use_visibility:
-                f = np.ones(b)
-            elif game.visibility_at == "current" or visibility is None:
-                f = f_now if f_now is not None else np.ones(b)
+            if f_fixed is not None:
+                f = f_fixed
             else:
+                assert visibility is not None
                 first = np.minimum(ta, th)
                 tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
-                av_pred = inp.av_dist - predicted_travel(
-                    inp.av_speed, a_av[m], game.horizon_s, inp.av_vmax, tau
-                )
-                hv_pred = inp.hv_dist - predicted_travel(
-                    inp.hv_speed, a_hv[n], game.horizon_s, inp.hv_vmax, tau
-                )
+                av_pred = inp.av_dist - _travel(inp.av_speed, a_av[m], mo_av[m], tau)
+                hv_pred = inp.hv_dist - _travel(inp.hv_speed, a_hv[n], mo_hv[n], tau)
                 f = visibility(av_pred, hv_pred)
             f_tacit = 1.0 if m != n else 0.0
             u_sf_av = f * f_tacit
@@ -260,11 +335,15 @@ def utilities(
             u_av[:, m, n] = ua
             u_hv[:, m, n] = uh
             u_s_all[:, m, n] = u_s
+            cells_av[m, n] = ua
+            cells_hv[m, n] = uh
     if game.table1_form == "paper":
         # Table 1 as printed repeats (U_11) in the cell (AV Yield, HV Not Yield).
         u_av[:, YIELD, NOT_YIELD] = u_av[:, YIELD, YIELD]
         u_hv[:, YIELD, NOT_YIELD] = u_hv[:, YIELD, YIELD]
-    return u_av, u_hv, u_s_all
+        cells_av[YIELD, NOT_YIELD] = cells_av[YIELD, YIELD]
+        cells_hv[YIELD, NOT_YIELD] = cells_hv[YIELD, YIELD]
+    return u_av, u_hv, u_s_all, (cells_av, cells_hv)
 
 
 def solve(
@@ -278,7 +357,19 @@ def solve(
     the command is the one it plays with probability >= 0.5.
     Returns ``(av_yields, hv_yields, n_pure)``, each (B,).
     """
-    b = u_av.shape[0]
+    cells = [(m, n) for m in (YIELD, NOT_YIELD) for n in (YIELD, NOT_YIELD)]
+    return _solve_cells(
+        {c: u_av[:, c[0], c[1]] for c in cells},
+        {c: u_hv[:, c[0], c[1]] for c in cells},
+        mixed_threshold,
+    )
+
+
+def _solve_cells(
+    u_av: Cells, u_hv: Cells, mixed_threshold: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`solve` on the four cells ``(m, n) -> (B,)`` of each player's utility."""
+    b = u_av[YIELD, YIELD].shape[0]
     best_found = np.zeros(b, dtype=bool)
     best_ua = np.full(b, -np.inf)
     best_uh = np.full(b, -np.inf)
@@ -287,9 +378,9 @@ def solve(
     n_pure = np.zeros(b, dtype=np.intp)
     # AV Yield cells first, so exact ties keep AV Yield.
     for m, n in ((YIELD, YIELD), (YIELD, NOT_YIELD), (NOT_YIELD, YIELD), (NOT_YIELD, NOT_YIELD)):
-        ua = u_av[:, m, n]
-        uh = u_hv[:, m, n]
-        is_ne = (ua >= u_av[:, 1 - m, n]) & (uh >= u_hv[:, m, 1 - n])
+        ua = u_av[m, n]
+        uh = u_hv[m, n]
+        is_ne = (ua >= u_av[1 - m, n]) & (uh >= u_hv[m, 1 - n])
         n_pure += is_ne
         better = is_ne & (~best_found | (ua > best_ua) | ((ua == best_ua) & (uh > best_uh)))
         best_ua = np.where(better, ua, best_ua)
@@ -299,10 +390,10 @@ def solve(
         best_found |= is_ne
     # Mixed equilibrium where no pure one exists.
     with np.errstate(divide="ignore", invalid="ignore"):
-        den_p = u_hv[:, 1, 1] - u_hv[:, 0, 1] - u_hv[:, 1, 0] + u_hv[:, 0, 0]
-        p_yield = (u_hv[:, 0, 0] - u_hv[:, 0, 1]) / den_p
-        den_q = u_av[:, 1, 1] - u_av[:, 1, 0] - u_av[:, 0, 1] + u_av[:, 0, 0]
-        q_yield = (u_av[:, 0, 0] - u_av[:, 1, 0]) / den_q
+        den_p = u_hv[1, 1] - u_hv[0, 1] - u_hv[1, 0] + u_hv[0, 0]
+        p_yield = (u_hv[0, 0] - u_hv[0, 1]) / den_p
+        den_q = u_av[1, 1] - u_av[1, 0] - u_av[0, 1] + u_av[0, 0]
+        q_yield = (u_av[0, 0] - u_av[1, 0]) / den_q
     p_yield = np.where(np.isfinite(p_yield), p_yield, 0.5)
     q_yield = np.where(np.isfinite(q_yield), q_yield, 0.5)
     av_y = np.where(best_found, best_m == YIELD, p_yield >= mixed_threshold)
@@ -323,8 +414,10 @@ def decide(
     Yield -> ``min(yield_cmd_min, -gain (1 - u_go)/2)``; Not Yield ->
     ``go_gain (1 + u_go)/2``, and 0 once the AV is at ``v_max``.
     """
-    u_av, u_hv, u_s = utilities(inp, game, use_visibility, visibility, f_now)
-    av_y, hv_y, n_pure = solve(u_av, u_hv, game.mixed_yield_threshold)
+    u_av, u_hv, u_s, (cells_av, cells_hv) = _utility_cells(
+        inp, game, use_visibility, visibility, f_now
+    )
+    av_y, hv_y, n_pure = _solve_cells(cells_av, cells_hv, game.mixed_yield_threshold)
     u_go = np.where(hv_y, u_s[:, NOT_YIELD, YIELD], u_s[:, NOT_YIELD, NOT_YIELD])
     yield_cmd = np.minimum(game.yield_cmd_min, -game.yield_cmd_gain * (1 - u_go) / 2)
     go_cmd = np.where(inp.av_speed >= inp.av_vmax, 0.0, game.go_cmd_gain * (1 + u_go) / 2)

@@ -14,6 +14,7 @@ All arrays are batched over episodes: shape ``(B,)`` or ``(B, P)`` for ``P`` pat
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -68,8 +69,14 @@ class Paths:
     def n(self) -> int:
         return int(self.xy.shape[0])
 
-    def take(self, idx: np.ndarray) -> Paths:
-        return Paths(self.xy[idx], self.s[idx])
+    def take(self, idx: np.ndarray | slice) -> Paths:
+        # Slice the precomputed per-segment arrays instead of recomputing them in
+        # __post_init__ (the rollout takes a sub-batch at every decision step); the
+        # values are the same, the computation is per row.
+        sub = object.__new__(Paths)
+        for name in ("xy", "s", "_ux", "_uy", "_heading"):
+            object.__setattr__(sub, name, getattr(self, name)[idx])
+        return sub
 
     def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Position and unit direction ``(x, y, cos h, sin h)`` at arc length ``s``.
@@ -103,6 +110,39 @@ class Paths:
         x = pick(self.xy[:, :-1, 0]) + ds * ux
         y = pick(self.xy[:, :-1, 1]) + ds * uy
         return x, y, ux, uy
+
+    def frame_at(
+        self, s: np.ndarray, rows: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`frame` for scattered points: arc lengths ``s`` (N,) on paths ``rows`` (N,).
+
+        The same arithmetic as :meth:`frame` element by element (so the same bits), for
+        metrics that only need a subset of the (B, T) steps.
+        """
+        if self.s.shape[1] == 2:
+            x0, y0, s0, ux0, uy0 = self._first_segment
+            ux, uy = ux0[rows], uy0[rows]
+            ds = s - s0[rows]
+            return x0[rows] + ds * ux, y0[rows] + ds * uy, ux, uy
+        seg = np.sum(self.s[rows, 1:-1] <= s[:, None], axis=1)
+        ux, uy = self._ux[rows, seg], self._uy[rows, seg]
+        ds = s - self.s[rows, seg]
+        return self.xy[rows, seg, 0] + ds * ux, self.xy[rows, seg, 1] + ds * uy, ux, uy
+
+    @cached_property
+    def _first_segment(self) -> tuple[np.ndarray, ...]:
+        """Start point, start arc length and unit vector of the first segment, (B,) each,
+        contiguous (1-D gathers are several times faster than gathers from (B, P, 2))."""
+        return tuple(
+            np.ascontiguousarray(a)
+            for a in (
+                self.xy[:, 0, 0],
+                self.xy[:, 0, 1],
+                self.s[:, 0],
+                self._ux[:, 0],
+                self._uy[:, 0],
+            )
+        )
 
     def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position and heading (rad, counter-clockwise from +x) at arc length ``s``."""
@@ -178,7 +218,7 @@ class Crossing:
     def hv_conflict_length(self) -> np.ndarray:
         return self.hv_exit_s - self.hv_entry_s
 
-    def take(self, idx: np.ndarray) -> Crossing:
+    def take(self, idx: np.ndarray | slice) -> Crossing:
         """The sub-batch of episodes ``idx``."""
         return Crossing(
             av_path=self.av_path.take(idx),

@@ -10,16 +10,17 @@ which they happen. "TTA" is always the paper's time-to-arrive, never time-to-acc
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
 
-from scpipeline.core import geometry
+from scpipeline.core import geometry, visibility
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
-from scpipeline.core.rollout import DEC_GO, DEC_YIELD, Rollout, kmh, visibility_now
+from scpipeline.core.rollout import DEC_GO, DEC_YIELD, Rollout, kmh
 
 __all__ = ["METRIC_NAMES", "REGISTRY", "Outcomes", "compute", "speed_bin"]
 
@@ -49,16 +50,56 @@ def _first_crossing_time(x: np.ndarray, valid: np.ndarray, dt: float) -> np.ndar
     """First time (s) at which ``x`` (B, T) becomes <= 0 on valid steps, interpolated
     within the step; nan if never (or already <= 0 at step 0: then 0)."""
     hit = (x <= 0) & valid
-    any_hit = hit.any(axis=1)
-    k = np.argmax(hit, axis=1)
     rows = np.arange(x.shape[0])
+    k = np.argmax(hit, axis=1)
     km1 = np.maximum(k - 1, 0)
-    x0 = x[rows, km1]
-    x1 = x[rows, k]
+    return _crossing_time(hit, k, x[rows, km1], x[rows, k], dt)
+
+
+def _first_reach_time(
+    s: np.ndarray, threshold: np.ndarray, valid: np.ndarray, dt: float
+) -> np.ndarray:
+    """:func:`_first_crossing_time` of ``x = threshold[:, None] - s`` without forming ``x``.
+
+    ``threshold - s <= 0`` exactly when ``s >= threshold`` (a float difference is zero
+    only for equal operands), so the (B, T) difference is needed at two steps per row only.
+    """
+    hit = (s >= threshold[:, None]) & valid
+    rows = np.arange(s.shape[0])
+    k = np.argmax(hit, axis=1)
+    km1 = np.maximum(k - 1, 0)
+    return _crossing_time(hit, k, threshold - s[rows, km1], threshold - s[rows, k], dt)
+
+
+def _crossing_time(
+    hit: np.ndarray, k: np.ndarray, x0: np.ndarray, x1: np.ndarray, dt: float
+) -> np.ndarray:
+    any_hit = hit.any(axis=1)
+    km1 = np.maximum(k - 1, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where((k > 0) & (x0 > x1), x0 / (x0 - x1), 1.0)
     t = np.where(k > 0, (km1 + np.clip(frac, 0, 1)) * dt, 0.0)
     return np.where(any_hit, t, np.nan)
+
+
+def _reduce_rows(
+    ufunc: np.ufunc, x: np.ndarray, rows: np.ndarray, n: int, empty: float
+) -> np.ndarray:
+    """``ufunc`` reduced over the values ``x`` of each row (``rows`` sorted), ``empty`` for
+    rows without values. Only for order-independent reductions (min, max): the result equals
+    the (B, T) reduction with ``empty`` at the other steps, whatever the grouping."""
+    out = np.full(n, empty)
+    counts = np.bincount(rows, minlength=n)
+    has = np.flatnonzero(counts)
+    if has.size:
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[has]
+        out[has] = ufunc.reduceat(x, starts)
+    return out
+
+
+#: Elements per chunk for the per-step visibility in the metrics: keeps the temporaries
+#: in cache and below the allocator's mmap threshold (fresh 40 MB temporaries page-fault).
+_CHUNK = 16384
 
 
 @dataclass
@@ -81,6 +122,34 @@ class _Context:
     @cached_property
     def steps(self) -> np.ndarray:
         return np.arange(self.r.n_steps)[None, :]
+
+    @cached_property
+    def has_interaction(self) -> np.ndarray:
+        return np.asarray(self.interaction.any(axis=1))
+
+    @cached_property
+    def flat_idx(self) -> np.ndarray:
+        """Flat (row-major) indices of the interaction steps: sorted, so each episode's
+        steps form one run (the per-step metrics below work on these only)."""
+        return np.flatnonzero(self.interaction)
+
+    @cached_property
+    def flat_rows(self) -> np.ndarray:
+        return self.flat_idx // max(self.r.n_steps, 1)
+
+    def gather(self, a: np.ndarray) -> np.ndarray:
+        """The interaction steps of a (B, T) array, flat (cached per array: several
+        metrics gather the same records)."""
+        cache: dict[int, tuple[np.ndarray, np.ndarray]] = self.__dict__.setdefault("_gathered", {})
+        hit = cache.get(id(a))
+        if hit is None or hit[0] is not a:
+            hit = (a, a.reshape(-1)[self.flat_idx])
+            cache[id(a)] = hit
+        return hit[1]
+
+    def per_episode(self, ufunc: np.ufunc, x: np.ndarray, empty: float) -> np.ndarray:
+        """``ufunc`` reduced over each episode's interaction steps (``empty`` if none)."""
+        return _reduce_rows(ufunc, x, self.flat_rows, self.n, empty)
 
     @cached_property
     def av_dist(self) -> np.ndarray:
@@ -108,26 +177,27 @@ class _Context:
 
     @cached_property
     def at_end(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        # Distances at one step per row: (entry - s)[i, k] == entry[i] - s[i, k].
         k = np.maximum(self.r.k_end, 0)
         i = self.rows
-        return self.av_dist[i, k], self.r.av_v[i, k], self.hv_dist[i, k], self.r.hv_v[i, k]
+        av_d = self.c.av_entry_s - self.r.av_s[i, k]
+        hv_d = self.c.hv_entry_s - self.r.hv_s[i, k]
+        return av_d, self.r.av_v[i, k], hv_d, self.r.hv_v[i, k]
 
     @cached_property
     def t_enter(self) -> tuple[np.ndarray, np.ndarray]:
         dt = self.r.dt
         return (
-            _first_crossing_time(self.av_dist, self.r.valid, dt),
-            _first_crossing_time(self.hv_dist, self.r.valid, dt),
+            _first_reach_time(self.r.av_s, self.c.av_entry_s, self.r.valid, dt),
+            _first_reach_time(self.r.hv_s, self.c.hv_entry_s, self.r.valid, dt),
         )
 
     @cached_property
     def t_clear(self) -> tuple[np.ndarray, np.ndarray]:
         dt = self.r.dt
-        av_left = (self.c.av_exit_s + self.c.av_length)[:, None] - self.r.av_s
-        hv_left = (self.c.hv_exit_s + self.c.hv_length)[:, None] - self.r.hv_s
         return (
-            _first_crossing_time(av_left, self.r.valid, dt),
-            _first_crossing_time(hv_left, self.r.valid, dt),
+            _first_reach_time(self.r.av_s, self.c.av_exit_s + self.c.av_length, self.r.valid, dt),
+            _first_reach_time(self.r.hv_s, self.c.hv_exit_s + self.c.hv_length, self.r.valid, dt),
         )
 
     @cached_property
@@ -143,7 +213,20 @@ class _Context:
 
     @cached_property
     def visibility(self) -> tuple[np.ndarray, np.ndarray]:
-        f, _, hidden = visibility_now(self.c, self.r.av_s, self.r.hv_s, self.p)
+        """``(F, in_blind_zone)`` on the interaction steps only (flat, see :attr:`flat_idx`;
+        the metrics that use them ignore the other steps), computed in chunks."""
+        av_s, hv_s, rows = self.gather(self.r.av_s), self.gather(self.r.hv_s), self.flat_rows
+        f = np.empty(av_s.shape)
+        hidden = np.empty(av_s.shape, dtype=bool)
+        c, cab, vis = self.c, self.p.cab, self.p.visibility
+        for lo in range(0, av_s.size, _CHUNK):
+            sl = slice(lo, lo + _CHUNK)
+            r = rows[sl]
+            ax, ay, ac, as_ = c.av_path.frame_at(av_s[sl], r)
+            hx, hy, hc, hs = c.hv_path.frame_at(hv_s[sl], r)
+            f[sl], _, hidden[sl] = visibility.observe(
+                ax, ay, ac, as_, c.av_length[r], c.av_width[r], hx, hy, hc, hs, cab, vis
+            )
         return f, hidden
 
     @cached_property
@@ -245,13 +328,18 @@ def _pet(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
 @metric("min_ta_s")
 def _min_ta(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
     """Minimum time advantage |t_AV - t_HV| of constant-speed arrival times, both outside."""
+    # On the interaction steps only (the min ignores the others); same per-step arithmetic.
+    rows = ctx.flat_rows
+    av_v, hv_v = ctx.gather(ctx.r.av_v), ctx.gather(ctx.r.hv_v)
+    av_dist = ctx.c.av_entry_s[rows] - ctx.gather(ctx.r.av_s)
+    hv_dist = ctx.c.hv_entry_s[rows] - ctx.gather(ctx.r.hv_s)
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_av = np.where(ctx.r.av_v > 1e-9, ctx.av_dist / ctx.r.av_v, np.inf)
-        t_hv = np.where(ctx.r.hv_v > 1e-9, ctx.hv_dist / ctx.r.hv_v, np.inf)
+        t_av = np.where(av_v > 1e-9, av_dist / av_v, np.inf)
+        t_hv = np.where(hv_v > 1e-9, hv_dist / hv_v, np.inf)
         ta = np.abs(t_av - t_hv)
-    use = ctx.interaction & (ctx.av_dist > 0) & (ctx.hv_dist > 0) & np.isfinite(ta)
-    val = np.where(use, ta, np.inf).min(axis=1)
-    return val, use.any(axis=1)
+    use = (av_dist > 0) & (hv_dist > 0) & np.isfinite(ta)
+    val = ctx.per_episode(np.minimum, np.where(use, ta, np.inf), np.inf)
+    return val, np.asarray(np.bincount(rows[use], minlength=ctx.n) > 0)
 
 
 @metric("collision")
@@ -271,87 +359,95 @@ def _collision(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
         & (r.hv_s >= (c.hv_entry_s - slack)[:, None])
         & (r.hv_s <= (c.hv_exit_s + c.hv_length + slack)[:, None])
     )
+    # The test runs on the near steps only (flat), with the same per-step arithmetic.
+    idx = np.flatnonzero(near)
+    rows = idx // max(r.n_steps, 1)
     hit = np.zeros(ctx.n, dtype=bool)
-    rows_with = np.flatnonzero(near.any(axis=1))
-    if rows_with.size:
-        sub = c.take(rows_with)
-        av_s = r.av_s[rows_with]
-        hv_s = r.hv_s[rows_with]
-        ax, ay, ac, as_ = sub.av_path.frame(av_s)
-        hx, hy, hc, hs = sub.hv_path.frame(hv_s)
+    for lo in range(0, idx.size, _CHUNK):
+        i, b = idx[lo : lo + _CHUNK], rows[lo : lo + _CHUNK]
+        ax, ay, ac, as_ = c.av_path.frame_at(r.av_s.reshape(-1)[i], b)
+        hx, hy, hc, hs = c.hv_path.frame_at(r.hv_s.reshape(-1)[i], b)
         over = geometry.rectangles_overlap(
             ax,
             ay,
             ac,
             as_,
-            sub.av_length[:, None],
-            sub.av_width[:, None],
+            c.av_length[b],
+            c.av_width[b],
             hx,
             hy,
             hc,
             hs,
-            sub.hv_length[:, None],
-            sub.hv_width[:, None],
+            c.hv_length[b],
+            c.hv_width[b],
         )
-        hit[rows_with] = (over & near[rows_with]).any(axis=1)
+        hit[b[over]] = True
     return hit, np.ones(ctx.n, dtype=bool)
 
 
 @metric("blind_zone_time_s")
 def _bz_time(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    hidden = ctx.visibility[1] & ctx.interaction
-    return hidden.sum(axis=1) * ctx.r.dt, ctx.r.k_switch >= 0
+    hidden_steps = np.bincount(ctx.flat_rows[ctx.visibility[1]], minlength=ctx.n)
+    return hidden_steps * ctx.r.dt, ctx.r.k_switch >= 0
 
 
 @metric("f_min")
 def _f_min(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    f = np.where(ctx.interaction, ctx.visibility[0], np.inf)
-    return np.where(ctx.interaction.any(axis=1), f.min(axis=1), np.nan), ctx.interaction.any(axis=1)
+    any_step = ctx.has_interaction
+    f_min = ctx.per_episode(np.minimum, ctx.visibility[0], np.inf)
+    return np.where(any_step, f_min, np.nan), any_step
 
 
 @metric("f_mean")
 def _f_mean(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
     m = ctx.interaction
     cnt = m.sum(axis=1)
+    # The sum runs over the full (B, T) rows with 0 off the interaction: numpy's pairwise
+    # summation then groups the terms exactly as before.
+    f = np.zeros(m.shape)
+    f.reshape(-1)[ctx.flat_idx] = ctx.visibility[0]
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(m, ctx.visibility[0], 0.0).sum(axis=1) / cnt
+        mean = f.sum(axis=1) / cnt
     return mean, cnt > 0
 
 
 @metric("decision_switches")
 def _switches(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    d = ctx.r.decision
-    use = ctx.interaction & ((d == DEC_GO) | (d == DEC_YIELD))
-    # Compare each go/yield value with the previous go/yield value in the interaction.
-    vals = np.where(use, d, -9)
-    prev = np.full(ctx.n, -9)
-    count = np.zeros(ctx.n, dtype=np.int64)
-    for k in range(d.shape[1]):
-        cur = vals[:, k]
-        has = cur != -9
-        count += has & (prev != -9) & (cur != prev)
-        prev = np.where(has, cur, prev)
+    # Go/yield values in the interaction, in step order per episode; a switch is a pair of
+    # consecutive such values of one episode that differ.
+    d = ctx.gather(ctx.r.decision)
+    use = (d == DEC_GO) | (d == DEC_YIELD)
+    vals, rows = d[use], ctx.flat_rows[use]
+    switch = (rows[1:] == rows[:-1]) & (vals[1:] != vals[:-1])
+    count = np.bincount(rows[1:][switch], minlength=ctx.n).astype(np.int64)
     return count, ctx.r.k_switch >= 0
 
 
 @metric("av_peak_decel_mps2")
 def _peak_decel(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    a = np.where(ctx.interaction, -ctx.r.av_a, -np.inf).max(axis=1)
-    return np.maximum(a, 0.0), ctx.interaction.any(axis=1)
+    a = ctx.per_episode(np.maximum, -ctx.gather(ctx.r.av_a), -np.inf)
+    return np.maximum(a, 0.0), ctx.has_interaction
 
 
 @metric("av_peak_jerk_mps3")
 def _peak_jerk(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    jerk = np.abs(np.diff(ctx.r.av_a, axis=1)) / ctx.r.dt
-    m = ctx.interaction[:, 1:] & ctx.interaction[:, :-1]
-    j = np.where(m, jerk, 0.0).max(axis=1) if jerk.shape[1] else np.zeros(ctx.n)
-    return j, m.any(axis=1) if m.shape[1] else np.zeros(ctx.n, dtype=bool)
+    if ctx.r.n_steps < 2:
+        return np.zeros(ctx.n), np.zeros(ctx.n, dtype=bool)
+    # Pairs of consecutive interaction steps of one episode (each episode's interaction
+    # steps are one run of consecutive steps, consecutive in flat_idx too).
+    a, rows, idx = ctx.gather(ctx.r.av_a), ctx.flat_rows, ctx.flat_idx
+    pair = (rows[1:] == rows[:-1]) & (idx[1:] == idx[:-1] + 1)
+    jerk = np.abs(a[1:][pair] - a[:-1][pair]) / ctx.r.dt
+    pair_rows = rows[1:][pair]
+    # max(0, max over pairs) is the masked (B, T) max with 0 elsewhere (jerk >= 0).
+    j = np.maximum(_reduce_rows(np.maximum, jerk, pair_rows, ctx.n, 0.0), 0.0)
+    return j, np.asarray(np.bincount(pair_rows, minlength=ctx.n) > 0)
 
 
 @metric("hv_peak_decel_mps2")
 def _hv_peak_decel(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    a = np.where(ctx.interaction, -ctx.r.hv_a, -np.inf).max(axis=1)
-    return np.maximum(a, 0.0), ctx.interaction.any(axis=1)
+    a = ctx.per_episode(np.maximum, -ctx.gather(ctx.r.hv_a), -np.inf)
+    return np.maximum(a, 0.0), ctx.has_interaction
 
 
 @metric("av_clear_time_s")
@@ -403,15 +499,46 @@ class Outcomes:
         return out
 
 
+#: Target (B, T) elements per block of rows in :func:`compute`.
+_BLOCK_ELEMENTS = 1 << 16
+
+
+def _rows(r: Rollout, rows: slice) -> Rollout:
+    """The rollout of a block of episodes (views)."""
+    n = r.av_s.shape[0]
+    changes = {
+        f.name: getattr(r, f.name)[rows]
+        for f in dataclasses.fields(r)
+        if isinstance(getattr(r, f.name), np.ndarray) and getattr(r, f.name).shape[:1] == (n,)
+    }
+    return dataclasses.replace(r, **changes)
+
+
 def compute(
     r: Rollout, crossing: Crossing, params: Params, speed_limit_kmh: np.ndarray
 ) -> Outcomes:
     """All metrics of :data:`REGISTRY` for a rollout batch."""
-    ctx = _Context(r, crossing, params, np.asarray(speed_limit_kmh, dtype=float))
-    values: dict[str, np.ndarray] = {}
-    valid: dict[str, np.ndarray] = {}
-    for name, fn in REGISTRY.items():
-        values[name], valid[name] = fn(ctx)
+    limit = np.asarray(speed_limit_kmh, dtype=float) * np.ones(r.av_s.shape[0])
+    n = int(r.av_s.shape[0])
+    # Every metric is per episode: evaluate on blocks of rows so that the (B, T)
+    # temporaries stay small (in cache, no page faults of fresh large arrays). Row slices of
+    # the C-contiguous records are C-contiguous, so the per-row reductions are unchanged.
+    rows_per_block = max(1, _BLOCK_ELEMENTS // max(r.n_steps, 1))
+    parts: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = []
+    for lo in range(0, max(n, 1), rows_per_block):
+        rows = slice(lo, min(lo + rows_per_block, n))
+        sub = (r, crossing) if rows_per_block >= n else (_rows(r, rows), crossing.take(rows))
+        ctx = _Context(sub[0], sub[1], params, limit[rows])
+        part_values: dict[str, np.ndarray] = {}
+        part_valid: dict[str, np.ndarray] = {}
+        for name, fn in REGISTRY.items():
+            part_values[name], part_valid[name] = fn(ctx)
+        parts.append((part_values, part_valid))
+    if len(parts) == 1:
+        values, valid = parts[0]
+    else:
+        values = {k: np.concatenate([p[0][k] for p in parts]) for k in REGISTRY}
+        valid = {k: np.concatenate([p[1][k] for p in parts]) for k in REGISTRY}
     bins = speed_bin(values["initial_speed_kmh"], params)
     bins = np.where(valid["initial_speed_kmh"], bins, "")
     return Outcomes(values=values, valid=valid, speed_bin=bins)

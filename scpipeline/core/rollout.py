@@ -18,7 +18,7 @@ Order within one step ``k -> k+1``: observe state ``k``; AEB check; decision (ev
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import numpy as np
 
@@ -106,7 +106,10 @@ class _Obs:
     av_vmax: np.ndarray
     hv_vmax: np.ndarray
     f_now: np.ndarray
-    crossing: Crossing
+    av_length: np.ndarray
+    hv_length: np.ndarray
+    av_conflict: np.ndarray
+    hv_conflict: np.ndarray
     av_cleared: np.ndarray
     hv_cleared: np.ndarray
     visibility_fn: game.VisibilityFn
@@ -114,7 +117,8 @@ class _Obs:
 
 def _flat(u: np.ndarray) -> np.ndarray:
     """(B, 2, 2) -> (B, 4) in the order (Y,Y), (Y,N), (N,Y), (N,N)."""
-    return np.stack([u[:, 1, 1], u[:, 1, 0], u[:, 0, 1], u[:, 0, 0]], axis=1)
+    # The reverse of the row-major cell order (0,0), (0,1), (1,0), (1,1); one copy.
+    return np.ascontiguousarray(u.reshape(u.shape[0], 4)[:, ::-1])
 
 
 class GameDecider:
@@ -122,6 +126,9 @@ class GameDecider:
 
     def __init__(self, algorithm: str, params: Params) -> None:
         self.game, self.use_visibility = game.preset(params.game, algorithm)
+        #: The game reads F at the present positions only with visibility_at="current"
+        #: (game.utilities; "predicted" evaluates F at predicted positions instead).
+        self.uses_f_now = self.use_visibility and self.game.visibility_at == "current"
 
     def init(self, n: int) -> object:
         return None
@@ -129,7 +136,6 @@ class GameDecider:
     def select(
         self, memory: object, obs: _Obs
     ) -> tuple[object, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray]:
-        c = obs.crossing
         inp = game.GameInputs(
             av_dist=obs.av_dist,
             av_speed=obs.av_speed,
@@ -137,10 +143,10 @@ class GameDecider:
             hv_speed=obs.hv_speed,
             av_vmax=obs.av_vmax,
             hv_vmax=obs.hv_vmax,
-            av_conflict=c.av_conflict_length,
-            hv_conflict=c.hv_conflict_length,
-            av_length=c.av_length,
-            hv_length=c.hv_length,
+            av_conflict=obs.av_conflict,
+            hv_conflict=obs.hv_conflict,
+            av_length=obs.av_length,
+            hv_length=obs.hv_length,
             av_cleared=obs.av_cleared,
             hv_cleared=obs.hv_cleared,
         )
@@ -155,6 +161,7 @@ class RSSDecider:
 
     def __init__(self, params: Params) -> None:
         self.params = params.rss
+        self.uses_f_now = False  # RSS has no visibility model
 
     def init(self, n: int) -> object:
         return rss.initial_memory(n)
@@ -162,7 +169,6 @@ class RSSDecider:
     def select(
         self, memory: object, obs: _Obs
     ) -> tuple[object, np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray]:
-        c = obs.crossing
         assert isinstance(memory, rss.RSSMemory)
         memory, check, must_brake = rss.step(
             memory,
@@ -171,10 +177,10 @@ class RSSDecider:
             obs.hv_dist,
             obs.hv_speed,
             self.params,
-            av_length=c.av_length,
-            hv_length=c.hv_length,
-            av_conflict_length=c.av_conflict_length,
-            hv_conflict_length=c.hv_conflict_length,
+            av_length=obs.av_length,
+            hv_length=obs.hv_length,
+            av_conflict_length=obs.av_conflict,
+            hv_conflict_length=obs.hv_conflict,
         )
         cmd = rss.decide(must_brake, obs.av_speed, obs.av_vmax, self.params)
         code = np.where(must_brake, DEC_YIELD, DEC_GO)
@@ -267,6 +273,72 @@ def visibility_now(
     )
 
 
+class _Recorder:
+    """The per-step records (B,) of a rollout, assembled into C-contiguous (B, T) arrays.
+
+    Steps are staged row-wise in a small (stage, B) buffer and written ``stage`` columns at
+    a time into preallocated (B, block) arrays: writing single columns of a (B, T) array
+    touches one cache line per episode per step, and np.stack of the per-step list at the
+    end was a large share of the run time. Blocks of columns bound the memory when
+    ``max_steps`` is large but the episodes finish early.
+    """
+
+    DTYPES: ClassVar[dict[str, type]] = {
+        "av_s": float,
+        "av_v": float,
+        "av_a": float,
+        "av_cmd": float,
+        "hv_s": float,
+        "hv_v": float,
+        "hv_a": float,
+        "dec": np.int8,
+        "aeb": np.bool_,
+    }
+    STAGE = 16
+
+    def __init__(self, n: int, max_steps: int) -> None:
+        self.n = n
+        self.block = max_steps if max_steps <= 1024 else 256
+        self.count = 0
+        self.stage: dict[str, np.ndarray] = {
+            k: np.empty((self.STAGE, n), dtype=d) for k, d in self.DTYPES.items()
+        }
+        self.blocks: dict[str, list[np.ndarray]] = {k: [] for k in self.DTYPES}
+
+    def add(self, values: dict[str, np.ndarray]) -> None:
+        row = self.count % self.STAGE
+        for key, x in values.items():
+            self.stage[key][row] = x
+        self.count += 1
+        if row == self.STAGE - 1:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Write the staged steps since the last flush into the column blocks."""
+        hi = self.count
+        lo = hi - ((hi - 1) % self.STAGE + 1)
+        while lo < hi:
+            if lo % self.block == 0 and len(self.blocks["av_s"]) * self.block <= lo:
+                for key, dtype in self.DTYPES.items():
+                    self.blocks[key].append(np.empty((self.n, self.block), dtype=dtype))
+            end = min(hi, (lo // self.block + 1) * self.block)
+            r0 = lo % self.STAGE
+            c0 = lo % self.block
+            for key in self.DTYPES:
+                self.blocks[key][-1][:, c0 : c0 + end - lo] = self.stage[key][r0 : r0 + end - lo].T
+            lo = end
+
+    def result(self) -> dict[str, np.ndarray]:
+        if self.count % self.STAGE:
+            self._flush()
+        out = {}
+        for key, blocks in self.blocks.items():
+            a = blocks[0] if len(blocks) == 1 else np.concatenate(blocks, axis=1)
+            # C-contiguous (B, T), as np.stack gave (later row reductions depend on it).
+            out[key] = a if a.shape[1] == self.count else np.ascontiguousarray(a[:, : self.count])
+        return out
+
+
 def rollout(
     crossing: Crossing,
     start: Start,
@@ -301,7 +373,7 @@ def rollout(
     every_i = round(every)
     n = start.n
     if max_steps is None:
-        max_steps = int(round(sc.max_duration_s / dt)) + 1
+        max_steps = round(sc.max_duration_s / dt) + 1
     if hv_log is not None:
         max_steps = min(max_steps, hv_log.s.shape[1])
     if av_log is not None:
@@ -319,7 +391,8 @@ def rollout(
         noise = drv.EpisodeNoise(np.arange(n) if seeds is None else seeds)
         dmem = drv.initial_memory(n)
     # Ring buffer of the AV's acceleration for the driver's lagged perception of it.
-    av_hist = np.repeat(start.av_a[:, None], lag_steps + 1, axis=1)
+    # Step-major (lag + 1, B), so that one slot is a contiguous row.
+    av_hist = np.repeat(start.av_a[None, :], lag_steps + 1, axis=0)
 
     av_s, av_v, av_a = start.av_s.astype(float), start.av_v.astype(float), start.av_a.astype(float)
     hv_s, hv_v, hv_a = start.hv_s.astype(float), start.hv_v.astype(float), start.hv_a.astype(float)
@@ -335,31 +408,7 @@ def rollout(
     code = np.full(n, DEC_NONE, dtype=np.int8)
     memory = decider.init(n) if decider is not None else None
 
-    # Per-step records go straight into preallocated (B, block) arrays, one column per step
-    # (np.stack of hundreds of (B,) arrays at the end was a large share of the run time).
-    # Blocks bound the memory when max_steps is large but episodes finish early.
-    rec_block = max_steps if max_steps <= 1024 else 256
-    rec_dtypes = {
-        "av_s": float,
-        "av_v": float,
-        "av_a": float,
-        "av_cmd": float,
-        "hv_s": float,
-        "hv_v": float,
-        "hv_a": float,
-        "dec": np.int8,
-        "aeb": bool,
-    }
-    rec_blocks: dict[str, list[np.ndarray]] = {key: [] for key in rec_dtypes}
-
-    def record(n_rec: int, values: dict[str, np.ndarray]) -> None:
-        col = n_rec % rec_block
-        if col == 0:
-            for key, dtype in rec_dtypes.items():
-                rec_blocks[key].append(np.empty((n, rec_block), dtype=dtype))
-        for key, x in values.items():
-            rec_blocks[key][-1][:, col] = x
-
+    rec = _Recorder(n, max_steps)
     n_rec = 0
     rec_dec_step: list[np.ndarray] = []
     rec_u_av: list[np.ndarray] = []
@@ -367,13 +416,22 @@ def rollout(
     rec_rule: list[np.ndarray] = []
     rec_f: list[np.ndarray] = []
     nan4 = np.full((n, 4), np.nan)
+    nan_f = np.full(n, np.nan)
+    av_clear_s = crossing.av_exit_s + crossing.av_length
+    hv_clear_s = crossing.hv_exit_s + crossing.hv_length
+    next_dist: tuple[np.ndarray, np.ndarray] | None = None
+    # Per-episode constants, computed once (Crossing's properties recompute them per call).
+    av_conflict = crossing.av_conflict_length
+    hv_conflict = crossing.hv_conflict_length
 
     for k in range(max_steps):
         t = k * dt
         live = ~done
         all_live = not done.any()
-        av_dist = crossing.av_distance(av_s)
-        hv_dist = crossing.hv_distance(hv_s)
+        if next_dist is None:
+            av_dist, hv_dist = crossing.av_distance(av_s), crossing.hv_distance(hv_s)
+        else:  # computed at the end of the previous step from the same positions
+            av_dist, hv_dist = next_dist
         newly_on = live & ~switched & (hv_dist <= sc.switch_on_distance_m)
         switched = switched | newly_on
         k_switch = np.where(newly_on, k, k_switch)
@@ -384,14 +442,16 @@ def rollout(
         dec_now = live & switched & ((k - k_switch) % every_i == 0)
         perceive = hv_mode == "reactive" and k % perception_every == 0
         f_now = visibility_now(crossing, av_s, hv_s, params)[0] if perceive else None
-        av_cleared = crossing.av_cleared(av_s)
-        hv_cleared = crossing.hv_cleared(hv_s)
+        av_cleared = av_s >= av_clear_s  # crossing.av_cleared, threshold computed once
+        hv_cleared = hv_s >= hv_clear_s
         u_av_k = u_hv_k = None
         rule_k = None
         idx = np.flatnonzero(dec_now) if decider is not None else np.empty(0, dtype=np.intp)
         if idx.size:
             # Episodes switch on at different steps: decide for this step's sub-batch only.
             whole = idx.size == n
+            # Crossing.take slices the precomputed path arrays (cheap); the sub-batch's
+            # visibility then needs no per-call gathers.
             sub = crossing if whole else crossing.take(idx)
 
             def pick(a: np.ndarray, whole: bool = whole, idx: np.ndarray = idx) -> np.ndarray:
@@ -402,11 +462,14 @@ def rollout(
                     sub, sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist, params
                 )[0]
 
-            f_sub = (
-                pick(f_now)
-                if f_now is not None
-                else visibility_now(sub, pick(av_s), pick(hv_s), params)[0]
-            )
+            # F at the present positions, computed only if it is used: by the decider
+            # (``uses_f_now``) or for the decision record.
+            if f_now is not None:
+                f_sub = pick(f_now)
+            elif record_decisions or getattr(decider, "uses_f_now", True):
+                f_sub = visibility_now(sub, pick(av_s), pick(hv_s), params)[0]
+            else:
+                f_sub = nan_f if whole else nan_f[: idx.size]  # never read
             obs = _Obs(
                 av_dist=pick(av_dist),
                 av_speed=pick(av_v),
@@ -415,7 +478,10 @@ def rollout(
                 av_vmax=pick(av_vmax),
                 hv_vmax=pick(hv_vmax),
                 f_now=f_sub,
-                crossing=sub,
+                av_length=sub.av_length,
+                hv_length=sub.hv_length,
+                av_conflict=pick(av_conflict),
+                hv_conflict=pick(hv_conflict),
                 av_cleared=pick(av_cleared),
                 hv_cleared=pick(hv_cleared),
                 visibility_fn=vis_fn,
@@ -424,9 +490,8 @@ def rollout(
             sub_mem = memory if whole else _take_memory(memory, idx)
             sub_mem, new_cmd, new_code, u_sub_av, u_sub_hv, rule_sub = decider.select(sub_mem, obs)
             memory = sub_mem if whole else _put_memory(memory, idx, sub_mem)
-            cmd = cmd.copy()
+            # In place: cmd and code are this loop's own arrays (never recorded as such).
             cmd[idx] = new_cmd
-            code = code.copy()
             code[idx] = new_code
             if record_decisions:
                 u_av_k = nan4.copy()
@@ -455,7 +520,7 @@ def rollout(
             "dec": shown,
             "aeb": aeb_on,
         }
-        record(n_rec, step_rec)
+        rec.add(step_rec)
         n_rec += 1
         if record_decisions:
             rec_dec_step.append(dec_now)
@@ -472,7 +537,8 @@ def rollout(
             assert hv_log is not None
             # Contiguous copies (not column views of the log), as np.where used to give.
             n_hv_s, n_hv_v, n_hv_a = (
-                np.ascontiguousarray(x[:, k + 1], dtype=float) for x in (hv_log.s, hv_log.v, hv_log.a)
+                np.ascontiguousarray(x[:, k + 1], dtype=float)
+                for x in (hv_log.s, hv_log.v, hv_log.a)
             )
             exhausted |= live & ~hv_log.valid[:, k + 1]
         elif hv_mode == "reactive":
@@ -488,7 +554,7 @@ def rollout(
                 hv_v,
                 av_dist,
                 av_v,
-                av_hist[:, (k + 1) % (lag_steps + 1)],
+                av_hist[(k + 1) % (lag_steps + 1)],
                 av_cleared,
                 f_now if f_now is not None else np.zeros(n),  # used on perception steps
                 traits,
@@ -507,7 +573,8 @@ def rollout(
         if algorithm == "log":
             assert av_log is not None
             n_av_s, n_av_v, n_av_a = (
-                np.ascontiguousarray(x[:, k + 1], dtype=float) for x in (av_log.s, av_log.v, av_log.a)
+                np.ascontiguousarray(x[:, k + 1], dtype=float)
+                for x in (av_log.s, av_log.v, av_log.a)
             )
             exhausted |= live & ~av_log.valid[:, k + 1]
         else:
@@ -515,11 +582,11 @@ def rollout(
             n_av_s = av_s + n_av_v * dt
         if all_live:
             # Nothing to freeze: np.where(True, new, old) would just copy ``new``.
-            av_hist[:, (k + 1) % (lag_steps + 1)] = n_av_a
+            av_hist[(k + 1) % (lag_steps + 1)] = n_av_a
             av_s, av_v, av_a = n_av_s, n_av_v, n_av_a
             hv_s, hv_v, hv_a = n_hv_s, n_hv_v, n_hv_a
         else:
-            av_hist[:, (k + 1) % (lag_steps + 1)] = np.where(live, n_av_a, av_a)
+            av_hist[(k + 1) % (lag_steps + 1)] = np.where(live, n_av_a, av_a)
             # Done episodes are frozen.
             av_s = np.where(live, n_av_s, av_s)
             av_v = np.where(live, n_av_v, av_v)
@@ -528,7 +595,8 @@ def rollout(
             hv_v = np.where(live, n_hv_v, hv_v)
             hv_a = np.where(live, n_hv_a, hv_a)
 
-        reached = (crossing.av_distance(av_s) <= 0) | (crossing.hv_distance(hv_s) <= 0)
+        next_dist = crossing.av_distance(av_s), crossing.hv_distance(hv_s)
+        reached = (next_dist[0] <= 0) | (next_dist[1] <= 0)
         newly_end = live & ~ended & reached & ~exhausted
         ended |= newly_end
         k_end = np.where(newly_end, k + 1, k_end)
@@ -538,7 +606,7 @@ def rollout(
         if done.all():
             # Record the final state of the episodes that just finished.
             step_rec.update(av_s=av_s, av_v=av_v, av_a=av_a, hv_s=hv_s, hv_v=hv_v, hv_a=hv_a)
-            record(n_rec, step_rec)
+            rec.add(step_rec)
             n_rec += 1
             if record_decisions:
                 rec_dec_step.append(np.zeros(n, dtype=bool))
@@ -554,24 +622,19 @@ def rollout(
     def stack(xs: list[np.ndarray]) -> np.ndarray:
         return np.stack(xs, axis=1)
 
-    def recorded(key: str) -> np.ndarray:
-        blocks = rec_blocks[key]
-        out = blocks[0] if len(blocks) == 1 else np.concatenate(blocks, axis=1)
-        # A C-contiguous (B, n_rec) array, as np.stack gave (later reductions depend on it).
-        return out if out.shape[1] == n_rec else np.ascontiguousarray(out[:, :n_rec])
-
+    recorded = rec.result()
     t_aware = dmem.t_aware if hv_mode == "reactive" else np.full(n, np.nan)
     return Rollout(
         dt=dt,
-        av_s=recorded("av_s"),
-        av_v=recorded("av_v"),
-        av_a=recorded("av_a"),
-        av_cmd=recorded("av_cmd"),
-        hv_s=recorded("hv_s"),
-        hv_v=recorded("hv_v"),
-        hv_a=recorded("hv_a"),
-        decision=recorded("dec"),
-        aeb=recorded("aeb"),
+        av_s=recorded["av_s"],
+        av_v=recorded["av_v"],
+        av_a=recorded["av_a"],
+        av_cmd=recorded["av_cmd"],
+        hv_s=recorded["hv_s"],
+        hv_v=recorded["hv_v"],
+        hv_a=recorded["hv_a"],
+        decision=recorded["dec"],
+        aeb=recorded["aeb"],
         valid=valid,
         k_switch=k_switch,
         k_end=k_end,

@@ -47,11 +47,13 @@ def in_blind_zone(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) ->
     cab = cab or CabParams()
     l_left, l_right, l_front = blind_zone(cab)
     half = cab.w / 2
-    front = (u >= 0) & (u <= l_front) & (v >= -(half + l_right)) & (v <= half + l_left)
-    beside = (u >= -cab.cab_length) & (u < 0)
-    left = beside & (v >= half) & (v <= half + l_left)
-    right = beside & (v >= -(half + l_right)) & (v <= -half)
-    return front | left | right
+    # front | left | right with the lateral range shared: both side bands lie inside the
+    # front band's lateral range (L_left, L_right > 0), and beside the cab they are the
+    # part outside the cab's width (same booleans, fewer array operations).
+    across = (v >= -(half + l_right)) & (v <= half + l_left)
+    ahead = (u >= 0) & (u <= l_front)
+    beside = (u >= -cab.cab_length) & (u < 0) & ((v >= half) | (v <= -half))
+    return across & (ahead | beside)
 
 
 def probability(
@@ -65,7 +67,7 @@ def probability(
     """
     vis = params or VisibilityParams()
     theta = np.asarray(theta_deg, dtype=float)
-    total = np.zeros_like(theta)
+    total: np.ndarray | None = None
     half_c = vis.a_c_deg / 2
     half_max = vis.a_max_deg / 2
     width = vis.a_max_deg - vis.a_c_deg
@@ -74,12 +76,16 @@ def probability(
         if omega == 0:
             continue
         d = np.abs(theta - mu)
-        d = np.where(d > 180.0, np.abs(360.0 - d % 360.0), d)  # wrapped angular distance
+        wrap = d > 180.0
+        if wrap.any():  # wrapped angular distance; the (slow) remainder only where needed
+            d = np.where(wrap, d, d)  # a copy, of the shape of theta
+            d[wrap] = np.abs(360.0 - d[wrap] % 360.0)
         z = (2 * d - vis.a_c_deg) / width
         periph = vis.xi * np.exp(log_p * z * z)  # xi * p_min ** z^2, Eq. 4
         f = np.where(d <= half_c, vis.xi, np.where(d <= half_max, periph, 0.0))
-        total += omega * f
-    return total
+        # The first term starts the sum (0 + x == x: every term is >= 0, no -0.0).
+        total = omega * f if total is None else total + omega * f
+    return np.zeros_like(theta) if total is None else np.asarray(total)
 
 
 def truck_frame(
@@ -133,7 +139,7 @@ def av_reference_point(
         return truck_frame(
             hv_x, hv_y, hv_cos, hv_sin, av_x - ch * av_length / 2, av_y - sh * av_length / 2
         )
-    best_u = best_v = best_d = None
+    best: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     eye_u, eye_v = -cab.l_e, cab.w / 2 - cab.w_e
     for along in (0.0, 1.0):
         for side in (-0.5, 0.5):
@@ -141,15 +147,17 @@ def av_reference_point(
             py = av_y - sh * av_length * along + ch * av_width * side
             u, v = truck_frame(hv_x, hv_y, hv_cos, hv_sin, px, py)
             d = (u - eye_u) ** 2 + (v - eye_v) ** 2
-            if best_d is None:
-                best_u, best_v, best_d = u, v, d
+            if best is None:
+                best = (u, v, d)
             else:
-                closer = d < best_d
-                best_u = np.where(closer, u, best_u)
-                best_v = np.where(closer, v, best_v)
-                best_d = np.where(closer, d, best_d)
-    assert best_u is not None and best_v is not None
-    return best_u, best_v
+                closer = d < best[2]
+                best = (
+                    np.where(closer, u, best[0]),
+                    np.where(closer, v, best[1]),
+                    np.where(closer, d, best[2]),
+                )
+    assert best is not None
+    return best[0], best[1]
 
 
 def observe(

@@ -1,0 +1,97 @@
+"""Throughput of the kinematic core: rollouts per second, rollout + outcome metrics.
+
+    python benchmarks/bench_core.py [--sizes 1,100,10000] [--horizon 10] [--repeat-one 20]
+
+For each decider (sc, nosc, rss) and batch size, runs :func:`scpipeline.core.rollout.rollout`
+for ``horizon`` seconds and :func:`scpipeline.core.metrics.compute` on the paper's scenario,
+with seeded inputs (speeds uniform in 20-70 km/h, speed limit = speed). One table per HV mode
+(``constant``, then ``reactive``). Batch 1 is run ``--repeat-one`` times (one episode at a
+time, different episodes); the last column is the throughput of the largest batch over that
+of batch 1. Both wall-clock and process CPU time are reported (the machine may be shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+
+import numpy as np
+
+from scpipeline.core import metrics, scenario
+from scpipeline.core import params as P
+from scpipeline.core import rollout as R
+
+DECIDERS = ("sc", "nosc", "rss")
+
+
+def _inputs(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(20.0, 70.0, n)
+
+
+def _run(alg: str, hv_mode: str, speeds: np.ndarray, p: P.Params, steps: int) -> None:
+    c, s = scenario.paper_start(speeds, speeds, p)
+    r = R.rollout(c, s, algorithm=alg, hv_mode=hv_mode, params=p, max_steps=steps)
+    metrics.compute(r, c, p, s.speed_limit_kmh)
+
+
+def measure(
+    alg: str, hv_mode: str, n: int, p: P.Params, steps: int, repeat_one: int, seed: int
+) -> tuple[float, float]:
+    """``(rollouts/s wall, rollouts/s CPU)``; batch 1 over ``repeat_one`` episodes, larger
+    batches best of a few runs (fewer for large batches)."""
+    if n == 1:
+        speeds = _inputs(repeat_one, seed)
+        _run(alg, hv_mode, speeds[:1], p, steps)  # warm-up
+        w0, c0 = time.perf_counter(), time.process_time()
+        for v in speeds:
+            _run(alg, hv_mode, np.array([v]), p, steps)
+        return repeat_one / (time.perf_counter() - w0), repeat_one / (time.process_time() - c0)
+    speeds = _inputs(n, seed)
+    runs = 2 if n >= 5000 else 5
+    best_w = best_c = np.inf
+    for _ in range(runs):
+        w0, c0 = time.perf_counter(), time.process_time()
+        _run(alg, hv_mode, speeds, p, steps)
+        best_w = min(best_w, time.perf_counter() - w0)
+        best_c = min(best_c, time.process_time() - c0)
+    return n / best_w, n / best_c
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1,100,10000", help="comma-separated batch sizes")
+    ap.add_argument("--horizon", type=float, default=10.0, help="simulated seconds")
+    ap.add_argument("--repeat-one", type=int, default=20, help="episodes run one at a time")
+    ap.add_argument("--hv-modes", default="constant,reactive")
+    ap.add_argument("--deciders", default=",".join(DECIDERS))
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    sizes = [int(x) for x in args.sizes.split(",")]
+    p = P.Params()
+    steps = round(args.horizon / p.scenario.dt)
+    print(
+        f"machine: {platform.machine()} {platform.system()}, os.cpu_count={os.cpu_count()}, "
+        f"python {platform.python_version()}, numpy {np.__version__}, "
+        f"load average {os.getloadavg()[0]:.2f}"
+    )
+    print(f"core: {os.path.dirname(R.__file__)}")
+    print(f"horizon {args.horizon:g} s = {steps} steps of {p.scenario.dt} s; rollout + metrics")
+    for hv_mode in args.hv_modes.split(","):
+        print(f"\nhv_mode={hv_mode}: rollouts/s, wall (CPU)")
+        head = "".join(f"{'B=' + str(n):>20}" for n in sizes)
+        print(f"{'decider':<8}{head}{'batched/one-at-a-time':>24}")
+        for alg in args.deciders.split(","):
+            rates = [measure(alg, hv_mode, n, p, steps, args.repeat_one, args.seed) for n in sizes]
+            cells = "".join(f"{w:>11,.0f} ({c:>6,.0f})" for w, c in rates)
+            ratio = ""
+            if sizes[0] == 1 and len(sizes) > 1:
+                ratio = (
+                    f"{rates[-1][0] / rates[0][0]:>14,.0f}x ({rates[-1][1] / rates[0][1]:,.0f}x)"
+                )
+            print(f"{alg:<8}{cells}{ratio:>24}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
