@@ -150,18 +150,26 @@ def test_crossing_from_paths_perpendicular_vehicle_corridors() -> None:
     np.testing.assert_allclose(cr.av_width, 1.8)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug?: crossing_from_paths with the vehicles' real widths does not reproduce the "
-    "paper's conflict area x in [0, c], y in [-c, 0] (MODEL.md section 1) for the "
-    "perpendicular crossing; it uses vehicle-width corridors and has no lane-width input",
-)
 def test_crossing_from_paths_perpendicular_reproduces_paper_with_vehicle_dims() -> None:
+    # With the lanes as corridors (width c) the paper's conflict area comes back exactly,
+    # and the vehicles keep their own footprints.
     av, hv = _paper_paths()
-    cr = crossing_from_paths(av, hv, av_length=4.6, av_width=1.8, hv_length=12.0, hv_width=2.5)
+    cr = crossing_from_paths(
+        av,
+        hv,
+        av_length=4.6,
+        av_width=1.8,
+        hv_length=12.0,
+        hv_width=2.5,
+        av_corridor_width=C,
+        hv_corridor_width=C,
+    )
     assert cr is not None
     assert cr.av_entry_s[0] == pytest.approx(200.0 - C, abs=0.05)
     assert cr.hv_entry_s[0] == pytest.approx(200.0, abs=0.05)
+    assert cr.av_exit_s[0] == pytest.approx(200.0, abs=0.05)
+    assert cr.hv_exit_s[0] == pytest.approx(200.0 + C, abs=0.05)
+    np.testing.assert_allclose([cr.av_width[0], cr.hv_width[0]], [1.8, 2.5])
 
 
 def test_crossing_from_paths_60_degrees() -> None:

@@ -146,8 +146,14 @@ def _check_protocol(r: ro.Rollout, crossing: object, start: ro.Start, limit: flo
         expected = (steps >= ks) & ((steps - ks) % 5 == 0)
         np.testing.assert_array_equal(dec_steps[:kd], expected[:kd])
         assert not dec_steps[kd] or expected[kd]
+        # inside the conflict area the AV does not brake, AEB excepted (av.commit_inside)
+        av_clear_at = crossing.av_exit_s[i] + crossing.av_length[i]  # type: ignore[attr-defined]
+        inside = (l_av <= 0) & (av_s < av_clear_at)
+        assert (cmd[inside & ~aeb] >= 0.0).all()
+        # elsewhere the command is held between decision steps
         for k in range(ks + 1, kd + 1):
-            if not dec_steps[k] and not aeb[k] and not aeb[k - 1]:
+            outside = not inside[k] and not inside[k - 1]
+            if not dec_steps[k] and not aeb[k] and not aeb[k - 1] and outside:
                 assert cmd[k] == cmd[k - 1] and dec[k] == dec[k - 1]
         # the end: first step a vehicle reaches the conflict area, then 6 s (here 1 s) more
         reached = (l_av <= 0) | (l_hv <= 0)
@@ -202,22 +208,10 @@ def test_batch_of_n_equals_n_batches_of_one(
         for name in ob.values:
             a, b = ob.values[name][i], o1.values[name][0]
             assert ob.valid[name][i] == o1.valid[name][0], name
-            if name in SUMMED:  # see test_f_mean_is_bit_identical_in_any_batch
-                assert a == pytest.approx(b, rel=1e-12, nan_ok=True), name
-                continue
             assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), name
         assert ob.speed_bin[i] == o1.speed_bin[0]
 
 
-#: metrics that are sums over the padded (B, T) step axis
-SUMMED = {"f_mean"}
-
-
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: metrics f_mean sums over the padded step axis, so an episode's value "
-    "depends (last bit) on the lengths of the other episodes in its batch",
-)
 def test_f_mean_is_bit_identical_in_any_batch() -> None:
     rb, cb, sb = _run([20.0, 60.0], 40.0, "sc", "constant")
     ob = metrics.compute(rb, cb, P_FAST, sb.speed_limit_kmh)
@@ -225,7 +219,7 @@ def test_f_mean_is_bit_identical_in_any_batch() -> None:
     o1 = metrics.compute(r1, c1, P_FAST, s1.speed_limit_kmh)
     for name in ARRAYS:  # the episode itself is bit-identical ...
         np.testing.assert_array_equal(_episode(rb, 1, name), _episode(r1, 0, name))
-    assert ob.values["f_mean"][1] == o1.values["f_mean"][0]  # ... its f_mean is not
+    assert ob.values["f_mean"][1] == o1.values["f_mean"][0]  # ... and so is its f_mean
 
 
 def test_same_seed_same_result_different_seed_different_trajectory() -> None:

@@ -221,11 +221,6 @@ def test_bearing_matches_geometry(u: float, v: float) -> None:
     assert -r * math.sin(math.radians(th)) == pytest.approx(dv, abs=1e-6)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="bug: a point straight behind the eye gets bearing -180 (atan2 of -0.0), "
-    "MODEL.md section 3 says theta is in (-180, 180]",
-)
 def test_bearing_straight_behind_is_plus_180() -> None:
     th = vis.bearing_deg(np.array([-10.0]), np.array([EYE_V]))
     assert float(th[0]) == 180.0

@@ -140,7 +140,9 @@ def hv_safety_utility(u_s: np.ndarray, f: np.ndarray, form: str = "blend") -> np
     if form == "blend":
         return f * u_s + (1.0 - f)
     if form == "paper":
-        return np.where(u_s >= 0, np.abs(u_s) ** f, (-u_s) ** f)
+        # Both branches are evaluated by np.where; the unused one may be a NaN power.
+        with np.errstate(invalid="ignore"):
+            return np.where(u_s >= 0, np.abs(u_s) ** f, (-u_s) ** f)
     raise ValueError(f"unknown hv_safety_form {form!r}")
 
 

@@ -311,19 +311,24 @@ def crossing_from_paths(
     av_width: float,
     hv_length: float,
     hv_width: float,
+    av_corridor_width: float | None = None,
+    hv_corridor_width: float | None = None,
     step: float = 0.05,
 ) -> Crossing | None:
     """A crossing of two arbitrary polyline paths (P, 2), at any angle, curved included.
 
-    The conflict area on each path is the arc-length interval in which the vehicle's front
-    edge lies inside the corridor swept by the other vehicle (its path widened by half its
-    width): entry = first such front position, exit = last. Returns ``None`` when the
-    corridors never overlap. Resolution ``step`` m.
+    Each vehicle sweeps a corridor along its path: its lane when ``*_corridor_width`` is
+    given (the paper's crossing: both lane widths ``c``), else its own width. The conflict
+    area on each path is the arc-length interval in which that corridor's front edge lies
+    inside the other corridor: entry = first such front position, exit = last. Returns
+    ``None`` when the corridors never overlap. Resolution ``step`` m.
     """
     av = Paths.from_points(av_xy)
     hv = Paths.from_points(hv_xy)
-    av_iv = _swept_interval(av, hv, av_width / 2, hv_width / 2, step)
-    hv_iv = _swept_interval(hv, av, hv_width / 2, av_width / 2, step)
+    av_half = (av_width if av_corridor_width is None else av_corridor_width) / 2
+    hv_half = (hv_width if hv_corridor_width is None else hv_corridor_width) / 2
+    av_iv = _swept_interval(av, hv, av_half, hv_half, step)
+    hv_iv = _swept_interval(hv, av, hv_half, av_half, step)
     if av_iv is None or hv_iv is None:
         return None
     one = np.ones(1)

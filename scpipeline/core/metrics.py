@@ -86,8 +86,8 @@ def _reduce_rows(
     ufunc: np.ufunc, x: np.ndarray, rows: np.ndarray, n: int, empty: float
 ) -> np.ndarray:
     """``ufunc`` reduced over the values ``x`` of each row (``rows`` sorted), ``empty`` for
-    rows without values. Only for order-independent reductions (min, max): the result equals
-    the (B, T) reduction with ``empty`` at the other steps, whatever the grouping."""
+    rows without values. Each row's result depends on that row's values only (never on the
+    other episodes of the batch), so a batch of N equals N batches of one, also for sums."""
     out = np.full(n, empty)
     counts = np.bincount(rows, minlength=n)
     has = np.flatnonzero(counts)
@@ -400,14 +400,12 @@ def _f_min(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
 
 @metric("f_mean")
 def _f_mean(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    m = ctx.interaction
-    cnt = m.sum(axis=1)
-    # The sum runs over the full (B, T) rows with 0 off the interaction: numpy's pairwise
-    # summation then groups the terms exactly as before.
-    f = np.zeros(m.shape)
-    f.reshape(-1)[ctx.flat_idx] = ctx.visibility[0]
+    # Summed over each episode's own interaction steps, so that the value does not depend
+    # (even in the last bit) on how long the other episodes of the batch are.
+    cnt = ctx.interaction.sum(axis=1)
+    total = _reduce_rows(np.add, ctx.visibility[0], ctx.flat_rows, ctx.n, 0.0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = f.sum(axis=1) / cnt
+        mean = total / cnt
     return mean, cnt > 0
 
 
@@ -465,7 +463,8 @@ def _duration(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
 def _late_seen(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
     """Time from the driver noticing the AV to the end (reactive driver only)."""
     t = ctx.r.k_end * ctx.r.dt - ctx.r.hv_t_aware
-    return t, ~np.isnan(t) & ctx.r.ended
+    # A driver who notices the AV only after the end never saw it coming: not valid.
+    return t, ~np.isnan(t) & ctx.r.ended & (t >= 0)
 
 
 @metric("av_yielded")

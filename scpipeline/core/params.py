@@ -10,6 +10,7 @@ and the broken rule. No I/O happens here: reading and writing TOML lives in
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -129,7 +130,7 @@ class ScenarioParams(_Section):
     failed_overspeed_kmh: float = _p(
         15.0, *NONNEG, doc="an interaction fails when the HV exceeds the limit by more, km/h"
     )
-    max_duration_s: float = _p(60.0, *POS, doc="hard cap on one rollout after switch-on, s")
+    max_duration_s: float = _p(60.0, *POS, doc="hard cap on one rollout from its first step, s")
 
     def _cross_check(self) -> None:
         if self.switch_on_distance_m > self.spawn_distance_m:
@@ -266,6 +267,11 @@ class AVParams(_Section):
     tau_s: float = _p(0.2, *POS, doc="first-order lag of the actual acceleration, s")
     accel_min: float = _p(-5.0, *NEG, doc="maximum braking, m/s^2")
     accel_max: float = _p(3.5, *POS, doc="maximum acceleration, m/s^2")
+    commit_inside: bool = _p(
+        True,
+        *BOOL,
+        doc="once inside the conflict area the AV does not brake (AEB still overrides)",
+    )
 
 
 @dataclass(frozen=True)
@@ -353,7 +359,7 @@ class MetricsParams(_Section):
             isinstance(x, tuple | list)
             and len(x) == 5
             and all(_finite(v) for v in x)
-            and all(a < b for a, b in zip(x, x[1:], strict=False))
+            and all(a < b for a, b in itertools.pairwise(x))
         ),
         "five increasing edges (Low, LowMid, Mid, High)",
         doc="bin edges of the initial speed, km/h",
@@ -402,7 +408,7 @@ def field_docs() -> dict[str, dict[str, str]]:
     """Per section and key, the field's documentation and rule (for `params show`)."""
     out: dict[str, dict[str, str]] = {}
     for sec in dataclasses.fields(Params):
-        cls = sec.default_factory  # type: ignore[misc]
+        cls = sec.default_factory
         out[sec.name] = {
             _REVERSE_ALIASES.get(f.name, f.name): f"{f.metadata.get('doc', '')}".strip()
             for f in dataclasses.fields(cls)  # type: ignore[arg-type]

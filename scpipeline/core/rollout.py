@@ -506,6 +506,10 @@ def rollout(
         if algorithm == "log":
             code = np.where(switched, code, DEC_NONE).astype(np.int8)
         applied = np.where(switched, cmd, 0.0)
+        if params.av.commit_inside:
+            # Inside the conflict area the AV clears it: stopping in the other's path is
+            # never the safer choice (AEB, below, still overrides).
+            applied = np.where((av_dist <= 0) & ~av_cleared, np.maximum(applied, 0.0), applied)
         applied = np.where(aeb_on, dynamics.aeb_command(av_v, params.aeb), applied)
         shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
 

@@ -111,7 +111,9 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
     cab = cab or CabParams()
     du = u + cab.l_e
     dv = v - (cab.w / 2 - cab.w_e)
-    return np.degrees(np.arctan2(-dv, du))
+    theta = np.degrees(np.arctan2(-dv, du))
+    # atan2(-0.0, negative) is -180; the bearing's range is (-180, 180].
+    return np.where(theta <= -180.0, theta + 360.0, theta)
 
 
 def av_reference_point(
