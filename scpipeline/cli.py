@@ -446,16 +446,26 @@ def _echo_err(message: str) -> None:
 def _print_whatif(answer: dict[str, Any]) -> None:
     from scpipeline.replay.whatif import SHOWN as KEYS
 
-    cols = [("logged", answer["logged"])] + [
-        (f"{r['algorithm']}/{r['hv_mode']}", r) for r in answer["replays"]
-    ]
+    def label(r: dict[str, Any]) -> str:
+        role = (
+            r.get("av_replaces") or "av"
+        )  # real data: the AV took the yielder's or leader's place
+        return f"{r['algorithm']}/{r['hv_mode']}" + ("" if role == "av" else f" ({role})")
+
+    cols = [("logged", answer["logged"])] + [(label(r), r) for r in answer["replays"]]
     typer.echo(
         f"episode {answer['episode_id']} (logged algorithm {answer['logged'].get('algorithm')})"
     )
     width = max(len(k) for k in KEYS) + 2
-    typer.echo("".ljust(width) + "".join(name.rjust(14) for name, _ in cols))
+    widths = [max(12, len(name) + 2) for name, _ in cols]
+    typer.echo(
+        "".ljust(width) + "".join(n.rjust(w) for (n, _), w in zip(cols, widths, strict=True))
+    )
     for key in KEYS:
-        typer.echo(key.ljust(width) + "".join(_cell(c.get(key)).rjust(14) for _, c in cols))
+        typer.echo(
+            key.ljust(width)
+            + "".join(_cell(c.get(key)).rjust(w) for (_, c), w in zip(cols, widths, strict=True))
+        )
 
 
 def _print_transitions(answer: dict[str, Any]) -> None:

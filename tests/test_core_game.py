@@ -521,3 +521,28 @@ def test_cleared_vehicle_gives_full_safety() -> None:
     inp = dataclasses.replace(inp, hv_cleared=np.ones(1, dtype=bool))
     _, _, u_s = game.utilities(inp, G, True, None, np.ones(1))
     np.testing.assert_array_equal(u_s, 1.0)
+
+
+def test_stopped_av_goes_once_the_other_vehicle_has_cleared() -> None:
+    # A stopped AV 7 m from the area: u_t = -1 under both strategies; once the HV has
+    # cleared, u_s = 1 everywhere and the game must not keep the AV waiting (a deadlock).
+    one = np.ones(1)
+    inp = game.GameInputs(
+        av_dist=7.0 * one,
+        av_speed=0.0 * one,
+        hv_dist=-20.0 * one,
+        hv_speed=5.0 * one,
+        av_vmax=13.9 * one,
+        hv_vmax=18.0 * one,
+        av_conflict=3.5 * one,
+        hv_conflict=3.5 * one,
+        av_length=4.6 * one,
+        hv_length=12.0 * one,
+        av_cleared=np.zeros(1, dtype=bool),
+        hv_cleared=np.ones(1, dtype=bool),
+    )
+    res = game.decide(inp, GameParams(), use_visibility=False)
+    assert not res.av_yields[0] and res.accel_cmd[0] > 0
+    # The same situation with the HV still inside the area: the AV waits.
+    inside = dataclasses.replace(inp, hv_dist=-2.0 * one, hv_cleared=np.zeros(1, dtype=bool))
+    assert game.decide(inside, GameParams(), use_visibility=False).av_yields[0]

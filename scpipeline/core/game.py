@@ -414,12 +414,17 @@ def decide(
 
     With ``n*`` the HV's equilibrium strategy and ``u_go = u_s(AV Not Yield, HV n*)``:
     Yield -> ``min(yield_cmd_min, -gain (1 - u_go)/2)``; Not Yield ->
-    ``go_gain (1 + u_go)/2``, and 0 once the AV is at ``v_max``.
+    ``go_gain (1 + u_go)/2``, and 0 once the AV is at ``v_max``. Once either vehicle has
+    cleared the conflict area the AV does not yield.
     """
     u_av, u_hv, u_s, (cells_av, cells_hv) = _utility_cells(
         inp, game, use_visibility, visibility, f_now
     )
     av_y, hv_y, n_pure = _solve_cells(cells_av, cells_hv, game.mixed_yield_threshold)
+    # With no conflict left (a vehicle has cleared the area) there is nothing to yield to.
+    # The game cannot see that: u_s = 1 in every profile, and a stopped AV near the area has
+    # u_t = -1 under both strategies, so the exact tie would keep it yielding forever.
+    av_y = av_y & ~(inp.av_cleared | inp.hv_cleared)
     u_go = np.where(hv_y, u_s[:, NOT_YIELD, YIELD], u_s[:, NOT_YIELD, NOT_YIELD])
     yield_cmd = np.minimum(game.yield_cmd_min, -game.yield_cmd_gain * (1 - u_go) / 2)
     go_cmd = np.where(inp.av_speed >= inp.av_vmax, 0.0, game.go_cmd_gain * (1 + u_go) / 2)
