@@ -106,3 +106,34 @@ REPLAY_KEYS = (
 )
 
 QUARANTINE_COLUMNS = ("source", "location", "reason")
+
+#: ``paths`` (real-data episodes): each vehicle's front-bumper polyline, role ``av``/``hv`` as
+#: in the stored (logged) episode (AV = the vehicle that yielded, HV = the leader).
+PATH_COLUMNS = ("episode_id", "role", "point", "x", "y")
+
+#: ``crossings`` (real-data episodes): what replay needs to rebuild the episode's Crossing
+#: (arc lengths on the ``paths`` polylines, m) plus who is who.
+CROSSING_COLUMNS = (
+    "episode_id",
+    "av_vehicle_id",
+    "hv_vehicle_id",
+    "av_type",
+    "hv_type",
+    "av_cab",
+    "hv_cab",
+    "av_entry_s",
+    "av_exit_s",
+    "hv_entry_s",
+    "hv_exit_s",
+    "av_length",
+    "av_width",
+    "hv_length",
+    "hv_width",
+    "av_t_last_s",
+    "hv_t_last_s",
+    "crossing_angle_deg",
+)
+
+#: Extra columns of ``replays`` for real-data episodes (``av_replaces`` is ``"av"`` for the
+#: study's own episodes: the AV replaces the logged AV).
+REPLAY_REALDATA_COLUMNS = ("av_replaces", "av_switch_on_dist_m", "hv_switch_on_dist_m")

@@ -42,21 +42,34 @@ def test_expansion_finds_every_file_and_bag() -> None:
 
 
 def test_external_files_are_reported_not_ingested(tmp_path: Path) -> None:
+    """No external file is a study log; only real-traffic scenarios (CommonRoad XML with
+    crossing pairs) may become episodes, each with its licence in the manifest."""
     root = tmp_path / "store"
     summary = ingest([EXTERNAL], root)
     assert summary.files
+    realdata = []
     for f in summary.files:
+        if f.status == "ingested":
+            path = Path(f.path)
+            assert path.suffix == ".xml" and path.parent.name.startswith("commonroad-"), path
+            realdata.append(f)
+            continue
         assert f.status in ("skipped", "failed"), (f.path, f.status)
         assert f.reason
         if f.status == "skipped" and f.reason.startswith("not a study log"):
             assert "no /episode/event topic; topics found: " in f.reason
         if f.status == "failed":
             assert all(p.startswith(f"{f.path}: ") for p in f.problems)
-    assert summary.episodes == 0
+    # The six Bendplatz scenarios all have crossing pairs.
+    assert sum(Path(f.path).parent.name == "commonroad-ind-bendplatz" for f in realdata) == 6
+    assert summary.episodes == sum(f.episodes for f in realdata) > 0
     store = Store(root)
-    assert store.parts() == {}
-    assert store.tables() == []
-    assert sorted(p.name for p in root.iterdir()) == [".lock", "manifest.json"]
+    parts = store.parts()
+    assert len(parts) == len(realdata)
+    for entry in parts.values():
+        assert entry.get("realdata") is True and entry.get("licence")
+    episodes = store.read("episodes")
+    assert set(episodes["algorithm"].to_list()) == {"human"}
     print()
     for line in summary.lines():
         print(line)

@@ -82,6 +82,7 @@ _GEOMETRY_TO_PARAMS = {
 _STATE_FIELDS = ("x", "y", "speed", "accel")
 _CONTROL_FIELDS = ("throttle", "brake", "steering")
 _DECISION_CODES = {"go": DEC_GO, "yield": DEC_YIELD}
+_isfinite = math.isfinite
 
 
 def episode_columns() -> tuple[str, ...]:
@@ -145,10 +146,27 @@ class _Chunk:
     fs: float
     channels: tuple[str, ...]
     x: np.ndarray  # (n_channels, n)
+    t1: float = field(init=False)  # end of the chunk
 
-    @property
-    def t1(self) -> float:
-        return self.t0 + self.x.shape[1] / self.fs
+    def __post_init__(self) -> None:
+        self.t1 = self.t0 + self.x.shape[1] / self.fs
+
+
+def _fast_row(t: float, data: dict[str, Any], names: tuple[str, ...]) -> tuple[float, ...] | None:
+    """``(t, *fields)`` when every field is a finite float (the usual case), else None.
+
+    The sum of floats is finite only if each is; anything else (ints, overflow of the sum,
+    missing or bad fields) is left to :func:`_num`, which converts or rejects exactly.
+    """
+    vals: tuple[Any, ...] = tuple(map(data.get, names))
+    total = 0.0
+    for v in vals:
+        if type(v) is not float:
+            return None
+        total += v
+    if not _isfinite(total):
+        return None
+    return (t, *vals)
 
 
 def _num(data: dict[str, Any], name: str) -> float:
@@ -195,52 +213,83 @@ class EpisodeCutter:
     # ------------------------------------------------------------------ streaming
 
     def run(self, messages: Iterable[Message]) -> Iterator[EpisodeRows | Quarantined]:
+        step = self._step
         for msg in messages:
-            yield from self.feed(msg)
+            out = step(msg)
+            if out:
+                yield from out
         yield from self.finish()
 
     def feed(self, msg: Message) -> Iterator[EpisodeRows | Quarantined]:
+        yield from self._step(msg) or ()
+
+    def _step(self, msg: Message) -> list[EpisodeRows | Quarantined] | None:
+        """Take one message; what it completes (None: nothing), in order."""
         data = msg.data
-        stamp = data.get("stamp")
-        if isinstance(stamp, bool) or not isinstance(stamp, int | float):
-            t = msg.log_time_ns / 1e9
-        else:
+        stamp: Any = data.get("stamp")
+        ts = type(stamp)
+        t: float
+        if ts is float:
+            t = stamp
+        elif ts is int or (ts is not bool and isinstance(stamp, int | float)):
             t = float(stamp)
+        else:
+            t = msg.log_time_ns / 1e9
         if self._first_stamp is None:
             self._first_stamp = t
-        self._last_stamp = max(self._last_stamp, t)
-        if self._pending is not None and t > self._pending.events["done"][0] + _SETTLE_S:
-            yield self._finalise(self._pending)
-            self._pending = None
-        try:
-            topic = msg.topic
-            if topic == "/hv/state":
-                row = (t, *(_num(data, f) for f in _STATE_FIELDS))
+        if t > self._last_stamp:
+            self._last_stamp = t
+        out: list[EpisodeRows | Quarantined] | None = None
+        pending = self._pending
+        if pending is not None and t > pending.events["done"][0] + _SETTLE_S:
+            out = [self._finalise(pending)]
+            self._pending = pending = None
+        topic = msg.topic
+        if topic == "/hv/state":
+            row = _fast_row(t, data, _STATE_FIELDS) or self._slow_row(t, msg, _STATE_FIELDS)
+            if row is not None:
                 (self._open.hv if self._open is not None else self._tail_hv).append(row)
-                if self._pending is not None:
-                    self._pending.hv.append(row)
-            elif topic == "/av/state":
-                row = (t, *(_num(data, f) for f in _STATE_FIELDS))
-                target = self._open or self._pending
-                if target is not None:
-                    target.av.append(row)
-            elif topic == "/hv/controls":
-                row = (t, *(_num(data, f) for f in _CONTROL_FIELDS))
+                if pending is not None:
+                    pending.hv.append(row)
+        elif topic == "/hv/controls":
+            row = _fast_row(t, data, _CONTROL_FIELDS) or self._slow_row(t, msg, _CONTROL_FIELDS)
+            if row is not None:
                 (self._open.ctrl if self._open is not None else self._tail_ctrl).append(row)
-                if self._pending is not None:
-                    self._pending.ctrl.append(row)
-            elif topic == "/av/decision":
-                target = self._open or self._pending
-                if target is not None:
-                    target.dec.append({**data, "stamp": t})
-            elif topic == "/eeg":
+                if pending is not None:
+                    pending.ctrl.append(row)
+        elif topic == "/av/state":
+            row = _fast_row(t, data, _STATE_FIELDS) or self._slow_row(t, msg, _STATE_FIELDS)
+            target = self._open or pending
+            if row is not None and target is not None:
+                target.av.append(row)
+        elif topic == "/av/decision":
+            target = self._open or pending
+            if target is not None:
+                target.dec.append({**data, "stamp": t})
+        elif topic == "/eeg":
+            try:
                 self._add_eeg(t, data)
-            elif topic == "/episode/event":
-                yield from self._event(t, data)
-            elif topic == "/hv/geometry":
-                self._geometry = dict(data)
+            except _BadMessage as exc:
+                self._count(topic, str(exc))
+        elif topic == "/episode/event":
+            try:
+                done = list(self._event(t, data))
+            except _BadMessage as exc:  # pragma: no cover - _event raises none
+                self._count(topic, str(exc))
+            else:
+                if done:
+                    out = done if out is None else out + done
+        elif topic == "/hv/geometry":
+            self._geometry = dict(data)
+        return out
+
+    def _slow_row(self, t: float, msg: Message, names: tuple[str, ...]) -> tuple[float, ...] | None:
+        """The row of a message the fast path declined; None (and counted) if it is bad."""
+        try:
+            return (t, *(_num(msg.data, f) for f in names))
         except _BadMessage as exc:
             self._count(msg.topic, str(exc))
+            return None
 
     def finish(self) -> Iterator[EpisodeRows | Quarantined]:
         if self._pending is not None:

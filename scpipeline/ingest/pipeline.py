@@ -36,7 +36,7 @@ import polars as pl
 
 from scpipeline import tables
 from scpipeline.core.params import Params, to_dict
-from scpipeline.ingest import questionnaires
+from scpipeline.ingest import commonroad, questionnaires, tracks_csv
 from scpipeline.ingest.episodes import (
     EpisodeCutter,
     EpisodeRows,
@@ -370,6 +370,32 @@ def _sample_frame(parts: list[dict[str, np.ndarray]]) -> pl.DataFrame:
     ).with_columns(pl.col(pl.Float64).fill_nan(None))
 
 
+@dataclass(frozen=True)
+class _Compact:
+    """An episode's rows as it waits for its file's write: the row tables as frames."""
+
+    episode_id: str
+    episode: dict[str, Any]
+    samples: pl.DataFrame
+    decisions: pl.DataFrame
+    eeg: pl.DataFrame
+
+
+def _compact(ep: EpisodeRows) -> _Compact:
+    return _Compact(
+        ep.episode_id,
+        ep.episode,
+        _sample_frame([ep.samples]),
+        _frame(ep.decisions, _DECISION_SCHEMA),
+        _frame(ep.eeg, _EEG_SCHEMA),
+    )
+
+
+def _stack(parts: list[pl.DataFrame], schema: dict[str, Any]) -> pl.DataFrame:
+    """Per-episode frames as one (as ``_frame``/``_sample_frame`` of all rows would give)."""
+    return pl.concat(parts, how="vertical", rechunk=False) if parts else _frame([], schema)
+
+
 # ------------------------------------------------------------------------------ ingest
 
 
@@ -560,6 +586,8 @@ def _read_log(
     try:
         log = open_log(path)
     except NotALog as exc:
+        if exc.kind == "commonroad-xml" or (exc.kind == "csv" and tracks_csv.is_tracks_csv(path)):
+            return _read_realdata(run, path, key, sha, size, report, exc.kind)
         return _skip(run, key, report, f"not a log: {exc.kind} ({exc.reason})")
     with log:
         report.format = log.format
@@ -579,11 +607,13 @@ def _read_log(
             for msg in log.messages(set(sources) & set(topics)):
                 yield from mapper.apply(msg)
 
-        good: list[EpisodeRows] = []
+        # The reader yields only the mapped topics: the identity mapping has nothing to do.
+        messages = log.messages(set(sources) & set(topics)) if run.mapping.is_identity else stream()
+        good: list[_Compact] = []  # compact at once: memory ~ the rows, not Python dicts
         bad: list[Quarantined] = []
-        for item in cutter.run(stream()):
+        for item in cutter.run(messages):
             if isinstance(item, EpisodeRows):
-                good.append(item)
+                good.append(_compact(item))
             else:
                 bad.append(item)
         problems: list[Problem] = [
@@ -595,7 +625,7 @@ def _read_log(
         problems += cutter.problems
     # duplicate episode ids (within the file, or from another source in the store)
     seen: dict[str, int] = {}
-    kept: list[EpisodeRows] = []
+    kept: list[_Compact] = []
     for ep in good:
         if ep.episode_id in seen:
             bad.append(
@@ -618,9 +648,9 @@ def _read_log(
     report.algorithms = dict(sorted(Counter(str(ep.episode["algorithm"]) for ep in kept).items()))
     frames = {
         "episodes": _frame([ep.episode for ep in kept], _episode_schema()),
-        "samples": _sample_frame([ep.samples for ep in kept]),
-        "decisions": _frame([d for ep in kept for d in ep.decisions], _DECISION_SCHEMA),
-        "eeg_bandpower": _frame([r for ep in kept for r in ep.eeg], _EEG_SCHEMA),
+        "samples": _stack([ep.samples for ep in kept], _SAMPLE_SCHEMA),
+        "decisions": _stack([ep.decisions for ep in kept], _DECISION_SCHEMA),
+        "eeg_bandpower": _stack([ep.eeg for ep in kept], _EEG_SCHEMA),
         "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA),
     }
     report.rows = {t: df.height for t, df in frames.items() if df.height}
@@ -645,6 +675,103 @@ def _read_log(
         run.known_subjects.add(str(ep.episode["subject_id"]))
     report.status = "ingested"
     return report
+
+
+_PATH_SCHEMA: dict[str, Any] = {
+    c: (pl.String if c in ("episode_id", "role") else pl.Int32 if c == "point" else pl.Float64)
+    for c in tables.PATH_COLUMNS
+}
+_CROSSING_SCHEMA: dict[str, Any] = {
+    c: (pl.String if c.endswith(("_id", "_type", "_cab")) else pl.Float64)
+    for c in tables.CROSSING_COLUMNS
+}
+
+
+def _read_realdata(
+    run: _Run, path: Path, key: str, sha: str, size: int, report: FileReport, kind: str
+) -> FileReport:
+    """Real recorded traffic (CommonRoad XML or INTERACTION track CSV): crossing pairs."""
+    if kind == "commonroad-xml":
+        scenario_id, tracks, problems = commonroad.read_commonroad(path)
+        report.format = "commonroad-xml"
+    else:
+        scenario_id, tracks, problems = tracks_csv.read_tracks_csv(path)
+        report.format = "tracks-csv"
+    pairs, pair_problems, notes = commonroad.derive_pairs(
+        scenario_id, tracks, str(path), run.params
+    )
+    problems = problems + pair_problems
+    if not pairs and not problems:
+        return _skip(
+            run,
+            key,
+            report,
+            f"real traffic ({report.format}, {len(tracks)} motor vehicles): "
+            "no crossing pair of vehicles",
+        )
+    kept = pairs  # episode ids are unique within a scenario by construction
+    for p in kept:
+        other = run.known_episodes.get(p.rows.episode_id)
+        if other is not None and other != str(path):
+            report.warnings.append(f"episode {p.rows.episode_id} is also in the store from {other}")
+    quarantine = [
+        {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
+    ]
+    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+    report.warnings += notes
+    report.quarantined = len(quarantine)
+    report.episodes = len(kept)
+    report.failed = sum(bool(p.rows.episode["failed"]) for p in kept)
+    report.algorithms = {"human": len(kept)} if kept else {}
+    frames = {
+        "episodes": _frame([p.rows.episode for p in kept], _episode_schema()),
+        "samples": _sample_frame([p.rows.samples for p in kept]),
+        "paths": _frame([r for p in kept for r in p.paths], _PATH_SCHEMA),
+        "crossings": _frame([p.crossing for p in kept], _CROSSING_SCHEMA),
+        "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA),
+    }
+    report.rows = {t: df.height for t, df in frames.items() if df.height}
+    licence = (
+        commonroad.LICENCE_IND
+        if "inD" in _source_attr(path)
+        else "not recorded in the file: see the data set's own terms"
+    )
+    entry = {
+        "kind": "log",
+        "path": str(path),
+        "sha256": sha,
+        "size": size,
+        "format": report.format,
+        "config_hash": run.config_hash,
+        "episodes": report.episodes,
+        "failed": report.failed,
+        "quarantined": report.quarantined,
+        "algorithms": report.algorithms,
+        "problems": report.problems,
+        "warnings": report.warnings,
+        "realdata": True,
+        "licence": licence,
+    }
+    if run.store is not None and not run.dry_run:
+        run.store.write_part(key, frames, entry)
+    for p in kept:
+        run.known_episodes[p.rows.episode_id] = str(path)
+    report.status = "ingested"
+    return report
+
+
+def _source_attr(path: Path) -> str:
+    """The scenario's ``source`` attribute (CommonRoad root), '' if none."""
+    if path.suffix.lower() != ".xml":
+        return ""
+    try:
+        import xml.etree.ElementTree as ET
+
+        for _ev, elem in ET.iterparse(path, events=("start",)):
+            return str(elem.get("source", ""))
+    except (ET.ParseError, OSError):
+        return ""
+    return ""
 
 
 def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:

@@ -18,11 +18,13 @@ Typical use::
 from __future__ import annotations
 
 import array
+import bisect
 import contextlib
 import dataclasses
 import heapq
 import io
 import json
+import operator
 import re
 import struct
 import xml.etree.ElementTree as ET
@@ -427,6 +429,79 @@ def _salvage_cut_chunk(body: bytes) -> list[McapRecord]:
         return []
 
 
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEADER = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
+_MESSAGE_FIXED = 22  # channel id, sequence, log time, publish time
+
+
+def _decompress_chunk(chunk: Chunk) -> bytes | None:
+    """The chunk's records as ``mcap.stream_reader.get_chunk_data_stream`` decompresses them;
+    None for a compression left to mcap (which raises what the slow path reports)."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        return bytes(zstandard.decompress(chunk.data, chunk.uncompressed_size))
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        return bytes(lz4.frame.decompress(chunk.data))
+    if chunk.compression == "":
+        return chunk.data
+    return None
+
+
+def _fast_chunk_messages(
+    chunk: Chunk,
+    channels: dict[int, Channel],
+    wanted: Collection[str] | None,
+    keep: dict[int, bool],
+) -> list[tuple[int, int, bytes]] | None:
+    """(log_time, channel id, data) of the wanted messages of a plain chunk, in file order.
+
+    The common case only, with no side effect: a chunk holding anything else (channel or
+    schema records, a message on an unknown channel, a record cut short, a short message,
+    an undecompressable body) gives None, and the caller reads it through mcap
+    (``breakup_chunk``), which handles and reports every such case.
+    """
+    try:
+        data = _decompress_chunk(chunk)
+    except Exception:
+        return None
+    if data is None:
+        return None
+    out: list[tuple[int, int, bytes]] = []
+    append = out.append
+    record_header = _RECORD_HEADER.unpack_from
+    message_header = _MESSAGE_HEADER.unpack_from
+    message = int(Opcode.MESSAGE)
+    special = (int(Opcode.CHANNEL), int(Opcode.SCHEMA))
+    n = len(data)
+    off = 0
+    while off < n:
+        if off + 9 > n:
+            return None
+        opcode, length = record_header(data, off)
+        start = off + 9
+        off = start + length
+        if off > n:
+            return None
+        if opcode == message:
+            if length < _MESSAGE_FIXED:
+                return None
+            cid, _seq, log_time = message_header(data, start)
+            ok = keep.get(cid)
+            if ok is None:
+                ch = channels.get(cid)
+                if ch is None:
+                    return None
+                ok = keep[cid] = wanted is None or ch.topic in wanted
+            if ok:
+                append((log_time, cid, data[start + _MESSAGE_FIXED : off]))
+        elif opcode in special:
+            return None
+    return out
+
+
 class McapLogReader(_Base):
     """An MCAP file: json, ros2msg/cdr and ros1msg channels decoded; others listed only.
 
@@ -613,16 +688,26 @@ class McapLogReader(_Base):
             return salvaged
 
     def _indexed(
-        self, summary: Summary, wanted: Collection[str] | None
-    ) -> Iterator[tuple[int, int, McapMessage, Channel, Schema | None]]:
-        """Messages via the chunk index, in log-time order (chunk-overlap bounded memory)."""
-        channels = dict(summary.channels)
-        schemas = dict(summary.schemas)
+        self,
+        summary: Summary,
+        wanted: Collection[str] | None,
+        channels: dict[int, Channel],
+        schemas: dict[int, Schema],
+    ) -> Iterator[tuple[int, int, bytes]]:
+        """(log_time, channel id, data) via the chunk index, in log-time order.
+
+        Fills ``channels``/``schemas`` as records are met. Messages are released once no later
+        chunk can hold an earlier one (chunk-overlap bounded memory); ties keep file order.
+        """
+        channels.update(summary.channels)
+        schemas.update(summary.schemas)
         chunk_indexes: list[ChunkIndex] = sorted(
             summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)
         )
-        heap: list[tuple[int, int, McapMessage]] = []
-        seq = 0
+        # Sorted by log time, ties in arrival order (a stable sort keeps it so).
+        pending: list[tuple[int, int, bytes]] = []
+        keep: dict[int, bool] = {}  # channel id -> wanted (fast path cache)
+        first = operator.itemgetter(0)
         done = 0
         with self._path.open("rb") as f:
             for ci in chunk_indexes:
@@ -631,37 +716,55 @@ class McapLogReader(_Base):
                     if not topics & set(wanted):
                         done += ci.chunk_length
                         continue
-                while heap and heap[0][0] <= ci.message_start_time:
-                    _, _, m = heapq.heappop(heap)
-                    ch = channels[m.channel_id]
-                    yield m.log_time, m.channel_id, m, ch, schemas.get(ch.schema_id)
-                records = self._read_chunk_at(f, ci)
+                if pending and pending[0][0] <= ci.message_start_time:
+                    cut = bisect.bisect_right(pending, ci.message_start_time, key=first)
+                    ready, pending = pending[:cut], pending[cut:]
+                    yield from ready
+                    del ready
+                chunk = self._read_chunk_at(f, ci)
                 done += ci.chunk_length
                 self._bytes_read = min(self._size, done)
-                for rec in records:
-                    if isinstance(rec, McapMessage):
-                        ch_ = channels.get(rec.channel_id)
-                        if ch_ is None:
-                            self._problem(
-                                f"{self.name}: chunk at byte {ci.chunk_start_offset}",
-                                f"message on unknown channel id {rec.channel_id} skipped",
-                            )
-                            continue
-                        if wanted is not None and ch_.topic not in wanted:
-                            continue
-                        heapq.heappush(heap, (rec.log_time, seq, rec))
-                        seq += 1
-                    elif isinstance(rec, Channel):
-                        channels.setdefault(rec.id, rec)
-                    elif isinstance(rec, Schema):
-                        schemas.setdefault(rec.id, rec)
-        while heap:
-            _, _, m = heapq.heappop(heap)
-            ch = channels[m.channel_id]
-            yield m.log_time, m.channel_id, m, ch, schemas.get(ch.schema_id)
+                if chunk is None:
+                    continue
+                fast = _fast_chunk_messages(chunk, channels, wanted, keep)
+                if fast is not None:
+                    pending += fast
+                else:
+                    pending += self._slow_chunk_messages(chunk, ci, channels, schemas, wanted)
+                    keep.clear()
+                pending.sort(key=first)
+        yield from pending
         self._bytes_read = self._size
 
-    def _read_chunk_at(self, f: IO[bytes], ci: ChunkIndex) -> list[McapRecord]:
+    def _slow_chunk_messages(
+        self,
+        chunk: Chunk,
+        ci: ChunkIndex,
+        channels: dict[int, Channel],
+        schemas: dict[int, Schema],
+        wanted: Collection[str] | None,
+    ) -> list[tuple[int, int, bytes]]:
+        """Every record of the chunk in order (channels, schemas, damage) through mcap."""
+        out: list[tuple[int, int, bytes]] = []
+        for rec in self._chunk_records(chunk, ci.chunk_start_offset):
+            if isinstance(rec, McapMessage):
+                ch_ = channels.get(rec.channel_id)
+                if ch_ is None:
+                    self._problem(
+                        f"{self.name}: chunk at byte {ci.chunk_start_offset}",
+                        f"message on unknown channel id {rec.channel_id} skipped",
+                    )
+                    continue
+                if wanted is not None and ch_.topic not in wanted:
+                    continue
+                out.append((rec.log_time, rec.channel_id, rec.data))
+            elif isinstance(rec, Channel):
+                channels.setdefault(rec.id, rec)
+            elif isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+        return out
+
+    def _read_chunk_at(self, f: IO[bytes], ci: ChunkIndex) -> Chunk | None:
         pos = ci.chunk_start_offset
         try:
             f.seek(pos)
@@ -676,22 +779,24 @@ class McapLogReader(_Base):
             chunk = Chunk.read(ReadDataStream(f))
         except Exception as exc:
             self._problem(f"{self.name}: chunk at byte {pos}", f"unreadable: {_one_line(exc)}")
-            return []
-        return self._chunk_records(chunk, pos)
+            return None
+        return chunk
 
     def _streamed(
-        self, wanted: Collection[str] | None
-    ) -> Iterator[tuple[int, int, McapMessage, Channel, Schema | None]]:
-        """Messages by a sequential read, re-ordered by log time inside a bounded window."""
-        channels: dict[int, Channel] = {}
-        schemas: dict[int, Schema] = {}
+        self,
+        wanted: Collection[str] | None,
+        channels: dict[int, Channel],
+        schemas: dict[int, Schema],
+    ) -> Iterator[tuple[int, int, bytes]]:
+        """(log_time, channel id, data) by a sequential read, re-ordered by log time inside a
+        bounded window; fills ``channels``/``schemas`` as records are met."""
         heap: list[tuple[int, int, McapMessage]] = []
         held = 0
         seq = 0
         last = -(2**63)
         late = 0
 
-        def pop() -> tuple[int, int, McapMessage, Channel, Schema | None]:
+        def pop() -> tuple[int, int, bytes]:
             nonlocal held, last, late
             _, _, m = heapq.heappop(heap)
             held -= len(m.data)
@@ -699,8 +804,7 @@ class McapLogReader(_Base):
                 late += 1
             else:
                 last = m.log_time
-            ch = channels[m.channel_id]
-            return m.log_time, m.channel_id, m, ch, schemas.get(ch.schema_id)
+            return m.log_time, m.channel_id, m.data
 
         for rec in self._scan():
             if isinstance(rec, McapMessage):
@@ -770,24 +874,41 @@ class McapLogReader(_Base):
     def _messages(self, topics: Collection[str] | None) -> Iterator[Message]:
         wanted = set(topics) if topics is not None else None
         summary = self._get_summary()
-        source = self._indexed(summary, wanted) if summary is not None else self._streamed(wanted)
-        decoders: dict[int, _Decoder | str] = {}
+        channels: dict[int, Channel] = {}
+        schemas: dict[int, Schema] = {}
+        source = (
+            self._indexed(summary, wanted, channels, schemas)
+            if summary is not None
+            else self._streamed(wanted, channels, schemas)
+        )
+        # channel id -> (topic, decoder or the reason there is none)
+        decoders: dict[int, tuple[str, _Decoder | str]] = {}
         trouble: dict[tuple[str, str], int] = {}
+        loads = json.loads
         try:
-            for log_time, cid, msg, channel, schema in source:
-                dec = decoders.get(cid)
-                if dec is None:
-                    dec = decoders[cid] = self._make_decoder(channel, schema)
-                if type(dec) is str:
-                    self._topic_trouble(trouble, channel.topic, dec)
+            for log_time, cid, raw in source:
+                entry = decoders.get(cid)
+                if entry is None:
+                    channel = channels[cid]
+                    dec_ = self._make_decoder(channel, schemas.get(channel.schema_id))
+                    entry = decoders[cid] = (channel.topic, dec_)
+                topic, dec = entry
+                if dec is loads:
+                    try:
+                        plain = loads(raw)
+                    except Exception as exc:
+                        self._topic_trouble(trouble, topic, f"decode failed: {_one_line(exc)}")
+                        continue
+                elif type(dec) is str:
+                    self._topic_trouble(trouble, topic, dec)
                     continue
-                try:
-                    data = dec(msg.data)  # type: ignore[operator]
-                    plain = data if dec is json.loads else to_plain(data)
-                except Exception as exc:
-                    self._topic_trouble(trouble, channel.topic, f"decode failed: {_one_line(exc)}")
-                    continue
-                yield Message(channel.topic, log_time, _as_dict(plain))
+                else:
+                    try:
+                        plain = to_plain(dec(raw))  # type: ignore[operator]
+                    except Exception as exc:
+                        self._topic_trouble(trouble, topic, f"decode failed: {_one_line(exc)}")
+                        continue
+                yield Message(topic, log_time, plain if type(plain) is dict else {"value": plain})
         finally:
             self._finish_trouble(trouble)
 

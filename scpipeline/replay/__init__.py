@@ -55,10 +55,25 @@ class ReplayInputs:
     valid: np.ndarray
     v_des: np.ndarray
     invalid_reason: list[str]
+    #: Real-data episodes (issue 9): per row its own Crossing, which vehicle of the pair the
+    #: AV replaces ("yielder"/"leader"; "av" for the study's episodes, whose Crossing is the
+    #: paper's: ``None``) and the HV's cab preset ("" = the parameters' cab).
+    crossings: list[geometry.Crossing | None] | None = None
+    av_replaces: list[str] | None = None
+    hv_cab: list[str] | None = None
 
     @property
     def n(self) -> int:
         return len(self.episode_id)
+
+    def group_keys(self) -> list[str]:
+        """Rows that can share one batch: the study's ("") or real data by (role, cab)."""
+        if self.crossings is None or self.av_replaces is None or self.hv_cab is None:
+            return [""] * self.n
+        return [
+            "" if c is None else f"{a}|{h}"
+            for c, a, h in zip(self.crossings, self.av_replaces, self.hv_cab, strict=True)
+        ]
 
     def take(self, idx: np.ndarray) -> ReplayInputs:
         def lst(x: list[str]) -> list[str]:
@@ -77,6 +92,9 @@ class ReplayInputs:
             self.valid[idx],
             self.v_des[idx],
             lst(self.invalid_reason),
+            None if self.crossings is None else [self.crossings[i] for i in idx],
+            None if self.av_replaces is None else lst(self.av_replaces),
+            None if self.hv_cab is None else lst(self.hv_cab),
         )
 
 
@@ -125,70 +143,241 @@ def load_inputs(
     samples = store.read("samples")
     if eps.height == 0 or samples.height == 0:
         return _empty()
+    real_ids: set[str] = set()
+    cross = store.read("crossings")
+    if cross.height:
+        real_ids = set(cross["episode_id"].to_list()) & set(eps["episode_id"].to_list())
+    if real_ids:
+        real = _real_inputs(
+            store, eps.filter(pl.col("episode_id").is_in(list(real_ids))), cross, samples, params
+        )
+        eps = eps.filter(~pl.col("episode_id").is_in(list(real_ids)))
+        return _concat_inputs(_study_inputs(eps, samples, params), real)
+    return _study_inputs(eps, samples, params)
+
+
+def _runs_sorted(runs: pl.DataFrame, k: pl.Series) -> bool:
+    """Whether samples with these episode runs (``rle`` of ``episode_id``) and steps ``k``
+    are strictly increasing in (episode_id, k), i.e. sorting them would change nothing."""
+    ids = runs["value"]
+    if ids.null_count() or k.null_count():
+        return False
+    if ids.len() > 1 and not bool((ids.slice(1) > ids.slice(0, ids.len() - 1)).all()):
+        return False
+    lens = runs["len"].to_numpy().astype(np.int64)
+    steps = k.to_numpy()
+    up = np.diff(steps) > 0
+    up[(np.cumsum(lens) - lens)[1:] - 1] = True  # the first row of an episode may go down
+    return bool(up.all())
+
+
+def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> ReplayInputs:
+    """The study's episodes (the paper's crossing), unchanged from before issue 9."""
+    if eps.height == 0:
+        return _empty()
     ids = eps["episode_id"].to_list()
-    samples = samples.filter(pl.col("episode_id").is_in(ids)).sort(["episode_id", "k"])
+    samples = samples.filter(pl.col("episode_id").is_in(ids))
+    if samples.height == 0:
+        return _empty()
     crossing = geometry.paper_crossing(1, params.scenario)
     av_entry = float(crossing.av_entry_s[0])
     hv_entry = float(crossing.hv_entry_s[0])
-    groups = {key[0]: g for key, g in samples.group_by(["episode_id"], maintain_order=True)}
-    rows = []
-    for ep in eps.iter_rows(named=True):
-        g = groups.get(ep["episode_id"])
-        reason = ""
-        if g is None:
-            continue
-        t = g["t_s"].to_numpy()
-        on = t >= -1e-9
-        if not on.any():
-            continue
-        before = g.filter(pl.col("t_s") < -1e-9)
-        v_des = float(before["hv_speed"].mean()) if before.height else float(g["hv_speed"][0])
-        if ep.get("hv_off_path"):
-            reason = "logged truck leaves its path"
-        if ep.get("av_off_path"):
-            reason = reason or "logged AV leaves its path"
-        rows.append(
-            (
-                ep,
-                av_entry - g["av_dist"].to_numpy()[on],
-                g["av_speed"].to_numpy()[on],
-                g["av_accel"].to_numpy()[on],
-                hv_entry - g["hv_dist"].to_numpy()[on],
-                g["hv_speed"].to_numpy()[on],
-                g["hv_accel"].to_numpy()[on],
-                max(v_des, 1.0),
-                reason,
-            )
-        )
-    if not rows:
+    # Sorted by episode, each episode is one run of rows, located by a join (vectorised over
+    # all episodes; no per-episode frames). Stores are usually written sorted: the (costly)
+    # sort is skipped when (episode_id, k) already increases strictly, as it would be a no-op.
+    runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
+    if not _runs_sorted(runs, samples["k"]):
+        samples = samples.sort(["episode_id", "k"])
+        runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
+    lens = runs["len"].to_numpy().astype(np.int64)
+    starts = np.cumsum(lens) - lens
+    where = (
+        eps.select("episode_id")
+        .join(
+            pl.DataFrame({"episode_id": runs["value"], "_run": np.arange(runs.height)}),
+            on="episode_id",
+            how="left",
+            maintain_order="left",
+        )["_run"]
+        .fill_null(-1)
+        .to_numpy()
+    )
+    t = samples["t_s"].to_numpy()
+    on = t >= -1e-9
+    before = (samples["t_s"] < -1e-9).fill_null(False)
+    n_on = np.add.reduceat(on.astype(np.int64), starts)
+    n_before = np.add.reduceat(before.to_numpy().astype(np.int64), starts)
+    keep = np.flatnonzero(where >= 0)
+    keep = keep[n_on[where[keep]] > 0]
+    if keep.size == 0:
         return _empty()
-    t_max = max(r[1].size for r in rows)
-    b = len(rows)
+    run = where[keep]
+    size = n_on[run]
+    t_max = int(size.max())
+    # Row j, column c takes the episode's on-sample min(c, size - 1): padded with the last.
+    on_start = (np.cumsum(n_on) - n_on)[run]
+    gather = np.flatnonzero(on)[
+        on_start[:, None] + np.minimum(np.arange(t_max)[None, :], size[:, None] - 1)
+    ]
 
-    def pad(col: int) -> np.ndarray:
-        out = np.zeros((b, t_max))
-        for j, r in enumerate(rows):
-            a = r[col]
-            out[j, : a.size] = a
-            out[j, a.size :] = a[-1]
-        return out
+    def padded(name: str, entry: float | None = None) -> np.ndarray:
+        x = samples[name].to_numpy().astype(float, copy=False)[gather]
+        return x if entry is None else entry - x
 
-    valid = np.zeros((b, t_max), dtype=bool)
-    for j, r in enumerate(rows):
-        valid[j, : r[1].size] = True
+    # v_des: the mean logged truck speed before switch-on (polars' mean of one contiguous
+    # chunk, as the mean of a per-episode frame: the sum depends on the chunks).
+    hv_before = samples["hv_speed"].filter(before).rechunk()
+    before_start = np.cumsum(n_before) - n_before
+    first_hv = samples["hv_speed"].to_numpy()[starts]
+    v_des = np.empty(keep.size)
+    for j, r in enumerate(run.tolist()):
+        nb = int(n_before[r])
+        v = hv_before.slice(int(before_start[r]), nb).mean() if nb else first_hv[r]
+        v_des[j] = max(float(v), 1.0)  # type: ignore[arg-type]
+    kept = eps[keep]
+
+    def flag(name: str) -> np.ndarray:
+        if name not in kept.columns:
+            return np.zeros(keep.size, dtype=bool)
+        return kept[name].cast(pl.Boolean).fill_null(False).to_numpy().astype(bool)
+
+    hv_off, av_off = flag("hv_off_path"), flag("av_off_path")
+    reasons = np.where(
+        hv_off, "logged truck leaves its path", np.where(av_off, "logged AV leaves its path", "")
+    )
     return ReplayInputs(
-        episode_id=[r[0]["episode_id"] for r in rows],
-        logged_algorithm=[str(r[0]["algorithm"]) for r in rows],
-        speed_limit_kmh=np.array([float(r[0]["speed_limit_kmh"]) for r in rows]),
-        av_s=pad(1),
-        av_v=pad(2),
-        av_a=pad(3),
-        hv_s=pad(4),
-        hv_v=pad(5),
-        hv_a=pad(6),
-        valid=valid,
-        v_des=np.array([r[7] for r in rows]),
-        invalid_reason=[r[8] for r in rows],
+        episode_id=kept["episode_id"].to_list(),
+        logged_algorithm=[str(a) for a in kept["algorithm"].to_list()],
+        speed_limit_kmh=kept["speed_limit_kmh"].cast(pl.Float64).to_numpy().copy(),
+        av_s=padded("av_dist", av_entry),
+        av_v=padded("av_speed"),
+        av_a=padded("av_accel"),
+        hv_s=padded("hv_dist", hv_entry),
+        hv_v=padded("hv_speed"),
+        hv_a=padded("hv_accel"),
+        valid=np.arange(t_max)[None, :] < size[:, None],
+        v_des=v_des,
+        invalid_reason=[str(x) for x in reasons],
+    )
+
+
+def _real_inputs(
+    store: Store, eps: pl.DataFrame, cross: pl.DataFrame, samples: pl.DataFrame, params: Params
+) -> ReplayInputs:
+    """Real-data episodes, each twice: the AV replaces the yielder, then the leader.
+
+    The stored episode has the yielder as AV and the leader as HV; for ``leader`` the roles
+    (samples and Crossing) are swapped. Switch-on follows the core's rule: the first sample
+    at which the HV is within ``switch_on_distance_m`` of the area (else the first sample:
+    the data do not reach that far). Beyond its last sample the HV continues at its last
+    speed (:data:`commonroad.EXTEND_S`), so that a replay lasting longer than the logged one
+    still has an HV.
+    """
+    from scpipeline.ingest import commonroad
+
+    paths = store.read("paths")
+    dt = params.scenario.dt
+    n_ext = round(commonroad.EXTEND_S / dt)
+    by_id = {r["episode_id"]: r for r in cross.iter_rows(named=True)}
+    pts = {
+        (key[0], key[1]): g.sort("point").select("x", "y").to_numpy()
+        for key, g in paths.group_by(["episode_id", "role"], maintain_order=True)
+    }
+    groups = {
+        key[0]: g.sort("k")
+        for key, g in samples.filter(pl.col("episode_id").is_in(list(by_id))).group_by(
+            ["episode_id"], maintain_order=True
+        )
+    }
+    parts: list[ReplayInputs] = []
+    for ep in eps.sort("episode_id").iter_rows(named=True):
+        eid = ep["episode_id"]
+        g, row = groups.get(eid), by_id[eid]
+        if g is None or (eid, "av") not in pts or (eid, "hv") not in pts:
+            continue
+        for role in ("yielder", "leader"):
+            swap = role == "leader"
+            c = commonroad.crossing_of(pts[(eid, "av")], pts[(eid, "hv")], row, swap=swap)
+            a, h = ("hv", "av") if swap else ("av", "hv")
+            av_d, hv_d = g[f"{a}_dist"].to_numpy(), g[f"{h}_dist"].to_numpy()
+            near = np.flatnonzero(hv_d <= params.scenario.switch_on_distance_m)
+            k0 = int(near[0]) if near.size else 0
+            hv_spd = g[f"{h}_speed"].to_numpy()
+            v_des = float(hv_spd[:k0].mean()) if k0 > 0 else float(hv_spd[k0])
+
+            def ext(x: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
+                tail = np.full(n_ext, x[-1])
+                if speed is not None:
+                    tail = x[-1] + speed[-1] * dt * np.arange(1, n_ext + 1)
+                return np.concatenate([x, tail])
+
+            av_s = float(c.av_entry_s[0]) - av_d[k0:]
+            hv_s = float(c.hv_entry_s[0]) - hv_d[k0:]
+            hv_v = hv_spd[k0:]
+            hv_a = np.concatenate([g[f"{h}_accel"].to_numpy()[k0:], np.zeros(n_ext)])
+            m = hv_s.size + n_ext
+            parts.append(
+                ReplayInputs(
+                    episode_id=[eid],
+                    logged_algorithm=[str(ep["algorithm"])],
+                    speed_limit_kmh=np.array([float(ep["speed_limit_kmh"])]),
+                    av_s=ext(av_s)[None],
+                    av_v=ext(g[f"{a}_speed"].to_numpy()[k0:])[None],
+                    av_a=ext(g[f"{a}_accel"].to_numpy()[k0:])[None],
+                    hv_s=ext(hv_s, hv_v)[None],
+                    hv_v=ext(hv_v)[None],
+                    hv_a=hv_a[None],
+                    valid=np.ones((1, m), dtype=bool),
+                    v_des=np.array([max(v_des, 1.0)]),
+                    invalid_reason=[""],
+                    crossings=[c],
+                    av_replaces=[role],
+                    hv_cab=[str(row["av_cab"] if swap else row["hv_cab"])],
+                )
+            )
+    return _concat_inputs(*parts) if parts else _empty()
+
+
+def _concat_inputs(*parts: ReplayInputs) -> ReplayInputs:
+    """Stack inputs (time axes padded as ``load_inputs`` pads: last value, not valid)."""
+    parts = tuple(p for p in parts if p.n)
+    if not parts:
+        return _empty()
+    if len(parts) == 1 and parts[0].crossings is not None:
+        return parts[0]
+    t_max = max(p.av_s.shape[1] for p in parts)
+
+    def pad(name: str) -> np.ndarray:
+        out = []
+        for p in parts:
+            a = getattr(p, name)
+            extra = t_max - a.shape[1]
+            if name == "valid":
+                out.append(np.pad(a, ((0, 0), (0, extra)), constant_values=False))
+            else:
+                out.append(np.pad(a, ((0, 0), (0, extra)), mode="edge"))
+        return np.concatenate(out)
+
+    def lst(p: ReplayInputs, name: str, default: Any) -> list[Any]:
+        v = getattr(p, name)
+        return list(v) if v is not None else [default] * p.n
+
+    return ReplayInputs(
+        episode_id=[e for p in parts for e in p.episode_id],
+        logged_algorithm=[e for p in parts for e in p.logged_algorithm],
+        speed_limit_kmh=np.concatenate([p.speed_limit_kmh for p in parts]),
+        av_s=pad("av_s"),
+        av_v=pad("av_v"),
+        av_a=pad("av_a"),
+        hv_s=pad("hv_s"),
+        hv_v=pad("hv_v"),
+        hv_a=pad("hv_a"),
+        valid=pad("valid"),
+        v_des=np.concatenate([p.v_des for p in parts]),
+        invalid_reason=[e for p in parts for e in p.invalid_reason],
+        crossings=[e for p in parts for e in lst(p, "crossings", None)],
+        av_replaces=[e for p in parts for e in lst(p, "av_replaces", "av")],
+        hv_cab=[e for p in parts for e in lst(p, "hv_cab", "")],
     )
 
 
@@ -200,9 +389,22 @@ def _empty() -> ReplayInputs:
 def replay_batch(
     inp: ReplayInputs, algorithm: str, hv_mode: str, params: Params
 ) -> tuple[rollout.Rollout, metrics.Outcomes, geometry.Crossing]:
-    """One batched rollout of ``algorithm`` against the logged episodes ``inp``."""
+    """One batched rollout of ``algorithm`` against the logged episodes ``inp``.
+
+    Real-data rows (their own Crossing) must share one :meth:`ReplayInputs.group_keys` key
+    (``replay`` groups them): their params get the HV's cab and the real-data post-end time.
+    """
     n = inp.n
-    crossing = geometry.paper_crossing(n, params.scenario)
+    keys = set(inp.group_keys())
+    if keys == {""}:
+        crossing = geometry.paper_crossing(n, params.scenario)
+    else:
+        from scpipeline.ingest import commonroad
+
+        if len(keys) != 1 or inp.crossings is None or inp.hv_cab is None:
+            raise ValueError("replay_batch: mixed study/real-data rows (group them first)")
+        crossing = geometry.concat([c for c in inp.crossings if c is not None])
+        params = commonroad.real_params(params, inp.hv_cab[0])
     start = rollout.Start(
         av_s=inp.av_s[:, 0],
         av_v=inp.av_v[:, 0],
@@ -230,6 +432,27 @@ def replay_batch(
     return r, metrics.compute(r, crossing, params, inp.speed_limit_kmh), crossing
 
 
+def _const(value: str, n: int) -> pl.Series:
+    return (
+        pl.Series([value], dtype=pl.String).new_from_index(0, n)
+        if n
+        else pl.Series([], dtype=pl.String)
+    )
+
+
+def _column(vals: np.ndarray) -> pl.Series | list[Any]:
+    """A metric's values as ``replays`` stores them: numeric and bool arrays as they are
+    (ints as Int64, floats as Float64), anything else value by value."""
+    kind = vals.dtype.kind
+    if kind == "b":
+        return pl.Series(vals, dtype=pl.Boolean)
+    if kind in "iu":
+        return pl.Series(vals.astype(np.int64), dtype=pl.Int64)
+    if kind == "f":
+        return pl.Series(vals.astype(np.float64), dtype=pl.Float64)
+    return [v.item() if isinstance(v, np.generic) else v for v in vals]
+
+
 def _rows(
     inp: ReplayInputs,
     algorithm: str,
@@ -238,12 +461,12 @@ def _rows(
     out: metrics.Outcomes,
     crossing: geometry.Crossing,
     phash: str,
-) -> dict[str, list[Any]]:
+) -> dict[str, pl.Series | list[Any]]:
     n = inp.n
     t = min(r.n_steps, inp.av_s.shape[1])
     both = r.valid[:, :t] & inp.valid[:, :t]
     dev = np.where(both, np.abs(r.av_s[:, :t] - inp.av_s[:, :t]), 0.0).max(axis=1)
-    self_replay = np.array([a == algorithm for a in inp.logged_algorithm]) & (hv_mode == "log")
+    self_replay = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (hv_mode == "log")
     fidelity = np.where(self_replay, dev, np.nan)
     # Invalid cases are flagged, not counted as failures.
     ax, ay, ac, as_ = crossing.av_path.frame(r.av_s[:, 0])
@@ -262,30 +485,40 @@ def _rows(
         crossing.hv_length,
         crossing.hv_width,
     )
-    reasons = []
-    for j in range(n):
-        why = inp.invalid_reason[j]
-        if not why and overlap0[j]:
-            why = "start state already overlaps the other vehicle"
-        if not why and r.log_exhausted[j]:
-            why = "logged truck trajectory ends before the replayed interaction does"
-        if not why and not r.ended[j]:
-            why = "interaction did not end within the rollout"
-        reasons.append(why)
-    cols: dict[str, list[Any]] = {
-        "episode_id": list(inp.episode_id),
-        "algorithm": [algorithm] * n,
-        "hv_mode": [hv_mode] * n,
-        "logged_algorithm": list(inp.logged_algorithm),
-        "fidelity_m": [float(x) for x in fidelity],
-        "invalid_reason": reasons,
-        "params_hash": [phash] * n,
-        "version": [__version__] * n,
+    given = np.asarray(inp.invalid_reason, dtype=object).reshape(n)
+    reasons = np.where(
+        given != "",
+        given,
+        np.where(
+            overlap0,
+            "start state already overlaps the other vehicle",
+            np.where(
+                r.log_exhausted,
+                "logged truck trajectory ends before the replayed interaction does",
+                np.where(~r.ended, "interaction did not end within the rollout", ""),
+            ),
+        ),
+    )
+    cols: dict[str, pl.Series | list[Any]] = {
+        "episode_id": pl.Series(inp.episode_id, dtype=pl.String),
+        "algorithm": _const(algorithm, n),
+        "hv_mode": _const(hv_mode, n),
+        "logged_algorithm": pl.Series(inp.logged_algorithm, dtype=pl.String),
+        "fidelity_m": pl.Series(fidelity.astype(np.float64), dtype=pl.Float64),
+        "invalid_reason": pl.Series(reasons.tolist(), dtype=pl.String),
+        "params_hash": _const(phash, n),
+        "version": _const(__version__, n),
     }
     for name, vals in out.values.items():
-        cols[name] = [v.item() if isinstance(v, np.generic) else v for v in vals]
-        cols[f"{name}_valid"] = [bool(x) for x in out.valid[name]]
-    cols["speed_bin"] = [str(x) for x in out.speed_bin]
+        cols[name] = _column(np.asarray(vals))
+        cols[f"{name}_valid"] = pl.Series(np.asarray(out.valid[name], dtype=bool))
+    cols["speed_bin"] = pl.Series([str(x) for x in out.speed_bin], dtype=pl.String)
+    # Issue 9: which vehicle the AV replaced ("av" for the study's episodes) and where the
+    # replay switched on (distances of both to the conflict area, m).
+    roles = list(inp.av_replaces) if inp.av_replaces is not None else ["av"] * n
+    cols["av_replaces"] = pl.Series(roles, dtype=pl.String)
+    cols["av_switch_on_dist_m"] = pl.Series(crossing.av_entry_s - r.av_s[:, 0], dtype=pl.Float64)
+    cols["hv_switch_on_dist_m"] = pl.Series(crossing.hv_entry_s - r.hv_s[:, 0], dtype=pl.Float64)
     return cols
 
 
@@ -293,10 +526,14 @@ def _replay_chunk(args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params
     inp, algorithms, hv_modes, params = args
     phash = paramfile.params_hash(params)
     frames = []
+    keys = inp.group_keys()
+    groups = [np.array([j for j, k in enumerate(keys) if k == g]) for g in dict.fromkeys(keys)]
     for alg in algorithms:
         for mode in hv_modes:
-            r, out, crossing = replay_batch(inp, alg, mode, params)
-            frames.append(pl.DataFrame(_rows(inp, alg, mode, r, out, crossing, phash)))
+            for idx in groups:
+                sub = inp if idx.size == inp.n else inp.take(idx)
+                r, out, crossing = replay_batch(sub, alg, mode, params)
+                frames.append(pl.DataFrame(_rows(sub, alg, mode, r, out, crossing, phash)))
     return pl.concat(frames, how="vertical_relaxed")
 
 

@@ -33,7 +33,7 @@ from scpipeline.core import params as P
 from scpipeline.core.params import Params
 from scpipeline.report import figures as F
 from scpipeline.report import html as H
-from scpipeline.report import stats
+from scpipeline.report import realdata, stats
 from scpipeline.report import tables3 as T
 from scpipeline.store import KNOWN_TABLES, Store, StoreError
 from scpipeline.tables import ITEMS
@@ -958,6 +958,7 @@ def build_report(
     _section(ctx, "questionnaires", "Figs. 12-13: questionnaires", _sec_questionnaires)
     _section(ctx, "eeg", "Fig. 14: EEG", _sec_eeg)
     _section(ctx, "counterfactuals", "Counterfactuals", _sec_counterfactuals)
+    _section(ctx, "realdata", "Real-data episodes", realdata.section)
     _section(ctx, "provenance", "Provenance", _sec_provenance)
 
     ctx.progress("writing")
