@@ -324,8 +324,8 @@ def report(
         fail(str(err))
     for what in result.missing:
         typer.echo(f"missing: {what}")
-    for err in result.errors:
-        typer.echo(f"section failed: {err}", err=True)
+    for section_error in result.errors:
+        typer.echo(f"section failed: {section_error}", err=True)
     typer.echo(f"report: {result.index_html}")
     if result.errors:
         raise typer.Exit(1)
