@@ -4,9 +4,14 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | sha256sum | cut -c1-12)
+# The optional Airflow extra (dags/): installed for `make test` unless SCPIPE_SKIP_AIRFLOW is set.
+AIRFLOW_STAMP := $(VENV)/.airflow-$(shell cat requirements-airflow.lock | sha256sum | cut -c1-12)
+ifeq ($(SCPIPE_SKIP_AIRFLOW),)
+UNIT_DEPS := $(AIRFLOW_STAMP)
+endif
 DEMO_OUT ?= demo-out
 
-.PHONY: venv demo test lint typecheck unit bench clean
+.PHONY: venv airflow demo test lint typecheck unit bench clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -15,19 +20,25 @@ $(STAMP): requirements.lock pyproject.toml
 	$(BIN)/python -m pip install -q --no-deps -e .
 	rm -f $(VENV)/.installed-* && touch $(STAMP)
 
+$(AIRFLOW_STAMP): $(STAMP) requirements-airflow.lock
+	$(BIN)/python -m pip install -q -r requirements-airflow.lock
+	rm -f $(VENV)/.airflow-* && touch $(AIRFLOW_STAMP)
+
 venv: $(STAMP)
+
+airflow: $(AIRFLOW_STAMP)
 
 demo: $(STAMP)
 	$(BIN)/scpipe demo --out $(DEMO_OUT)
 
 lint: $(STAMP)
-	$(BIN)/ruff check scpipeline tests benchmarks
-	$(BIN)/ruff format --check scpipeline tests benchmarks
+	$(BIN)/ruff check scpipeline tests benchmarks dags
+	$(BIN)/ruff format --check scpipeline tests benchmarks dags
 
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-unit: $(STAMP)
+unit: $(STAMP) $(UNIT_DEPS)
 	$(BIN)/python -m pytest -q -n 2
 
 test: lint typecheck unit
