@@ -17,12 +17,13 @@ logs) and their ``episodes``/``samples`` rows are written straight into a store,
   k, t_s relative to switch-on, av/hv distance, speed and acceleration), one row per valid
   step from spawn, as ingest writes them.
 
-Built once per (episodes, seed, chunk) under ``workdir`` and reused: a ``fixture.json``
-beside the store records how it was built.
+Built once per (episodes, seed, chunk, core sources) under ``workdir`` and reused: a JSON
+file beside the store records how it was built; a changed core rebuilds it.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import time
@@ -36,12 +37,21 @@ from scpipeline.core import metrics, rollout, scenario
 from scpipeline.core.params import Params
 from scpipeline.store import Store
 
-__all__ = ["FIXTURE_VERSION", "build_store", "episode_frames"]
+__all__ = ["FIXTURE_VERSION", "build_store", "core_fingerprint", "episode_frames"]
 
 FIXTURE_VERSION = 1
 ALGORITHMS = ("sc", "nosc", "rss")
 LIMITS_KMH = (20.0, 45.0, 70.0)
 EPISODES_PER_SESSION = 20
+
+
+def core_fingerprint() -> str:
+    """sha256 (16 hex digits) of the core's sources: the logged trajectories depend on them,
+    so a fixture built by another core would not replay with fidelity 0."""
+    h = hashlib.sha256()
+    for path in sorted(Path(metrics.__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def _plan(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -138,7 +148,13 @@ def build_store(
 ) -> Path:
     """The store of ``n_episodes`` simulated episodes under ``workdir`` (built if absent)."""
     p = params or Params()
-    spec = {"version": FIXTURE_VERSION, "episodes": n_episodes, "seed": seed, "chunk": chunk}
+    spec = {
+        "version": FIXTURE_VERSION,
+        "episodes": n_episodes,
+        "seed": seed,
+        "chunk": chunk,
+        "core": core_fingerprint(),
+    }
     root = Path(workdir) / f"store-{n_episodes}-s{seed}"
     info = root.parent / f"{root.name}.json"
     if info.exists() and json.loads(info.read_text()).get("spec") == spec:

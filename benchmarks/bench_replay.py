@@ -157,12 +157,14 @@ def main() -> None:
     t0 = time.perf_counter()
     root = _store_fixture.build_store(args.workdir, args.episodes, args.seed)
     built = json.loads((root.parent / f"{root.name}.json").read_text())
+    t_built = time.perf_counter() - t0
     store = Store(root)
     eps = store.read("episodes")
     n_failed = int(eps["failed"].fill_null(False).sum())
     print(
         f"store: {root} ({eps.height} simulated episodes, {built['samples']} samples; "
-        f"built in {built['build_s']:.0f} s, opened in {time.perf_counter() - t0:.1f} s)"
+        f"built in {built['build_s']:.0f} s ({'cached' if t_built < 1 else 'now'}); "
+        f"core {built['spec']['core']})"
     )
     del eps
 
@@ -240,6 +242,8 @@ def main() -> None:
     ok_rate = all(r["rate_wall"] >= TARGET_RATE for r in rows)
     ok_ratio = all(r["rate_wall"] / r["one_wall"] >= TARGET_RATIO for r in rows)
     load1 = os.getloadavg()
+    if _store_fixture.core_fingerprint() != built["spec"]["core"]:
+        print("WARNING: the core's sources changed during the run: figures mix core versions")
     print(
         f"fixture check (self-replay, hv log): max fidelity_m = "
         f"{max(fids) if fids else float('nan'):.2e} -> {'OK' if ok_fid else 'FAIL'} (< 1e-6)"
