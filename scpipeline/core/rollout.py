@@ -294,7 +294,7 @@ class _Recorder:
         "dec": np.int8,
         "aeb": np.bool_,
     }
-    STAGE = 16
+    STAGE = 64
 
     def __init__(self, n: int, max_steps: int) -> None:
         self.n = n
