@@ -185,6 +185,9 @@ def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
     assert "Not available: table &#x27;replays&#x27; is missing" in text
     assert "Subjects missing an algorithm: S05" in text
     assert "Missing inputs" in r.summary_md.read_text()
+    # An empty quarantine is not a missing input.
+    assert not any(m.startswith("quarantine") for m in r.missing)
+    assert "no quarantined data" in text
     t3 = pd.read_csv(r.out_dir / "tables" / "table3.csv")
     assert len(t3) == 3
     for p in r.figures:

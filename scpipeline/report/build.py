@@ -139,6 +139,9 @@ def _load(ctx: _Ctx) -> None:
             ctx.missing.append(f"{t}: unreadable ({exc})")
             continue
         if df.width == 0 or df.height == 0:
+            if t == "quarantine":  # nothing quarantined: good news, not a missing input
+                ctx.status[t] = "no quarantined data"
+                continue
             ctx.status[t] = "missing" if df.width == 0 else "empty"
             if t != "replay_samples":
                 ctx.missing.append(f"{t}: {ctx.status[t]}")
