@@ -580,6 +580,24 @@ def _skip(run: _Run, key: str, report: FileReport, reason: str) -> FileReport:
     return report
 
 
+def _log_entry(path: Path, sha: str, size: int, report: FileReport, run: _Run) -> dict[str, Any]:
+    """The manifest entry of an ingested log file (every source kind shares these keys)."""
+    return {
+        "kind": "log",
+        "path": str(path),
+        "sha256": sha,
+        "size": size,
+        "format": report.format,
+        "config_hash": run.config_hash,
+        "episodes": report.episodes,
+        "failed": report.failed,
+        "quarantined": report.quarantined,
+        "algorithms": report.algorithms,
+        "problems": report.problems,
+        "warnings": report.warnings,
+    }
+
+
 def _read_log(
     run: _Run, path: Path, key: str, sha: str, size: int, report: FileReport
 ) -> FileReport:
@@ -654,20 +672,7 @@ def _read_log(
         "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA),
     }
     report.rows = {t: df.height for t, df in frames.items() if df.height}
-    entry = {
-        "kind": "log",
-        "path": str(path),
-        "sha256": sha,
-        "size": size,
-        "format": report.format,
-        "config_hash": run.config_hash,
-        "episodes": report.episodes,
-        "failed": report.failed,
-        "quarantined": report.quarantined,
-        "algorithms": report.algorithms,
-        "problems": report.problems,
-        "warnings": report.warnings,
-    }
+    entry = _log_entry(path, sha, size, report, run)
     if run.store is not None and not run.dry_run:
         run.store.write_part(key, frames, entry)
     for ep in kept:
@@ -736,22 +741,7 @@ def _read_realdata(
         if "inD" in _source_attr(path)
         else "not recorded in the file: see the data set's own terms"
     )
-    entry = {
-        "kind": "log",
-        "path": str(path),
-        "sha256": sha,
-        "size": size,
-        "format": report.format,
-        "config_hash": run.config_hash,
-        "episodes": report.episodes,
-        "failed": report.failed,
-        "quarantined": report.quarantined,
-        "algorithms": report.algorithms,
-        "problems": report.problems,
-        "warnings": report.warnings,
-        "realdata": True,
-        "licence": licence,
-    }
+    entry = {**_log_entry(path, sha, size, report, run), "realdata": True, "licence": licence}
     if run.store is not None and not run.dry_run:
         run.store.write_part(key, frames, entry)
     for p in kept:

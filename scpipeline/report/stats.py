@@ -34,17 +34,10 @@ from scipy.stats.contingency import odds_ratio as _scipy_odds_ratio
 from statsmodels.regression.mixed_linear_model import MixedLM
 from statsmodels.stats.multitest import multipletests
 
-ITEMS: tuple[str, ...] = (
-    "safe",
-    "comfortable",
-    "worried",
-    "satisfied",
-    "relaxed",
-    "confused",
-    "calm",
-    "happy",
-)
-NEGATIVE_ITEMS: tuple[str, ...] = ("worried", "confused")
+from scpipeline import tables
+
+ITEMS: tuple[str, ...] = tables.ITEMS  # the questionnaire of Appendix B, in order
+NEGATIVE_ITEMS: tuple[str, ...] = tables.NEGATIVE_ITEMS
 VALENCE_ITEMS: tuple[str, ...] = ("comfortable", "satisfied", "relaxed", "happy")
 ALGORITHM_ORDER: tuple[str, ...] = ("sc", "rss", "nosc")
 SPEED_BIN_ORDER: tuple[str, ...] = ("Low", "LowMid", "Mid", "High")

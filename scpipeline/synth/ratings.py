@@ -67,6 +67,7 @@ from collections.abc import Mapping
 import numpy as np
 import pandas as pd
 
+from scpipeline import tables
 from scpipeline.synth.population import Subject
 
 __all__ = [
@@ -80,17 +81,8 @@ __all__ = [
     "rate_interactions",
 ]
 
-ITEMS: tuple[str, ...] = (
-    "safe",
-    "comfortable",
-    "worried",
-    "satisfied",
-    "relaxed",
-    "confused",
-    "calm",
-    "happy",
-)
-NEGATIVE_ITEMS: frozenset[str] = frozenset({"worried", "confused"})
+ITEMS: tuple[str, ...] = tables.ITEMS  # the questionnaire of Appendix B, in order
+NEGATIVE_ITEMS: frozenset[str] = frozenset(tables.NEGATIVE_ITEMS)
 COMPONENTS: tuple[str, ...] = (
     "threat",
     "brake",
