@@ -249,7 +249,7 @@ def replay(
             params=p,
             shard=_parse_shard(shard),
             workers=workers,
-            progress=_Bar("replay"),
+            progress=None if json_out else _Bar("replay"),
         )
     except (ValueError, StoreError) as err:
         fail(str(err))

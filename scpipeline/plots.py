@@ -1,5 +1,8 @@
-"""The paper's Fig. 11 (one interaction: distances, speeds, AV command, F with blind-zone
-intervals shaded), drawn from plain arrays so that `sim`, `whatif` and the report share it."""
+"""The paper's Fig. 11 for interactions given as plain arrays (`sim --plot`, `whatif --plot`).
+
+The drawing itself is the report's (:func:`scpipeline.report.figures.fig11`): one figure,
+one implementation; this module only turns rollout arrays into its input.
+"""
 
 from __future__ import annotations
 
@@ -12,15 +15,20 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+import pandas as pd
 
 __all__ = ["InteractionTrace", "interaction_figure", "save_png"]
 
 
 @dataclass(frozen=True)
 class InteractionTrace:
-    """One interaction's time series (all (T,)); ``t`` in s from switch-on."""
+    """One interaction's time series (all (T,)); ``t`` in s from switch-on.
+
+    ``title`` names the run (e.g. "replay, HV log"); ``algorithm`` picks the colour.
+    """
 
     title: str
+    algorithm: str
     t: np.ndarray
     av_dist: np.ndarray
     hv_dist: np.ndarray
@@ -30,49 +38,45 @@ class InteractionTrace:
     av_accel: np.ndarray
     visibility: np.ndarray
     hidden: np.ndarray
+    tta_s: float | None = None
+    initial_speed_kmh: float | None = None
 
 
 def save_png(fig: plt.Figure, path: Path) -> None:
-    """Save deterministically (no software/date metadata in the PNG)."""
+    """Save a pyplot figure deterministically (no software/date metadata in the PNG)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100, metadata={"Software": None})
     plt.close(fig)
 
 
-def _shade(ax: plt.Axes, t: np.ndarray, mask: np.ndarray) -> None:
-    if not mask.any():
-        return
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(int), [0]])))
-    for a, b in zip(edges[::2], edges[1::2], strict=True):
-        ax.axvspan(t[a], t[min(b, len(t) - 1)], color="0.85", lw=0)
-
-
 def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
-    """Fig. 11: one column per interaction, four rows (L, v, command, F)."""
-    plt.rcParams.update({"font.size": 8, "svg.hashsalt": "scpipeline"})
-    n = max(len(traces), 1)
-    fig, axes = plt.subplots(4, n, figsize=(4.2 * n, 7.5), squeeze=False, sharex="col")
-    for j, tr in enumerate(traces):
-        col = axes[:, j]
-        col[0].plot(tr.t, tr.av_dist, label="L_AV", color="tab:blue")
-        col[0].plot(tr.t, tr.hv_dist, label="L_HV", color="tab:red")
-        col[0].axhline(0, color="k", lw=0.5)
-        col[0].set_ylabel("distance to conflict area (m)")
-        col[0].set_title(tr.title)
-        col[0].legend(loc="upper right")
-        col[1].plot(tr.t, tr.av_speed * 3.6, label="AV", color="tab:blue")
-        col[1].plot(tr.t, tr.hv_speed * 3.6, label="HV", color="tab:red")
-        col[1].set_ylabel("speed (km/h)")
-        col[1].legend(loc="upper right")
-        col[2].plot(tr.t, tr.av_cmd, label="command", color="tab:green")
-        col[2].plot(tr.t, tr.av_accel, label="actual", color="tab:blue", lw=0.8)
-        col[2].set_ylabel("AV acceleration (m/s²)")
-        col[2].legend(loc="upper right")
-        _shade(col[3], tr.t, tr.hidden)
-        col[3].plot(tr.t, tr.visibility, color="tab:purple")
-        col[3].set_ylim(-0.05, 1.05)
-        col[3].set_ylabel("visibility F (blind zone shaded)")
-        col[3].set_xlabel("time since switch-on (s)")
-    fig.tight_layout()
-    save_png(fig, path)
+    """Fig. 11: one column per interaction (L, v, AV command and acceleration, F)."""
+    from scpipeline.report.figures import fig11
+
+    cases = [
+        {
+            "episode": {
+                "episode_id": tr.title,
+                "algorithm": tr.algorithm,
+                "tta_s": tr.tta_s,
+                "initial_speed_kmh": tr.initial_speed_kmh,
+            },
+            "samples": pd.DataFrame(
+                {
+                    "t_s": tr.t,
+                    "av_dist": tr.av_dist,
+                    "hv_dist": tr.hv_dist,
+                    "av_speed": tr.av_speed,
+                    "hv_speed": tr.hv_speed,
+                    "av_accel": tr.av_accel,
+                    "visibility": tr.visibility,
+                    "in_blind_zone": tr.hidden.astype(bool),
+                }
+            ),
+            "decisions": pd.DataFrame({"t_s": tr.t, "accel_cmd": tr.av_cmd}),
+        }
+        for tr in traces
+    ]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(fig11(cases))
     return path

@@ -23,7 +23,15 @@ class ScenarioResult:
 
 
 def trace_of(
-    r: Rollout, i: int, crossing: Any, params: Params, title: str, *, from_switch_on: bool = True
+    r: Rollout,
+    i: int,
+    crossing: Any,
+    params: Params,
+    title: str,
+    algorithm: str,
+    outcome: dict[str, Any] | None = None,
+    *,
+    from_switch_on: bool = True,
 ) -> InteractionTrace:
     """Episode ``i`` of a rollout as a plot trace (times from switch-on)."""
     valid = r.valid[i]
@@ -34,8 +42,12 @@ def trace_of(
     av_s = r.av_s[i : i + 1, sel]
     hv_s = r.hv_s[i : i + 1, sel]
     f, _, hidden = rollout.visibility_now(sub, av_s, hv_s, params)
+    outcome = outcome or {}
     return InteractionTrace(
         title=title,
+        algorithm=algorithm,
+        tta_s=outcome.get("tta_s"),
+        initial_speed_kmh=outcome.get("initial_speed_kmh"),
         t=(sel - k0) * r.dt,
         av_dist=sub.av_distance(av_s)[0],
         hv_dist=sub.hv_distance(hv_s)[0],
@@ -70,10 +82,6 @@ def run_scenario(
         )
         out = metrics.compute(r, crossing, params, start.speed_limit_kmh)
         row = out.row(0)
-        title = f"{alg}: {speed_kmh:g} km/h, TTA {_fmt(row['tta_s'])} s"
-        results.append(ScenarioResult(alg, row, trace_of(r, 0, crossing, params, title)))
+        title = f"simulated, truck {hv_mode}, seed {seed}"
+        results.append(ScenarioResult(alg, row, trace_of(r, 0, crossing, params, title, alg, row)))
     return results
-
-
-def _fmt(v: Any) -> str:
-    return "n/a" if v is None else f"{v:.2f}"

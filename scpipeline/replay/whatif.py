@@ -103,9 +103,14 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
     if s.height == 0:
         raise WhatIfError(f"no samples for episode {episode_id!r}")
     s = s.filter(pl.col("t_s") >= -1e-9)
+    eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
+    logged = eps.row(0, named=True) if eps.height else {}
     traces = [
         InteractionTrace(
             title=f"logged {episode_id}",
+            algorithm=str(logged.get("algorithm", "")),
+            tta_s=logged.get("tta_s"),
+            initial_speed_kmh=logged.get("initial_speed_kmh"),
             t=s["t_s"].to_numpy(),
             av_dist=s["av_dist"].to_numpy(),
             hv_dist=s["hv_dist"].to_numpy(),
@@ -117,11 +122,12 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
             hidden=s["in_blind_zone"].to_numpy().astype(bool),
         )
     ]
-    eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
     one = load_inputs(store, params, only=[episode_id])
     if one.n and eps.height:
         for alg in ("sc", "nosc", "rss"):
             for mode in HV_MODES:
-                r, _, crossing = replay_batch(one, alg, mode, params)
-                traces.append(trace_of(r, 0, crossing, params, f"{alg} replay, HV {mode}"))
+                r, out, crossing = replay_batch(one, alg, mode, params)
+                traces.append(
+                    trace_of(r, 0, crossing, params, f"replay, HV {mode}", alg, out.row(0))
+                )
     return interaction_figure(traces, path)

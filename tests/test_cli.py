@@ -1,0 +1,152 @@
+"""Every `scpipe` command through typer's CliRunner: exit codes and output."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from scpipeline.cli import app
+from scpipeline.store import Store
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A whole pipeline run on a 2-subject study (simulate -> ingest -> replay -> report)."""
+    out = tmp_path_factory.mktemp("cli") / "demo"
+    res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
+    assert res.exit_code == 0, res.output
+    assert "18 episodes, 108 replays" in res.output
+    assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
+    return out
+
+
+def test_params_show_is_valid_toml_of_the_defaults() -> None:
+    res = runner.invoke(app, ["params", "show"])
+    assert res.exit_code == 0
+    data = tomllib.loads(res.output)
+    assert data["visibility"]["p_min"] == 0.3
+    assert data["game"]["lambda"] == 0.2
+
+
+def test_params_override_and_invalid_value(tmp_path: Path) -> None:
+    good = tmp_path / "p.toml"
+    good.write_text("[visibility]\np_min = 0.5\n")
+    res = runner.invoke(app, ["params", "show", "--params", str(good)])
+    assert res.exit_code == 0 and tomllib.loads(res.output)["visibility"]["p_min"] == 0.5
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[cab]\nh_e = 1.0\n")
+    res = runner.invoke(app, ["sim", "--params", str(bad)])
+    assert res.exit_code == 2
+    assert "cab.h_e" in res.output and "> h_sm" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_sim_compare_json_and_plot(tmp_path: Path) -> None:
+    png = tmp_path / "fig11.png"
+    res = runner.invoke(
+        app, ["sim", "--compare", "--speed-kmh", "50", "--seed", "1", "--json", "--plot", str(png)]
+    )
+    assert res.exit_code == 0, res.output
+    out = json.loads(res.output)
+    assert set(out) == {"sc", "nosc", "rss"}
+    for o in out.values():
+        assert {"tta_s", "full_stop", "danger", "leader"} <= set(o)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    res = runner.invoke(app, ["sim", "--algorithm", "xyz"])
+    assert res.exit_code == 2 and "sc, nosc or rss" in res.output
+
+
+def test_ingest_again_is_unchanged_and_json(demo_dir: Path) -> None:
+    store = demo_dir / "store"
+    files = sorted((demo_dir / "study").glob("*.mcap"))
+    before = Store(store).manifest()
+    res = runner.invoke(app, ["ingest", *map(str, files), "--store", str(store), "--json"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output)
+    assert summary["files"] and all(f["status"] == "unchanged" for f in summary["files"])
+    assert Store(store).manifest() == before
+
+
+def test_ingest_of_a_non_log_reports_it(tmp_path: Path) -> None:
+    junk = tmp_path / "notes.txt"
+    junk.write_bytes(b"\x00\x01 not a log")
+    res = runner.invoke(app, ["ingest", str(junk), "--store", str(tmp_path / "s")])
+    assert "not a log" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_replay_json_and_bad_shard(demo_dir: Path) -> None:
+    res = runner.invoke(
+        app, ["replay", "--store", str(demo_dir / "store"), "--json", "--algorithms", "sc"]
+    )
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output)
+    assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
+    res = runner.invoke(app, ["replay", "--store", str(demo_dir / "store"), "--shard", "3/2"])
+    assert res.exit_code == 2 and "0 <= I < N" in res.output
+    # Restore the full replays for the other tests.
+    assert runner.invoke(app, ["replay", "--store", str(demo_dir / "store")]).exit_code == 0
+
+
+def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:
+    store = demo_dir / "store"
+    eid = Store(store).read("episodes").sort("episode_id")["episode_id"][0]
+    png = tmp_path / "w.png"
+    res = runner.invoke(app, ["whatif", "--store", str(store), eid, "--plot", str(png)])
+    assert res.exit_code == 0, res.output
+    assert f"episode {eid}" in res.output and "sc/reactive" in res.output
+    assert png.stat().st_size > 0
+    res = runner.invoke(app, ["whatif", "--store", str(store), eid, "--json"])
+    answer = json.loads(res.output)
+    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 6
+    res = runner.invoke(app, ["whatif", "--store", str(store), "--where", "algorithm = 'rss'"])
+    assert res.exit_code == 0, res.output
+    n_rss = Store(store).read("episodes").filter(pl.col("algorithm") == "rss").height
+    assert f"{n_rss} episodes where algorithm = 'rss'" in res.output
+    res = runner.invoke(app, ["whatif", "--store", str(store), "--where", "nonsense ((("])
+    assert res.exit_code == 2 and "cannot evaluate --where" in res.output
+    res = runner.invoke(app, ["whatif", "--store", str(store), "no/such"])
+    assert res.exit_code == 2 and "no episode 'no/such'" in res.output
+
+
+def test_report_command(demo_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "rep"
+    res = runner.invoke(app, ["report", "--store", str(demo_dir / "store"), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert (out / "index.html").exists() and (out / "tables" / "table3.csv").exists()
+    res = runner.invoke(app, ["report", "--store", str(tmp_path / "none"), "--out", str(out)])
+    assert res.exit_code == 2 and "no store at" in res.output
+
+
+def test_demo_refuses_a_foreign_folder(tmp_path: Path) -> None:
+    (tmp_path / "mine.txt").write_text("keep")
+    res = runner.invoke(app, ["demo", "--out", str(tmp_path), "--subjects", "1"])
+    assert res.exit_code == 2 and "not a previous demo output" in res.output
+    assert (tmp_path / "mine.txt").read_text() == "keep"
+
+
+def test_calibrate_and_sensitivity_small(tmp_path: Path) -> None:
+    out = tmp_path / "p.toml"
+    res = runner.invoke(
+        app,
+        ["calibrate", "--samples", "30", "--candidates", "3", "--seed", "2", "--workers", "1",
+         "--out", str(out)],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert out.with_suffix(".pareto.png").exists()
+    res = runner.invoke(app, ["sim", "--params", str(out), "--json"])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(
+        app, ["sensitivity", "visibility.p_min=0.2:0.8:2", "--samples", "20", "--workers", "1"]
+    )
+    assert res.exit_code == 0, res.output
+    assert res.output.count("visibility.p_min") == 6  # 2 values x 3 algorithms
+    res = runner.invoke(app, ["sensitivity", "visibility.p_min=0.9"])
+    assert res.exit_code == 2 and "visibility.p_min=0.9" in res.output
