@@ -107,6 +107,18 @@ def test_compare_proportions_matches_scipy(k1: int, n1: int, k2: int, n2: int) -
     assert b.p_value <= res.p_value + 1e-12
 
 
+def test_holm_and_bh_equal_statsmodels_multipletests() -> None:
+    from statsmodels.stats.multitest import multipletests
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        m = int(rng.integers(1, 30))
+        p = rng.uniform(0, 1, m) ** 3
+        p[rng.random(m) < 0.2] = p[0]  # ties
+        np.testing.assert_allclose(S.holm(p), multipletests(p, method="holm")[1], rtol=1e-12)
+        np.testing.assert_allclose(S.bh(p), multipletests(p, method="fdr_bh")[1], rtol=1e-12)
+
+
 def test_holm_and_bh_by_hand_with_nan() -> None:
     p = np.array([0.01, np.nan, 0.04, 0.03, 0.005])
     finite = p[~np.isnan(p)]

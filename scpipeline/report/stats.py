@@ -32,7 +32,6 @@ import patsy
 from scipy import stats as sps
 from scipy.stats.contingency import odds_ratio as _scipy_odds_ratio
 from statsmodels.regression.mixed_linear_model import MixedLM
-from statsmodels.stats.multitest import multipletests
 
 from scpipeline import tables
 
@@ -202,25 +201,44 @@ def compare_proportions(
 
 
 def _adjust(pvals: Iterable[float] | np.ndarray, method: str) -> np.ndarray:
+    """Holm (step-down) or Benjamini-Hochberg (step-up) adjustment of the finite p-values.
+
+    The same formulas as statsmodels' ``multipletests(method="holm" | "fdr_bh")`` (the tests
+    compare them), written out because that call costs tens of milliseconds each and the
+    report makes about a hundred.
+    """
     p = np.asarray(list(pvals) if not isinstance(pvals, np.ndarray) else pvals, dtype=float)
     out = np.full(p.shape, np.nan)
     mask = np.isfinite(p)
-    if mask.any():
-        out[mask] = multipletests(p[mask], method=method)[1]
+    m = int(mask.sum())
+    if not m:
+        return out
+    x = p[mask]
+    order = np.argsort(x, kind="stable")
+    ranked = x[order]
+    if method == "holm":
+        adj = np.maximum.accumulate((m - np.arange(m)) * ranked)
+    elif method == "fdr_bh":
+        adj = np.minimum.accumulate(m / np.arange(m, 0, -1) * ranked[::-1])[::-1]
+    else:
+        raise ValueError(f"unknown adjustment {method!r}")
+    res = np.empty(m)
+    res[order] = np.minimum(adj, 1.0)
+    out[mask] = res
     return out
 
 
 def holm(pvals: Iterable[float] | np.ndarray) -> np.ndarray:
-    """Holm step-down adjusted p-values (FWER), ``multipletests(method="holm")``.
+    """Holm step-down adjusted p-values (FWER): ``max_{j<=i} (m - j + 1) p_(j)``, capped at 1.
 
     NaN p-values are passed through as NaN and do not count towards the number of tests.
-    (statsmodels' default is "hs", Holm-Sidak; this passes "holm" explicitly.)
+    (statsmodels' ``multipletests`` defaults to "hs", Holm-Sidak; this is plain Holm.)
     """
     return _adjust(pvals, "holm")
 
 
 def bh(pvals: Iterable[float] | np.ndarray) -> np.ndarray:
-    """Benjamini-Hochberg adjusted p-values (FDR), ``multipletests(method="fdr_bh")``.
+    """Benjamini-Hochberg adjusted p-values (FDR): ``min_{j>=i} m p_(j) / j``, capped at 1.
 
     NaN p-values are passed through as NaN and do not count towards the number of tests.
     """
