@@ -24,10 +24,11 @@ Manifest (``manifest.json``, sorted keys, no wall-clock values)::
     {"version": 1, "generation": <int, bumped by every committed transaction>,
      "parts": {key: {...caller's entry, "files": {table: filename}, "rows": {table: n}}}}
 
-Transactions (``write_part``, ``remove_part``) run under the lock and are atomic against
-crashes, including ``kill -9`` at any instant:
+Transactions (``write_part``, ``part_writer``, ``remove_part``) run under the lock and are
+atomic against crashes, including ``kill -9`` at any instant:
 
-1. stage the new Parquet files in ``.staging/<txn>/`` and fsync them;
+1. stage the new Parquet files in ``.staging/<txn>/`` and fsync them (``part_writer``
+   appends to them frame by frame, for as long as its block runs: memory holds one frame);
 2. write the intent journal (renames, deletions, the complete new manifest) atomically
    (temporary file, fsync, ``os.replace``); *this is the commit point*;
 3. move the staged files into the table directories (``os.replace``);
@@ -47,6 +48,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import fcntl
+import filecmp
 import hashlib
 import io
 import json
@@ -55,11 +57,13 @@ import re
 import shutil
 import uuid
 from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, TypeAlias
 
 import polars as pl
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -249,6 +253,7 @@ class Store:
             raise StoreError(f"no store at {self._root} (use Store.create)")
         self._lock_fd: int | None = None
         self._lock_depth = 0
+        self._active_txns: set[str] = set()  # open part_writers' staging, kept by recovery
         self._try_recover()
 
     @classmethod
@@ -434,7 +439,8 @@ class Store:
         it. Raises ``StoreError`` before touching the disk on invalid names, unsupported data
         or a schema differing from other parts' (naming table, column and both types);
         ``StoreLocked`` if another writer holds the lock. Rewriting identical data and entry
-        changes nothing on disk.
+        changes nothing on disk. Every frame is held in memory: for a part too large for
+        that, use :meth:`part_writer`.
         """
         _check_key(key)
         entry = _normalise_entry(manifest_entry)
@@ -448,24 +454,100 @@ class Store:
             self._recover_locked()
             manifest = self.manifest()
             payloads = {t: self._payload(manifest, key, t, df) for t, df in frames.items()}
-            new_entry = {
-                **entry,
-                "files": {},
-                "rows": {t: df.height for t, df in frames.items()},
-            }
-            old_entry = manifest["parts"].get(key)
-            if old_entry is not None and self._unchanged(old_entry, new_entry, payloads):
+            rows = {t: df.height for t, df in frames.items()}
+            deletes = _entry_paths(manifest["parts"].get(key))
+            new_entry, generation = self._next_entry(manifest, key, entry, rows, payloads)
+            if new_entry is None:
                 return
-            generation = int(manifest["generation"]) + 1
-            new_entry["files"] = {t: part_filename(key, generation) for t in payloads}
-            manifest["parts"][key] = new_entry
-            manifest["generation"] = generation
-            self._commit(
-                generation,
-                {t: (new_entry["files"][t], data) for t, data in payloads.items()},
-                _entry_paths(old_entry),
-                manifest,
-            )
+            txn, staging = self._new_staging()
+            staged: dict[str, tuple[str, str]] = {}
+            for table, data in sorted(payloads.items()):
+                name = new_entry["files"][table]
+                (staging / table).mkdir()
+                _write_durably(staging / table / name, data)
+                _fsync_dir(staging / table)
+                staged[table] = (name, name)
+            self._commit(generation, txn, staged, deletes, manifest)
+
+    @contextlib.contextmanager
+    def part_writer(self, key: str) -> Iterator[PartWriter]:
+        """Write (or replace) part ``key`` streaming, one frame at a time.
+
+        ::
+
+            with store.part_writer(key) as w:
+                for ...:
+                    w.append("samples", frame)   # any number of times, any tables
+                w.set_entry(manifest_entry)      # optional; as write_part's manifest_entry
+
+        Frames are appended to per-table Parquet files staged outside the tables (one row
+        group or more per append), so memory holds one frame, not the part. The lock is held
+        for the whole block. On a clean exit the part is committed exactly as by
+        ``write_part`` (same journal, same crash guarantees; tables with no rows lose this
+        part's old rows; identical files and entry change nothing); on an exception nothing
+        changes. The schema of each table is checked against the other parts' on its first
+        non-empty append (``StoreError``, as ``write_part``), and every later append must
+        have that schema. The same appends give byte-identical files (not the same bytes as
+        ``write_part``, which writes through polars; both read back the same).
+        """
+        _check_key(key)
+        with self.lock("write_part"):
+            self._recover_locked()
+            txn, staging = self._new_staging()
+            self._active_txns.add(txn)
+            writer = PartWriter(self, key, self.manifest(), staging)
+            try:
+                try:
+                    yield writer
+                finally:
+                    writer._close()
+                self._finish_stream(key, txn, writer)
+            except BaseException:
+                if not self._journaled(txn):
+                    shutil.rmtree(staging, ignore_errors=True)
+                raise
+            finally:
+                self._active_txns.discard(txn)
+
+    def _finish_stream(self, key: str, txn: str, writer: PartWriter) -> None:
+        """Commit a closed ``PartWriter``'s staged files (see ``part_writer``)."""
+        staging = self._root / STAGING_DIR / txn
+        manifest = self.manifest()
+        files = writer._staged_files()
+        deletes = _entry_paths(manifest["parts"].get(key))
+        for path in files.values():
+            _fsync_file(path)
+            _fsync_dir(path.parent)
+        new_entry, generation = self._next_entry(
+            manifest, key, writer._entry, writer.rows, dict(files)
+        )
+        if new_entry is None:
+            shutil.rmtree(staging, ignore_errors=True)
+            return
+        staged = {t: (path.name, new_entry["files"][t]) for t, path in files.items()}
+        self._commit(generation, txn, staged, deletes, manifest)
+
+    def _next_entry(
+        self,
+        manifest: dict[str, Any],
+        key: str,
+        entry: dict[str, Any],
+        rows: Mapping[str, int],
+        payloads: Mapping[str, bytes | Path],
+    ) -> tuple[dict[str, Any] | None, int]:
+        """The part's new manifest entry, put into ``manifest`` with the new generation.
+
+        ``(None, 0)`` if the committed part already holds exactly this entry and data.
+        """
+        new_entry = {**entry, "files": {}, "rows": {t: rows[t] for t in sorted(payloads)}}
+        old_entry = manifest["parts"].get(key)
+        if old_entry is not None and self._unchanged(old_entry, new_entry, payloads):
+            return None, 0
+        generation = int(manifest["generation"]) + 1
+        new_entry["files"] = {t: part_filename(key, generation) for t in sorted(payloads)}
+        manifest["parts"][key] = new_entry
+        manifest["generation"] = generation
+        return new_entry, generation
 
     def remove_part(self, key: str) -> None:
         """Remove part ``key`` and all its rows; ``StoreError`` if there is no such part."""
@@ -477,7 +559,40 @@ class Store:
                 raise StoreError(f"store {self._root} has no part {key!r}")
             old_entry = manifest["parts"].pop(key)
             manifest["generation"] = int(manifest["generation"]) + 1
-            self._commit(int(manifest["generation"]), {}, _entry_paths(old_entry), manifest)
+            txn, _staging = self._new_staging()
+            self._commit(int(manifest["generation"]), txn, {}, _entry_paths(old_entry), manifest)
+
+    def _reference(self, manifest: Mapping[str, Any], key: str, table: str) -> Path | None:
+        """A file of ``table`` from another part than ``key`` (the schema to match), if any."""
+        for other, entry in sorted(manifest["parts"].items()):
+            if other != key and table in entry.get("files", {}):
+                return self._root / table / entry["files"][table]
+        return None
+
+    @staticmethod
+    def _reference_schema(table: str, reference: Path) -> dict[str, pl.DataType]:
+        try:
+            return _parquet_schema(reference)
+        except FileNotFoundError as exc:
+            raise StoreError(f"table {table!r}: file {reference} is missing") from exc
+
+    @staticmethod
+    def _check_schema(
+        key: str,
+        table: str,
+        reference: Path,
+        old: Mapping[str, pl.DataType],
+        new: Mapping[str, pl.DataType],
+    ) -> None:
+        """Raise ``StoreError`` naming the first column whose type differs (or is absent)."""
+        for column in [*old, *(c for c in new if c not in old)]:
+            old_type, new_type = old.get(column), new.get(column)
+            if old_type != new_type:
+                raise StoreError(
+                    f"schema conflict in table {table!r}, column {column!r}: part {key!r} has "
+                    f"{new_type if new_type is not None else '<absent>'}, existing parts have "
+                    f"{old_type if old_type is not None else '<absent>'} (e.g. {reference})"
+                )
 
     def _payload(
         self, manifest: Mapping[str, Any], key: str, table: str, df: pl.DataFrame
@@ -487,36 +602,28 @@ class Store:
             data = _serialise(df)
         except Exception as exc:  # e.g. an Object column: Parquet cannot hold it
             raise StoreError(f"table {table!r}: cannot write as Parquet: {exc}") from exc
-        reference = None
-        for other, entry in sorted(manifest["parts"].items()):
-            if other != key and table in entry.get("files", {}):
-                reference = self._root / table / entry["files"][table]
-                break
+        reference = self._reference(manifest, key, table)
         if reference is None:
             return data
-        try:
-            old = _parquet_schema(reference)
-        except FileNotFoundError as exc:
-            raise StoreError(f"table {table!r}: file {reference} is missing") from exc
+        old = self._reference_schema(table, reference)
         new = _parquet_schema(data)
         if set(new) == set(old) and list(new) != list(old):
             # Column order is presentation, not schema: follow the existing parts' order.
             data = _serialise(df.select(list(old)))
             new = _parquet_schema(data)
-        for column in [*old, *(c for c in new if c not in old)]:
-            old_type, new_type = old.get(column), new.get(column)
-            if old_type != new_type:
-                raise StoreError(
-                    f"schema conflict in table {table!r}, column {column!r}: part {key!r} has "
-                    f"{new_type if new_type is not None else '<absent>'}, existing parts have "
-                    f"{old_type if old_type is not None else '<absent>'} (e.g. {reference})"
-                )
+        self._check_schema(key, table, reference, old, new)
         return data
 
     def _unchanged(
-        self, old: Mapping[str, Any], new: Mapping[str, Any], payloads: Mapping[str, bytes]
+        self,
+        old: Mapping[str, Any],
+        new: Mapping[str, Any],
+        payloads: Mapping[str, bytes | Path],
     ) -> bool:
-        """Whether the committed part already holds exactly this entry and these bytes."""
+        """Whether the committed part already holds exactly this entry and these bytes.
+
+        A payload is the new file's bytes, or the path of a staged file holding them.
+        """
         strip = ("files",)
         if {k: v for k, v in old.items() if k not in strip} != {
             k: v for k, v in new.items() if k not in strip
@@ -526,8 +633,12 @@ class Store:
         if set(files) != set(payloads):
             return False
         for table, data in payloads.items():
+            committed = self._root / table / files[table]
             try:
-                if (self._root / table / files[table]).read_bytes() != data:
+                if isinstance(data, Path):
+                    if not filecmp.cmp(committed, data, shallow=False):
+                        return False
+                elif committed.read_bytes() != data:
                     return False
             except OSError:
                 return False
@@ -535,23 +646,35 @@ class Store:
 
     # ------------------------------------------------------------------ transactions
 
-    def _commit(
-        self,
-        generation: int,
-        payloads: Mapping[str, tuple[str, bytes]],
-        deletes: list[str],
-        manifest: dict[str, Any],
-    ) -> None:
-        """Stage, journal, apply: see the module docstring. Must hold the lock."""
+    def _new_staging(self) -> tuple[str, Path]:
+        """A new transaction id and its (created, empty) staging directory."""
         txn = uuid.uuid4().hex
         staging = self._root / STAGING_DIR / txn
         staging.mkdir(parents=True)
-        renames = []
-        for table, (name, data) in sorted(payloads.items()):
-            (staging / table).mkdir()
-            _write_durably(staging / table / name, data)
-            _fsync_dir(staging / table)
-            renames.append([f"{STAGING_DIR}/{txn}/{table}/{name}", f"{table}/{name}"])
+        return txn, staging
+
+    def _journaled(self, txn: str) -> bool:
+        """Whether transaction ``txn`` reached its commit point (its journal exists)."""
+        return any((self._root / JOURNAL_DIR).glob(f"*-{txn}.json"))
+
+    def _commit(
+        self,
+        generation: int,
+        txn: str,
+        staged: Mapping[str, tuple[str, str]],
+        deletes: list[str],
+        manifest: dict[str, Any],
+    ) -> None:
+        """Journal and apply: see the module docstring. Must hold the lock.
+
+        ``staged`` maps each table to (file name in ``.staging/<txn>/<table>/``, final file
+        name); the staged files (and their directories) are already durable.
+        """
+        staging = self._root / STAGING_DIR / txn
+        renames = [
+            [f"{STAGING_DIR}/{txn}/{table}/{src}", f"{table}/{dst}"]
+            for table, (src, dst) in sorted(staged.items())
+        ]
         _fsync_dir(staging)
         _fsync_dir(staging.parent)
         _crash_point("staged")
@@ -653,6 +776,8 @@ class Store:
         if staging_root.is_dir():
             for path in staging_root.iterdir():
                 # Without a journal these were never committed (applied ones are gone).
+                if path.name in self._active_txns:
+                    continue  # an open part_writer of this object: not a crash's leftover
                 if path.is_dir():
                     shutil.rmtree(path)
                 else:
@@ -677,6 +802,159 @@ class Store:
                     path.unlink()
 
 
+@dataclass
+class _StreamTable:
+    """One table of a ``PartWriter``: its staged file, open writer and first schema."""
+
+    path: Path
+    writer: pq.ParquetWriter
+    arrow: pa.Schema
+    columns: list[str]
+    schema: dict[str, pl.DataType]
+    rows: int = 0
+
+
+class PartWriter:
+    """Appends frames of one part to staged Parquet files; made by ``Store.part_writer``."""
+
+    def __init__(self, store: Store, key: str, manifest: dict[str, Any], staging: Path) -> None:
+        self._store = store
+        self._key = key
+        self._manifest = manifest
+        self._staging = staging
+        self._tables: dict[str, _StreamTable] = {}
+        self._entry: dict[str, Any] = {}
+        self._closed = False
+
+    @property
+    def key(self) -> str:
+        """The part being written."""
+        return self._key
+
+    @property
+    def rows(self) -> dict[str, int]:
+        """Rows appended so far, by table (tables with rows only), sorted by table."""
+        return {t: self._tables[t].rows for t in sorted(self._tables)}
+
+    def set_entry(self, manifest_entry: Mapping[str, Any] | None) -> None:
+        """The part's manifest entry (as ``write_part``'s; the last call wins)."""
+        self._entry = _normalise_entry(manifest_entry)
+
+    def append(self, table: str, data: TableData) -> None:
+        """Append ``data``'s rows to ``table``; an empty frame appends nothing.
+
+        The first non-empty append of a table is checked against the other parts' schema
+        (columns in another order are reordered to theirs); later ones must match it.
+        """
+        if self._closed:
+            raise StoreError(f"part {self._key!r}: the part writer is closed")
+        check_table_name(table)
+        df = _to_polars(table, data)
+        if df.height == 0:
+            return
+        objects = [c for c, t in df.schema.items() if t == pl.Object]
+        if objects:
+            # polars would export the objects' addresses as binary: refuse, as write_part does
+            raise StoreError(
+                f"table {table!r}: cannot write as Parquet: column {objects[0]!r} holds "
+                "Python objects"
+            )
+        state = self._tables.get(table)
+        if state is None:
+            state = self._open(table, df)
+        df = self._conform(table, state, df)
+        try:
+            arrow = df.rechunk().to_arrow()
+            if arrow.schema != state.arrow:
+                arrow = arrow.cast(state.arrow)
+            state.writer.write_table(arrow)
+        except StoreError:
+            raise
+        except Exception as exc:
+            raise StoreError(f"table {table!r}: cannot write as Parquet: {exc}") from exc
+        state.rows += df.height
+
+    def _open(self, table: str, df: pl.DataFrame) -> _StreamTable:
+        """Check ``df`` against the other parts, then open the table's staged file."""
+        new = _readback_schema(table, df)
+        reference = self._store._reference(self._manifest, self._key, table)
+        if reference is not None:
+            old = self._store._reference_schema(table, reference)
+            if set(new) == set(old) and list(new) != list(old):
+                df = df.select(list(old))  # follow the existing parts' column order
+                new = _readback_schema(table, df)
+            self._store._check_schema(self._key, table, reference, old, new)
+        (self._staging / table).mkdir()
+        path = self._staging / table / "stream.parquet"
+        arrow = df.head(0).to_arrow().schema
+        try:
+            writer = pq.ParquetWriter(
+                str(path),
+                arrow,
+                compression=COMPRESSION,
+                compression_level=COMPRESSION_LEVEL,
+                write_statistics=True,
+            )
+        except Exception as exc:
+            raise StoreError(f"table {table!r}: cannot write as Parquet: {exc}") from exc
+        state = _StreamTable(path, writer, arrow, list(df.columns), dict(df.schema))
+        self._tables[table] = state
+        return state
+
+    def _conform(self, table: str, state: _StreamTable, df: pl.DataFrame) -> pl.DataFrame:
+        """``df`` in the table's first column order; ``StoreError`` if its schema differs."""
+        schema = dict(df.schema)
+        if schema == state.schema and list(df.columns) == state.columns:
+            return df
+        if set(schema) == set(state.schema):
+            df = df.select(state.columns)
+        for column in [*state.columns, *(c for c in schema if c not in state.schema)]:
+            old_type, new_type = state.schema.get(column), schema.get(column)
+            if old_type != new_type:
+                raise StoreError(
+                    f"schema change in table {table!r}, column {column!r}: part {self._key!r} "
+                    f"appended {new_type if new_type is not None else '<absent>'} after "
+                    f"{old_type if old_type is not None else '<absent>'}"
+                )
+        return df
+
+    def _close(self) -> None:
+        """Close every staged file (idempotent); no more appends."""
+        if self._closed:
+            return
+        self._closed = True
+        errors = []
+        for state in self._tables.values():
+            try:
+                state.writer.close()
+            except Exception as exc:  # close them all; report the first failure
+                errors.append(exc)
+        if errors:
+            raise StoreError(f"part {self._key!r}: cannot finish a Parquet file: {errors[0]}")
+
+    def _staged_files(self) -> dict[str, Path]:
+        return {t: self._tables[t].path for t in sorted(self._tables)}
+
+
+def _readback_schema(table: str, df: pl.DataFrame) -> dict[str, pl.DataType]:
+    """The polars schema ``df`` reads back as once written by a ``PartWriter``."""
+    buf = io.BytesIO()
+    try:
+        arrow = df.head(0).to_arrow()
+        pq.write_table(arrow, buf, compression=COMPRESSION, compression_level=COMPRESSION_LEVEL)
+    except Exception as exc:  # e.g. an Object column: Parquet cannot hold it
+        raise StoreError(f"table {table!r}: cannot write as Parquet: {exc}") from exc
+    return _parquet_schema(buf.getvalue())
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _entry_paths(entry: Mapping[str, Any] | None) -> list[str]:
     """Store-relative paths of a manifest entry's files (sorted, for a stable journal)."""
     if entry is None:
@@ -697,6 +975,7 @@ def _describe_holder(fd: int) -> str:
 __all__ = [
     "KNOWN_TABLES",
     "MANIFEST_VERSION",
+    "PartWriter",
     "Store",
     "StoreError",
     "StoreLocked",

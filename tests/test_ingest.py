@@ -161,6 +161,56 @@ def test_changed_file_replaces_exactly_its_rows(tmp_path: Path) -> None:
     assert set(store.read("samples")["episode_id"]) == set(eps["episode_id"])
 
 
+def test_log_rows_stream_one_episode_at_a_time(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each episode's rows are appended as it is cut (one row group each); a store failure
+    in the middle of a file leaves that file's old rows whole, and the next ingest works."""
+    import pyarrow.parquet as pq
+
+    import scpipeline.store as st
+
+    folder = tmp_path / "rec"
+    old = rec.build_session("S01-1", "S01", rec.DEFAULT_PLAN[:1], seed=1)
+    path = rec.write_session(old, folder)
+    root = tmp_path / "store"
+    assert ingest([path], root).files[0].status == "ingested"
+    store = Store(root)
+    before = {t: store.read(t) for t in store.tables()}
+    path.unlink()
+    new = rec.build_session("S01-1", "S01", rec.DEFAULT_PLAN[:3], seed=2)
+    rec.write_session(new, folder)
+
+    appends: list[tuple[str, int]] = []
+    real_append = st.PartWriter.append
+
+    def failing_append(self: st.PartWriter, table: str, data: Any) -> None:
+        appends.append((table, len(data)))
+        if len(appends) == 4:  # the second episode's samples: the first is already staged
+            raise st.StoreError("disk full (simulated)")
+        real_append(self, table, data)
+
+    monkeypatch.setattr(st.PartWriter, "append", failing_append)
+    failed = ingest([path], root)
+    assert failed.files[0].status == "failed"
+    assert "cannot write to the store" in failed.files[0].reason
+    assert {t: store.read(t) for t in store.tables()}.keys() == before.keys()
+    for table, df in before.items():
+        assert store.read(table).equals(df), table
+    assert not any((root / ".staging").iterdir())
+    monkeypatch.setattr(st.PartWriter, "append", real_append)
+
+    summary = ingest([path], root)
+    assert summary.files[0].status == "ingested" and summary.episodes == 3
+    (samples_file,) = (root / "samples").glob("*.parquet")
+    assert pq.ParquetFile(samples_file).metadata.num_row_groups == 3  # one per episode
+    samples = store.read("samples")
+    assert samples["episode_id"].unique(maintain_order=True).to_list() == sorted(
+        store.read("episodes")["episode_id"].to_list()
+    )
+    assert store.parts()[f"log:{path.resolve()}"]["rows"]["samples"] == samples.height
+
+
 def test_truncated_file_keeps_complete_episodes(
     recordings: dict[str, Path], session: rec.Session, tmp_path: Path
 ) -> None:

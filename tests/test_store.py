@@ -439,7 +439,19 @@ def frame(part, values):
     return pl.DataFrame({"part": [part] * len(values), "v": values},
                         schema={"part": pl.String, "v": pl.Int64})
 
-if op == "write":
+if op == "stream":
+    with store.part_writer("a") as w:
+        w.append("episodes", frame("a", [5]))
+        w.append("samples", frame("a", []))
+        w.append("episodes", frame("a", [6, 7]))
+        w.append("ratings", frame("a", [50]))
+        w.set_entry({"sha256": "new"})
+elif op == "midstream":
+    with store.part_writer("a") as w:
+        w.append("episodes", frame("a", [5]))
+        w.append("ratings", frame("a", [50]))
+        os._exit(17)  # killed between two appends: nothing was committed
+elif op == "write":
     store.write_part(
         "a",
         {"episodes": frame("a", [5, 6, 7]), "samples": frame("a", []), "ratings": frame("a", [50])},
@@ -466,6 +478,7 @@ NEW_A: dict[str, Rows] = {
     },
     "remove": {"episodes": [], "samples": [], "decisions": [], "ratings": []},
 }
+NEW_A["stream"] = NEW_A["write"]
 B_ROWS = {"episodes": [("b", 3)], "samples": [("b", 13)], "decisions": [], "ratings": []}
 POINTS = [
     "staged",
@@ -510,7 +523,10 @@ def assert_consistent(store: Store, expect_a: dict[str, list[tuple[str, int]]]) 
 
 # A removal stages no files, so it has no first rename to crash after.
 CASES = [
-    (op, p) for op in ("write", "remove") for p in POINTS if (op, p) != ("remove", "renamed_one")
+    (op, p)
+    for op in ("write", "stream", "remove")
+    for p in POINTS
+    if (op, p) != ("remove", "renamed_one")
 ]
 
 
@@ -530,7 +546,7 @@ def test_crash_at_every_step_leaves_old_or_new(tmp_path: Path, op: str, point: s
         assert reopened.parts()["a"]["sha256"] == "old"
     else:
         assert_consistent(reopened, NEW_A[op])
-        if op == "write":
+        if op in ("write", "stream"):
             assert reopened.parts()["a"]["sha256"] == "new"
         else:
             assert "a" not in reopened.parts()
@@ -601,3 +617,152 @@ def test_sigkill_during_repeated_writes(tmp_path: Path) -> None:
         for table in ("episodes", "samples"):
             assert glob_rows(reopened.root, table) == rows(reopened.read(table))
         assert rows(episodes.filter(pl.col("part") == "b")) == [("b", -1)]
+
+
+def test_crash_between_appends_leaves_the_old_part(tmp_path: Path) -> None:
+    store = seeded_store(tmp_path / "store")
+    result = run_child(CRASHER, str(store.root), "midstream", "none")
+    assert result.returncode == 17, result.stderr
+    assert any((store.root / ".staging").iterdir())  # the half-written part is staged only
+    for table, a_rows in OLD_A.items():
+        assert glob_rows(store.root, table) == sorted(a_rows + B_ROWS[table]), table
+    reopened = Store(store.root)
+    assert_consistent(reopened, OLD_A)
+    assert reopened.parts()["a"]["sha256"] == "old"
+
+
+# --------------------------------------------------------------------------- part_writer
+
+
+def test_part_writer_round_trip_matches_write_part(tmp_path: Path) -> None:
+    streamed, whole = Store.create(tmp_path / "s"), Store.create(tmp_path / "w")
+    with streamed.part_writer("a") as w:
+        w.append("episodes", frame("a", [1, 2]))
+        w.append("samples", frame("a", []))  # empty: appends nothing
+        w.append("episodes", pa.table({"part": ["a"], "v": pa.array([3], pa.int64())}))
+        w.append("episodes", pd.DataFrame({"part": ["a"], "v": [4]}))
+        w.append("ratings", frame("a", [7]))
+        assert w.rows == {"episodes": 4, "ratings": 1}
+        w.set_entry({"sha256": "x", "n": (1, 2)})
+    whole.write_part(
+        "a",
+        {
+            "episodes": frame("a", [1, 2, 3, 4]),
+            "samples": frame("a", []),
+            "ratings": frame("a", [7]),
+        },
+        {"sha256": "x", "n": (1, 2)},
+    )
+    for table in ("episodes", "ratings"):
+        assert streamed.read(table).equals(whole.read(table)), table
+        assert glob_rows(streamed.root, table) == rows(whole.read(table))
+    entry, expected = streamed.parts()["a"], whole.parts()["a"]
+    assert entry == expected  # same files (names), rows and entry
+    assert entry["rows"] == {"episodes": 4, "ratings": 1}
+    assert streamed.tables() == ["episodes", "ratings"]
+    assert not any((streamed.root / ".staging").iterdir())
+
+
+def test_part_writer_replaces_the_part_and_empty_tables_drop_rows(store: Store) -> None:
+    store.write_part("a", {"episodes": frame("a", [1]), "samples": frame("a", [2])})
+    store.write_part("b", {"episodes": frame("b", [3]), "samples": frame("b", [4])})
+    with store.part_writer("a") as w:
+        w.append("episodes", frame("a", [5]))
+        w.append("episodes", frame("a", [6]))
+    assert rows(store.read("episodes")) == [("a", 5), ("a", 6), ("b", 3)]
+    assert rows(store.read("samples")) == [("b", 4)]
+    assert glob_rows(store.root, "samples") == [("b", 4)]
+    assert store.parts()["a"]["rows"] == {"episodes": 2}
+
+
+def test_part_writer_byte_determinism_and_unchanged_rewrite(tmp_path: Path) -> None:
+    def stream(store: Store, key: str, entry: dict[str, str]) -> None:
+        with store.part_writer(key) as w:
+            w.append("samples", pl.DataFrame({"t": [0.0, 0.02], "s": ["x", None]}))
+            w.append("episodes", frame(key, [3, 1]))
+            w.append("samples", pl.DataFrame({"t": [0.04], "s": ["y"]}))
+            w.append("episodes", frame(key, [2]))
+            w.set_entry(entry)
+
+    def build(root: Path) -> Store:
+        store = Store.create(root)
+        stream(store, "src-b", {"sha256": "b"})
+        store.write_part("src-a", {"episodes": frame("src-a", [9])}, {"sha256": "a"})
+        stream(store, "src-c", {"sha256": "c"})
+        return store
+
+    one, two = build(tmp_path / "one"), build(tmp_path / "two")
+    snap = snapshot(one.root)
+    assert snap == snapshot(two.root)
+    assert sum(k.endswith(".parquet") for k in snap) == 5
+    # The same appends and entry again: nothing changes on disk (no new generation).
+    stream(one, "src-b", {"sha256": "b"})
+    assert snapshot(one.root) == snap
+    # A changed entry alone is a change.
+    stream(one, "src-b", {"sha256": "b2"})
+    assert one.manifest()["generation"] == 4
+    assert one.read("samples").height == 6
+
+
+def test_part_writer_exception_changes_nothing(store: Store) -> None:
+    store.write_part("a", {"episodes": frame("a", [1])}, {"sha256": "old"})
+    before = snapshot(store.root)
+    with pytest.raises(RuntimeError, match="boom"), store.part_writer("a") as w:
+        w.append("episodes", frame("a", [2, 3]))
+        w.set_entry({"sha256": "new"})
+        raise RuntimeError("boom")
+    assert snapshot(store.root) == before
+    assert store.parts()["a"]["sha256"] == "old"
+    # The lock was released: another object can write.
+    Store(store.root).write_part("b", {"episodes": frame("b", [4])})
+
+
+def test_part_writer_schema_conflict_same_message_as_write_part(store: Store) -> None:
+    store.write_part("a", {"episodes": frame("a", [1])})
+    bad = pl.DataFrame({"part": ["b"], "v": [1.5]})
+    with pytest.raises(StoreError) as whole:
+        store.write_part("b", {"episodes": bad})
+    before = snapshot(store.root)
+    with pytest.raises(StoreError) as streamed, store.part_writer("b") as w:
+        w.append("episodes", bad)
+    assert str(streamed.value) == str(whole.value)
+    assert "column 'v'" in str(streamed.value) and "Float64" in str(streamed.value)
+    assert snapshot(store.root) == before
+    # Column order follows the other parts, as with write_part.
+    with store.part_writer("b") as w:
+        w.append("episodes", pl.DataFrame({"v": [2], "part": ["b"]}))
+        w.append("episodes", pl.DataFrame({"v": [3], "part": ["b"]}))
+    assert store.read("episodes").columns == ["part", "v"]
+    assert rows(store.read("episodes")) == [("a", 1), ("b", 2), ("b", 3)]
+
+
+def test_part_writer_later_append_must_keep_the_schema(store: Store) -> None:
+    before = snapshot(store.root)
+    with pytest.raises(StoreError, match=r"schema change in table 'episodes', column 'v'"):
+        with store.part_writer("a") as w:
+            w.append("episodes", frame("a", [1]))
+            w.append("episodes", pl.DataFrame({"part": ["a"], "v": ["text"]}))
+    with pytest.raises(StoreError, match="invalid table name"), store.part_writer("a") as w:
+        w.append("Bad/Name", frame("a", [1]))
+    with pytest.raises(StoreError, match="cannot write as Parquet"):
+        with store.part_writer("a") as w:
+            w.append("episodes", pl.DataFrame({"o": pl.Series([object()], dtype=pl.Object)}))
+    assert snapshot(store.root) == before | {".staging": None}
+    assert not any((store.root / ".staging").iterdir())
+
+
+def test_part_writer_staging_survives_a_nested_write(store: Store) -> None:
+    """Recovery run by another transaction of this object keeps an open writer's files."""
+    with store.part_writer("a") as w:
+        w.append("episodes", frame("a", [1]))
+        store.write_part("b", {"episodes": frame("b", [2])})
+        w.append("episodes", frame("a", [3]))
+    assert rows(store.read("episodes")) == [("a", 1), ("a", 3), ("b", 2)]
+
+
+def test_part_writer_holds_the_lock(store: Store) -> None:
+    with store.part_writer("a") as w:
+        w.append("episodes", frame("a", [1]))
+        with pytest.raises(StoreLocked):
+            Store(store.root).write_part("b", {"episodes": frame("b", [2])})
+    assert rows(store.read("episodes")) == [("a", 1)]

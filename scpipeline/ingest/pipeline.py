@@ -8,7 +8,9 @@ into episodes (:mod:`scpipeline.ingest.episodes`) and writes one store part per 
 - manifest entry: path, sha256, size, format, rows per table, episodes, problems, warnings
   and the hash of the configuration (mapping + parameters + ingest version);
 - an unchanged source (same sha256, same configuration) is not read again and reported as
-  ``unchanged``; a changed one replaces exactly its own rows (``Store.write_part``).
+  ``unchanged``; a changed one replaces exactly its own rows (``Store.write_part``; a log's
+  rows stream through ``Store.part_writer``, one episode at a time, so memory does not grow
+  with the file).
 
 Bad input never raises: each problem becomes one line ``file: location: reason`` in the
 summary and a ``quarantine`` row; complete episodes of a damaged file are kept. Files that are
@@ -19,6 +21,7 @@ store's writer lock is held for the whole run; a second ingest fails fast with
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -44,8 +47,8 @@ from scpipeline.ingest.episodes import (
     episode_columns,
 )
 from scpipeline.ingest.mapping import Mapping, identity, load_mapping
-from scpipeline.ingest.readers import NotALog, Problem, detect, open_log
-from scpipeline.store import Store, StoreError, StoreLocked
+from scpipeline.ingest.readers import LogReader, NotALog, Problem, detect, open_log
+from scpipeline.store import PartWriter, Store, StoreError, StoreLocked
 
 __all__ = [
     "INGEST_VERSION",
@@ -372,7 +375,7 @@ def _sample_frame(parts: list[dict[str, np.ndarray]]) -> pl.DataFrame:
 
 @dataclass(frozen=True)
 class _Compact:
-    """An episode's rows as it waits for its file's write: the row tables as frames."""
+    """An episode's rows as frames, ready to append to its file's part."""
 
     episode_id: str
     episode: dict[str, Any]
@@ -389,11 +392,6 @@ def _compact(ep: EpisodeRows) -> _Compact:
         _frame(ep.decisions, _DECISION_SCHEMA),
         _frame(ep.eeg, _EEG_SCHEMA),
     )
-
-
-def _stack(parts: list[pl.DataFrame], schema: dict[str, Any]) -> pl.DataFrame:
-    """Per-episode frames as one (as ``_frame``/``_sample_frame`` of all rows would give)."""
-    return pl.concat(parts, how="vertical", rechunk=False) if parts else _frame([], schema)
 
 
 # ------------------------------------------------------------------------------ ingest
@@ -618,68 +616,98 @@ def _read_log(
             if event_src != "/episode/event":
                 what += f" (mapped from {event_src})"
             return _skip(run, key, report, f"not a study log: no {what}; topics found: {found}")
-        mapper = run.mapping.mapper()
-        cutter = EpisodeCutter(str(path), run.params)
+        with contextlib.ExitStack() as stack:
+            writer: PartWriter | None = None
+            if run.store is not None and not run.dry_run:
+                # Streaming: each episode's rows go to the staged files as it is cut, so
+                # memory holds one episode whatever the file size; the part is committed
+                # (atomically, as write_part) only when the block ends without an error.
+                writer = stack.enter_context(run.store.part_writer(key))
+            kept = _stream_episodes(run, path, sha, size, log, sources, topics, writer, report)
+    for ep in kept:
+        run.known_episodes[str(ep["episode_id"])] = str(path)
+        run.known_subjects.add(str(ep["subject_id"]))
+    report.status = "ingested"
+    return report
 
-        def stream() -> Iterable[Any]:
-            for msg in log.messages(set(sources) & set(topics)):
-                yield from mapper.apply(msg)
 
-        # The reader yields only the mapped topics: the identity mapping has nothing to do.
-        messages = log.messages(set(sources) & set(topics)) if run.mapping.is_identity else stream()
-        good: list[_Compact] = []  # compact at once: memory ~ the rows, not Python dicts
-        bad: list[Quarantined] = []
-        for item in cutter.run(messages):
-            if isinstance(item, EpisodeRows):
-                good.append(_compact(item))
-            else:
-                bad.append(item)
-        problems: list[Problem] = [
-            Problem(_strip_name(pr.location, path.name), pr.reason) for pr in log.problems
-        ]
-        problems += [
-            Problem(f"topic {t} ({n} messages)", r) for (t, r), n in mapper.trouble.items()
-        ]
-        problems += cutter.problems
-    # duplicate episode ids (within the file, or from another source in the store)
-    seen: dict[str, int] = {}
-    kept: list[_Compact] = []
-    for ep in good:
-        if ep.episode_id in seen:
-            bad.append(
-                Quarantined(f"episode {ep.episode_id}", "duplicate episode id in this recording")
+def _stream_episodes(
+    run: _Run,
+    path: Path,
+    sha: str,
+    size: int,
+    log: LogReader,
+    sources: Iterable[str],
+    topics: Iterable[str],
+    writer: PartWriter | None,
+    report: FileReport,
+) -> list[dict[str, Any]]:
+    """Cut ``log`` into episodes, appending each one's rows to ``writer`` (if any) as it
+    comes; then the episodes and quarantine tables and the manifest entry. Returns the kept
+    episodes' rows (one dict each: the only per-episode state kept to the end)."""
+    mapper = run.mapping.mapper()
+    cutter = EpisodeCutter(str(path), run.params)
+    wanted = set(sources) & set(topics)
+
+    def stream() -> Iterable[Any]:
+        for msg in log.messages(wanted):
+            yield from mapper.apply(msg)
+
+    # The reader yields only the mapped topics: the identity mapping has nothing to do.
+    messages = log.messages(wanted) if run.mapping.is_identity else stream()
+    kept: list[dict[str, Any]] = []
+    bad: list[Quarantined] = []
+    duplicates: list[Quarantined] = []
+    seen: set[str] = set()
+    rows = {"episodes": 0, "samples": 0, "decisions": 0, "eeg_bandpower": 0, "quarantine": 0}
+    for item in cutter.run(messages):
+        if not isinstance(item, EpisodeRows):
+            bad.append(item)
+            continue
+        # duplicate episode ids (within the file, or from another source in the store)
+        if item.episode_id in seen:
+            duplicates.append(
+                Quarantined(f"episode {item.episode_id}", "duplicate episode id in this recording")
             )
             continue
-        seen[ep.episode_id] = 1
-        other = run.known_episodes.get(ep.episode_id)
+        seen.add(item.episode_id)
+        other = run.known_episodes.get(item.episode_id)
         if other is not None and other != str(path):
-            report.warnings.append(f"episode {ep.episode_id} is also in the store from {other}")
-        kept.append(ep)
+            report.warnings.append(f"episode {item.episode_id} is also in the store from {other}")
+        ep = _compact(item)  # compact at once: memory ~ the rows, not Python dicts
+        kept.append(ep.episode)
+        for table, df in (("samples", ep.samples), ("decisions", ep.decisions)):
+            rows[table] += df.height
+            if writer is not None:
+                writer.append(table, df)
+        rows["eeg_bandpower"] += ep.eeg.height
+        if writer is not None:
+            writer.append("eeg_bandpower", ep.eeg)
+    problems: list[Problem] = [
+        Problem(_strip_name(pr.location, path.name), pr.reason) for pr in log.problems
+    ]
+    problems += [Problem(f"topic {t} ({n} messages)", r) for (t, r), n in mapper.trouble.items()]
+    problems += cutter.problems
     quarantine = [
         {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
-    ] + [{"source": str(path), "location": q.location, "reason": q.reason} for q in bad]
+    ] + [
+        {"source": str(path), "location": q.location, "reason": q.reason} for q in bad + duplicates
+    ]
     report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
     report.warnings += cutter.warnings
     report.quarantined = len(quarantine)
     report.episodes = len(kept)
-    report.failed = sum(bool(ep.episode["failed"]) for ep in kept)
-    report.algorithms = dict(sorted(Counter(str(ep.episode["algorithm"]) for ep in kept).items()))
-    frames = {
-        "episodes": _frame([ep.episode for ep in kept], _episode_schema()),
-        "samples": _stack([ep.samples for ep in kept], _SAMPLE_SCHEMA),
-        "decisions": _stack([ep.decisions for ep in kept], _DECISION_SCHEMA),
-        "eeg_bandpower": _stack([ep.eeg for ep in kept], _EEG_SCHEMA),
-        "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA),
-    }
-    report.rows = {t: df.height for t, df in frames.items() if df.height}
-    entry = _log_entry(path, sha, size, report, run)
-    if run.store is not None and not run.dry_run:
-        run.store.write_part(key, frames, entry)
-    for ep in kept:
-        run.known_episodes[ep.episode_id] = str(path)
-        run.known_subjects.add(str(ep.episode["subject_id"]))
-    report.status = "ingested"
-    return report
+    report.failed = sum(bool(ep["failed"]) for ep in kept)
+    report.algorithms = dict(sorted(Counter(str(ep["algorithm"]) for ep in kept).items()))
+    episodes = _frame(kept, _episode_schema())
+    quarantine_df = _frame(quarantine, _QUARANTINE_SCHEMA)
+    rows["episodes"], rows["quarantine"] = episodes.height, quarantine_df.height
+    report.rows = {t: n for t, n in rows.items() if n}
+    if writer is not None:
+        writer.append("episodes", episodes)
+        writer.append("quarantine", quarantine_df)
+        writer.set_entry(_log_entry(path, sha, size, report, run))
+    return kept
 
 
 _PATH_SCHEMA: dict[str, Any] = {
