@@ -21,6 +21,7 @@ from scpipeline.core import metrics, rss, scenario
 from scpipeline.core.params import Params
 from scpipeline.core.rollout import DECISION_NAMES, Rollout, rollout
 from scpipeline.synth.eeg import synth_eeg
+from scpipeline.synth.study import geometry_message
 from scpipeline.synth.writers import output_path, write_recording
 
 DT = 0.02
@@ -71,31 +72,11 @@ def build_session(
 ) -> Session:
     """The messages of one session and the truth of each episode (on the 0.02 s grid)."""
     p = params or Params()
-    sc, cab = p.scenario, p.cab
+    sc = p.scenario
     rng = np.random.default_rng(seed)
     sess = Session(session_id, subject_id, plan)
     out = sess.messages
-    out.append(
-        (
-            "/hv/geometry",
-            0,
-            {
-                "stamp": 0.0,
-                "lane_width": sc.lane_width,
-                "hv_length": sc.hv_length,
-                "hv_width": sc.hv_width,
-                "av_length": sc.av_length,
-                "av_width": sc.av_width,
-                "cab_w": cab.w,
-                "cab_w_e": cab.w_e,
-                "cab_l_e": cab.l_e,
-                "cab_h_e": cab.h_e,
-                "cab_h_sm": cab.h_sm,
-                "cab_h_fm": cab.h_fm,
-                "cab_length": cab.cab_length,
-            },
-        )
-    )
+    out.append(("/hv/geometry", 0, geometry_message(p)))
     g = 1  # global step counter: stamps are g * DT
     n_free = round(free_s / DT)
     for i, it in enumerate(plan):

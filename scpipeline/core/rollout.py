@@ -17,7 +17,7 @@ Order within one step ``k -> k+1``: observe state ``k``; AEB check; decision (ev
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 from typing import ClassVar, Protocol
 
 import numpy as np
@@ -220,7 +220,6 @@ class Rollout:
     dec_u_hv: np.ndarray | None = None
     dec_rule: np.ndarray | None = None
     dec_f: np.ndarray | None = None
-    extra: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def n_steps(self) -> int:

@@ -1124,6 +1124,14 @@ class _RosbagsReader(_Base):
             self._finish_trouble(trouble)
 
 
+def _close_quietly(resource: Any) -> None:
+    """Close a library reader at the end of reading: a failure to close loses nothing."""
+    try:
+        resource.close()
+    except Exception:  # pragma: no cover - closing is best effort
+        pass
+
+
 class Ros1LogReader(_RosbagsReader):
     """A ROS 1 bag (v2.0; bz2/lz4 chunks), types built from the bag's own definitions."""
 
@@ -1152,10 +1160,7 @@ class Ros1LogReader(_RosbagsReader):
         super().close()
         if self._reader is not None:
             reader, self._reader = self._reader, None
-            try:
-                reader.close()
-            except Exception:  # pragma: no cover - closing is best effort
-                pass
+            _close_quietly(reader)
 
 
 class Ros2Db3Reader(_RosbagsReader):
@@ -1187,10 +1192,7 @@ class Ros2Db3Reader(_RosbagsReader):
         super().close()
         if self._storage is not None:
             storage, self._storage = self._storage, None
-            try:
-                storage.close()
-            except Exception:  # pragma: no cover - closing is best effort
-                pass
+            _close_quietly(storage)
 
 
 class _Ros2DirRosbags(_RosbagsReader):
@@ -1216,10 +1218,7 @@ class _Ros2DirRosbags(_RosbagsReader):
         super().close()
         if self._reader is not None:
             reader, self._reader = self._reader, None
-            try:
-                reader.close()
-            except Exception:  # pragma: no cover
-                pass
+            _close_quietly(reader)
 
 
 # --------------------------------------------------------------------------------------------

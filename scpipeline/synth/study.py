@@ -200,27 +200,8 @@ def _session_messages(
     sc = params.scenario
     dt = sc.dt
     c = sc.lane_width
-    cab = params.cab
     rng = np.random.default_rng([int(plan.seeds[js[0]]), 2])
-    yield (
-        "/hv/geometry",
-        0,
-        {
-            "stamp": 0.0,
-            "lane_width": c,
-            "hv_length": sc.hv_length,
-            "hv_width": sc.hv_width,
-            "av_length": sc.av_length,
-            "av_width": sc.av_width,
-            "cab_w": cab.w,
-            "cab_w_e": cab.w_e,
-            "cab_l_e": cab.l_e,
-            "cab_h_e": cab.h_e,
-            "cab_h_sm": cab.h_sm,
-            "cab_h_fm": cab.h_fm,
-            "cab_length": cab.cab_length,
-        },
-    )
+    yield "/hv/geometry", 0, geometry_message(params)
     step = 1  # session step counter; stamp = step * dt
     eeg_windows: list[tuple[int, int, np.ndarray]] = []  # (first step, n steps, strain)
     for j in js:
@@ -280,6 +261,26 @@ def _session_messages(
         )
         step += round(PAUSE_S / dt)
     yield from _eeg_msgs(eeg_windows, dt, rng, plan, js)
+
+
+def geometry_message(params: Params) -> dict[str, Any]:
+    """The ``/hv/geometry`` message (published once, at stamp 0) for a parameter set."""
+    sc, cab = params.scenario, params.cab
+    return {
+        "stamp": 0.0,
+        "lane_width": sc.lane_width,
+        "hv_length": sc.hv_length,
+        "hv_width": sc.hv_width,
+        "av_length": sc.av_length,
+        "av_width": sc.av_width,
+        "cab_w": cab.w,
+        "cab_w_e": cab.w_e,
+        "cab_l_e": cab.l_e,
+        "cab_h_e": cab.h_e,
+        "cab_h_sm": cab.h_sm,
+        "cab_h_fm": cab.h_fm,
+        "cab_length": cab.cab_length,
+    }
 
 
 def _strain_trace(n_free: int, k_end: int, k_valid: int, level: float, dt: float) -> np.ndarray:
