@@ -65,50 +65,50 @@ def default_traits(v_des: np.ndarray, driver: DriverParams | None = None) -> Dri
     )
 
 
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_KEY = np.uint64(0xD1B54A32D192ED03)
+_TO_UNIT = 2.0**-53
+
+
+def _mix64(z: np.ndarray) -> np.ndarray:
+    """The SplitMix64 finaliser on uint64 arrays (wrapping arithmetic)."""
+    z = (z ^ (z >> np.uint64(30))) * _MIX1
+    z = (z ^ (z >> np.uint64(27))) * _MIX2
+    return z ^ (z >> np.uint64(31))
+
+
 class EpisodeNoise:
     """Per-episode random streams: OU throttle-noise normals and awareness uniforms.
 
-    Each episode owns ``np.random.default_rng(seed)``; numbers are drawn in blocks of
-    ``block`` steps as the rollout advances, so the stream of an episode never depends on
-    which other episodes share its batch.
+    Counter-based: the numbers of episode ``e`` at step ``k`` are SplitMix64 outputs of
+    the episode's key (a hash of its seed) advanced to the counters ``2k+1`` and ``2k+2``,
+    so they depend on the seed and the step only, never on the batch or on earlier draws,
+    and a step costs a few vectorised integer operations for the whole batch.
+
+    Normals: Box-Muller on the two 32-bit halves of the first output (``u1`` in (0, 1],
+    ``u2`` in [0, 1); the cosine in single precision, ample for a throttle noise and
+    several times faster). Uniforms: the top 53 bits of the second output, in [0, 1).
     """
 
-    #: Steps per slab: the draws are read step by step, so each slab of ``SLAB`` steps is
-    #: copied once into step-major (SLAB, n) rows (a column of the (n, block) draws is a
-    #: 4 kB-strided gather; a slab reads each episode's 128 contiguous bytes once).
-    SLAB = 16
+    def __init__(self, seeds: np.ndarray) -> None:
+        s = np.asarray(seeds).astype(np.int64).view(np.uint64)
+        self._key = _mix64(s * _KEY + _GOLDEN)
 
-    def __init__(self, seeds: np.ndarray, block: int = 512) -> None:
-        self._rngs = [np.random.default_rng(int(s)) for s in np.asarray(seeds)]
-        self._block = block
-        self._normals = np.empty((len(self._rngs), 0))
-        self._uniforms = np.empty((len(self._rngs), 0))
-        self._start = 0
-        self._slab_start = -1
-        self._slab_normals = np.empty((0, len(self._rngs)))
-        self._slab_uniforms = np.empty((0, len(self._rngs)))
+    def _bits(self, counter: int) -> np.ndarray:
+        step = np.uint64((counter * int(_GOLDEN)) % 2**64)  # Python ints: no overflow
+        return _mix64(self._key + step)
 
     def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Normals and uniforms for step ``k`` (steps are requested in increasing order)."""
-        off = k - self._start
-        if off >= self._normals.shape[1]:
-            self._start = k
-            n = len(self._rngs)
-            self._normals = np.empty((n, self._block))
-            self._uniforms = np.empty((n, self._block))
-            for i, rng in enumerate(self._rngs):
-                self._normals[i] = rng.standard_normal(self._block)
-                self._uniforms[i] = rng.random(self._block)
-            off = 0
-            self._slab_start = -1
-        row = off - self._slab_start
-        if self._slab_start < 0 or not 0 <= row < self._slab_normals.shape[0]:
-            self._slab_start = off
-            hi = min(off + self.SLAB, self._block)
-            self._slab_normals = np.ascontiguousarray(self._normals[:, off:hi].T)
-            self._slab_uniforms = np.ascontiguousarray(self._uniforms[:, off:hi].T)
-            row = 0
-        return self._slab_normals[row], self._slab_uniforms[row]
+        """Standard normals and uniforms (B,) for step ``k``."""
+        z = self._bits(2 * int(k) + 1)
+        u1 = ((z >> np.uint64(32)).astype(np.float64) + 1.0) * 2.0**-32
+        u2 = (z & np.uint64(0xFFFFFFFF)).astype(np.float32) * np.float32(2.0**-32)
+        angle = np.float32(2.0 * np.pi) * u2
+        normal = np.sqrt(-2.0 * np.log(u1)) * np.cos(angle).astype(np.float64)
+        uniform = (self._bits(2 * int(k) + 2) >> np.uint64(11)).astype(np.float64) * _TO_UNIT
+        return normal, uniform
 
 
 @dataclass(frozen=True)

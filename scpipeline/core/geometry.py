@@ -85,6 +85,10 @@ class Paths:
         segment.
         """
         s = np.asarray(s, dtype=float)
+        if self.s.shape[1] == 2 and s.ndim == 1:  # one straight segment, (B,): per step
+            x0, y0, s0, ux0, uy0 = self._first_segment
+            ds = s - s0
+            return x0 + ds * ux0, y0 + ds * uy0, ux0, uy0
         if self.s.shape[1] == 2:  # one straight segment: no lookup needed
             shape = (-1,) + (1,) * (s.ndim - 1)
             ux = self._ux[:, 0].reshape(shape)
@@ -132,9 +136,10 @@ class Paths:
     @cached_property
     def _first_segment(self) -> tuple[np.ndarray, ...]:
         """Start point, start arc length and unit vector of the first segment, (B,) each,
-        contiguous (1-D gathers are several times faster than gathers from (B, P, 2))."""
-        return tuple(
-            np.ascontiguousarray(a)
+        contiguous (1-D gathers are several times faster than gathers from (B, P, 2)), and
+        read-only: :meth:`frame` returns the unit vectors themselves."""
+        out = tuple(
+            np.array(a, copy=True)
             for a in (
                 self.xy[:, 0, 0],
                 self.xy[:, 0, 1],
@@ -143,6 +148,9 @@ class Paths:
                 self._uy[:, 0],
             )
         )
+        for a in out:
+            a.flags.writeable = False
+        return out
 
     def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position and heading (rad, counter-clockwise from +x) at arc length ``s``."""

@@ -17,6 +17,7 @@ Order within one step ``k -> k+1``: observe state ``k``; AEB check; decision (ev
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import ClassVar, Protocol
 
@@ -24,11 +25,18 @@ import numpy as np
 
 from scpipeline.core import driver as drv
 from scpipeline.core import dynamics, game, rss, visibility
+from scpipeline.core.codes import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD, DECISION_NAMES
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
+from scpipeline.core.reductions import Facts, Online
 
 __all__ = [
     "ALGORITHMS",
+    "DECISION_NAMES",
+    "DEC_AEB",
+    "DEC_GO",
+    "DEC_NONE",
+    "DEC_YIELD",
     "HV_MODES",
     "Rollout",
     "Start",
@@ -39,10 +47,6 @@ __all__ = [
 
 ALGORITHMS = ("sc", "nosc", "rss", "log")
 HV_MODES = ("log", "reactive", "constant")
-
-#: Decision codes in the per-step ``decision`` array.
-DEC_NONE, DEC_GO, DEC_YIELD, DEC_AEB = -1, 0, 1, 2
-DECISION_NAMES = {DEC_GO: "go", DEC_YIELD: "yield", DEC_AEB: "aeb"}
 
 
 def kmh(v_kmh: np.ndarray | float) -> np.ndarray:
@@ -196,6 +200,9 @@ class Rollout:
     ``ended``: the interaction ended (either vehicle reached the conflict area).
     ``hv_t_aware``: when the reactive driver noticed the AV (nan if never / not reactive).
     Decision arrays ``dec_*`` are filled on decision steps only (``dec_step``).
+
+    A rollout run with ``record=False`` holds no per-step arrays (they have 0 columns);
+    ``facts`` then holds the per-episode reductions the metrics need, accumulated online.
     """
 
     dt: float
@@ -220,9 +227,11 @@ class Rollout:
     dec_u_hv: np.ndarray | None = None
     dec_rule: np.ndarray | None = None
     dec_f: np.ndarray | None = None
+    facts: Facts | None = None
 
     @property
     def n_steps(self) -> int:
+        """Recorded steps (0 for ``record=False``)."""
         return int(self.av_s.shape[1])
 
     @property
@@ -270,6 +279,22 @@ def visibility_now(
     return visibility.observe(
         ax, ay, ac, as_, al, aw, hx, hy, hc, hs, params.cab, params.visibility
     )
+
+
+def _vis_fn(
+    crossing: Crossing,
+    av_s: np.ndarray,
+    hv_s: np.ndarray,
+    params: Params,
+    known: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
+    """``(F, in_blind_zone)`` at these positions, on demand (``known`` if computed)."""
+
+    def fn() -> tuple[np.ndarray, np.ndarray]:
+        f, _, hidden = known if known is not None else visibility_now(crossing, av_s, hv_s, params)
+        return f, hidden
+
+    return fn
 
 
 class _Recorder:
@@ -351,6 +376,7 @@ def rollout(
     seeds: np.ndarray | None = None,
     record_decisions: bool = False,
     max_steps: int | None = None,
+    record: bool = True,
 ) -> Rollout:
     """Run all episodes of the batch until each is done (or ``max_steps``).
 
@@ -358,9 +384,15 @@ def rollout(
     (both indexed from this rollout's step 0). ``traits`` and ``seeds`` (one integer per
     episode) drive the reactive HV; defaults: mid-range traits with ``v_des`` the start
     speed, seeds ``0..B-1``.
+
+    ``record=False``: outcomes only. No per-step arrays are kept; the reductions the
+    metrics need are accumulated step by step (``Rollout.facts``), and
+    :func:`scpipeline.core.metrics.compute` gives the same values as from the records.
     """
     if hv_mode not in HV_MODES:
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
+    if record_decisions and not record:
+        raise ValueError("record_decisions needs record=True")
     decider = _make_decider(algorithm, params)
     if hv_mode == "log" and hv_log is None:
         raise ValueError("hv_mode='log' needs hv_log")
@@ -407,7 +439,8 @@ def rollout(
     code = np.full(n, DEC_NONE, dtype=np.int8)
     memory = decider.init(n) if decider is not None else None
 
-    rec = _Recorder(n, max_steps)
+    rec = _Recorder(n, max_steps) if record else None
+    online = None if record else Online(crossing, dt)
     n_rec = 0
     rec_dec_step: list[np.ndarray] = []
     rec_u_av: list[np.ndarray] = []
@@ -440,7 +473,8 @@ def rollout(
 
         dec_now = live & switched & ((k - k_switch) % every_i == 0)
         perceive = hv_mode == "reactive" and k % perception_every == 0
-        f_now = visibility_now(crossing, av_s, hv_s, params)[0] if perceive else None
+        vis_now = visibility_now(crossing, av_s, hv_s, params) if perceive else None
+        f_now = vis_now[0] if vis_now is not None else None
         av_cleared = av_s >= av_clear_s  # crossing.av_cleared, threshold computed once
         hv_cleared = hv_s >= hv_clear_s
         u_av_k = u_hv_k = None
@@ -449,14 +483,23 @@ def rollout(
         if idx.size:
             # Episodes switch on at different steps: decide for this step's sub-batch only.
             whole = idx.size == n
-            # Crossing.take slices the precomputed path arrays (cheap); the sub-batch's
-            # visibility then needs no per-call gathers.
-            sub = crossing if whole else crossing.take(idx)
 
             def pick(a: np.ndarray, whole: bool = whole, idx: np.ndarray = idx) -> np.ndarray:
                 return a if whole else a[idx]
 
-            def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray, sub: Crossing = sub) -> np.ndarray:
+            # The sub-batch's crossing, taken once and only if the visibility is evaluated
+            # (Crossing.take slices the precomputed path arrays; then no per-call gathers).
+            subs: list[Crossing] = []
+
+            def sub_crossing(
+                subs: list[Crossing] = subs, whole: bool = whole, idx: np.ndarray = idx
+            ) -> Crossing:
+                if not subs:
+                    subs.append(crossing if whole else crossing.take(idx))
+                return subs[0]
+
+            def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
+                sub = sub_crossing()
                 return visibility_now(
                     sub, sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist, params
                 )[0]
@@ -466,7 +509,7 @@ def rollout(
             if f_now is not None:
                 f_sub = pick(f_now)
             elif record_decisions or getattr(decider, "uses_f_now", True):
-                f_sub = visibility_now(sub, pick(av_s), pick(hv_s), params)[0]
+                f_sub = visibility_now(sub_crossing(), pick(av_s), pick(hv_s), params)[0]
             else:
                 f_sub = nan_f if whole else nan_f[: idx.size]  # never read
             obs = _Obs(
@@ -477,8 +520,8 @@ def rollout(
                 av_vmax=pick(av_vmax),
                 hv_vmax=pick(hv_vmax),
                 f_now=f_sub,
-                av_length=sub.av_length,
-                hv_length=sub.hv_length,
+                av_length=pick(crossing.av_length),
+                hv_length=pick(crossing.hv_length),
                 av_conflict=pick(av_conflict),
                 hv_conflict=pick(hv_conflict),
                 av_cleared=pick(av_cleared),
@@ -523,7 +566,18 @@ def rollout(
             "dec": shown,
             "aeb": aeb_on,
         }
-        rec.add(step_rec)
+        if rec is not None:
+            rec.add(step_rec)
+        if online is not None:
+            online.update(
+                step_rec,
+                av_dist,
+                hv_dist,
+                live | (k_done == k),
+                k_switch,
+                k_end,
+                _vis_fn(crossing, av_s, hv_s, params, vis_now),
+            )
         n_rec += 1
         if record_decisions:
             rec_dec_step.append(dec_now)
@@ -609,7 +663,18 @@ def rollout(
         if done.all():
             # Record the final state of the episodes that just finished.
             step_rec.update(av_s=av_s, av_v=av_v, av_a=av_a, hv_s=hv_s, hv_v=hv_v, hv_a=hv_a)
-            rec.add(step_rec)
+            if rec is not None:
+                rec.add(step_rec)
+            if online is not None:
+                online.update(
+                    step_rec,
+                    next_dist[0],
+                    next_dist[1],
+                    k_done == k + 1,
+                    k_switch,
+                    k_end,
+                    _vis_fn(crossing, av_s, hv_s, params, None),
+                )
             n_rec += 1
             if record_decisions:
                 rec_dec_step.append(np.zeros(n, dtype=bool))
@@ -620,12 +685,16 @@ def rollout(
             break
 
     k_done = np.where(k_done < 0, n_rec - 1, k_done)
-    valid = np.arange(n_rec)[None, :] <= k_done[:, None]
 
     def stack(xs: list[np.ndarray]) -> np.ndarray:
         return np.stack(xs, axis=1)
 
-    recorded = rec.result()
+    if rec is not None:
+        recorded = rec.result()
+        valid = np.arange(n_rec)[None, :] <= k_done[:, None]
+    else:  # outcomes only: no step columns
+        recorded = {key: np.empty((n, 0), dtype=d) for key, d in _Recorder.DTYPES.items()}
+        valid = np.zeros((n, 0), dtype=bool)
     t_aware = dmem.t_aware if hv_mode == "reactive" else np.full(n, np.nan)
     return Rollout(
         dt=dt,
@@ -650,4 +719,5 @@ def rollout(
         dec_u_hv=stack(rec_u_hv) if record_decisions else None,
         dec_rule=stack(rec_rule) if record_decisions else None,
         dec_f=stack(rec_f) if record_decisions else None,
+        facts=online.result() if online is not None else None,
     )

@@ -68,7 +68,6 @@ def probability(
     vis = params or VisibilityParams()
     theta = np.asarray(theta_deg, dtype=float)
     total: np.ndarray | None = None
-    half_c = vis.a_c_deg / 2
     half_max = vis.a_max_deg / 2
     width = vis.a_max_deg - vis.a_c_deg
     log_p = np.log(vis.p_min)
@@ -80,9 +79,11 @@ def probability(
         if wrap.any():  # wrapped angular distance; the (slow) remainder only where needed
             d = np.where(wrap, d, d)  # a copy, of the shape of theta
             d[wrap] = np.abs(360.0 - d[wrap] % 360.0)
-        z = (2 * d - vis.a_c_deg) / width
-        periph = vis.xi * np.exp(log_p * z * z)  # xi * p_min ** z^2, Eq. 4
-        f = np.where(d <= half_c, vis.xi, np.where(d <= half_max, periph, 0.0))
+        # z <= 0 within A_c/2 of the head angle, where xi * p_min ** 0 is exactly xi; beyond
+        # A_max/2 the factor (d <= A_max/2) is 0 (the same values as a two-way where).
+        z = np.maximum((2 * d - vis.a_c_deg) / width, 0.0)
+        f = vis.xi * np.exp(log_p * z * z)  # xi * p_min ** z^2, Eq. 4
+        f *= d <= half_max
         # The first term starts the sum (0 + x == x: every term is >= 0, no -0.0).
         total = omega * f if total is None else total + omega * f
     return np.zeros_like(theta) if total is None else np.asarray(total)
@@ -113,7 +114,10 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
     dv = v - (cab.w / 2 - cab.w_e)
     theta = np.degrees(np.arctan2(-dv, du))
     # atan2(-0.0, negative) is -180; the bearing's range is (-180, 180].
-    return np.where(theta <= -180.0, theta + 360.0, theta)
+    low = theta <= -180.0
+    if low.any():
+        theta = np.where(low, theta + 360.0, theta)
+    return theta
 
 
 def av_reference_point(
@@ -186,5 +190,6 @@ def observe(
     )
     theta = bearing_deg(u, v, cab)
     hidden = in_blind_zone(u, v, cab)
-    f = np.where(hidden, 0.0, probability(theta, vis))
+    f = probability(theta, vis)
+    np.copyto(f, 0.0, where=hidden)  # F = 0 in the blind zone
     return f, theta, hidden

@@ -1,0 +1,173 @@
+"""Outcomes-only rollouts (``record=False``): the reductions accumulated online give the same
+metrics, bit for bit, as the reductions from the records (scpipeline.core.reductions)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import Phase, given, settings
+from hypothesis import strategies as st
+from scipy import stats
+
+from scpipeline.core import driver, geometry, metrics, scenario
+from scpipeline.core import rollout as ro
+from scpipeline.core.params import Params, from_dict
+
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
+P_FAST = from_dict({"scenario": {"post_end_s": 1.0}})
+
+
+def _assert_same_outcomes(a: metrics.Outcomes, b: metrics.Outcomes) -> None:
+    assert a.values.keys() == b.values.keys()
+    for name in a.values:
+        x, y = np.asarray(a.values[name]), np.asarray(b.values[name])
+        assert x.dtype == y.dtype, name
+        if x.dtype == object:
+            assert (x == y).all(), name
+        else:
+            assert np.array_equal(x, y, equal_nan=True), (name, x, y)
+        assert np.array_equal(a.valid[name], b.valid[name]), name
+    assert (a.speed_bin == b.speed_bin).all()
+
+
+def _both(
+    crossing: geometry.Crossing, start: ro.Start, params: Params, **kw: object
+) -> tuple[ro.Rollout, metrics.Outcomes, ro.Rollout, metrics.Outcomes]:
+    r1 = ro.rollout(crossing, start, params=params, **kw)  # type: ignore[arg-type]
+    r2 = ro.rollout(crossing, start, params=params, record=False, **kw)  # type: ignore[arg-type]
+    limit = start.speed_limit_kmh
+    return (
+        r1,
+        metrics.compute(r1, crossing, params, limit),
+        r2,
+        metrics.compute(r2, crossing, params, limit),
+    )
+
+
+def _mixed_start(
+    crossing: geometry.Crossing, rng: np.random.Generator, n: int
+) -> tuple[ro.Start, np.ndarray]:
+    v = ro.kmh(rng.uniform(10.0, 90.0, n))
+    lim = rng.choice(np.array([20.0, 45.0, 70.0]), n)
+    start = ro.Start(
+        av_s=crossing.av_entry_s - rng.uniform(-2.0, 130.0, n),
+        av_v=v * rng.uniform(0.6, 1.3, n),
+        av_a=rng.uniform(-1.0, 1.0, n),
+        hv_s=crossing.hv_entry_s - rng.uniform(-2.0, 130.0, n),
+        hv_v=v,
+        hv_a=np.zeros(n),
+        speed_limit_kmh=lim,
+        switched_on=rng.random(n) < 0.4,
+    )
+    return start, lim
+
+
+@settings(max_examples=12, deadline=None, phases=NO_SHRINK)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    algorithm=st.sampled_from(["sc", "nosc", "rss"]),
+    hv_mode=st.sampled_from(["constant", "reactive"]),
+    n=st.integers(1, 40),
+)
+def test_online_outcomes_equal_recorded_outcomes(
+    seed: int, algorithm: str, hv_mode: str, n: int
+) -> None:
+    """Mixed starts (some already inside the area, some switched on at the start, speeds
+    far beyond the limit so that collisions, AEB and failed episodes all occur)."""
+    rng = np.random.default_rng(seed)
+    crossing = geometry.paper_crossing(n)
+    start, _ = _mixed_start(crossing, rng, n)
+    r1, o1, r2, o2 = _both(
+        crossing, start, P_FAST, algorithm=algorithm, hv_mode=hv_mode, max_steps=700
+    )
+    _assert_same_outcomes(o1, o2)
+    assert r2.n_steps == 0 and r2.facts is not None and r1.facts is None
+    for name in ("k_switch", "k_end", "k_done", "ended", "log_exhausted"):
+        assert np.array_equal(getattr(r1, name), getattr(r2, name)), name
+
+
+def test_online_outcomes_cover_every_event() -> None:
+    """The batch of the equality test above really has the events the metrics count."""
+    rng = np.random.default_rng(7)
+    crossing = geometry.paper_crossing(300)
+    start, _ = _mixed_start(crossing, rng, 300)
+    for alg in ("sc", "rss"):
+        _, o1, _, o2 = _both(crossing, start, P_FAST, algorithm=alg, hv_mode="reactive")
+        _assert_same_outcomes(o1, o2)
+        for name in ("collision", "aeb", "danger", "full_stop", "failed"):
+            assert o2.values[name].any(), (alg, name)
+        assert (o2.values["decision_switches"] > 0).any()
+        assert np.isfinite(o2.values["pet_s"][o2.valid["pet_s"]]).any()
+
+
+def test_online_outcomes_on_a_curved_crossing_and_logs() -> None:
+    """Multi-segment paths at 60 degrees, a logged HV (with a log that runs out) and the
+    log decider."""
+    ang = np.radians(np.linspace(0.0, 30.0, 25))
+    arc = np.stack([60.0 * np.sin(ang), -150.0 + 60.0 * (1 - np.cos(ang))], axis=1)
+    tail = arc[-1] + np.arange(1, 40)[:, None] * 5.0 * np.array([np.sin(ang[-1]), np.cos(ang[-1])])
+    av_xy = np.concatenate([np.array([[0.0, -300.0]]), arc, tail])
+    hv_xy = np.array([[-300.0, -40.0], [300.0, -40.0]])
+    one = geometry.crossing_from_paths(
+        av_xy, hv_xy, av_length=4.6, av_width=1.8, hv_length=12.0, hv_width=2.5
+    )
+    assert one is not None
+    n = 30
+    crossing = geometry.concat([one] * n)
+    start, _ = _mixed_start(crossing, np.random.default_rng(3), n)
+    for alg in ("sc", "nosc", "rss"):
+        _, o1, _, o2 = _both(crossing, start, P_FAST, algorithm=alg, hv_mode="reactive")
+        _assert_same_outcomes(o1, o2)
+    # A logged HV from a reactive run, cut short for a third of the episodes.
+    r, *_ = _both(crossing, start, P_FAST, algorithm="sc", hv_mode="reactive")
+    valid = r.valid.copy()
+    valid[: n // 3, 200:] = False
+    log = ro.Trajectory(s=r.hv_s, v=r.hv_v, a=r.hv_a, valid=valid)
+    av_log = ro.Trajectory(s=r.av_s, v=r.av_v, a=r.av_a, valid=r.valid)
+    for alg in ("sc", "rss", "log"):
+        r1, o1, r2, o2 = _both(
+            crossing, start, P_FAST, algorithm=alg, hv_mode="log", hv_log=log, av_log=av_log
+        )
+        _assert_same_outcomes(o1, o2)
+        assert r2.log_exhausted[: n // 3].any()
+
+
+def test_decision_records_need_the_step_records() -> None:
+    crossing, start = scenario.paper_start(np.array([40.0]), 50.0, P_FAST)
+    with pytest.raises(ValueError, match="record_decisions needs record=True"):
+        ro.rollout(
+            crossing,
+            start,
+            algorithm="sc",
+            hv_mode="constant",
+            params=P_FAST,
+            record=False,
+            record_decisions=True,
+        )
+
+
+def test_episode_noise_depends_on_seed_and_step_only() -> None:
+    big = driver.EpisodeNoise(np.arange(1000))
+    small = driver.EpisodeNoise(np.array([17, 3, 999]))
+    for k in (0, 1, 250):
+        nb, ub = big.at(k)
+        ns, us = small.at(k)
+        np.testing.assert_array_equal(ns, nb[[17, 3, 999]])
+        np.testing.assert_array_equal(us, ub[[17, 3, 999]])
+    # Different steps and different seeds give different numbers.
+    assert not np.array_equal(big.at(0)[0], big.at(1)[0])
+    assert len(np.unique(big.at(5)[1])) == 1000
+
+
+def test_episode_noise_is_standard_normal_and_uniform() -> None:
+    noise = driver.EpisodeNoise(np.arange(2000))
+    normals, uniforms = zip(*(noise.at(k) for k in range(100)), strict=True)
+    z, u = np.concatenate(normals), np.concatenate(uniforms)
+    assert stats.kstest(z, "norm").pvalue > 1e-3
+    assert stats.kstest(u, "uniform").pvalue > 1e-3
+    assert abs(stats.kurtosis(z)) < 0.05
+    assert ((u >= 0) & (u < 1)).all() and np.isfinite(z).all()
+    # No correlation between consecutive steps of an episode, or between the two streams.
+    zz = np.stack(normals)
+    assert abs(np.corrcoef(zz[:-1].ravel(), zz[1:].ravel())[0, 1]) < 0.01
+    assert abs(np.corrcoef(z, u)[0, 1]) < 0.01
