@@ -61,7 +61,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -74,6 +73,7 @@ from scpipeline.core import driver as drv
 from scpipeline.core import metrics, rollout, scenario
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import ParamError, Params, replace, to_dict
+from scpipeline.parallel import process_pool
 from scpipeline.synth import population
 
 __all__ = [
@@ -250,7 +250,7 @@ def _run_tasks(
         raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
     out: list[Score] = []
     if workers > 1 and len(tasks) > 1:
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks))) as pool:
+        with process_pool(min(workers, len(tasks))) as pool:
             for k, s in enumerate(pool.map(fn, tasks), start=1):
                 out.append(s)
                 if progress:

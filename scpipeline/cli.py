@@ -234,6 +234,9 @@ def replay(
     params: ParamsOpt = None,
     shard: Annotated[str, typer.Option(help="This process's share I/N of the episodes.")] = "0/1",
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    samples: Annotated[
+        bool, typer.Option("--samples", help="Also store the per-step arrays (replay_samples).")
+    ] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Re-run the algorithms on every logged episode (counterfactuals) into `replays`."""
@@ -249,6 +252,7 @@ def replay(
             params=p,
             shard=_parse_shard(shard),
             workers=workers,
+            samples=samples,
             progress=None if json_out else _Bar("replay"),
         )
     except (ValueError, StoreError) as err:

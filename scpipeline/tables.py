@@ -53,6 +53,31 @@ SAMPLE_COLUMNS = (
     "hv_steering",
 )
 
+#: ``replay_samples`` (``scpipe replay --samples``): the per-step arrays of each replay,
+#: one row per valid step; ``t_s`` from the replay's switch-on, ``av_cmd`` the applied
+#: command (m/s^2), ``decision`` one of none, go, yield, aeb.
+REPLAY_SAMPLE_COLUMNS = (
+    "episode_id",
+    "algorithm",
+    "hv_mode",
+    "k",
+    "t_s",
+    "av_x",
+    "av_y",
+    "av_speed",
+    "av_accel",
+    "av_cmd",
+    "hv_x",
+    "hv_y",
+    "hv_speed",
+    "hv_accel",
+    "av_dist",
+    "hv_dist",
+    "visibility",
+    "in_blind_zone",
+    "decision",
+)
+
 DECISION_COLUMNS = (
     "episode_id",
     "t_s",

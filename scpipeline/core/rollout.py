@@ -228,6 +228,7 @@ class Rollout:
     dec_rule: np.ndarray | None = None
     dec_f: np.ndarray | None = None
     facts: Facts | None = None
+    av_deviation_m: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:
@@ -279,6 +280,17 @@ def visibility_now(
     return visibility.observe(
         ax, ay, ac, as_, al, aw, hx, hy, hc, hs, params.cab, params.visibility
     )
+
+
+def _deviation(
+    dev: np.ndarray, ref: Trajectory | None, k: int, av_s: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
+    """``dev`` updated with step ``k``: the largest |av_s - ref.s| where both are valid."""
+    assert ref is not None
+    if k >= ref.s.shape[1]:
+        return dev
+    both = valid & ref.valid[:, k]
+    return np.maximum(dev, np.where(both, np.abs(av_s - ref.s[:, k]), 0.0))
 
 
 def _vis_fn(
@@ -377,6 +389,7 @@ def rollout(
     record_decisions: bool = False,
     max_steps: int | None = None,
     record: bool = True,
+    av_reference: Trajectory | None = None,
 ) -> Rollout:
     """Run all episodes of the batch until each is done (or ``max_steps``).
 
@@ -388,6 +401,10 @@ def rollout(
     ``record=False``: outcomes only. No per-step arrays are kept; the reductions the
     metrics need are accumulated step by step (``Rollout.facts``), and
     :func:`scpipeline.core.metrics.compute` gives the same values as from the records.
+
+    ``av_reference``: a trajectory to compare the AV with (a replay's log):
+    ``Rollout.av_deviation_m`` is then the largest |AV arc length - reference| over the
+    steps valid in both (0 if none).
     """
     if hv_mode not in HV_MODES:
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
@@ -440,6 +457,7 @@ def rollout(
     memory = decider.init(n) if decider is not None else None
 
     rec = _Recorder(n, max_steps) if record else None
+    av_dev = np.zeros(n) if av_reference is not None else None
     online = None if record else Online(crossing, dt)
     n_rec = 0
     rec_dec_step: list[np.ndarray] = []
@@ -568,16 +586,20 @@ def rollout(
         }
         if rec is not None:
             rec.add(step_rec)
-        if online is not None:
-            online.update(
-                step_rec,
-                av_dist,
-                hv_dist,
-                live | (k_done == k),
-                k_switch,
-                k_end,
-                _vis_fn(crossing, av_s, hv_s, params, vis_now),
-            )
+        if online is not None or av_dev is not None:
+            valid_k = live | (k_done == k)
+            if online is not None:
+                online.update(
+                    step_rec,
+                    av_dist,
+                    hv_dist,
+                    valid_k,
+                    k_switch,
+                    k_end,
+                    _vis_fn(crossing, av_s, hv_s, params, vis_now),
+                )
+            if av_dev is not None:
+                av_dev = _deviation(av_dev, av_reference, k, av_s, valid_k)
         n_rec += 1
         if record_decisions:
             rec_dec_step.append(dec_now)
@@ -675,6 +697,8 @@ def rollout(
                     k_end,
                     _vis_fn(crossing, av_s, hv_s, params, None),
                 )
+            if av_dev is not None:
+                av_dev = _deviation(av_dev, av_reference, k + 1, av_s, k_done == k + 1)
             n_rec += 1
             if record_decisions:
                 rec_dec_step.append(np.zeros(n, dtype=bool))
@@ -720,4 +744,5 @@ def rollout(
         dec_rule=stack(rec_rule) if record_decisions else None,
         dec_f=stack(rec_f) if record_decisions else None,
         facts=online.result() if online is not None else None,
+        av_deviation_m=av_dev,
     )

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable, Collection, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,10 +25,11 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from scpipeline import __version__, paramfile
+from scpipeline import __version__, paramfile, tables
 from scpipeline.core import driver as drv
 from scpipeline.core import geometry, metrics, rollout
 from scpipeline.core.params import Params
+from scpipeline.parallel import process_pool
 from scpipeline.store import Store
 
 __all__ = ["REACTIVE_TRAITS", "ReplaySummary", "load_inputs", "replay", "replay_batch"]
@@ -386,25 +386,35 @@ def _empty() -> ReplayInputs:
     return ReplayInputs([], [], np.zeros(0), z, z, z, z, z, z, z.astype(bool), np.zeros(0), [])
 
 
+def batch_setting(inp: ReplayInputs, params: Params) -> tuple[geometry.Crossing, Params]:
+    """The crossing of a batch of replay inputs and the parameters it runs with: the
+    paper's crossing for study episodes; for real-data rows (one group key) their own
+    crossings, with the HV's cab and the real-data post-end time."""
+    keys = set(inp.group_keys())
+    if keys == {""}:
+        return geometry.paper_crossing(inp.n, params.scenario), params
+    from scpipeline.ingest import commonroad
+
+    if len(keys) != 1 or inp.crossings is None or inp.hv_cab is None:
+        raise ValueError("replay_batch: mixed study/real-data rows (group them first)")
+    crossing = geometry.concat([c for c in inp.crossings if c is not None])
+    return crossing, commonroad.real_params(params, inp.hv_cab[0])
+
+
 def replay_batch(
-    inp: ReplayInputs, algorithm: str, hv_mode: str, params: Params
+    inp: ReplayInputs, algorithm: str, hv_mode: str, params: Params, *, record: bool = True
 ) -> tuple[rollout.Rollout, metrics.Outcomes, geometry.Crossing]:
     """One batched rollout of ``algorithm`` against the logged episodes ``inp``.
+
+    ``record=False``: outcomes only (no per-step arrays; see ``rollout(record=False)``).
+    With ``hv_mode="log"`` the rollout tracks its deviation from the logged AV
+    (``Rollout.av_deviation_m``, the fidelity of a self-replay).
 
     Real-data rows (their own Crossing) must share one :meth:`ReplayInputs.group_keys` key
     (``replay`` groups them): their params get the HV's cab and the real-data post-end time.
     """
     n = inp.n
-    keys = set(inp.group_keys())
-    if keys == {""}:
-        crossing = geometry.paper_crossing(n, params.scenario)
-    else:
-        from scpipeline.ingest import commonroad
-
-        if len(keys) != 1 or inp.crossings is None or inp.hv_cab is None:
-            raise ValueError("replay_batch: mixed study/real-data rows (group them first)")
-        crossing = geometry.concat([c for c in inp.crossings if c is not None])
-        params = commonroad.real_params(params, inp.hv_cab[0])
+    crossing, params = batch_setting(inp, params)
     start = rollout.Start(
         av_s=inp.av_s[:, 0],
         av_v=inp.av_v[:, 0],
@@ -428,6 +438,10 @@ def replay_batch(
         hv_log=hv_log if hv_mode == "log" else None,
         traits=traits,
         seeds=seeds,
+        record=record,
+        av_reference=rollout.Trajectory(inp.av_s, inp.av_v, inp.av_a, inp.valid)
+        if hv_mode == "log"
+        else None,
     )
     return r, metrics.compute(r, crossing, params, inp.speed_limit_kmh), crossing
 
@@ -463,14 +477,13 @@ def _rows(
     phash: str,
 ) -> dict[str, pl.Series | list[Any]]:
     n = inp.n
-    t = min(r.n_steps, inp.av_s.shape[1])
-    both = r.valid[:, :t] & inp.valid[:, :t]
-    dev = np.where(both, np.abs(r.av_s[:, :t] - inp.av_s[:, :t]), 0.0).max(axis=1)
     self_replay = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (hv_mode == "log")
+    dev = r.av_deviation_m if r.av_deviation_m is not None else np.full(n, np.nan)
     fidelity = np.where(self_replay, dev, np.nan)
     # Invalid cases are flagged, not counted as failures.
-    ax, ay, ac, as_ = crossing.av_path.frame(r.av_s[:, 0])
-    hx, hy, hc, hs = crossing.hv_path.frame(r.hv_s[:, 0])
+    av_s0, hv_s0 = inp.av_s[:, 0].astype(float), inp.hv_s[:, 0].astype(float)
+    ax, ay, ac, as_ = crossing.av_path.frame(av_s0)
+    hx, hy, hc, hs = crossing.hv_path.frame(hv_s0)
     overlap0 = geometry.rectangles_overlap(
         ax,
         ay,
@@ -517,24 +530,78 @@ def _rows(
     # replay switched on (distances of both to the conflict area, m).
     roles = list(inp.av_replaces) if inp.av_replaces is not None else ["av"] * n
     cols["av_replaces"] = pl.Series(roles, dtype=pl.String)
-    cols["av_switch_on_dist_m"] = pl.Series(crossing.av_entry_s - r.av_s[:, 0], dtype=pl.Float64)
-    cols["hv_switch_on_dist_m"] = pl.Series(crossing.hv_entry_s - r.hv_s[:, 0], dtype=pl.Float64)
+    cols["av_switch_on_dist_m"] = pl.Series(crossing.av_entry_s - av_s0, dtype=pl.Float64)
+    cols["hv_switch_on_dist_m"] = pl.Series(crossing.hv_entry_s - hv_s0, dtype=pl.Float64)
     return cols
 
 
-def _replay_chunk(args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params]) -> pl.DataFrame:
-    inp, algorithms, hv_modes, params = args
+def _sample_rows(
+    inp: ReplayInputs,
+    algorithm: str,
+    hv_mode: str,
+    r: rollout.Rollout,
+    crossing: geometry.Crossing,
+    params: Params,
+) -> pl.DataFrame:
+    """The per-step arrays of a recorded replay batch, one row per valid step
+    (``tables.REPLAY_SAMPLE_COLUMNS``); ``t_s`` from switch-on (the replay's step 0)."""
+    rows, k = np.nonzero(r.valid)
+    ax, ay, _, _ = crossing.av_path.frame(r.av_s)
+    hx, hy, _, _ = crossing.hv_path.frame(r.hv_s)
+    f, _, hidden = rollout.visibility_now(crossing, r.av_s, r.hv_s, params)
+    names = np.array(["none", "go", "yield", "aeb"], dtype=object)
+    decision = names[r.decision[rows, k].astype(np.int64) + 1]
+    ids = np.asarray(inp.episode_id, dtype=object)[rows]
+
+    def col(a: np.ndarray) -> pl.Series:
+        return pl.Series(np.asarray(a[rows, k], dtype=np.float64), dtype=pl.Float64)
+
+    cols: dict[str, pl.Series] = {
+        "episode_id": pl.Series(ids.tolist(), dtype=pl.String),
+        "algorithm": _const(algorithm, rows.size),
+        "hv_mode": _const(hv_mode, rows.size),
+        "k": pl.Series(k.astype(np.int64), dtype=pl.Int64),
+        "t_s": pl.Series(k * r.dt, dtype=pl.Float64),
+        "av_x": col(ax),
+        "av_y": col(ay),
+        "av_speed": col(r.av_v),
+        "av_accel": col(r.av_a),
+        "av_cmd": col(r.av_cmd),
+        "hv_x": col(hx),
+        "hv_y": col(hy),
+        "hv_speed": col(r.hv_v),
+        "hv_accel": col(r.hv_a),
+        "av_dist": pl.Series(crossing.av_entry_s[rows] - r.av_s[rows, k], dtype=pl.Float64),
+        "hv_dist": pl.Series(crossing.hv_entry_s[rows] - r.hv_s[rows, k], dtype=pl.Float64),
+        "visibility": col(f),
+        "in_blind_zone": pl.Series(hidden[rows, k], dtype=pl.Boolean),
+        "decision": pl.Series(decision.tolist(), dtype=pl.String),
+    }
+    assert tuple(cols) == tables.REPLAY_SAMPLE_COLUMNS
+    return pl.DataFrame(cols)
+
+
+def _replay_chunk(
+    args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params, bool],
+) -> tuple[pl.DataFrame, pl.DataFrame | None]:
+    """``(replays rows, replay_samples rows or None)`` of one chunk of episodes."""
+    inp, algorithms, hv_modes, params, samples = args
     phash = paramfile.params_hash(params)
     frames = []
+    sample_frames = []
     keys = inp.group_keys()
     groups = [np.array([j for j, k in enumerate(keys) if k == g]) for g in dict.fromkeys(keys)]
     for alg in algorithms:
         for mode in hv_modes:
             for idx in groups:
                 sub = inp if idx.size == inp.n else inp.take(idx)
-                r, out, crossing = replay_batch(sub, alg, mode, params)
+                r, out, crossing = replay_batch(sub, alg, mode, params, record=samples)
                 frames.append(pl.DataFrame(_rows(sub, alg, mode, r, out, crossing, phash)))
-    return pl.concat(frames, how="vertical_relaxed")
+                if samples:
+                    p = batch_setting(sub, params)[1]
+                    sample_frames.append(_sample_rows(sub, alg, mode, r, crossing, p))
+    table = pl.concat(frames, how="vertical_relaxed")
+    return table, pl.concat(sample_frames, how="vertical_relaxed") if samples else None
 
 
 def replay(
@@ -546,10 +613,14 @@ def replay(
     shard: tuple[int, int] = (0, 1),
     workers: int = 1,
     chunk: int = 2000,
+    samples: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
 ) -> ReplaySummary:
     """Replay every effective episode of the store (this shard) and store the results in
-    the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed)."""
+    the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed).
+
+    Rollouts are outcomes only (no per-step arrays) unless ``samples``: then the per-step
+    arrays of every replay go into ``replay_samples`` too."""
     params = params or Params()
     for a in algorithms:
         if a not in ALGORITHMS:
@@ -563,28 +634,35 @@ def replay(
     store = Store(store_dir)
     inp = load_inputs(store, params, shard)
     chunks = [inp.take(np.arange(a, min(a + chunk, inp.n))) for a in range(0, inp.n, chunk)]
-    jobs = [(c, tuple(algorithms), tuple(hv_modes), params) for c in chunks]
-    frames: list[pl.DataFrame] = []
+    jobs = [(c, tuple(algorithms), tuple(hv_modes), params, samples) for c in chunks]
+    results: list[tuple[pl.DataFrame, pl.DataFrame | None]] = []
     if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for k, f in enumerate(pool.map(_replay_chunk, jobs), start=1):
-                frames.append(f)
+        with process_pool(workers) as pool:
+            for k, res in enumerate(pool.map(_replay_chunk, jobs), start=1):
+                results.append(res)
                 if progress:
                     progress("replay", k, len(jobs))
     else:
         for k, job in enumerate(jobs, start=1):
-            frames.append(_replay_chunk(job))
+            results.append(_replay_chunk(job))
             if progress:
                 progress("replay", k, len(jobs))
     phash = paramfile.params_hash(params)
+    frames = [t for t, _ in results]
     table = pl.concat(frames, how="vertical_relaxed") if frames else pl.DataFrame()
+    tables_out = {"replays": table}
+    if samples:
+        parts = [s for _, s in results if s is not None]
+        tables_out["replay_samples"] = (
+            pl.concat(parts, how="vertical_relaxed") if parts else pl.DataFrame()
+        )
     with store.lock("replay"):
         for key in list(store.parts()):
             if key.startswith("replay:") and not key.endswith(f"/{n}"):
                 store.remove_part(key)
         store.write_part(
             f"replay:{i}/{n}",
-            {"replays": table},
+            tables_out,
             {"kind": "replay", "params_hash": phash, "version": __version__, "episodes": inp.n},
         )
     fid = table["fidelity_m"].drop_nans().drop_nulls() if table.height else pl.Series([])

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,6 +45,7 @@ from scpipeline.core import geometry, metrics, rollout, rss, scenario
 from scpipeline.core.params import Params
 from scpipeline.core.rollout import DECISION_NAMES
 from scpipeline.ingest import questionnaires
+from scpipeline.parallel import process_pool
 from scpipeline.synth import eeg as synth_eeg
 from scpipeline.synth import population, ratings, writers
 
@@ -543,7 +543,7 @@ def simulate_study(
             progress("simulate", i + 1, len(plan.subjects))
     total = len(jobs)
     if workers > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with process_pool(workers) as pool:
             for done, written in enumerate(pool.map(_write_session, jobs), start=1):
                 for f, p in written.items():
                     recordings[f].append(p)

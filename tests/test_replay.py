@@ -1,0 +1,119 @@
+"""Replay (scpipeline.replay): counterfactual rows, fidelity, shards and workers, the
+outcomes-only path and ``replay_samples``, on a small simulated and ingested study."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from scpipeline import tables
+from scpipeline.core import metrics
+from scpipeline.core.params import Params
+from scpipeline.ingest.pipeline import ingest
+from scpipeline.replay import batch_setting, load_inputs, replay, replay_batch
+from scpipeline.store import Store
+from scpipeline.synth import study
+
+P = Params()
+KEY = ["episode_id", "algorithm", "hv_mode"]
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("replay")
+    study.simulate_study(root / "study", n_subjects=2, seed=5, formats=("mcap",))
+    ingest([root / "study"], root / "store")
+    return root / "store"
+
+
+def _copy(store_dir: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "store"
+    shutil.copytree(store_dir, dst)
+    return dst
+
+
+def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir: Path) -> None:
+    summary = replay(store_dir)
+    reps = Store(store_dir).read("replays")
+    eps = Store(store_dir).read("episodes")
+    assert summary.episodes == eps.height == 18
+    assert reps.height == summary.replays == 18 * 3 * 2
+    assert set(reps.columns) >= set(tables.OUTCOME_COLUMNS) | {"fidelity_m", "params_hash"}
+    counts = reps.group_by(["algorithm", "hv_mode"]).len()
+    assert counts.height == 6 and (counts["len"] == 18).all()
+    own = reps.filter(
+        (pl.col("algorithm") == pl.col("logged_algorithm")) & (pl.col("hv_mode") == "log")
+    )
+    assert own.height == 18
+    assert (own["fidelity_m"] < 1e-6).all()
+    # Only self-replays have a fidelity.
+    assert reps.filter(pl.col("algorithm") != pl.col("logged_algorithm"))["fidelity_m"].is_nan().all()
+    # The self-replay reproduces the logged outcomes.
+    joined = own.join(eps, on="episode_id", suffix="_log")
+    for name in ("danger", "full_stop", "leader", "collision"):
+        assert joined[name].to_list() == joined[f"{name}_log"].to_list(), name
+    # Times agree to the logs' precision (positions within 1e-6 m).
+    np.testing.assert_allclose(joined["tta_s"], joined["tta_s_log"], rtol=1e-9, atol=1e-9)
+
+
+def test_shards_and_workers_give_the_same_rows(store_dir: Path, tmp_path: Path) -> None:
+    whole = _copy(store_dir, tmp_path / "a")
+    replay(whole, chunk=5)
+    ref = Store(whole).read("replays").drop("version").sort(KEY)
+    sharded = _copy(store_dir, tmp_path / "b")
+    replay(sharded, shard=(0, 2))
+    replay(sharded, shard=(1, 2), workers=2, chunk=4)
+    got = Store(sharded).read("replays").drop("version").sort(KEY)
+    assert got.equals(ref)
+
+
+def test_outcomes_only_replays_equal_recorded_replays(store_dir: Path) -> None:
+    inp = load_inputs(Store(store_dir), P, (0, 1))
+    for alg in ("sc", "nosc", "rss"):
+        for mode in ("log", "reactive"):
+            r1, o1, _ = replay_batch(inp, alg, mode, P, record=True)
+            r2, o2, _ = replay_batch(inp, alg, mode, P, record=False)
+            assert r1.n_steps > 0 and r2.n_steps == 0
+            for name in metrics.METRIC_NAMES:
+                a, b = np.asarray(o1.values[name]), np.asarray(o2.values[name])
+                same = (a == b).all() if a.dtype == object else np.array_equal(a, b, equal_nan=True)
+                assert same and np.array_equal(o1.valid[name], o2.valid[name]), (alg, mode, name)
+            if mode == "log":
+                assert r1.av_deviation_m is not None and r2.av_deviation_m is not None
+                np.testing.assert_array_equal(r1.av_deviation_m, r2.av_deviation_m)
+                # The online deviation is the largest gap over the steps valid in both.
+                t = min(r1.n_steps, inp.av_s.shape[1])
+                both = r1.valid[:, :t] & inp.valid[:, :t]
+                gap = np.where(both, np.abs(r1.av_s[:, :t] - inp.av_s[:, :t]), 0.0).max(axis=1)
+                np.testing.assert_array_equal(r1.av_deviation_m, gap)
+            else:
+                assert r1.av_deviation_m is None
+
+
+def test_samples_hold_every_valid_step_of_every_replay(store_dir: Path, tmp_path: Path) -> None:
+    d = _copy(store_dir, tmp_path)
+    replay(d, algorithms=["sc", "rss"], hv_modes=["reactive"], samples=True)
+    s = Store(d)
+    samples, reps = s.read("replay_samples"), s.read("replays")
+    assert tuple(samples.columns) == tables.REPLAY_SAMPLE_COLUMNS
+    inp = load_inputs(s, P, (0, 1))
+    r, _, crossing = replay_batch(inp, "sc", "reactive", batch_setting(inp, P)[1])
+    sc = samples.filter(pl.col("algorithm") == "sc")
+    assert sc.height == int(r.valid.sum())
+    # The first step of each replay is the switch-on state recorded in `replays`.
+    first = sc.filter(pl.col("k") == 0).join(
+        reps.filter(pl.col("algorithm") == "sc"), on=["episode_id", "algorithm", "hv_mode"]
+    )
+    assert first.height == inp.n
+    np.testing.assert_allclose(first["av_dist"], first["av_switch_on_dist_m"], atol=1e-9)
+    assert set(samples["decision"].unique()) <= {"none", "go", "yield", "aeb"}
+    assert samples["visibility"].is_between(0.0, 1.0).all()
+    # Blind-zone steps have F = 0.
+    assert (samples.filter(pl.col("in_blind_zone"))["visibility"] == 0.0).all()
+    # A replay without --samples drops the per-step table of its part.
+    replay(d, algorithms=["sc"], hv_modes=["reactive"])
+    assert Store(d).read("replay_samples").height == 0
