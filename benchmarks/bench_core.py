@@ -1,13 +1,19 @@
 """Throughput of the kinematic core: rollouts per second, rollout + outcome metrics.
 
     python benchmarks/bench_core.py [--sizes 1,100,10000] [--horizon 10] [--repeat-one 20]
+                                    [--workers 1,2] [--recorded]
 
-For each decider (sc, nosc, rss) and batch size, runs :func:`scpipeline.core.rollout.rollout`
-for ``horizon`` seconds and :func:`scpipeline.core.metrics.compute` on the paper's scenario,
-with seeded inputs (speeds uniform in 20-70 km/h, speed limit = speed). One table per HV mode
-(``constant``, then ``reactive``). Batch 1 is run ``--repeat-one`` times (one episode at a
-time, different episodes); the last column is the throughput of the largest batch over that
-of batch 1. Both wall-clock and process CPU time are reported (the machine may be shared).
+For each decider (sc, nosc, rss) and batch size, runs an outcomes-only rollout
+(``rollout(record=False)``, the path replays use) for ``horizon`` seconds and
+:func:`scpipeline.core.metrics.compute` on the paper's scenario, with seeded inputs (speeds
+uniform in 20-70 km/h, speed limit = speed). One table per HV mode (``constant``, then
+``reactive``) and number of worker processes (:func:`scpipeline.parallel.outcomes`: the
+batch split into one block per worker, in a pool started once and warmed up).
+Batch 1 is run ``--repeat-one`` times in this process (one episode at a time, different
+episodes); the last column is the throughput of the largest batch over that of batch 1.
+``--recorded`` measures rollouts that record their (B, T) arrays instead (one process).
+Both wall-clock and process CPU time are reported (the machine may be shared; the CPU time
+of worker processes is not counted in the second figure).
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import time
 
 import numpy as np
 
+from scpipeline import parallel
 from scpipeline.core import metrics, scenario
 from scpipeline.core import params as P
 from scpipeline.core import rollout as R
@@ -30,30 +37,63 @@ def _inputs(n: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).uniform(20.0, 70.0, n)
 
 
-def _run(alg: str, hv_mode: str, speeds: np.ndarray, p: P.Params, steps: int) -> None:
-    c, s = scenario.paper_start(speeds, speeds, p)
-    r = R.rollout(c, s, algorithm=alg, hv_mode=hv_mode, params=p, max_steps=steps)
-    metrics.compute(r, c, p, s.speed_limit_kmh)
+class Runner:
+    """Runs one batch: outcomes-only in ``workers`` processes, or recorded in this one."""
+
+    def __init__(self, workers: int, recorded: bool) -> None:
+        self.workers, self.recorded = workers, recorded
+        self.pool = parallel.process_pool(workers) if workers > 1 else None
+
+    def __call__(
+        self, alg: str, hv_mode: str, speeds: np.ndarray, p: P.Params, steps: int, one: bool
+    ) -> None:
+        c, s = scenario.paper_start(speeds, speeds, p)
+        if self.recorded:
+            r = R.rollout(c, s, algorithm=alg, hv_mode=hv_mode, params=p, max_steps=steps)
+            metrics.compute(r, c, p, s.speed_limit_kmh)
+            return
+        parallel.outcomes(
+            c,
+            s,
+            algorithm=alg,
+            hv_mode=hv_mode,
+            params=p,
+            max_steps=steps,
+            workers=1 if one else self.workers,
+            pool=None if one else self.pool,
+        )
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown()
 
 
 def measure(
-    alg: str, hv_mode: str, n: int, p: P.Params, steps: int, repeat_one: int, seed: int
+    run: Runner,
+    alg: str,
+    hv_mode: str,
+    n: int,
+    p: P.Params,
+    steps: int,
+    repeat_one: int,
+    seed: int,
 ) -> tuple[float, float]:
-    """``(rollouts/s wall, rollouts/s CPU)``; batch 1 over ``repeat_one`` episodes, larger
-    batches best of a few runs (fewer for large batches)."""
+    """``(rollouts/s wall, rollouts/s CPU)``; batch 1 over ``repeat_one`` episodes (in this
+    process), larger batches best of a few runs after a warm-up (fewer for large batches)."""
     if n == 1:
         speeds = _inputs(repeat_one, seed)
-        _run(alg, hv_mode, speeds[:1], p, steps)  # warm-up
+        run(alg, hv_mode, speeds[:1], p, steps, True)  # warm-up
         w0, c0 = time.perf_counter(), time.process_time()
         for v in speeds:
-            _run(alg, hv_mode, np.array([v]), p, steps)
+            run(alg, hv_mode, np.array([v]), p, steps, True)
         return repeat_one / (time.perf_counter() - w0), repeat_one / (time.process_time() - c0)
     speeds = _inputs(n, seed)
-    runs = 2 if n >= 5000 else 5
+    runs = 3 if n >= 5000 else 5
+    run(alg, hv_mode, speeds[: max(2, n // 10)], p, steps, False)  # warm-up (and the pool)
     best_w = best_c = np.inf
     for _ in range(runs):
         w0, c0 = time.perf_counter(), time.process_time()
-        _run(alg, hv_mode, speeds, p, steps)
+        run(alg, hv_mode, speeds, p, steps, False)
         best_w = min(best_w, time.perf_counter() - w0)
         best_c = min(best_c, time.process_time() - c0)
     return n / best_w, n / best_c
@@ -67,6 +107,8 @@ def main() -> None:
     ap.add_argument("--hv-modes", default="constant,reactive")
     ap.add_argument("--deciders", default=",".join(DECIDERS))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", default="1,2", help="comma-separated numbers of processes")
+    ap.add_argument("--recorded", action="store_true", help="record (B, T) arrays instead")
     args = ap.parse_args()
     sizes = [int(x) for x in args.sizes.split(",")]
     p = P.Params()
@@ -77,13 +119,30 @@ def main() -> None:
         f"load average {os.getloadavg()[0]:.2f}"
     )
     print(f"core: {os.path.dirname(R.__file__)}")
-    print(f"horizon {args.horizon:g} s = {steps} steps of {p.scenario.dt} s; rollout + metrics")
+    kind = "recorded (B, T) arrays" if args.recorded else "outcomes only"
+    print(
+        f"horizon {args.horizon:g} s = {steps} steps of {p.scenario.dt} s; "
+        f"rollout + metrics, {kind}"
+    )
+    for workers in [1] if args.recorded else [int(w) for w in args.workers.split(",")]:
+        run = Runner(workers, args.recorded)
+        try:
+            _tables(run, args, sizes, p, steps)
+        finally:
+            run.close()
+
+
+def _tables(
+    run: Runner, args: argparse.Namespace, sizes: list[int], p: P.Params, steps: int
+) -> None:
     for hv_mode in args.hv_modes.split(","):
-        print(f"\nhv_mode={hv_mode}: rollouts/s, wall (CPU)")
+        print(f"\nhv_mode={hv_mode}, workers={run.workers}: rollouts/s, wall (CPU of this process)")
         head = "".join(f"{'B=' + str(n):>20}" for n in sizes)
         print(f"{'decider':<8}{head}{'batched/one-at-a-time':>24}")
         for alg in args.deciders.split(","):
-            rates = [measure(alg, hv_mode, n, p, steps, args.repeat_one, args.seed) for n in sizes]
+            rates = [
+                measure(run, alg, hv_mode, n, p, steps, args.repeat_one, args.seed) for n in sizes
+            ]
             cells = "".join(f"{w:>11,.0f} ({c:>6,.0f})" for w, c in rates)
             ratio = ""
             if sizes[0] == 1 and len(sizes) > 1:

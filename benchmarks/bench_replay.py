@@ -90,14 +90,22 @@ def instrumented(timers: Timers) -> Iterator[None]:
 
 
 def batched(
-    root: Path, alg: str, mode: str, params: Params, chunk: int
+    root: Path, alg: str, mode: str, params: Params, chunk: int, workers: int
 ) -> tuple[R.ReplaySummary, dict[str, float]]:
-    """One end-to-end ``replay`` call and its time split (s)."""
+    """One end-to-end ``replay`` call and its time split (s; with workers, the stages run
+    in the worker processes and only load, write and the total are timed here)."""
     timers = Timers()
     c0, w0 = time.process_time(), time.perf_counter()
     with instrumented(timers):
-        summary = R.replay(root, algorithms=(alg,), hv_modes=(mode,), params=params, chunk=chunk)
-    t = dict(timers.t)
+        summary = R.replay(
+            root,
+            algorithms=(alg,),
+            hv_modes=(mode,),
+            params=params,
+            chunk=chunk,
+            workers=workers,
+        )
+    t = {k: timers.t.get(k, 0.0) for k in ("load", "chunk", "rollout", "metrics", "rows", "write")}
     t["total"] = time.perf_counter() - w0
     t["cpu"] = time.process_time() - c0
     return summary, t
@@ -139,6 +147,7 @@ def main() -> None:
     ap.add_argument("--one", type=int, default=50, help="episodes replayed one at a time")
     ap.add_argument("--repeat", type=int, default=3, help="best of N for load_inputs")
     ap.add_argument("--chunk", type=int, default=2000, help="replay's chunk (episodes)")
+    ap.add_argument("--workers", type=int, default=1, help="replay's worker processes")
     ap.add_argument("--algorithms", default=",".join(R.ALGORITHMS))
     ap.add_argument("--hv-modes", default=",".join(R.HV_MODES))
     ap.add_argument("--json", type=Path, help="also write the figures as JSON here")
@@ -181,7 +190,7 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     for alg in algorithms:
         for mode in modes:
-            summary, t = batched(root, alg, mode, params, args.chunk)
+            summary, t = batched(root, alg, mode, params, args.chunk, args.workers)
             fid = float("nan")
             if mode == "log":
                 rep = store.read("replays")
@@ -210,6 +219,7 @@ def main() -> None:
             )
 
     print()
+    print(f"replay(workers={args.workers}, chunk={args.chunk})")
     head = (
         f"{'alg':4s} {'hv':8s} {'replays':>7s} {'rep/s':>7s} {'rep/s':>7s} {'1-by-1':>7s} "
         f"{'ratio':>6s} {'load':>5s} {'roll':>6s} {'metric':>6s} {'rows':>5s} {'write':>5s} "

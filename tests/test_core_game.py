@@ -546,3 +546,40 @@ def test_stopped_av_goes_once_the_other_vehicle_has_cleared() -> None:
     # The same situation with the HV still inside the area: the AV waits.
     inside = dataclasses.replace(inp, hv_dist=-2.0 * one, hv_cleared=np.zeros(1, dtype=bool))
     assert game.decide(inside, GameParams(), use_visibility=False).av_yields[0]
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    n=st.integers(1, 30),
+    seed=st.integers(0, 2**31 - 1),
+    form=st.sampled_from(["corrected", "paper"]),
+)
+def test_settled_command_is_the_game_decision_once_a_vehicle_cleared(
+    n: int, seed: int, form: str
+) -> None:
+    """The rollout skips the game for episodes where a vehicle has cleared the area; the
+    command it uses instead must be exactly what the game decides there."""
+    rng = np.random.default_rng(seed)
+    vmax = rng.uniform(5.0, 20.0, n)
+    av_cleared = rng.random(n) < 0.5
+    inp = game.GameInputs(
+        av_dist=rng.uniform(-20.0, 80.0, n),
+        av_speed=np.where(rng.random(n) < 0.2, vmax, rng.uniform(0.0, 1.1, n) * vmax),
+        hv_dist=rng.uniform(-20.0, 80.0, n),
+        hv_speed=rng.uniform(0.0, 22.0, n),
+        av_vmax=vmax,
+        hv_vmax=vmax + 15 / 3.6,
+        av_conflict=np.full(n, 3.5),
+        hv_conflict=np.full(n, 3.5),
+        av_length=np.full(n, 4.6),
+        hv_length=np.full(n, 12.0),
+        av_cleared=av_cleared,
+        hv_cleared=~av_cleared,
+    )
+    g = dataclasses.replace(GameParams(), table1_form=form)
+    for use_vis in (False, True):
+        res = game.decide(inp, g, use_vis, lambda a, h: np.full(a.shape, 0.4), None)
+        assert not res.av_yields.any()
+        np.testing.assert_array_equal(
+            res.accel_cmd, game.settled_command(inp.av_speed, inp.av_vmax, g)
+        )

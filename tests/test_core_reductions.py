@@ -125,7 +125,7 @@ def test_online_outcomes_on_a_curved_crossing_and_logs() -> None:
     log = ro.Trajectory(s=r.hv_s, v=r.hv_v, a=r.hv_a, valid=valid)
     av_log = ro.Trajectory(s=r.av_s, v=r.av_v, a=r.av_a, valid=r.valid)
     for alg in ("sc", "rss", "log"):
-        r1, o1, r2, o2 = _both(
+        _, o1, r2, o2 = _both(
             crossing, start, P_FAST, algorithm=alg, hv_mode="log", hv_log=log, av_log=av_log
         )
         _assert_same_outcomes(o1, o2)

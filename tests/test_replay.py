@@ -14,7 +14,7 @@ from scpipeline import tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
-from scpipeline.replay import batch_setting, load_inputs, replay, replay_batch
+from scpipeline.replay import load_inputs, replay, replay_batch
 from scpipeline.store import Store
 from scpipeline.synth import study
 
@@ -51,7 +51,9 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir
     assert own.height == 18
     assert (own["fidelity_m"] < 1e-6).all()
     # Only self-replays have a fidelity.
-    assert reps.filter(pl.col("algorithm") != pl.col("logged_algorithm"))["fidelity_m"].is_nan().all()
+    assert (
+        reps.filter(pl.col("algorithm") != pl.col("logged_algorithm"))["fidelity_m"].is_nan().all()
+    )
     # The self-replay reproduces the logged outcomes.
     joined = own.join(eps, on="episode_id", suffix="_log")
     for name in ("danger", "full_stop", "leader", "collision"):
@@ -101,7 +103,7 @@ def test_samples_hold_every_valid_step_of_every_replay(store_dir: Path, tmp_path
     samples, reps = s.read("replay_samples"), s.read("replays")
     assert tuple(samples.columns) == tables.REPLAY_SAMPLE_COLUMNS
     inp = load_inputs(s, P, (0, 1))
-    r, _, crossing = replay_batch(inp, "sc", "reactive", batch_setting(inp, P)[1])
+    r, _, _ = replay_batch(inp, "sc", "reactive", P)
     sc = samples.filter(pl.col("algorithm") == "sc")
     assert sc.height == int(r.valid.sum())
     # The first step of each replay is the switch-on state recorded in `replays`.

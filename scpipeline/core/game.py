@@ -26,6 +26,7 @@ __all__ = [
     "predicted_travel",
     "preset",
     "safety_utility",
+    "settled_command",
     "solve",
 ]
 
@@ -401,6 +402,14 @@ def _solve_cells(
     av_y = np.where(best_found, best_m == YIELD, p_yield >= mixed_threshold)
     hv_y = np.where(best_found, best_n == YIELD, q_yield >= 0.5)
     return av_y, hv_y, n_pure
+
+
+def settled_command(av_speed: np.ndarray, av_vmax: np.ndarray, game: GameParams) -> np.ndarray:
+    """The command :func:`decide` gives once either vehicle has cleared the conflict area,
+    without solving the game: no conflict is left, so ``u_s = 1`` in every profile, the AV
+    does not yield, ``u_go = 1`` and the command is ``go_cmd_gain`` (0 at ``v_max``).
+    The same arithmetic as :func:`decide` (a test checks it on random situations)."""
+    return np.where(av_speed >= av_vmax, 0.0, game.go_cmd_gain * (1 + 1.0) / 2)
 
 
 def decide(

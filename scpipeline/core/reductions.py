@@ -167,6 +167,25 @@ def _overlap(c: Crossing, av_s: np.ndarray, hv_s: np.ndarray, rows: np.ndarray) 
     )
 
 
+def observe_rows(
+    c: Crossing, av_s: np.ndarray, hv_s: np.ndarray, rows: np.ndarray, p: Params
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, in_blind_zone)`` at scattered points: arc lengths (N,) on episodes ``rows``.
+
+    Element by element the arithmetic of ``rollout.visibility_now`` (the same bits)."""
+    ax, ay, ac, as_ = c.av_path.frame_at(av_s, rows)
+    hx, hy, hc, hs = c.hv_path.frame_at(hv_s, rows)
+    f, _, hidden = visibility.observe(
+        ax, ay, ac, as_, c.av_length[rows], c.av_width[rows], hx, hy, hc, hs, p.cab, p.visibility
+    )
+    return f, hidden
+
+
+#: Below this share of interaction episodes in a step, :class:`Online` evaluates the
+#: visibility on those episodes only (gathers), else on the whole batch.
+SUBSET_SHARE = 0.6
+
+
 def _reduce_rows(
     ufunc: np.ufunc, x: np.ndarray, rows: np.ndarray, n: int, empty: float
 ) -> np.ndarray:
@@ -208,12 +227,7 @@ def from_records(r: Rollout, c: Crossing, p: Params) -> Facts:
     hidden = np.empty(av_s.shape, dtype=bool)
     for lo in range(0, av_s.size, _CHUNK):
         sl = slice(lo, lo + _CHUNK)
-        b = flat_rows[sl]
-        ax, ay, ac, as_ = c.av_path.frame_at(av_s[sl], b)
-        hx, hy, hc, hs = c.hv_path.frame_at(hv_s[sl], b)
-        f[sl], _, hidden[sl] = visibility.observe(
-            ax, ay, ac, as_, c.av_length[b], c.av_width[b], hx, hy, hc, hs, p.cab, p.visibility
-        )
+        f[sl], hidden[sl] = observe_rows(c, av_s[sl], hv_s[sl], flat_rows[sl], p)
     # The sum of F in step order (0 added at the other steps changes no bit).
     f_steps = np.zeros((n, n_steps))
     f_steps.reshape(-1)[flat_idx] = f
@@ -326,7 +340,7 @@ class Online:
         valid: np.ndarray,
         switched_at: np.ndarray,
         ended_at: np.ndarray,
-        visibility_fn: Callable[[], tuple[np.ndarray, np.ndarray]],
+        visibility_fn: Callable[[np.ndarray | None], tuple[np.ndarray, np.ndarray]],
     ) -> None:
         """Step ``j`` (the number of earlier updates).
 
@@ -334,7 +348,8 @@ class Online:
         aeb``); ``av_dist``/``hv_dist``: distances to the entry at step ``j``; ``valid``: step
         ``j`` belongs to the episode; ``switched_at``/``ended_at``: the step at which the
         decider switched on / the interaction ended, -1 if not (yet); ``visibility_fn``:
-        ``(F, in_blind_zone)`` of step ``j`` for the whole batch (called only if needed).
+        ``(F, in_blind_zone)`` of step ``j`` for the episodes ``rows`` (None: all of them),
+        called only if needed.
         """
         j, dt = self.j, self.dt
         av_s, av_v, av_a = state["av_s"], state["av_v"], state["av_a"]
@@ -388,11 +403,23 @@ class Online:
             self.min_ta = np.minimum(self.min_ta, np.where(use, ta, np.inf))
             self.min_ta_any |= use
 
-            f, hidden = visibility_fn()
             self.inter_steps += inter
-            self.hidden_steps += inter & hidden
-            self.f_min = np.minimum(self.f_min, np.where(inter, f, np.inf))
-            self.f_sum = self.f_sum + np.where(inter, f, 0.0)
+            if inter.all():
+                f, hidden = visibility_fn(None)
+                self.hidden_steps += hidden
+                self.f_min = np.minimum(self.f_min, f)
+                self.f_sum = self.f_sum + f
+            elif inter.mean() >= SUBSET_SHARE:
+                f, hidden = visibility_fn(None)
+                self.hidden_steps += inter & hidden
+                self.f_min = np.minimum(self.f_min, np.where(inter, f, np.inf))
+                self.f_sum = self.f_sum + np.where(inter, f, 0.0)
+            else:  # the interaction episodes only
+                b = np.flatnonzero(inter)
+                f, hidden = visibility_fn(b)
+                self.hidden_steps[b] += hidden
+                self.f_min[b] = np.minimum(self.f_min[b], f)
+                self.f_sum[b] = self.f_sum[b] + f
 
             d = state["dec"]
             use = inter & ((d == DEC_GO) | (d == DEC_YIELD))

@@ -28,7 +28,7 @@ from scpipeline.core import dynamics, game, rss, visibility
 from scpipeline.core.codes import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD, DECISION_NAMES
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
-from scpipeline.core.reductions import Facts, Online
+from scpipeline.core.reductions import Facts, Online, observe_rows
 
 __all__ = [
     "ALGORITHMS",
@@ -136,6 +136,11 @@ class GameDecider:
 
     def init(self, n: int) -> object:
         return None
+
+    def settled_command(self, av_speed: np.ndarray, av_vmax: np.ndarray) -> np.ndarray:
+        """The command once a vehicle has cleared the area (:func:`game.settled_command`):
+        the rollout skips the game for those episodes unless it records the utilities."""
+        return game.settled_command(av_speed, av_vmax, self.game)
 
     def select(
         self, memory: object, obs: _Obs
@@ -299,12 +304,18 @@ def _vis_fn(
     hv_s: np.ndarray,
     params: Params,
     known: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
-) -> Callable[[], tuple[np.ndarray, np.ndarray]]:
-    """``(F, in_blind_zone)`` at these positions, on demand (``known`` if computed)."""
+) -> Callable[[np.ndarray | None], tuple[np.ndarray, np.ndarray]]:
+    """``(F, in_blind_zone)`` at these positions for the episodes ``rows`` (None: all), on
+    demand (from ``known`` if computed for the whole batch)."""
 
-    def fn() -> tuple[np.ndarray, np.ndarray]:
-        f, _, hidden = known if known is not None else visibility_now(crossing, av_s, hv_s, params)
-        return f, hidden
+    def fn(rows: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        if known is not None:
+            f, _, hidden = known
+            return (f, hidden) if rows is None else (f[rows], hidden[rows])
+        if rows is None:
+            f, _, hidden = visibility_now(crossing, av_s, hv_s, params)
+            return f, hidden
+        return observe_rows(crossing, av_s[rows], hv_s[rows], rows, params)
 
     return fn
 
@@ -455,6 +466,7 @@ def rollout(
     cmd = np.zeros(n)
     code = np.full(n, DEC_NONE, dtype=np.int8)
     memory = decider.init(n) if decider is not None else None
+    settled = getattr(decider, "settled_command", None)
 
     rec = _Recorder(n, max_steps) if record else None
     av_dev = np.zeros(n) if av_reference is not None else None
@@ -498,6 +510,13 @@ def rollout(
         u_av_k = u_hv_k = None
         rule_k = None
         idx = np.flatnonzero(dec_now) if decider is not None else np.empty(0, dtype=np.intp)
+        if idx.size and settled is not None and not record_decisions:
+            # A stateless game with no conflict left: its command is known without solving.
+            done_idx = idx[av_cleared[idx] | hv_cleared[idx]]
+            if done_idx.size:
+                cmd[done_idx] = settled(av_v[done_idx], av_vmax[done_idx])
+                code[done_idx] = DEC_GO
+                idx = np.setdiff1d(idx, done_idx, assume_unique=True)
         if idx.size:
             # Episodes switch on at different steps: decide for this step's sub-batch only.
             whole = idx.size == n

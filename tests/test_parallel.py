@@ -1,0 +1,29 @@
+"""Outcomes across worker processes (scpipeline.parallel) equal one in-process batch."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scpipeline import parallel
+from scpipeline.core import metrics, scenario
+from scpipeline.core import rollout as ro
+from scpipeline.core.params import from_dict
+
+P = from_dict({"scenario": {"post_end_s": 1.0}})
+
+
+def test_outcomes_in_two_processes_equal_one_batch() -> None:
+    speeds = np.random.default_rng(2).uniform(15.0, 80.0, 25)
+    crossing, start = scenario.paper_start(speeds, 50.0, P)
+    with parallel.process_pool(2) as pool:
+        for alg, mode in (("sc", "reactive"), ("rss", "constant")):
+            r = ro.rollout(crossing, start, algorithm=alg, hv_mode=mode, params=P, record=False)
+            ref = metrics.compute(r, crossing, P, start.speed_limit_kmh)
+            got = parallel.outcomes(
+                crossing, start, algorithm=alg, hv_mode=mode, params=P, workers=3, pool=pool
+            )
+            for name, v in ref.values.items():
+                a, b = np.asarray(v), np.asarray(got.values[name])
+                same = (a == b).all() if a.dtype == object else np.array_equal(a, b, equal_nan=True)
+                assert same and np.array_equal(ref.valid[name], got.valid[name]), (alg, name)
+            assert (ref.speed_bin == got.speed_bin).all()
