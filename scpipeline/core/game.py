@@ -170,20 +170,22 @@ class GameInputs:
     hv_cleared: np.ndarray
 
 
-#: visibility(av_dist, hv_dist) -> F (B,): F at the positions with those distances.
+#: visibility(av_dist, hv_dist) -> F: F at the positions with those distances, for arrays
+#: of shape (B,) or (B, K) (K situations per episode); F has the same shape.
 VisibilityFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
 @dataclass(frozen=True)
 class GameResult:
-    """Outcome of one decision step (B,) and the bimatrix (B, 2, 2)."""
+    """Outcome of one decision step (B,) and the bimatrix (B, 2, 2) (None when
+    :func:`decide` was asked for the decision only)."""
 
     av_yields: np.ndarray
     hv_yields: np.ndarray
     accel_cmd: np.ndarray
     u_go: np.ndarray
-    u_av: np.ndarray
-    u_hv: np.ndarray
+    u_av: np.ndarray | None
+    u_hv: np.ndarray | None
     pure_equilibria: np.ndarray  # number of pure NE (B,)
 
 
@@ -251,6 +253,7 @@ def utilities(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The bimatrix ``(U_AV, U_HV)`` (B, 2, 2) (Eqs. 5-13) and ``u_s`` (B, 2, 2)."""
     u_av, u_hv, u_s_all, _ = _utility_cells(inp, game, use_visibility, visibility, f_now)
+    assert u_av is not None and u_hv is not None and u_s_all is not None
     return u_av, u_hv, u_s_all
 
 
@@ -263,9 +266,11 @@ def _utility_cells(
     use_visibility: bool,
     visibility: VisibilityFn | None,
     f_now: np.ndarray | None = None,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[Cells, Cells]]:
-    """:func:`utilities`, plus the cells of ``(U_AV, U_HV)`` as contiguous (B,) arrays
-    (for :func:`_solve_cells`: the (B, 2, 2) column views are strided)."""
+    full: bool = True,
+) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, tuple[Cells, Cells, Cells]]:
+    """:func:`utilities`, plus the cells of ``(U_AV, U_HV, u_s)`` as contiguous (B,) arrays
+    (for :func:`_solve_cells`: the (B, 2, 2) column views are strided). ``full=False``:
+    the cells only (the (B, 2, 2) arrays are None)."""
     b = inp.av_dist.shape[0]
     a_av = {YIELD: game.av_yield_accel, NOT_YIELD: game.av_go_accel}
     a_hv = {YIELD: game.hv_yield_accel, NOT_YIELD: game.hv_go_accel}
@@ -296,57 +301,65 @@ def _utility_cells(
     else:
         f_fixed = None
 
-    u_av = np.empty((b, 2, 2))
-    u_hv = np.empty((b, 2, 2))
-    u_s_all = np.empty((b, 2, 2))
+    profiles = [(m, n) for m in (YIELD, NOT_YIELD) for n in (YIELD, NOT_YIELD)]
+    f_pred: Cells = {}
+    if f_fixed is None:
+        # F at the predicted positions of all four profiles in one call, (B, 4): the same
+        # values as four calls, with a quarter of the array operations.
+        assert visibility is not None
+        av_pred = np.empty((b, 4))
+        hv_pred = np.empty((b, 4))
+        for i, (m, n) in enumerate(profiles):
+            first = np.minimum(mo_av[m].t, mo_hv[n].t)
+            tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
+            av_pred[:, i] = inp.av_dist - _travel(inp.av_speed, a_av[m], mo_av[m], tau)
+            hv_pred[:, i] = inp.hv_dist - _travel(inp.hv_speed, a_hv[n], mo_hv[n], tau)
+        f_all = visibility(av_pred, hv_pred)
+        f_pred = {mn: np.ascontiguousarray(f_all[:, i]) for i, mn in enumerate(profiles)}
+
     cells_av: Cells = {}
     cells_hv: Cells = {}
-    for m in (YIELD, NOT_YIELD):
-        for n in (YIELD, NOT_YIELD):
-            ta, th = mo_av[m].t, mo_hv[n].t
-            av_leads = ta <= th
-            with np.errstate(invalid="ignore"):
-                dt = np.abs(ta - th)
-            both_never = inf_av[m] & inf_hv[n]
-            dt = np.where(np.isnan(dt), np.inf, dt)
-            v_lead = np.maximum(
-                np.where(av_leads, mo_av[m].v_arr, mo_hv[n].v_arr), game.v_lead_floor
-            )
-            rem = np.where(av_leads, av_rem, hv_rem)
-            dt_rsk = rem / v_lead
-            dt_saf = (rem + game.d_safe) / v_lead
-            u_s = safety_utility(dt, dt_rsk, dt_saf)
-            u_s = np.where(both_never | no_conflict, 1.0, u_s)
-            if f_fixed is not None:
-                f = f_fixed
-            else:
-                assert visibility is not None
-                first = np.minimum(ta, th)
-                tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
-                av_pred = inp.av_dist - _travel(inp.av_speed, a_av[m], mo_av[m], tau)
-                hv_pred = inp.hv_dist - _travel(inp.hv_speed, a_hv[n], mo_hv[n], tau)
-                f = visibility(av_pred, hv_pred)
-            f_tacit = 1.0 if m != n else 0.0
-            u_sf_av = f * f_tacit
-            u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
-            u_altr = f * u_t_av[m]
-            lam_hv = game.lambda_ if n == YIELD else 0.0
-            uh = game.alpha * u_s_hv + game.beta * u_t_hv[n] + lam_hv * u_altr
-            ua = (1 - game.lambda_) * (
-                game.alpha * u_s + game.beta * u_t_av[m] + game.gamma * u_sf_av
-            ) + game.lambda_ * uh
-            u_av[:, m, n] = ua
-            u_hv[:, m, n] = uh
-            u_s_all[:, m, n] = u_s
-            cells_av[m, n] = ua
-            cells_hv[m, n] = uh
+    cells_s: Cells = {}
+    for m, n in profiles:
+        ta, th = mo_av[m].t, mo_hv[n].t
+        av_leads = ta <= th
+        with np.errstate(invalid="ignore"):
+            dt = np.abs(ta - th)
+        both_never = inf_av[m] & inf_hv[n]
+        dt = np.where(np.isnan(dt), np.inf, dt)
+        v_lead = np.maximum(np.where(av_leads, mo_av[m].v_arr, mo_hv[n].v_arr), game.v_lead_floor)
+        rem = np.where(av_leads, av_rem, hv_rem)
+        dt_rsk = rem / v_lead
+        dt_saf = (rem + game.d_safe) / v_lead
+        u_s = safety_utility(dt, dt_rsk, dt_saf)
+        u_s = np.where(both_never | no_conflict, 1.0, u_s)
+        f = f_fixed if f_fixed is not None else f_pred[m, n]
+        f_tacit = 1.0 if m != n else 0.0
+        u_sf_av = f * f_tacit
+        u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
+        u_altr = f * u_t_av[m]
+        lam_hv = game.lambda_ if n == YIELD else 0.0
+        uh = game.alpha * u_s_hv + game.beta * u_t_hv[n] + lam_hv * u_altr
+        ua = (1 - game.lambda_) * (
+            game.alpha * u_s + game.beta * u_t_av[m] + game.gamma * u_sf_av
+        ) + game.lambda_ * uh
+        cells_av[m, n] = ua
+        cells_hv[m, n] = uh
+        cells_s[m, n] = u_s
     if game.table1_form == "paper":
         # Table 1 as printed repeats (U_11) in the cell (AV Yield, HV Not Yield).
-        u_av[:, YIELD, NOT_YIELD] = u_av[:, YIELD, YIELD]
-        u_hv[:, YIELD, NOT_YIELD] = u_hv[:, YIELD, YIELD]
         cells_av[YIELD, NOT_YIELD] = cells_av[YIELD, YIELD]
         cells_hv[YIELD, NOT_YIELD] = cells_hv[YIELD, YIELD]
-    return u_av, u_hv, u_s_all, (cells_av, cells_hv)
+    if not full:
+        return None, None, None, (cells_av, cells_hv, cells_s)
+
+    def matrix(cells: Cells) -> np.ndarray:
+        out = np.empty((b, 2, 2))
+        for (m, n), x in cells.items():
+            out[:, m, n] = x
+        return out
+
+    return matrix(cells_av), matrix(cells_hv), matrix(cells_s), (cells_av, cells_hv, cells_s)
 
 
 def solve(
@@ -418,23 +431,27 @@ def decide(
     use_visibility: bool,
     visibility: VisibilityFn | None = None,
     f_now: np.ndarray | None = None,
+    full: bool = True,
 ) -> GameResult:
     """One decision step: utilities, equilibrium, and the acceleration command (Fig. 7).
+
+    ``full=False``: the decision only (``u_av``/``u_hv`` None), as the rollout uses it
+    when it does not record the utilities.
 
     With ``n*`` the HV's equilibrium strategy and ``u_go = u_s(AV Not Yield, HV n*)``:
     Yield -> ``min(yield_cmd_min, -gain (1 - u_go)/2)``; Not Yield ->
     ``go_gain (1 + u_go)/2``, and 0 once the AV is at ``v_max``. Once either vehicle has
     cleared the conflict area the AV does not yield.
     """
-    u_av, u_hv, u_s, (cells_av, cells_hv) = _utility_cells(
-        inp, game, use_visibility, visibility, f_now
+    u_av, u_hv, _, (cells_av, cells_hv, cells_s) = _utility_cells(
+        inp, game, use_visibility, visibility, f_now, full
     )
     av_y, hv_y, n_pure = _solve_cells(cells_av, cells_hv, game.mixed_yield_threshold)
     # With no conflict left (a vehicle has cleared the area) there is nothing to yield to.
     # The game cannot see that: u_s = 1 in every profile, and a stopped AV near the area has
     # u_t = -1 under both strategies, so the exact tie would keep it yielding forever.
     av_y = av_y & ~(inp.av_cleared | inp.hv_cleared)
-    u_go = np.where(hv_y, u_s[:, NOT_YIELD, YIELD], u_s[:, NOT_YIELD, NOT_YIELD])
+    u_go = np.where(hv_y, cells_s[NOT_YIELD, YIELD], cells_s[NOT_YIELD, NOT_YIELD])
     yield_cmd = np.minimum(game.yield_cmd_min, -game.yield_cmd_gain * (1 - u_go) / 2)
     go_cmd = np.where(inp.av_speed >= inp.av_vmax, 0.0, game.go_cmd_gain * (1 + u_go) / 2)
     return GameResult(

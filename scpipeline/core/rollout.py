@@ -128,8 +128,10 @@ def _flat(u: np.ndarray) -> np.ndarray:
 class GameDecider:
     """SC or noSC: the game of :mod:`scpipeline.core.game` with one preset."""
 
-    def __init__(self, algorithm: str, params: Params) -> None:
+    def __init__(self, algorithm: str, params: Params, record: bool = False) -> None:
         self.game, self.use_visibility = game.preset(params.game, algorithm)
+        #: The utilities are returned for the decision record only.
+        self.record = record
         #: The game reads F at the present positions only with visibility_at="current"
         #: (game.utilities; "predicted" evaluates F at predicted positions instead).
         self.uses_f_now = self.use_visibility and self.game.visibility_at == "current"
@@ -159,9 +161,13 @@ class GameDecider:
             av_cleared=obs.av_cleared,
             hv_cleared=obs.hv_cleared,
         )
-        res = game.decide(inp, self.game, self.use_visibility, obs.visibility_fn, obs.f_now)
+        res = game.decide(
+            inp, self.game, self.use_visibility, obs.visibility_fn, obs.f_now, full=self.record
+        )
         code = np.where(res.av_yields, DEC_YIELD, DEC_GO)
         n = obs.av_dist.shape[0]
+        if res.u_av is None or res.u_hv is None:
+            return memory, res.accel_cmd, code, None, None, np.full(n, -1)
         return memory, res.accel_cmd, code, _flat(res.u_av), _flat(res.u_hv), np.full(n, -1)
 
 
@@ -264,9 +270,9 @@ def _put_memory(memory: object, idx: np.ndarray, sub: object) -> object:
     return type(memory)(**out)
 
 
-def _make_decider(algorithm: str, params: Params) -> Decider | None:
+def _make_decider(algorithm: str, params: Params, record: bool = False) -> Decider | None:
     if algorithm in ("sc", "nosc"):
-        return GameDecider(algorithm, params)
+        return GameDecider(algorithm, params, record)
     if algorithm == "rss":
         return RSSDecider(params)
     if algorithm == "log":
@@ -421,7 +427,7 @@ def rollout(
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
     if record_decisions and not record:
         raise ValueError("record_decisions needs record=True")
-    decider = _make_decider(algorithm, params)
+    decider = _make_decider(algorithm, params, record_decisions)
     if hv_mode == "log" and hv_log is None:
         raise ValueError("hv_mode='log' needs hv_log")
     if algorithm == "log" and av_log is None:
@@ -536,10 +542,12 @@ def rollout(
                 return subs[0]
 
             def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
+                """F at these distances, (b,) or (b, K) for the b deciding episodes."""
                 sub = sub_crossing()
-                return visibility_now(
-                    sub, sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist, params
-                )[0]
+                av_e, hv_e = sub.av_entry_s, sub.hv_entry_s
+                if av_dist.ndim == 2:
+                    av_e, hv_e = av_e[:, None], hv_e[:, None]
+                return visibility_now(sub, av_e - av_dist, hv_e - hv_dist, params)[0]
 
             # F at the present positions, computed only if it is used: by the decider
             # (``uses_f_now``) or for the decision record.
