@@ -69,16 +69,20 @@ class Timers:
 
 
 @contextlib.contextmanager
-def instrumented(timers: Timers) -> Iterator[None]:
-    """Time the stages of ``replay`` (patched module attributes, restored afterwards)."""
+def instrumented(timers: Timers, workers: int) -> Iterator[None]:
+    """Time the stages of ``replay`` (patched module attributes, restored afterwards); with
+    worker processes only the stages of this process (load, write)."""
     targets: list[tuple[Any, str, str]] = [
         (R, "load_inputs", "load"),
-        (R, "_replay_chunk", "chunk"),
-        (rollout, "rollout", "rollout"),
-        (metrics, "compute", "metrics"),
-        (R, "_rows", "rows"),
         (Store, "write_part", "write"),
     ]
+    if workers == 1:
+        targets += [
+            (R, "_replay_chunk", "chunk"),
+            (rollout, "rollout", "rollout"),
+            (metrics, "compute", "metrics"),
+            (R, "_rows", "rows"),
+        ]
     saved = [(obj, name, getattr(obj, name)) for obj, name, _ in targets]
     try:
         for obj, name, key in targets:
@@ -96,7 +100,7 @@ def batched(
     in the worker processes and only load, write and the total are timed here)."""
     timers = Timers()
     c0, w0 = time.process_time(), time.perf_counter()
-    with instrumented(timers):
+    with instrumented(timers, workers):
         summary = R.replay(
             root,
             algorithms=(alg,),
@@ -247,6 +251,11 @@ def main() -> None:
         "share of the end-to-end time; other = prepare/chunking/concat and replay_batch's own "
         "set-up (seeds, traits)."
     )
+    if args.workers > 1:
+        print(
+            "with worker processes the rollout, metrics and rows stages run in the workers and"
+            " are not split out: 'other' is everything but load and write, core% is not measured"
+        )
     fids = [r["fidelity_max_m"] for r in rows if not np.isnan(r["fidelity_max_m"])]
     ok_fid = bool(fids) and max(fids) < FIDELITY_M
     ok_rate = all(r["rate_wall"] >= TARGET_RATE for r in rows)

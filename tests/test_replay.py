@@ -71,6 +71,19 @@ def test_shards_and_workers_give_the_same_rows(store_dir: Path, tmp_path: Path) 
     replay(sharded, shard=(1, 2), workers=2, chunk=4)
     got = Store(sharded).read("replays").drop("version").sort(KEY)
     assert got.equals(ref)
+    # Rows come in episode order whatever the chunks and workers (chunks group episodes
+    # by logged length).
+    other = _copy(store_dir, tmp_path / "c")
+    replay(other, chunk=3, workers=2)
+    first = Store(whole).read("replays").drop("version")
+    assert Store(other).read("replays").drop("version").equals(first)
+    eps = Store(whole).read("episodes").filter(~pl.col("failed"))["episode_id"].to_list()
+    assert (
+        first.filter(pl.col("algorithm") == "sc", pl.col("hv_mode") == "log")[
+            "episode_id"
+        ].to_list()
+        == eps
+    )
 
 
 def test_outcomes_only_replays_equal_recorded_replays(store_dir: Path) -> None:

@@ -582,10 +582,11 @@ def _sample_rows(
 
 
 def _replay_chunk(
-    args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params, bool],
+    args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params, bool, np.ndarray],
 ) -> tuple[pl.DataFrame, pl.DataFrame | None]:
-    """``(replays rows, replay_samples rows or None)`` of one chunk of episodes."""
-    inp, algorithms, hv_modes, params, samples = args
+    """``(replays rows, replay_samples rows or None)`` of one chunk of episodes, with a
+    ``_pos`` column: each row's position in the whole inputs (``positions``)."""
+    inp, algorithms, hv_modes, params, samples, positions = args
     phash = paramfile.params_hash(params)
     frames = []
     sample_frames = []
@@ -596,12 +597,31 @@ def _replay_chunk(
             for idx in groups:
                 sub = inp if idx.size == inp.n else inp.take(idx)
                 r, out, crossing = replay_batch(sub, alg, mode, params, record=samples)
-                frames.append(pl.DataFrame(_rows(sub, alg, mode, r, out, crossing, phash)))
+                pos = positions[idx]
+                rows = pl.DataFrame(_rows(sub, alg, mode, r, out, crossing, phash))
+                frames.append(rows.with_columns(_pos=pl.Series(pos, dtype=pl.Int64)))
                 if samples:
                     p = batch_setting(sub, params)[1]
-                    sample_frames.append(_sample_rows(sub, alg, mode, r, crossing, p))
+                    steps = _sample_rows(sub, alg, mode, r, crossing, p)
+                    at = pos[np.nonzero(r.valid)[0]]
+                    sample_frames.append(steps.with_columns(_pos=pl.Series(at, dtype=pl.Int64)))
     table = pl.concat(frames, how="vertical_relaxed")
     return table, pl.concat(sample_frames, how="vertical_relaxed") if samples else None
+
+
+def _input_order(table: pl.DataFrame) -> pl.DataFrame:
+    """Rows sorted by algorithm, HV mode and the position ``_pos`` of their episode in the
+    inputs (stable: the steps of one replay keep their order), whatever the chunks."""
+    modes = {m: i for i, m in enumerate(HV_MODES)}
+    algs = {a: i for i, a in enumerate(ALGORITHMS)}
+    return (
+        table.with_columns(
+            pl.col("algorithm").replace_strict(algs, return_dtype=pl.Int64).alias("_alg"),
+            pl.col("hv_mode").replace_strict(modes, return_dtype=pl.Int64).alias("_mode"),
+        )
+        .sort(["_alg", "_mode", "_pos"], maintain_order=True)
+        .drop(["_pos", "_alg", "_mode"])
+    )
 
 
 def replay(
@@ -633,8 +653,14 @@ def replay(
         raise ValueError(f"shard {i}/{n} is not valid (need 0 <= I < N)")
     store = Store(store_dir)
     inp = load_inputs(store, params, shard)
-    chunks = [inp.take(np.arange(a, min(a + chunk, inp.n))) for a in range(0, inp.n, chunk)]
-    jobs = [(c, tuple(algorithms), tuple(hv_modes), params, samples) for c in chunks]
+    # A batch runs until its longest episode is done, so chunks hold episodes of similar
+    # logged length (a stable sort); the rows are put back in episode order below.
+    order = np.argsort(inp.valid.sum(axis=1), kind="stable")
+    chunks = [inp.take(order[a : a + chunk]) for a in range(0, inp.n, chunk)]
+    jobs = [
+        (c, tuple(algorithms), tuple(hv_modes), params, samples, order[a : a + chunk])
+        for c, a in zip(chunks, range(0, inp.n, chunk), strict=True)
+    ]
     results: list[tuple[pl.DataFrame, pl.DataFrame | None]] = []
     if workers > 1 and len(jobs) > 1:
         with process_pool(workers) as pool:
@@ -650,12 +676,15 @@ def replay(
     phash = paramfile.params_hash(params)
     frames = [t for t, _ in results]
     table = pl.concat(frames, how="vertical_relaxed") if frames else pl.DataFrame()
+    if table.height:
+        table = _input_order(table)
     tables_out = {"replays": table}
     if samples:
         parts = [s for _, s in results if s is not None]
-        tables_out["replay_samples"] = (
-            pl.concat(parts, how="vertical_relaxed") if parts else pl.DataFrame()
-        )
+        samples_table = pl.concat(parts, how="vertical_relaxed") if parts else pl.DataFrame()
+        if samples_table.height:
+            samples_table = _input_order(samples_table)
+        tables_out["replay_samples"] = samples_table
     with store.lock("replay"):
         for key in list(store.parts()):
             if key.startswith("replay:") and not key.endswith(f"/{n}"):
