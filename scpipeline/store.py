@@ -56,7 +56,7 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final, TypeAlias
@@ -314,17 +314,19 @@ class Store:
             out.append((self._root / table / name, int(entry["rows"][table])))
         return out
 
-    def read(self, table: str) -> pl.DataFrame:
-        """All rows of ``table``, parts concatenated in sorted-key order.
+    def read(self, table: str, columns: Sequence[str] | None = None) -> pl.DataFrame:
+        """All rows of ``table`` (only ``columns``, if given), parts concatenated in
+        sorted-key order.
 
         An empty ``pl.DataFrame()`` (no columns) if no part has rows there. Raises
-        ``StoreError`` naming the file if a file is corrupt or disagrees with the manifest.
+        ``StoreError`` naming the file if a file is corrupt, disagrees with the manifest or
+        lacks one of ``columns``.
         """
         check_table_name(table)
         for attempt in range(_READ_RETRIES):
             files = self._live_files(self.manifest(), table)
             try:
-                frames = [self._read_file(path, rows) for path, rows in files]
+                frames = [self._read_file(path, rows, columns) for path, rows in files]
             except FileNotFoundError as exc:
                 if attempt == _READ_RETRIES - 1:
                     raise StoreError(
@@ -340,12 +342,16 @@ class Store:
             raise StoreError(f"table {table!r}: parts have incompatible schemas: {exc}") from exc
 
     @staticmethod
-    def _read_file(path: Path, rows: int) -> pl.DataFrame:
+    def _read_file(path: Path, rows: int, columns: Sequence[str] | None = None) -> pl.DataFrame:
         # Opening first makes a concurrent delete harmless once we hold the handle, and a
         # missing file a clean FileNotFoundError (the caller retries with a new manifest).
         with open(path, "rb") as fh:
+            if columns is not None:
+                missing = sorted(set(columns) - set(_parquet_schema(path)))
+                if missing:
+                    raise StoreError(f"Parquet file {path} has no column(s) {', '.join(missing)}")
             try:
-                df = pl.read_parquet(fh)
+                df = pl.read_parquet(fh, columns=list(columns) if columns is not None else None)
             except Exception as exc:
                 raise StoreError(f"corrupt Parquet file {path}: {exc}") from exc
         if df.height != rows:

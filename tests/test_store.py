@@ -225,6 +225,16 @@ def test_read_order_is_sorted_by_part_key(tmp_path: Path) -> None:
     assert one.scan("episodes").collect()["part"].to_list() == expected
 
 
+def test_read_some_columns_and_a_missing_one_names_the_file(store: Store) -> None:
+    for key in ["b", "a"]:
+        store.write_part(key, {"episodes": frame(key, [ord(key), 7])})
+    full = store.read("episodes")
+    some = store.read("episodes", columns=["part"])
+    assert some.columns == ["part"] and some["part"].to_list() == full["part"].to_list()
+    with pytest.raises(StoreError, match=r"\.parquet has no column\(s\) nope"):
+        store.read("episodes", columns=["part", "nope"])
+
+
 def test_glob_sees_exactly_the_live_rows(store: Store) -> None:
     store.write_part("a", {"episodes": frame("a", [1, 2]), "samples": frame("a", [1])})
     store.write_part("b", {"episodes": frame("b", [3])})

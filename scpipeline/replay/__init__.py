@@ -122,6 +122,20 @@ def _seed(episode_id: str) -> int:
     return int.from_bytes(hashlib.sha256(episode_id.encode()).digest()[:8], "little") >> 1
 
 
+#: The ``samples`` columns a replay reads (the others are never loaded).
+SAMPLE_INPUTS = (
+    "episode_id",
+    "k",
+    "t_s",
+    "av_dist",
+    "av_speed",
+    "av_accel",
+    "hv_dist",
+    "hv_speed",
+    "hv_accel",
+)
+
+
 def load_inputs(
     store: Store,
     params: Params,
@@ -140,7 +154,7 @@ def load_inputs(
         eps = eps.filter(~pl.col("failed").fill_null(False))
     i, n = shard
     eps = eps.with_row_index("_row").filter(pl.col("_row") % n == i).drop("_row")
-    samples = store.read("samples")
+    samples = store.read("samples", columns=SAMPLE_INPUTS)
     if eps.height == 0 or samples.height == 0:
         return _empty()
     real_ids: set[str] = set()
