@@ -54,27 +54,20 @@ SAMPLE_COLUMNS = (
 )
 
 #: ``replay_samples`` (``scpipe replay --samples``): the per-step arrays of each replay,
-#: one row per valid step; ``t_s`` from the replay's switch-on, ``av_cmd`` the applied
-#: command (m/s^2), ``decision`` one of none, go, yield, aeb.
+#: one row per valid step: the kinematic and visibility columns of ``samples``, with
+#: ``t_s`` from the replay's switch-on, then ``av_cmd`` (the applied command, m/s^2) and
+#: ``decision`` (one of none, go, yield, aeb).
+_KINEMATICS = SAMPLE_COLUMNS[
+    SAMPLE_COLUMNS.index("av_x") : SAMPLE_COLUMNS.index("in_blind_zone") + 1
+]
 REPLAY_SAMPLE_COLUMNS = (
     "episode_id",
     "algorithm",
     "hv_mode",
     "k",
     "t_s",
-    "av_x",
-    "av_y",
-    "av_speed",
-    "av_accel",
+    *_KINEMATICS,
     "av_cmd",
-    "hv_x",
-    "hv_y",
-    "hv_speed",
-    "hv_accel",
-    "av_dist",
-    "hv_dist",
-    "visibility",
-    "in_blind_zone",
     "decision",
 )
 

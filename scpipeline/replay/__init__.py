@@ -580,7 +580,6 @@ def _sample_rows(
         "av_y": col(ay),
         "av_speed": col(r.av_v),
         "av_accel": col(r.av_a),
-        "av_cmd": col(r.av_cmd),
         "hv_x": col(hx),
         "hv_y": col(hy),
         "hv_speed": col(r.hv_v),
@@ -589,6 +588,7 @@ def _sample_rows(
         "hv_dist": pl.Series(crossing.hv_entry_s[rows] - r.hv_s[rows, k], dtype=pl.Float64),
         "visibility": col(f),
         "in_blind_zone": pl.Series(hidden[rows, k], dtype=pl.Boolean),
+        "av_cmd": col(r.av_cmd),
         "decision": pl.Series(decision.tolist(), dtype=pl.String),
     }
     assert tuple(cols) == tables.REPLAY_SAMPLE_COLUMNS
