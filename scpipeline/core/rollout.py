@@ -1,7 +1,9 @@
 """The rollout loop every command uses (PIPELINE.md, "One core, three uses").
 
 State arrays are batched over episodes ``(B,)``; the loop advances all episodes by one
-integration step at a time and records per-step arrays ``(B, T)``. The AV is driven by a
+integration step at a time and records per-step arrays ``(B, T)``, or, with
+``record=False``, only accumulates what the outcome metrics need
+(:mod:`scpipeline.core.reductions`). The AV is driven by a
 decider (``sc``, ``nosc``, ``rss``, or ``log``: follow a given trajectory); the HV by a
 source (``log``: its logged trajectory, non-reactive; ``reactive``: the truck-driver model;
 ``constant``: constant speed). A single episode is a batch of one.
