@@ -208,11 +208,12 @@ def evaluate(params: Params, scen: Scenarios, algorithm: str = "sc") -> Score:
         params=params,
         traits=scen.traits,
         seeds=scen.seeds,
+        record=False,  # outcomes only
     )
     out = metrics.compute(r, scen.crossing, params, scen.limit_kmh)
+    facts = metrics.facts(r, scen.crossing, params)
     v, ok = out.values, out.valid
     n = scen.n
-    rows = np.arange(n)
     ended = np.asarray(r.ended, dtype=bool)
     collision = np.asarray(v["collision"], dtype=bool) & ok["collision"]
     danger = (np.asarray(v["danger"], dtype=bool) & ok["danger"]) | collision
@@ -222,10 +223,10 @@ def evaluate(params: Params, scen: Scenarios, algorithm: str = "sc") -> Score:
 
     switched = r.k_switch >= 0
     k_sw = np.maximum(r.k_switch, 0)
-    to_clear = scen.crossing.av_exit_s + scen.crossing.av_length - r.av_s[rows, k_sw]
-    v_sw = np.maximum(r.av_v[rows, k_sw], 1e-6)
+    to_clear = scen.crossing.av_exit_s + scen.crossing.av_length - facts.init_av_s
+    v_sw = np.maximum(facts.init_av_v, 1e-6)
     free_flow = np.maximum(to_clear, 0.0) / v_sw
-    recorded = (r.valid.sum(axis=1) - 1 - k_sw) * r.dt
+    recorded = (r.k_done - k_sw) * r.dt  # the rollout's duration after switch-on
     t_clear = np.where(ok["av_clear_time_s"], v["av_clear_time_s"], recorded)
     delay = (t_clear - free_flow)[switched]
     return Score(

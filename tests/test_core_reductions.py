@@ -3,6 +3,8 @@ metrics, bit for bit, as the reductions from the records (scpipeline.core.reduct
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import Phase, given, settings
@@ -35,6 +37,12 @@ def _both(
 ) -> tuple[ro.Rollout, metrics.Outcomes, ro.Rollout, metrics.Outcomes]:
     r1 = ro.rollout(crossing, start, params=params, **kw)  # type: ignore[arg-type]
     r2 = ro.rollout(crossing, start, params=params, record=False, **kw)  # type: ignore[arg-type]
+    # Every reduction, also those no metric reads (callers use them too).
+    f1, f2 = metrics.facts(r1, crossing, params), r2.facts
+    assert f2 is not None
+    for field in dataclasses.fields(f1):
+        a, b = getattr(f1, field.name), getattr(f2, field.name)
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), field.name
     limit = start.speed_limit_kmh
     return (
         r1,

@@ -53,8 +53,10 @@ class Facts:
     (0 for the jerk, which is non-negative), ``nan`` for event times that never happen.
     """
 
-    #: HV speed at switch-on (at step 0 if never switched on), m/s.
+    #: HV speed, AV arc length and AV speed at switch-on (at step 0 if never switched on).
     init_hv_v: np.ndarray
+    init_av_s: np.ndarray
+    init_av_v: np.ndarray
     #: AV/HV arc length and speed at the end (at step 0 if the interaction never ended).
     end_av_s: np.ndarray
     end_av_v: np.ndarray
@@ -269,6 +271,8 @@ def from_records(r: Rollout, c: Crossing, p: Params) -> Facts:
 
     return Facts(
         init_hv_v=r.hv_v[rows, ks],
+        init_av_s=r.av_s[rows, ks],
+        init_av_v=r.av_v[rows, ks],
         end_av_s=r.av_s[rows, ke],
         end_av_v=r.av_v[rows, ke],
         end_hv_s=r.hv_s[rows, ke],
@@ -355,12 +359,13 @@ class Online:
         av_s, av_v, av_a = state["av_s"], state["av_v"], state["av_a"]
         hv_s, hv_v = state["hv_s"], state["hv_v"]
         if j == 0:
-            self.init_hv_v = hv_v.copy()
+            self.init = [hv_v.copy(), av_s.copy(), av_v.copy()]
             self.end = [av_s.copy(), av_v.copy(), hv_s.copy(), hv_v.copy()]
         else:
             on = switched_at == j
             if on.any():
-                self.init_hv_v[on] = hv_v[on]
+                for store, x in zip(self.init, (hv_v, av_s, av_v), strict=True):
+                    store[on] = x[on]
         at_end = ended_at == j
         if j > 0 and at_end.any():
             for store, x in zip(self.end, (av_s, av_v, hv_s, hv_v), strict=True):
@@ -440,7 +445,9 @@ class Online:
     def result(self) -> Facts:
         t = self.t_event
         return Facts(
-            init_hv_v=self.init_hv_v,
+            init_hv_v=self.init[0],
+            init_av_s=self.init[1],
+            init_av_v=self.init[2],
             end_av_s=self.end[0],
             end_av_v=self.end[1],
             end_hv_s=self.end[2],
