@@ -62,7 +62,8 @@ def arrival_time(
     dist = np.asarray(dist, dtype=float)
     v = np.asarray(v, dtype=float)
     a = np.broadcast_to(np.asarray(a, dtype=float), np.broadcast(dist, v).shape)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    # A tiny |a| gives an infinite time bound: the horizon caps it (no warning needed).
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t_bound = np.where(
             a > 0, (v_max - v) / a, np.where(a < 0, v / np.where(a < 0, -a, 1.0), np.inf)
         )
