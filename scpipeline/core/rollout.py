@@ -520,11 +520,12 @@ def rollout(
         idx = np.flatnonzero(dec_now) if decider is not None else np.empty(0, dtype=np.intp)
         if idx.size and settled is not None and not record_decisions:
             # A stateless game with no conflict left: its command is known without solving.
-            done_idx = idx[av_cleared[idx] | hv_cleared[idx]]
-            if done_idx.size:
+            clear = av_cleared[idx] | hv_cleared[idx]
+            if clear.any():
+                done_idx = idx[clear]
                 cmd[done_idx] = settled(av_v[done_idx], av_vmax[done_idx])
                 code[done_idx] = DEC_GO
-                idx = np.setdiff1d(idx, done_idx, assume_unique=True)
+                idx = idx[~clear]
         if idx.size:
             # Episodes switch on at different steps: decide for this step's sub-batch only.
             whole = idx.size == n

@@ -416,7 +416,13 @@ def batch_setting(inp: ReplayInputs, params: Params) -> tuple[geometry.Crossing,
 
 
 def replay_batch(
-    inp: ReplayInputs, algorithm: str, hv_mode: str, params: Params, *, record: bool = True
+    inp: ReplayInputs,
+    algorithm: str,
+    hv_mode: str,
+    params: Params,
+    *,
+    record: bool = True,
+    setting: tuple[geometry.Crossing, Params] | None = None,
 ) -> tuple[rollout.Rollout, metrics.Outcomes, geometry.Crossing]:
     """One batched rollout of ``algorithm`` against the logged episodes ``inp``.
 
@@ -426,9 +432,10 @@ def replay_batch(
 
     Real-data rows (their own Crossing) must share one :meth:`ReplayInputs.group_keys` key
     (``replay`` groups them): their params get the HV's cab and the real-data post-end time.
+    ``setting``: :func:`batch_setting` of ``inp``, if the caller has it already.
     """
     n = inp.n
-    crossing, params = batch_setting(inp, params)
+    crossing, params = setting if setting is not None else batch_setting(inp, params)
     start = rollout.Start(
         av_s=inp.av_s[:, 0],
         av_v=inp.av_v[:, 0],
@@ -606,17 +613,20 @@ def _replay_chunk(
     sample_frames = []
     keys = inp.group_keys()
     groups = [np.array([j for j, k in enumerate(keys) if k == g]) for g in dict.fromkeys(keys)]
+    # Each group's inputs, crossing and parameters, once for all algorithms and HV modes.
+    subs = [inp if idx.size == inp.n else inp.take(idx) for idx in groups]
+    settings = [batch_setting(sub, params) for sub in subs]
     for alg in algorithms:
         for mode in hv_modes:
-            for idx in groups:
-                sub = inp if idx.size == inp.n else inp.take(idx)
-                r, out, crossing = replay_batch(sub, alg, mode, params, record=samples)
+            for idx, sub, setting in zip(groups, subs, settings, strict=True):
+                r, out, crossing = replay_batch(
+                    sub, alg, mode, params, record=samples, setting=setting
+                )
                 pos = positions[idx]
                 rows = pl.DataFrame(_rows(sub, alg, mode, r, out, crossing, phash))
                 frames.append(rows.with_columns(_pos=pl.Series(pos, dtype=pl.Int64)))
                 if samples:
-                    p = batch_setting(sub, params)[1]
-                    steps = _sample_rows(sub, alg, mode, r, crossing, p)
+                    steps = _sample_rows(sub, alg, mode, r, crossing, setting[1])
                     at = pos[np.nonzero(r.valid)[0]]
                     sample_frames.append(steps.with_columns(_pos=pl.Series(at, dtype=pl.Int64)))
     table = pl.concat(frames, how="vertical_relaxed")
