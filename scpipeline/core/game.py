@@ -195,30 +195,24 @@ def _remaining(dist: np.ndarray, conflict: np.ndarray, length: np.ndarray) -> np
     return np.maximum(conflict + length + np.minimum(dist, 0.0), 0.0)
 
 
-@dataclass(frozen=True)
-class _Motion:
-    """:func:`arrival_time` of one vehicle under one (scalar) acceleration, with the
-    phase-1 quantities that :func:`predicted_travel` recomputes from the same formulas."""
+def _motions(
+    dist: np.ndarray, v: np.ndarray, a: np.ndarray, horizon: float, v_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`arrival_time` of both vehicles under both of their accelerations at once:
+    ``dist``, ``v``, ``v_max`` (2, 1, B) per vehicle (AV, HV), ``a`` (2, 2, 1) per vehicle
+    and strategy; returns ``(t, v_arr, t1, v1)`` (2, 2, B), with the phase-1 end ``t1`` and
+    speed ``v1`` that :func:`predicted_travel` recomputes from the same formulas.
 
-    t: np.ndarray
-    v_arr: np.ndarray
-    t1: np.ndarray
-    v1: np.ndarray
-
-
-def _motion(
-    dist: np.ndarray, v: np.ndarray, a: float, horizon: float, v_max: np.ndarray
-) -> _Motion:
-    """:func:`arrival_time` for a scalar ``a``, operation for operation the same arithmetic
-    (the branches on the sign of ``a`` are taken in Python instead of by np.where over all
-    elements, which gives the same values)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if a > 0:
-            t_bound = (v_max - v) / a
-        elif a < 0:
-            t_bound = v / (-a)
-        else:
-            t_bound = np.full(np.broadcast(dist, v).shape, np.inf)
+    Element by element the arithmetic of :func:`arrival_time` for that scalar ``a`` (the
+    same values); one call instead of four (per-call overhead dominates the game on
+    sub-batches of a few thousand), with the batch as the contiguous last axis."""
+    pos, neg = a > 0, a < 0
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t_bound = np.where(
+            pos,
+            (v_max - v) / np.where(pos, a, 1.0),
+            np.where(neg, v / np.where(neg, -a, 1.0), np.inf),
+        )
         t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
         d1 = v * t1 + 0.5 * a * t1 * t1
         v1 = np.maximum(v + a * t1, 0.0)
@@ -230,19 +224,20 @@ def _motion(
     t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
     inside = dist <= 0
     t = np.where(inside, 0.0, t)
-    if a <= 0:
-        t = np.where((dist > 0) & (v <= STOPPED), np.inf, t)
+    t = np.where((dist > 0) & (v <= STOPPED) & (a <= 0), np.inf, t)
     v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
     v_arr = np.where(inside, v, v_arr)
-    return _Motion(t, v_arr, t1, v1)
+    return t, v_arr, t1, v1
 
 
-def _travel(v: np.ndarray, a: float, mo: _Motion, tau: np.ndarray) -> np.ndarray:
-    """:func:`predicted_travel` reusing ``t1``/``v1`` of :func:`_motion` (same formulas,
-    same inputs, so the same values)."""
-    ta = np.minimum(tau, mo.t1)
+def _travel(
+    v: np.ndarray, a: np.ndarray, t1: np.ndarray, v1: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """:func:`predicted_travel` reusing ``t1``/``v1`` of :func:`_motions` (same formulas,
+    same inputs, so the same values), broadcast against ``tau``."""
+    ta = np.minimum(tau, t1)
     d = v * ta + 0.5 * a * ta * ta
-    return d + mo.v1 * np.maximum(tau - mo.t1, 0.0)
+    return d + v1 * np.maximum(tau - t1, 0.0)
 
 
 def utilities(
@@ -260,6 +255,9 @@ def utilities(
 
 Cells = dict[tuple[int, int], np.ndarray]
 
+#: (m, n) -> 1 where the strategies differ (the tacit-cooperation term of U_AV), else 0.
+_TACIT = np.array([[0.0, 1.0], [1.0, 0.0]])[:, :, None]
+
 
 def _utility_cells(
     inp: GameInputs,
@@ -270,97 +268,79 @@ def _utility_cells(
     full: bool = True,
 ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, tuple[Cells, Cells, Cells]]:
     """:func:`utilities`, plus the cells of ``(U_AV, U_HV, u_s)`` as contiguous (B,) arrays
-    (for :func:`_solve_cells`: the (B, 2, 2) column views are strided). ``full=False``:
-    the cells only (the (B, 2, 2) arrays are None)."""
+    (for :func:`_solve_cells`). ``full=False``: the cells only (the (B, 2, 2) arrays are
+    None).
+
+    All four profiles are computed at once on (2, 2, B) arrays indexed ``[m, n]``
+    (broadcasting the AV's per-``m`` and the HV's per-``n`` quantities, the batch as the
+    contiguous last axis), with element by element the arithmetic of one profile at a
+    time."""
     b = inp.av_dist.shape[0]
-    a_av = {YIELD: game.av_yield_accel, NOT_YIELD: game.av_go_accel}
-    a_hv = {YIELD: game.hv_yield_accel, NOT_YIELD: game.hv_go_accel}
-    # Each vehicle's motion under each of its two accelerations, shared by the profiles.
-    mo_av = {
-        m: _motion(inp.av_dist, inp.av_speed, a_av[m], game.horizon_s, inp.av_vmax)
-        for m in (YIELD, NOT_YIELD)
-    }
-    mo_hv = {
-        m: _motion(inp.hv_dist, inp.hv_speed, a_hv[m], game.horizon_s, inp.hv_vmax)
-        for m in (YIELD, NOT_YIELD)
-    }
+    # Acceleration per vehicle (AV, HV) and strategy (index NOT_YIELD = 0, YIELD = 1).
+    acc = np.empty((2, 2, 1))
+    acc[0, YIELD], acc[0, NOT_YIELD] = game.av_yield_accel, game.av_go_accel
+    acc[1, YIELD], acc[1, NOT_YIELD] = game.hv_yield_accel, game.hv_go_accel
+    dist = np.stack([inp.av_dist, inp.hv_dist])[:, None, :]
+    speed = np.stack([inp.av_speed, inp.hv_speed])[:, None, :]
+    vmax = np.stack([inp.av_vmax, inp.hv_vmax])[:, None, :]
+    t_arr, v_arr, t1, v1 = _motions(dist, speed, acc, game.horizon_s, vmax)
     with np.errstate(divide="ignore", invalid="ignore"):
-        av_teff = np.maximum(inp.av_dist, 0.0) / inp.av_vmax
-        hv_teff = np.maximum(inp.hv_dist, 0.0) / inp.hv_vmax
-    u_t_av = {m: efficiency_utility(mo_av[m].t, av_teff, game.efficiency_form) for m in mo_av}
-    u_t_hv = {n: efficiency_utility(mo_hv[n].t, hv_teff, game.efficiency_form) for n in mo_hv}
-    inf_av = {m: np.isinf(mo_av[m].t) for m in mo_av}
-    inf_hv = {n: np.isinf(mo_hv[n].t) for n in mo_hv}
+        teff = np.maximum(dist, 0.0) / vmax  # (2, 1, B): t_eff = L / v_max per vehicle
+    u_t = efficiency_utility(t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
+    # Per profile (m, n): the AV's quantities of strategy m, the HV's of strategy n.
+    ta, th = t_arr[0][:, None], t_arr[1][None]
     no_conflict = inp.av_cleared | inp.hv_cleared
     av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
     hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
     predicted = use_visibility and game.visibility_at != "current" and visibility is not None
+    f: np.ndarray
     if not use_visibility:
-        f_fixed: np.ndarray | None = np.ones(b)
+        f = np.ones(b)
     elif not predicted:
-        f_fixed = f_now if f_now is not None else np.ones(b)
+        f = f_now if f_now is not None else np.ones(b)
     else:
-        f_fixed = None
-
-    profiles = [(m, n) for m in (YIELD, NOT_YIELD) for n in (YIELD, NOT_YIELD)]
-    f_pred: Cells = {}
-    if f_fixed is None:
-        # F at the predicted positions of all four profiles in one call, (B, 4): the same
-        # values as four calls, with a quarter of the array operations.
+        # F at the predicted positions of the four profiles, in one (B, 4) call.
         assert visibility is not None
-        av_pred = np.empty((b, 4))
-        hv_pred = np.empty((b, 4))
-        for i, (m, n) in enumerate(profiles):
-            first = np.minimum(mo_av[m].t, mo_hv[n].t)
-            tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
-            av_pred[:, i] = inp.av_dist - _travel(inp.av_speed, a_av[m], mo_av[m], tau)
-            hv_pred[:, i] = inp.hv_dist - _travel(inp.hv_speed, a_hv[n], mo_hv[n], tau)
-        f_all = visibility(av_pred, hv_pred)
-        f_pred = {mn: np.ascontiguousarray(f_all[:, i]) for i, mn in enumerate(profiles)}
+        first = np.minimum(ta, th)
+        tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
+        av_pred = dist[0] - _travel(speed[0], acc[0][:, None], t1[0][:, None], v1[0][:, None], tau)
+        hv_pred = dist[1] - _travel(speed[1], acc[1][None], t1[1][None], v1[1][None], tau)
+        f_bk = visibility(av_pred.reshape(4, b).T, hv_pred.reshape(4, b).T)
+        f = np.ascontiguousarray(f_bk.T).reshape(2, 2, b)
 
-    cells_av: Cells = {}
-    cells_hv: Cells = {}
-    cells_s: Cells = {}
-    for m, n in profiles:
-        ta, th = mo_av[m].t, mo_hv[n].t
-        av_leads = ta <= th
-        with np.errstate(invalid="ignore"):
-            dt = np.abs(ta - th)
-        both_never = inf_av[m] & inf_hv[n]
-        dt = np.where(np.isnan(dt), np.inf, dt)
-        v_lead = np.maximum(np.where(av_leads, mo_av[m].v_arr, mo_hv[n].v_arr), game.v_lead_floor)
-        rem = np.where(av_leads, av_rem, hv_rem)
-        dt_rsk = rem / v_lead
-        dt_saf = (rem + game.d_safe) / v_lead
-        u_s = safety_utility(dt, dt_rsk, dt_saf)
-        u_s = np.where(both_never | no_conflict, 1.0, u_s)
-        f = f_fixed if f_fixed is not None else f_pred[m, n]
-        f_tacit = 1.0 if m != n else 0.0
-        u_sf_av = f * f_tacit
-        u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
-        u_altr = f * u_t_av[m]
-        lam_hv = game.lambda_ if n == YIELD else 0.0
-        uh = game.alpha * u_s_hv + game.beta * u_t_hv[n] + lam_hv * u_altr
-        ua = (1 - game.lambda_) * (
-            game.alpha * u_s + game.beta * u_t_av[m] + game.gamma * u_sf_av
-        ) + game.lambda_ * uh
-        cells_av[m, n] = ua
-        cells_hv[m, n] = uh
-        cells_s[m, n] = u_s
+    av_leads = ta <= th
+    with np.errstate(invalid="ignore"):
+        dt = np.abs(ta - th)
+    both_never = np.isinf(ta) & np.isinf(th)
+    dt = np.where(np.isnan(dt), np.inf, dt)
+    v_lead = np.maximum(np.where(av_leads, v_arr[0][:, None], v_arr[1][None]), game.v_lead_floor)
+    rem = np.where(av_leads, av_rem, hv_rem)
+    dt_rsk = rem / v_lead
+    dt_saf = (rem + game.d_safe) / v_lead
+    u_s = safety_utility(dt, dt_rsk, dt_saf)
+    u_s = np.where(both_never | no_conflict, 1.0, u_s)
+    u_sf_av = f * _TACIT
+    u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
+    u_t_av = u_t[0][:, None]
+    u_altr = f * u_t_av
+    lam_hv = np.array([0.0, game.lambda_])[None, :, None]  # lambda_HV where the HV yields
+    uh = game.alpha * u_s_hv + game.beta * u_t[1][None] + lam_hv * u_altr
+    ua = (1 - game.lambda_) * (
+        game.alpha * u_s + game.beta * u_t_av + game.gamma * u_sf_av
+    ) + game.lambda_ * uh
     if game.table1_form == "paper":
         # Table 1 as printed repeats (U_11) in the cell (AV Yield, HV Not Yield).
-        cells_av[YIELD, NOT_YIELD] = cells_av[YIELD, YIELD]
-        cells_hv[YIELD, NOT_YIELD] = cells_hv[YIELD, YIELD]
+        ua[YIELD, NOT_YIELD] = ua[YIELD, YIELD]
+        uh[YIELD, NOT_YIELD] = uh[YIELD, YIELD]
+    profiles = [(m, n) for m in (YIELD, NOT_YIELD) for n in (YIELD, NOT_YIELD)]
+    cells_av, cells_hv, cells_s = ({mn: x[mn] for mn in profiles} for x in (ua, uh, u_s))
     if not full:
         return None, None, None, (cells_av, cells_hv, cells_s)
 
-    def matrix(cells: Cells) -> np.ndarray:
-        out = np.empty((b, 2, 2))
-        for (m, n), x in cells.items():
-            out[:, m, n] = x
-        return out
+    def matrix(x: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(x.transpose(2, 0, 1))  # (B, 2, 2) [:, m, n]
 
-    return matrix(cells_av), matrix(cells_hv), matrix(cells_s), (cells_av, cells_hv, cells_s)
+    return matrix(ua), matrix(uh), matrix(u_s), (cells_av, cells_hv, cells_s)
 
 
 def solve(
