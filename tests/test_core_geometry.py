@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -301,3 +302,39 @@ def test_rectangles_overlap_broadcasts() -> None:
     )
     assert got.shape == (1, 3)
     np.testing.assert_array_equal(got[0], [False, True, False])
+
+
+def _general(c: geometry.Crossing) -> geometry.Crossing:
+    """The same crossing, not marked uniform (every fast path off)."""
+    return dataclasses.replace(c, uniform=False)
+
+
+def test_uniform_take_equals_the_gathered_rows() -> None:
+    c = paper_crossing(7)
+    for idx in (np.array([6, 0, 3]), np.array([True, False] * 3 + [True]), np.array([], int)):
+        fast, slow = c.take(idx), _general(c).take(idx)
+        assert fast.uniform and not slow.uniform and fast.n == slow.n
+        for f in dataclasses.fields(geometry.Crossing):
+            if f.name in ("av_path", "hv_path"):
+                for p, q in ((fast.av_path, slow.av_path), (fast.hv_path, slow.hv_path)):
+                    np.testing.assert_array_equal(p.xy, q.xy)
+                    np.testing.assert_array_equal(p.s, q.s)
+            elif f.name != "uniform":
+                np.testing.assert_array_equal(getattr(fast, f.name), getattr(slow, f.name))
+
+
+def test_axis_starts_only_for_the_papers_layout() -> None:
+    c = paper_crossing(3)
+    assert c.axis_starts == (C / 2, -geometry.ROAD_HALF_LENGTH, -geometry.ROAD_HALF_LENGTH, -C / 2)
+    assert _general(c).axis_starts is None
+    # A crossing at another angle, or concatenated crossings, take the general path.
+    other = crossing_from_paths(
+        np.array([[0.0, -50.0], [30.0, 50.0]]),
+        np.array([[-50.0, 0.0], [50.0, 0.0]]),
+        av_length=4.6,
+        av_width=1.8,
+        hv_length=12.0,
+        hv_width=2.5,
+    )
+    assert other is not None and other.axis_starts is None
+    assert geometry.concat([c, c]).axis_starts is None

@@ -330,3 +330,30 @@ def test_reference_point_settings() -> None:
         corner,
     )
     assert u[0] == pytest.approx(2.4) and v[0] == pytest.approx(0.9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    av=st.lists(st.floats(1900.0, 2100.0), min_size=4, max_size=4),
+    hv=st.lists(st.floats(1900.0, 2100.0), min_size=4, max_size=4),
+)
+def test_paper_layout_fast_path_gives_the_general_bits(av: list[float], hv: list[float]) -> None:
+    """visibility_now on the paper's crossing (translation-only truck frame) equals the
+    general path (frames and rotation) bit for bit, for (B,) and (B, K) positions."""
+    import dataclasses
+
+    from scpipeline.core import geometry
+    from scpipeline.core.params import Params
+    from scpipeline.core.rollout import visibility_now
+
+    p = Params()
+    fast = geometry.paper_crossing(2, p.scenario)
+    slow = dataclasses.replace(fast, uniform=False)
+    assert fast.axis_starts is not None and slow.axis_starts is None
+    for a, h in (
+        (np.array(av[:2]), np.array(hv[:2])),
+        (np.array(av).reshape(2, 2), np.array(hv).reshape(2, 2)),
+    ):
+        got, want = visibility_now(fast, a, h, p), visibility_now(slow, a, h, p)
+        for x, y in zip(got, want, strict=True):
+            np.testing.assert_array_equal(x, y)

@@ -102,13 +102,20 @@ class EpisodeNoise:
 
     def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Standard normals and uniforms (B,) for step ``k``."""
+        return self.normal(k), self.uniform(k)
+
+    def normal(self, k: int) -> np.ndarray:
+        """Standard normals (B,) for step ``k``."""
         z = self._bits(2 * int(k) + 1)
         u1 = ((z >> np.uint64(32)).astype(np.float64) + 1.0) * 2.0**-32
         u2 = (z & np.uint64(0xFFFFFFFF)).astype(np.float32) * np.float32(2.0**-32)
         angle = np.float32(2.0 * np.pi) * u2
-        normal = np.sqrt(-2.0 * np.log(u1)) * np.cos(angle).astype(np.float64)
-        uniform = (self._bits(2 * int(k) + 2) >> np.uint64(11)).astype(np.float64) * _TO_UNIT
-        return normal, uniform
+        return np.sqrt(-2.0 * np.log(u1)) * np.cos(angle).astype(np.float64)
+
+    def uniform(self, k: int) -> np.ndarray:
+        """Uniforms in [0, 1) (B,) for step ``k`` (independent of the normals: each step's
+        two streams are separate counters, so either can be drawn alone)."""
+        return (self._bits(2 * int(k) + 2) >> np.uint64(11)).astype(np.float64) * _TO_UNIT
 
 
 @dataclass(frozen=True)
@@ -189,20 +196,23 @@ def step(
     traits: DriverTraits,
     driver: DriverParams,
     normal: np.ndarray,
-    uniform: np.ndarray,
+    uniform: np.ndarray | None,
     perceive: bool,
     av_present: np.ndarray,
 ) -> tuple[DriverMemory, np.ndarray]:
     """One integration step of the driver: returns the new memory and the HV acceleration.
 
     ``perceive`` is true on perception steps (every ``perception_period_s``); ``visibility``
-    is F of the AV at the present positions (0 in the blind zone).
+    is F of the AV at the present positions (0 in the blind zone); ``uniform``, the
+    awareness draws, is read on perception steps only (it may be None on the others).
     """
     noise = ou_update(mem.noise, normal, dt, driver)
     aware = mem.aware
     t_aware = mem.t_aware
     next_eval = mem.next_eval
     if perceive:
+        if uniform is None:
+            raise ValueError("driver.step: a perception step needs its uniform draws")
         p = 1.0 - np.exp(-visibility * driver.perception_period_s / traits.tau_detect)
         newly = av_present & ~aware & (uniform < p)
         aware = aware | newly

@@ -78,11 +78,15 @@ class Paths:
             object.__setattr__(sub, name, getattr(self, name)[idx])
         return sub
 
-    def frame(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def frame(
+        self, s: np.ndarray, broadcast: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Position and unit direction ``(x, y, cos h, sin h)`` at arc length ``s``.
 
         ``s`` has shape (B,) or (B, T). Beyond either end the path is extended along its end
-        segment.
+        segment. ``broadcast=False``: for straight paths and (B, T) ``s`` the unit direction
+        may come back as (B, 1), to be broadcast by the caller's arithmetic (the same values;
+        ``np.broadcast_to`` costs more than the arithmetic on small batches).
         """
         s = np.asarray(s, dtype=float)
         if self.s.shape[1] == 2 and s.ndim == 1:  # one straight segment, (B,): per step
@@ -96,6 +100,8 @@ class Paths:
             ds = s - self.s[:, 0].reshape(shape)
             x = self.xy[:, 0, 0].reshape(shape) + ds * ux
             y = self.xy[:, 0, 1].reshape(shape) + ds * uy
+            if not broadcast:
+                return x, y, ux, uy
             return x, y, np.broadcast_to(ux, s.shape), np.broadcast_to(uy, s.shape)
         inner = self.s[:, 1:-1]
         if s.ndim == 1:
@@ -213,6 +219,9 @@ class Crossing:
     av_width: np.ndarray
     hv_length: np.ndarray
     hv_width: np.ndarray
+    #: Every row is the same crossing (:func:`paper_crossing`): a sub-batch is then a slice
+    #: of the first rows (views, no gathers), which the rollout takes at every decision step.
+    uniform: bool = False
 
     @property
     def n(self) -> int:
@@ -227,7 +236,11 @@ class Crossing:
         return self.hv_exit_s - self.hv_entry_s
 
     def take(self, idx: np.ndarray | slice) -> Crossing:
-        """The sub-batch of episodes ``idx``."""
+        """The sub-batch of episodes ``idx`` (of a uniform crossing: views of its first
+        rows, to be read only, as every Crossing is)."""
+        if self.uniform and not isinstance(idx, slice):
+            idx = np.asarray(idx)
+            idx = slice(0, int(np.count_nonzero(idx)) if idx.dtype == bool else idx.size)
         return Crossing(
             av_path=self.av_path.take(idx),
             hv_path=self.hv_path.take(idx),
@@ -239,6 +252,32 @@ class Crossing:
             av_width=self.av_width[idx],
             hv_length=self.hv_length[idx],
             hv_width=self.hv_width[idx],
+            uniform=self.uniform,
+        )
+
+    @cached_property
+    def axis_starts(self) -> tuple[float, float, float, float] | None:
+        """``(x_av, y_av, x_hv, y_hv)``, the start points of the paths, when the crossing is
+        uniform with the AV on one straight segment along +y and the HV on one along +x,
+        both with arc length 0 at their start (:func:`paper_crossing`); else None.
+
+        Then the AV's position is ``(x_av, y_av + s_av)`` and the HV's ``(x_hv + s_hv,
+        y_hv)`` with the very arithmetic of :meth:`Paths.frame` (the terms multiplied by an
+        exact 0 or 1 drop out), which the visibility's fast path uses."""
+        if not self.uniform or self.n == 0:
+            return None
+        av, hv = self.av_path, self.hv_path
+        if av.s.shape[1] != 2 or hv.s.shape[1] != 2:
+            return None
+        if (av.s[0, 0], hv.s[0, 0]) != (0.0, 0.0):
+            return None
+        if (av._ux[0, 0], av._uy[0, 0], hv._ux[0, 0], hv._uy[0, 0]) != (0.0, 1.0, 1.0, 0.0):
+            return None
+        return (
+            float(av.xy[0, 0, 0]),
+            float(av.xy[0, 0, 1]),
+            float(hv.xy[0, 0, 0]),
+            float(hv.xy[0, 0, 1]),
         )
 
     def av_distance(self, s: np.ndarray) -> np.ndarray:
@@ -284,6 +323,7 @@ def paper_crossing(n: int, scenario: ScenarioParams | None = None) -> Crossing:
         av_width=ones * sc.av_width,
         hv_length=ones * sc.hv_length,
         hv_width=ones * sc.hv_width,
+        uniform=True,
     )
 
 

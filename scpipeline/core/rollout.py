@@ -286,8 +286,11 @@ def visibility_now(
     crossing: Crossing, av_s: np.ndarray, hv_s: np.ndarray, params: Params
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(F, theta, in_blind_zone)`` for AV/HV arc lengths (B,) or (B, T)."""
-    ax, ay, ac, as_ = crossing.av_path.frame(av_s)
-    hx, hy, hc, hs = crossing.hv_path.frame(hv_s)
+    uv = visibility.paper_truck_frame(crossing, av_s, hv_s, params.cab)
+    if uv is not None:
+        return visibility.observe_truck_frame(uv[0], uv[1], params.cab, params.visibility)
+    ax, ay, ac, as_ = crossing.av_path.frame(av_s, broadcast=False)
+    hx, hy, hc, hs = crossing.hv_path.frame(hv_s, broadcast=False)
     al = crossing.av_length if av_s.ndim == 1 else crossing.av_length[:, None]
     aw = crossing.av_width if av_s.ndim == 1 else crossing.av_width[:, None]
     return visibility.observe(
@@ -652,8 +655,9 @@ def rollout(
             exhausted |= live & ~hv_log.valid[:, k + 1]
         elif hv_mode == "reactive":
             assert traits is not None
-            normal, uniform = noise.at(k)
             perceive = k % perception_every == 0
+            # The awareness draws are read on perception steps only.
+            normal, uniform = noise.normal(k), noise.uniform(k) if perceive else None
             dmem, a_new = drv.step(
                 dmem,
                 t,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import CabParams, VisibilityParams
 
 __all__ = [
@@ -19,6 +20,8 @@ __all__ = [
     "blind_zone",
     "in_blind_zone",
     "observe",
+    "observe_truck_frame",
+    "paper_truck_frame",
     "probability",
     "truck_frame",
 ]
@@ -120,6 +123,24 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
     return theta
 
 
+def paper_truck_frame(
+    crossing: Crossing, av_s: np.ndarray, hv_s: np.ndarray, cab: CabParams
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The AV's front-bumper centre in the truck frame, ``(u, v)``, on the paper's layout
+    (``Crossing.axis_starts``) for AV/HV arc lengths ``av_s``/``hv_s``; None for any other
+    crossing or reference point.
+
+    The HV heads along +x and the AV along +y, so the truck frame is a translation:
+    ``u = dx``, ``v = dy``, with the operations of ``Paths.frame`` and :func:`truck_frame`
+    whose factors are an exact 0 or 1 left out (the same values; only the sign of an exact
+    zero can differ, which no later comparison or bearing sees)."""
+    axes = crossing.axis_starts
+    if axes is None or cab.reference_point != "front_center":
+        return None
+    x_av, y_av, x_hv, y_hv = axes
+    return x_av - (x_hv + hv_s), (y_av + av_s) - y_hv
+
+
 def av_reference_point(
     av_x: np.ndarray,
     av_y: np.ndarray,
@@ -188,6 +209,13 @@ def observe(
     u, v = av_reference_point(
         av_x, av_y, av_cos, av_sin, av_length, av_width, hv_x, hv_y, hv_cos, hv_sin, cab
     )
+    return observe_truck_frame(u, v, cab, vis)
+
+
+def observe_truck_frame(
+    u: np.ndarray, v: np.ndarray, cab: CabParams, vis: VisibilityParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`observe` for the AV's reference point given in the truck frame ``(u, v)``."""
     theta = bearing_deg(u, v, cab)
     hidden = in_blind_zone(u, v, cab)
     f = probability(theta, vis)
