@@ -456,7 +456,7 @@ def test_predicted_visibility_uses_positions_at_the_first_arrival(s: dict[str, f
     seen: list[tuple[float, float]] = []
 
     def vis_fn(a: np.ndarray, h: np.ndarray) -> np.ndarray:
-        # One episode: (1,) per call, or (1, K) for K situations at once.
+        # One episode: (1,) per call, or (K, 1) for K situations at once.
         seen.extend(zip(a.ravel().tolist(), h.ravel().tolist(), strict=True))
         return np.full(a.shape, 0.5)
 

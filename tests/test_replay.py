@@ -14,7 +14,7 @@ from scpipeline import tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
-from scpipeline.replay import load_inputs, replay, replay_batch
+from scpipeline.replay import LoggedEpisodes, load_episodes, load_inputs, replay, replay_batch
 from scpipeline.store import Store
 from scpipeline.synth import study
 
@@ -132,3 +132,49 @@ def test_samples_hold_every_valid_step_of_every_replay(store_dir: Path, tmp_path
     # A replay without --samples drops the per-step table of its part.
     replay(d, algorithms=["sc"], hv_modes=["reactive"])
     assert Store(d).read("replay_samples").height == 0
+
+
+def test_ragged_episodes_pad_each_batch_to_its_own_longest_log(store_dir: Path) -> None:
+    s = Store(store_dir)
+    episodes = load_episodes(s, P)
+    whole = load_inputs(s, P)
+    assert whole.n == episodes.n and whole.av_s.shape[1] == int(episodes.length.max()) + 1
+    # Every row ends with an invalid step (the end of its log is seen in any batch).
+    assert not whole.valid[:, -1].any()
+    np.testing.assert_array_equal(whole.valid.sum(axis=1), episodes.length)
+    short = np.argsort(episodes.length)[:3]
+    part = episodes.take(short)
+    assert part.av_s.shape[1] == int(episodes.length[short].max()) + 1
+    t = part.av_s.shape[1]
+    for name in ("av_s", "av_v", "av_a", "hv_s", "hv_v", "hv_a"):
+        got, full = getattr(part, name), getattr(whole, name)[short]
+        # The same valid steps; padding repeats each row's last sample.
+        np.testing.assert_array_equal(
+            np.where(part.valid, got, 0), np.where(part.valid, full[:, :t], 0)
+        )
+        last = got[np.arange(3), episodes.length[short] - 1]
+        np.testing.assert_array_equal(got[:, -1], last)
+    # The ragged form of padded inputs gives them back.
+    again = LoggedEpisodes.of(whole).take(np.arange(whole.n))
+    np.testing.assert_array_equal(again.hv_s, whole.hv_s)
+    assert again.episode_id == whole.episode_id
+
+
+def test_one_episode_replays_as_in_the_batch(store_dir: Path, tmp_path: Path) -> None:
+    """`whatif` replays one episode alone: the same outcomes and invalid flags as the
+    episode's rows of a whole-store replay (a log that runs out is seen either way)."""
+    d = _copy(store_dir, tmp_path)
+    replay(d, algorithms=["nosc"], hv_modes=["log"])
+    rows = Store(d).read("replays")
+    exhausted = rows.filter(pl.col("invalid_reason").str.starts_with("logged truck"))
+    picks = exhausted["episode_id"].to_list()[:1] + rows["episode_id"].to_list()[:1]
+    assert exhausted.height, "the study should have a replay that outlasts its log"
+    for eid in picks:
+        one = load_inputs(Store(d), P, only=[eid])
+        r, out, _ = replay_batch(one, "nosc", "log", P, record=False)
+        row = rows.filter(pl.col("episode_id") == eid).row(0, named=True)
+        assert bool(r.log_exhausted[0]) == row["invalid_reason"].startswith("logged truck")
+        for name in ("tta_s", "danger", "full_stop", "collision"):
+            want = row[name]
+            got = out.values[name][0]
+            assert (got == want) or (np.isnan(got) and want is not None and np.isnan(want)), name

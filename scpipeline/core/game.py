@@ -172,7 +172,7 @@ class GameInputs:
 
 
 #: visibility(av_dist, hv_dist) -> F: F at the positions with those distances, for arrays
-#: of shape (B,) or (B, K) (K situations per episode); F has the same shape.
+#: of shape (B,) or (K, B) (K situations per episode); F has the same shape.
 VisibilityFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -299,14 +299,13 @@ def _utility_cells(
     elif not predicted:
         f = f_now if f_now is not None else np.ones(b)
     else:
-        # F at the predicted positions of the four profiles, in one (B, 4) call.
+        # F at the predicted positions of the four profiles, in one (4, B) call.
         assert visibility is not None
         first = np.minimum(ta, th)
         tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
         av_pred = dist[0] - _travel(speed[0], acc[0][:, None], t1[0][:, None], v1[0][:, None], tau)
         hv_pred = dist[1] - _travel(speed[1], acc[1][None], t1[1][None], v1[1][None], tau)
-        f_bk = visibility(av_pred.reshape(4, b).T, hv_pred.reshape(4, b).T)
-        f = np.ascontiguousarray(f_bk.T).reshape(2, 2, b)
+        f = visibility(av_pred.reshape(4, b), hv_pred.reshape(4, b)).reshape(2, 2, b)
 
     av_leads = ta <= th
     with np.errstate(invalid="ignore"):

@@ -548,12 +548,15 @@ def rollout(
                 return subs[0]
 
             def vis_fn(av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
-                """F at these distances, (b,) or (b, K) for the b deciding episodes."""
+                """F at these distances, (b,) or (K, b) for the b deciding episodes."""
                 sub = sub_crossing()
-                av_e, hv_e = sub.av_entry_s, sub.hv_entry_s
-                if av_dist.ndim == 2:
-                    av_e, hv_e = av_e[:, None], hv_e[:, None]
-                return visibility_now(sub, av_e - av_dist, hv_e - hv_dist, params)[0]
+                av_s, hv_s = sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist
+                uv = visibility.paper_truck_frame(sub, av_s, hv_s, params.cab)
+                if uv is not None:  # element-wise: any shape, the batch as the last axis
+                    return visibility.observe_truck_frame(*uv, params.cab, params.visibility)[0]
+                if av_dist.ndim == 2:  # visibility_now takes (b, K)
+                    return visibility_now(sub, av_s.T, hv_s.T, params)[0].T
+                return visibility_now(sub, av_s, hv_s, params)[0]
 
             # F at the present positions, computed only if it is used: by the decider
             # (``uses_f_now``) or for the decision record.

@@ -16,6 +16,7 @@ trajectory: the largest position deviation is stored as ``fidelity_m``.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
@@ -32,7 +33,15 @@ from scpipeline.core.params import Params
 from scpipeline.parallel import process_pool
 from scpipeline.store import Store
 
-__all__ = ["REACTIVE_TRAITS", "ReplaySummary", "load_inputs", "replay", "replay_batch"]
+__all__ = [
+    "REACTIVE_TRAITS",
+    "LoggedEpisodes",
+    "ReplaySummary",
+    "load_episodes",
+    "load_inputs",
+    "replay",
+    "replay_batch",
+]
 
 REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other traits mid-range"
 ALGORITHMS = ("sc", "nosc", "rss")
@@ -98,6 +107,90 @@ class ReplayInputs:
         )
 
 
+#: The logged trajectory columns of :class:`ReplayInputs`, on the core's step grid.
+TRAJECTORY = ("av_s", "av_v", "av_a", "hv_s", "hv_v", "hv_a")
+
+
+@dataclass(frozen=True)
+class LoggedEpisodes:
+    """Logged episodes from switch-on, ragged: trajectory column ``name``
+    (:data:`TRAJECTORY`) of episode ``i`` is ``flat[name][start[i] : start[i] + length[i]]``,
+    minus from ``entry[name]`` for the names in ``entry`` (arc length = entry - distance).
+    :meth:`take` pads a sub-batch to its own longest episode: a store-wide padding to the
+    longest log cost gigabytes and seconds. ``flat`` may be the store's whole sample columns
+    (other episodes' rows are never read).
+
+    ``meta``: the per-episode fields of :class:`ReplayInputs`, with (n, 0) trajectories."""
+
+    meta: ReplayInputs
+    flat: dict[str, np.ndarray]
+    start: np.ndarray
+    length: np.ndarray
+    entry: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.meta.n
+
+    def _column(self, name: str, at: np.ndarray) -> np.ndarray:
+        x = self.flat[name][at].astype(float, copy=False)
+        return x if name not in self.entry else self.entry[name] - x
+
+    def take(self, idx: np.ndarray) -> ReplayInputs:
+        """Episodes ``idx`` as :class:`ReplayInputs`, padded with each one's last sample
+        (not valid) to one step beyond the longest of them: every log then ends with an
+        invalid step, so a replay sees where each one runs out (``log_exhausted``) whatever
+        the episodes it is batched with."""
+        idx = np.asarray(idx, dtype=np.int64)
+        length = self.length[idx]
+        t_max = int(length.max()) + 1 if idx.size else 1
+        steps = np.arange(t_max)
+        at = self.start[idx][:, None] + np.minimum(steps[None, :], length[:, None] - 1)
+        return dataclasses.replace(
+            self.meta.take(idx),
+            av_s=self._column("av_s", at),
+            av_v=self._column("av_v", at),
+            av_a=self._column("av_a", at),
+            hv_s=self._column("hv_s", at),
+            hv_v=self._column("hv_v", at),
+            hv_a=self._column("hv_a", at),
+            valid=steps[None, :] < length[:, None],
+        )
+
+    @staticmethod
+    def of(inp: ReplayInputs) -> LoggedEpisodes:
+        """The ragged form of padded inputs (each row's valid steps come first)."""
+        length = inp.valid.sum(axis=1).astype(np.int64)
+        flat = {name: getattr(inp, name)[inp.valid] for name in TRAJECTORY}
+        e = np.zeros((inp.n, 0))
+        meta = dataclasses.replace(
+            inp, av_s=e, av_v=e, av_a=e, hv_s=e, hv_v=e, hv_a=e, valid=e.astype(bool)
+        )
+        return LoggedEpisodes(meta, flat, np.cumsum(length) - length, length)
+
+    @staticmethod
+    def concat(*parts: LoggedEpisodes) -> LoggedEpisodes:
+        parts = tuple(p for p in parts if p.n)
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return LoggedEpisodes.of(_empty())
+        length = np.concatenate([p.length for p in parts])
+
+        def steps(p: LoggedEpisodes) -> np.ndarray:  # each part's own rows, in order
+            return np.repeat(p.start - (np.cumsum(p.length) - p.length), p.length) + np.arange(
+                int(p.length.sum())
+            )
+
+        at = [steps(p) for p in parts]
+        flat = {
+            name: np.concatenate([p._column(name, a) for p, a in zip(parts, at, strict=True)])
+            for name in TRAJECTORY
+        }
+        meta = _concat_inputs(*(p.meta for p in parts))
+        return LoggedEpisodes(meta, flat, np.cumsum(length) - length, length)
+
+
 @dataclass(frozen=True)
 class ReplaySummary:
     episodes: int
@@ -143,10 +236,22 @@ def load_inputs(
     only: Collection[str] | None = None,
 ) -> ReplayInputs:
     """Effective episodes of the store (this shard's share, or just ``only``) on the core's
-    step grid, from switch-on."""
+    step grid, from switch-on, padded to the longest (see :func:`load_episodes`)."""
+    episodes = load_episodes(store, params, shard, only)
+    return episodes.take(np.arange(episodes.n))
+
+
+def load_episodes(
+    store: Store,
+    params: Params,
+    shard: tuple[int, int] = (0, 1),
+    only: Collection[str] | None = None,
+) -> LoggedEpisodes:
+    """:func:`load_inputs` in ragged form (no padding): the study's episodes, then the
+    real-data ones."""
     eps = store.read("episodes")
     if eps.height == 0:
-        return _empty()
+        return LoggedEpisodes.of(_empty())
     eps = eps.sort("episode_id")
     if only is not None:
         eps = eps.filter(pl.col("episode_id").is_in(list(only)))
@@ -156,7 +261,7 @@ def load_inputs(
     eps = eps.with_row_index("_row").filter(pl.col("_row") % n == i).drop("_row")
     samples = store.read("samples", columns=SAMPLE_INPUTS)
     if eps.height == 0 or samples.height == 0:
-        return _empty()
+        return LoggedEpisodes.of(_empty())
     real_ids: set[str] = set()
     cross = store.read("crossings")
     if cross.height:
@@ -166,7 +271,7 @@ def load_inputs(
             store, eps.filter(pl.col("episode_id").is_in(list(real_ids))), cross, samples, params
         )
         eps = eps.filter(~pl.col("episode_id").is_in(list(real_ids)))
-        return _concat_inputs(_study_inputs(eps, samples, params), real)
+        return LoggedEpisodes.concat(_study_inputs(eps, samples, params), LoggedEpisodes.of(real))
     return _study_inputs(eps, samples, params)
 
 
@@ -185,20 +290,18 @@ def _runs_sorted(runs: pl.DataFrame, k: pl.Series) -> bool:
     return bool(up.all())
 
 
-def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> ReplayInputs:
-    """The study's episodes (the paper's crossing), unchanged from before issue 9."""
+def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> LoggedEpisodes:
+    """The study's episodes (the paper's crossing), ragged."""
+    none = LoggedEpisodes.of(_empty())
     if eps.height == 0:
-        return _empty()
-    ids = eps["episode_id"].to_list()
-    samples = samples.filter(pl.col("episode_id").is_in(ids))
-    if samples.height == 0:
-        return _empty()
+        return none
     crossing = geometry.paper_crossing(1, params.scenario)
     av_entry = float(crossing.av_entry_s[0])
     hv_entry = float(crossing.hv_entry_s[0])
     # Sorted by episode, each episode is one run of rows, located by a join (vectorised over
-    # all episodes; no per-episode frames). Stores are usually written sorted: the (costly)
-    # sort is skipped when (episode_id, k) already increases strictly, as it would be a no-op.
+    # all episodes; no per-episode frames; the runs of other episodes are not read). Stores
+    # are usually written sorted: the (costly) sort is skipped when (episode_id, k) already
+    # increases strictly, as it would be a no-op.
     runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
     if not _runs_sorted(runs, samples["k"]):
         samples = samples.sort(["episode_id", "k"])
@@ -218,36 +321,47 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> R
     )
     t = samples["t_s"].to_numpy()
     on = t >= -1e-9
-    before = (samples["t_s"] < -1e-9).fill_null(False)
+    before = t < -1e-9  # NaN times are neither
     n_on = np.add.reduceat(on.astype(np.int64), starts)
-    n_before = np.add.reduceat(before.to_numpy().astype(np.int64), starts)
+    n_before = np.add.reduceat(before.astype(np.int64), starts)
     keep = np.flatnonzero(where >= 0)
     keep = keep[n_on[where[keep]] > 0]
     if keep.size == 0:
-        return _empty()
-    run = where[keep]
-    size = n_on[run]
-    t_max = int(size.max())
-    # Row j, column c takes the episode's on-sample min(c, size - 1): padded with the last.
+        return none
+    run = where[keep]  # increasing: episodes and runs are both sorted by episode_id
+    length = n_on[run]
+    # Each episode's samples from switch-on: one block of rows of the sample columns when
+    # its times increase (a stored log's do); else (a NaN or unordered time) the kept rows
+    # are gathered into columns of their own.
+    on_rows = np.flatnonzero(on)
     on_start = (np.cumsum(n_on) - n_on)[run]
-    gather = np.flatnonzero(on)[
-        on_start[:, None] + np.minimum(np.arange(t_max)[None, :], size[:, None] - 1)
-    ]
+    first = on_rows[on_start]
+    contiguous = bool(np.all(on_rows[on_start + length - 1] - first + 1 == length))
+    names = {
+        "av_s": "av_dist",
+        "av_v": "av_speed",
+        "av_a": "av_accel",
+        "hv_s": "hv_dist",
+        "hv_v": "hv_speed",
+        "hv_a": "hv_accel",
+    }
+    columns = {key: samples[name].to_numpy() for key, name in names.items()}
+    if contiguous:
+        start = first
+    else:
+        kept_run = np.zeros(runs.height, dtype=bool)
+        kept_run[run] = True
+        rows = on & np.repeat(kept_run, lens)
+        columns = {key: x[rows] for key, x in columns.items()}
+        start = np.cumsum(length) - length
 
-    def padded(name: str, entry: float | None = None) -> np.ndarray:
-        x = samples[name].to_numpy().astype(float, copy=False)[gather]
-        return x if entry is None else entry - x
-
-    # v_des: the mean logged truck speed before switch-on (polars' mean of one contiguous
-    # chunk, as the mean of a per-episode frame: the sum depends on the chunks).
-    hv_before = samples["hv_speed"].filter(before).rechunk()
-    before_start = np.cumsum(n_before) - n_before
-    first_hv = samples["hv_speed"].to_numpy()[starts]
-    v_des = np.empty(keep.size)
-    for j, r in enumerate(run.tolist()):
-        nb = int(n_before[r])
-        v = hv_before.slice(int(before_start[r]), nb).mean() if nb else first_hv[r]
-        v_des[j] = max(float(v), 1.0)  # type: ignore[arg-type]
+    # v_des: the mean logged truck speed before switch-on (one sum per episode).
+    hv_speed = samples["hv_speed"].to_numpy().astype(float, copy=False)
+    nb = n_before[run]
+    sums = np.add.reduceat(np.where(before, hv_speed, 0.0), starts)[run]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v_des = np.where(nb > 0, sums / nb, hv_speed[starts[run]])
+    v_des = np.maximum(v_des, 1.0)
     kept = eps[keep]
 
     def flag(name: str) -> np.ndarray:
@@ -259,20 +373,22 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> R
     reasons = np.where(
         hv_off, "logged truck leaves its path", np.where(av_off, "logged AV leaves its path", "")
     )
-    return ReplayInputs(
+    empty = np.zeros((keep.size, 0))
+    meta = ReplayInputs(
         episode_id=kept["episode_id"].to_list(),
         logged_algorithm=[str(a) for a in kept["algorithm"].to_list()],
         speed_limit_kmh=kept["speed_limit_kmh"].cast(pl.Float64).to_numpy().copy(),
-        av_s=padded("av_dist", av_entry),
-        av_v=padded("av_speed"),
-        av_a=padded("av_accel"),
-        hv_s=padded("hv_dist", hv_entry),
-        hv_v=padded("hv_speed"),
-        hv_a=padded("hv_accel"),
-        valid=np.arange(t_max)[None, :] < size[:, None],
+        av_s=empty,
+        av_v=empty,
+        av_a=empty,
+        hv_s=empty,
+        hv_v=empty,
+        hv_a=empty,
+        valid=empty.astype(bool),
         v_des=v_des,
         invalid_reason=[str(x) for x in reasons],
     )
+    return LoggedEpisodes(meta, columns, start, length, {"av_s": av_entry, "hv_s": hv_entry})
 
 
 def _real_inputs(
@@ -676,14 +792,21 @@ def replay(
     if not (n >= 1 and 0 <= i < n):
         raise ValueError(f"shard {i}/{n} is not valid (need 0 <= I < N)")
     store = Store(store_dir)
-    inp = load_inputs(store, params, shard)
+    inp = load_episodes(store, params, shard)
     # A batch runs until its longest episode is done, so chunks hold episodes of similar
-    # logged length (a stable sort); the rows are put back in episode order below.
-    order = np.argsort(inp.valid.sum(axis=1), kind="stable")
-    chunks = [inp.take(order[a : a + chunk]) for a in range(0, inp.n, chunk)]
+    # logged length (a stable sort), each padded to its own longest; the rows are put back
+    # in episode order below.
+    order = np.argsort(inp.length, kind="stable")
     jobs = [
-        (c, tuple(algorithms), tuple(hv_modes), params, samples, order[a : a + chunk])
-        for c, a in zip(chunks, range(0, inp.n, chunk), strict=True)
+        (
+            inp.take(order[a : a + chunk]),
+            tuple(algorithms),
+            tuple(hv_modes),
+            params,
+            samples,
+            order[a : a + chunk],
+        )
+        for a in range(0, inp.n, chunk)
     ]
     results: list[tuple[pl.DataFrame, pl.DataFrame | None]] = []
     if workers > 1 and len(jobs) > 1:
