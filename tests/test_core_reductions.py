@@ -19,6 +19,14 @@ NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
 P_FAST = from_dict({"scenario": {"post_end_s": 1.0}})
 
 
+@pytest.fixture(autouse=True)
+def _compact_often(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Outcomes-only rollouts here drop finished episodes as soon as one is done, so that
+    every comparison with the records also checks the compaction."""
+    monkeypatch.setattr(ro, "COMPACT_MIN", 1)
+    monkeypatch.setattr(ro, "COMPACT_SHARE", 0.0)
+
+
 def _assert_same_outcomes(a: metrics.Outcomes, b: metrics.Outcomes) -> None:
     assert a.values.keys() == b.values.keys()
     for name in a.values:
@@ -40,6 +48,8 @@ def _both(
     # Every reduction, also those no metric reads (callers use them too).
     f1, f2 = metrics.facts(r1, crossing, params), r2.facts
     assert f2 is not None
+    for name in ("k_switch", "k_end", "k_done", "ended", "log_exhausted", "hv_t_aware"):
+        assert np.array_equal(getattr(r1, name), getattr(r2, name), equal_nan=True), name
     for field in dataclasses.fields(f1):
         a, b = getattr(f1, field.name), getattr(f2, field.name)
         assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=True), field.name
@@ -90,8 +100,6 @@ def test_online_outcomes_equal_recorded_outcomes(
     )
     _assert_same_outcomes(o1, o2)
     assert r2.n_steps == 0 and r2.facts is not None and r1.facts is None
-    for name in ("k_switch", "k_end", "k_done", "ended", "log_exhausted"):
-        assert np.array_equal(getattr(r1, name), getattr(r2, name)), name
 
 
 def test_online_outcomes_cover_every_event() -> None:
@@ -179,3 +187,44 @@ def test_episode_noise_is_standard_normal_and_uniform() -> None:
     zz = np.stack(normals)
     assert abs(np.corrcoef(zz[:-1].ravel(), zz[1:].ravel())[0, 1]) < 0.01
     assert abs(np.corrcoef(z, u)[0, 1]) < 0.01
+
+
+def test_compaction_changes_no_result() -> None:
+    """An outcomes-only rollout dropping finished episodes (here as soon as one is done)
+    gives every result of one that keeps them, including the deviation from a reference
+    and the episodes whose log runs out."""
+    rng = np.random.default_rng(11)
+    n = 60
+    crossing = geometry.paper_crossing(n)
+    start, lim = _mixed_start(crossing, rng, n)
+    ref = ro.rollout(crossing, start, algorithm="nosc", hv_mode="reactive", params=P_FAST)
+    valid = ref.valid.copy()
+    valid[: n // 4, 150:] = False
+    log = ro.Trajectory(s=ref.hv_s, v=ref.hv_v, a=ref.hv_a, valid=valid)
+    av_ref = ro.Trajectory(s=ref.av_s, v=ref.av_v, a=ref.av_a, valid=ref.valid)
+    for alg, mode in (("sc", "reactive"), ("rss", "constant"), ("sc", "log"), ("rss", "log")):
+        kw = {"hv_log": log, "av_reference": av_ref} if mode == "log" else {}
+        a, b = (
+            ro.rollout(
+                crossing,
+                start,
+                algorithm=alg,
+                hv_mode=mode,
+                params=P_FAST,
+                record=False,
+                compact=c,
+                **kw,  # type: ignore[arg-type]
+            )
+            for c in (True, False)
+        )
+        _assert_same_outcomes(
+            metrics.compute(a, crossing, P_FAST, lim), metrics.compute(b, crossing, P_FAST, lim)
+        )
+        for name in ("k_switch", "k_end", "k_done", "ended", "log_exhausted", "hv_t_aware"):
+            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+        if mode == "log":
+            assert a.av_deviation_m is not None and b.av_deviation_m is not None
+            np.testing.assert_array_equal(a.av_deviation_m, b.av_deviation_m)
+            assert a.log_exhausted.any()
+        # The batch really finishes at different steps (the compaction had work to do).
+        assert len(np.unique(a.k_done)) > 5

@@ -96,6 +96,12 @@ class EpisodeNoise:
         s = np.asarray(seeds).astype(np.int64).view(np.uint64)
         self._key = _mix64(s * _KEY + _GOLDEN)
 
+    def take(self, idx: np.ndarray) -> EpisodeNoise:
+        """The streams of the episodes ``idx`` (the same numbers, as they are per episode)."""
+        new = object.__new__(EpisodeNoise)
+        new._key = self._key[idx]
+        return new
+
     def _bits(self, counter: int) -> np.ndarray:
         step = np.uint64((counter * int(_GOLDEN)) % 2**64)  # Python ints: no overflow
         return _mix64(self._key + step)

@@ -90,6 +90,10 @@ class Facts:
     jerk_max: np.ndarray
     jerk_any: np.ndarray
 
+    def take(self, idx: np.ndarray) -> Facts:
+        """The facts of the episodes ``idx``."""
+        return Facts(**{f.name: getattr(self, f.name)[idx] for f in fields(Facts)})
+
     @staticmethod
     def concat(parts: list[Facts]) -> Facts:
         if len(parts) == 1:
@@ -339,6 +343,52 @@ class Online:
         self.jerk_any = np.zeros(n, dtype=bool)
         self.j = 0
         self.prev: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    #: The per-episode accumulators (B,), single or in lists/tuples, that :meth:`take`
+    #: slices (every attribute but the crossing, ``dt``, ``n`` and the step count ``j``).
+    _PER_EPISODE = (
+        "thresholds",
+        "near",
+        "t_event",
+        "found",
+        "aeb_any",
+        "hv_vmax",
+        "min_ta",
+        "min_ta_any",
+        "collision",
+        "inter_steps",
+        "hidden_steps",
+        "f_min",
+        "f_sum",
+        "switches",
+        "last_dec",
+        "av_neg",
+        "hv_neg",
+        "jerk_max",
+        "jerk_any",
+        "init",
+        "end",
+        "prev",
+    )
+
+    def take(self, idx: np.ndarray) -> Online:
+        """The accumulators of the episodes ``idx`` (a rollout dropping finished ones)."""
+        new = object.__new__(Online)
+        new.c, new.dt, new.n, new.j = self.c.take(idx), self.dt, int(idx.size), self.j
+        for name in self._PER_EPISODE:
+            if not hasattr(self, name):  # init/end: set at the first update
+                continue
+            x = getattr(self, name)
+            if x is None:
+                setattr(new, name, None)
+            elif isinstance(x, np.ndarray):
+                setattr(new, name, x[idx])
+            else:
+                setattr(new, name, type(x)(a[idx] for a in x))
+        unknown = set(vars(self)) - set(vars(new))
+        if unknown:  # a new accumulator must be listed above
+            raise AssertionError(f"Online.take: attributes not taken: {sorted(unknown)}")
+        return new
 
     def update(
         self,

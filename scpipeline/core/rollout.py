@@ -299,14 +299,32 @@ def visibility_now(
 
 
 def _deviation(
-    dev: np.ndarray, ref: Trajectory | None, k: int, av_s: np.ndarray, valid: np.ndarray
+    dev: np.ndarray,
+    ref: Trajectory | None,
+    k: int,
+    av_s: np.ndarray,
+    valid: np.ndarray,
+    rows: np.ndarray | None,
 ) -> np.ndarray:
-    """``dev`` updated with step ``k``: the largest |av_s - ref.s| where both are valid."""
+    """``dev`` updated with step ``k``: the largest |av_s - ref.s| where both are valid
+    (``rows``: the reference's rows of the working episodes, None for all)."""
     assert ref is not None
     if k >= ref.s.shape[1]:
         return dev
-    both = valid & ref.valid[:, k]
-    return np.maximum(dev, np.where(both, np.abs(av_s - ref.s[:, k]), 0.0))
+    both = valid & _step(ref.valid, k, rows)
+    return np.maximum(dev, np.where(both, np.abs(av_s - _step(ref.s, k, rows)), 0.0))
+
+
+def _step(x: np.ndarray, k: int, rows: np.ndarray | None) -> np.ndarray:
+    """Column ``k`` of a (B, T) array for the working episodes ``rows`` (None: all), as a
+    contiguous copy."""
+    return np.ascontiguousarray(x[:, k] if rows is None else x[rows, k])
+
+
+#: Compaction of outcomes-only rollouts: when this share of the working episodes (and at
+#: least COMPACT_MIN of them) are done, they are dropped from the working arrays.
+COMPACT_SHARE = 0.125
+COMPACT_MIN = 16
 
 
 def _vis_fn(
@@ -412,6 +430,7 @@ def rollout(
     max_steps: int | None = None,
     record: bool = True,
     av_reference: Trajectory | None = None,
+    compact: bool = True,
 ) -> Rollout:
     """Run all episodes of the batch until each is done (or ``max_steps``).
 
@@ -427,6 +446,11 @@ def rollout(
     ``av_reference``: a trajectory to compare the AV with (a replay's log):
     ``Rollout.av_deviation_m`` is then the largest |AV arc length - reference| over the
     steps valid in both (0 if none).
+
+    ``compact`` (outcomes only): drop the episodes that are done from the working arrays
+    once they are :data:`COMPACT_SHARE` of them, so that a batch of episodes of different
+    lengths costs the sum of their steps rather than its longest times its size. Each
+    episode's arithmetic is unchanged, so are its results (tested).
     """
     if hv_mode not in HV_MODES:
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
@@ -497,7 +521,69 @@ def rollout(
     av_conflict = crossing.av_conflict_length
     hv_conflict = crossing.hv_conflict_length
 
+    # Compaction state: the original index of each working episode (None: all, in order)
+    # and the results of the episodes already dropped.
+    compacting = compact and rec is None and not record_decisions
+    rows: np.ndarray | None = None
+    n_total = n
+    dropped: list[tuple[np.ndarray, dict[str, np.ndarray], Facts | None]] = []
+
+    def results(idx: np.ndarray | None) -> dict[str, np.ndarray]:
+        """The per-episode results of the working episodes ``idx`` (None: all)."""
+        out = {
+            "k_switch": k_switch,
+            "k_end": k_end,
+            "k_done": k_done,
+            "ended": ended,
+            "exhausted": exhausted,
+            "t_aware": dmem.t_aware if hv_mode == "reactive" else np.full(n, np.nan),
+        }
+        if av_dev is not None:
+            out["av_dev"] = av_dev
+        return out if idx is None else {key: x[idx] for key, x in out.items()}
+
     for k in range(max_steps):
+        if compacting and k > 0:
+            # Done at an earlier step: their last state is accounted for.
+            gone = done & (k_done < k)
+            n_gone = int(np.count_nonzero(gone))
+            if n_gone >= max(COMPACT_MIN, COMPACT_SHARE * n) and n_gone < n:
+                fin, keep = np.flatnonzero(gone), np.flatnonzero(~gone)
+                orig = np.arange(n) if rows is None else rows
+                assert online is not None
+                dropped.append((orig[fin], results(fin), online.result().take(fin)))
+                rows, n = orig[keep], keep.size
+                av_s, av_v, av_a = av_s[keep], av_v[keep], av_a[keep]
+                hv_s, hv_v, hv_a = hv_s[keep], hv_v[keep], hv_a[keep]
+                switched, k_switch, ended, k_end = (
+                    switched[keep],
+                    k_switch[keep],
+                    ended[keep],
+                    k_end[keep],
+                )
+                done, k_done, exhausted, aeb_on = (
+                    done[keep],
+                    k_done[keep],
+                    exhausted[keep],
+                    aeb_on[keep],
+                )
+                cmd, code = cmd[keep], code[keep]
+                av_vmax, hv_vmax = av_vmax[keep], hv_vmax[keep]
+                av_hist = av_hist[:, keep]
+                memory = _take_memory(memory, keep)
+                if hv_mode == "reactive":
+                    assert traits is not None
+                    dmem = _take_memory(dmem, keep)  # type: ignore[assignment]
+                    noise, traits = noise.take(keep), traits.take(keep)
+                crossing = crossing.take(keep)
+                av_conflict, hv_conflict = av_conflict[keep], hv_conflict[keep]
+                av_clear_s, hv_clear_s = av_clear_s[keep], hv_clear_s[keep]
+                if av_dev is not None:
+                    av_dev = av_dev[keep]
+                online = online.take(keep)
+                if next_dist is not None:
+                    next_dist = (next_dist[0][keep], next_dist[1][keep])
+                nan_f = np.full(n, np.nan)
         t = k * dt
         live = ~done
         all_live = not done.any()
@@ -541,7 +627,10 @@ def rollout(
             subs: list[Crossing] = []
 
             def sub_crossing(
-                subs: list[Crossing] = subs, whole: bool = whole, idx: np.ndarray = idx
+                subs: list[Crossing] = subs,
+                whole: bool = whole,
+                idx: np.ndarray = idx,
+                crossing: Crossing = crossing,
             ) -> Crossing:
                 if not subs:
                     subs.append(crossing if whole else crossing.take(idx))
@@ -635,7 +724,7 @@ def rollout(
                     _vis_fn(crossing, av_s, hv_s, params, vis_now),
                 )
             if av_dev is not None:
-                av_dev = _deviation(av_dev, av_reference, k, av_s, valid_k)
+                av_dev = _deviation(av_dev, av_reference, k, av_s, valid_k, rows)
         n_rec += 1
         if record_decisions:
             rec_dec_step.append(dec_now)
@@ -652,10 +741,10 @@ def rollout(
             assert hv_log is not None
             # Contiguous copies (not column views of the log), as np.where used to give.
             n_hv_s, n_hv_v, n_hv_a = (
-                np.ascontiguousarray(x[:, k + 1], dtype=float)
+                _step(x, k + 1, rows).astype(float, copy=False)
                 for x in (hv_log.s, hv_log.v, hv_log.a)
             )
-            exhausted |= live & ~hv_log.valid[:, k + 1]
+            exhausted |= live & ~_step(hv_log.valid, k + 1, rows)
         elif hv_mode == "reactive":
             assert traits is not None
             perceive = k % perception_every == 0
@@ -689,10 +778,10 @@ def rollout(
         if algorithm == "log":
             assert av_log is not None
             n_av_s, n_av_v, n_av_a = (
-                np.ascontiguousarray(x[:, k + 1], dtype=float)
+                _step(x, k + 1, rows).astype(float, copy=False)
                 for x in (av_log.s, av_log.v, av_log.a)
             )
-            exhausted |= live & ~av_log.valid[:, k + 1]
+            exhausted |= live & ~_step(av_log.valid, k + 1, rows)
         else:
             n_av_a, n_av_v = dynamics.av_step(av_v, av_a, applied, dt, params.av)
             n_av_s = av_s + n_av_v * dt
@@ -735,7 +824,7 @@ def rollout(
                     _vis_fn(crossing, av_s, hv_s, params, None),
                 )
             if av_dev is not None:
-                av_dev = _deviation(av_dev, av_reference, k + 1, av_s, k_done == k + 1)
+                av_dev = _deviation(av_dev, av_reference, k + 1, av_s, k_done == k + 1, rows)
             n_rec += 1
             if record_decisions:
                 rec_dec_step.append(np.zeros(n, dtype=bool))
@@ -746,6 +835,21 @@ def rollout(
             break
 
     k_done = np.where(k_done < 0, n_rec - 1, k_done)
+    facts = online.result() if online is not None else None
+    res = results(None)
+    if dropped:
+        # Back to the original order: the dropped episodes, then the working ones.
+        assert rows is not None and facts is not None
+        order = np.empty(n_total, dtype=np.int64)
+        order[np.concatenate([d[0] for d in dropped] + [rows])] = np.arange(n_total)
+        res = {
+            key: np.concatenate([d[1][key] for d in dropped] + [x])[order] for key, x in res.items()
+        }
+        facts = Facts.concat([d[2] for d in dropped if d[2] is not None] + [facts]).take(order)
+        n = n_total
+    k_switch, k_end, k_done, ended, exhausted = (
+        res[key] for key in ("k_switch", "k_end", "k_done", "ended", "exhausted")
+    )
 
     def stack(xs: list[np.ndarray]) -> np.ndarray:
         return np.stack(xs, axis=1)
@@ -756,7 +860,10 @@ def rollout(
     else:  # outcomes only: no step columns
         recorded = {key: np.empty((n, 0), dtype=d) for key, d in _Recorder.DTYPES.items()}
         valid = np.zeros((n, 0), dtype=bool)
-    t_aware = dmem.t_aware if hv_mode == "reactive" else np.full(n, np.nan)
+    # The driver model runs on for episodes already done (their state is frozen): an
+    # awareness after the episode's last step does not count (compacted rollouts drop the
+    # episode before it could happen).
+    t_aware = np.where(np.rint(res["t_aware"] / dt) <= k_done, res["t_aware"], np.nan)
     return Rollout(
         dt=dt,
         av_s=recorded["av_s"],
@@ -780,6 +887,6 @@ def rollout(
         dec_u_hv=stack(rec_u_hv) if record_decisions else None,
         dec_rule=stack(rec_rule) if record_decisions else None,
         dec_f=stack(rec_f) if record_decisions else None,
-        facts=online.result() if online is not None else None,
-        av_deviation_m=av_dev,
+        facts=facts,
+        av_deviation_m=res.get("av_dev"),
     )
