@@ -1,22 +1,28 @@
 """Throughput of `scpipe replay`: episode-replays per second, batched vs one at a time.
 
     python benchmarks/bench_replay.py [--workdir /tmp/scpipe-bench-replay] [--episodes 16000]
-        [--one 50] [--repeat 3] [--algorithms sc,nosc,rss] [--hv-modes log,reactive]
+        [--one 50] [--repeat 3] [--workers 1,2] [--per-call]
+        [--algorithms sc,nosc,rss] [--hv-modes log,reactive]
 
 The store (``--episodes`` simulated episodes, built once by ``_store_fixture.build_store`` and
 cached under ``--workdir``; the default gives over 10,000 effective episodes, since episodes
-whose truck overspeeds are ``failed`` and not replayed) is replayed in one run:
+whose truck overspeeds are ``failed`` and not replayed) is replayed:
 
-(a) batched: ``replay(store, algorithms=(a,), hv_modes=(m,))`` per algorithm and HV mode over
-    every effective episode, end to end (read + prepare, rollout + metrics in chunks, rows,
-    store write); the time is split by wrapping ``load_inputs``, ``rollout.rollout``,
-    ``metrics.compute``, ``_rows`` and ``Store.write_part`` for that call;
-(b) one at a time: ``replay_batch`` + row building on batches of ONE episode for ``--one``
+(a) the command: one ``replay(store)`` over every algorithm and HV mode, as ``scpipe
+    replay`` runs (the logs are read once for all six), for each ``--workers``; its wall
+    time is shared out among the algorithm x HV mode pairs in proportion to the time each
+    spent in its chunks (``ReplaySummary.seconds``), giving each pair's replays/s;
+(b) with ``--per-call``: ``replay(store, algorithms=(a,), hv_modes=(m,))`` alone per pair,
+    end to end (each call reads the logs again), with the time split by wrapping
+    ``load_episodes``, ``rollout.rollout``, ``metrics.compute``, ``_rows`` and
+    ``Store.write_part`` (one process);
+(c) one at a time: ``replay_batch`` + row building on batches of ONE episode for ``--one``
     episodes spread over the store, extrapolated to replays per second.
 
-Also: ``load_inputs`` alone (best of ``--repeat``) and the fixture check (replaying the
-logged algorithm with hv ``log`` reproduces the logged AV: ``fidelity_m`` < 1e-6). Wall and
-process CPU times are reported, with the load average: the machine may be shared.
+Also: ``load_episodes`` alone (best of ``--repeat``), the episode-steps the replays take
+(the work a replay cannot avoid), and the fixture check (replaying the logged algorithm
+with hv ``log`` reproduces the logged AV: ``fidelity_m`` < 1e-6). Wall and process CPU
+times are reported, with the load average: the machine may be shared.
 """
 
 from __future__ import annotations
@@ -73,7 +79,7 @@ def instrumented(timers: Timers, workers: int) -> Iterator[None]:
     """Time the stages of ``replay`` (patched module attributes, restored afterwards); with
     worker processes only the stages of this process (load, write)."""
     targets: list[tuple[Any, str, str]] = [
-        (R, "load_inputs", "load"),
+        (R, "load_episodes", "load"),
         (Store, "write_part", "write"),
     ]
     if workers == 1:
@@ -116,14 +122,15 @@ def batched(
 
 
 def one_at_a_time(
-    inp: R.ReplayInputs, alg: str, mode: str, params: Params, picks: np.ndarray
+    episodes: R.LoggedEpisodes, alg: str, mode: str, params: Params, picks: np.ndarray
 ) -> tuple[float, float]:
-    """(replays/s wall, replays/s CPU) of ``replay_batch`` + rows on batches of one."""
+    """(replays/s wall, replays/s CPU) of ``replay_batch`` + rows on batches of one,
+    outcomes only as the command runs them."""
     phash = paramfile.params_hash(params)
 
     def run(i: int) -> None:
-        one = inp.take(np.array([i]))
-        r, out, crossing = R.replay_batch(one, alg, mode, params)
+        one = episodes.take(np.array([i]))
+        r, out, crossing = R.replay_batch(one, alg, mode, params, record=False)
         pl.DataFrame(R._rows(one, alg, mode, r, out, crossing, phash))
 
     run(int(picks[0]))  # warm-up
@@ -143,21 +150,35 @@ def best_of(n: int, fn: Callable[[], Any]) -> tuple[float, Any]:
     return best, result
 
 
+def command(
+    root: Path, algorithms: list[str], modes: list[str], params: Params, chunk: int, workers: int
+) -> tuple[R.ReplaySummary, float, float]:
+    """One ``replay(store)`` over all pairs, as ``scpipe replay`` runs: (summary, wall s,
+    CPU s of this process)."""
+    c0, w0 = time.process_time(), time.perf_counter()
+    summary = R.replay(
+        root, algorithms=algorithms, hv_modes=modes, params=params, chunk=chunk, workers=workers
+    )
+    return summary, time.perf_counter() - w0, time.process_time() - c0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/scpipe-bench-replay"))
     ap.add_argument("--episodes", type=int, default=16_000, help="simulated episodes in store")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--one", type=int, default=50, help="episodes replayed one at a time")
-    ap.add_argument("--repeat", type=int, default=3, help="best of N for load_inputs")
+    ap.add_argument("--repeat", type=int, default=3, help="best of N for load_episodes")
     ap.add_argument("--chunk", type=int, default=2000, help="replay's chunk (episodes)")
-    ap.add_argument("--workers", type=int, default=1, help="replay's worker processes")
+    ap.add_argument("--workers", default="1,2", help="comma-separated worker processes")
+    ap.add_argument("--per-call", action="store_true", help="also one replay() per pair")
     ap.add_argument("--algorithms", default=",".join(R.ALGORITHMS))
     ap.add_argument("--hv-modes", default=",".join(R.HV_MODES))
     ap.add_argument("--json", type=Path, help="also write the figures as JSON here")
     args = ap.parse_args()
     algorithms = [a for a in args.algorithms.split(",") if a]
     modes = [m for m in args.hv_modes.split(",") if m]
+    pairs = [f"{a}/{m}" for a in algorithms for m in modes]
     params = Params()
     load0 = os.getloadavg()
     print(
@@ -181,85 +202,102 @@ def main() -> None:
     )
     del eps
 
-    t_load, inp = best_of(args.repeat, lambda: R.load_inputs(store, params))
+    t_load, episodes = best_of(args.repeat, lambda: R.load_episodes(store, params))
+    steps = int(episodes.length.sum())
     print(
-        f"effective episodes (not failed): {inp.n} ({n_failed} failed); "
-        f"load_inputs {t_load:.2f} s best of {args.repeat} ({inp.n / t_load:,.0f} episodes/s); "
-        f"padded to {inp.av_s.shape[1]} steps"
+        f"effective episodes (not failed): {episodes.n} ({n_failed} failed); load_episodes "
+        f"{t_load:.2f} s best of {args.repeat} ({episodes.n / t_load:,.0f} episodes/s); "
+        f"logged steps from switch-on: {steps:,} ({steps / episodes.n:.0f} per episode, "
+        f"longest {int(episodes.length.max())})"
     )
-    if inp.n < 10_000:
-        print(f"WARNING: fewer than 10,000 effective episodes ({inp.n}); raise --episodes")
-    picks = np.linspace(0, inp.n - 1, min(args.one, inp.n)).round().astype(np.int64)
+    if episodes.n < 10_000:
+        print(f"WARNING: fewer than 10,000 effective episodes ({episodes.n}); raise --episodes")
+    picks = np.linspace(0, episodes.n - 1, min(args.one, episodes.n)).round().astype(np.int64)
 
-    rows: list[dict[str, Any]] = []
+    print("\none at a time (replay_batch + rows on batches of one episode, outcomes only):")
+    one: dict[str, tuple[float, float]] = {}
     for alg in algorithms:
         for mode in modes:
-            summary, t = batched(root, alg, mode, params, args.chunk, args.workers)
-            fid = float("nan")
-            if mode == "log":
-                rep = store.read("replays")
-                own = rep.filter(pl.col("logged_algorithm") == alg)["fidelity_m"]
-                fid = float(own.max()) if own.len() else float("nan")  # type: ignore[arg-type]
-            one_wall, one_cpu = one_at_a_time(inp, alg, mode, params, picks)
-            n = summary.replays
-            row = {
-                "algorithm": alg,
-                "hv_mode": mode,
-                "replays": n,
+            one[f"{alg}/{mode}"] = one_at_a_time(episodes, alg, mode, params, picks)
+            print(f"  {alg}/{mode}: {one[f'{alg}/{mode}'][0]:,.1f} replays/s", flush=True)
+
+    runs: list[dict[str, Any]] = []
+    fid_all: list[float] = []
+    for workers in [int(w) for w in args.workers.split(",") if w]:
+        summary, wall, cpu = command(root, algorithms, modes, params, args.chunk, workers)
+        rep = store.read("replays")
+        own = rep.filter(
+            (pl.col("logged_algorithm") == pl.col("algorithm")) & (pl.col("hv_mode") == "log")
+        )["fidelity_m"]
+        fid = float(own.max()) if own.len() else float("nan")  # type: ignore[arg-type]
+        fid_all.append(fid)
+        busy = sum(summary.seconds.values())
+        per_pair = {
+            key: episodes.n / (wall * summary.seconds[key] / busy) if busy else float("nan")
+            for key in pairs
+        }
+        runs.append(
+            {
+                "workers": workers,
+                "replays": summary.replays,
                 "invalid": summary.invalid,
-                "rate_wall": n / t["total"],
-                "rate_cpu": n / t["cpu"],
-                "one_wall": one_wall,
-                "one_cpu": one_cpu,
+                "wall_s": wall,
+                "cpu_s": cpu,
+                "rate": summary.replays / wall,
+                "busy_s": busy,
+                "seconds": summary.seconds,
+                "per_pair": per_pair,
                 "fidelity_max_m": fid,
-                **{f"t_{k}": v for k, v in t.items()},
+                "load": os.getloadavg()[0],
             }
-            rows.append(row)
+        )
+        print(
+            f"\nreplay(store) with workers={workers}, chunk={args.chunk}: {summary.replays:,} "
+            f"replays ({summary.invalid} flagged invalid) in {wall:.1f} s wall = "
+            f"{summary.replays / wall:,.0f} replays/s; chunks busy {busy:.1f} s; "
+            f"load {os.getloadavg()[0]:.2f}",
+            flush=True,
+        )
+        print(f"  {'pair':14s} {'busy s':>7s} {'rep/s':>8s} {'1-by-1':>8s} {'ratio':>7s}")
+        for key in pairs:
             print(
-                f"  {alg:4s} {mode:8s} {n} replays in {t['total']:.1f} s "
-                f"({row['rate_wall']:,.0f}/s); one at a time {one_wall:,.1f}/s; "
-                f"load {os.getloadavg()[0]:.2f}",
-                flush=True,
+                f"  {key:14s} {summary.seconds[key]:7.2f} {per_pair[key]:8,.0f} "
+                f"{one[key][0]:8,.1f} {per_pair[key] / one[key][0]:7.1f}"
             )
 
-    print()
-    print(f"replay(workers={args.workers}, chunk={args.chunk})")
-    head = (
-        f"{'alg':4s} {'hv':8s} {'replays':>7s} {'rep/s':>7s} {'rep/s':>7s} {'1-by-1':>7s} "
-        f"{'ratio':>6s} {'load':>5s} {'roll':>6s} {'metric':>6s} {'rows':>5s} {'write':>5s} "
-        f"{'other':>5s} {'core%':>5s} {'fid max':>8s}"
-    )
-    print(
-        f"{'':13s} {'':>7s} {'wall':>7s} {'cpu':>7s} {'rep/s':>7s} {'':>6s} {'(wall seconds)':>30s}"
-    )
-    print(head)
-    for r in rows:
-        core = r["t_rollout"] + r["t_metrics"]
-        other = r["t_total"] - r["t_load"] - core - r["t_rows"] - r["t_write"]
-        fid_s = "-" if np.isnan(r["fidelity_max_m"]) else f"{r['fidelity_max_m']:.1e}"
-        print(
-            f"{r['algorithm']:4s} {r['hv_mode']:8s} {r['replays']:7d} {r['rate_wall']:7,.0f} "
-            f"{r['rate_cpu']:7,.0f} {r['one_wall']:7,.1f} {r['rate_wall'] / r['one_wall']:6.1f} "
-            f"{r['t_load']:5.2f} {r['t_rollout']:6.2f} {r['t_metrics']:6.2f} {r['t_rows']:5.2f} "
-            f"{r['t_write']:5.2f} {other:5.2f} {100 * core / r['t_total']:5.1f} {fid_s:>8s}"
-        )
+    calls: list[dict[str, Any]] = []
+    if args.per_call:
+        print("\nreplay(store, algorithms=(a,), hv_modes=(m,)) alone, end to end (1 process):")
+        head = f"  {'pair':14s} {'rep/s':>7s} {'load':>5s} {'roll':>6s} {'metric':>6s}"
+        print(f"{head} {'rows':>5s} {'write':>5s} {'other':>5s}")
+        for alg in algorithms:
+            for mode in modes:
+                summary, t = batched(root, alg, mode, params, args.chunk, 1)
+                other = t["total"] - t["load"] - t["rollout"] - t["metrics"]
+                other -= t["rows"] + t["write"]
+                calls.append({"pair": f"{alg}/{mode}", "replays": summary.replays, **t})
+                print(
+                    f"  {alg + '/' + mode:14s} {summary.replays / t['total']:7,.0f} "
+                    f"{t['load']:5.2f} {t['rollout']:6.2f} {t['metrics']:6.2f} "
+                    f"{t['rows']:5.2f} {t['write']:5.2f} {other:5.2f}",
+                    flush=True,
+                )
+
     print()
     print(
-        "rep/s: episode-replays per second of one replay(store, algorithms=(a,), hv_modes=(m,))"
-        " call, end to end; 1-by-1: replay_batch + rows on batches of one episode "
-        f"({picks.size} episodes); ratio = rep/s / 1-by-1 (wall); core% = rollout + metrics "
-        "share of the end-to-end time; other = prepare/chunking/concat and replay_batch's own "
-        "set-up (seeds, traits)."
+        "rep/s of a pair: its replays over its share of the command's wall time (the wall "
+        "time split in proportion to the time each pair spent in its chunks: rollouts, "
+        "metrics and rows; the shared read and write are split the same way); 1-by-1: "
+        f"replay_batch + rows on batches of one episode ({picks.size} episodes); ratio = "
+        "rep/s / 1-by-1."
     )
-    if args.workers > 1:
-        print(
-            "with worker processes the rollout, metrics and rows stages run in the workers and"
-            " are not split out: 'other' is everything but load and write, core% is not measured"
-        )
-    fids = [r["fidelity_max_m"] for r in rows if not np.isnan(r["fidelity_max_m"])]
+    fids = [f for f in fid_all if not np.isnan(f)]
     ok_fid = bool(fids) and max(fids) < FIDELITY_M
-    ok_rate = all(r["rate_wall"] >= TARGET_RATE for r in rows)
-    ok_ratio = all(r["rate_wall"] / r["one_wall"] >= TARGET_RATIO for r in rows)
+    ok_rate = all(min(r["per_pair"].values()) >= TARGET_RATE for r in runs)
+    best = max(runs, key=lambda r: r["rate"]) if runs else None
+    ok_ratio = best is not None and all(
+        best["per_pair"][k] / one[k][0] >= TARGET_RATIO for k in pairs
+    )
     load1 = os.getloadavg()
     if _store_fixture.core_fingerprint() != built["spec"]["core"]:
         print("WARNING: the core's sources changed during the run: figures mix core versions")
@@ -267,11 +305,13 @@ def main() -> None:
         f"fixture check (self-replay, hv log): max fidelity_m = "
         f"{max(fids) if fids else float('nan'):.2e} -> {'OK' if ok_fid else 'FAIL'} (< 1e-6)"
     )
-    print(
-        f"targets: >= {TARGET_RATE:,.0f} replays/s per algorithm and HV mode: "
-        f"{'met' if ok_rate else 'NOT met'}; >= {TARGET_RATIO:.0f}x one at a time: "
-        f"{'met' if ok_ratio else 'NOT met'}"
-    )
+    if best is not None:
+        print(
+            f"targets (best run, workers={best['workers']}): >= {TARGET_RATE:,.0f} replays/s "
+            f"per algorithm and HV mode: {'met' if ok_rate else 'NOT met'} (lowest pair "
+            f"{min(best['per_pair'].values()):,.0f}/s); >= {TARGET_RATIO:.0f}x one at a time: "
+            f"{'met' if ok_ratio else 'NOT met'}"
+        )
     print(f"load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
     if args.json:
         facts = {
@@ -280,10 +320,12 @@ def main() -> None:
             "polars": pl.__version__,
             "load_start": load0,
             "load_end": load1,
-            "episodes_effective": inp.n,
-            "load_inputs_s": t_load,
+            "episodes_effective": episodes.n,
+            "logged_steps": steps,
+            "load_episodes_s": t_load,
         }
-        args.json.write_text(json.dumps({"facts": facts, "rows": rows}, indent=2) + "\n")
+        out = {"facts": facts, "one_at_a_time": one, "runs": runs, "per_call": calls}
+        args.json.write_text(json.dumps(out, indent=2) + "\n")
 
 
 if __name__ == "__main__":

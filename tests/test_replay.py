@@ -45,6 +45,12 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir
     assert set(reps.columns) >= set(tables.OUTCOME_COLUMNS) | {"fidelity_m", "params_hash"}
     counts = reps.group_by(["algorithm", "hv_mode"]).len()
     assert counts.height == 6 and (counts["len"] == 18).all()
+    # The time each algorithm and HV mode took (for benchmarks; not in to_dict).
+    assert sorted(summary.seconds) == sorted(
+        f"{a}/{m}" for a in ("sc", "nosc", "rss") for m in ("log", "reactive")
+    )
+    assert all(x > 0 for x in summary.seconds.values())
+    assert "seconds" not in summary.to_dict()
     own = reps.filter(
         (pl.col("algorithm") == pl.col("logged_algorithm")) & (pl.col("hv_mode") == "log")
     )

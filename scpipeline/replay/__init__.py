@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -199,6 +200,10 @@ class ReplaySummary:
     fidelity_max_m: float
     params_hash: str
     shard: tuple[int, int]
+    #: Time spent in each "algorithm/mode" (rollouts, metrics and rows, summed over the
+    #: chunks, in whichever process ran them), s; for benchmarks, not in :meth:`to_dict`
+    #: (whose output is the same for the same inputs).
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -720,9 +725,10 @@ def _sample_rows(
 
 def _replay_chunk(
     args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params, bool, np.ndarray],
-) -> tuple[pl.DataFrame, pl.DataFrame | None]:
-    """``(replays rows, replay_samples rows or None)`` of one chunk of episodes, with a
-    ``_pos`` column: each row's position in the whole inputs (``positions``)."""
+) -> tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]:
+    """``(replays rows, replay_samples rows or None, seconds per "algorithm/mode")`` of one
+    chunk of episodes, with a ``_pos`` column: each row's position in the whole inputs
+    (``positions``)."""
     inp, algorithms, hv_modes, params, samples, positions = args
     phash = paramfile.params_hash(params)
     frames = []
@@ -732,8 +738,10 @@ def _replay_chunk(
     # Each group's inputs, crossing and parameters, once for all algorithms and HV modes.
     subs = [inp if idx.size == inp.n else inp.take(idx) for idx in groups]
     settings = [batch_setting(sub, params) for sub in subs]
+    seconds: dict[str, float] = {}
     for alg in algorithms:
         for mode in hv_modes:
+            t0 = time.perf_counter()
             for idx, sub, setting in zip(groups, subs, settings, strict=True):
                 r, out, crossing = replay_batch(
                     sub, alg, mode, params, record=samples, setting=setting
@@ -745,8 +753,10 @@ def _replay_chunk(
                     steps = _sample_rows(sub, alg, mode, r, crossing, setting[1])
                     at = pos[np.nonzero(r.valid)[0]]
                     sample_frames.append(steps.with_columns(_pos=pl.Series(at, dtype=pl.Int64)))
+            seconds[f"{alg}/{mode}"] = time.perf_counter() - t0
     table = pl.concat(frames, how="vertical_relaxed")
-    return table, pl.concat(sample_frames, how="vertical_relaxed") if samples else None
+    steps_table = pl.concat(sample_frames, how="vertical_relaxed") if samples else None
+    return table, steps_table, seconds
 
 
 def _input_order(table: pl.DataFrame) -> pl.DataFrame:
@@ -808,7 +818,7 @@ def replay(
         )
         for a in range(0, inp.n, chunk)
     ]
-    results: list[tuple[pl.DataFrame, pl.DataFrame | None]] = []
+    results: list[tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]] = []
     if workers > 1 and len(jobs) > 1:
         with process_pool(workers) as pool:
             for k, res in enumerate(pool.map(_replay_chunk, jobs), start=1):
@@ -821,13 +831,17 @@ def replay(
             if progress:
                 progress("replay", k, len(jobs))
     phash = paramfile.params_hash(params)
-    frames = [t for t, _ in results]
+    frames = [t for t, _, _ in results]
+    seconds = {f"{a}/{m}": 0.0 for a in algorithms for m in hv_modes}
+    for _, _, sec in results:
+        for key, x in sec.items():
+            seconds[key] += x
     table = pl.concat(frames, how="vertical_relaxed") if frames else pl.DataFrame()
     if table.height:
         table = _input_order(table)
     tables_out = {"replays": table}
     if samples:
-        parts = [s for _, s in results if s is not None]
+        parts = [s for _, s, _ in results if s is not None]
         samples_table = pl.concat(parts, how="vertical_relaxed") if parts else pl.DataFrame()
         if samples_table.height:
             samples_table = _input_order(samples_table)
@@ -850,4 +864,5 @@ def replay(
         fidelity_max_m=float(fid.max()) if fid.len() else float("nan"),  # type: ignore[arg-type]
         params_hash=phash,
         shard=shard,
+        seconds=seconds,
     )
