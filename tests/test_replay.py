@@ -3,18 +3,28 @@ outcomes-only path and ``replay_samples``, on a small simulated and ingested stu
 
 from __future__ import annotations
 
+import itertools
 import shutil
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from scpipeline import tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
-from scpipeline.replay import LoggedEpisodes, load_episodes, load_inputs, replay, replay_batch
+from scpipeline.replay import (
+    LoggedEpisodes,
+    _batches,
+    load_episodes,
+    load_inputs,
+    replay,
+    replay_batch,
+)
 from scpipeline.store import Store
 from scpipeline.synth import study
 
@@ -184,3 +194,27 @@ def test_one_episode_replays_as_in_the_batch(store_dir: Path, tmp_path: Path) ->
             want = row[name]
             got = out.values[name][0]
             assert (got == want) or (np.isnan(got) and want is not None and np.isnan(want)), name
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    lengths=st.lists(st.integers(1, 2000), min_size=1, max_size=300),
+    chunk=st.integers(1, 400),
+    workers=st.integers(1, 3),
+    cells=st.integers(2000, 200_000),
+)
+def test_batches_cover_every_episode_within_the_limits(
+    lengths: list[int], chunk: int, workers: int, cells: int
+) -> None:
+    length = np.sort(np.array(lengths))
+    ranges = _batches(length, chunk, workers, cells)
+    # Consecutive, in order, covering every episode once.
+    assert ranges[0][0] == 0 and ranges[-1][1] == length.size
+    assert all(b == c for (_, b), (c, _) in itertools.pairwise(ranges))
+    assert all(a < b for a, b in ranges)
+    for a, b in ranges:  # within the limits, unless a single episode is already over them
+        assert b - a == 1 or (b - a <= chunk and (b - a) * (length[b - 1] + 1) <= cells)
+    # Generous limits: one batch per worker, with equal shares of the steps.
+    even = _batches(np.full(100, 50), 10_000, workers, 10**9)
+    sizes = [b - a for a, b in even]
+    assert len(sizes) == workers and max(sizes) - min(sizes) <= 1

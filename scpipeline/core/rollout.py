@@ -80,7 +80,8 @@ class Start:
 @dataclass(frozen=True)
 class Trajectory:
     """A given trajectory (B, T) at the rollout's step: arc length, speed, acceleration and
-    a validity mask (False beyond the end of the log)."""
+    a validity mask (False beyond the end of the log). The rollout reads one column per
+    step: column-major (Fortran-order) arrays read fastest."""
 
     s: np.ndarray
     v: np.ndarray
@@ -317,8 +318,8 @@ def _deviation(
 
 def _step(x: np.ndarray, k: int, rows: np.ndarray | None) -> np.ndarray:
     """Column ``k`` of a (B, T) array for the working episodes ``rows`` (None: all), as a
-    contiguous copy."""
-    return np.ascontiguousarray(x[:, k] if rows is None else x[rows, k])
+    contiguous copy (cheapest from a column-major array, as replays pass their logs)."""
+    return x[:, k].copy() if rows is None else x[rows, k]
 
 
 #: Compaction of outcomes-only rollouts: when this share of the working episodes (and at

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
@@ -146,7 +147,8 @@ class LoggedEpisodes:
         length = self.length[idx]
         t_max = int(length.max()) + 1 if idx.size else 1
         steps = np.arange(t_max)
-        at = self.start[idx][:, None] + np.minimum(steps[None, :], length[:, None] - 1)
+        # Column-major (B, T): the rollout reads one step of every episode at a time.
+        at = (self.start[idx][None, :] + np.minimum(steps[:, None], length[None, :] - 1)).T
         return dataclasses.replace(
             self.meta.take(idx),
             av_s=self._column("av_s", at),
@@ -155,7 +157,7 @@ class LoggedEpisodes:
             hv_s=self._column("hv_s", at),
             hv_v=self._column("hv_v", at),
             hv_a=self._column("hv_a", at),
-            valid=steps[None, :] < length[:, None],
+            valid=(steps[:, None] < length[None, :]).T,
         )
 
     @staticmethod
@@ -774,6 +776,31 @@ def _input_order(table: pl.DataFrame) -> pl.DataFrame:
     )
 
 
+def _batches(length: np.ndarray, chunk: int, workers: int, max_cells: int) -> list[tuple[int, int]]:
+    """Consecutive ranges of episodes sorted by logged ``length`` (ascending) to run as one
+    batch each: the fewest, in a multiple of ``workers``, that hold about equal shares of
+    the logged steps with none over ``chunk`` episodes or ``max_cells`` padded steps. (A
+    batch costs a fixed overhead per step of its longest episode, so fewer are faster;
+    compaction keeps each one's cost near the sum of its episodes' steps.)"""
+    n = int(length.size)
+    if n == 0:
+        return []
+    w = max(workers, 1)
+    work = np.cumsum(length)
+    parts = -(-max(-(-n // max(chunk, 1)), 1) // w) * w
+    while True:
+        cuts = np.searchsorted(work, work[-1] * np.arange(1, parts) / parts, side="right")
+        bounds = sorted({0, n, *(int(c) for c in cuts if 0 < c < n)})
+        ranges = list(itertools.pairwise(bounds))
+        if all(
+            b - a <= chunk and (b - a) * (int(length[b - 1]) + 1) <= max_cells for a, b in ranges
+        ):
+            return ranges
+        if len(ranges) >= n:  # one episode per batch: nothing smaller exists
+            return ranges
+        parts += w
+
+
 def replay(
     store_dir: Path,
     *,
@@ -782,15 +809,21 @@ def replay(
     params: Params | None = None,
     shard: tuple[int, int] = (0, 1),
     workers: int = 1,
-    chunk: int = 2000,
+    chunk: int = 8000,
     samples: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
+    max_cells: int = 12_000_000,
 ) -> ReplaySummary:
     """Replay every effective episode of the store (this shard) and store the results in
     the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed).
 
     Rollouts are outcomes only (no per-step arrays) unless ``samples``: then the per-step
-    arrays of every replay go into ``replay_samples`` too."""
+    arrays of every replay go into ``replay_samples`` too.
+
+    Episodes run in batches (:func:`_batches`) of at most ``chunk`` episodes and
+    ``max_cells`` padded episode-steps (12 M: about 600 MB of logged inputs; a quarter of
+    that with ``samples``, whose records hold more per step), at least one per worker.
+    The batching changes no result (tested)."""
     params = params or Params()
     for a in algorithms:
         if a not in ALGORITHMS:
@@ -807,16 +840,17 @@ def replay(
     # logged length (a stable sort), each padded to its own longest; the rows are put back
     # in episode order below.
     order = np.argsort(inp.length, kind="stable")
+    cells = max_cells // 4 if samples else max_cells
     jobs = [
         (
-            inp.take(order[a : a + chunk]),
+            inp.take(order[a:b]),
             tuple(algorithms),
             tuple(hv_modes),
             params,
             samples,
-            order[a : a + chunk],
+            order[a:b],
         )
-        for a in range(0, inp.n, chunk)
+        for a, b in _batches(inp.length[order], chunk, workers, cells)
     ]
     results: list[tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]] = []
     if workers > 1 and len(jobs) > 1:
