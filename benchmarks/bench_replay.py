@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import inspect
 import json
 import os
 import platform
@@ -169,7 +170,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--one", type=int, default=50, help="episodes replayed one at a time")
     ap.add_argument("--repeat", type=int, default=3, help="best of N for load_episodes")
-    ap.add_argument("--chunk", type=int, default=2000, help="replay's chunk (episodes)")
+    default_chunk = inspect.signature(R.replay).parameters["chunk"].default
+    ap.add_argument(
+        "--chunk", type=int, default=default_chunk, help="replay's chunk (most episodes a batch)"
+    )
     ap.add_argument("--workers", default="1,2", help="comma-separated worker processes")
     ap.add_argument("--per-call", action="store_true", help="also one replay() per pair")
     ap.add_argument("--algorithms", default=",".join(R.ALGORITHMS))

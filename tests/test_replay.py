@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import scpipeline.replay as replay_module
 from scpipeline import tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
@@ -78,7 +79,10 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir
     np.testing.assert_allclose(joined["tta_s"], joined["tta_s_log"], rtol=1e-9, atol=1e-9)
 
 
-def test_shards_and_workers_give_the_same_rows(store_dir: Path, tmp_path: Path) -> None:
+def test_shards_and_workers_give_the_same_rows(
+    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(replay_module, "POOL_MIN_EPISODES", 0)  # workers even for 18
     whole = _copy(store_dir, tmp_path / "a")
     replay(whole, chunk=5)
     ref = Store(whole).read("replays").drop("version").sort(KEY)

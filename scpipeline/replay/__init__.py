@@ -160,6 +160,25 @@ class LoggedEpisodes:
             valid=(steps[:, None] < length[None, :]).T,
         )
 
+    def _steps(self) -> np.ndarray:
+        """Positions in ``flat`` of every step of every episode, in episode order."""
+        total = int(self.length.sum())
+        return np.repeat(self.start - (np.cumsum(self.length) - self.length), self.length) + (
+            np.arange(total)
+        )
+
+    def subset(self, idx: np.ndarray) -> LoggedEpisodes:
+        """Episodes ``idx`` with flat columns of their own steps only (to send to another
+        process: no padding, nothing of the other episodes)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        sub = LoggedEpisodes(
+            self.meta.take(idx), self.flat, self.start[idx], self.length[idx], self.entry
+        )
+        at = sub._steps()
+        length = sub.length
+        flat = {name: sub._column(name, at) for name in TRAJECTORY}
+        return LoggedEpisodes(sub.meta, flat, np.cumsum(length) - length, length)
+
     @staticmethod
     def of(inp: ReplayInputs) -> LoggedEpisodes:
         """The ragged form of padded inputs (each row's valid steps come first)."""
@@ -179,13 +198,7 @@ class LoggedEpisodes:
         if not parts:
             return LoggedEpisodes.of(_empty())
         length = np.concatenate([p.length for p in parts])
-
-        def steps(p: LoggedEpisodes) -> np.ndarray:  # each part's own rows, in order
-            return np.repeat(p.start - (np.cumsum(p.length) - p.length), p.length) + np.arange(
-                int(p.length.sum())
-            )
-
-        at = [steps(p) for p in parts]
+        at = [p._steps() for p in parts]
         flat = {
             name: np.concatenate([p._column(name, a) for p, a in zip(parts, at, strict=True)])
             for name in TRAJECTORY
@@ -726,12 +739,18 @@ def _sample_rows(
 
 
 def _replay_chunk(
-    args: tuple[ReplayInputs, Sequence[str], Sequence[str], Params, bool, np.ndarray],
+    args: tuple[
+        ReplayInputs | LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, np.ndarray
+    ],
 ) -> tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]:
     """``(replays rows, replay_samples rows or None, seconds per "algorithm/mode")`` of one
-    chunk of episodes, with a ``_pos`` column: each row's position in the whole inputs
-    (``positions``)."""
-    inp, algorithms, hv_modes, params, samples, positions = args
+    chunk of episodes (padded here if ragged), with a ``_pos`` column: each row's position
+    in the whole inputs (``positions``)."""
+    episodes, algorithms, hv_modes, params, samples, positions = args
+    if isinstance(episodes, LoggedEpisodes):
+        inp = episodes.take(np.arange(episodes.n))
+    else:
+        inp = episodes
     phash = paramfile.params_hash(params)
     frames = []
     sample_frames = []
@@ -774,6 +793,14 @@ def _input_order(table: pl.DataFrame) -> pl.DataFrame:
         .sort(["_alg", "_mode", "_pos"], maintain_order=True)
         .drop(["_pos", "_alg", "_mode"])
     )
+
+
+#: Effective episodes (per shard) from which ``replay(workers=N > 1)`` uses worker processes.
+POOL_MIN_EPISODES = 1000
+
+
+def _warm() -> None:
+    """A no-op run in each worker as the pool starts: importing this module is the work."""
 
 
 def _batches(length: np.ndarray, chunk: int, workers: int, max_cells: int) -> list[tuple[int, int]]:
@@ -835,35 +862,43 @@ def replay(
     if not (n >= 1 and 0 <= i < n):
         raise ValueError(f"shard {i}/{n} is not valid (need 0 <= I < N)")
     store = Store(store_dir)
-    inp = load_episodes(store, params, shard)
-    # A batch runs until its longest episode is done, so chunks hold episodes of similar
-    # logged length (a stable sort), each padded to its own longest; the rows are put back
-    # in episode order below.
-    order = np.argsort(inp.length, kind="stable")
-    cells = max_cells // 4 if samples else max_cells
-    jobs = [
-        (
-            inp.take(order[a:b]),
-            tuple(algorithms),
-            tuple(hv_modes),
-            params,
-            samples,
-            order[a:b],
-        )
-        for a, b in _batches(inp.length[order], chunk, workers, cells)
-    ]
+    # Worker processes pay off on large stores only (a spawned worker takes a second or
+    # two to start); they start while this process reads the logs.
+    eps = store.read("episodes")
+    failed = int(eps["failed"].fill_null(False).sum()) if "failed" in eps.columns else 0
+    effective = eps.height - failed
+    pool = process_pool(workers) if workers > 1 and effective >= POOL_MIN_EPISODES * n else None
     results: list[tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]] = []
-    if workers > 1 and len(jobs) > 1:
-        with process_pool(workers) as pool:
-            for k, res in enumerate(pool.map(_replay_chunk, jobs), start=1):
-                results.append(res)
-                if progress:
-                    progress("replay", k, len(jobs))
-    else:
-        for k, job in enumerate(jobs, start=1):
-            results.append(_replay_chunk(job))
+    try:
+        for _ in range(workers if pool is not None else 0):
+            pool.submit(_warm)  # type: ignore[union-attr]
+        inp = load_episodes(store, params, shard)
+        # A batch runs until its longest episode is done, so batches hold episodes of
+        # similar logged length (a stable sort), each padded to its own longest; the rows
+        # are put back in episode order below.
+        order = np.argsort(inp.length, kind="stable")
+        cells = max_cells // 4 if samples else max_cells
+        ranges = _batches(inp.length[order], chunk, workers if pool else 1, cells)
+        # Workers get their episodes ragged (padded there); here a batch is padded when run.
+        jobs = (
+            (
+                inp.subset(order[a:b]) if pool is not None else inp.take(order[a:b]),
+                tuple(algorithms),
+                tuple(hv_modes),
+                params,
+                samples,
+                order[a:b],
+            )
+            for a, b in ranges
+        )
+        done = pool.map(_replay_chunk, jobs) if pool is not None else map(_replay_chunk, jobs)
+        for k, res in enumerate(done, start=1):
+            results.append(res)
             if progress:
-                progress("replay", k, len(jobs))
+                progress("replay", k, len(ranges))
+    finally:
+        if pool is not None:
+            pool.shutdown()
     phash = paramfile.params_hash(params)
     frames = [t for t, _, _ in results]
     seconds = {f"{a}/{m}": 0.0 for a in algorithms for m in hv_modes}
