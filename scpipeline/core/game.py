@@ -253,8 +253,6 @@ def utilities(
     return u_av, u_hv, u_s_all
 
 
-Cells = dict[tuple[int, int], np.ndarray]
-
 #: (m, n) -> 1 where the strategies differ (the tacit-cooperation term of U_AV), else 0.
 _TACIT = np.array([[0.0, 1.0], [1.0, 0.0]])[:, :, None]
 
@@ -266,10 +264,14 @@ def _utility_cells(
     visibility: VisibilityFn | None,
     f_now: np.ndarray | None = None,
     full: bool = True,
-) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, tuple[Cells, Cells, Cells]]:
-    """:func:`utilities`, plus the cells of ``(U_AV, U_HV, u_s)`` as contiguous (B,) arrays
-    (for :func:`_solve_cells`). ``full=False``: the cells only (the (B, 2, 2) arrays are
-    None).
+) -> tuple[
+    np.ndarray | None,
+    np.ndarray | None,
+    np.ndarray | None,
+    tuple[np.ndarray, np.ndarray, np.ndarray],
+]:
+    """:func:`utilities`, plus ``(U_AV, U_HV, u_s)`` as (2, 2, B) arrays ``[m, n]`` (for
+    :func:`_solve_cells`). ``full=False``: those only (the (B, 2, 2) matrices are None).
 
     All four profiles are computed at once on (2, 2, B) arrays indexed ``[m, n]``
     (broadcasting the AV's per-``m`` and the HV's per-``n`` quantities, the batch as the
@@ -331,15 +333,13 @@ def _utility_cells(
         # Table 1 as printed repeats (U_11) in the cell (AV Yield, HV Not Yield).
         ua[YIELD, NOT_YIELD] = ua[YIELD, YIELD]
         uh[YIELD, NOT_YIELD] = uh[YIELD, YIELD]
-    profiles = [(m, n) for m in (YIELD, NOT_YIELD) for n in (YIELD, NOT_YIELD)]
-    cells_av, cells_hv, cells_s = ({mn: x[mn] for mn in profiles} for x in (ua, uh, u_s))
     if not full:
-        return None, None, None, (cells_av, cells_hv, cells_s)
+        return None, None, None, (ua, uh, u_s)
 
     def matrix(x: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(x.transpose(2, 0, 1))  # (B, 2, 2) [:, m, n]
 
-    return matrix(ua), matrix(uh), matrix(u_s), (cells_av, cells_hv, cells_s)
+    return matrix(ua), matrix(uh), matrix(u_s), (ua, uh, u_s)
 
 
 def solve(
@@ -353,37 +353,30 @@ def solve(
     the command is the one it plays with probability >= 0.5.
     Returns ``(av_yields, hv_yields, n_pure)``, each (B,).
     """
-    cells = [(m, n) for m in (YIELD, NOT_YIELD) for n in (YIELD, NOT_YIELD)]
-    return _solve_cells(
-        {c: u_av[:, c[0], c[1]] for c in cells},
-        {c: u_hv[:, c[0], c[1]] for c in cells},
-        mixed_threshold,
-    )
+    return _solve_cells(u_av.transpose(1, 2, 0), u_hv.transpose(1, 2, 0), mixed_threshold)
 
 
 def _solve_cells(
-    u_av: Cells, u_hv: Cells, mixed_threshold: float
+    u_av: np.ndarray, u_hv: np.ndarray, mixed_threshold: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`solve` on the four cells ``(m, n) -> (B,)`` of each player's utility."""
-    b = u_av[YIELD, YIELD].shape[0]
-    best_found = np.zeros(b, dtype=bool)
-    best_ua = np.full(b, -np.inf)
-    best_uh = np.full(b, -np.inf)
-    best_m = np.zeros(b, dtype=np.intp)
-    best_n = np.zeros(b, dtype=np.intp)
-    n_pure = np.zeros(b, dtype=np.intp)
-    # AV Yield cells first, so exact ties keep AV Yield.
-    for m, n in ((YIELD, YIELD), (YIELD, NOT_YIELD), (NOT_YIELD, YIELD), (NOT_YIELD, NOT_YIELD)):
-        ua = u_av[m, n]
-        uh = u_hv[m, n]
-        is_ne = (ua >= u_av[1 - m, n]) & (uh >= u_hv[m, 1 - n])
-        n_pure += is_ne
-        better = is_ne & (~best_found | (ua > best_ua) | ((ua == best_ua) & (uh > best_uh)))
-        best_ua = np.where(better, ua, best_ua)
-        best_uh = np.where(better, uh, best_uh)
-        best_m = np.where(better, m, best_m)
-        best_n = np.where(better, n, best_n)
-        best_found |= is_ne
+    """:func:`solve` on each player's utilities as (2, 2, B) arrays ``[m, n]``.
+
+    Among the pure equilibria: the largest ``U_AV``, then the largest ``U_HV``, then the
+    first in the order (Yield, Yield), (Yield, Not Yield), (Not Yield, Yield), (Not Yield,
+    Not Yield), i.e. AV Yield first (NOT_YIELD = 0, YIELD = 1: descending flat index)."""
+    b = u_av.shape[2]
+    # (m, n) is an equilibrium when neither player gains by deviating alone.
+    is_ne = (u_av >= u_av[::-1]) & (u_hv >= u_hv[:, ::-1])
+    n_pure = is_ne.sum(axis=(0, 1), dtype=np.intp)
+    best_found = is_ne.any(axis=(0, 1))
+    # Lexicographic (U_AV, U_HV) maximum over the equilibria (no NaN: an equilibrium's
+    # utilities compared >= with others), the first in the order above on exact ties.
+    best_ua = np.where(is_ne, u_av, -np.inf).max(axis=(0, 1))
+    top = is_ne & (u_av == best_ua)
+    best_uh = np.where(top, u_hv, -np.inf).max(axis=(0, 1))
+    top &= u_hv == best_uh
+    first = 3 - np.argmax(top.reshape(4, b)[::-1], axis=0)  # flat index m * 2 + n
+    best_m, best_n = first // 2, first % 2
     # Mixed equilibrium where no pure one exists.
     with np.errstate(divide="ignore", invalid="ignore"):
         den_p = u_hv[1, 1] - u_hv[0, 1] - u_hv[1, 0] + u_hv[0, 0]
@@ -423,7 +416,7 @@ def decide(
     ``go_gain (1 + u_go)/2``, and 0 once the AV is at ``v_max``. Once either vehicle has
     cleared the conflict area the AV does not yield.
     """
-    u_av, u_hv, _, (cells_av, cells_hv, cells_s) = _utility_cells(
+    u_av, u_hv, _, (cells_av, cells_hv, cells_s) = _utility_cells(  # cells: (2, 2, B)
         inp, game, use_visibility, visibility, f_now, full
     )
     av_y, hv_y, n_pure = _solve_cells(cells_av, cells_hv, game.mixed_yield_threshold)
