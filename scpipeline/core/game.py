@@ -61,27 +61,7 @@ def arrival_time(
     """
     dist = np.asarray(dist, dtype=float)
     v = np.asarray(v, dtype=float)
-    a = np.broadcast_to(np.asarray(a, dtype=float), np.broadcast(dist, v).shape)
-    # A tiny |a| gives an infinite time bound: the horizon caps it (no warning needed).
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t_bound = np.where(
-            a > 0, (v_max - v) / a, np.where(a < 0, v / np.where(a < 0, -a, 1.0), np.inf)
-        )
-        t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
-        d1 = v * t1 + 0.5 * a * t1 * t1
-        v1 = np.maximum(v + a * t1, 0.0)
-        # Arrival inside phase 1: the smallest root of v t + a t^2/2 = dist, in the form
-        # 2 dist / (v + sqrt(v^2 + 2 a dist)) that has no cancellation for small a.
-        disc = np.maximum(v * v + 2 * a * dist, 0.0)
-        den = v + np.sqrt(disc)
-        t_in = 2 * dist / np.where(den > 0, den, 1.0)
-        t_cruise = t1 + (dist - d1) / np.where(v1 > STOPPED, v1, 1.0)
-    in_phase1 = d1 >= dist
-    t = np.where(in_phase1, t_in, np.where(v1 > STOPPED, t_cruise, np.inf))
-    t = np.where(dist <= 0, 0.0, t)
-    t = np.where((dist > 0) & (v <= STOPPED) & (a <= 0), np.inf, t)
-    v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
-    v_arr = np.where(dist <= 0, v, v_arr)
+    t, v_arr, _, _ = _motions(dist, v, np.asarray(a, dtype=float), horizon, v_max)
     return t, v_arr
 
 
@@ -90,15 +70,62 @@ def predicted_travel(
 ) -> np.ndarray:
     """Distance covered in ``tau`` s under the motion of :func:`arrival_time`."""
     v = np.asarray(v, dtype=float)
-    a = np.broadcast_to(np.asarray(a, dtype=float), v.shape)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    a = np.asarray(a, dtype=float)
+    t1, v1 = _phase1(v, a, horizon, v_max)
+    return _travel(v, a, t1, v1, tau)
+
+
+def _phase1(
+    v: np.ndarray, a: np.ndarray, horizon: float, v_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """End time ``t1`` and speed ``v1`` of the constant-acceleration phase: the horizon, or
+    reaching ``v_max`` (a > 0) or a stop (a < 0), whichever comes first."""
+    pos, neg = a > 0, a < 0
+    # A tiny |a| gives an infinite time bound: the horizon caps it (no warning needed).
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t_bound = np.where(
-            a > 0, (v_max - v) / a, np.where(a < 0, v / np.where(a < 0, -a, 1.0), np.inf)
+            pos,
+            (v_max - v) / np.where(pos, a, 1.0),
+            np.where(neg, v / np.where(neg, -a, 1.0), np.inf),
         )
     t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
+    return t1, np.maximum(v + a * t1, 0.0)
+
+
+def _motions(
+    dist: np.ndarray, v: np.ndarray, a: np.ndarray, horizon: float, v_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`arrival_time` with the phase-1 end ``t1`` and speed ``v1`` (for
+    :func:`_travel`), for any broadcastable shapes. The game calls it once for both
+    vehicles under both of their accelerations: ``dist``, ``v``, ``v_max`` (2, 1, B) per
+    vehicle (AV, HV), ``a`` (2, 2, 1) per vehicle and strategy, giving (2, 2, B) with the
+    batch as the contiguous last axis (one call instead of four: per-call overhead
+    dominates the game on sub-batches of a few thousand)."""
+    t1, v1 = _phase1(v, a, horizon, v_max)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        d1 = v * t1 + 0.5 * a * t1 * t1
+        # Arrival inside phase 1: the smallest root of v t + a t^2/2 = dist, in the form
+        # 2 dist / (v + sqrt(v^2 + 2 a dist)) that has no cancellation for small a.
+        disc = np.maximum(v * v + 2 * a * dist, 0.0)
+        den = v + np.sqrt(disc)
+        t_in = 2 * dist / np.where(den > 0, den, 1.0)
+        moving = v1 > STOPPED
+        t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
+    t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
+    inside = dist <= 0
+    t = np.where(inside, 0.0, t)
+    t = np.where((dist > 0) & (v <= STOPPED) & (a <= 0), np.inf, t)
+    v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
+    v_arr = np.where(inside, v, v_arr)
+    return t, v_arr, t1, v1
+
+
+def _travel(
+    v: np.ndarray, a: np.ndarray, t1: np.ndarray, v1: np.ndarray, tau: np.ndarray
+) -> np.ndarray:
+    """:func:`predicted_travel` from the phase-1 end ``t1`` and speed ``v1``."""
     ta = np.minimum(tau, t1)
     d = v * ta + 0.5 * a * ta * ta
-    v1 = np.maximum(v + a * t1, 0.0)
     return d + v1 * np.maximum(tau - t1, 0.0)
 
 
@@ -193,51 +220,6 @@ class GameResult:
 def _remaining(dist: np.ndarray, conflict: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Distance the leader still has to cover to clear the area (c + l before entry)."""
     return np.maximum(conflict + length + np.minimum(dist, 0.0), 0.0)
-
-
-def _motions(
-    dist: np.ndarray, v: np.ndarray, a: np.ndarray, horizon: float, v_max: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`arrival_time` of both vehicles under both of their accelerations at once:
-    ``dist``, ``v``, ``v_max`` (2, 1, B) per vehicle (AV, HV), ``a`` (2, 2, 1) per vehicle
-    and strategy; returns ``(t, v_arr, t1, v1)`` (2, 2, B), with the phase-1 end ``t1`` and
-    speed ``v1`` that :func:`predicted_travel` recomputes from the same formulas.
-
-    Element by element the arithmetic of :func:`arrival_time` for that scalar ``a`` (the
-    same values); one call instead of four (per-call overhead dominates the game on
-    sub-batches of a few thousand), with the batch as the contiguous last axis."""
-    pos, neg = a > 0, a < 0
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t_bound = np.where(
-            pos,
-            (v_max - v) / np.where(pos, a, 1.0),
-            np.where(neg, v / np.where(neg, -a, 1.0), np.inf),
-        )
-        t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
-        d1 = v * t1 + 0.5 * a * t1 * t1
-        v1 = np.maximum(v + a * t1, 0.0)
-        disc = np.maximum(v * v + 2 * a * dist, 0.0)
-        den = v + np.sqrt(disc)
-        t_in = 2 * dist / np.where(den > 0, den, 1.0)
-        moving = v1 > STOPPED
-        t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
-    t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
-    inside = dist <= 0
-    t = np.where(inside, 0.0, t)
-    t = np.where((dist > 0) & (v <= STOPPED) & (a <= 0), np.inf, t)
-    v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
-    v_arr = np.where(inside, v, v_arr)
-    return t, v_arr, t1, v1
-
-
-def _travel(
-    v: np.ndarray, a: np.ndarray, t1: np.ndarray, v1: np.ndarray, tau: np.ndarray
-) -> np.ndarray:
-    """:func:`predicted_travel` reusing ``t1``/``v1`` of :func:`_motions` (same formulas,
-    same inputs, so the same values), broadcast against ``tau``."""
-    ta = np.minimum(tau, t1)
-    d = v * ta + 0.5 * a * ta * ta
-    return d + v1 * np.maximum(tau - t1, 0.0)
 
 
 def utilities(

@@ -179,10 +179,9 @@ def observe_rows(
     """``(F, in_blind_zone)`` at scattered points: arc lengths (N,) on episodes ``rows``.
 
     Element by element the arithmetic of ``rollout.visibility_now`` (the same bits)."""
-    uv = visibility.paper_truck_frame(c, av_s, hv_s, p.cab)
-    if uv is not None:
-        f, _, hidden = visibility.observe_truck_frame(uv[0], uv[1], p.cab, p.visibility)
-        return f, hidden
+    fast = visibility.observe_paper(c, av_s, hv_s, p.cab, p.visibility)
+    if fast is not None:
+        return fast[0], fast[2]
     ax, ay, ac, as_ = c.av_path.frame_at(av_s, rows)
     hx, hy, hc, hs = c.hv_path.frame_at(hv_s, rows)
     f, _, hidden = visibility.observe(

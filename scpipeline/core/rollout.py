@@ -287,9 +287,9 @@ def visibility_now(
     crossing: Crossing, av_s: np.ndarray, hv_s: np.ndarray, params: Params
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(F, theta, in_blind_zone)`` for AV/HV arc lengths (B,) or (B, T)."""
-    uv = visibility.paper_truck_frame(crossing, av_s, hv_s, params.cab)
-    if uv is not None:
-        return visibility.observe_truck_frame(uv[0], uv[1], params.cab, params.visibility)
+    fast = visibility.observe_paper(crossing, av_s, hv_s, params.cab, params.visibility)
+    if fast is not None:
+        return fast
     ax, ay, ac, as_ = crossing.av_path.frame(av_s, broadcast=False)
     hx, hy, hc, hs = crossing.hv_path.frame(hv_s, broadcast=False)
     al = crossing.av_length if av_s.ndim == 1 else crossing.av_length[:, None]
@@ -527,7 +527,7 @@ def rollout(
     compacting = compact and rec is None and not record_decisions
     rows: np.ndarray | None = None
     n_total = n
-    dropped: list[tuple[np.ndarray, dict[str, np.ndarray], Facts | None]] = []
+    dropped: list[tuple[np.ndarray, dict[str, np.ndarray], Facts]] = []
 
     def results(idx: np.ndarray | None) -> dict[str, np.ndarray]:
         """The per-episode results of the working episodes ``idx`` (None: all)."""
@@ -641,9 +641,9 @@ def rollout(
                 """F at these distances, (b,) or (K, b) for the b deciding episodes."""
                 sub = sub_crossing()
                 av_s, hv_s = sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist
-                uv = visibility.paper_truck_frame(sub, av_s, hv_s, params.cab)
-                if uv is not None:  # element-wise: any shape, the batch as the last axis
-                    return visibility.observe_truck_frame(*uv, params.cab, params.visibility)[0]
+                fast = visibility.observe_paper(sub, av_s, hv_s, params.cab, params.visibility)
+                if fast is not None:  # element-wise: any shape, the batch as the last axis
+                    return fast[0]
                 if av_dist.ndim == 2:  # visibility_now takes (b, K)
                     return visibility_now(sub, av_s.T, hv_s.T, params)[0].T
                 return visibility_now(sub, av_s, hv_s, params)[0]
@@ -846,7 +846,7 @@ def rollout(
         res = {
             key: np.concatenate([d[1][key] for d in dropped] + [x])[order] for key, x in res.items()
         }
-        facts = Facts.concat([d[2] for d in dropped if d[2] is not None] + [facts]).take(order)
+        facts = Facts.concat([d[2] for d in dropped] + [facts]).take(order)
         n = n_total
     k_switch, k_end, k_done, ended, exhausted = (
         res[key] for key in ("k_switch", "k_end", "k_done", "ended", "exhausted")

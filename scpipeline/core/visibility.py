@@ -20,6 +20,7 @@ __all__ = [
     "blind_zone",
     "in_blind_zone",
     "observe",
+    "observe_paper",
     "observe_truck_frame",
     "paper_truck_frame",
     "probability",
@@ -139,6 +140,20 @@ def paper_truck_frame(
         return None
     x_av, y_av, x_hv, y_hv = axes
     return x_av - (x_hv + hv_s), (y_av + av_s) - y_hv
+
+
+def observe_paper(
+    crossing: Crossing,
+    av_s: np.ndarray,
+    hv_s: np.ndarray,
+    cab: CabParams,
+    vis: VisibilityParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """:func:`observe` at AV/HV arc lengths of any (same) shape on the paper's layout
+    (:func:`paper_truck_frame`), element by element; None where that layout does not
+    apply (the caller then takes the general path)."""
+    uv = paper_truck_frame(crossing, av_s, hv_s, cab)
+    return None if uv is None else observe_truck_frame(uv[0], uv[1], cab, vis)
 
 
 def av_reference_point(

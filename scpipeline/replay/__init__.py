@@ -167,17 +167,25 @@ class LoggedEpisodes:
             np.arange(total)
         )
 
+    def select(self, idx: np.ndarray) -> LoggedEpisodes:
+        """Episodes ``idx``, sharing this one's flat columns (no copy of any step)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        return LoggedEpisodes(
+            self.meta.take(idx), self.flat, self.start[idx], self.length[idx], self.entry
+        )
+
     def subset(self, idx: np.ndarray) -> LoggedEpisodes:
         """Episodes ``idx`` with flat columns of their own steps only (to send to another
         process: no padding, nothing of the other episodes)."""
-        idx = np.asarray(idx, dtype=np.int64)
-        sub = LoggedEpisodes(
-            self.meta.take(idx), self.flat, self.start[idx], self.length[idx], self.entry
-        )
+        sub = self.select(idx)
         at = sub._steps()
         length = sub.length
         flat = {name: sub._column(name, at) for name in TRAJECTORY}
         return LoggedEpisodes(sub.meta, flat, np.cumsum(length) - length, length)
+
+    @staticmethod
+    def empty() -> LoggedEpisodes:
+        return LoggedEpisodes.of(_empty())
 
     @staticmethod
     def of(inp: ReplayInputs) -> LoggedEpisodes:
@@ -196,7 +204,7 @@ class LoggedEpisodes:
         if len(parts) == 1:
             return parts[0]
         if not parts:
-            return LoggedEpisodes.of(_empty())
+            return LoggedEpisodes.empty()
         length = np.concatenate([p.length for p in parts])
         at = [p._steps() for p in parts]
         flat = {
@@ -271,7 +279,7 @@ def load_episodes(
     real-data ones."""
     eps = store.read("episodes")
     if eps.height == 0:
-        return LoggedEpisodes.of(_empty())
+        return LoggedEpisodes.empty()
     eps = eps.sort("episode_id")
     if only is not None:
         eps = eps.filter(pl.col("episode_id").is_in(list(only)))
@@ -281,7 +289,7 @@ def load_episodes(
     eps = eps.with_row_index("_row").filter(pl.col("_row") % n == i).drop("_row")
     samples = store.read("samples", columns=SAMPLE_INPUTS)
     if eps.height == 0 or samples.height == 0:
-        return LoggedEpisodes.of(_empty())
+        return LoggedEpisodes.empty()
     real_ids: set[str] = set()
     cross = store.read("crossings")
     if cross.height:
@@ -312,9 +320,8 @@ def _runs_sorted(runs: pl.DataFrame, k: pl.Series) -> bool:
 
 def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> LoggedEpisodes:
     """The study's episodes (the paper's crossing), ragged."""
-    none = LoggedEpisodes.of(_empty())
     if eps.height == 0:
-        return none
+        return LoggedEpisodes.empty()
     crossing = geometry.paper_crossing(1, params.scenario)
     av_entry = float(crossing.av_entry_s[0])
     hv_entry = float(crossing.hv_entry_s[0])
@@ -347,7 +354,7 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
     keep = np.flatnonzero(where >= 0)
     keep = keep[n_on[where[keep]] > 0]
     if keep.size == 0:
-        return none
+        return LoggedEpisodes.empty()
     run = where[keep]  # increasing: episodes and runs are both sorted by episode_id
     length = n_on[run]
     # Each episode's samples from switch-on: one block of rows of the sample columns when
@@ -366,6 +373,7 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
         "hv_a": "hv_accel",
     }
     columns = {key: samples[name].to_numpy() for key, name in names.items()}
+    hv_speed = columns["hv_v"].astype(float, copy=False)  # all rows, for v_des below
     if contiguous:
         start = first
     else:
@@ -376,7 +384,6 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
         start = np.cumsum(length) - length
 
     # v_des: the mean logged truck speed before switch-on (one sum per episode).
-    hv_speed = samples["hv_speed"].to_numpy().astype(float, copy=False)
     nb = n_before[run]
     sums = np.add.reduceat(np.where(before, hv_speed, 0.0), starts)[run]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -739,18 +746,13 @@ def _sample_rows(
 
 
 def _replay_chunk(
-    args: tuple[
-        ReplayInputs | LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, np.ndarray
-    ],
+    args: tuple[LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, np.ndarray],
 ) -> tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]:
     """``(replays rows, replay_samples rows or None, seconds per "algorithm/mode")`` of one
-    chunk of episodes (padded here if ragged), with a ``_pos`` column: each row's position
-    in the whole inputs (``positions``)."""
+    batch of episodes (padded here), with a ``_pos`` column: each row's position in the
+    whole inputs (``positions``)."""
     episodes, algorithms, hv_modes, params, samples, positions = args
-    if isinstance(episodes, LoggedEpisodes):
-        inp = episodes.take(np.arange(episodes.n))
-    else:
-        inp = episodes
+    inp = episodes.take(np.arange(episodes.n))
     phash = paramfile.params_hash(params)
     frames = []
     sample_frames = []
@@ -879,10 +881,10 @@ def replay(
         order = np.argsort(inp.length, kind="stable")
         cells = max_cells // 4 if samples else max_cells
         ranges = _batches(inp.length[order], chunk, workers if pool else 1, cells)
-        # Workers get their episodes ragged (padded there); here a batch is padded when run.
+        # Each batch is padded when it runs; workers get their episodes' own steps.
         jobs = (
             (
-                inp.subset(order[a:b]) if pool is not None else inp.take(order[a:b]),
+                inp.subset(order[a:b]) if pool is not None else inp.select(order[a:b]),
                 tuple(algorithms),
                 tuple(hv_modes),
                 params,
