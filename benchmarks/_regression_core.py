@@ -74,6 +74,9 @@ def _store(out: dict[str, np.ndarray], prefix: str, r: R.Rollout, o: metrics.Out
             out[f"{prefix}/r/{f.name}"] = np.array("None")
         elif isinstance(v, float):
             out[f"{prefix}/r/{f.name}"] = np.array(v)
+        elif dataclasses.is_dataclass(v):  # the online reductions (Facts)
+            for g in dataclasses.fields(v):
+                out[f"{prefix}/r/{f.name}/{g.name}"] = np.asarray(getattr(v, g.name))
     for name, val in o.values.items():
         arr = np.asarray(val)
         out[f"{prefix}/m/{name}/value"] = arr.astype(str) if arr.dtype == object else arr
@@ -141,6 +144,32 @@ def run_all() -> dict[str, np.ndarray]:
         for hv in ("constant", "reactive"):
             r = R.rollout(c, s, algorithm=alg, hv_mode=hv, params=base, record_decisions=True)
             _store(out, f"curved/{alg}/{hv}", r, metrics.compute(r, c, base, lim))
+    # Outcomes only (record=False: online reductions, compaction, timeline order), on
+    # batches whose episodes finish at different steps, replays with a reference included.
+    c, s = scenario.paper_start(speeds, limits, base)
+    for alg in ("sc", "nosc", "rss"):
+        for hv in ("constant", "reactive"):
+            r = R.rollout(c, s, algorithm=alg, hv_mode=hv, params=base, record=False)
+            _store(out, f"outcomes/{alg}/{hv}", r, metrics.compute(r, c, base, limits))
+    c, s = scenario.paper_start(speeds[:80], limits[:80], base)
+    for alg in ("sc", "rss", "log"):
+        for hv in ("log", "reactive"):
+            r = R.rollout(
+                c,
+                s,
+                algorithm=alg,
+                hv_mode=hv,
+                params=base,
+                hv_log=log,
+                av_log=av_log if alg == "log" else None,
+                av_reference=av_log,
+                record=False,
+            )
+            _store(out, f"outcomes/log/{alg}/{hv}", r, metrics.compute(r, c, base, limits[:80]))
+    c, s, lim = _curved_case(60, base, 7)
+    for alg in ("sc", "rss"):
+        r = R.rollout(c, s, algorithm=alg, hv_mode="reactive", params=base, record=False)
+        _store(out, f"outcomes/curved/{alg}", r, metrics.compute(r, c, base, lim))
     # A batch of one.
     c, s = scenario.paper_start(np.array([37.0]), np.array([45.0]), base)
     for alg in ("sc", "nosc", "rss"):

@@ -190,13 +190,16 @@ def test_episode_noise_is_standard_normal_and_uniform() -> None:
 
 
 def test_compaction_changes_no_result() -> None:
-    """An outcomes-only rollout dropping finished episodes (here as soon as one is done)
-    gives every result of one that keeps them, including the deviation from a reference
-    and the episodes whose log runs out."""
+    """An outcomes-only rollout dropping finished episodes (here as soon as one is done),
+    with or without running them in timeline order, gives every result of one that keeps
+    them in the given order, including the deviation from a reference and the episodes
+    whose log runs out."""
     rng = np.random.default_rng(11)
     n = 60
     crossing = geometry.paper_crossing(n)
     start, lim = _mixed_start(crossing, rng, n)
+    order = ro.timeline_order(crossing, start)
+    assert order is not None  # not given in that order: the reordering has work to do
     ref = ro.rollout(crossing, start, algorithm="nosc", hv_mode="reactive", params=P_FAST)
     valid = ref.valid.copy()
     valid[: n // 4, 150:] = False
@@ -204,7 +207,7 @@ def test_compaction_changes_no_result() -> None:
     av_ref = ro.Trajectory(s=ref.av_s, v=ref.av_v, a=ref.av_a, valid=ref.valid)
     for alg, mode in (("sc", "reactive"), ("rss", "constant"), ("sc", "log"), ("rss", "log")):
         kw = {"hv_log": log, "av_reference": av_ref} if mode == "log" else {}
-        a, b = (
+        a, a_given, b = (
             ro.rollout(
                 crossing,
                 start,
@@ -213,18 +216,44 @@ def test_compaction_changes_no_result() -> None:
                 params=P_FAST,
                 record=False,
                 compact=c,
+                timeline=t,
                 **kw,  # type: ignore[arg-type]
             )
-            for c in (True, False)
+            for c, t in ((True, True), (True, False), (False, True))
         )
-        _assert_same_outcomes(
-            metrics.compute(a, crossing, P_FAST, lim), metrics.compute(b, crossing, P_FAST, lim)
-        )
-        for name in ("k_switch", "k_end", "k_done", "ended", "log_exhausted", "hv_t_aware"):
-            assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
-        if mode == "log":
-            assert a.av_deviation_m is not None and b.av_deviation_m is not None
-            np.testing.assert_array_equal(a.av_deviation_m, b.av_deviation_m)
-            assert a.log_exhausted.any()
+        for x in (a, a_given):
+            _assert_same_outcomes(
+                metrics.compute(x, crossing, P_FAST, lim),
+                metrics.compute(b, crossing, P_FAST, lim),
+            )
+            for name in ("k_switch", "k_end", "k_done", "ended", "log_exhausted", "hv_t_aware"):
+                assert np.array_equal(getattr(x, name), getattr(b, name), equal_nan=True), name
+            if mode == "log":
+                assert x.av_deviation_m is not None and b.av_deviation_m is not None
+                np.testing.assert_array_equal(x.av_deviation_m, b.av_deviation_m)
+                assert x.log_exhausted.any()
         # The batch really finishes at different steps (the compaction had work to do).
         assert len(np.unique(a.k_done)) > 5
+
+
+def test_timeline_order_sorts_by_first_arrival() -> None:
+    """The episodes in order of the first vehicle's constant-speed arrival at the area
+    (stable on ties; None when already in that order)."""
+    n = 6
+    crossing = geometry.paper_crossing(n)
+    hv_dist = np.array([80.0, 20.0, 50.0, 50.0, 10.0, 200.0])
+    start = ro.Start(
+        av_s=crossing.av_entry_s - 300.0,
+        av_v=np.array([10.0, 10.0, 10.0, 10.0, 10.0, 0.0]),  # a stopped AV never arrives
+        av_a=np.zeros(n),
+        hv_s=crossing.hv_entry_s - hv_dist,
+        hv_v=np.full(n, 10.0),
+        hv_a=np.zeros(n),
+        speed_limit_kmh=np.full(n, 50.0),
+        switched_on=np.zeros(n, dtype=bool),
+    )
+    order = ro.timeline_order(crossing, start)
+    assert order is not None
+    np.testing.assert_array_equal(order, [4, 1, 2, 3, 0, 5])
+    sorted_start = ro.Start(**{f: getattr(start, f)[order] for f in ro.Start.__dataclass_fields__})
+    assert ro.timeline_order(crossing.take(order), sorted_start) is None

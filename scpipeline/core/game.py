@@ -346,7 +346,6 @@ def _solve_cells(
     Among the pure equilibria: the largest ``U_AV``, then the largest ``U_HV``, then the
     first in the order (Yield, Yield), (Yield, Not Yield), (Not Yield, Yield), (Not Yield,
     Not Yield), i.e. AV Yield first (NOT_YIELD = 0, YIELD = 1: descending flat index)."""
-    b = u_av.shape[2]
     # (m, n) is an equilibrium when neither player gains by deviating alone.
     is_ne = (u_av >= u_av[::-1]) & (u_hv >= u_hv[:, ::-1])
     n_pure = is_ne.sum(axis=(0, 1), dtype=np.intp)
@@ -357,8 +356,10 @@ def _solve_cells(
     top = is_ne & (u_av == best_ua)
     best_uh = np.where(top, u_hv, -np.inf).max(axis=(0, 1))
     top &= u_hv == best_uh
-    first = 3 - np.argmax(top.reshape(4, b)[::-1], axis=0)  # flat index m * 2 + n
-    best_m, best_n = first // 2, first % 2
+    # The first true cell in that order (where there is an equilibrium, some cell of top
+    # is true: an equilibrium's utilities are not NaN).
+    m_yield = top[YIELD, YIELD] | top[YIELD, NOT_YIELD]
+    n_yield = np.where(m_yield, top[YIELD, YIELD], top[NOT_YIELD, YIELD])
     # Mixed equilibrium where no pure one exists.
     with np.errstate(divide="ignore", invalid="ignore"):
         den_p = u_hv[1, 1] - u_hv[0, 1] - u_hv[1, 0] + u_hv[0, 0]
@@ -367,8 +368,8 @@ def _solve_cells(
         q_yield = (u_av[0, 0] - u_av[1, 0]) / den_q
     p_yield = np.where(np.isfinite(p_yield), p_yield, 0.5)
     q_yield = np.where(np.isfinite(q_yield), q_yield, 0.5)
-    av_y = np.where(best_found, best_m == YIELD, p_yield >= mixed_threshold)
-    hv_y = np.where(best_found, best_n == YIELD, q_yield >= 0.5)
+    av_y = np.where(best_found, m_yield, p_yield >= mixed_threshold)
+    hv_y = np.where(best_found, n_yield, q_yield >= 0.5)
     return av_y, hv_y, n_pure
 
 

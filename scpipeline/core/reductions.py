@@ -417,12 +417,14 @@ class Online:
         else:
             on = switched_at == j
             if on.any():
+                o = np.flatnonzero(on)
                 for store, x in zip(self.init, (hv_v, av_s, av_v), strict=True):
-                    store[on] = x[on]
+                    store[o] = x[o]
         at_end = ended_at == j
         if j > 0 and at_end.any():
+            e = np.flatnonzero(at_end)
             for store, x in zip(self.end, (av_s, av_v, hv_s, hv_v), strict=True):
-                store[at_end] = x[at_end]
+                store[e] = x[e]
         until = valid & ((ended_at < 0) | at_end)
         inter = until & (switched_at >= 0)
 
@@ -467,7 +469,7 @@ class Online:
                 self.hidden_steps += hidden
                 self.f_min = np.minimum(self.f_min, f)
                 self.f_sum = self.f_sum + f
-            elif inter.mean() >= SUBSET_SHARE:
+            elif np.count_nonzero(inter) >= SUBSET_SHARE * inter.size:
                 f, hidden = visibility_fn(None)
                 self.hidden_steps += inter & hidden
                 self.f_min = np.minimum(self.f_min, np.where(inter, f, np.inf))

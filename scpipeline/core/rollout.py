@@ -299,6 +299,22 @@ def visibility_now(
     )
 
 
+def timeline_order(crossing: Crossing, start: Start) -> np.ndarray | None:
+    """The episodes sorted by the time either vehicle would reach the conflict area at its
+    start speed (stable; None if they already are in that order)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_av = np.where(start.av_v > 0, crossing.av_distance(start.av_s) / start.av_v, np.inf)
+        t_hv = np.where(start.hv_v > 0, crossing.hv_distance(start.hv_s) / start.hv_v, np.inf)
+    key = np.nan_to_num(np.minimum(t_av, t_hv), nan=np.inf)
+    if key.size < 2 or bool(np.all(key[1:] >= key[:-1])):
+        return None
+    return np.argsort(key, kind="stable")
+
+
+def _take_start(start: Start, idx: np.ndarray) -> Start:
+    return Start(**{f.name: np.asarray(getattr(start, f.name))[idx] for f in fields(Start)})
+
+
 def _deviation(
     dev: np.ndarray,
     ref: Trajectory | None,
@@ -432,6 +448,7 @@ def rollout(
     record: bool = True,
     av_reference: Trajectory | None = None,
     compact: bool = True,
+    timeline: bool = True,
 ) -> Rollout:
     """Run all episodes of the batch until each is done (or ``max_steps``).
 
@@ -452,6 +469,12 @@ def rollout(
     once they are :data:`COMPACT_SHARE` of them, so that a batch of episodes of different
     lengths costs the sum of their steps rather than its longest times its size. Each
     episode's arithmetic is unchanged, so are its results (tested).
+
+    ``timeline`` (outcomes only, with ``compact``): run the episodes sorted by when their
+    interaction should end (:func:`timeline_order`), so that the per-episode masks of a step
+    (switched on, ended, done, ...) are long runs rather than scattered: numpy's masked
+    selections are several times slower on scattered masks. The results are per episode
+    and in the given order, as without it.
     """
     if hv_mode not in HV_MODES:
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
@@ -476,6 +499,18 @@ def rollout(
     perception_every = max(1, round(params.driver.perception_period_s / dt))
     lag_steps = round(params.driver.perceived_lag_s / dt)
     post_steps = round(sc.post_end_s / dt)
+
+    # Outcomes-only rollouts drop finished episodes (``compact``) and run in timeline order
+    # (``timeline``): ``rows`` is the original index of each working episode (None: all, in
+    # the given order), and the results go back to the given order at the end.
+    compacting = compact and not record and not record_decisions
+    rows: np.ndarray | None = None
+    if compacting and timeline:
+        rows = timeline_order(crossing, start)
+        if rows is not None:
+            crossing, start = crossing.take(rows), _take_start(start, rows)
+            traits = traits.take(rows) if traits is not None else None
+            seeds = (np.arange(n) if seeds is None else np.asarray(seeds))[rows]
 
     av_vmax = kmh(start.speed_limit_kmh) * np.ones(n)
     hv_vmax = kmh(start.speed_limit_kmh + sc.hv_vmax_margin_kmh) * np.ones(n)
@@ -522,10 +557,7 @@ def rollout(
     av_conflict = crossing.av_conflict_length
     hv_conflict = crossing.hv_conflict_length
 
-    # Compaction state: the original index of each working episode (None: all, in order)
-    # and the results of the episodes already dropped.
-    compacting = compact and rec is None and not record_decisions
-    rows: np.ndarray | None = None
+    # Compaction state: the results of the episodes already dropped.
     n_total = n
     dropped: list[tuple[np.ndarray, dict[str, np.ndarray], Facts]] = []
 
@@ -838,9 +870,9 @@ def rollout(
     k_done = np.where(k_done < 0, n_rec - 1, k_done)
     facts = online.result() if online is not None else None
     res = results(None)
-    if dropped:
+    if rows is not None:
         # Back to the original order: the dropped episodes, then the working ones.
-        assert rows is not None and facts is not None
+        assert facts is not None
         order = np.empty(n_total, dtype=np.int64)
         order[np.concatenate([d[0] for d in dropped] + [rows])] = np.arange(n_total)
         res = {

@@ -28,6 +28,9 @@ __all__ = [
 ]
 
 
+_RAD2DEG = 180.0 / np.pi
+
+
 def blind_zone(cab: CabParams | None = None) -> tuple[float, float, float]:
     """Eq. 1: blind-zone extents ``(L_left, L_right, L_front)`` in m.
 
@@ -116,7 +119,8 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
     cab = cab or CabParams()
     du = u + cab.l_e
     dv = v - (cab.w / 2 - cab.w_e)
-    theta = np.degrees(np.arctan2(-dv, du))
+    # x * (180 / pi) is how numpy computes np.degrees (the same bits, several times faster).
+    theta = np.arctan2(-dv, du) * _RAD2DEG
     # atan2(-0.0, negative) is -180; the bearing's range is (-180, 180].
     low = theta <= -180.0
     if low.any():
