@@ -6,7 +6,19 @@ import numpy as np
 
 from scpipeline.core.params import AEBParams, AVParams
 
-__all__ = ["aeb_command", "aeb_trigger", "av_step", "constant_speed_arrival", "integrate"]
+#: Below this speed a vehicle has no constant-speed arrival time, m/s (AEB and the
+#: minimum time advantage, which reuses the AEB's arrival times).
+STOPPED_SPEED = 1e-9
+
+__all__ = [
+    "STOPPED_SPEED",
+    "aeb_command",
+    "aeb_trigger",
+    "aeb_trigger_gap",
+    "av_step",
+    "constant_speed_arrival",
+    "integrate",
+]
 
 
 def av_step(
@@ -36,7 +48,7 @@ def integrate(
 def constant_speed_arrival(dist: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``L / v``: 0 once inside, ``inf`` when stopped short of the area."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(v > 1e-9, np.maximum(dist, 0.0) / v, np.inf)
+        t = np.where(v > STOPPED_SPEED, np.maximum(dist, 0.0) / v, np.inf)
     return np.where(dist <= 0, 0.0, t)
 
 
@@ -48,11 +60,24 @@ def aeb_trigger(
     aeb: AEBParams,
 ) -> np.ndarray:
     """AEB engages when ``min(t_AV, t_HV) <= horizon`` and ``|t_AV - t_HV| < threshold``."""
+    return aeb_trigger_gap(av_dist, av_speed, hv_dist, hv_speed, aeb)[0]
+
+
+def aeb_trigger_gap(
+    av_dist: np.ndarray,
+    av_speed: np.ndarray,
+    hv_dist: np.ndarray,
+    hv_speed: np.ndarray,
+    aeb: AEBParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`aeb_trigger` and the gap ``|t_AV - t_HV|`` of the constant-speed arrival
+    times it compares (nan where both are infinite)."""
     t_av = constant_speed_arrival(av_dist, av_speed)
     t_hv = constant_speed_arrival(hv_dist, hv_speed)
     with np.errstate(invalid="ignore"):
-        close = np.abs(t_av - t_hv) < aeb.tta_threshold_s
-    return (np.minimum(t_av, t_hv) <= aeb.horizon_s) & close
+        gap = np.abs(t_av - t_hv)
+        close = gap < aeb.tta_threshold_s
+    return (np.minimum(t_av, t_hv) <= aeb.horizon_s) & close, gap
 
 
 def aeb_command(av_speed: np.ndarray, aeb: AEBParams) -> np.ndarray:

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from scpipeline.core import geometry, visibility
+from scpipeline.core import dynamics, geometry, visibility
 from scpipeline.core.codes import DEC_GO, DEC_YIELD
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
@@ -39,8 +39,9 @@ __all__ = ["Facts", "Online", "from_records"]
 #: Slack of the collision pre-test: footprints can only touch while each front bumper is
 #: within its conflict range widened by this, m (covers the sampling of the area).
 COLLISION_SLACK_M = 1.0
-#: Below this speed a vehicle has no constant-speed arrival time (min time advantage), m/s.
-TA_STOPPED = 1e-9
+#: Below this speed a vehicle has no constant-speed arrival time (min time advantage), m/s:
+#: the AEB's, whose arrival times the rollout passes on (``Online.update``).
+TA_STOPPED = dynamics.STOPPED_SPEED
 #: Elements per chunk of the scattered geometry in :func:`from_records`.
 _CHUNK = 16384
 
@@ -398,6 +399,7 @@ class Online:
         switched_at: np.ndarray,
         ended_at: np.ndarray,
         visibility_fn: Callable[[np.ndarray | None], tuple[np.ndarray, np.ndarray]],
+        arrival_gap: np.ndarray | None = None,
     ) -> None:
         """Step ``j`` (the number of earlier updates).
 
@@ -406,7 +408,9 @@ class Online:
         ``j`` belongs to the episode; ``switched_at``/``ended_at``: the step at which the
         decider switched on / the interaction ended, -1 if not (yet); ``visibility_fn``:
         ``(F, in_blind_zone)`` of step ``j`` for the episodes ``rows`` (None: all of them),
-        called only if needed.
+        called only if needed; ``arrival_gap``: ``|t_AV - t_HV|`` of the AEB's constant-speed
+        arrival times at step ``j`` if the caller has it (:func:`dynamics.aeb_trigger_gap`:
+        where both distances are positive, the time advantage's own arithmetic).
         """
         j, dt = self.j, self.dt
         av_s, av_v, av_a = state["av_s"], state["av_v"], state["av_a"]
@@ -458,7 +462,10 @@ class Online:
             self.collision[b[over]] = True
 
         if inter.any():
-            ta, use = _time_advantage(av_dist, av_v, hv_dist, hv_v)
+            if arrival_gap is None:
+                ta, use = _time_advantage(av_dist, av_v, hv_dist, hv_v)
+            else:
+                ta, use = arrival_gap, (av_dist > 0) & (hv_dist > 0) & np.isfinite(arrival_gap)
             use &= inter
             self.min_ta = np.minimum(self.min_ta, np.where(use, ta, np.inf))
             self.min_ta_any |= use

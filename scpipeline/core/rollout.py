@@ -628,7 +628,8 @@ def rollout(
         switched = switched | newly_on
         k_switch = np.where(newly_on, k, k_switch)
         active = live & switched & ~ended
-        aeb_on = aeb_on | (active & dynamics.aeb_trigger(av_dist, av_v, hv_dist, hv_v, params.aeb))
+        trigger, arrival_gap = dynamics.aeb_trigger_gap(av_dist, av_v, hv_dist, hv_v, params.aeb)
+        aeb_on = aeb_on | (active & trigger)
         aeb_on &= ~ended  # AEB overrides the decider until the interaction ends
 
         dec_now = live & switched & ((k - k_switch) % every_i == 0)
@@ -755,6 +756,7 @@ def rollout(
                     k_switch,
                     k_end,
                     _vis_fn(crossing, av_s, hv_s, params, vis_now),
+                    arrival_gap,
                 )
             if av_dev is not None:
                 av_dev = _deviation(av_dev, av_reference, k, av_s, valid_k, rows)
@@ -824,14 +826,22 @@ def rollout(
             av_s, av_v, av_a = n_av_s, n_av_v, n_av_a
             hv_s, hv_v, hv_a = n_hv_s, n_hv_v, n_hv_a
         else:
-            av_hist[(k + 1) % (lag_steps + 1)] = np.where(live, n_av_a, av_a)
-            # Done episodes are frozen.
-            av_s = np.where(live, n_av_s, av_s)
-            av_v = np.where(live, n_av_v, av_v)
-            av_a = np.where(live, n_av_a, av_a)
-            hv_s = np.where(live, n_hv_s, hv_s)
-            hv_v = np.where(live, n_hv_v, hv_v)
-            hv_a = np.where(live, n_hv_a, hv_a)
+            # Done episodes are frozen: their old values go back into the new arrays (each
+            # made afresh this step, or the old array itself for the constant-speed truck's
+            # speed), as np.where(live, new, old) would give, at the few done episodes.
+            frozen = np.flatnonzero(~live)
+            for new, old in (
+                (n_av_s, av_s),
+                (n_av_v, av_v),
+                (n_av_a, av_a),
+                (n_hv_s, hv_s),
+                (n_hv_v, hv_v),
+                (n_hv_a, hv_a),
+            ):
+                new[frozen] = old[frozen]
+            av_hist[(k + 1) % (lag_steps + 1)] = n_av_a
+            av_s, av_v, av_a = n_av_s, n_av_v, n_av_a
+            hv_s, hv_v, hv_a = n_hv_s, n_hv_v, n_hv_a
 
         next_dist = crossing.av_distance(av_s), crossing.hv_distance(hv_s)
         reached = (next_dist[0] <= 0) | (next_dist[1] <= 0)
