@@ -255,5 +255,4 @@ def test_timeline_order_sorts_by_first_arrival() -> None:
     order = ro.timeline_order(crossing, start)
     assert order is not None
     np.testing.assert_array_equal(order, [4, 1, 2, 3, 0, 5])
-    sorted_start = ro.Start(**{f: getattr(start, f)[order] for f in ro.Start.__dataclass_fields__})
-    assert ro.timeline_order(crossing.take(order), sorted_start) is None
+    assert ro.timeline_order(crossing.take(order), start.take(order)) is None

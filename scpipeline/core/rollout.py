@@ -76,6 +76,10 @@ class Start:
     def n(self) -> int:
         return int(self.av_s.shape[0])
 
+    def take(self, idx: np.ndarray) -> Start:
+        """The start states of the episodes ``idx``."""
+        return Start(**{f.name: np.asarray(getattr(self, f.name))[idx] for f in fields(self)})
+
 
 @dataclass(frozen=True)
 class Trajectory:
@@ -311,10 +315,6 @@ def timeline_order(crossing: Crossing, start: Start) -> np.ndarray | None:
     return np.argsort(key, kind="stable")
 
 
-def _take_start(start: Start, idx: np.ndarray) -> Start:
-    return Start(**{f.name: np.asarray(getattr(start, f.name))[idx] for f in fields(Start)})
-
-
 def _deviation(
     dev: np.ndarray,
     ref: Trajectory | None,
@@ -508,7 +508,7 @@ def rollout(
     if compacting and timeline:
         rows = timeline_order(crossing, start)
         if rows is not None:
-            crossing, start = crossing.take(rows), _take_start(start, rows)
+            crossing, start = crossing.take(rows), start.take(rows)
             traits = traits.take(rows) if traits is not None else None
             seeds = (np.arange(n) if seeds is None else np.asarray(seeds))[rows]
 
