@@ -3,10 +3,14 @@
     python benchmarks/bench_core.py [--sizes 1,100,10000] [--horizon 10] [--repeat-one 20]
                                     [--workers 1,2] [--recorded]
 
-For each decider (sc, nosc, rss) and batch size, runs an outcomes-only rollout
+For each decider (sc, nosc, rss, log) and batch size, runs an outcomes-only rollout
 (``rollout(record=False)``, the path replays use) for ``horizon`` seconds and
 :func:`scpipeline.core.metrics.compute` on the paper's scenario, with seeded inputs (speeds
-uniform in 20-70 km/h, speed limit = speed). One table per HV mode (``constant``, then
+uniform in 20-70 km/h, speed limit = speed). The ``log`` decider follows a given AV
+trajectory: the recorded AV of an SC rollout of the same episodes against the same HV mode
+(recorded before the timing; a self-replay of SC). With worker processes its trajectory
+goes to the workers with each batch (pickled, about 12 MB per 1,000 episodes), and the
+figures include that. One table per HV mode (``constant``, then
 ``reactive``) and number of worker processes (:func:`scpipeline.parallel.outcomes`: the
 batch split into one block per worker, in a pool started once and warmed up).
 Batch 1 is run ``--repeat-one`` times in this process (one episode at a time, different
@@ -30,7 +34,7 @@ from scpipeline.core import metrics, scenario
 from scpipeline.core import params as P
 from scpipeline.core import rollout as R
 
-DECIDERS = ("sc", "nosc", "rss")
+DECIDERS = ("sc", "nosc", "rss", "log")
 
 
 def _inputs(n: int, seed: int) -> np.ndarray:
@@ -45,11 +49,20 @@ class Runner:
         self.pool = parallel.process_pool(workers) if workers > 1 else None
 
     def __call__(
-        self, alg: str, hv_mode: str, speeds: np.ndarray, p: P.Params, steps: int, one: bool
+        self,
+        alg: str,
+        hv_mode: str,
+        speeds: np.ndarray,
+        p: P.Params,
+        steps: int,
+        one: bool,
+        av_log: R.Trajectory | None = None,
     ) -> None:
         c, s = scenario.paper_start(speeds, speeds, p)
         if self.recorded:
-            r = R.rollout(c, s, algorithm=alg, hv_mode=hv_mode, params=p, max_steps=steps)
+            r = R.rollout(
+                c, s, algorithm=alg, hv_mode=hv_mode, params=p, max_steps=steps, av_log=av_log
+            )
             metrics.compute(r, c, p, s.speed_limit_kmh)
             return
         parallel.outcomes(
@@ -58,6 +71,7 @@ class Runner:
             algorithm=alg,
             hv_mode=hv_mode,
             params=p,
+            av_log=av_log,
             max_steps=steps,
             workers=1 if one else self.workers,
             pool=None if one else self.pool,
@@ -66,6 +80,21 @@ class Runner:
     def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown()
+
+
+def recorded_av(speeds: np.ndarray, hv_mode: str, p: P.Params, steps: int) -> R.Trajectory:
+    """The AV trajectory of a recorded SC rollout of these episodes, for the ``log`` decider
+    (column-major, as the rollout reads one column per step)."""
+    c, s = scenario.paper_start(speeds, speeds, p)
+    r = R.rollout(c, s, algorithm="sc", hv_mode=hv_mode, params=p, max_steps=steps)
+    f = np.asfortranarray
+    return R.Trajectory(s=f(r.av_s), v=f(r.av_v), a=f(r.av_a), valid=f(r.valid))
+
+
+def _rows(log: R.Trajectory | None, rows: slice) -> R.Trajectory | None:
+    if log is None:
+        return None
+    return R.Trajectory(log.s[rows], log.v[rows], log.a[rows], log.valid[rows])
 
 
 def measure(
@@ -80,20 +109,21 @@ def measure(
 ) -> tuple[float, float]:
     """``(rollouts/s wall, rollouts/s CPU)``; batch 1 over ``repeat_one`` episodes (in this
     process), larger batches best of a few runs after a warm-up (fewer for large batches)."""
+    speeds = _inputs(repeat_one if n == 1 else n, seed)
+    log = recorded_av(speeds, hv_mode, p, steps) if alg == "log" else None
     if n == 1:
-        speeds = _inputs(repeat_one, seed)
-        run(alg, hv_mode, speeds[:1], p, steps, True)  # warm-up
+        run(alg, hv_mode, speeds[:1], p, steps, True, _rows(log, slice(0, 1)))  # warm-up
         w0, c0 = time.perf_counter(), time.process_time()
-        for v in speeds:
-            run(alg, hv_mode, np.array([v]), p, steps, True)
+        for i, v in enumerate(speeds):
+            run(alg, hv_mode, np.array([v]), p, steps, True, _rows(log, slice(i, i + 1)))
         return repeat_one / (time.perf_counter() - w0), repeat_one / (time.process_time() - c0)
-    speeds = _inputs(n, seed)
     runs = 3 if n >= 5000 else 5
-    run(alg, hv_mode, speeds[: max(2, n // 10)], p, steps, False)  # warm-up (and the pool)
+    warm = slice(0, max(2, n // 10))
+    run(alg, hv_mode, speeds[warm], p, steps, False, _rows(log, warm))  # warm-up (and the pool)
     best_w = best_c = np.inf
     for _ in range(runs):
         w0, c0 = time.perf_counter(), time.process_time()
-        run(alg, hv_mode, speeds, p, steps, False)
+        run(alg, hv_mode, speeds, p, steps, False, log)
         best_w = min(best_w, time.perf_counter() - w0)
         best_c = min(best_c, time.process_time() - c0)
     return n / best_w, n / best_c

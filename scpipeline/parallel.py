@@ -66,6 +66,7 @@ def outcomes(
     hv_mode: str,
     params: Params,
     hv_log: rollout.Trajectory | None = None,
+    av_log: rollout.Trajectory | None = None,
     traits: driver.DriverTraits | None = None,
     seeds: np.ndarray | None = None,
     max_steps: int | None = None,
@@ -96,7 +97,8 @@ def outcomes(
     jobs = []
     for lo, hi in itertools.pairwise(edges):
         sl = slice(int(lo), int(hi))
-        part = {**kw, "hv_log": _rows(hv_log, sl), "traits": _rows(traits, sl)}
+        part = {**kw, "hv_log": _rows(hv_log, sl), "av_log": _rows(av_log, sl)}
+        part["traits"] = _rows(traits, sl)
         part["seeds"] = _rows(seeds, sl)
         jobs.append((_rows(crossing, sl), _rows(start, sl), part))
     if blocks == 1:

@@ -15,12 +15,25 @@ P = from_dict({"scenario": {"post_end_s": 1.0}})
 def test_outcomes_in_two_processes_equal_one_batch() -> None:
     speeds = np.random.default_rng(2).uniform(15.0, 80.0, 25)
     crossing, start = scenario.paper_start(speeds, 50.0, P)
+    # The log decider follows the recorded AV of an SC rollout (each episode its own row).
+    rec = ro.rollout(crossing, start, algorithm="sc", hv_mode="reactive", params=P)
+    av_log = ro.Trajectory(s=rec.av_s, v=rec.av_v, a=rec.av_a, valid=rec.valid)
     with parallel.process_pool(2) as pool:
-        for alg, mode in (("sc", "reactive"), ("rss", "constant")):
-            r = ro.rollout(crossing, start, algorithm=alg, hv_mode=mode, params=P, record=False)
+        for alg, mode in (("sc", "reactive"), ("rss", "constant"), ("log", "reactive")):
+            log = av_log if alg == "log" else None
+            r = ro.rollout(
+                crossing, start, algorithm=alg, hv_mode=mode, params=P, av_log=log, record=False
+            )
             ref = metrics.compute(r, crossing, P, start.speed_limit_kmh)
             got = parallel.outcomes(
-                crossing, start, algorithm=alg, hv_mode=mode, params=P, workers=3, pool=pool
+                crossing,
+                start,
+                algorithm=alg,
+                hv_mode=mode,
+                params=P,
+                av_log=log,
+                workers=3,
+                pool=pool,
             )
             for name, v in ref.values.items():
                 a, b = np.asarray(v), np.asarray(got.values[name])
