@@ -92,9 +92,7 @@ def recorded_av(speeds: np.ndarray, hv_mode: str, p: P.Params, steps: int) -> R.
 
 
 def _rows(log: R.Trajectory | None, rows: slice) -> R.Trajectory | None:
-    if log is None:
-        return None
-    return R.Trajectory(log.s[rows], log.v[rows], log.a[rows], log.valid[rows])
+    return None if log is None else log.take(rows)
 
 
 def measure(

@@ -370,3 +370,14 @@ def test_reactive_driver_never_notices_a_hidden_av() -> None:
     p = from_dict({"scenario": {"post_end_s": 1.0}, "visibility": {"xi": 1e-12}})
     r2, _, _ = _run([40.0], 50.0, "sc", "reactive", params=p, seeds=[3])
     assert np.isnan(r2.hv_t_aware[0])
+
+
+def test_trajectory_take_keeps_each_episodes_rows() -> None:
+    n_t = 4
+    s = np.arange(3 * n_t, dtype=float).reshape(3, n_t)
+    log = ro.Trajectory(s=s, v=s + 100.0, a=-s, valid=s % 2 == 0)
+    idx = np.array([2, 0])
+    got = log.take(idx)
+    for name in ("s", "v", "a", "valid"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(log, name)[idx])
+    assert log.take(slice(1, 2)).s.tolist() == [s[1].tolist()]

@@ -92,6 +92,10 @@ class Trajectory:
     a: np.ndarray
     valid: np.ndarray
 
+    def take(self, idx: np.ndarray | slice) -> Trajectory:
+        """The trajectories of the episodes ``idx`` (rows)."""
+        return Trajectory(**{f.name: getattr(self, f.name)[idx] for f in fields(self)})
+
 
 class Decider(Protocol):
     """An AV decision algorithm: ``init`` its memory, then ``select`` at decision steps."""
