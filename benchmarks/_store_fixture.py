@@ -9,11 +9,11 @@ logs) and their ``episodes``/``samples`` rows are written straight into a store,
   from {20, 45, 70} km/h), the algorithm drawn from sc/nosc/rss, a rollout with the reactive
   truck driver (mid-range traits, ``v_des`` = spawn speed, seed = episode number), outcomes
   by :func:`metrics.compute`;
-- ``episodes``: the identification columns of :data:`tables.EPISODE_KEYS` that exist
+- ``episodes``: the identification columns of the ``episodes`` table that exist
   without a recording (no session times), every outcome column (null where not valid, as
   ingest writes them) and the two path flags (False: the core keeps vehicles on their
   paths);
-- ``samples``: the columns of :data:`tables.SAMPLE_COLUMNS` that replay reads (episode_id,
+- ``samples``: the columns of the ``samples`` table that replay reads (episode_id,
   k, t_s relative to switch-on, av/hv distance, speed and acceleration), one row per valid
   step from spawn, as ingest writes them.
 
@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from scpipeline.contract import vocabulary
 from scpipeline.core import metrics, rollout, scenario
 from scpipeline.core.params import Params
 from scpipeline.store import Store
@@ -40,7 +41,6 @@ from scpipeline.store import Store
 __all__ = ["FIXTURE_VERSION", "build_store", "core_fingerprint", "episode_frames"]
 
 FIXTURE_VERSION = 1
-ALGORITHMS = ("sc", "nosc", "rss")
 LIMITS_KMH = (20.0, 45.0, 70.0)
 EPISODES_PER_SESSION = 20
 
@@ -59,7 +59,7 @@ def _plan(n: int, seed: int) -> dict[str, np.ndarray]:
     return {
         "speed_kmh": rng.uniform(15.0, 75.0, n),
         "limit_kmh": rng.choice(np.array(LIMITS_KMH), n),
-        "algorithm": rng.choice(np.array(ALGORITHMS), n),
+        "algorithm": rng.choice(np.array(vocabulary.ALGORITHMS), n),
     }
 
 
@@ -71,7 +71,7 @@ def episode_frames(
     number = first + np.arange(n)
     ep_parts: list[pl.DataFrame] = []
     sm_parts: list[pl.DataFrame] = []
-    for alg in ALGORITHMS:
+    for alg in vocabulary.ALGORITHMS:
         sel = np.flatnonzero(algorithm == alg)
         if sel.size == 0:
             continue

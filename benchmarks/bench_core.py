@@ -11,7 +11,7 @@ trajectory: the recorded AV of an SC rollout of the same episodes against the sa
 (recorded before the timing; a self-replay of SC). With worker processes its trajectory
 goes to the workers with each batch (pickled, about 12 MB per 1,000 episodes), and the
 figures include that. One table per HV mode (``constant``, then
-``reactive``) and number of worker processes (:func:`scpipeline.parallel.outcomes`: the
+``reactive``) and number of worker processes (:func:`scpipeline.common.parallel.outcomes`: the
 batch split into one block per worker, in a pool started once and warmed up).
 Batch 1 is run ``--repeat-one`` times in this process (one episode at a time, different
 episodes); the last column is the throughput of the largest batch over that of batch 1.
@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from scpipeline import parallel
+from scpipeline.common import parallel
 from scpipeline.core import metrics, scenario
 from scpipeline.core import params as P
 from scpipeline.core import rollout as R

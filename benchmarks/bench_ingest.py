@@ -55,7 +55,7 @@ def _study(workdir: Path, subjects: int) -> Path:
             [
                 sys.executable,
                 "-m",
-                "scpipeline.cli",
+                "scpipeline.app.cli",
                 "simulate",
                 "--out",
                 str(out),

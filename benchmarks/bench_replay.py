@@ -48,7 +48,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _store_fixture
 
 import scpipeline.replay as R
-from scpipeline import paramfile
+from scpipeline.common import paramfile
+from scpipeline.contract import vocabulary
 from scpipeline.core import metrics, rollout
 from scpipeline.core.params import Params
 from scpipeline.store import Store
@@ -176,8 +177,8 @@ def main() -> None:
     )
     ap.add_argument("--workers", default="1,2", help="comma-separated worker processes")
     ap.add_argument("--per-call", action="store_true", help="also one replay() per pair")
-    ap.add_argument("--algorithms", default=",".join(R.ALGORITHMS))
-    ap.add_argument("--hv-modes", default=",".join(R.HV_MODES))
+    ap.add_argument("--algorithms", default=",".join(vocabulary.ALGORITHMS))
+    ap.add_argument("--hv-modes", default=",".join(vocabulary.REPLAY_HV_MODES))
     ap.add_argument("--json", type=Path, help="also write the figures as JSON here")
     args = ap.parse_args()
     algorithms = [a for a in args.algorithms.split(",") if a]

@@ -5,7 +5,7 @@ find_new_files -> anything_new (short-circuit) -> recordings -> ingest_file.expa
 store_changed (short-circuit) -> plan_shards -> replay_shard.expand(shard=...) ->
 build_report -> publish.
 
-Every task calls a plain function of :mod:`scpipeline.pipeline_tasks` (the library, never the
+Every task calls a plain function of :mod:`scpipeline.app.tasks` (the library, never the
 CLI); see dags/README.md for settings, scheduling, idempotence and scaling out.
 """
 
@@ -29,7 +29,7 @@ from airflow.sdk import (
     task,
 )
 
-from scpipeline import pipeline_tasks as pt
+from scpipeline.app import tasks as pt
 
 DEFAULTS = pt.env_defaults()
 SCHEDULE = os.environ.get("SCPIPE_SCHEDULE", "@daily").strip()

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from scpipeline.contract.questionnaire import ITEMS, NEGATIVE_ITEMS
 from scpipeline.core.metrics import METRIC_NAMES
 from scpipeline.store import Store
-from scpipeline.tables import ITEMS, NEGATIVE_ITEMS
 
 ALGS = ("sc", "nosc", "rss")
 LIMITS = (20.0, 45.0, 70.0)

@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from scpipeline.contract.vocabulary import DECISION_NAMES
 from scpipeline.core import metrics, rss, scenario
 from scpipeline.core.params import Params
-from scpipeline.core.rollout import DECISION_NAMES, Rollout, rollout
+from scpipeline.core.rollout import Rollout, rollout
 from scpipeline.synth.eeg import synth_eeg
 from scpipeline.synth.study import geometry_message
 from scpipeline.synth.writers import output_path, write_recording

@@ -1,5 +1,5 @@
 """`scpipe calibrate` / `scpipe sensitivity`: random search of the SC weights, Pareto front,
-one-at-a-time sensitivity (scpipeline.calibrate)."""
+one-at-a-time sensitivity (scpipeline.explore.calibrate)."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from scpipeline import calibrate as C
-from scpipeline import paramfile
+from scpipeline.common import paramfile
 from scpipeline.core.params import ParamError, Params, to_dict
+from scpipeline.explore import calibrate as C
 
 SAMPLES = 60
 CANDIDATES = 4

@@ -10,7 +10,7 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
-from scpipeline.cli import app
+from scpipeline.app.cli import app
 from scpipeline.store import Store
 
 runner = CliRunner()

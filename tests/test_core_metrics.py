@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from scpipeline.contract.vocabulary import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD
 from scpipeline.core import geometry, metrics
 from scpipeline.core.params import Params, from_dict
-from scpipeline.core.rollout import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD, Rollout
+from scpipeline.core.rollout import Rollout
 
 P = Params()
 C = geometry.paper_crossing(1)

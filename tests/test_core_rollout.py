@@ -9,6 +9,7 @@ import pytest
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
+from scpipeline.contract import vocabulary
 from scpipeline.core import dynamics, metrics, scenario
 from scpipeline.core import rollout as ro
 from scpipeline.core.params import AVParams, Params, from_dict
@@ -138,7 +139,7 @@ def _check_protocol(r: ro.Rollout, crossing: object, start: ro.Start, limit: flo
         assert r.k_switch[i] == ks
         # before switch-on the AV holds its speed and no decision is shown
         assert (av_v[: ks + 1] == start.av_v[i]).all()
-        assert (cmd[:ks] == 0.0).all() and (dec[:ks] == ro.DEC_NONE).all()
+        assert (cmd[:ks] == 0.0).all() and (dec[:ks] == vocabulary.DEC_NONE).all()
         # decisions only every 5 steps after switch-on
         steps = np.arange(kd + 1)
         dec_steps = r.dec_step[i, : kd + 1]
@@ -169,7 +170,7 @@ def _check_protocol(r: ro.Rollout, crossing: object, start: ro.Start, limit: flo
             assert aeb[k0:ke].all()
             expected = np.where(av_v[k0:ke] > 0, -5.0, 0.0)
             np.testing.assert_array_equal(cmd[k0:ke], expected)
-            assert (dec[k0:ke] == ro.DEC_AEB).all()
+            assert (dec[k0:ke] == vocabulary.DEC_AEB).all()
         else:
             assert not aeb.any()
         assert not aeb[ke:].any()

@@ -1,4 +1,4 @@
-"""data_schema/ matches scpipeline.schema, and its JSON Schemas accept the messages."""
+"""data_schema/ matches scpipeline.contract.logschema, and its JSON Schemas accept the messages."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import pytest
 from mcap_ros2._dynamic import serialize_dynamic
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
-from scpipeline import schema, schema_export
+from scpipeline.contract import export as schema_export
+from scpipeline.contract import logschema as schema
 
 DATA_SCHEMA = Path(__file__).resolve().parents[1] / "data_schema"
 
@@ -22,7 +23,7 @@ def test_committed_files_equal_a_fresh_export(tmp_path: Path) -> None:
     for path in fresh:
         rel = path.relative_to(tmp_path)
         committed = DATA_SCHEMA / rel
-        assert committed.is_file(), f"{rel} missing: run python -m scpipeline.schema_export"
+        assert committed.is_file(), f"{rel} missing: run python -m scpipeline.contract.export"
         assert committed.read_bytes() == path.read_bytes(), f"{rel} drifted from schema.py"
     # no stale files beside the generated ones
     for sub, pattern in (("json", "*.schema.json"), ("ros", "*.msg")):

@@ -1,4 +1,4 @@
-"""Tests for EEG band power (scpipeline.eeg) and the synthetic EEG (scpipeline.synth.eeg)."""
+"""Tests for EEG band power (scpipeline.ingest.eeg) and the synthetic EEG (scpipeline.synth.eeg)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,12 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from scpipeline import eeg
+from scpipeline.contract import vocabulary
+from scpipeline.ingest import eeg
 from scpipeline.synth import eeg as synth_eeg
 
 FS = 250.0
-CHANNELS = ("Fz", "Cz")
+CHANNELS = vocabulary.EEG_CHANNELS
 
 
 def _sine(amp: float, f: float, duration_s: float, fs: float = FS) -> np.ndarray:
@@ -50,7 +51,7 @@ def test_matches_scipy_welch_when_nothing_is_rejected() -> None:
     f, pxx = signal.welch(x, FS, nperseg=500, noverlap=250)
     np.testing.assert_allclose(res.freqs, f)
     np.testing.assert_allclose(res.psd, pxx, rtol=1e-10)
-    lo, hi = eeg.BANDS["beta"]
+    lo, hi = vocabulary.EEG_BANDS["beta"]
     m = (f >= lo) & (f < hi)
     np.testing.assert_allclose(res.band("beta"), np.trapezoid(pxx[:, m], f[m]), rtol=1e-10)
     assert list(res.n_segments) == [19, 19]
@@ -71,7 +72,7 @@ def test_notch_removes_line_noise_and_keeps_beta() -> None:
     n = round(120 * FS)
     brain = rng.standard_normal((2, n)) * 5.0 + _sine(4.0, 20.0, 120.0)
     line = _sine(5.0, 50.0, 120.0)  # 12.5 uV^2 of mains
-    bands = {"beta": eeg.BANDS["beta"], "line": (48.0, 52.0)}
+    bands = {"beta": vocabulary.EEG_BANDS["beta"], "line": (48.0, 52.0)}
     clean = eeg.band_power(eeg.preprocess(brain, FS), FS, bands)
     noisy = eeg.band_power(eeg.preprocess(brain + line, FS, line_hz=50.0), FS, bands)
     no_notch = eeg.band_power(eeg.preprocess(brain + line, FS, line_hz=None), FS, bands)
@@ -156,7 +157,7 @@ def test_stage_band_power_rows_complete() -> None:
     keys = {"stage", "channel", "band", "power", "n_segments", "n_rejected", "valid", "reason"}
     assert all(set(r) == keys for r in rows)
     combos = {(r["stage"], r["channel"], r["band"]) for r in rows}
-    assert combos == {(s, c, b) for s in stages for c in CHANNELS for b in eeg.BANDS}
+    assert combos == {(s, c, b) for s in stages for c in CHANNELS for b in vocabulary.EEG_BANDS}
     after = [r for r in rows if r["stage"] == "After"]
     assert all(not r["valid"] and np.isnan(r["power"]) and r["reason"] for r in after)
     base = [r for r in rows if r["stage"] == "Baseline"]

@@ -13,8 +13,7 @@ import polars as pl
 import pytest
 from mcap.writer import Writer
 
-from scpipeline import tables
-from scpipeline.ingest.episodes import episode_columns
+from scpipeline.contract import outcomes, questionnaire, tables
 from scpipeline.ingest.mapping import MappingError, load_mapping, parse_mapping
 from scpipeline.ingest.pipeline import IngestLocked, ProgressEvent, ingest
 from scpipeline.store import Store
@@ -71,7 +70,7 @@ def test_every_format_gives_the_same_episodes(stores: dict[str, Any]) -> None:
         assert summary.per_algorithm == {"nosc": 1, "rss": 1, "sc": 1}
         frames[fmt] = store.read("episodes").drop("source").sort("episode_id")
     ref = frames["mcap"]
-    assert tuple(ref.columns) == tuple(c for c in episode_columns() if c != "source")
+    assert tuple(ref.columns) == tuple(c for c in tables.columns("episodes") if c != "source")
     for fmt in FORMATS[1:]:
         assert frames[fmt].equals(ref, null_equal=True), fmt
     for table in ("samples", "decisions", "eeg_bandpower"):
@@ -88,7 +87,7 @@ def test_outcomes_agree_with_the_generating_rollout(
     assert not [w for w in summary.all_warnings if "core finds" in w]
     for truth in session.truth:
         row = episodes[truth["episode_id"]]
-        for col in (*tables.OUTCOME_COLUMNS, "speed_bin"):
+        for col in (*outcomes.COLUMNS, "speed_bin"):
             if col.startswith("late_seen_s"):
                 # when the reactive driver noticed the AV is not in a log: never valid there
                 assert row[col] in (None, False)
@@ -102,10 +101,10 @@ def test_outcomes_agree_with_the_generating_rollout(
 def test_tables_follow_the_contract(stores: dict[str, Any], session: rec.Session) -> None:
     store, _ = stores["ros1"]
     samples = store.read("samples")
-    assert tuple(samples.columns) == tables.SAMPLE_COLUMNS
-    assert tuple(store.read("decisions").columns) == tables.DECISION_COLUMNS
+    assert tuple(samples.columns) == tables.columns("samples")
+    assert tuple(store.read("decisions").columns) == tables.columns("decisions")
     eeg = store.read("eeg_bandpower")
-    assert tuple(eeg.columns) == tables.EEG_COLUMNS
+    assert tuple(eeg.columns) == tables.columns("eeg_bandpower")
     # 3 stages x 2 channels x 3 bands per episode, all valid for clean synthetic EEG
     assert eeg.height == 3 * 3 * 2 * 3
     assert eeg["valid"].all()
@@ -256,7 +255,7 @@ def test_dry_run_writes_nothing(recordings: dict[str, Path], tmp_path: Path) -> 
 
 
 def test_csv_problems_reach_quarantine(recordings: dict[str, Path], tmp_path: Path) -> None:
-    header = "subject_id,episode_id," + ",".join(tables.ITEMS)
+    header = "subject_id,episode_id," + ",".join(questionnaire.ITEMS)
     ratings = tmp_path / "ratings.csv"
     ratings.write_text(
         "\n".join(
@@ -278,7 +277,7 @@ def test_csv_problems_reach_quarantine(recordings: dict[str, Path], tmp_path: Pa
     assert statuses == {"log": "ingested", "subjects": "ingested", "ratings": "ingested"}
     store = Store(root)
     assert store.read("subjects")["subject_id"].to_list() == ["S01"]
-    assert tuple(store.read("ratings").columns) == tables.RATING_COLUMNS
+    assert tuple(store.read("ratings").columns) == tables.columns("ratings")
     assert store.read("ratings")["episode_id"].to_list() == ["S01-1/00"]
     q = store.read("quarantine").filter(pl.col("source") == str(ratings.resolve()))
     locations = set(q["location"])

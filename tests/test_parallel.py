@@ -1,10 +1,10 @@
-"""Outcomes across worker processes (scpipeline.parallel) equal one in-process batch."""
+"""Outcomes across worker processes (scpipeline.common.parallel) equal one in-process batch."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from scpipeline import parallel
+from scpipeline.common import parallel
 from scpipeline.core import metrics, scenario
 from scpipeline.core import rollout as ro
 from scpipeline.core.params import from_dict

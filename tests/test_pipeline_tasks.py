@@ -1,4 +1,4 @@
-"""The plain functions behind the Airflow DAG (scpipeline.pipeline_tasks), without Airflow."""
+"""The plain functions behind the Airflow DAG (scpipeline.app.tasks), without Airflow."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from scpipeline import pipeline_tasks as pt
+from scpipeline.app import tasks as pt
 from scpipeline.ingest.pipeline import IngestError
 from scpipeline.store import Store, StoreLocked
 from scpipeline.synth.study import StudyFiles, simulate_study

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from scpipeline.contract import questionnaire
 from scpipeline.core import params
 from scpipeline.synth import population as pop
 from scpipeline.synth import ratings as rt
@@ -142,22 +143,24 @@ def test_derive_group_conditions_at_their_boundaries() -> None:
         },
         index=list("abcdefghi"),
     )
-    groups = pop.derive_group(df)
+    groups = questionnaire.derive_group(df)
     assert groups.tolist() == ["B", "A", "A", "A", "A", "B", "B", "B", "B"]
     assert list(groups.index) == list(df.index)
-    strict = pop.GroupThresholds(t_ability=3, t_aggr=7, t_anger=7, t_careless=7)
-    assert set(pop.derive_group(df, strict)) == {"B"}
-    lenient = pop.GroupThresholds(t_ability=5)
-    assert set(pop.derive_group(df, lenient)) == {"A"}
+    strict = questionnaire.GroupThresholds(t_ability=3, t_aggr=7, t_anger=7, t_careless=7)
+    assert set(questionnaire.derive_group(df, strict)) == {"B"}
+    lenient = questionnaire.GroupThresholds(t_ability=5)
+    assert set(questionnaire.derive_group(df, lenient)) == {"A"}
     with_missing = df.astype("Int64")
     with_missing.iloc[0, 0] = pd.NA
-    assert pop.derive_group(with_missing).iloc[0] == "B"  # a missing score meets no condition
+    assert (
+        questionnaire.derive_group(with_missing).iloc[0] == "B"
+    )  # a missing score meets no condition
     with pytest.raises(KeyError, match="careless_driving"):
-        pop.derive_group(df.drop(columns="careless_driving"))
+        questionnaire.derive_group(df.drop(columns="careless_driving"))
     with pytest.raises(ValueError):
-        pop.GroupThresholds(t_aggr=11)
+        questionnaire.GroupThresholds(t_aggr=11)
     with pytest.raises(dataclasses.FrozenInstanceError):
-        pop.DEFAULT_THRESHOLDS.t_aggr = 3  # type: ignore[misc]
+        questionnaire.DEFAULT_THRESHOLDS.t_aggr = 3  # type: ignore[misc]
 
 
 def test_group_sizes_are_plausible_for_many_seeds() -> None:
@@ -165,7 +168,7 @@ def test_group_sizes_are_plausible_for_many_seeds() -> None:
     for seed in range(100):
         rng = np.random.default_rng(seed)
         df = pop.subjects_frame(pop.draw_population(rng), rng)
-        counts.append(int((pop.derive_group(df) == "A").sum()))
+        counts.append(int((questionnaire.derive_group(df) == "A").sum()))
     assert 9.5 <= np.mean(counts) <= 12.5  # the paper had 12 of 24
     assert min(counts) >= 3 and max(counts) <= 20
     assert len(set(counts)) > 4  # drawn, not forced
@@ -174,7 +177,7 @@ def test_group_sizes_are_plausible_for_many_seeds() -> None:
 def test_group_a_subjects_are_more_sensitive() -> None:
     rng = np.random.default_rng(11)
     subjects = pop.draw_population(rng, 600)
-    groups = pop.derive_group(pop.subjects_frame(subjects, rng)).to_numpy()
+    groups = questionnaire.derive_group(pop.subjects_frame(subjects, rng)).to_numpy()
     sens = _col(subjects, "sensitivity")
     assert sens[groups == "A"].mean() > 1.3 * sens[groups == "B"].mean()
 
@@ -223,14 +226,14 @@ def test_ratings_shape_range_and_determinism(population24: dict[str, pop.Subject
     a = rt.rate_interactions(exp, population24, np.random.default_rng(1))
     b = rt.rate_interactions(exp, population24, np.random.default_rng(1))
     c = rt.rate_interactions(exp, population24, np.random.default_rng(2))
-    assert list(a.columns) == ["subject_id", "episode_id", *rt.ITEMS]
+    assert list(a.columns) == ["subject_id", "episode_id", *questionnaire.ITEMS]
     assert a["episode_id"].tolist() == exp["episode_id"].tolist()
     pd.testing.assert_frame_equal(a, b)
     assert not a.equals(c)
-    for item in rt.ITEMS:
+    for item in questionnaire.ITEMS:
         assert a[item].dtype == np.int64
         assert a[item].between(0, 10).all()
-    assert a[list(rt.ITEMS)].nunique().min() >= 5  # scores spread over the scale
+    assert a[list(questionnaire.ITEMS)].nunique().min() >= 5  # scores spread over the scale
 
 
 def test_more_danger_means_less_safe_and_more_worried(
@@ -285,7 +288,7 @@ def test_ratings_do_not_use_the_algorithm_name(population24: dict[str, pop.Subje
 def test_group_a_ratings_vary_more_with_experience() -> None:
     rng = np.random.default_rng(12)
     subjects = pop.draw_population(rng, 200)
-    groups = pop.derive_group(pop.subjects_frame(subjects, rng))
+    groups = questionnaire.derive_group(pop.subjects_frame(subjects, rng))
     group_of = dict(zip([s.subject_id for s in subjects], groups, strict=True))
     mapping = {s.subject_id: s for s in subjects}
     exp = _experience(np.random.default_rng(13), list(mapping), 8000, danger_rate=0.4)
@@ -293,9 +296,9 @@ def test_group_a_ratings_vary_more_with_experience() -> None:
     g = r["subject_id"].map(group_of).to_numpy()
     d = exp["danger"].to_numpy()
     # composite: positive items plus reversed negative items
-    comp = sum((10 - r[i]) if i in rt.NEGATIVE_ITEMS else r[i] for i in rt.ITEMS).to_numpy() / len(
-        rt.ITEMS
-    )
+    comp = sum(
+        (10 - r[i]) if i in questionnaire.NEGATIVE_ITEMS else r[i] for i in questionnaire.ITEMS
+    ).to_numpy() / len(questionnaire.ITEMS)
 
     def effect(group: str) -> float:
         sel = g == group

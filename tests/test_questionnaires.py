@@ -11,9 +11,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from scpipeline.contract import questionnaire
 from scpipeline.ingest import questionnaires as q
+from scpipeline.synth import csvfiles
 from scpipeline.synth import population as pop
-from scpipeline.synth import ratings as rt
 
 HEADER = "subject_id,episode_id,safe,comfortable,worried,satisfied,relaxed,confused,calm,happy"
 SCHEMA_DIR = Path(__file__).resolve().parents[1] / "data_schema" / "csv"
@@ -25,7 +26,7 @@ def _ratings_frame(n: int = 30, seed: int = 0) -> pd.DataFrame:
         "subject_id": pd.array([f"S{1 + i % 24:02d}" for i in range(n)], dtype="str"),
         "episode_id": pd.array([f"S{1 + i % 24:02d}-E{i:03d}" for i in range(n)], dtype="str"),
     }
-    for item in rt.ITEMS:
+    for item in questionnaire.ITEMS:
         data[item] = rng.integers(0, 11, n).astype(np.int64)
     return pd.DataFrame(data)
 
@@ -51,7 +52,7 @@ def _one(problems: list[q.CsvProblem]) -> q.CsvProblem:
 def test_ratings_round_trip_and_writer_bytes(tmp_path: Path) -> None:
     df = _ratings_frame()
     path = tmp_path / "ratings.csv"
-    q.write_ratings_csv(df, path)
+    csvfiles.write_ratings_csv(df, path)
     raw = path.read_bytes()
     assert not raw.startswith(b"\xef\xbb\xbf") and b"\r" not in raw
     assert raw.decode("utf-8").splitlines()[0] == HEADER
@@ -59,37 +60,37 @@ def test_ratings_round_trip_and_writer_bytes(tmp_path: Path) -> None:
     assert problems == []
     pd.testing.assert_frame_equal(back, df)
     assert back.attrs["encoding"] == "utf-8" and back.attrs["separator"] == ","
-    q.write_ratings_csv(df, tmp_path / "again.csv")
+    csvfiles.write_ratings_csv(df, tmp_path / "again.csv")
     assert (tmp_path / "again.csv").read_bytes() == raw  # deterministic
 
 
 def test_writer_puts_known_columns_first_and_rejects_bad_scores(tmp_path: Path) -> None:
     df = _ratings_frame(3)
     shuffled = df[["happy", "episode_id", *df.columns[2:9], "subject_id"]].assign(note="x")
-    q.write_ratings_csv(shuffled, tmp_path / "r.csv")
+    csvfiles.write_ratings_csv(shuffled, tmp_path / "r.csv")
     first = (tmp_path / "r.csv").read_text(encoding="utf-8").splitlines()[0]
     assert first == HEADER + ",note"
     with pytest.raises(ValueError, match="worried"):
-        q.write_ratings_csv(df.assign(worried=11), tmp_path / "bad.csv")
+        csvfiles.write_ratings_csv(df.assign(worried=11), tmp_path / "bad.csv")
     with pytest.raises(ValueError, match="safe"):
-        q.write_ratings_csv(df.assign(safe=2.5), tmp_path / "bad.csv")
+        csvfiles.write_ratings_csv(df.assign(safe=2.5), tmp_path / "bad.csv")
     with pytest.raises(ValueError, match="calm"):
-        q.write_ratings_csv(df.drop(columns="calm"), tmp_path / "bad.csv")
+        csvfiles.write_ratings_csv(df.drop(columns="calm"), tmp_path / "bad.csv")
 
 
 def test_subjects_round_trip_with_derived_group(tmp_path: Path) -> None:
     rng = np.random.default_rng(4)
     frame = pop.subjects_frame(pop.draw_population(rng), rng)
     path = tmp_path / "subjects.csv"
-    q.write_subjects_csv(frame, path)
+    csvfiles.write_subjects_csv(frame, path)
     back, problems = q.read_subjects(path)
     assert problems == []
-    expected = frame.assign(group=pop.derive_group(frame))
+    expected = frame.assign(group=questionnaire.derive_group(frame))
     pd.testing.assert_frame_equal(back, expected)
     assert back.attrs["group_source"] == "derived"
     # a frame that carries its own group keeps it, even against the thresholds
     own = expected.assign(group=["A"] * len(expected))
-    q.write_subjects_csv(own, path)
+    csvfiles.write_subjects_csv(own, path)
     back_own, problems = q.read_subjects(path)
     assert problems == []
     assert back_own["group"].tolist() == ["A"] * len(expected)
@@ -150,8 +151,12 @@ def test_header_names_are_forgiving_and_q_aliases_work(tmp_path: Path) -> None:
     )
     df, problems = q.read_ratings(_write(tmp_path, "r.csv", text))
     assert problems == []
-    assert list(df.columns) == ["subject_id", "episode_id", *rt.ITEMS]  # empty column dropped
-    assert df.iloc[0][list(rt.ITEMS)].tolist() == [7, 8, 2, 7, 6, 1, 8, 7]
+    assert list(df.columns) == [
+        "subject_id",
+        "episode_id",
+        *questionnaire.ITEMS,
+    ]  # empty column dropped
+    assert df.iloc[0][list(questionnaire.ITEMS)].tolist() == [7, 8, 2, 7, 6, 1, 8, 7]
 
 
 # ----------------------------------------------------------------------------- problems
@@ -183,7 +188,7 @@ def test_empty_cells_and_short_rows_are_reported(tmp_path: Path) -> None:
     where = [(p.row, p.column, p.reason) for p in problems]
     assert (2, "satisfied", "empty cell") in where
     assert (3, "subject_id", "empty cell") in where
-    assert [(r, c) for r, c, _ in where if r == 4] == [(4, c) for c in rt.ITEMS[2:]]
+    assert [(r, c) for r, c, _ in where if r == 4] == [(4, c) for c in questionnaire.ITEMS[2:]]
     assert len(df) == 0
 
 
@@ -209,7 +214,7 @@ def test_missing_and_doubled_columns(tmp_path: Path) -> None:
     df, problems = q.read_ratings(_write(tmp_path, "ratings.csv", text))
     assert [(p.row, p.column) for p in problems] == [(None, "confused"), (None, "happy")]
     assert str(problems[0]) == "ratings.csv, column 'confused': required column is missing"
-    assert df.empty and list(df.columns) == list(q.RATINGS_COLUMNS)
+    assert df.empty and list(df.columns) == list(questionnaire.RATINGS_COLUMNS)
 
     text = _rows(HEADER + ",q1", "S01,E01,5,5,5,5,5,5,5,5,6")
     df, problems = q.read_ratings(_write(tmp_path, "ratings.csv", text))
@@ -334,7 +339,7 @@ def test_any_bytes_never_raise(tmp_path: Path, payload: bytes) -> None:
     df, problems = q.read_ratings(path)
     assert isinstance(df, pd.DataFrame)
     assert all(isinstance(p, q.CsvProblem) for p in problems)
-    for item in rt.ITEMS:
+    for item in questionnaire.ITEMS:
         assert df[item].between(0, 10).all()
 
 
@@ -344,12 +349,17 @@ def test_any_bytes_never_raise(tmp_path: Path, payload: bytes) -> None:
 def test_schemas_match_the_reader() -> None:
     r = json.loads((SCHEMA_DIR / "ratings.schema.json").read_text(encoding="utf-8"))
     s = json.loads((SCHEMA_DIR / "subjects.schema.json").read_text(encoding="utf-8"))
-    assert tuple(c["name"] for c in r["columns"]) == q.RATINGS_COLUMNS
+    assert tuple(c["name"] for c in r["columns"]) == questionnaire.RATINGS_COLUMNS
     assert all(c["required"] for c in r["columns"])
     assert {c["name"] for c in r["columns"] if c.get("keying") == "negative"} == set(
-        rt.NEGATIVE_ITEMS
+        questionnaire.NEGATIVE_ITEMS
     )
-    assert tuple(c["name"] for c in s["columns"] if c["required"]) == q.SUBJECTS_REQUIRED
-    assert tuple(c["name"] for c in s["columns"] if not c["required"]) == q.SUBJECTS_OPTIONAL
+    assert (
+        tuple(c["name"] for c in s["columns"] if c["required"]) == questionnaire.SUBJECTS_REQUIRED
+    )
+    assert (
+        tuple(c["name"] for c in s["columns"] if not c["required"])
+        == questionnaire.SUBJECTS_OPTIONAL
+    )
     for c in r["columns"][2:]:
         assert (c["minimum"], c["maximum"], c["type"]) == (0, 10, "integer")

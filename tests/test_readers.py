@@ -13,6 +13,7 @@ import pytest
 from mcap.records import Chunk
 from mcap.writer import CompressionType, Writer
 
+from scpipeline.contract.logschema import DECISION, TOPICS, VEHICLE_STATE
 from scpipeline.ingest.readers import (
     KINDS,
     Message,
@@ -23,7 +24,6 @@ from scpipeline.ingest.readers import (
     open_log,
     to_plain,
 )
-from scpipeline.schema import DECISION, TOPICS, VEHICLE_STATE
 
 SIMPLE_MSG = "float64 stamp\nfloat64 x\n"
 SIMPLE_TYPE = "scpipe_msgs/msg/Simple"

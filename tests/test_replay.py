@@ -14,7 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import scpipeline.replay as replay_module
-from scpipeline import tables
+from scpipeline.contract import outcomes, tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
@@ -53,7 +53,7 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir
     eps = Store(store_dir).read("episodes")
     assert summary.episodes == eps.height == 18
     assert reps.height == summary.replays == 18 * 3 * 2
-    assert set(reps.columns) >= set(tables.OUTCOME_COLUMNS) | {"fidelity_m", "params_hash"}
+    assert set(reps.columns) >= set(outcomes.COLUMNS) | {"fidelity_m", "params_hash"}
     counts = reps.group_by(["algorithm", "hv_mode"]).len()
     assert counts.height == 6 and (counts["len"] == 18).all()
     # The time each algorithm and HV mode took (for benchmarks; not in to_dict).
@@ -134,7 +134,7 @@ def test_samples_hold_every_valid_step_of_every_replay(store_dir: Path, tmp_path
     replay(d, algorithms=["sc", "rss"], hv_modes=["reactive"], samples=True)
     s = Store(d)
     samples, reps = s.read("replay_samples"), s.read("replays")
-    assert tuple(samples.columns) == tables.REPLAY_SAMPLE_COLUMNS
+    assert tuple(samples.columns) == tables.columns("replay_samples")
     inp = load_inputs(s, P, (0, 1))
     r, _, _ = replay_batch(inp, "sc", "reactive", P)
     sc = samples.filter(pl.col("algorithm") == "sc")

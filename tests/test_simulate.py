@@ -12,7 +12,7 @@ import pytest
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
-from scpipeline.cli import app
+from scpipeline.app.cli import app
 from scpipeline.ingest import questionnaires
 from scpipeline.synth import study
 

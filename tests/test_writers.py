@@ -17,7 +17,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from scpipeline import schema, schema_export
+from scpipeline.contract import export as schema_export
+from scpipeline.contract import logschema as schema
 from scpipeline.synth import writers
 
 Message = tuple[str, int, dict[str, Any]]

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
 from scpipeline.core.params import DriverParams
 
 __all__ = [
@@ -176,8 +177,12 @@ def _gap_decision(
 ) -> np.ndarray:
     """The result of one evaluation, GO or YIELD (int8), per driver."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_hv = np.where(hv_dist <= 0, 0.0, np.where(hv_speed > 1e-6, hv_dist / hv_speed, np.inf))
-        t_av = np.where(av_dist <= 0, 0.0, np.where(av_speed > 1e-6, av_dist / av_speed, np.inf))
+        t_hv = np.where(
+            hv_dist <= 0, 0.0, np.where(hv_speed > STOPPED_SPEED_MPS, hv_dist / hv_speed, np.inf)
+        )
+        t_av = np.where(
+            av_dist <= 0, 0.0, np.where(av_speed > STOPPED_SPEED_MPS, av_dist / av_speed, np.inf)
+        )
     gap = np.where(np.isinf(t_av), np.inf, np.where(np.isinf(t_hv), -np.inf, t_av - t_hv))
     cannot_stop = hv_speed**2 / (2 * driver.comfortable_decel) > hv_dist
     sees_yield = av_accel_perceived <= driver.seen_yield_accel

@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
 from scpipeline.core.params import AEBParams, AVParams
 
-#: Below this speed a vehicle has no constant-speed arrival time, m/s (AEB and the
-#: minimum time advantage, which reuses the AEB's arrival times).
-STOPPED_SPEED = 1e-9
-
 __all__ = [
-    "STOPPED_SPEED",
     "aeb_command",
     "aeb_trigger",
     "aeb_trigger_gap",
@@ -48,7 +44,7 @@ def integrate(
 def constant_speed_arrival(dist: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``L / v``: 0 once inside, ``inf`` when stopped short of the area."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(v > STOPPED_SPEED, np.maximum(dist, 0.0) / v, np.inf)
+        t = np.where(v > STOPPED_SPEED_MPS, np.maximum(dist, 0.0) / v, np.inf)
     return np.where(dist <= 0, 0.0, t)
 
 

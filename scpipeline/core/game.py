@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
 from scpipeline.core.params import GameParams
 
 __all__ = [
@@ -32,9 +33,6 @@ __all__ = [
 
 YIELD = 1
 NOT_YIELD = 0
-
-#: Below this speed a vehicle counts as stopped (never arrives), m/s.
-STOPPED = 1e-6
 
 
 def preset(game: GameParams, algorithm: str) -> tuple[GameParams, bool]:
@@ -109,12 +107,12 @@ def _motions(
         disc = np.maximum(v * v + 2 * a * dist, 0.0)
         den = v + np.sqrt(disc)
         t_in = 2 * dist / np.where(den > 0, den, 1.0)
-        moving = v1 > STOPPED
+        moving = v1 > STOPPED_SPEED_MPS
         t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
     t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
     inside = dist <= 0
     t = np.where(inside, 0.0, t)
-    t = np.where((dist > 0) & (v <= STOPPED) & (a <= 0), np.inf, t)
+    t = np.where((dist > 0) & (v <= STOPPED_SPEED_MPS) & (a <= 0), np.inf, t)
     v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
     v_arr = np.where(inside, v, v_arr)
     return t, v_arr, t1, v1

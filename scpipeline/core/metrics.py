@@ -19,6 +19,7 @@ from functools import cached_property
 
 import numpy as np
 
+from scpipeline.contract import outcomes, vocabulary
 from scpipeline.core import reductions
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
@@ -26,8 +27,6 @@ from scpipeline.core.reductions import Facts
 from scpipeline.core.rollout import Rollout, kmh
 
 __all__ = ["METRIC_NAMES", "REGISTRY", "Outcomes", "compute", "facts", "speed_bin"]
-
-SPEED_BINS = ("Low", "LowMid", "Mid", "High")
 
 
 def speed_bin(v_kmh: np.ndarray, params: Params) -> np.ndarray:
@@ -45,7 +44,7 @@ def speed_bin(v_kmh: np.ndarray, params: Params) -> np.ndarray:
         idx = np.clip(idx, 0, len(e) - 2)
     out = np.full(v.shape, "", dtype=object)
     ok = (idx >= 0) & (idx <= len(e) - 2) & np.isfinite(v)
-    out[ok] = np.asarray(SPEED_BINS, dtype=object)[idx[ok]]
+    out[ok] = np.asarray(vocabulary.SPEED_BINS, dtype=object)[idx[ok]]
     return out
 
 
@@ -257,7 +256,9 @@ def _av_yielded(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
     return ctx.r.ended & ~ctx.leader_is_av, _ok(ctx)
 
 
-METRIC_NAMES = tuple(REGISTRY)
+if tuple(REGISTRY) != outcomes.METRIC_NAMES:  # the contract's columns, in its order
+    raise RuntimeError(f"metrics {tuple(REGISTRY)} differ from the contract's")
+METRIC_NAMES = outcomes.METRIC_NAMES
 
 
 @dataclass(frozen=True)

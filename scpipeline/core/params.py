@@ -4,7 +4,7 @@ Each section is named after a part of the model (``cab``, ``visibility``, ``game
 Every field carries the rule it must satisfy; :func:`from_dict` builds a validated tree
 from a (possibly partial) nested mapping and raises :class:`ParamError` naming the field
 and the broken rule. No I/O happens here: reading and writing TOML lives in
-:mod:`scpipeline.paramfile`.
+:mod:`scpipeline.common.paramfile`.
 """
 
 from __future__ import annotations

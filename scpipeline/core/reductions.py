@@ -26,8 +26,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from scpipeline.core import dynamics, geometry, visibility
-from scpipeline.core.codes import DEC_GO, DEC_YIELD
+from scpipeline.contract.vocabulary import DEC_GO, DEC_YIELD, STOPPED_SPEED_MPS
+from scpipeline.core import geometry, visibility
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 
@@ -41,7 +41,6 @@ __all__ = ["Facts", "Online", "from_records"]
 COLLISION_SLACK_M = 1.0
 #: Below this speed a vehicle has no constant-speed arrival time (min time advantage), m/s:
 #: the AEB's, whose arrival times the rollout passes on (``Online.update``).
-TA_STOPPED = dynamics.STOPPED_SPEED
 #: Elements per chunk of the scattered geometry in :func:`from_records`.
 _CHUNK = 16384
 
@@ -137,8 +136,8 @@ def _time_advantage(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(|t_AV - t_HV|, usable)`` of constant-speed arrival times, per element."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        t_av = np.where(av_v > TA_STOPPED, av_dist / av_v, np.inf)
-        t_hv = np.where(hv_v > TA_STOPPED, hv_dist / hv_v, np.inf)
+        t_av = np.where(av_v > STOPPED_SPEED_MPS, av_dist / av_v, np.inf)
+        t_hv = np.where(hv_v > STOPPED_SPEED_MPS, hv_dist / hv_v, np.inf)
         ta = np.abs(t_av - t_hv)
     return ta, (av_dist > 0) & (hv_dist > 0) & np.isfinite(ta)
 

@@ -25,30 +25,21 @@ from typing import ClassVar, Protocol
 
 import numpy as np
 
+from scpipeline.contract import vocabulary
+from scpipeline.contract.vocabulary import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD
 from scpipeline.core import driver as drv
 from scpipeline.core import dynamics, game, rss, visibility
-from scpipeline.core.codes import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD, DECISION_NAMES
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 from scpipeline.core.reductions import Facts, Online, observe_rows
 
 __all__ = [
-    "ALGORITHMS",
-    "DECISION_NAMES",
-    "DEC_AEB",
-    "DEC_GO",
-    "DEC_NONE",
-    "DEC_YIELD",
-    "HV_MODES",
     "Rollout",
     "Start",
     "Trajectory",
     "kmh",
     "rollout",
 ]
-
-ALGORITHMS = ("sc", "nosc", "rss", "log")
-HV_MODES = ("log", "reactive", "constant")
 
 
 def kmh(v_kmh: np.ndarray | float) -> np.ndarray:
@@ -282,13 +273,13 @@ def _put_memory(memory: object, idx: np.ndarray, sub: object) -> object:
 
 
 def _make_decider(algorithm: str, params: Params, record: bool = False) -> Decider | None:
-    if algorithm in ("sc", "nosc"):
+    if algorithm in ("sc", "nosc"):  # the game, with or without its social terms
         return GameDecider(algorithm, params, record)
     if algorithm == "rss":
         return RSSDecider(params)
-    if algorithm == "log":
+    if algorithm == vocabulary.LOG_DECIDER:
         return None
-    raise ValueError(f"unknown algorithm {algorithm!r} (expected one of {ALGORITHMS})")
+    raise ValueError(f"unknown algorithm {algorithm!r} (expected one of {vocabulary.DECIDERS})")
 
 
 def visibility_now(
@@ -480,8 +471,8 @@ def rollout(
     selections are several times slower on scattered masks. The results are per episode
     and in the given order, as without it.
     """
-    if hv_mode not in HV_MODES:
-        raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {HV_MODES})")
+    if hv_mode not in vocabulary.HV_MODES:
+        raise ValueError(f"unknown hv mode {hv_mode!r} (expected one of {vocabulary.HV_MODES})")
     if record_decisions and not record:
         raise ValueError("record_decisions needs record=True")
     decider = _make_decider(algorithm, params, record_decisions)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
 from scpipeline.core.params import RSSParams
 
 FloatArray = NDArray[np.float64]
@@ -51,8 +52,6 @@ RULE_NAMES: tuple[str, ...] = (
 _RULE_NAME_ARRAY = np.array(RULE_NAMES)
 
 PRIORITIES = ("av", "hv", "same")
-
-STOPPED_SPEED = 1e-9  # m/s: at or below this the AV counts as stopped in decide()
 
 
 def _f(x: ArrayLike) -> FloatArray:
@@ -380,7 +379,7 @@ def decide(
     brake, v, vmax = np.broadcast_arrays(
         np.asarray(must_brake, dtype=np.bool_), _f(av_speed), _f(v_max)
     )
-    braking = np.where(v <= STOPPED_SPEED, 0.0, p.brake_accel)
+    braking = np.where(v <= STOPPED_SPEED_MPS, 0.0, p.brake_accel)
     going = np.where(v >= vmax, 0.0, p.go_accel)
     return np.asarray(np.where(brake, braking, going), dtype=np.float64)
 

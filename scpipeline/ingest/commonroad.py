@@ -29,17 +29,17 @@ Decisions (documented here, named as constants):
   (arc length interpolated linearly between the 0.2 s samples, speed and acceleration from
   the recorded values), from the first common sample; the core switches on when the HV is
   ``switch_on_distance_m`` from the area or at the start. Because human yielders may wait
-  much longer than the study protocol's 6 s, :data:`REAL_POST_END_S` replaces
+  much longer than the study protocol's 6 s, ``realdata.REAL_POST_END_S`` replaces
   ``scenario.post_end_s`` for real data; beyond its last sample a vehicle continues at its
-  last speed (:data:`EXTEND_S`), so that the other's later entry is still observed.
-- HV cab: :data:`CAR_CAB` for a car, the truck defaults (:class:`CabParams`) for a bus/truck.
+  last speed (``realdata.EXTEND_S``), so that the other's later entry is still observed
+  (:mod:`scpipeline.core.realdata`).
+- HV cab: ``realdata.CAR_CAB`` for a car, the truck defaults (:class:`CabParams`) for a bus/truck.
 - ``speed_limit_kmh`` = :data:`BENDPLATZ_SPEED_LIMIT_KMH` (inD Bendplatz, Aachen: 50 km/h
   urban zone).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -48,28 +48,22 @@ from typing import Any
 
 import numpy as np
 
-from scpipeline.core import geometry, metrics
+from scpipeline.core import geometry, metrics, realdata
 from scpipeline.core.geometry import Crossing, Paths
-from scpipeline.core.params import CabParams, Params
+from scpipeline.core.params import Params
 from scpipeline.core.rollout import Start, Trajectory, rollout, visibility_now
 from scpipeline.ingest.episodes import EpisodeRows
 from scpipeline.ingest.readers import Problem
 
 __all__ = [
     "BENDPLATZ_SPEED_LIMIT_KMH",
-    "CAR_CAB",
-    "EXTEND_S",
     "FOLLOWING_DEG",
     "LICENCE_IND",
     "MIN_SPACING_M",
-    "REAL_POST_END_S",
     "PairEpisode",
     "Track",
-    "cab_for",
-    "cab_preset_name",
     "derive_pairs",
     "read_commonroad",
-    "real_params",
 ]
 
 #: inD Bendplatz (Aachen) lies in a 50 km/h urban zone.
@@ -80,21 +74,9 @@ LICENCE_IND = "inD dataset terms: non-commercial research use, no redistribution
 MIN_SPACING_M = 0.5
 #: Pairs whose paths differ by less than this in heading over the overlap are following.
 FOLLOWING_DEG = 20.0
-#: Time simulated after the interaction ends, for real data (replaces the protocol's 6 s).
-REAL_POST_END_S = 16.0
-#: A recorded vehicle continues at its last speed this long beyond its last sample, s.
-EXTEND_S = 2 * REAL_POST_END_S
 #: Resolution of the conflict-area search, m.
 CROSSING_STEP_M = 0.1
 VEHICLE_TYPES = ("car", "bus", "truck", "priorityVehicle")
-
-#: A passenger car's "cab" for the blind-zone model (Eq. 1). Eye 1.2 m above the ground,
-#: 0.5 m from the left side of a 1.8 m wide car, 2.1 m behind the front bumper; side-window
-#: sill 0.9 m; the forward occluder that the model places at the vehicle front (``l_e``
-#: ahead of the eye) is the bonnet's front edge, 0.85 m high (the windshield's lower edge,
-#: ~1.0 m, sits only ~1 m ahead of the eye and hides about the same ground). Blind-zone
-#: extents: 1.5 m left, 3.9 m right, 5.1 m ahead of the bumper; side bands over 2.5 m.
-CAR_CAB = CabParams(w=1.8, w_e=0.5, l_e=2.1, h_e=1.2, h_sm=0.9, h_fm=0.85, cab_length=2.5)
 
 
 @dataclass(frozen=True)
@@ -122,21 +104,6 @@ class PairEpisode:
     crossing: dict[str, Any]
     leader: str
     follower: str
-
-
-def cab_preset_name(vehicle_type: str) -> str:
-    return "car" if vehicle_type in ("car", "priorityVehicle") else "truck"
-
-
-def cab_for(preset: str) -> CabParams:
-    """The cab of a preset name (``car``: :data:`CAR_CAB`; ``truck``: the defaults)."""
-    return CAR_CAB if preset == "car" else CabParams()
-
-
-def real_params(params: Params, cab_preset: str) -> Params:
-    """``params`` for a real-data rollout: the HV's cab and :data:`REAL_POST_END_S`."""
-    scen = dataclasses.replace(params.scenario, post_end_s=REAL_POST_END_S)
-    return dataclasses.replace(params, scenario=scen, cab=cab_for(cab_preset))
 
 
 # ------------------------------------------------------------------------------ XML
@@ -364,7 +331,7 @@ def derive_pairs(
                 continue
             lead, foll = (a, b) if ta <= tb else (b, a)
             if lead is a:  # the core's AV is the follower: swap the roles of the crossing
-                c = _swap(c)
+                c = realdata.swap_roles(c)
             try:
                 out.append(
                     _episode(scenario_id, foll, lead, c, t0, source, params, speed_limit_kmh)
@@ -380,21 +347,6 @@ def derive_pairs(
     for k, ep in enumerate(out):
         ep.rows.episode["episode_index"] = k
     return out, problems, notes
-
-
-def _swap(c: Crossing) -> Crossing:
-    return Crossing(
-        av_path=c.hv_path,
-        hv_path=c.av_path,
-        av_entry_s=c.hv_entry_s,
-        av_exit_s=c.hv_exit_s,
-        hv_entry_s=c.av_entry_s,
-        hv_exit_s=c.av_exit_s,
-        av_length=c.hv_length,
-        av_width=c.hv_width,
-        hv_length=c.av_length,
-        hv_width=c.av_width,
-    )
 
 
 def _grid(v: _Veh, t0: float, n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -422,11 +374,11 @@ def _episode(
     params: Params,
     limit: float,
 ) -> PairEpisode:
-    preset = cab_preset_name(hv.tr.type)
-    p = real_params(params, preset)
+    preset = realdata.cab_preset_name(hv.tr.type)
+    p = realdata.real_params(params, preset)
     dt = p.scenario.dt
     t_last = max(float(av.tr.t[-1]), float(hv.tr.t[-1]))
-    n = math.floor((t_last + EXTEND_S - t0) / dt + 1e-6) + 1
+    n = math.floor((t_last + realdata.EXTEND_S - t0) / dt + 1e-6) + 1
     av_s, av_v, av_a = _grid(av, t0, n, dt)
     hv_s, hv_v, hv_a = _grid(hv, t0, n, dt)
     ok = np.ones((1, n), dtype=bool)
@@ -512,7 +464,7 @@ def _episode(
         "hv_vehicle_id": hv.tr.vehicle_id,
         "av_type": av.tr.type,
         "hv_type": hv.tr.type,
-        "av_cab": cab_preset_name(av.tr.type),
+        "av_cab": realdata.cab_preset_name(av.tr.type),
         "hv_cab": preset,
         "av_entry_s": float(c.av_entry_s[0]),
         "av_exit_s": float(c.av_exit_s[0]),
@@ -529,24 +481,3 @@ def _episode(
     warnings: list[str] = []
     rows = EpisodeRows(episode_id, row, samples, [], [], warnings)
     return PairEpisode(rows, path_rows, crossing_row, hv.tr.vehicle_id, av.tr.vehicle_id)
-
-
-def crossing_of(
-    paths_av: np.ndarray, paths_hv: np.ndarray, row: dict[str, Any], swap: bool = False
-) -> Crossing:
-    """Rebuild the stored Crossing of an episode from its ``paths`` and ``crossings`` rows
-    (``swap``: the AV takes the leader's place)."""
-    one = np.ones(1)
-    c = Crossing(
-        av_path=Paths.from_points(paths_av),
-        hv_path=Paths.from_points(paths_hv),
-        av_entry_s=one * row["av_entry_s"],
-        av_exit_s=one * row["av_exit_s"],
-        hv_entry_s=one * row["hv_entry_s"],
-        hv_exit_s=one * row["hv_exit_s"],
-        av_length=one * row["av_length"],
-        av_width=one * row["av_width"],
-        hv_length=one * row["hv_length"],
-        hv_width=one * row["hv_width"],
-    )
-    return _swap(c) if swap else c

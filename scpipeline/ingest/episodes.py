@@ -1,7 +1,7 @@
 """Cut a recording's message stream into episodes and derive their rows with the core.
 
 :class:`EpisodeCutter` consumes messages in log-time order (topics and fields of
-``scpipeline.schema``, after any mapping) and yields, per interaction, either an
+``scpipeline.contract.logschema``, after any mapping) and yields, per interaction, either an
 :class:`EpisodeRows` (rows for ``episodes``, ``samples``, ``decisions``, ``eeg_bandpower``) or
 a :class:`Quarantined` (an incomplete or unusable episode, with the reason). Memory is
 bounded: only the current episode's buffers and the EEG since the previous ``done`` are held.
@@ -32,21 +32,17 @@ from typing import Any
 
 import numpy as np
 
-from scpipeline import eeg as eeg_mod
-from scpipeline import tables
+from scpipeline.contract.vocabulary import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD
 from scpipeline.core import geometry, metrics
 from scpipeline.core import params as params_mod
 from scpipeline.core.params import ParamError, Params
 from scpipeline.core.rollout import (
-    DEC_AEB,
-    DEC_GO,
-    DEC_NONE,
-    DEC_YIELD,
     Start,
     Trajectory,
     rollout,
     visibility_now,
 )
+from scpipeline.ingest import eeg as eeg_mod
 from scpipeline.ingest.readers import Message, Problem
 
 __all__ = [
@@ -54,7 +50,6 @@ __all__ = [
     "EpisodeCutter",
     "EpisodeRows",
     "Quarantined",
-    "episode_columns",
 ]
 
 #: A lateral offset from the path above this (m) means the vehicle left its path.
@@ -83,16 +78,6 @@ _STATE_FIELDS = ("x", "y", "speed", "accel")
 _CONTROL_FIELDS = ("throttle", "brake", "steering")
 _DECISION_CODES = {"go": DEC_GO, "yield": DEC_YIELD}
 _isfinite = math.isfinite
-
-
-def episode_columns() -> tuple[str, ...]:
-    """Columns of ``episodes``: keys, outcomes, then the two path flags."""
-    return (
-        *tables.EPISODE_KEYS,
-        *tables.OUTCOME_COLUMNS,
-        "hv_off_path",
-        "av_off_path",
-    )
 
 
 @dataclass

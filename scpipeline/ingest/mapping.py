@@ -1,4 +1,5 @@
-"""Topic and field mapping: a lab's own log layout onto the log schema (``scpipeline.schema``).
+"""Topic and field mapping: a lab's own log layout onto the log schema
+(:mod:`scpipeline.contract.logschema`).
 
 A mapping file (TOML, see ``data_schema/mapping.example.toml``) says, per topic of our schema,
 which topic of the lab's recorder carries it and how each of our fields is made from the
@@ -26,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from scpipeline import schema
+from scpipeline.contract import logschema as schema
 from scpipeline.ingest.readers import Message
 
 __all__ = [

@@ -37,14 +37,13 @@ import numpy as np
 import pandas as pd
 import polars as pl
 
-from scpipeline import tables
+from scpipeline.contract import tables
 from scpipeline.core.params import Params, to_dict
 from scpipeline.ingest import commonroad, questionnaires, tracks_csv
 from scpipeline.ingest.episodes import (
     EpisodeCutter,
     EpisodeRows,
     Quarantined,
-    episode_columns,
 )
 from scpipeline.ingest.mapping import Mapping, identity, load_mapping
 from scpipeline.ingest.readers import LogReader, NotALog, Problem, detect, open_log
@@ -298,70 +297,7 @@ def _one_line(exc: BaseException) -> str:
 # ------------------------------------------------------------------------------ frames
 
 
-def _episode_schema() -> dict[str, Any]:
-    s: dict[str, Any] = {
-        "episode_id": pl.String,
-        "session_id": pl.String,
-        "subject_id": pl.String,
-        "episode_index": pl.Int32,
-        "algorithm": pl.String,
-        "speed_limit_kmh": pl.Float64,
-        "source": pl.String,
-        "t_spawn_s": pl.Float64,
-        "t_switch_on_s": pl.Float64,
-        "t_end_s": pl.Float64,
-        "t_done_s": pl.Float64,
-        "speed_bin": pl.String,
-    }
-    for name in tables.OUTCOME_COLUMNS:
-        if name.endswith("_valid"):
-            s[name] = pl.Boolean
-        elif name == "leader":
-            s[name] = pl.String
-        elif name in ("full_stop", "aeb", "danger", "failed", "collision", "av_yielded"):
-            s[name] = pl.Boolean
-        elif name == "decision_switches":
-            s[name] = pl.Int64
-        else:
-            s[name] = pl.Float64
-    s["hv_off_path"] = pl.Boolean
-    s["av_off_path"] = pl.Boolean
-    assert tuple(s) == episode_columns()
-    return s
-
-
-_SAMPLE_SCHEMA: dict[str, Any] = {
-    c: (pl.String if c == "episode_id" else pl.Int32 if c == "k" else pl.Float64)
-    for c in tables.SAMPLE_COLUMNS
-}
-_SAMPLE_SCHEMA["in_blind_zone"] = pl.Boolean
-_DECISION_SCHEMA: dict[str, Any] = {
-    c: (pl.String if c in ("episode_id", "decision", "rule") else pl.Float64)
-    for c in tables.DECISION_COLUMNS
-}
-_EEG_SCHEMA: dict[str, Any] = {
-    "subject_id": pl.String,
-    "episode_id": pl.String,
-    "algorithm": pl.String,
-    "channel": pl.String,
-    "band": pl.String,
-    "stage": pl.String,
-    "power": pl.Float64,
-    "n_segments": pl.Int64,
-    "n_rejected": pl.Int64,
-    "valid": pl.Boolean,
-}
-_QUARANTINE_SCHEMA: dict[str, Any] = {c: pl.String for c in tables.QUARANTINE_COLUMNS}
-_RATING_SCHEMA: dict[str, Any] = {
-    c: (pl.String if c in ("subject_id", "episode_id") else pl.Int64) for c in tables.RATING_COLUMNS
-}
-_SUBJECT_SCHEMA: dict[str, Any] = {
-    c: (pl.String if c in ("subject_id", "group") else pl.Int64) for c in tables.SUBJECT_COLUMNS
-}
-
-
-def _frame(rows: list[dict[str, Any]], schema: dict[str, Any]) -> pl.DataFrame:
-    return pl.DataFrame({c: [r.get(c) for r in rows] for c in schema}, schema=schema, strict=False)
+_SAMPLE_SCHEMA: dict[str, Any] = dict(tables.table("samples").columns)
 
 
 def _sample_frame(parts: list[dict[str, np.ndarray]]) -> pl.DataFrame:
@@ -389,8 +325,8 @@ def _compact(ep: EpisodeRows) -> _Compact:
         ep.episode_id,
         ep.episode,
         _sample_frame([ep.samples]),
-        _frame(ep.decisions, _DECISION_SCHEMA),
-        _frame(ep.eeg, _EEG_SCHEMA),
+        tables.table("decisions").frame(ep.decisions),
+        tables.table("eeg_bandpower").frame(ep.eeg),
     )
 
 
@@ -699,8 +635,8 @@ def _stream_episodes(
     report.episodes = len(kept)
     report.failed = sum(bool(ep["failed"]) for ep in kept)
     report.algorithms = dict(sorted(Counter(str(ep["algorithm"]) for ep in kept).items()))
-    episodes = _frame(kept, _episode_schema())
-    quarantine_df = _frame(quarantine, _QUARANTINE_SCHEMA)
+    episodes = tables.table("episodes").frame(kept)
+    quarantine_df = tables.table("quarantine").frame(quarantine)
     rows["episodes"], rows["quarantine"] = episodes.height, quarantine_df.height
     report.rows = {t: n for t, n in rows.items() if n}
     if writer is not None:
@@ -708,16 +644,6 @@ def _stream_episodes(
         writer.append("quarantine", quarantine_df)
         writer.set_entry(_log_entry(path, sha, size, report, run))
     return kept
-
-
-_PATH_SCHEMA: dict[str, Any] = {
-    c: (pl.String if c in ("episode_id", "role") else pl.Int32 if c == "point" else pl.Float64)
-    for c in tables.PATH_COLUMNS
-}
-_CROSSING_SCHEMA: dict[str, Any] = {
-    c: (pl.String if c.endswith(("_id", "_type", "_cab")) else pl.Float64)
-    for c in tables.CROSSING_COLUMNS
-}
 
 
 def _read_realdata(
@@ -757,11 +683,11 @@ def _read_realdata(
     report.failed = sum(bool(p.rows.episode["failed"]) for p in kept)
     report.algorithms = {"human": len(kept)} if kept else {}
     frames = {
-        "episodes": _frame([p.rows.episode for p in kept], _episode_schema()),
+        "episodes": tables.table("episodes").frame([p.rows.episode for p in kept]),
         "samples": _sample_frame([p.rows.samples for p in kept]),
-        "paths": _frame([r for p in kept for r in p.paths], _PATH_SCHEMA),
-        "crossings": _frame([p.crossing for p in kept], _CROSSING_SCHEMA),
-        "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA),
+        "paths": tables.table("paths").frame([r for p in kept for r in p.paths]),
+        "crossings": tables.table("crossings").frame([p.crossing for p in kept]),
+        "quarantine": tables.table("quarantine").frame(quarantine),
     }
     report.rows = {t: df.height for t, df in frames.items() if df.height}
     licence = (
@@ -813,11 +739,11 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
                 path, known_subjects=known_s, known_episodes=known_e
             )
             known_hash = hashlib.sha256(json.dumps([known_s, known_e]).encode()).hexdigest()
-            frame = _csv_frame(df, _RATING_SCHEMA)
+            frame = _csv_frame(df, tables.table("ratings"))
         else:
             df, csv_problems = questionnaires.read_subjects(path)
             known_hash = ""
-            frame = _csv_frame(df, _SUBJECT_SCHEMA)
+            frame = _csv_frame(df, tables.table("subjects"))
         quarantine = []
         for cp in csv_problems:
             loc = []
@@ -829,7 +755,7 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
             quarantine.append({"source": str(path), "location": location, "reason": cp.reason})
         report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
         report.quarantined = len(quarantine)
-        frames = {kind: frame, "quarantine": _frame(quarantine, _QUARANTINE_SCHEMA)}
+        frames = {kind: frame, "quarantine": tables.table("quarantine").frame(quarantine)}
         report.rows = {t: df.height for t, df in frames.items() if df.height}
         entry = {
             "kind": kind,
@@ -858,9 +784,9 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
         return report
 
 
-def _csv_frame(df: pd.DataFrame, schema: dict[str, Any]) -> pl.DataFrame:
+def _csv_frame(df: pd.DataFrame, table: tables.Table) -> pl.DataFrame:
     rows = [
         {c: (None if pd.isna(v) else v) for c, v in rec.items()}
-        for rec in df.reindex(columns=list(schema)).to_dict("records")
+        for rec in df.reindex(columns=list(table.names)).to_dict("records")
     ]
-    return _frame(rows, schema)
+    return table.frame(rows)

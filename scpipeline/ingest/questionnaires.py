@@ -7,7 +7,7 @@ Layouts (data_schema/csv/ has the column-by-column schemas):
 - subjects: ``subject_id, driving_ability, aggressive_style, anger_proneness,
   careless_driving`` (integer self-assessment scores 0-10), optional ``age``, ``sex``,
   ``years_licensed`` and ``group``. Without a ``group`` column the group is derived with
-  :func:`scpipeline.synth.population.derive_group` (default thresholds); with one, each value
+  :func:`scpipeline.contract.questionnaire.derive_group` (default thresholds); with one, each value
   must be ``A`` or ``B`` (any case) and is kept (``df.attrs["group_source"]`` says which).
 
 What the readers accept
@@ -42,9 +42,7 @@ DataFrame: no row can be validated); an empty required cell; a score that is not
 and the problem, reported at the second row, names every row involved. A rating whose episode
 belongs to another subject is not checked here.
 
-Writers (:func:`write_ratings_csv`, :func:`write_subjects_csv`) produce UTF-8 without BOM,
-comma separated, LF line endings, the known columns in schema order then any others,
-missing values as empty cells; the same frame always gives the same bytes.
+The writers are the synthetic study's (:mod:`scpipeline.synth.csvfiles`).
 """
 
 from __future__ import annotations
@@ -61,35 +59,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from scpipeline.synth import population, ratings
+from scpipeline.contract import questionnaire
+from scpipeline.contract.questionnaire import (
+    ITEM_ALIASES,
+    RATINGS_COLUMNS,
+    SUBJECTS_OPTIONAL,
+    SUBJECTS_REQUIRED,
+)
 
-__all__ = [
-    "ITEM_ALIASES",
-    "RATINGS_COLUMNS",
-    "SUBJECTS_OPTIONAL",
-    "SUBJECTS_REQUIRED",
-    "CsvProblem",
-    "read_ratings",
-    "read_subjects",
-    "write_ratings_csv",
-    "write_subjects_csv",
-]
+__all__ = ["CsvProblem", "read_ratings", "read_subjects"]
 
 PathLike = str | os.PathLike[str]
 
-RATINGS_COLUMNS: tuple[str, ...] = ("subject_id", "episode_id", *ratings.ITEMS)
-SUBJECTS_REQUIRED: tuple[str, ...] = ("subject_id", *population.SELF_ASSESSMENT_COLUMNS)
-SUBJECTS_OPTIONAL: tuple[str, ...] = ("age", "sex", "years_licensed", "group")
-# Column order of a subjects frame (read and written).
-_SUBJECTS_ORDER: tuple[str, ...] = (
-    "subject_id",
-    "age",
-    "sex",
-    "years_licensed",
-    *population.SELF_ASSESSMENT_COLUMNS,
-    "group",
-)
-ITEM_ALIASES: dict[str, str] = {f"q{i}": item for i, item in enumerate(ratings.ITEMS, start=1)}
 
 _SEPARATORS: tuple[str, ...] = (",", ";", "\t")
 _SCORE_RE = re.compile(r"^\+?(\d+)(?:\.0*)?$")
@@ -433,7 +414,7 @@ def _empty_ratings() -> pd.DataFrame:
         "subject_id": pd.array([], dtype="str"),
         "episode_id": pd.array([], dtype="str"),
     }
-    for item in ratings.ITEMS:
+    for item in questionnaire.ITEMS:
         data[item] = np.array([], dtype=np.int64)
     return pd.DataFrame(data)
 
@@ -445,7 +426,7 @@ def _empty_subjects() -> pd.DataFrame:
         "sex": pd.array([], dtype="str"),
         "years_licensed": pd.array([], dtype="Int64"),
     }
-    for column in population.SELF_ASSESSMENT_COLUMNS:
+    for column in questionnaire.SELF_ASSESSMENT_COLUMNS:
         data[column] = np.array([], dtype=np.int64)
     data["group"] = pd.array([], dtype="str")
     return pd.DataFrame(data)
@@ -469,7 +450,7 @@ def read_ratings(
         return df, problems
 
     parsers: dict[str, Parser] = {"subject_id": _parse_id, "episode_id": _parse_id}
-    parsers.update({item: _parse_score for item in ratings.ITEMS})
+    parsers.update({item: _parse_score for item in questionnaire.ITEMS})
     good, problems = _validate_rows(fname, table, parsers, ())
 
     subjects_set = set(known_subjects) if known_subjects is not None else None
@@ -508,7 +489,7 @@ def read_ratings(
         "subject_id": pd.array([str(v["subject_id"]) for _, v, _ in kept], dtype="str"),
         "episode_id": pd.array([str(v["episode_id"]) for _, v, _ in kept], dtype="str"),
     }
-    for item in ratings.ITEMS:
+    for item in questionnaire.ITEMS:
         data[item] = np.array([v[item] for _, v, _ in kept], dtype=np.int64)
     for _, label in table.extras:
         if label not in data:
@@ -540,7 +521,7 @@ def read_subjects(path: PathLike) -> tuple[pd.DataFrame, list[CsvProblem]]:
         "years_licensed": _parse_years,
         "group": _parse_group,
     }
-    parsers.update({c: _parse_score for c in population.SELF_ASSESSMENT_COLUMNS})
+    parsers.update({c: _parse_score for c in questionnaire.SELF_ASSESSMENT_COLUMNS})
     good, problems = _validate_rows(fname, table, parsers, ("age", "sex", "years_licensed"))
 
     kept: list[tuple[int, dict[str, object], dict[str, str]]] = []
@@ -571,78 +552,17 @@ def read_subjects(path: PathLike) -> tuple[pd.DataFrame, list[CsvProblem]]:
         "sex": pd.array([np.nan if s is None else s for s in column("sex")], dtype="str"),
         "years_licensed": pd.array(column("years_licensed"), dtype="Int64"),
     }
-    for name in population.SELF_ASSESSMENT_COLUMNS:
+    for name in questionnaire.SELF_ASSESSMENT_COLUMNS:
         data[name] = np.array(column(name), dtype=np.int64)
     df = pd.DataFrame(data)
     if "group" in table.columns:
         df["group"] = pd.array([str(g) for g in column("group")], dtype="str")
         attrs["group_source"] = "file"
     else:
-        df["group"] = population.derive_group(df)
+        df["group"] = questionnaire.derive_group(df)
         attrs["group_source"] = "derived"
     for _, label in table.extras:
         if label not in df.columns:
             df[label] = pd.array([e[label] for _, _, e in kept], dtype="str")
     df.attrs.update(attrs)
     return df, _sort(problems)
-
-
-# --------------------------------------------------------------------------- writing
-
-
-def _cell(value: object) -> str:
-    if value is None or value is pd.NA or value is pd.NaT:
-        return ""
-    if isinstance(value, bool | np.bool_):
-        return "true" if value else "false"
-    if isinstance(value, int | np.integer):
-        return str(int(value))
-    if isinstance(value, float | np.floating):
-        f = float(value)
-        if np.isnan(f):
-            return ""
-        return str(int(f)) if f.is_integer() and abs(f) < 2**53 else repr(f)
-    return str(value)
-
-
-def _check_scores(df: pd.DataFrame, columns: Sequence[str]) -> None:
-    for column in columns:
-        values = pd.to_numeric(df[column], errors="coerce")
-        bad = values.isna() | (values < 0) | (values > 10) | (values.round() != values)
-        if bool(bad.any()):
-            first = df.index[bad.to_numpy(dtype=bool)][0]
-            raise ValueError(
-                f"column {column!r} must hold integer scores 0-10; row {first!r} has "
-                f"{df.at[first, column]!r}"
-            )
-
-
-def _write(df: pd.DataFrame, path: PathLike, order: Sequence[str]) -> None:
-    columns = [c for c in order if c in df.columns]
-    columns += [c for c in df.columns if c not in columns]
-    target = Path(path)
-    tmp = target.with_name(target.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8", newline="") as f:
-        writer = csv.writer(f, delimiter=",", lineterminator="\n")
-        writer.writerow([str(c) for c in columns])
-        for values in df[columns].itertuples(index=False, name=None):
-            writer.writerow([_cell(v) for v in values])
-    os.replace(tmp, target)
-
-
-def write_ratings_csv(df: pd.DataFrame, path: PathLike) -> None:
-    """Write a ratings frame as UTF-8, comma, LF (module docstring); checks the scores."""
-    missing = [c for c in RATINGS_COLUMNS if c not in df.columns]
-    if missing:
-        raise ValueError(f"ratings frame lacks columns: {', '.join(missing)}")
-    _check_scores(df, ratings.ITEMS)
-    _write(df, path, RATINGS_COLUMNS)
-
-
-def write_subjects_csv(df: pd.DataFrame, path: PathLike) -> None:
-    """Write a subjects frame as UTF-8, comma, LF (module docstring); checks the scores."""
-    missing = [c for c in SUBJECTS_REQUIRED if c not in df.columns]
-    if missing:
-        raise ValueError(f"subjects frame lacks columns: {', '.join(missing)}")
-    _check_scores(df, population.SELF_ASSESSMENT_COLUMNS)
-    _write(df, path, _SUBJECTS_ORDER)

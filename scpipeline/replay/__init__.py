@@ -28,11 +28,13 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from scpipeline import __version__, paramfile, tables
+from scpipeline import __version__
+from scpipeline.common import paramfile
+from scpipeline.common.parallel import process_pool
+from scpipeline.contract import tables, vocabulary
 from scpipeline.core import driver as drv
-from scpipeline.core import geometry, metrics, rollout
+from scpipeline.core import geometry, metrics, realdata, rollout
 from scpipeline.core.params import Params
-from scpipeline.parallel import process_pool
 from scpipeline.store import Store
 
 __all__ = [
@@ -46,8 +48,6 @@ __all__ = [
 ]
 
 REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other traits mid-range"
-ALGORITHMS = ("sc", "nosc", "rss")
-HV_MODES = ("log", "reactive")
 
 
 @dataclass(frozen=True)
@@ -427,14 +427,13 @@ def _real_inputs(
     (samples and Crossing) are swapped. Switch-on follows the core's rule: the first sample
     at which the HV is within ``switch_on_distance_m`` of the area (else the first sample:
     the data do not reach that far). Beyond its last sample the HV continues at its last
-    speed (:data:`commonroad.EXTEND_S`), so that a replay lasting longer than the logged one
+    speed (``realdata.EXTEND_S``), so that a replay lasting longer than the logged one
     still has an HV.
     """
-    from scpipeline.ingest import commonroad
 
     paths = store.read("paths")
     dt = params.scenario.dt
-    n_ext = round(commonroad.EXTEND_S / dt)
+    n_ext = round(realdata.EXTEND_S / dt)
     by_id = {r["episode_id"]: r for r in cross.iter_rows(named=True)}
     pts = {
         (key[0], key[1]): g.sort("point").select("x", "y").to_numpy()
@@ -454,7 +453,7 @@ def _real_inputs(
             continue
         for role in ("yielder", "leader"):
             swap = role == "leader"
-            c = commonroad.crossing_of(pts[(eid, "av")], pts[(eid, "hv")], row, swap=swap)
+            c = realdata.crossing_of(pts[(eid, "av")], pts[(eid, "hv")], row, swap=swap)
             a, h = ("hv", "av") if swap else ("av", "hv")
             av_d, hv_d = g[f"{a}_dist"].to_numpy(), g[f"{h}_dist"].to_numpy()
             near = np.flatnonzero(hv_d <= params.scenario.switch_on_distance_m)
@@ -550,12 +549,11 @@ def batch_setting(inp: ReplayInputs, params: Params) -> tuple[geometry.Crossing,
     keys = set(inp.group_keys())
     if keys == {""}:
         return geometry.paper_crossing(inp.n, params.scenario), params
-    from scpipeline.ingest import commonroad
 
     if len(keys) != 1 or inp.crossings is None or inp.hv_cab is None:
         raise ValueError("replay_batch: mixed study/real-data rows (group them first)")
     crossing = geometry.concat([c for c in inp.crossings if c is not None])
-    return crossing, commonroad.real_params(params, inp.hv_cab[0])
+    return crossing, realdata.real_params(params, inp.hv_cab[0])
 
 
 def replay_batch(
@@ -708,13 +706,12 @@ def _sample_rows(
     params: Params,
 ) -> pl.DataFrame:
     """The per-step arrays of a recorded replay batch, one row per valid step
-    (``tables.REPLAY_SAMPLE_COLUMNS``); ``t_s`` from switch-on (the replay's step 0)."""
+    (the ``replay_samples`` table); ``t_s`` from switch-on (the replay's step 0)."""
     rows, k = np.nonzero(r.valid)
     ax, ay, _, _ = crossing.av_path.frame(r.av_s)
     hx, hy, _, _ = crossing.hv_path.frame(r.hv_s)
     f, _, hidden = rollout.visibility_now(crossing, r.av_s, r.hv_s, params)
-    names = np.array(["none", "go", "yield", "aeb"], dtype=object)
-    decision = names[r.decision[rows, k].astype(np.int64) + 1]
+    decision = vocabulary.decision_labels(r.decision[rows, k])
     ids = np.asarray(inp.episode_id, dtype=object)[rows]
 
     def col(a: np.ndarray) -> pl.Series:
@@ -741,7 +738,7 @@ def _sample_rows(
         "av_cmd": col(r.av_cmd),
         "decision": pl.Series(decision.tolist(), dtype=pl.String),
     }
-    assert tuple(cols) == tables.REPLAY_SAMPLE_COLUMNS
+    assert tuple(cols) == tables.columns("replay_samples")
     return pl.DataFrame(cols)
 
 
@@ -785,8 +782,8 @@ def _replay_chunk(
 def _input_order(table: pl.DataFrame) -> pl.DataFrame:
     """Rows sorted by algorithm, HV mode and the position ``_pos`` of their episode in the
     inputs (stable: the steps of one replay keep their order), whatever the chunks."""
-    modes = {m: i for i, m in enumerate(HV_MODES)}
-    algs = {a: i for i, a in enumerate(ALGORITHMS)}
+    modes = {m: i for i, m in enumerate(vocabulary.REPLAY_HV_MODES)}
+    algs = {a: i for i, a in enumerate(vocabulary.ALGORITHMS)}
     return (
         table.with_columns(
             pl.col("algorithm").replace_strict(algs, return_dtype=pl.Int64).alias("_alg"),
@@ -833,8 +830,8 @@ def _batches(length: np.ndarray, chunk: int, workers: int, max_cells: int) -> li
 def replay(
     store_dir: Path,
     *,
-    algorithms: Sequence[str] = ALGORITHMS,
-    hv_modes: Sequence[str] = HV_MODES,
+    algorithms: Sequence[str] = vocabulary.ALGORITHMS,
+    hv_modes: Sequence[str] = vocabulary.REPLAY_HV_MODES,
     params: Params | None = None,
     shard: tuple[int, int] = (0, 1),
     workers: int = 1,
@@ -855,10 +852,10 @@ def replay(
     The batching changes no result (tested)."""
     params = params or Params()
     for a in algorithms:
-        if a not in ALGORITHMS:
+        if a not in vocabulary.ALGORITHMS:
             raise ValueError(f"unknown algorithm {a!r} (expected sc, nosc or rss)")
     for m in hv_modes:
-        if m not in HV_MODES:
+        if m not in vocabulary.REPLAY_HV_MODES:
             raise ValueError(f"unknown hv mode {m!r} (expected log or reactive)")
     i, n = shard
     if not (n >= 1 and 0 <= i < n):

@@ -8,11 +8,12 @@ from typing import Any
 
 import polars as pl
 
+from scpipeline.contract import vocabulary
 from scpipeline.core.params import Params
-from scpipeline.plots import InteractionTrace, interaction_figure
-from scpipeline.replay import HV_MODES, load_inputs, replay_batch
-from scpipeline.sim import trace_of
+from scpipeline.explore.sim import trace_of
+from scpipeline.replay import load_inputs, replay_batch
 from scpipeline.store import Store
+from scpipeline.viz.interaction import InteractionTrace, interaction_figure
 
 __all__ = ["WhatIfError", "episode_whatif", "plot_episode", "set_whatif"]
 
@@ -124,8 +125,8 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
     ]
     one = load_inputs(store, params, only=[episode_id])
     if one.n and eps.height:
-        for alg in ("sc", "nosc", "rss"):
-            for mode in HV_MODES:
+        for alg in vocabulary.ALGORITHMS:
+            for mode in vocabulary.REPLAY_HV_MODES:
                 r, out, crossing = replay_batch(one, alg, mode, params)
                 traces.append(
                     trace_of(r, 0, crossing, params, f"replay, HV {mode}", alg, out.row(0))

@@ -29,6 +29,7 @@ import pandas as pd
 import polars as pl
 
 import scpipeline
+from scpipeline.contract import questionnaire, vocabulary
 from scpipeline.core import params as P
 from scpipeline.core.params import Params
 from scpipeline.report import figures as F
@@ -36,7 +37,7 @@ from scpipeline.report import html as H
 from scpipeline.report import realdata, stats
 from scpipeline.report import tables3 as T
 from scpipeline.store import KNOWN_TABLES, Store, StoreError
-from scpipeline.tables import ITEMS
+from scpipeline.viz import interaction
 
 CASE_BINS: tuple[str, ...] = ("High", "Mid")
 CASE_RULE = (
@@ -420,7 +421,7 @@ def _sec_fig11(ctx: _Ctx, requested: Sequence[str] | None) -> str:
         )
     if dec.empty:
         out += H.p("Table 'decisions' missing: the AV command is not drawn.", "missing")
-    out += ctx.figure("fig11", F.fig11(cases), "Fig. 11")
+    out += ctx.figure("fig11", interaction.fig11(cases), "Fig. 11")
     info = pd.DataFrame(rows)
     out += H.table(info) + ctx.table("fig11_cases", info)
     return out
@@ -455,7 +456,7 @@ def _ratings_frame(ctx: _Ctx) -> tuple[pd.DataFrame, list[str], list[str]]:
         m["group"] = m["subject_id"].map(gmap)
     items = [
         it
-        for it in ITEMS
+        for it in questionnaire.ITEMS
         if it in m.columns and pd.to_numeric(m[it], errors="coerce").notna().any()
     ]
     for it in items:
@@ -743,8 +744,8 @@ def _sec_eeg(ctx: _Ctx) -> str:
     out += "<h3>EEG / questionnaire agreement</h3>"
     if ctx.has("ratings", "subject_id", "episode_id") and ctx.has("episodes", "algorithm"):
         r, items, _ = _ratings_frame(ctx)
-        need = [it for it in stats.VALENCE_ITEMS if it in items]
-        if len(need) == len(stats.VALENCE_ITEMS) and not r.empty:
+        need = [it for it in questionnaire.VALENCE_ITEMS if it in items]
+        if len(need) == len(questionnaire.VALENCE_ITEMS) and not r.empty:
             ag = stats.eeg_questionnaire_agreement(bp, r)
             out += H.p("Rule: " + ag.rule, "method")
             out += H.p(
@@ -775,7 +776,7 @@ def _sec_counterfactuals(ctx: _Ctx) -> str:
     out = H.p(
         "Replays of the logged interactions under each algorithm, with the logged (non-reactive) "
         "HV or the reactive truck-driver model. Only valid replays (empty invalid_reason) of "
-        "effective interactions count. " + T.OUTCOME_CLASS_RULE,
+        "effective interactions count. " + vocabulary.OUTCOME_CLASS_RULE,
         "method",
     )
     hashes = sorted(set(rp.get("params_hash", pd.Series(dtype=str)).astype(str)))
@@ -799,7 +800,7 @@ def _sec_counterfactuals(ctx: _Ctx) -> str:
             sort=False,
         ).reset_index()
         wide.columns.name = None
-        wide = wide.rename(columns={c: f"-> {c}" for c in T.OUTCOME_CLASSES})
+        wide = wide.rename(columns={c: f"-> {c}" for c in vocabulary.OUTCOME_CLASSES})
         out += H.p("Rows: replayed algorithm, HV mode, logged algorithm, logged class.", "note")
         out += H.table(wide, digits=0) + ctx.table("transitions", tr)
         rss_d = tr[
@@ -852,7 +853,7 @@ def _toml_like(params: Params) -> str:
 
 def _params_hash(params: Params) -> str:
     try:
-        from scpipeline import paramfile
+        from scpipeline.common import paramfile
     except ImportError:  # pragma: no cover - paramfile is optional here
         return ""
     return str(paramfile.params_hash(params))

@@ -7,75 +7,22 @@ Strip-plot jitter comes from a fixed-seed generator.
 
 from __future__ import annotations
 
-import io
 import math
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
-from typing import Any, cast
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")
 
-import matplotlib as mpl
 import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
+from scpipeline.contract import vocabulary
 from scpipeline.report import stats
 from scpipeline.report.tables3 import LAGGING_CASES, algorithm_levels
-
-DPI = 100
-RC: dict[str, Any] = {
-    "font.family": "DejaVu Sans",
-    "font.size": 9,
-    "axes.titlesize": 9,
-    "axes.labelsize": 9,
-    "legend.fontsize": 8,
-    "xtick.labelsize": 8,
-    "ytick.labelsize": 8,
-    "axes.spines.top": False,
-    "axes.spines.right": False,
-    "axes.grid": True,
-    "grid.alpha": 0.3,
-    "figure.dpi": DPI,
-    "savefig.dpi": DPI,
-    "path.simplify": True,
-    "svg.hashsalt": "scpipeline",
-    "axes.unicode_minus": False,
-    "text.usetex": False,
-}
-COLORS: dict[str, str] = {"sc": "#1b9e77", "rss": "#7570b3", "nosc": "#d95f02"}
-LABELS: dict[str, str] = {"sc": "SC", "rss": "RSS", "nosc": "noSC"}
-_EXTRA = ("#666666", "#e7298a", "#66a61e", "#e6ab02")
-
-
-def color(alg: str) -> str:
-    if alg in COLORS:
-        return COLORS[alg]
-    return _EXTRA[sum(map(ord, alg)) % len(_EXTRA)]
-
-
-def label(alg: str) -> str:
-    return LABELS.get(alg, alg)
-
-
-@contextmanager
-def _figure(w: float, h: float) -> Iterator[Figure]:
-    with mpl.rc_context(cast(Any, RC)):
-        fig = Figure(figsize=(w, h), dpi=DPI)
-        FigureCanvasAgg(fig)
-        yield fig
-
-
-def to_png(fig: Figure) -> bytes:
-    """Deterministic PNG bytes of ``fig`` (no Software tag, fixed DPI)."""
-    buf = io.BytesIO()
-    with mpl.rc_context(cast(Any, RC)):
-        fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
-    return buf.getvalue()
+from scpipeline.viz import style
 
 
 def _p_text(p: float) -> str:
@@ -105,10 +52,10 @@ def _box_strip(ax: Axes, groups: Sequence[tuple[str, np.ndarray]], seed: int = 0
                 medianprops={"color": "black"},
             )
             for patch in bp["boxes"]:
-                patch.set_facecolor(color(alg))
+                patch.set_facecolor(style.color(alg))
                 patch.set_alpha(0.35)
             x = i + rng.uniform(-0.18, 0.18, v.size)
-            ax.scatter(x, v, s=9, color=color(alg), alpha=0.8, linewidths=0, zorder=3)
+            ax.scatter(x, v, s=9, color=style.color(alg), alpha=0.8, linewidths=0, zorder=3)
             ax.scatter([i], [v.mean()], marker="D", s=18, color="black", zorder=4)
     ax.set_xticks(range(len(groups)))
     ax.set_xlim(-0.6, len(groups) - 0.4)
@@ -125,8 +72,8 @@ def fig10(lag: pd.DataFrame) -> bytes:
     ``lag`` is :func:`scpipeline.report.tables3.lagging_frame`. Full stops (TTA = -1) are
     left out of the TTA boxes and counted under each box (``FS``).
     """
-    algs = algorithm_levels(lag["algorithm"]) if len(lag) else list(stats.ALGORITHM_ORDER)
-    with _figure(9.0, 5.6) as fig:
+    algs = algorithm_levels(lag["algorithm"]) if len(lag) else list(vocabulary.DISPLAY_ORDER)
+    with style.figure(9.0, 5.6) as fig:
         axes = fig.subplots(2, 3)
         for r, (key, case, lagger) in enumerate(LAGGING_CASES):
             sub = lag[lag["leader"] == key]
@@ -141,7 +88,7 @@ def fig10(lag: pd.DataFrame) -> bytes:
                 ticks = []
                 for a in algs:
                     s = sub[sub["algorithm"] == a]
-                    t = f"{label(a)}\nn={len(s)}"
+                    t = f"{style.label(a)}\nn={len(s)}"
                     if col == "tta":
                         t += f", FS={int(s['full_stop'].sum())}"
                     ticks.append(t)
@@ -152,96 +99,7 @@ def fig10(lag: pd.DataFrame) -> bytes:
                     ax.axhline(0.83, color="red", lw=0.8, ls="--")
         fig.suptitle("Fig. 10  Lagging vehicle at the end of the interaction (diamond = mean)")
         fig.tight_layout()
-        return to_png(fig)
-
-
-# --------------------------------------------------------------------------------------------
-# Fig. 11
-# --------------------------------------------------------------------------------------------
-
-
-def _intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
-    out: list[tuple[float, float]] = []
-    start: float | None = None
-    for ti, m in zip(t, mask, strict=True):
-        if m and start is None:
-            start = float(ti)
-        elif not m and start is not None:
-            out.append((start, float(ti)))
-            start = None
-    if start is not None:
-        out.append((start, float(t[-1])))
-    return out
-
-
-def fig11(cases: Sequence[Mapping[str, Any]]) -> bytes:
-    """Case study: one column per case (dict with ``episode``: the episodes row as a dict,
-    ``samples`` and ``decisions`` frames); rows: distances, speeds, AV command/accel, F."""
-    n = max(len(cases), 1)
-    with _figure(3.4 * n + 0.6, 8.4) as fig:
-        axes = np.asarray(fig.subplots(4, n, squeeze=False))
-        for j, case in enumerate(cases):
-            ep: Mapping[str, Any] = case["episode"]
-            s: pd.DataFrame = case["samples"].sort_values("t_s")
-            d: pd.DataFrame = case["decisions"]
-            t = s["t_s"].to_numpy(dtype=float)
-            blind = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
-            spans = _intervals(t, blind)
-            reach = (s["av_dist"].to_numpy(float) <= 0) | (s["hv_dist"].to_numpy(float) <= 0)
-            t_end = float(t[np.argmax(reach)]) if reach.any() else math.nan
-            alg = str(ep.get("algorithm", ""))
-            tta = ep.get("tta_s")
-            tta_s = "n/a" if tta is None or not np.isfinite(tta) else f"{float(tta):.2f} s"
-            v0 = ep.get("initial_speed_kmh")
-            v0_s = "n/a" if v0 is None or not np.isfinite(v0) else f"{float(v0):.1f} km/h"
-            for i in range(4):
-                ax = axes[i, j]
-                for a0, a1 in spans:
-                    ax.axvspan(a0, a1, color="grey", alpha=0.25, lw=0)
-                ax.axvline(0.0, color="black", lw=0.7, ls=":")
-                if np.isfinite(t_end):
-                    ax.axvline(t_end, color="red", lw=0.7, ls="--")
-            ax = axes[0, j]
-            ax.plot(t, s["av_dist"], color=color(alg), label="L_AV")
-            ax.plot(t, s["hv_dist"], color="black", label="L_HV")
-            ax.axhline(0.0, color="grey", lw=0.6)
-            ax.set_ylabel("distance to conflict (m)")
-            ax.set_title(
-                f"{label(alg)}: {ep.get('episode_id', '')}\nv0 = {v0_s}, TTA = {tta_s}"
-                + (", full stop" if bool(ep.get("full_stop")) else "")
-                + (", danger" if bool(ep.get("danger")) else "")
-            )
-            ax.legend(loc="upper right")
-            ax = axes[1, j]
-            ax.plot(t, s["av_speed"] * 3.6, color=color(alg), label="AV")
-            ax.plot(t, s["hv_speed"] * 3.6, color="black", label="HV")
-            ax.set_ylabel("speed (km/h)")
-            ax.legend(loc="upper right")
-            ax = axes[2, j]
-            ax.plot(t, s["av_accel"], color=color(alg), label="AV accel")
-            if len(d) and "accel_cmd" in d.columns:
-                dd = d.sort_values("t_s")
-                ax.step(
-                    dd["t_s"],
-                    dd["accel_cmd"],
-                    where="post",
-                    color="black",
-                    lw=0.8,
-                    label="AV command",
-                )
-            ax.set_ylabel("AV accel (m/s²)")
-            ax.legend(loc="lower left")
-            ax = axes[3, j]
-            ax.plot(t, s["visibility"], color=color(alg))
-            ax.set_ylim(-0.05, 1.05)
-            ax.set_ylabel("visibility F")
-            ax.set_xlabel("t since switch-on (s)")
-        fig.suptitle(
-            "Fig. 11  Case study (grey: AV in the HV driver's blind zone; dotted: switch-on; "
-            "dashed: end)"
-        )
-        fig.tight_layout()
-        return to_png(fig)
+        return style.to_png(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -272,11 +130,11 @@ def _bars(
                     x,
                     m,
                     width * 0.95,
-                    color=color(a),
+                    color=style.color(a),
                     yerr=err,
                     capsize=2,
                     error_kw={"lw": 0.8},
-                    label=label(a) if gi == 0 else None,
+                    label=style.label(a) if gi == 0 else None,
                 )
         level = top + 0.3
         for a, b, p in sig.get(g, ()):
@@ -309,13 +167,13 @@ def fig12(
     pairs with Holm-adjusted simple-effect p < 0.05; the title gives the LMM omnibus test
     (``omnibus``: item -> (p, p_BH))."""
     items = list(by_bin)
-    with _figure(12.0, 6.4) as fig:
+    with style.figure(12.0, 6.4) as fig:
         axes = np.asarray(fig.subplots(2, 4, squeeze=False)).ravel()
         for ax, it in zip(axes, items, strict=False):
             ba = by_bin[it]
             desc = ba.descriptives
             algs = algorithm_levels(desc["algorithm"])
-            bins = [b for b in stats.SPEED_BIN_ORDER if b in set(desc["speed_bin"])]
+            bins = [b for b in vocabulary.SPEED_BINS if b in set(desc["speed_bin"])]
             bins += sorted(set(desc["speed_bin"]) - set(bins))
             idx = desc.set_index(["speed_bin", "algorithm"])
 
@@ -342,14 +200,14 @@ def fig12(
             "simple effects p < .05 / .01 / .001"
         )
         fig.tight_layout()
-        return to_png(fig)
+        return style.to_png(fig)
 
 
 def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
     """Per item: LMM estimated marginal means (95 % CI) per algorithm in Group A and B;
     brackets: Holm-adjusted within-group pairs p < 0.05; title: algorithm x group test."""
     items = list(groups)
-    with _figure(12.0, 6.4) as fig:
+    with style.figure(12.0, 6.4) as fig:
         axes = np.asarray(fig.subplots(2, 4, squeeze=False)).ravel()
         for ax, it in zip(axes, items, strict=False):
             gm = groups[it]
@@ -380,7 +238,7 @@ def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
             "within-group Holm p < .05; the group judgement is the interaction test"
         )
         fig.tight_layout()
-        return to_png(fig)
+        return style.to_png(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -392,14 +250,14 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
     """EEG GR (%) per algorithm, one panel per channel x band (episode values, box + strip);
     titles give the between-algorithm Friedman test (BH)."""
     ok = ratios[ratios["valid"]]
-    algs = algorithm_levels(ok["algorithm"]) if len(ok) else list(stats.ALGORITHM_ORDER)
-    bands = [b for b in stats.EEG_BANDS if b in set(ok["band"])] + sorted(
-        set(ok["band"]) - set(stats.EEG_BANDS)
+    algs = algorithm_levels(ok["algorithm"]) if len(ok) else list(vocabulary.DISPLAY_ORDER)
+    bands = [b for b in vocabulary.EEG_BANDS if b in set(ok["band"])] + sorted(
+        set(ok["band"]) - set(vocabulary.EEG_BANDS)
     )
-    chans = [c for c in stats.EEG_CHANNELS if c in set(ok["channel"])] + sorted(
-        set(ok["channel"]) - set(stats.EEG_CHANNELS)
+    chans = [c for c in vocabulary.EEG_CHANNELS if c in set(ok["channel"])] + sorted(
+        set(ok["channel"]) - set(vocabulary.EEG_CHANNELS)
     )
-    with _figure(3.2 * max(len(bands), 1) + 0.4, 3.0 * max(len(chans), 1) + 0.5) as fig:
+    with style.figure(3.2 * max(len(bands), 1) + 0.4, 3.0 * max(len(chans), 1) + 0.5) as fig:
         axes = np.asarray(fig.subplots(max(len(chans), 1), max(len(bands), 1), squeeze=False))
         for i, ch in enumerate(chans):
             for j, band in enumerate(bands):
@@ -409,7 +267,7 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
                     (a, sel.loc[sel["algorithm"] == a, "gr"].to_numpy(dtype=float)) for a in algs
                 ]
                 _box_strip(ax, groups, seed=100 + 10 * i + j)
-                ax.set_xticklabels([label(a) for a in algs])
+                ax.set_xticklabels([style.label(a) for a in algs])
                 ax.axhline(0.0, color="grey", lw=0.7)
                 t = tests[(tests["channel"] == ch) & (tests["band"] == band)]
                 fp = float(t["friedman_p_bh"].iloc[0]) if len(t) else math.nan
@@ -417,7 +275,7 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
                 ax.set_ylabel("GR (%)")
         fig.suptitle("Fig. 14  EEG GR = (P_base - P_int) / P_base x 100 % (diamond = mean)")
         fig.tight_layout()
-        return to_png(fig)
+        return style.to_png(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -431,7 +289,7 @@ def fig_counterfactual(summary: pd.DataFrame) -> bytes:
     sources = [("logged", ""), *sorted({("replay", str(m)) for m in modes})]
     algs = algorithm_levels(summary["algorithm"]) if len(summary) else []
     hatches = ["", "//", "..", "xx"]
-    with _figure(11.0, 3.6) as fig:
+    with style.figure(11.0, 3.6) as fig:
         axes = fig.subplots(1, 3)
         for ax, (col, title) in zip(
             axes,
@@ -458,26 +316,26 @@ def fig_counterfactual(summary: pd.DataFrame) -> bytes:
                         x,
                         float(r[col].iloc[0]),
                         width * 0.95,
-                        color=color(a),
+                        color=style.color(a),
                         hatch=hatches[si % len(hatches)],
                         edgecolor="black",
                         lw=0.4,
                         label=name if ai == 0 else None,
                     )
             ax.set_xticks(range(len(algs)))
-            ax.set_xticklabels([label(a) for a in algs])
+            ax.set_xticklabels([style.label(a) for a in algs])
             ax.set_title(title)
             ax.set_ylim(0, 1)
         axes[0].legend(loc="upper right", frameon=False)
         fig.suptitle("Counterfactuals: logged vs replayed outcomes (effective interactions)")
         fig.tight_layout()
-        return to_png(fig)
+        return style.to_png(fig)
 
 
 def fig_fidelity(values: np.ndarray) -> bytes:
     """Histogram of ``fidelity_m`` of the self-replays (log-spaced bins)."""
     v = values[np.isfinite(values)]
-    with _figure(5.0, 3.0) as fig:
+    with style.figure(5.0, 3.0) as fig:
         ax = fig.subplots()
         if v.size:
             pos = np.maximum(v, 1e-6)
@@ -488,4 +346,4 @@ def fig_fidelity(values: np.ndarray) -> bytes:
         ax.set_ylabel("replays")
         ax.set_title("Self-replay fidelity (algorithm = logged, HV log)")
         fig.tight_layout()
-        return to_png(fig)
+        return style.to_png(fig)

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 
 from scpipeline.report import html as H
-from scpipeline.report.figures import _figure, to_png
+from scpipeline.viz import style
 
 __all__ = ["realdata_figure", "realdata_table", "section"]
 
@@ -47,7 +47,7 @@ def realdata_figure(table: pd.DataFrame) -> bytes:
     """PET per pair: the human's and each algorithm's (both HV modes), AV = the yielder."""
     t = table[table["av_replaces"] == "yielder"].reset_index(drop=True)
     keys = [c[: -len("_pet_s")] for c in t.columns if c.endswith("_pet_s") and c != "human_pet_s"]
-    with _figure(11.0, 3.8) as fig:
+    with style.figure(11.0, 3.8) as fig:
         ax = fig.subplots(1, 1)
         x = np.arange(len(t))
         width = 0.8 / (len(keys) + 1)
@@ -60,7 +60,7 @@ def realdata_figure(table: pd.DataFrame) -> bytes:
         ax.set_ylabel("PET, s")
         ax.set_title("Real-data pairs: human PET vs replayed (AV replaces the yielder)")
         ax.legend(fontsize=6, ncol=4)
-        return to_png(fig)
+        return style.to_png(fig)
 
 
 def section(ctx: Any) -> str:

@@ -33,15 +33,7 @@ from scipy import stats as sps
 from scipy.stats.contingency import odds_ratio as _scipy_odds_ratio
 from statsmodels.regression.mixed_linear_model import MixedLM
 
-from scpipeline import tables
-
-ITEMS: tuple[str, ...] = tables.ITEMS  # the questionnaire of Appendix B, in order
-NEGATIVE_ITEMS: tuple[str, ...] = tables.NEGATIVE_ITEMS
-VALENCE_ITEMS: tuple[str, ...] = ("comfortable", "satisfied", "relaxed", "happy")
-ALGORITHM_ORDER: tuple[str, ...] = ("sc", "rss", "nosc")
-SPEED_BIN_ORDER: tuple[str, ...] = ("Low", "LowMid", "Mid", "High")
-EEG_BANDS: tuple[str, ...] = ("theta", "alpha", "beta")
-EEG_CHANNELS: tuple[str, ...] = ("Fz", "Cz")
+from scpipeline.contract import questionnaire, vocabulary
 
 _Z975 = float(sps.norm.ppf(0.975))
 
@@ -80,7 +72,9 @@ def mean_ci(x: Iterable[float], conf: float = 0.95) -> tuple[float, float, float
     return (m, m - half, m + half, n)
 
 
-def reverse_code(df: pd.DataFrame, items: Sequence[str] = NEGATIVE_ITEMS) -> pd.DataFrame:
+def reverse_code(
+    df: pd.DataFrame, items: Sequence[str] = questionnaire.NEGATIVE_ITEMS
+) -> pd.DataFrame:
     """Return a copy with the negatively keyed item columns replaced by ``10 - score``."""
     out = df.copy()
     for it in items:
@@ -445,8 +439,8 @@ def item_lmm(
     d = _item_frame(df, item, [within, by], subject).rename(
         columns={within: "algorithm", by: "speed_bin"}
     )
-    levels = _order_levels(d["algorithm"], ALGORITHM_ORDER)
-    bins = _order_levels(d["speed_bin"], SPEED_BIN_ORDER)
+    levels = _order_levels(d["algorithm"], vocabulary.DISPLAY_ORDER)
+    bins = _order_levels(d["speed_bin"], vocabulary.SPEED_BINS)
     if len(levels) < 2:
         raise ValueError(f"item {item!r}: need at least 2 algorithms, got {levels}")
     d["algorithm"] = pd.Categorical(d["algorithm"], categories=levels)
@@ -516,7 +510,7 @@ def item_lmm(
 
 def items_lmm(
     df: pd.DataFrame,
-    items: Sequence[str] = ITEMS,
+    items: Sequence[str] = questionnaire.ITEMS,
     *,
     within: str = "algorithm",
     by: str = "speed_bin",
@@ -601,8 +595,8 @@ def item_by_bin(
     d = _item_frame(df, item, [within, by], subject).rename(
         columns={within: "algorithm", by: "speed_bin"}
     )
-    levels = _order_levels(d["algorithm"], ALGORITHM_ORDER)
-    bins = _order_levels(d["speed_bin"], SPEED_BIN_ORDER)
+    levels = _order_levels(d["algorithm"], vocabulary.DISPLAY_ORDER)
+    bins = _order_levels(d["speed_bin"], vocabulary.SPEED_BINS)
     subj_means = d.groupby([subject, "algorithm", "speed_bin"], as_index=False)["score"].mean()
     desc = []
     for b in bins:
@@ -700,9 +694,9 @@ def item_group_lmm(
     d = _item_frame(src, item, [within, group, by], subject).rename(
         columns={within: "algorithm", group: "group", by: "speed_bin"}
     )
-    levels = _order_levels(d["algorithm"], ALGORITHM_ORDER)
+    levels = _order_levels(d["algorithm"], vocabulary.DISPLAY_ORDER)
     glev = _order_levels(d["group"], ())
-    bins = _order_levels(d["speed_bin"], SPEED_BIN_ORDER)
+    bins = _order_levels(d["speed_bin"], vocabulary.SPEED_BINS)
     if len(glev) < 2:
         raise ValueError(f"need two groups, got {glev}")
     d["algorithm"] = pd.Categorical(d["algorithm"], categories=levels)
@@ -848,7 +842,7 @@ def rank_tests(
 ) -> RankTests:
     """Non-parametric robustness check for one item; see ``RANK_METHOD`` (``.method``)."""
     d = _item_frame(df, item, [within], subject)
-    levels = _order_levels(d[within], ALGORITHM_ORDER)
+    levels = _order_levels(d[within], vocabulary.DISPLAY_ORDER)
     wide = d.pivot_table(index=subject, columns=within, values="score", aggfunc="mean")
     wide = wide.reindex(columns=levels)
     complete = wide.dropna()
@@ -951,9 +945,9 @@ def eeg_tests(bp: pd.DataFrame) -> pd.DataFrame:
     Friedman columns repeat within a band x channel).
     """
     ep = eeg_episode_ratios(bp)
-    levels = _order_levels(ep["algorithm"], ALGORITHM_ORDER)
-    bands = _order_levels(ep["band"], EEG_BANDS)
-    chans = _order_levels(ep["channel"], EEG_CHANNELS)
+    levels = _order_levels(ep["algorithm"], vocabulary.DISPLAY_ORDER)
+    bands = _order_levels(ep["band"], tuple(vocabulary.EEG_BANDS))
+    chans = _order_levels(ep["channel"], vocabulary.EEG_CHANNELS)
     ok = ep[ep["valid"]]
     rows = []
     for band in bands:
@@ -1017,7 +1011,7 @@ def eeg_questionnaire_agreement(
     ratings: pd.DataFrame,
     *,
     cell: Sequence[str] = ("subject_id", "algorithm"),
-    items: Sequence[str] = VALENCE_ITEMS,
+    items: Sequence[str] = questionnaire.VALENCE_ITEMS,
 ) -> Agreement:
     """Sign agreement of EEG and questionnaire valence per data group; rule in ``AGREEMENT_RULE``.
 

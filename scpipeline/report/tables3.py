@@ -1,7 +1,7 @@
 """Outcome tables of the report: Table 3, Fig. 10's lagging-vehicle statistics, and the
 counterfactual tables (logged vs replayed outcomes, transitions, fidelity, invalid replays).
 
-Pure functions of pandas (or polars) frames with the columns of :mod:`scpipeline.tables`.
+Pure functions of pandas (or polars) frames with the columns of :mod:`scpipeline.contract.tables`.
 Statistics come from :mod:`scpipeline.report.stats`; nothing here re-derives a test.
 
 Conventions
@@ -23,17 +23,8 @@ import numpy as np
 import pandas as pd
 import polars as pl
 
-from scpipeline.core.metrics import SPEED_BINS
+from scpipeline.contract import vocabulary
 from scpipeline.report import stats
-
-OUTCOME_CLASSES: tuple[str, ...] = ("danger", "full_stop", "safe")
-OUTCOME_CLASS_RULE = (
-    "Outcome class of an interaction: 'danger' if danger (AEB engaged or 0 <= TTA < 0.83 s), "
-    "else 'full_stop' if the lagging vehicle stopped (TTA = -1), else 'safe'; 'unknown' when "
-    "neither the danger nor the full-stop flag is valid."
-)
-
-_BIN_KEYS = {"Low": "low", "LowMid": "lowmid", "Mid": "mid", "High": "high"}
 
 
 def _pd(df: pd.DataFrame | pl.DataFrame | None) -> pd.DataFrame:
@@ -47,7 +38,7 @@ def _pd(df: pd.DataFrame | pl.DataFrame | None) -> pd.DataFrame:
 def algorithm_levels(values: Sequence[Any] | pd.Series) -> list[str]:
     """Algorithms in report order (sc, rss, nosc, then any other, sorted)."""
     present = {str(v) for v in values}
-    first = [a for a in stats.ALGORITHM_ORDER if a in present]
+    first = [a for a in vocabulary.DISPLAY_ORDER if a in present]
     return first + sorted(present - set(first))
 
 
@@ -82,7 +73,8 @@ def effective(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
 
 
 def outcome_class(df: pd.DataFrame | pl.DataFrame) -> pd.Series:
-    """Outcome class per row (``OUTCOME_CLASS_RULE``): danger, full_stop, safe or unknown.
+    """Outcome class per row (``vocabulary.OUTCOME_CLASS_RULE``): danger, full_stop, safe or
+    unknown.
 
     Works on ``episodes`` and on ``replays`` (both have the outcome columns and flags).
     """
@@ -162,11 +154,11 @@ def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
             if ok in e.columns:
                 invalid |= ~e[ok].astype("boolean").fillna(False).astype(bool)
         r: dict[str, Any] = {"algorithm": alg}
-        for b in SPEED_BINS:
-            key = _BIN_KEYS[b]
+        for b in vocabulary.SPEED_BINS:
+            key = vocabulary.SPEED_BIN_KEYS[b]
             r[f"total_{key}"] = int((bins == b).sum())
             r[f"danger_{key}"] = int((danger & (bins == b)).sum())
-        r["total_unbinned"] = int((~bins.isin(SPEED_BINS)).sum())
+        r["total_unbinned"] = int((~bins.isin(vocabulary.SPEED_BINS)).sum())
         r["danger_low_lowmid"] = r["danger_low"] + r["danger_lowmid"]
         r["danger_mid_high"] = r["danger_mid"] + r["danger_high"]
         n = len(e)
@@ -381,7 +373,7 @@ def transition_table(
     m["logged_algorithm"] = m["logged_algorithm_ep"]
     if m.empty:
         return pd.DataFrame(columns=cols)
-    classes = list(OUTCOME_CLASSES)
+    classes = list(vocabulary.OUTCOME_CLASSES)
     extra = sorted((set(m["logged_class"]) | set(m["replayed_class"])) - set(classes))
     classes += extra
     counts = m.groupby(

@@ -64,14 +64,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import fft as sp_fft
 
-from scpipeline import eeg as eeg_analysis
+from scpipeline.contract import vocabulary
 
 FloatArray = NDArray[np.float64]
 
 PINK_C_UV2 = 15.0
 PINK_F0_HZ = 0.5
 PINK_SHARED = 0.6
-BAND_NAMES: tuple[str, ...] = ("theta", "alpha", "beta")
 BAND_HZ: dict[str, float] = {"theta": 6.0, "alpha": 10.0, "beta": 20.0}
 AMP_UV: dict[str, dict[str, float]] = {
     "Fz": {"theta": 5.0, "alpha": 6.0, "beta": 2.5},
@@ -130,7 +129,7 @@ def synth_eeg(
     duration_s: float,
     strain: np.ndarray,
     *,
-    channels: Sequence[str] = ("Fz", "Cz"),
+    channels: Sequence[str] = vocabulary.EEG_CHANNELS,
     line_hz: float | None = 50.0,
     blink_rate_hz: float = 0.25,
     subject_gain: float = 1.0,
@@ -167,7 +166,7 @@ def synth_eeg(
     if subject_gain <= 0 or blink_rate_hz < 0:
         raise ValueError("subject_gain must be > 0 and blink_rate_hz >= 0")
     n_ch = len(channels)
-    n_b = len(BAND_NAMES)
+    n_b = len(vocabulary.EEG_BANDS)
 
     # Background: pink noise per channel, drawn in the frequency domain, mixed to
     # inter-channel correlation PINK_SHARED (Cholesky factor of the equicorrelation matrix).
@@ -193,15 +192,17 @@ def synth_eeg(
     env = np.maximum(1.0 + ENV_DEPTH * slow_full[:n_b], 0.0)
     jitter = slow_full[n_b:]
 
-    centre = np.array([alpha_hz if b == "alpha" else BAND_HZ[b] for b in BAND_NAMES])
+    centre = np.array([alpha_hz if b == "alpha" else BAND_HZ[b] for b in vocabulary.EEG_BANDS])
     inst_f = centre[:, None] + FREQ_JITTER_HZ * jitter
     phase0 = rng.uniform(0.0, 2.0 * np.pi, size=n_b)
     phase = phase0[:, None] + 2.0 * np.pi * np.cumsum(inst_f, axis=-1) / fs
-    k = np.array([K_STRAIN[b] for b in BAND_NAMES])
+    k = np.array([K_STRAIN[b] for b in vocabulary.EEG_BANDS])
     osc = 1.0 - k[:, None] * s[None, :]  # (n_bands, n), built in place
     osc *= env
     osc *= np.sin(phase, out=phase)
-    amp = np.array([[_amplitudes(c)[b] for b in BAND_NAMES] for c in channels])  # (n_ch, n_b)
+    amp = np.array(
+        [[_amplitudes(c)[b] for b in vocabulary.EEG_BANDS] for c in channels]
+    )  # (n_ch, n_b)
     x = subject_gain * (background + amp @ osc)
 
     line_phase = rng.uniform(0.0, 2.0 * np.pi, size=n_ch)
@@ -233,13 +234,13 @@ def expected_band_power(
     """The model's expected brain band power over a stage, uV^2 (no mains, no blinks).
 
     ``g^2 * (PINK_C_UV2 * ln((hi - df) / lo) + A^2 / 2 * (1 + ENV_DEPTH^2) * mean((1 - K s)^2))``
-    with the band edges of ``scpipeline.eeg.BANDS`` (``lo >= PINK_F0_HZ``), ``A`` and ``K``
+    with the band edges of ``vocabulary.EEG_BANDS`` (``lo >= PINK_F0_HZ``), ``A`` and ``K``
     the channel's amplitude and the band's strain slope, ``s`` the stage's strain samples.
     ``df_hz = 0`` gives the continuous-spectrum value; pass the estimator's resolution
     (``fs / nperseg``, 0.5 Hz by default) to mimic its half-open trapezoid, which ends the
-    flat background at ``hi - df`` (see ``scpipeline.eeg``).
+    flat background at ``hi - df`` (see ``scpipeline.ingest.eeg``).
     """
-    lo, hi = eeg_analysis.BANDS[band]
+    lo, hi = vocabulary.EEG_BANDS[band]
     s = np.asarray(strain, dtype=np.float64)
     bg = PINK_C_UV2 * np.log((hi - df_hz) / lo)
     a = _amplitudes(channel)[band]

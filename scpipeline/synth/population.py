@@ -54,10 +54,10 @@ Integer scores 0-10, ``round(10 * trait + bias + N(0, 1.0))`` clipped to 0-10, f
 ``aggressive_style`` (``aggressiveness``), ``anger_proneness`` and ``careless_driving``
 (``carelessness``), bias 0.
 
-Groups (:func:`derive_group`)
------------------------------
+Groups (:func:`scpipeline.contract.questionnaire.derive_group`)
+---------------------------------------------------------------
 Group A if ``driving_ability <= 4`` or ``aggressive_style >= 6`` or ``anger_proneness >= 6``
-or ``careless_driving >= 6`` (:class:`GroupThresholds`): below / above the scale midpoint,
+or ``careless_driving >= 6`` (``GroupThresholds``): below / above the scale midpoint,
 else B. With the distributions above about 45 % of subjects are A (mean 10.8 of 24, sd 2.4,
 over 200 seeds; the paper had 12), but the count is drawn, not forced. The centres of the
 ``sensitivity`` soft OR are the trait levels whose expected report sits on these cut-offs
@@ -70,7 +70,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -79,15 +79,11 @@ from scipy import special
 from scpipeline.core import params as core_params
 
 __all__ = [
-    "DEFAULT_THRESHOLDS",
     "LATENT_CORRELATION",
     "LATENT_NAMES",
-    "SELF_ASSESSMENT_COLUMNS",
     "SENSITIVE_CENTRES",
     "DriverRanges",
-    "GroupThresholds",
     "Subject",
-    "derive_group",
     "draw_population",
     "subjects_frame",
 ]
@@ -143,12 +139,6 @@ _P_FEMALE = 2.0 / 24.0
 _LICENCE_AGE = 18
 _LICENCE_DELAY_MEAN = 1.0
 
-SELF_ASSESSMENT_COLUMNS: tuple[str, ...] = (
-    "driving_ability",
-    "aggressive_style",
-    "anger_proneness",
-    "careless_driving",
-)
 # questionnaire column -> (trait, bias in score points)
 _REPORTS: dict[str, tuple[str, float]] = {
     "driving_ability": ("driving_skill", 0.5),
@@ -220,26 +210,6 @@ class Subject:
     g_crit_s: float
     g_0_s: float
     sensitivity: float
-
-
-@dataclass(frozen=True)
-class GroupThresholds:
-    """Self-assessment cut-offs (scores 0-10) that put a subject in Group A ("sensitive").
-
-    A if ``driving_ability <= t_ability`` or ``aggressive_style >= t_aggr`` or
-    ``anger_proneness >= t_anger`` or ``careless_driving >= t_careless``.
-    """
-
-    t_ability: int = 4
-    t_aggr: int = 6
-    t_anger: int = 6
-    t_careless: int = 6
-
-    def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 10:
-                raise ValueError(f"{f.name} must be an integer 0-10, got {value!r}")
 
 
 def _subject_ids(n: int) -> list[str]:
@@ -326,7 +296,8 @@ def subjects_frame(subjects: Sequence[Subject], rng: np.random.Generator) -> pd.
 
     Columns: subject_id, age, sex, years_licensed, driving_ability, aggressive_style,
     anger_proneness, careless_driving (integer scores 0-10, noisy reports of the traits; see
-    the module docstring). No group column: that is derived with :func:`derive_group`.
+    the module docstring). No group column: that is derived by the contract's
+    ``derive_group``.
     """
     n = len(subjects)
     data: dict[str, object] = {
@@ -340,31 +311,3 @@ def subjects_frame(subjects: Sequence[Subject], rng: np.random.Generator) -> pd.
         noisy = 10.0 * true + bias + rng.normal(0.0, _REPORT_NOISE_SD, n)
         data[column] = np.clip(np.rint(noisy), 0, 10).astype(np.int64)
     return pd.DataFrame(data)
-
-
-DEFAULT_THRESHOLDS = GroupThresholds()
-
-
-def derive_group(df: pd.DataFrame, thresholds: GroupThresholds = DEFAULT_THRESHOLDS) -> pd.Series:
-    """Group ``"A"`` (sensitive) or ``"B"`` per row of a self-assessment table.
-
-    A row is A if any of the four conditions of :class:`GroupThresholds` holds; a missing
-    score meets no condition. Raises ``KeyError`` naming any missing score column.
-    """
-    t = thresholds
-    missing = [c for c in SELF_ASSESSMENT_COLUMNS if c not in df.columns]
-    if missing:
-        raise KeyError(f"self-assessment columns missing: {', '.join(missing)}")
-
-    def num(column: str) -> pd.Series:
-        return pd.to_numeric(df[column], errors="coerce").astype(float)
-
-    is_a = (
-        (num("driving_ability") <= t.t_ability).fillna(False)
-        | (num("aggressive_style") >= t.t_aggr).fillna(False)
-        | (num("anger_proneness") >= t.t_anger).fillna(False)
-        | (num("careless_driving") >= t.t_careless).fillna(False)
-    )
-    return pd.Series(
-        np.where(is_a.to_numpy(dtype=bool), "A", "B"), index=df.index, name="group", dtype="str"
-    )

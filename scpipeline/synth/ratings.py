@@ -67,22 +67,18 @@ from collections.abc import Mapping
 import numpy as np
 import pandas as pd
 
-from scpipeline import tables
+from scpipeline.contract import questionnaire
 from scpipeline.synth.population import Subject
 
 __all__ = [
     "BASE",
     "COMPONENTS",
     "EXPERIENCE_COLUMNS",
-    "ITEMS",
     "LOADINGS",
-    "NEGATIVE_ITEMS",
     "experience_components",
     "rate_interactions",
 ]
 
-ITEMS: tuple[str, ...] = tables.ITEMS  # the questionnaire of Appendix B, in order
-NEGATIVE_ITEMS: frozenset[str] = frozenset(tables.NEGATIVE_ITEMS)
 COMPONENTS: tuple[str, ...] = (
     "threat",
     "brake",
@@ -128,7 +124,7 @@ _USED_COLUMNS: tuple[str, ...] = (
 )
 
 BASE: np.ndarray = np.array([7.5, 7.0, 2.5, 7.0, 6.5, 2.0, 7.0, 6.5])
-# rows: ITEMS; columns: COMPONENTS
+# rows: questionnaire.ITEMS; columns: COMPONENTS
 LOADINGS: np.ndarray = np.array(
     [
         [-2.0, -0.8, -0.4, -0.6, -1.0, 0.0, 0.6],  # safe
@@ -141,7 +137,9 @@ LOADINGS: np.ndarray = np.array(
         [-1.0, -0.5, -0.3, -0.8, -0.4, -0.6, 0.9],  # happy
     ]
 )
-SIGN: np.ndarray = np.array([-1.0 if item in NEGATIVE_ITEMS else 1.0 for item in ITEMS])
+SIGN: np.ndarray = np.array(
+    [-1.0 if item in questionnaire.NEGATIVE_ITEMS else 1.0 for item in questionnaire.ITEMS]
+)
 
 _TTA_SCALE_S = 1.5
 _PET_SCALE_S = 2.0
@@ -243,7 +241,8 @@ def rate_interactions(
     ``experience``: one row per interaction with at least the columns the model uses (see
     :data:`EXPERIENCE_COLUMNS`; ``algorithm`` and ``speed_limit_kmh`` are ignored on
     purpose). ``subjects``: subject id -> :class:`Subject`. Returns columns subject_id,
-    episode_id and :data:`ITEMS` (int64, 0-10), rows in the order of ``experience``.
+    episode_id and the questionnaire's items (int64, 0-10), rows in the order of
+    ``experience``.
     Raises ``ValueError`` for missing columns, missing flags or unknown subjects.
     """
     _check_columns(experience)
@@ -262,7 +261,7 @@ def rate_interactions(
         for k, sid in enumerate(order)
     }
     mood = rng.normal(0.0, _MOOD_SD, n)
-    eps = rng.normal(0.0, _ITEM_NOISE_SD, (n, len(ITEMS)))
+    eps = rng.normal(0.0, _ITEM_NOISE_SD, (n, len(questionnaire.ITEMS)))
 
     sens = np.array([sens_of[sid] for sid in subject_ids], dtype=float)
     intercept = np.array([intercept_of[sid] for sid in subject_ids], dtype=float)
@@ -278,6 +277,6 @@ def rate_interactions(
             "episode_id": pd.array(experience["episode_id"].astype("str").to_numpy(), dtype="str"),
         }
     )
-    for k, item in enumerate(ITEMS):
+    for k, item in enumerate(questionnaire.ITEMS):
         out[item] = scores[:, k]
     return out

@@ -39,20 +39,17 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from scpipeline import schema
+from scpipeline.common.parallel import process_pool
+from scpipeline.contract import logschema as schema
+from scpipeline.contract import vocabulary
 from scpipeline.core import driver as drv
 from scpipeline.core import geometry, metrics, rollout, rss, scenario
 from scpipeline.core.params import Params
-from scpipeline.core.rollout import DECISION_NAMES
-from scpipeline.ingest import questionnaires
-from scpipeline.parallel import process_pool
+from scpipeline.synth import csvfiles, population, ratings, writers
 from scpipeline.synth import eeg as synth_eeg
-from scpipeline.synth import population, ratings, writers
 
-__all__ = ["PROTOCOLS", "SPEED_LIMITS", "StudyFiles", "simulate_study"]
+__all__ = ["PROTOCOLS", "StudyFiles", "simulate_study"]
 
-SPEED_LIMITS = (20.0, 45.0, 70.0)
-ALGORITHMS = ("sc", "nosc", "rss")
 PROTOCOLS = ("compact", "full")
 EEG_FS = 250.0
 EEG_CHUNK_S = 0.2
@@ -97,11 +94,11 @@ def _plan(n_subjects: int, seed: int, protocol: str, params: Params) -> _Plan:
         population.DriverRanges.from_params(params.driver),
     )
     rng = np.random.default_rng(plan_seq)
-    perms = list(itertools.permutations(ALGORITHMS))
+    perms = list(itertools.permutations(vocabulary.ALGORITHMS))
     subj, idx, alg, lim = [], [], [], []
     for i in range(n_subjects):
         k = 0
-        for b, limit in enumerate(SPEED_LIMITS):
+        for b, limit in enumerate(vocabulary.SPEED_LIMITS_KMH):
             for a in perms[(i + 2 * b) % len(perms)]:
                 subj.append(i)
                 idx.append(k)
@@ -352,7 +349,7 @@ def _decision(
         {
             "stamp": step * dt,
             "algorithm": alg,
-            "decision": DECISION_NAMES.get(int(ep["decision"][k]), "go"),
+            "decision": vocabulary.DECISION_NAMES.get(int(ep["decision"][k]), "go"),
             "accel_cmd": float(ep["av_cmd"][k]),
             "visibility": float(ep["f"][k]),
             "rule": str(rss.RULE_NAMES[rule]) if rule >= 0 else "",
@@ -390,7 +387,7 @@ def _eeg_msgs(
                 {
                     "stamp": t,
                     "fs": EEG_FS,
-                    "channels": ["Fz", "Cz"],
+                    "channels": list(vocabulary.EEG_CHANNELS),
                     "samples": [float(v) for v in x[:, c0 : c0 + per_chunk].ravel()],
                 },
             )
@@ -465,7 +462,7 @@ def simulate_study(
     )
     outs = []
     runs = []
-    for alg in ALGORITHMS:  # one batch per algorithm (the decider differs)
+    for alg in vocabulary.ALGORITHMS:  # one batch per algorithm (the decider differs)
         sel = np.flatnonzero(plan.algorithm == alg)
         sub = crossing.take(sel)
         st = rollout.Start(**{k: getattr(start, k)[sel] for k in start.__dataclass_fields__})
@@ -516,10 +513,10 @@ def simulate_study(
     rng_q = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     rated = ratings.rate_interactions(experience, {x.subject_id: x for x in plan.subjects}, rng_q)
     ratings_path = out_dir / "ratings.csv"
-    questionnaires.write_ratings_csv(rated, ratings_path)
+    csvfiles.write_ratings_csv(rated, ratings_path)
     subj_df = population.subjects_frame(plan.subjects, np.random.default_rng([seed, 8]))
     subjects_path = out_dir / "subjects.csv"
-    questionnaires.write_subjects_csv(subj_df, subjects_path)
+    csvfiles.write_subjects_csv(subj_df, subjects_path)
 
     # Per-session messages, from each episode's row of its algorithm's batch.
     episodes: dict[int, dict[str, Any]] = {}

@@ -1,7 +1,7 @@
 """Recorder formats written with the formats' own libraries.
 
 ``write_recording`` turns a stream of ``(topic, log_time_ns, fields)`` into one of the
-containers of ``scpipeline.schema.FORMATS``:
+containers of ``scpipeline.contract.logschema.FORMATS``:
 
 ===========  ==============================================================================
 ``mcap``      MCAP, ``json`` messages, ``jsonschema`` schemas (``data_schema/json``), zstd
@@ -48,7 +48,9 @@ from rosbags.rosbag2 import Writer as Bag2Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from scpipeline import __version__, schema, schema_export
+from scpipeline import __version__
+from scpipeline.contract import export as schema_export
+from scpipeline.contract import logschema as schema
 
 Message = tuple[str, int, Mapping[str, Any]]
 
@@ -88,8 +90,8 @@ def write_recording(
     """Write ``messages`` to ``path`` in format ``fmt``; return the path written.
 
     ``messages`` are ``(topic, log_time_ns, fields)`` in nondecreasing log time; ``topic`` is
-    a key of ``scpipeline.schema.TOPICS`` and ``fields`` holds exactly that message type's
-    fields (floats, ints, strings; sequences for ``[]`` fields). The file formats get their
+    a key of ``logschema.TOPICS`` and ``fields`` holds exactly that message type's fields
+    (floats, ints, strings; sequences for ``[]`` fields). The file formats get their
     suffix appended if ``path`` lacks it; ``ros2`` writes the directory ``path``. Missing
     parent directories are created.
     ``profile_metadata`` goes to an MCAP metadata record named ``scpipe`` or to rosbag2's

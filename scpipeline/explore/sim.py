@@ -10,7 +10,7 @@ import numpy as np
 from scpipeline.core import metrics, rollout, scenario
 from scpipeline.core.params import Params
 from scpipeline.core.rollout import Rollout
-from scpipeline.plots import InteractionTrace
+from scpipeline.viz.interaction import InteractionTrace
 
 __all__ = ["ScenarioResult", "run_scenario", "trace_of"]
 

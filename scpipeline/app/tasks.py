@@ -46,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
-from scpipeline import paramfile
+from scpipeline.common import paramfile
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import (
     IngestLocked,

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from scpipeline.contract import vocabulary
+
 PACKAGE = "scpipe_msgs"
 
 
@@ -162,8 +164,11 @@ MESSAGE_TYPES: tuple[MessageType, ...] = (
 )
 
 EVENT_KINDS = ("spawn", "switch_on", "end", "done")
-ALGORITHMS = ("sc", "nosc", "rss")
-DECISIONS = ("yield", "go", "aeb")
+#: The values of ``/av/decision``'s ``decision`` field, in the order the JSON Schemas list them.
+DECISIONS = tuple(
+    vocabulary.DECISION_NAMES[c]
+    for c in (vocabulary.DEC_YIELD, vocabulary.DEC_GO, vocabulary.DEC_AEB)
+)
 
 #: Container formats that ``scpipe simulate`` writes and ``scpipe ingest`` reads.
 FORMATS = ("mcap", "mcap-ros2", "ros1", "ros2")

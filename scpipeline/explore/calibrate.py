@@ -68,19 +68,19 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from scpipeline import paramfile
+from scpipeline.common import paramfile
+from scpipeline.common.parallel import process_pool
+from scpipeline.contract import vocabulary
 from scpipeline.core import driver as drv
 from scpipeline.core import metrics, rollout, scenario
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import ParamError, Params, replace, to_dict
-from scpipeline.parallel import process_pool
 from scpipeline.synth import population
+from scpipeline.viz import style
 
 __all__ = [
-    "ALGORITHMS",
     "DEFAULT_WEIGHTS",
     "SEARCH_SPACE",
-    "SPEED_LIMITS_KMH",
     "CalibrationResult",
     "Scenarios",
     "Score",
@@ -111,10 +111,8 @@ SEARCH_SPACE: dict[str, tuple[float, float]] = {
 }
 #: Weights of the choice among the front: (danger, full stop, delay per second).
 DEFAULT_WEIGHTS: tuple[float, float, float] = (10.0, 3.0, 0.1)
-SPEED_LIMITS_KMH: tuple[float, ...] = (20.0, 45.0, 70.0)
 SPEED_RANGE_KMH: tuple[float, float] = (10.0, 70.0)
 AV_DISTANCE_RANGE_M: tuple[float, float] = (100.0, 140.0)
-ALGORITHMS: tuple[str, ...] = ("sc", "nosc", "rss")
 _DECIMALS = 4
 _OMEGAS = ("visibility.omega_left", "visibility.omega_center", "visibility.omega_right")
 
@@ -146,8 +144,8 @@ def _streams(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
 
 
 def nearest_limit(speed_kmh: np.ndarray) -> np.ndarray:
-    """The nearest of :data:`SPEED_LIMITS_KMH` to each speed (ties to the lower limit)."""
-    limits = np.asarray(SPEED_LIMITS_KMH)
+    """The nearest of the study's speed limits to each speed (ties to the lower limit)."""
+    limits = np.asarray(vocabulary.SPEED_LIMITS_KMH)
     idx = np.argmin(np.abs(np.asarray(speed_kmh, dtype=float)[:, None] - limits), axis=1)
     return np.asarray(limits[idx], dtype=float)
 
@@ -416,7 +414,7 @@ def calibrate(
 def plot_pareto(result: CalibrationResult, path: Path) -> Path:
     """Danger rate vs mean AV delay, colour = full-stop rate; the front joined and ringed,
     the defaults (candidate 0) and the chosen set marked."""
-    from scpipeline.plots import plt, save_png
+    plt = style.pyplot()
 
     t = result.table
     fig, ax = plt.subplots(figsize=(6.4, 4.6))
@@ -458,7 +456,7 @@ def plot_pareto(result: CalibrationResult, path: Path) -> Path:
     ax.grid(True, lw=0.3)
     fig.tight_layout()
     path = Path(path)
-    save_png(fig, path)
+    style.save_png(fig, path)
     return path
 
 
@@ -572,7 +570,7 @@ def sensitivity(
     *,
     samples: int = 500,
     seed: int = 0,
-    algorithms: Sequence[str] = ALGORITHMS,
+    algorithms: Sequence[str] = vocabulary.ALGORITHMS,
     base: Params | None = None,
     workers: int = 1,
     progress: Progress | None = None,
@@ -593,8 +591,8 @@ def sensitivity(
     if isinstance(specs, str):
         specs = [specs]
     for alg in algorithms:
-        if alg not in ALGORITHMS:
-            raise ValueError(f"unknown algorithm {alg!r} (expected one of {ALGORITHMS})")
+        if alg not in vocabulary.ALGORITHMS:
+            raise ValueError(f"unknown algorithm {alg!r} (expected one of {vocabulary.ALGORITHMS})")
     parsed = [parse_spec(s, base) for s in specs]
     keys: list[tuple[str, float, str]] = []
     tasks: list[tuple[Params, int, int, str]] = []
@@ -626,7 +624,7 @@ _ALG_COLOURS: Mapping[str, str] = {"sc": "tab:blue", "nosc": "tab:orange", "rss"
 def plot_sensitivity(df: pd.DataFrame, path: Path) -> Path:
     """One panel per parameter: danger rate (solid) and full-stop rate (dashed) against the
     value, one colour per algorithm."""
-    from scpipeline.plots import plt, save_png
+    plt = style.pyplot()
 
     params = list(dict.fromkeys(df["param"]))
     n = max(len(params), 1)
@@ -647,5 +645,5 @@ def plot_sensitivity(df: pd.DataFrame, path: Path) -> Path:
         ax.legend(fontsize=7)
     fig.tight_layout()
     path = Path(path)
-    save_png(fig, path)
+    style.save_png(fig, path)
     return path

@@ -11,7 +11,8 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
-from scpipeline import paramfile
+from scpipeline.common import paramfile
+from scpipeline.contract import vocabulary
 from scpipeline.core.params import Params
 
 app = typer.Typer(
@@ -74,21 +75,21 @@ def sim(
     ] = None,
 ) -> None:
     """Simulate one interaction of the paper's protocol and print its outcome metrics."""
-    from scpipeline.sim import run_scenario
+    from scpipeline.explore.sim import run_scenario
 
     p = load_params(params)
     if hv not in ("reactive", "constant"):
         fail(f"--hv must be reactive or constant, not {hv!r}")
-    algorithms = ["sc", "nosc", "rss"] if compare else [algorithm]
+    algorithms = list(vocabulary.ALGORITHMS) if compare else [algorithm]
     for a in algorithms:
-        if a not in ("sc", "nosc", "rss"):
+        if a not in vocabulary.ALGORITHMS:
             fail(f"--algorithm must be sc, nosc or rss, not {a!r}")
     if not 0 < speed_kmh <= 200:
         fail(f"--speed-kmh must be in (0, 200], not {speed_kmh}")
     limit = speed_kmh if limit_kmh is None else limit_kmh
     results = run_scenario(algorithms, speed_kmh, limit, hv, seed, p)
     if plot is not None:
-        from scpipeline.plots import interaction_figure
+        from scpipeline.viz.interaction import interaction_figure
 
         interaction_figure([r.trace for r in results], plot)
     if json_out:
@@ -346,7 +347,7 @@ def demo(
     params: ParamsOpt = None,
 ) -> None:
     """The whole pipeline on a synthetic study: simulate -> ingest -> replay -> report."""
-    from scpipeline.demo import run_demo
+    from scpipeline.app.demo import run_demo
 
     p = load_params(params)
     try:
@@ -386,7 +387,7 @@ def calibrate(
     params: ParamsOpt = None,
 ) -> None:
     """Calibrate the SC weights by randomly sampled simulations (Pareto front, chosen set)."""
-    from scpipeline import calibrate as C
+    from scpipeline.explore import calibrate as C
 
     if samples < 1 or candidates < 1:
         fail("--samples and --candidates must be at least 1")
@@ -420,8 +421,8 @@ def sensitivity(
     params: ParamsOpt = None,
 ) -> None:
     """Outcome rates per algorithm across parameter ranges (a table and a plot)."""
-    from scpipeline import calibrate as C
     from scpipeline.core.params import ParamError
+    from scpipeline.explore import calibrate as C
 
     base = load_params(params)
     try:

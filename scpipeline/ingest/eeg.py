@@ -41,12 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy import signal
 
-BANDS: dict[str, tuple[float, float]] = {
-    "theta": (4.0, 8.0),
-    "alpha": (8.0, 13.0),
-    "beta": (13.0, 30.0),
-}
-"""EEG bands in Hz, half-open ``[lo, hi)`` (MODEL.md section 8)."""
+from scpipeline.contract import vocabulary
 
 BANDPASS_HZ: tuple[float, float] = (0.5, 45.0)
 """Pass band of the pre-filter, Hz."""
@@ -164,7 +159,7 @@ def _check_bands(bands: Mapping[str, tuple[float, float]]) -> None:
 def band_power(
     x: np.ndarray,
     fs: float,
-    bands: Mapping[str, tuple[float, float]] = BANDS,
+    bands: Mapping[str, tuple[float, float]] = vocabulary.EEG_BANDS,
     *,
     window_s: float = 2.0,
     overlap: float = 0.5,
@@ -287,7 +282,7 @@ def stage_band_power(
     channels: Sequence[str],
     line_hz: float | None = 50.0,
     *,
-    bands: Mapping[str, tuple[float, float]] = BANDS,
+    bands: Mapping[str, tuple[float, float]] = vocabulary.EEG_BANDS,
     window_s: float = 2.0,
     overlap: float = 0.5,
     artefact_uv: float = 100.0,

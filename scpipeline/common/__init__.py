@@ -1,0 +1,1 @@
+"""Shared machinery above the core: parameter files (TOML) and worker processes."""

@@ -1,0 +1,282 @@
+"""The registry of store tables: the contract between ingest, replay, report and the store.
+
+Every table the store holds is a :class:`Table` here: its name, its columns with their
+polars dtypes (in order), and the columns it is partitioned by. The store creates, checks
+and lists tables from this registry; ingest and replay build their frames with
+:meth:`Table.frame`; the report reads what is listed here. docs/architecture.md shows where
+each table is written and read.
+
+Times are seconds; ``t_*_s`` columns of ``episodes`` are session times (seconds since the
+start of the recording); per-step tables use ``t_s`` relative to the episode's switch-on.
+``episode_id`` is ``"<session_id>/<episode_index:02d>"``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import polars as pl
+
+from scpipeline.contract import outcomes, questionnaire
+
+_KIND: Final = {"float": pl.Float64, "bool": pl.Boolean, "int": pl.Int64, "str": pl.String}
+
+
+@dataclass(frozen=True)
+class Table:
+    """One store table: ``columns`` (name -> polars dtype, in order) and its partitioning."""
+
+    name: str
+    columns: Mapping[str, Any]
+    partition_by: tuple[str, ...] = ()
+    doc: str = ""
+    key: tuple[str, ...] = field(default=())
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The column names, in order."""
+        return tuple(self.columns)
+
+    def empty(self) -> pl.DataFrame:
+        """A frame with no rows and this table's columns."""
+        return pl.DataFrame(schema=dict(self.columns))
+
+    def frame(self, rows: Sequence[Mapping[str, Any]]) -> pl.DataFrame:
+        """The table's frame of ``rows`` (dicts; a missing key is null), cast to its dtypes."""
+        schema = dict(self.columns)
+        return pl.DataFrame(
+            {c: [r.get(c) for r in rows] for c in schema}, schema=schema, strict=False
+        )
+
+
+def _outcome_columns(interleaved: bool) -> dict[str, Any]:
+    """Every metric and its ``_valid`` flag: all values then all flags (``episodes``), or
+    each value followed by its flag (``replays``)."""
+    values = {name: _KIND[kind] for name, (kind, _) in outcomes.METRICS.items()}
+    if not interleaved:
+        return {c: values.get(c, pl.Boolean) for c in outcomes.COLUMNS}
+    out: dict[str, Any] = {}
+    for name, dtype in values.items():
+        out[name] = dtype
+        out[f"{name}_valid"] = pl.Boolean
+    return out
+
+
+#: Identification and protocol columns of ``episodes`` (metric columns follow).
+EPISODE_KEYS: Final = {
+    "episode_id": pl.String,
+    "session_id": pl.String,
+    "subject_id": pl.String,
+    "episode_index": pl.Int32,
+    "algorithm": pl.String,
+    "speed_limit_kmh": pl.Float64,
+    "source": pl.String,
+    "t_spawn_s": pl.Float64,
+    "t_switch_on_s": pl.Float64,
+    "t_end_s": pl.Float64,
+    "t_done_s": pl.Float64,
+    "speed_bin": pl.String,
+}
+
+_SAMPLES: Final = {
+    "episode_id": pl.String,
+    "k": pl.Int32,
+    "t_s": pl.Float64,
+    "av_x": pl.Float64,
+    "av_y": pl.Float64,
+    "av_speed": pl.Float64,
+    "av_accel": pl.Float64,
+    "hv_x": pl.Float64,
+    "hv_y": pl.Float64,
+    "hv_speed": pl.Float64,
+    "hv_accel": pl.Float64,
+    "av_dist": pl.Float64,
+    "hv_dist": pl.Float64,
+    "visibility": pl.Float64,
+    "in_blind_zone": pl.Boolean,
+    "hv_throttle": pl.Float64,
+    "hv_brake": pl.Float64,
+    "hv_steering": pl.Float64,
+}
+
+#: The kinematic and visibility columns of ``samples`` that ``replay_samples`` repeats.
+_KINEMATICS: Final = tuple(_SAMPLES)[
+    tuple(_SAMPLES).index("av_x") : tuple(_SAMPLES).index("in_blind_zone") + 1
+]
+
+REGISTRY: Final = {
+    t.name: t
+    for t in (
+        Table(
+            "episodes",
+            {
+                **EPISODE_KEYS,
+                **_outcome_columns(interleaved=False),
+                "hv_off_path": pl.Boolean,
+                "av_off_path": pl.Boolean,
+            },
+            doc="one row per logged interaction: protocol times and outcome metrics",
+            key=("episode_id",),
+        ),
+        Table(
+            "samples",
+            _SAMPLES,
+            doc="the logged episode on the core's step grid, one row per step from spawn",
+            key=("episode_id", "k"),
+        ),
+        Table(
+            "decisions",
+            {
+                "episode_id": pl.String,
+                "t_s": pl.Float64,
+                "decision": pl.String,
+                "accel_cmd": pl.Float64,
+                "visibility": pl.Float64,
+                "rule": pl.String,
+                **{f"u_av_{c}": pl.Float64 for c in ("yy", "yn", "ny", "nn")},
+                **{f"u_hv_{c}": pl.Float64 for c in ("yy", "yn", "ny", "nn")},
+            },
+            doc="the logged AV decisions (10 Hz), with the game's utilities where logged",
+            key=("episode_id", "t_s"),
+        ),
+        Table(
+            "eeg_bandpower",
+            {
+                "subject_id": pl.String,
+                "episode_id": pl.String,
+                "algorithm": pl.String,
+                "channel": pl.String,
+                "band": pl.String,
+                "stage": pl.String,
+                "power": pl.Float64,
+                "n_segments": pl.Int64,
+                "n_rejected": pl.Int64,
+                "valid": pl.Boolean,
+            },
+            doc="EEG band power per episode, channel, band and stage",
+            key=("episode_id", "channel", "band", "stage"),
+        ),
+        Table(
+            "ratings",
+            {
+                "subject_id": pl.String,
+                "episode_id": pl.String,
+                **{item: pl.Int64 for item in questionnaire.ITEMS},
+            },
+            doc="the questionnaire after each interaction (scores 0-10)",
+            key=("subject_id", "episode_id"),
+        ),
+        Table(
+            "subjects",
+            {
+                "subject_id": pl.String,
+                **{c: pl.Int64 for c in questionnaire.SELF_ASSESSMENT_COLUMNS},
+                "group": pl.String,
+            },
+            doc="the subjects' self-assessment and group (A sensitive, B normal)",
+            key=("subject_id",),
+        ),
+        Table(
+            "replays",
+            {
+                "episode_id": pl.String,
+                "algorithm": pl.String,
+                "hv_mode": pl.String,
+                "logged_algorithm": pl.String,
+                "fidelity_m": pl.Float64,
+                "invalid_reason": pl.String,
+                "params_hash": pl.String,
+                "version": pl.String,
+                **_outcome_columns(interleaved=True),
+                "speed_bin": pl.String,
+                "av_replaces": pl.String,
+                "av_switch_on_dist_m": pl.Float64,
+                "hv_switch_on_dist_m": pl.Float64,
+            },
+            doc="one row per logged episode, algorithm and truck mode: the counterfactuals",
+            key=("episode_id", "algorithm", "hv_mode", "av_replaces"),
+        ),
+        Table(
+            "replay_samples",
+            {
+                "episode_id": pl.String,
+                "algorithm": pl.String,
+                "hv_mode": pl.String,
+                "k": pl.Int64,
+                "t_s": pl.Float64,
+                **{c: _SAMPLES[c] for c in _KINEMATICS},
+                "av_cmd": pl.Float64,
+                "decision": pl.String,
+            },
+            doc="the per-step arrays of each replay (scpipe replay --samples), from switch-on",
+            key=("episode_id", "algorithm", "hv_mode", "k"),
+        ),
+        Table(
+            "quarantine",
+            {"source": pl.String, "location": pl.String, "reason": pl.String},
+            doc="what ingest refused or could not read, with where and why",
+        ),
+        Table(
+            "paths",
+            {
+                "episode_id": pl.String,
+                "role": pl.String,
+                "point": pl.Int32,
+                "x": pl.Float64,
+                "y": pl.Float64,
+            },
+            doc="real-data episodes: each vehicle's front-bumper polyline (role av/hv as "
+            "logged: AV = the vehicle that yielded, HV = the leader)",
+            key=("episode_id", "role", "point"),
+        ),
+        Table(
+            "crossings",
+            {
+                "episode_id": pl.String,
+                "av_vehicle_id": pl.String,
+                "hv_vehicle_id": pl.String,
+                "av_type": pl.String,
+                "hv_type": pl.String,
+                "av_cab": pl.String,
+                "hv_cab": pl.String,
+                **{
+                    c: pl.Float64
+                    for c in (
+                        "av_entry_s",
+                        "av_exit_s",
+                        "hv_entry_s",
+                        "hv_exit_s",
+                        "av_length",
+                        "av_width",
+                        "hv_length",
+                        "hv_width",
+                        "av_t_last_s",
+                        "hv_t_last_s",
+                        "crossing_angle_deg",
+                    )
+                },
+            },
+            doc="real-data episodes: what replay needs to rebuild the crossing (arc lengths "
+            "on the paths polylines, m) and who is who",
+            key=("episode_id",),
+        ),
+    )
+}
+
+#: The names of every table, in the registry's order.
+TABLE_NAMES: Final = tuple(REGISTRY)
+
+
+def table(name: str) -> Table:
+    """The registered table ``name`` (KeyError naming the known tables otherwise)."""
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise KeyError(f"unknown table {name!r} (known: {', '.join(TABLE_NAMES)})") from None
+
+
+def columns(name: str) -> tuple[str, ...]:
+    """The column names of table ``name``."""
+    return table(name).names
