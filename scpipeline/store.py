@@ -71,18 +71,6 @@ if TYPE_CHECKING:
 MANIFEST_VERSION: Final = 1
 JOURNAL_VERSION: Final = 1
 
-KNOWN_TABLES: Final = (
-    "episodes",
-    "samples",
-    "decisions",
-    "eeg_bandpower",
-    "ratings",
-    "subjects",
-    "replays",
-    "replay_samples",
-    "quarantine",
-)
-
 MANIFEST_NAME: Final = "manifest.json"
 LOCK_NAME: Final = ".lock"
 STAGING_DIR: Final = ".staging"
@@ -979,7 +967,6 @@ def _describe_holder(fd: int) -> str:
 
 
 __all__ = [
-    "KNOWN_TABLES",
     "MANIFEST_VERSION",
     "PartWriter",
     "Store",

@@ -26,13 +26,17 @@ _KIND: Final = {"float": pl.Float64, "bool": pl.Boolean, "int": pl.Int64, "str":
 
 @dataclass(frozen=True)
 class Table:
-    """One store table: ``columns`` (name -> polars dtype, in order) and its partitioning."""
+    """One store table: ``columns`` (name -> polars dtype, in order), its partitioning, the
+    columns that identify a row (``key``), and when it may be empty (``absent``)."""
 
     name: str
     columns: Mapping[str, Any]
     partition_by: tuple[str, ...] = ()
     doc: str = ""
     key: tuple[str, ...] = field(default=())
+    #: Why a store may hold no rows of this table and still be complete ("" = it must have
+    #: rows for the study to be analysed).
+    absent: str = ""
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -211,12 +215,14 @@ REGISTRY: Final = {
                 "decision": pl.String,
             },
             doc="the per-step arrays of each replay (scpipe replay --samples), from switch-on",
+            absent="written by scpipe replay --samples only",
             key=("episode_id", "algorithm", "hv_mode", "k"),
         ),
         Table(
             "quarantine",
             {"source": pl.String, "location": pl.String, "reason": pl.String},
             doc="what ingest refused or could not read, with where and why",
+            absent="no quarantined data",
         ),
         Table(
             "paths",
@@ -229,6 +235,7 @@ REGISTRY: Final = {
             },
             doc="real-data episodes: each vehicle's front-bumper polyline (role av/hv as "
             "logged: AV = the vehicle that yielded, HV = the leader)",
+            absent="no real-data episodes",
             key=("episode_id", "role", "point"),
         ),
         Table(
@@ -260,6 +267,7 @@ REGISTRY: Final = {
             },
             doc="real-data episodes: what replay needs to rebuild the crossing (arc lengths "
             "on the paths polylines, m) and who is who",
+            absent="no real-data episodes",
             key=("episode_id",),
         ),
     )

@@ -29,14 +29,14 @@ import pandas as pd
 import polars as pl
 
 import scpipeline
-from scpipeline.contract import questionnaire, vocabulary
+from scpipeline.contract import questionnaire, tables, vocabulary
 from scpipeline.core import params as P
 from scpipeline.core.params import Params
 from scpipeline.report import figures as F
 from scpipeline.report import html as H
 from scpipeline.report import realdata, stats
 from scpipeline.report import tables3 as T
-from scpipeline.store import KNOWN_TABLES, Store, StoreError
+from scpipeline.store import Store, StoreError
 from scpipeline.viz import interaction
 
 CASE_BINS: tuple[str, ...] = ("High", "Mid")
@@ -132,7 +132,7 @@ class _Ctx:
 
 
 def _load(ctx: _Ctx) -> None:
-    for t in KNOWN_TABLES:
+    for t in tables.TABLE_NAMES:
         try:
             df = ctx.store.read(t)
         except StoreError as exc:
@@ -140,11 +140,9 @@ def _load(ctx: _Ctx) -> None:
             ctx.missing.append(f"{t}: unreadable ({exc})")
             continue
         if df.width == 0 or df.height == 0:
-            if t == "quarantine":  # nothing quarantined: good news, not a missing input
-                ctx.status[t] = "no quarantined data"
-                continue
-            ctx.status[t] = "missing" if df.width == 0 else "empty"
-            if t != "replay_samples":
+            absent = tables.table(t).absent
+            ctx.status[t] = absent or ("missing" if df.width == 0 else "empty")
+            if not absent:
                 ctx.missing.append(f"{t}: {ctx.status[t]}")
             continue
         if t in ("samples", "replay_samples"):
@@ -175,7 +173,7 @@ def _section(ctx: _Ctx, anchor: str, title: str, fn: Callable[[_Ctx], str]) -> N
 
 
 def _sec_data(ctx: _Ctx) -> str:
-    rows = [(t, ctx.status.get(t, "missing")) for t in KNOWN_TABLES]
+    rows = [(t, ctx.status.get(t, "missing")) for t in tables.TABLE_NAMES]
     out = H.table(pd.DataFrame(rows, columns=["table", "status"]))
     if ctx.missing:
         out += H.p("Missing or empty inputs (the sections that need them say so):", "missing")
