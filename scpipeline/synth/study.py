@@ -30,6 +30,7 @@ outcomes, for tests only: the pipeline never reads it).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -42,8 +43,8 @@ import pandas as pd
 from scpipeline.common.parallel import process_pool
 from scpipeline.contract import logschema as schema
 from scpipeline.contract import vocabulary
+from scpipeline.core import batch, geometry, metrics, rollout, rss, scenario
 from scpipeline.core import driver as drv
-from scpipeline.core import geometry, metrics, rollout, rss, scenario
 from scpipeline.core.params import Params
 from scpipeline.synth import csvfiles, population, ratings, writers
 from scpipeline.synth import eeg as synth_eeg
@@ -425,6 +426,25 @@ def simulate_study(
     """Simulate a whole study and write it as real logs into ``out_dir`` (must not exist
     or be empty). Deterministic for a seed and parameters, whatever ``workers``."""
     params = params or Params()
+    _check_request(out_dir, n_subjects, formats, protocol)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    plan = _plan(n_subjects, seed, protocol, params)
+    free = _free_drive(plan, params)
+    runs = _interactions(plan, free, params)
+    n = plan.v_des.size
+    ids = _episode_ids(plan)
+    strain, truth_path = _write_truth(out_dir, plan, ids, runs)
+    ratings_path, subjects_path = _write_questionnaires(out_dir, plan, ids, runs, seed)
+    recordings = _write_sessions(
+        out_dir, plan, runs, free, strain, params, formats, workers, progress
+    )
+    sizes = {f: sum(_size(p) for p in ps) for f, ps in recordings.items()}
+    return StudyFiles(out_dir, recordings, ratings_path, subjects_path, truth_path, n, sizes)
+
+
+def _check_request(out_dir: Path, n_subjects: int, formats: Sequence[str], protocol: str) -> None:
     for fmt in formats:
         if fmt not in schema.FORMATS:
             raise ValueError(f"unknown format {fmt!r} (expected one of {schema.FORMATS})")
@@ -435,10 +455,22 @@ def simulate_study(
     out_dir = Path(out_dir)
     if out_dir.exists() and any(out_dir.iterdir()):
         raise FileExistsError(f"{out_dir} exists and is not empty")
-    out_dir.mkdir(parents=True, exist_ok=True)
 
-    plan = _plan(n_subjects, seed, protocol, params)
-    free = _free_drive(plan, params)
+
+@dataclass(frozen=True)
+class _Run:
+    """One algorithm's batch: the study's episodes ``sel``, their rollout and outcomes."""
+
+    sel: np.ndarray
+    rollout: rollout.Rollout
+    outcomes: metrics.Outcomes
+
+
+def _interactions(
+    plan: _Plan, free: tuple[list[np.ndarray], list[np.ndarray]], params: Params
+) -> list[_Run]:
+    """Every interaction of the study with the reactive truck driver, one batch per
+    algorithm (the decider differs), from the end of each episode's free drive."""
     v0_kmh = np.array([v[-1] for v in free[0]]) * 3.6
     crossing, start = scenario.paper_start(v0_kmh, plan.limit_kmh, params)
     s = plan.subjects
@@ -450,22 +482,14 @@ def simulate_study(
         g_0=np.array([s[i].g_0_s for i in plan.subject_idx]),
     )
     # The AV starts at the truck's speed; its v_max is the block's limit.
-    start = rollout.Start(
-        av_s=start.av_s,
-        av_v=start.av_v,
-        av_a=start.av_a,
-        hv_s=start.hv_s,
-        hv_v=start.hv_v,
-        hv_a=np.array([a[-1] for a in free[1]]),
-        speed_limit_kmh=plan.limit_kmh,
-        switched_on=start.switched_on,
+    start = dataclasses.replace(
+        start, hv_a=np.array([a[-1] for a in free[1]]), speed_limit_kmh=plan.limit_kmh
     )
-    outs = []
     runs = []
-    for alg in vocabulary.ALGORITHMS:  # one batch per algorithm (the decider differs)
+    for alg in vocabulary.ALGORITHMS:
         sel = np.flatnonzero(plan.algorithm == alg)
         sub = crossing.take(sel)
-        st = rollout.Start(**{k: getattr(start, k)[sel] for k in start.__dataclass_fields__})
+        st = batch.take(start, sel)
         r = rollout.rollout(
             sub,
             st,
@@ -476,12 +500,15 @@ def simulate_study(
             seeds=plan.seeds[sel],
             record_decisions=True,
         )
-        runs.append((sel, r, sub))
-        outs.append((sel, metrics.compute(r, sub, params, st.speed_limit_kmh)))
+        runs.append(_Run(sel, r, metrics.compute(r, sub, params, st.speed_limit_kmh)))
+    return runs
 
+
+def _episode_ids(plan: _Plan) -> pd.DataFrame:
+    """The identification columns of every episode of the study, in plan order."""
     n = plan.v_des.size
     session_ids = [f"session-{plan.subjects[i].subject_id}" for i in plan.subject_idx]
-    ids = pd.DataFrame(
+    return pd.DataFrame(
         {
             "episode_id": [f"{session_ids[j]}/{int(plan.episode_index[j]):02d}" for j in range(n)],
             "session_id": session_ids,
@@ -491,11 +518,18 @@ def simulate_study(
             "speed_limit_kmh": plan.limit_kmh,
         }
     )
+
+
+def _write_truth(
+    out_dir: Path, plan: _Plan, ids: pd.DataFrame, runs: list[_Run]
+) -> tuple[np.ndarray, Path]:
+    """``truth.parquet`` (the simulator's own outcomes) and each episode's EEG strain."""
+    n = len(ids)
     truth = ids.copy()
     sensitivity = np.array([plan.subjects[i].sensitivity for i in plan.subject_idx])
     strain = np.zeros(n)
-    exp_parts = []
-    for sel, out in outs:
+    for run in runs:
+        sel, out = run.sel, run.outcomes
         for name, vals in out.values.items():
             if name not in truth:
                 truth[name] = pd.Series([None] * n, dtype=object)
@@ -503,13 +537,19 @@ def simulate_study(
             truth.loc[sel, f"{name}_valid"] = out.valid[name]
         truth.loc[sel, "speed_bin"] = out.speed_bin
         strain[sel] = _strain(out, sensitivity[sel])
-        exp_parts.append(_experience(ids.iloc[sel].reset_index(drop=True), out))
     truth["strain"] = strain
     truth = _typed(truth)
     truth_path = out_dir / "truth.parquet"
     truth.to_parquet(truth_path, index=False)
+    return strain, truth_path
 
-    experience = pd.concat(exp_parts).sort_values("episode_id").reset_index(drop=True)
+
+def _write_questionnaires(
+    out_dir: Path, plan: _Plan, ids: pd.DataFrame, runs: list[_Run], seed: int
+) -> tuple[Path, Path]:
+    """``ratings.csv`` (from each interaction's experience) and ``subjects.csv``."""
+    parts = [_experience(ids.iloc[r.sel].reset_index(drop=True), r.outcomes) for r in runs]
+    experience = pd.concat(parts).sort_values("episode_id").reset_index(drop=True)
     rng_q = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     rated = ratings.rate_interactions(experience, {x.subject_id: x for x in plan.subjects}, rng_q)
     ratings_path = out_dir / "ratings.csv"
@@ -517,12 +557,25 @@ def simulate_study(
     subj_df = population.subjects_frame(plan.subjects, np.random.default_rng([seed, 8]))
     subjects_path = out_dir / "subjects.csv"
     csvfiles.write_subjects_csv(subj_df, subjects_path)
+    return ratings_path, subjects_path
 
-    # Per-session messages, from each episode's row of its algorithm's batch.
+
+def _write_sessions(
+    out_dir: Path,
+    plan: _Plan,
+    runs: list[_Run],
+    free: tuple[list[np.ndarray], list[np.ndarray]],
+    strain: np.ndarray,
+    params: Params,
+    formats: Sequence[str],
+    workers: int,
+    progress: Callable[[str, int, int], None] | None,
+) -> dict[str, list[Path]]:
+    """One recording per subject's session in every format (written by ``workers``)."""
     episodes: dict[int, dict[str, Any]] = {}
-    for sel, r, _sub in runs:
-        for row, j in enumerate(sel):
-            episodes[int(j)] = _episode_arrays(r, row)
+    for run in runs:
+        for row, j in enumerate(run.sel):
+            episodes[int(j)] = _episode_arrays(run.rollout, row)
     recordings: dict[str, list[Path]] = {f: [] for f in formats}
     one = geometry.paper_crossing(1, params.scenario)  # every episode's crossing
     jobs = []
@@ -552,8 +605,7 @@ def simulate_study(
                 recordings[f].append(p)
             if progress:
                 progress("write", done, total)
-    sizes = {f: sum(_size(p) for p in ps) for f, ps in recordings.items()}
-    return StudyFiles(out_dir, recordings, ratings_path, subjects_path, truth_path, n, sizes)
+    return recordings
 
 
 def _episode_arrays(r: rollout.Rollout, row: int) -> dict[str, Any]:
