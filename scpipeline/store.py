@@ -1,4 +1,4 @@
-"""The local Parquet store (PIPELINE.md, "Store").
+"""The local Parquet store (docs/architecture.md, "The store").
 
 Layout on disk (``STORE`` is the root directory)::
 

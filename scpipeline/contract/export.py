@@ -25,7 +25,7 @@ from scpipeline.contract import vocabulary
 
 JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
-#: Publication rate of each topic (PIPELINE.md, "Log schema"); schema.py has no rate field.
+#: Publication rate of each topic (data_schema/README.md); the message types have no rate field.
 TOPIC_RATES: dict[str, str] = {
     "/hv/state": "50 Hz",
     "/hv/controls": "50 Hz",

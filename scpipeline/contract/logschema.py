@@ -1,10 +1,10 @@
-"""The log schema: topics, message types and fields (PIPELINE.md, "Log schema").
+"""The log schema: topics, message types and fields (data_schema/README.md is generated from it).
 
 One definition, used by the writers (``scpipeline.synth.writers``), the readers
 (``scpipeline.ingest.readers``), the JSON Schemas and ROS ``.msg`` files in ``data_schema/``.
 
 Units and frames: SI (m, s, m/s, m/s^2, rad, microvolts); positions in the intersection
-frame of MODEL.md section 1 (origin at the conflict-area corner where the two lanes meet,
+frame of docs/model.md section 1 (origin at the conflict-area corner where the two lanes meet,
 x east along the HV's road, y north along the AV's road); ``heading`` counter-clockwise from
 +x; ``stamp`` in seconds since the start of the session recording (the container's log time
 is the same instant, in integer nanoseconds).

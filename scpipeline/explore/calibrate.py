@@ -1,6 +1,6 @@
 """Calibrate the SC game's weights by randomly sampled simulations, and one-at-a-time
 parameter sensitivity (the paper: weights and thresholds are calibrated "via
-randomly-sampled simulations"; MODEL.md sections 4, 7 and 9).
+randomly-sampled simulations"; docs/model.md sections 4, 7 and 8).
 
 Sampled scenarios (:func:`sample_scenarios`)
 --------------------------------------------
@@ -26,7 +26,7 @@ Scores (:func:`evaluate`)
 One batched rollout of a decider against the reactive driver gives, over all ``n`` sampled
 scenarios (the denominator is always ``n``):
 
-- ``danger``: rate of danger cases (MODEL.md section 7) or collisions: a collision is
+- ``danger``: rate of danger cases (docs/model.md section 9) or collisions: a collision is
   counted as danger even where AEB did not engage and the TTA at the end was above the
   threshold (e.g. a collision after the end), so that no candidate can trade danger cases
   for collisions;

@@ -5,7 +5,7 @@ and 2 women; before driving each filled a driver self-ability and a driving-styl
 Subjects who later gave clearly worse ratings had one or more of: poor driving ability,
 aggressive style, anger-prone, careless; 12 of 24 were named Group A ("sensitive"), the rest
 Group B. This module draws such a population: latent traits, the per-subject parameters of
-the reactive truck-driver model (MODEL.md section 9) and the noisy questionnaire scores that
+the reactive truck-driver model (docs/model.md section 8) and the noisy questionnaire scores that
 ``subjects.csv`` holds.
 
 Latent traits (:func:`draw_population`)
@@ -28,10 +28,10 @@ g_crit_s               lo + (hi - lo) * Beta(2, 2)     -0.4 aggressiveness (smal
 g_0_s                  lo + (hi - lo) * Beta(2, 2)     -0.6 aggressiveness, -0.3 anger/overspeed
 =====================  ==============================  ==========================================
 
-``overspeed_tendency`` *is* the relative overspeed ``delta`` of MODEL.md section 9
+``overspeed_tendency`` *is* the relative overspeed ``delta`` of docs/model.md section 8
 (``v_des = limit * (1 + delta)``): its marginal stays exactly ``N(0.04, 0.08)`` and the
 "shift by tendency" comes from the copula, so aggressive, anger-prone drivers tend to drive
-faster. The ranges ``[lo, hi]`` come from :class:`DriverRanges` (defaults: MODEL.md section 9,
+faster. The ranges ``[lo, hi]`` come from :class:`DriverRanges` (defaults: docs/model.md section 8,
 ``tau_detect in [0.3, 1.0] s``, ``rho in [0.8, 2.0] s``, ``g_crit in [1.0, 3.0] s``,
 ``g_0 in [-1.5, 1.5] s``); the scaled Beta(2, 2) keeps every draw inside its range without
 clipping. ``g_0 < 0`` is an assertive driver (goes even when slightly behind).
@@ -151,7 +151,7 @@ _REPORT_NOISE_SD = 1.0
 
 @dataclass(frozen=True)
 class DriverRanges:
-    """Between-subject ranges of the truck-driver model (MODEL.md section 9).
+    """Between-subject ranges of the truck-driver model (docs/model.md section 8).
 
     ``delta_mean`` / ``delta_sd``: relative overspeed of ``v_des``; the pairs are
     ``(low, high)`` ranges in seconds.

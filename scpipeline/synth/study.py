@@ -5,8 +5,8 @@ The paper's study is the template: every subject drives one session of 9 interac
 (Lowspd, Midspd, Highspd); within a block the algorithm order is counterbalanced across
 subjects (the six permutations of sc, nosc, rss, shifted by subject and block).
 
-Per interaction (MODEL.md section 7): free driving of the truck alone (compact: 20 s; full:
-180-300 s), starting from rest with the speed-keeping model of MODEL.md section 9, ending at
+Per interaction (docs/model.md section 7): free driving of the truck alone (compact: 20 s; full:
+180-300 s), starting from rest with the speed-keeping model of docs/model.md section 8, ending at
 spawn (HV 120 m from the conflict area; the AV appears 120 m away with the truck's speed);
 the algorithm switches on at 100 m; the interaction ends when a vehicle reaches the conflict
 area; the log goes on 6 s; then a 30 s questionnaire pause with no messages. The whole
