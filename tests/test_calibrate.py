@@ -13,6 +13,7 @@ import pytest
 from scpipeline.common import paramfile
 from scpipeline.core.params import ParamError, Params, to_dict
 from scpipeline.explore import calibrate as C
+from scpipeline.explore import sensitivity as S
 
 SAMPLES = 60
 CANDIDATES = 4
@@ -158,7 +159,7 @@ def test_plot_pareto_is_deterministic(result: C.CalibrationResult, tmp_path: Pat
 
 @pytest.fixture(scope="module")
 def sens() -> pd.DataFrame:
-    return C.sensitivity(["visibility.p_min=0.1:0.9:3"], samples=SAMPLES, seed=2)
+    return S.sensitivity(["visibility.p_min=0.1:0.9:3"], samples=SAMPLES, seed=2)
 
 
 def test_sensitivity_rows(sens: pd.DataFrame, tmp_path: Path) -> None:
@@ -181,19 +182,19 @@ def test_sensitivity_rows(sens: pd.DataFrame, tmp_path: Path) -> None:
     assert (df["n"] == SAMPLES).all()
     assert (df["mean_tta_s"].dropna() >= 0).all()
     # The base value reproduces a direct evaluation on the same scenarios.
-    p = C._with_value(Params(), "visibility.p_min", 0.5, "x")
+    p = S._with_value(Params(), "visibility.p_min", 0.5, "x")
     direct = C.evaluate(p, C.sample_scenarios(SAMPLES, 2, p), "rss")
     row = df[(df["value"] == 0.5) & (df["algorithm"] == "rss")].iloc[0]
     assert row["danger_rate"] == direct.danger and row["full_stop_rate"] == direct.full_stop
-    a = C.plot_sensitivity(df, tmp_path / "a.png")
-    b = C.plot_sensitivity(df, tmp_path / "b.png")
+    a = S.plot_sensitivity(df, tmp_path / "a.png")
+    b = S.plot_sensitivity(df, tmp_path / "b.png")
     assert a.read_bytes() == b.read_bytes()
 
 
 def test_sensitivity_workers_agree() -> None:
     args = (["game.d_safe=0:7:2"],)
-    one = C.sensitivity(*args, samples=20, seed=1, algorithms=("sc",))
-    two = C.sensitivity(*args, samples=20, seed=1, algorithms=("sc",), workers=2)
+    one = S.sensitivity(*args, samples=20, seed=1, algorithms=("sc",))
+    two = S.sensitivity(*args, samples=20, seed=1, algorithms=("sc",), workers=2)
     assert one.equals(two)
     assert one["value"].tolist() == [0.0, 7.0]
 
@@ -213,41 +214,41 @@ def test_sensitivity_workers_agree() -> None:
     ],
 )
 def test_bad_specs_name_the_spec(spec: str, words: str) -> None:
-    with pytest.raises(C.SpecError) as err:
-        C.sensitivity([spec], samples=5)
+    with pytest.raises(S.SpecError) as err:
+        S.sensitivity([spec], samples=5)
     assert spec in str(err.value)
     assert words in str(err.value)
 
 
 def test_invalid_value_is_a_param_error_naming_the_field() -> None:
     with pytest.raises(ParamError) as err:
-        C.sensitivity(["visibility.p_min=0.5:1.5:3"], samples=5)
+        S.sensitivity(["visibility.p_min=0.5:1.5:3"], samples=5)
     assert "visibility.p_min" in str(err.value)
     assert err.value.field == "visibility.p_min"
     with pytest.raises(ParamError, match=r"visibility\.omega_right"):
-        C.sensitivity(["visibility.omega_right=0:2:2"], samples=5)
+        S.sensitivity(["visibility.omega_right=0:2:2"], samples=5)
 
 
 def test_omega_rescales_the_other_two() -> None:
-    spec = C.parse_spec("visibility.omega_right=0.5:0.5:1")
+    spec = S.parse_spec("visibility.omega_right=0.5:0.5:1")
     assert spec.values == (0.5,)
-    p = C._with_value(Params(), "visibility.omega_right", 0.5, spec.text)
+    p = S._with_value(Params(), "visibility.omega_right", 0.5, spec.text)
     assert p.visibility.omega_right == 0.5
     # Default left 0.0 and centre 0.17: all of the remaining 0.5 goes to the centre.
     assert p.visibility.omega_left == 0.0
     assert p.visibility.omega_center == pytest.approx(0.5)
-    q = C._with_value(Params(), "visibility.omega_left", 0.2, spec.text)
+    q = S._with_value(Params(), "visibility.omega_left", 0.2, spec.text)
     assert q.visibility.omega_center == pytest.approx(0.8 * 0.17)
     assert q.visibility.omega_right == pytest.approx(0.8 * 0.83)
     assert sum(q.visibility.omega) == pytest.approx(1.0, abs=1e-12)
     # Others both 0: equal split.
-    base = C._with_value(Params(), "visibility.omega_right", 1.0, spec.text)
-    r = C._with_value(base, "visibility.omega_right", 0.4, spec.text)
+    base = S._with_value(Params(), "visibility.omega_right", 1.0, spec.text)
+    r = S._with_value(base, "visibility.omega_right", 0.4, spec.text)
     assert r.visibility.omega_left == pytest.approx(0.3)
     assert r.visibility.omega_center == pytest.approx(0.3)
 
 
 def test_integer_parameter_values_are_rounded() -> None:
-    assert C.parse_spec("driver.confirmations=1:3:5").values == (1.0, 2.0, 3.0)
-    p = C._with_value(Params(), "driver.confirmations", 2.0, "s")
+    assert S.parse_spec("driver.confirmations=1:3:5").values == (1.0, 2.0, 3.0)
+    p = S._with_value(Params(), "driver.confirmations", 2.0, "s")
     assert p.driver.confirmations == 2 and isinstance(p.driver.confirmations, int)

@@ -387,12 +387,12 @@ def calibrate(
     params: ParamsOpt = None,
 ) -> None:
     """Calibrate the SC weights by randomly sampled simulations (Pareto front, chosen set)."""
-    from scpipeline.explore import calibrate as C
+    from scpipeline.explore import calibrate
 
     if samples < 1 or candidates < 1:
         fail("--samples and --candidates must be at least 1")
     base = load_params(params)
-    result = C.calibrate(
+    result = calibrate.calibrate(
         samples=samples,
         seed=seed,
         candidates=candidates,
@@ -402,7 +402,7 @@ def calibrate(
         out=out,
     )
     png = plot or out.with_suffix(".pareto.png")
-    C.plot_pareto(result, png)
+    calibrate.plot_pareto(result, png)
     typer.echo(result.table.to_string(index=False))
     typer.echo(f"Pareto front: {len(result.front)} of {len(result.scores)} candidates")
     typer.echo(f"chosen candidate {result.chosen}: written to {out}; plot {png}")
@@ -422,11 +422,11 @@ def sensitivity(
 ) -> None:
     """Outcome rates per algorithm across parameter ranges (a table and a plot)."""
     from scpipeline.core.params import ParamError
-    from scpipeline.explore import calibrate as C
+    from scpipeline.explore import sensitivity
 
     base = load_params(params)
     try:
-        df = C.sensitivity(
+        df = sensitivity.sensitivity(
             specs,
             samples=samples,
             seed=seed,
@@ -434,13 +434,13 @@ def sensitivity(
             workers=workers,
             progress=_Bar("sensitivity"),
         )
-    except (C.SpecError, ParamError) as err:
+    except (sensitivity.SpecError, ParamError) as err:
         fail(str(err))
     typer.echo(df.to_string(index=False))
     if csv is not None:
         df.to_csv(csv, index=False, lineterminator="\n")
     if plot is not None:
-        C.plot_sensitivity(df, plot)
+        sensitivity.plot_sensitivity(df, plot)
         typer.echo(f"plot: {plot}")
 
 
