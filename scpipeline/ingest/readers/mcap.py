@@ -1,0 +1,596 @@
+"""MCAP files: indexed reading through the summary, sequential reading, salvage of damage.
+
+:class:`McapLogReader` reads through the summary's chunk index when it is complete, else the
+file sequentially (a bounded window re-orders messages by log time). Chunks in the common
+form (only messages on known channels, zstd/lz4/no compression) are split by a fast path
+(:func:`_fast_chunk_messages`); every other chunk, and every damaged record, goes through
+the mcap library, whose failures become :class:`~scpipeline.ingest.readers.base.Problem`
+entries. A file cut short or damaged yields every message complete before the damage
+(:func:`_salvage_cut_chunk`, :func:`_parse_records_tolerant`).
+
+Channels are decoded by encoding: ``json``, ``cdr`` with ``ros2msg`` schemas (mcap_ros2)
+and ``ros1`` with ``ros1msg`` schemas (mcap_ros1); other channels are listed, not decoded.
+"""
+
+from __future__ import annotations
+
+import bisect
+import contextlib
+import heapq
+import io
+import json
+import operator
+import struct
+from collections.abc import Collection, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Chunk, ChunkIndex, McapRecord, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.summary import Summary
+
+from scpipeline.ingest.readers import base
+from scpipeline.ingest.readers.base import Message, Problem, TopicInfo
+from scpipeline.ingest.readers.detect import MCAP_MAGIC
+
+__all__ = ["McapLogReader"]
+
+#: Streaming MCAP reads (no usable index) re-order messages inside this window.
+_WINDOW_MESSAGES = 8192
+_WINDOW_BYTES = 64 * 2**20
+
+
+def _opcode_name(opcode: int) -> str:
+    try:
+        return Opcode(opcode).name.lower().replace("_", " ")
+    except ValueError:
+        return f"unknown (opcode {opcode:#x})"
+
+
+def _parse_records_tolerant(data: bytes) -> list[McapRecord]:
+    """Schema/Channel/Message records of (partial) chunk content, up to the first cut record."""
+    out: list[McapRecord] = []
+    off, n = 0, len(data)
+    while off + 9 <= n:
+        opcode, length = struct.unpack_from("<BQ", data, off)
+        start, end = off + 9, off + 9 + length
+        if end > n:
+            break
+        if opcode in (Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA):
+            stream = ReadDataStream(io.BytesIO(data[start:end]))
+            try:
+                if opcode == Opcode.MESSAGE:
+                    out.append(McapMessage.read(stream, length))
+                elif opcode == Opcode.CHANNEL:
+                    out.append(Channel.read(stream))
+                else:
+                    out.append(Schema.read(stream))
+            except Exception:
+                break
+        off = end
+    return out
+
+
+def _decompress_partial(compression: str, data: bytes) -> bytes:
+    """As much of a cut or damaged compressed chunk as decompresses (never raises)."""
+    if compression == "":
+        return data
+    out: list[bytes] = []
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            dobj: Any = zstandard.ZstdDecompressor().decompressobj()
+        elif compression == "lz4":
+            import lz4.frame
+
+            dobj = lz4.frame.LZ4FrameDecompressor()
+        else:
+            return b""
+        step = 4096
+        for i in range(0, len(data), step):
+            out.append(bytes(dobj.decompress(data[i : i + step])))
+    except Exception:
+        pass
+    return b"".join(out)
+
+
+def _salvage_cut_chunk(body: bytes) -> list[McapRecord]:
+    """Records from the complete part of a chunk record cut by the end of the file."""
+    try:
+        off = 8 + 8 + 8 + 4
+        (clen,) = struct.unpack_from("<I", body, off)
+        off += 4
+        compression = body[off : off + clen].decode()
+        off += clen + 8
+        return _parse_records_tolerant(_decompress_partial(compression, body[off:]))
+    except Exception:
+        return []
+
+
+_RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_HEADER = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
+_MESSAGE_FIXED = 22  # channel id, sequence, log time, publish time
+
+
+def _decompress_chunk(chunk: Chunk) -> bytes | None:
+    """The chunk's records as ``mcap.stream_reader.get_chunk_data_stream`` decompresses them;
+    None for a compression left to mcap (which raises what the slow path reports)."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        return bytes(zstandard.decompress(chunk.data, chunk.uncompressed_size))
+    if chunk.compression == "lz4":
+        import lz4.frame
+
+        return bytes(lz4.frame.decompress(chunk.data))
+    if chunk.compression == "":
+        return chunk.data
+    return None
+
+
+def _fast_chunk_messages(
+    chunk: Chunk,
+    channels: dict[int, Channel],
+    wanted: Collection[str] | None,
+    keep: dict[int, bool],
+) -> list[tuple[int, int, bytes]] | None:
+    """(log_time, channel id, data) of the wanted messages of a plain chunk, in file order.
+
+    The common case only, with no side effect: a chunk holding anything else (channel or
+    schema records, a message on an unknown channel, a record cut short, a short message,
+    an undecompressable body) gives None, and the caller reads it through mcap
+    (``breakup_chunk``), which handles and reports every such case.
+    """
+    try:
+        data = _decompress_chunk(chunk)
+    except Exception:
+        return None
+    if data is None:
+        return None
+    out: list[tuple[int, int, bytes]] = []
+    append = out.append
+    record_header = _RECORD_HEADER.unpack_from
+    message_header = _MESSAGE_HEADER.unpack_from
+    message = int(Opcode.MESSAGE)
+    special = (int(Opcode.CHANNEL), int(Opcode.SCHEMA))
+    n = len(data)
+    off = 0
+    while off < n:
+        if off + 9 > n:
+            return None
+        opcode, length = record_header(data, off)
+        start = off + 9
+        off = start + length
+        if off > n:
+            return None
+        if opcode == message:
+            if length < _MESSAGE_FIXED:
+                return None
+            cid, _seq, log_time = message_header(data, start)
+            ok = keep.get(cid)
+            if ok is None:
+                ch = channels.get(cid)
+                if ch is None:
+                    return None
+                ok = keep[cid] = wanted is None or ch.topic in wanted
+            if ok:
+                append((log_time, cid, data[start + _MESSAGE_FIXED : off]))
+        elif opcode in special:
+            return None
+    return out
+
+
+class McapLogReader(base.BaseReader):
+    """An MCAP file: json, ros2msg/cdr and ros1msg channels decoded; others listed only.
+
+    Uses the summary/chunk index when it is complete, else reads the file sequentially
+    (a bounded re-order window keeps log-time order). Truncated or damaged files yield every
+    message that is complete before the damage, plus a Problem naming the byte offset.
+    """
+
+    format = "mcap"
+
+    def __init__(self, path: Path, problems: list[Problem] | None = None) -> None:
+        super().__init__(path, problems)
+        self._size = self._path.stat().st_size
+        self._summary_loaded = False
+        self._summary: Summary | None = None
+        self._topics: dict[str, TopicInfo] | None = None
+        self._ros2_factory: Any = None
+        self._ros1_factory: Any = None
+
+    # -- summary ---------------------------------------------------------------------------
+
+    def _get_summary(self) -> Summary | None:
+        """The summary if usable for indexed reading of every message, else None."""
+        if self._summary_loaded:
+            return self._summary
+        self._summary_loaded = True
+        summary: Summary | None = None
+        try:
+            with self._path.open("rb") as f:
+                f.seek(max(0, self._size - len(MCAP_MAGIC)))
+                if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+                    self._problem(
+                        f"{self.name}: end of file",
+                        f"no closing magic (truncated at byte {self._size}?); "
+                        "reading the file sequentially",
+                    )
+                    return None
+                f.seek(0)
+                summary = SeekingReader(f).get_summary()
+        except Exception as exc:
+            self._problem(
+                f"{self.name}: summary",
+                f"summary unreadable ({base.one_line(exc)}); reading the file sequentially",
+            )
+            return None
+        if summary is None or not summary.chunk_indexes:
+            return None
+        missing = {
+            cid
+            for ci in summary.chunk_indexes
+            for cid in ci.message_index_offsets
+            if cid not in summary.channels
+        }
+        missing_schemas = {
+            ch.schema_id
+            for ch in summary.channels.values()
+            if ch.schema_id != 0 and ch.schema_id not in summary.schemas
+        }
+        stats = summary.statistics
+        if missing or missing_schemas or not summary.channels:
+            self._problem(
+                f"{self.name}: summary",
+                "summary incomplete (channels or schemas missing); reading the file sequentially",
+            )
+            return None
+        if stats is not None and stats.chunk_count != len(summary.chunk_indexes):
+            self._problem(
+                f"{self.name}: summary",
+                f"chunk index lists {len(summary.chunk_indexes)} of {stats.chunk_count} chunks; "
+                "reading the file sequentially",
+            )
+            return None
+        self._summary = summary
+        return summary
+
+    # -- topics ----------------------------------------------------------------------------
+
+    def topics(self) -> dict[str, TopicInfo]:
+        if self._topics is not None:
+            return self._topics
+        summary = self._get_summary()
+        channels: dict[int, Channel]
+        schemas: dict[int, Schema]
+        counts: dict[int, int] | None
+        if summary is not None:
+            channels, schemas = summary.channels, summary.schemas
+            stats = summary.statistics
+            counts = dict(stats.channel_message_counts) if stats is not None else None
+        else:
+            channels, schemas, counts = {}, {}, {}
+            for rec in self._scan():
+                if isinstance(rec, McapMessage):
+                    counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = rec
+                elif isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+        out: dict[str, TopicInfo] = {}
+        for cid, ch in sorted(channels.items()):
+            schema = schemas.get(ch.schema_id)
+            n = None if counts is None else counts.get(cid, 0)
+            prev = out.get(ch.topic)
+            if prev is not None:
+                n = None if n is None or prev.message_count is None else n + prev.message_count
+            out[ch.topic] = TopicInfo(schema.name if schema else "", ch.message_encoding, n)
+        self._topics = out
+        return out
+
+    # -- low-level record iteration ----------------------------------------------------------
+
+    def _scan(self) -> Iterator[McapRecord]:
+        """Schema, Channel and Message records in file order; damage -> Problem, stop."""
+        name, size = self.name, self._size
+        with self._path.open("rb") as f:
+            pos = len(MCAP_MAGIC)
+            f.seek(pos)
+            while True:
+                self._bytes_read = pos
+                hdr = f.read(9)
+                if len(hdr) < 9:
+                    self._problem(
+                        f"{name}: end of file",
+                        f"truncated at byte {size}: no footer"
+                        + (" (file ends between records)" if not hdr else ""),
+                    )
+                    return
+                opcode, length = struct.unpack("<BQ", hdr)
+                end = pos + 9 + length
+                what = _opcode_name(opcode)
+                if end > size:
+                    if opcode == Opcode.CHUNK:
+                        rest = f.read(size - pos - 9)
+                        salvaged = _salvage_cut_chunk(rest)
+                        yield from salvaged
+                        n_msgs = sum(isinstance(r, McapMessage) for r in salvaged)
+                        extra = f"; {n_msgs} complete messages of it recovered" if n_msgs else ""
+                    else:
+                        extra = ""
+                    self._problem(
+                        f"{name}: {what} at byte {pos}",
+                        f"truncated at byte {size}: file ends inside a {what} record "
+                        f"({length} bytes declared){extra}",
+                    )
+                    self._bytes_read = size
+                    return
+                if opcode == Opcode.FOOTER:
+                    self._bytes_read = size
+                    return
+                if opcode in (Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, Opcode.CHUNK):
+                    body = f.read(length)
+                    stream = ReadDataStream(io.BytesIO(body))
+                    try:
+                        if opcode == Opcode.MESSAGE:
+                            yield McapMessage.read(stream, length)
+                        elif opcode == Opcode.CHANNEL:
+                            yield Channel.read(stream)
+                        elif opcode == Opcode.SCHEMA:
+                            yield Schema.read(stream)
+                        else:
+                            yield from self._chunk_records(Chunk.read(stream), pos)
+                    except Exception as exc:
+                        self._problem(
+                            f"{name}: {what} at byte {pos}", f"unreadable: {base.one_line(exc)}"
+                        )
+                else:
+                    f.seek(length, io.SEEK_CUR)
+                pos = end
+
+    def _chunk_records(self, chunk: Chunk, pos: int) -> list[McapRecord]:
+        try:
+            return breakup_chunk(chunk)
+        except Exception as exc:
+            try:
+                stream, _ = get_chunk_data_stream(chunk)
+                data = stream.read(chunk.uncompressed_size)
+            except Exception:
+                data = _decompress_partial(chunk.compression, chunk.data)
+            salvaged = _parse_records_tolerant(data)
+            n = sum(isinstance(r, McapMessage) for r in salvaged)
+            self._problem(
+                f"{self.name}: chunk at byte {pos}",
+                f"damaged chunk ({base.one_line(exc)}); {n} messages recovered",
+            )
+            return salvaged
+
+    def _indexed(
+        self,
+        summary: Summary,
+        wanted: Collection[str] | None,
+        channels: dict[int, Channel],
+        schemas: dict[int, Schema],
+    ) -> Iterator[tuple[int, int, bytes]]:
+        """(log_time, channel id, data) via the chunk index, in log-time order.
+
+        Fills ``channels``/``schemas`` as records are met. Messages are released once no later
+        chunk can hold an earlier one (chunk-overlap bounded memory); ties keep file order.
+        """
+        channels.update(summary.channels)
+        schemas.update(summary.schemas)
+        chunk_indexes: list[ChunkIndex] = sorted(
+            summary.chunk_indexes, key=lambda c: (c.message_start_time, c.chunk_start_offset)
+        )
+        # Sorted by log time, ties in arrival order (a stable sort keeps it so).
+        pending: list[tuple[int, int, bytes]] = []
+        keep: dict[int, bool] = {}  # channel id -> wanted (fast path cache)
+        first = operator.itemgetter(0)
+        done = 0
+        with self._path.open("rb") as f:
+            for ci in chunk_indexes:
+                if wanted is not None and ci.message_index_offsets:
+                    topics = {channels[c].topic for c in ci.message_index_offsets if c in channels}
+                    if not topics & set(wanted):
+                        done += ci.chunk_length
+                        continue
+                if pending and pending[0][0] <= ci.message_start_time:
+                    cut = bisect.bisect_right(pending, ci.message_start_time, key=first)
+                    ready, pending = pending[:cut], pending[cut:]
+                    yield from ready
+                    del ready
+                chunk = self._read_chunk_at(f, ci)
+                done += ci.chunk_length
+                self._bytes_read = min(self._size, done)
+                if chunk is None:
+                    continue
+                fast = _fast_chunk_messages(chunk, channels, wanted, keep)
+                if fast is not None:
+                    pending += fast
+                else:
+                    pending += self._slow_chunk_messages(chunk, ci, channels, schemas, wanted)
+                    keep.clear()
+                pending.sort(key=first)
+        yield from pending
+        self._bytes_read = self._size
+
+    def _slow_chunk_messages(
+        self,
+        chunk: Chunk,
+        ci: ChunkIndex,
+        channels: dict[int, Channel],
+        schemas: dict[int, Schema],
+        wanted: Collection[str] | None,
+    ) -> list[tuple[int, int, bytes]]:
+        """Every record of the chunk in order (channels, schemas, damage) through mcap."""
+        out: list[tuple[int, int, bytes]] = []
+        for rec in self._chunk_records(chunk, ci.chunk_start_offset):
+            if isinstance(rec, McapMessage):
+                ch_ = channels.get(rec.channel_id)
+                if ch_ is None:
+                    self._problem(
+                        f"{self.name}: chunk at byte {ci.chunk_start_offset}",
+                        f"message on unknown channel id {rec.channel_id} skipped",
+                    )
+                    continue
+                if wanted is not None and ch_.topic not in wanted:
+                    continue
+                out.append((rec.log_time, rec.channel_id, rec.data))
+            elif isinstance(rec, Channel):
+                channels.setdefault(rec.id, rec)
+            elif isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+        return out
+
+    def _read_chunk_at(self, f: IO[bytes], ci: ChunkIndex) -> Chunk | None:
+        pos = ci.chunk_start_offset
+        try:
+            f.seek(pos)
+            hdr = f.read(9)
+            if len(hdr) < 9:
+                raise EOFError("chunk index points past the end of the file")
+            opcode, length = struct.unpack("<BQ", hdr)
+            if opcode != Opcode.CHUNK:
+                raise ValueError(f"chunk index points at a {_opcode_name(opcode)} record")
+            if pos + 9 + length > self._size:
+                raise EOFError(f"truncated at byte {self._size}: file ends inside the chunk")
+            chunk = Chunk.read(ReadDataStream(f))
+        except Exception as exc:
+            self._problem(f"{self.name}: chunk at byte {pos}", f"unreadable: {base.one_line(exc)}")
+            return None
+        return chunk
+
+    def _streamed(
+        self,
+        wanted: Collection[str] | None,
+        channels: dict[int, Channel],
+        schemas: dict[int, Schema],
+    ) -> Iterator[tuple[int, int, bytes]]:
+        """(log_time, channel id, data) by a sequential read, re-ordered by log time inside a
+        bounded window; fills ``channels``/``schemas`` as records are met."""
+        heap: list[tuple[int, int, McapMessage]] = []
+        held = 0
+        seq = 0
+        last = -(2**63)
+        late = 0
+
+        def pop() -> tuple[int, int, bytes]:
+            nonlocal held, last, late
+            _, _, m = heapq.heappop(heap)
+            held -= len(m.data)
+            if m.log_time < last:
+                late += 1
+            else:
+                last = m.log_time
+            return m.log_time, m.channel_id, m.data
+
+        for rec in self._scan():
+            if isinstance(rec, McapMessage):
+                ch_ = channels.get(rec.channel_id)
+                if ch_ is None:
+                    self._problem(
+                        f"{self.name}: channel {rec.channel_id}",
+                        "messages before (or without) their channel record skipped",
+                    )
+                    continue
+                if wanted is not None and ch_.topic not in wanted:
+                    continue
+                heapq.heappush(heap, (rec.log_time, seq, rec))
+                seq += 1
+                held += len(rec.data)
+                while len(heap) > _WINDOW_MESSAGES or held > _WINDOW_BYTES:
+                    yield pop()
+            elif isinstance(rec, Channel):
+                channels.setdefault(rec.id, rec)
+            elif isinstance(rec, Schema):
+                schemas.setdefault(rec.id, rec)
+        while heap:
+            yield pop()
+        if late:
+            self._problem(
+                f"{self.name}: log time",
+                f"{late} messages out of log-time order beyond the re-order window",
+            )
+
+    # -- decoding ----------------------------------------------------------------------------
+
+    def _make_decoder(self, channel: Channel, schema: Schema | None) -> base.Decoder | str:
+        enc = channel.message_encoding
+        if enc == "json":
+            return json.loads
+        sname = schema.name if schema is not None else ""
+        senc = schema.encoding if schema is not None else ""
+        if enc == "cdr" and senc == "ros2msg":
+            if self._ros2_factory is None:
+                from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+                self._ros2_factory = Ros2Factory()
+            try:
+                with contextlib.redirect_stderr(io.StringIO()):  # the vendored parser prints
+                    dec: base.Decoder | None = self._ros2_factory.decoder_for(enc, schema)
+            except Exception as exc:
+                return f"cannot decode schema {sname} ({senc}): {base.one_line(exc)}"
+            if dec is not None:
+                return dec
+        if enc == "ros1" and senc == "ros1msg":
+            if self._ros1_factory is None:
+                from mcap_ros1.decoder import DecoderFactory as Ros1Factory
+
+                self._ros1_factory = Ros1Factory()
+            try:
+                dec = self._ros1_factory.decoder_for(enc, schema)
+            except Exception as exc:
+                return f"cannot decode schema {sname} ({senc}): {base.one_line(exc)}"
+            if dec is not None:
+                return dec
+        detail = f" (schema {sname}, {senc})" if schema is not None else ""
+        return f"no decoder for encoding {enc or '(none)'}{detail}"
+
+    def messages(self, topics: Collection[str] | None = None) -> Iterator[Message]:
+        return self._track(self._messages(topics))
+
+    def _messages(self, topics: Collection[str] | None) -> Iterator[Message]:
+        wanted = set(topics) if topics is not None else None
+        summary = self._get_summary()
+        channels: dict[int, Channel] = {}
+        schemas: dict[int, Schema] = {}
+        source = (
+            self._indexed(summary, wanted, channels, schemas)
+            if summary is not None
+            else self._streamed(wanted, channels, schemas)
+        )
+        # channel id -> (topic, decoder or the reason there is none)
+        decoders: dict[int, tuple[str, base.Decoder | str]] = {}
+        trouble: dict[tuple[str, str], int] = {}
+        loads = json.loads
+        try:
+            for log_time, cid, raw in source:
+                entry = decoders.get(cid)
+                if entry is None:
+                    channel = channels[cid]
+                    dec_ = self._make_decoder(channel, schemas.get(channel.schema_id))
+                    entry = decoders[cid] = (channel.topic, dec_)
+                topic, dec = entry
+                if dec is loads:
+                    try:
+                        plain = loads(raw)
+                    except Exception as exc:
+                        self._topic_trouble(trouble, topic, f"decode failed: {base.one_line(exc)}")
+                        continue
+                elif type(dec) is str:
+                    self._topic_trouble(trouble, topic, dec)
+                    continue
+                else:
+                    try:
+                        plain = base.to_plain(dec(raw))  # type: ignore[operator]
+                    except Exception as exc:
+                        self._topic_trouble(trouble, topic, f"decode failed: {base.one_line(exc)}")
+                        continue
+                yield Message(topic, log_time, plain if type(plain) is dict else {"value": plain})
+        finally:
+            self._finish_trouble(trouble)
