@@ -1,4 +1,5 @@
-"""Readers on real logs written by other tools (see shared/data/external/PROVENANCE.md).
+"""Readers on real logs written by other tools (see PROVENANCE.md in the external data folder,
+``SCPIPE_EXTERNAL_DATA``, default /work/shared/data/external).
 
 Every file and bag directory under the external folder is opened with ``open_log`` and read
 to the end: only ``NotALog`` may escape, and only for non-logs. Files are read in place (the
@@ -7,13 +8,14 @@ folder may be read-only in CI); the test checks that no side files appear.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 from scpipeline.ingest.readers import NotALog, detect, open_log
 
-EXTERNAL = Path(__file__).parents[1] / ".." / "shared" / "data" / "external"
+EXTERNAL = Path(os.environ.get("SCPIPE_EXTERNAL_DATA", "/work/shared/data/external"))
 SKIP_REASON = f"external test data folder {EXTERNAL.resolve()} is absent"
 
 #: relative path -> messages decoded (from PROVENANCE.md, "decoded n/m").

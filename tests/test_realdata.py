@@ -1,12 +1,14 @@
-"""Real-data extension (issue 9): inD Bendplatz CommonRoad scenarios and INTERACTION CSV.
+"""Real-data extension: inD Bendplatz CommonRoad scenarios and INTERACTION CSV.
 
-The files are read from ``../shared`` relative to the repository (licence: inD terms, no
-redistribution: never copied into the repository); tests skip with a reason when absent.
+The files are read from the shared external data folder (``SCPIPE_EXTERNAL_DATA``, default
+/work/shared/data/external; licence: inD terms, no redistribution: never copied into the
+repository); tests skip with a reason when absent.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +22,7 @@ from scpipeline.replay import replay
 from scpipeline.replay.whatif import episode_whatif
 from scpipeline.store import Store
 
-REPO = Path(__file__).resolve().parents[1]
-EXTERNAL = REPO.parent / "shared" / "data" / "external"
+EXTERNAL = Path(os.environ.get("SCPIPE_EXTERNAL_DATA", "/work/shared/data/external"))
 BENDPLATZ = EXTERNAL / "commonroad-ind-bendplatz"
 CSV = EXTERNAL / "interaction-testscenario" / "vehicle_tracks_000.csv"
 
