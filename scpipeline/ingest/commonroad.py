@@ -48,11 +48,12 @@ from typing import Any
 
 import numpy as np
 
-from scpipeline.core import geometry, metrics, realdata
+from scpipeline.core import geometry, realdata
 from scpipeline.core.geometry import Crossing, Paths
 from scpipeline.core.params import Params
-from scpipeline.core.rollout import Start, Trajectory, rollout, visibility_now
-from scpipeline.ingest.episodes import EpisodeRows
+from scpipeline.core.rollout import Trajectory
+from scpipeline.ingest import derive
+from scpipeline.ingest.derive import EpisodeRows
 from scpipeline.ingest.readers import Problem
 
 __all__ = [
@@ -374,6 +375,8 @@ def _episode(
     params: Params,
     limit: float,
 ) -> PairEpisode:
+    """The pair as an episode: the follower in the core's AV role, the leader in the HV's,
+    from ``t0`` (s, the first common sample); ValueError if the core finds no switch-on."""
     preset = realdata.cab_preset_name(hv.tr.type)
     p = realdata.real_params(params, preset)
     dt = p.scenario.dt
@@ -382,77 +385,17 @@ def _episode(
     av_s, av_v, av_a = _grid(av, t0, n, dt)
     hv_s, hv_v, hv_a = _grid(hv, t0, n, dt)
     ok = np.ones((1, n), dtype=bool)
-    start = Start(
-        av_s=av_s[:1],
-        av_v=av_v[:1],
-        av_a=av_a[:1],
-        hv_s=hv_s[:1],
-        hv_v=hv_v[:1],
-        hv_a=hv_a[:1],
-        speed_limit_kmh=np.array([limit]),
-        switched_on=np.zeros(1, dtype=bool),
+    logged = derive.Logged(
+        t0,
+        limit,
+        av=Trajectory(av_s[None], av_v[None], av_a[None], ok),
+        hv=Trajectory(hv_s[None], hv_v[None], hv_a[None], ok),
     )
-    r = rollout(
-        c,
-        start,
-        algorithm="log",
-        hv_mode="log",
-        params=p,
-        hv_log=Trajectory(hv_s[None], hv_v[None], hv_a[None], ok),
-        av_log=Trajectory(av_s[None], av_v[None], av_a[None], ok),
-    )
-    out = metrics.compute(r, c, p, np.array([limit]))
     episode_id = f"{scenario_id}/{hv.tr.vehicle_id}-{av.tr.vehicle_id}"
-    k_switch, k_end, k_done = int(r.k_switch[0]), int(r.k_end[0]), int(r.k_done[0])
-    if k_switch < 0:
+    info = derive.EpisodeInfo(episode_id, scenario_id, "", 0, "human", source, t0)
+    d = derive.derive(logged, info, c, p)
+    if d.t_switch is None:
         raise ValueError("the core finds no switch-on")
-    t_switch = t0 + k_switch * dt
-    row: dict[str, Any] = {
-        "episode_id": episode_id,
-        "session_id": scenario_id,
-        "subject_id": "",
-        "episode_index": 0,
-        "algorithm": "human",
-        "speed_limit_kmh": limit,
-        "source": source,
-        "t_spawn_s": t0,
-        "t_switch_on_s": t_switch,
-        "t_end_s": t0 + k_end * dt if k_end >= 0 else None,
-        "t_done_s": t0 + k_done * dt,
-        "speed_bin": out.speed_bin[0] or None,
-    }
-    for name in metrics.METRIC_NAMES:
-        good = bool(out.valid[name][0])
-        val = out.values[name][0]
-        row[name] = (val.item() if isinstance(val, np.generic) else val) if good else None
-        row[f"{name}_valid"] = good
-    row["hv_off_path"] = False
-    row["av_off_path"] = False
-    ks = np.flatnonzero(r.valid[0])
-    ax, ay, _, _ = c.av_path.frame(r.av_s[0, ks][None])
-    hx, hy, _, _ = c.hv_path.frame(r.hv_s[0, ks][None])
-    f, _, hidden = visibility_now(c, r.av_s, r.hv_s, p)
-    nan = np.full(ks.size, np.nan)
-    samples = {
-        "episode_id": np.full(ks.size, episode_id, dtype=object),
-        "k": ks.astype(np.int32),
-        "t_s": t0 + ks * dt - t_switch,
-        "av_x": ax[0],
-        "av_y": ay[0],
-        "av_speed": r.av_v[0, ks],
-        "av_accel": r.av_a[0, ks],
-        "hv_x": hx[0],
-        "hv_y": hy[0],
-        "hv_speed": r.hv_v[0, ks],
-        "hv_accel": r.hv_a[0, ks],
-        "av_dist": c.av_distance(r.av_s)[0, ks],
-        "hv_dist": c.hv_distance(r.hv_s)[0, ks],
-        "visibility": f[0, ks],
-        "in_blind_zone": hidden[0, ks].astype(bool),
-        "hv_throttle": nan,
-        "hv_brake": nan,
-        "hv_steering": nan,
-    }
     path_rows = [
         {"episode_id": episode_id, "role": role, "point": k, "x": float(x), "y": float(y)}
         for role, veh in (("av", av), ("hv", hv))
@@ -478,6 +421,5 @@ def _episode(
         "hv_t_last_s": float(hv.tr.t[-1]),
         "crossing_angle_deg": _heading_diff_deg(c),
     }
-    warnings: list[str] = []
-    rows = EpisodeRows(episode_id, row, samples, [], [], warnings)
+    rows = EpisodeRows(episode_id, d.episode, d.samples, [], [], [])
     return PairEpisode(rows, path_rows, crossing_row, hv.tr.vehicle_id, av.tr.vehicle_id)

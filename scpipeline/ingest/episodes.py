@@ -1,20 +1,22 @@
 """Cut a recording's message stream into episodes and derive their rows with the core.
 
 :class:`EpisodeCutter` consumes messages in log-time order (topics and fields of
-``scpipeline.contract.logschema``, after any mapping) and yields, per interaction, either an
-:class:`EpisodeRows` (rows for ``episodes``, ``samples``, ``decisions``, ``eeg_bandpower``) or
-a :class:`Quarantined` (an incomplete or unusable episode, with the reason). Memory is
-bounded: only the current episode's buffers and the EEG since the previous ``done`` are held.
+``scpipeline.contract.logschema``, data_schema/README.md, after any mapping) and yields, per
+interaction, either an :class:`~scpipeline.ingest.derive.EpisodeRows` (rows for
+``episodes``, ``samples``, ``decisions``, ``eeg_bandpower``) or a :class:`Quarantined` (an
+incomplete or unusable episode, with the reason). Memory is bounded: only the current
+episode's buffers and the EEG since the previous ``done`` are held.
 
 Per episode everything is computed by the core's own functions:
 
 - the crossing from ``/hv/geometry`` (``geometry.paper_crossing``; defaults if absent);
 - arc lengths by ``Paths.project`` (lateral offset > 1 m flags ``*_off_path``);
 - the logged states on the core's step grid (on-grid stamps are taken as they are, other
-  rates are linearly interpolated), then ``rollout.rollout(algorithm="log", hv_mode="log")``
-  from spawn, so the core finds switch-on, end, AEB and done itself;
-- outcomes by ``metrics.compute``; ``samples`` signals by ``rollout.visibility_now`` and the
-  crossing's distances; EEG stage band power by ``eeg.stage_band_power``.
+  rates are linearly interpolated), replayed from spawn by
+  :func:`scpipeline.ingest.derive.derive` (``rollout(algorithm="log", hv_mode="log")``, so
+  the core finds switch-on, end, AEB and done itself; outcomes by ``metrics.compute``; the
+  ``episodes`` and ``samples`` rows);
+- EEG stage band power by ``eeg.stage_band_power``.
 
 The per-step ``decision`` array of a log replay is filled from the logged ``/av/decision``
 (held between decision steps, ``aeb`` where the core's AEB check fires), so that
@@ -23,7 +25,6 @@ The per-step ``decision`` array of a log replay is filled from the logged ``/av/
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -32,23 +33,19 @@ from typing import Any
 
 import numpy as np
 
-from scpipeline.contract.vocabulary import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD
-from scpipeline.core import geometry, metrics
+from scpipeline.contract.vocabulary import DEC_GO, DEC_YIELD
+from scpipeline.core import geometry
 from scpipeline.core import params as params_mod
 from scpipeline.core.params import ParamError, Params
-from scpipeline.core.rollout import (
-    Start,
-    Trajectory,
-    rollout,
-    visibility_now,
-)
+from scpipeline.core.rollout import Trajectory
+from scpipeline.ingest import derive
 from scpipeline.ingest import eeg as eeg_mod
+from scpipeline.ingest.derive import EpisodeRows
 from scpipeline.ingest.readers import Message, Problem
 
 __all__ = [
     "OFF_PATH_M",
     "EpisodeCutter",
-    "EpisodeRows",
     "Quarantined",
 ]
 
@@ -56,8 +53,6 @@ __all__ = [
 OFF_PATH_M = 1.0
 #: An episode is finalised once the stream is this far (s) past its ``done`` marker.
 _SETTLE_S = 0.5
-#: Stamps within this many steps of a grid point count as on the grid.
-_GRID_TOL = 1e-6
 _LINE_HZ = 50.0
 _EVENT_FIELDS = ("session_id", "subject_id", "episode_index", "algorithm", "speed_limit_kmh")
 _GEOMETRY_TO_PARAMS = {
@@ -78,18 +73,6 @@ _STATE_FIELDS = ("x", "y", "speed", "accel")
 _CONTROL_FIELDS = ("throttle", "brake", "steering")
 _DECISION_CODES = {"go": DEC_GO, "yield": DEC_YIELD}
 _isfinite = math.isfinite
-
-
-@dataclass
-class EpisodeRows:
-    """The rows one complete episode contributes to each table."""
-
-    episode_id: str
-    episode: dict[str, Any]
-    samples: dict[str, np.ndarray]
-    decisions: list[dict[str, Any]]
-    eeg: list[dict[str, Any]]
-    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -415,158 +398,26 @@ class EpisodeCutter:
 
     def _derive(self, ep: _Episode) -> EpisodeRows:
         warnings: list[str] = []
-        info = ep.info
-        try:
-            session_id = str(info["session_id"])
-            subject_id = str(info["subject_id"])
-            index = int(info["episode_index"])
-            algorithm = str(info["algorithm"])
-            limit = float(info["speed_limit_kmh"])
-        except (KeyError, TypeError, ValueError):
-            raise _Unusable(
-                "the spawn event lacks session_id/subject_id/episode_index/algorithm/"
-                "speed_limit_kmh"
-            ) from None
-        episode_id = f"{session_id}/{index:02d}"
+        info, limit = _episode_info(ep, self.source)
         p = self._episode_params(ep, warnings)
-        dt = p.scenario.dt
         crossing = geometry.paper_crossing(1, p.scenario)
-
-        t_spawn = ep.events["spawn"][0]
-        t_done_logged = ep.events["done"][0]
-        g = t_spawn / dt
-        t0 = round(g) * dt if abs(g - round(g)) < 1e-6 else t_spawn
-        hv = _prepare(ep.hv, t0 - 1.0, t_done_logged + dt, "/hv/state")
-        av = _prepare(ep.av, t0 - 1.0, t_done_logged + dt, "/av/state")
-        t_last = min(hv[-1, 0], av[-1, 0])
-        n = math.floor((t_last - t0) / dt + 1e-6) + 1
-        if n < 2:
-            raise _Unusable("fewer than two steps of /hv/state and /av/state after spawn")
-        t_grid = t0 + np.arange(n) * dt
-        hv_g, hv_ok = _on_grid(hv, t0, dt, n)
-        av_g, av_ok = _on_grid(av, t0, dt, n)
-        if not (hv_ok[0] and av_ok[0]):
-            raise _Unusable(
-                f"no /hv/state or /av/state at spawn (t={t_spawn:.2f} s): cannot start the replay"
-            )
-        hv_s, hv_lat = crossing.hv_path.project(hv_g[None, :, 0], hv_g[None, :, 1])
-        av_s, av_lat = crossing.av_path.project(av_g[None, :, 0], av_g[None, :, 1])
-        hv_off = bool(np.any(np.abs(hv_lat[0][hv_ok]) > OFF_PATH_M))
-        av_off = bool(np.any(np.abs(av_lat[0][av_ok]) > OFF_PATH_M))
-        if hv_off:
-            warnings.append(f"episode {episode_id}: the HV left its path (> {OFF_PATH_M} m)")
-        if av_off:
-            warnings.append(f"episode {episode_id}: the AV left its path (> {OFF_PATH_M} m)")
-
-        start = Start(
-            av_s=av_s[:, 0].copy(),
-            av_v=av_g[None, 0, 2].copy(),
-            av_a=av_g[None, 0, 3].copy(),
-            hv_s=hv_s[:, 0].copy(),
-            hv_v=hv_g[None, 0, 2].copy(),
-            hv_a=hv_g[None, 0, 3].copy(),
-            speed_limit_kmh=np.array([limit]),
-            switched_on=np.zeros(1, dtype=bool),
-        )
-        r = rollout(
-            crossing,
-            start,
-            algorithm="log",
-            hv_mode="log",
-            params=p,
-            hv_log=Trajectory(hv_s, hv_g[None, :, 2], hv_g[None, :, 3], hv_ok[None, :]),
-            av_log=Trajectory(av_s, av_g[None, :, 2], av_g[None, :, 3], av_ok[None, :]),
-        )
-        n_steps = r.n_steps
-        decisions = sorted(
-            (d for d in ep.dec if t0 - dt / 2 <= d["stamp"] <= t_grid[-1] + dt / 2),
-            key=lambda d: float(d["stamp"]),
-        )
-        held = np.full(n_steps, DEC_NONE, dtype=np.int8)
-        current = DEC_NONE
-        marks: dict[int, int] = {}
-        for d in decisions:
-            code = _DECISION_CODES.get(str(d.get("decision", "")))
-            if code is not None:
-                marks[round((float(d["stamp"]) - t0) / dt)] = code
-        for k in range(n_steps):
-            current = marks.get(k, current)
-            held[k] = current
-        decision = np.where(r.aeb[0], DEC_AEB, held).astype(np.int8)[None, :]
-        r = dataclasses.replace(r, decision=decision)
-        outcomes = metrics.compute(r, crossing, p, np.array([limit]))
-
-        k_switch, k_end, k_done = int(r.k_switch[0]), int(r.k_end[0]), int(r.k_done[0])
-        t_switch = t0 + k_switch * dt if k_switch >= 0 else None
-        t_end = t0 + k_end * dt if k_end >= 0 else None
-        t_done = t0 + k_done * dt
-        for kind, core_t in (("switch_on", t_switch), ("end", t_end)):
-            logged = ep.events.get(kind)
-            if core_t is None:
-                warnings.append(f"episode {episode_id}: the core finds no {kind!r}")
-            elif logged is not None and abs(logged[0] - core_t) > dt * (1 + 1e-6):
-                warnings.append(
-                    f"episode {episode_id}: logged {kind!r} at {logged[0]:.3f} s, the core "
-                    f"finds {core_t:.3f} s ({abs(logged[0] - core_t):.3f} s apart)"
-                )
-        if bool(r.log_exhausted[0]) and not bool(r.ended[0]):
-            warnings.append(f"episode {episode_id}: the log ends before the interaction ends")
-
-        values = outcomes.values
-        row: dict[str, Any] = {
-            "episode_id": episode_id,
-            "session_id": session_id,
-            "subject_id": subject_id,
-            "episode_index": index,
-            "algorithm": algorithm,
-            "speed_limit_kmh": limit,
-            "source": self.source,
-            "t_spawn_s": t_spawn,
-            "t_switch_on_s": t_switch,
-            "t_end_s": t_end,
-            "t_done_s": t_done,
-            "speed_bin": outcomes.speed_bin[0] or None,
-        }
-        for name in metrics.METRIC_NAMES:
-            ok = bool(outcomes.valid[name][0])
-            v = values[name][0]
-            row[name] = (v.item() if isinstance(v, np.generic) else v) if ok else None
-            row[f"{name}_valid"] = ok
-        row["hv_off_path"] = hv_off
-        row["av_off_path"] = av_off
-
-        # samples
-        valid = r.valid[0]
-        ks = np.flatnonzero(valid)
-        t_ref = t_switch if t_switch is not None else t0
-        f, _, hidden = visibility_now(crossing, r.av_s, r.hv_s, p)
-        ctrl = _controls(ep.ctrl, t_grid[:n_steps])
-        samples = {
-            "episode_id": np.full(ks.size, episode_id, dtype=object),
-            "k": ks.astype(np.int32),
-            "t_s": t0 + ks * dt - t_ref,
-            "av_x": av_g[ks, 0],
-            "av_y": av_g[ks, 1],
-            "av_speed": r.av_v[0, ks],
-            "av_accel": r.av_a[0, ks],
-            "hv_x": hv_g[ks, 0],
-            "hv_y": hv_g[ks, 1],
-            "hv_speed": r.hv_v[0, ks],
-            "hv_accel": r.hv_a[0, ks],
-            "av_dist": crossing.av_distance(r.av_s)[0, ks],
-            "hv_dist": crossing.hv_distance(r.hv_s)[0, ks],
-            "visibility": f[0, ks],
-            "in_blind_zone": hidden[0, ks].astype(bool),
-            "hv_throttle": ctrl[ks, 0],
-            "hv_brake": ctrl[ks, 1],
-            "hv_steering": ctrl[ks, 2],
-        }
-        dec_rows = [_decision_row(episode_id, d, t_ref) for d in decisions]
+        logged, decisions = _logged(ep, crossing, p, limit, info.episode_id, warnings)
+        d = derive.derive(logged, info, crossing, p)
+        warnings += _event_warnings(ep, d, info.episode_id, p.scenario.dt)
+        dec_rows = [_decision_row(info.episode_id, dec, d.t_ref) for dec in decisions]
         eeg_rows = self._eeg_rows(
-            ep, episode_id, subject_id, algorithm, t_spawn, t_switch, t_end, p, warnings
+            ep,
+            info.episode_id,
+            info.subject_id,
+            info.algorithm,
+            info.t_spawn_s,
+            d.t_switch,
+            d.t_end,
+            p,
+            warnings,
         )
         self.warnings.extend(warnings)
-        return EpisodeRows(episode_id, row, samples, dec_rows, eeg_rows, warnings)
+        return EpisodeRows(info.episode_id, d.episode, d.samples, dec_rows, eeg_rows, warnings)
 
     def _eeg_rows(
         self,
@@ -653,6 +504,105 @@ class _Unusable(Exception):
     """The episode cannot be derived (the message says why)."""
 
 
+def _episode_info(ep: _Episode, source: str) -> tuple[derive.EpisodeInfo, float]:
+    """The episode's identification from its spawn event, and its speed limit (km/h)."""
+    info = ep.info
+    try:
+        session_id = str(info["session_id"])
+        subject_id = str(info["subject_id"])
+        index = int(info["episode_index"])
+        algorithm = str(info["algorithm"])
+        limit = float(info["speed_limit_kmh"])
+    except (KeyError, TypeError, ValueError):
+        raise _Unusable(
+            "the spawn event lacks session_id/subject_id/episode_index/algorithm/speed_limit_kmh"
+        ) from None
+    episode_id = f"{session_id}/{index:02d}"
+    t_spawn = ep.events["spawn"][0]
+    return (
+        derive.EpisodeInfo(episode_id, session_id, subject_id, index, algorithm, source, t_spawn),
+        limit,
+    )
+
+
+def _logged(
+    ep: _Episode,
+    crossing: geometry.Crossing,
+    p: Params,
+    limit: float,
+    episode_id: str,
+    warnings: list[str],
+) -> tuple[derive.Logged, list[dict[str, Any]]]:
+    """The logged states on the core's step grid from spawn (on the grid when spawn is),
+    and the logged decisions within it, sorted by stamp; warns of a vehicle off its path."""
+    dt = p.scenario.dt
+    t_spawn = ep.events["spawn"][0]
+    t_done_logged = ep.events["done"][0]
+    g = t_spawn / dt
+    t0 = round(g) * dt if abs(g - round(g)) < 1e-6 else t_spawn
+    hv = _prepare(ep.hv, t0 - 1.0, t_done_logged + dt, "/hv/state")
+    av = _prepare(ep.av, t0 - 1.0, t_done_logged + dt, "/av/state")
+    t_last = min(hv[-1, 0], av[-1, 0])
+    n = math.floor((t_last - t0) / dt + 1e-6) + 1
+    if n < 2:
+        raise _Unusable("fewer than two steps of /hv/state and /av/state after spawn")
+    t_grid = t0 + np.arange(n) * dt
+    hv_g, hv_ok = derive.on_grid(hv, t0, dt, n)
+    av_g, av_ok = derive.on_grid(av, t0, dt, n)
+    if not (hv_ok[0] and av_ok[0]):
+        raise _Unusable(
+            f"no /hv/state or /av/state at spawn (t={t_spawn:.2f} s): cannot start the replay"
+        )
+    hv_s, hv_lat = crossing.hv_path.project(hv_g[None, :, 0], hv_g[None, :, 1])
+    av_s, av_lat = crossing.av_path.project(av_g[None, :, 0], av_g[None, :, 1])
+    hv_off = bool(np.any(np.abs(hv_lat[0][hv_ok]) > OFF_PATH_M))
+    av_off = bool(np.any(np.abs(av_lat[0][av_ok]) > OFF_PATH_M))
+    if hv_off:
+        warnings.append(f"episode {episode_id}: the HV left its path (> {OFF_PATH_M} m)")
+    if av_off:
+        warnings.append(f"episode {episode_id}: the AV left its path (> {OFF_PATH_M} m)")
+    decisions = sorted(
+        (d for d in ep.dec if t0 - dt / 2 <= d["stamp"] <= t_grid[-1] + dt / 2),
+        key=lambda d: float(d["stamp"]),
+    )
+    marks: dict[int, int] = {}
+    for d in decisions:
+        code = _DECISION_CODES.get(str(d.get("decision", "")))
+        if code is not None:
+            marks[round((float(d["stamp"]) - t0) / dt)] = code
+    logged = derive.Logged(
+        t0,
+        limit,
+        av=Trajectory(av_s, av_g[None, :, 2], av_g[None, :, 3], av_ok[None, :]),
+        hv=Trajectory(hv_s, hv_g[None, :, 2], hv_g[None, :, 3], hv_ok[None, :]),
+        av_xy=av_g[:, :2],
+        hv_xy=hv_g[:, :2],
+        controls=ep.ctrl,
+        decisions=marks,
+        av_off_path=av_off,
+        hv_off_path=hv_off,
+    )
+    return logged, decisions
+
+
+def _event_warnings(ep: _Episode, d: derive.Derived, episode_id: str, dt: float) -> list[str]:
+    """Where the core's switch-on and end differ from the logged events by more than a step,
+    or the log ends before the interaction does."""
+    warnings: list[str] = []
+    for kind, core_t in (("switch_on", d.t_switch), ("end", d.t_end)):
+        logged = ep.events.get(kind)
+        if core_t is None:
+            warnings.append(f"episode {episode_id}: the core finds no {kind!r}")
+        elif logged is not None and abs(logged[0] - core_t) > dt * (1 + 1e-6):
+            warnings.append(
+                f"episode {episode_id}: logged {kind!r} at {logged[0]:.3f} s, the core "
+                f"finds {core_t:.3f} s ({abs(logged[0] - core_t):.3f} s apart)"
+            )
+    if bool(d.rollout.log_exhausted[0]) and not bool(d.rollout.ended[0]):
+        warnings.append(f"episode {episode_id}: the log ends before the interaction ends")
+    return warnings
+
+
 def _prepare(rows: list[tuple[float, ...]], t_min: float, t_max: float, topic: str) -> np.ndarray:
     """Rows in [t_min, t_max], sorted by stamp, one per stamp (the last wins)."""
     arr = np.asarray([r for r in rows if t_min <= r[0] <= t_max], dtype=np.float64)
@@ -661,60 +611,6 @@ def _prepare(rows: list[tuple[float, ...]], t_min: float, t_max: float, topic: s
     arr = arr[np.argsort(arr[:, 0], kind="stable")]
     keep = np.append(np.diff(arr[:, 0]) > 0, True)
     return np.asarray(arr[keep])
-
-
-def _on_grid(arr: np.ndarray, t0: float, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Columns 1.. of ``arr`` at ``t0 + k dt``, k < n, and a validity mask.
-
-    Stamps on the grid are used as they are (no arithmetic on the values); otherwise the
-    values are interpolated linearly, and extrapolated by at most one sample interval.
-    """
-    t = arr[:, 0]
-    vals = arr[:, 1:]
-    idx = (t - t0) / dt
-    near = np.round(idx)
-    out = np.full((n, vals.shape[1]), np.nan)
-    if np.all(np.abs(idx - near) < _GRID_TOL):
-        k = near.astype(np.int64)
-        inside = (k >= 0) & (k < n)
-        out[k[inside]] = vals[inside]
-        ok = ~np.isnan(out[:, 0])
-        first = int(np.argmax(ok)) if ok.any() else n
-        last = n - 1 - int(np.argmax(ok[::-1])) if ok.any() else -1
-        if ok[first : last + 1].all():
-            valid = np.zeros(n, dtype=bool)
-            valid[first : last + 1] = True
-            return np.where(valid[:, None], out, 0.0), valid
-    grid = t0 + np.arange(n) * dt
-    step = float(np.median(np.diff(t))) if t.size > 1 else dt
-    valid = (grid >= t[0] - step) & (grid <= t[-1] + step)
-    for j in range(vals.shape[1]):
-        y = np.interp(grid, t, vals[:, j])
-        lo = grid < t[0]
-        hi = grid > t[-1]
-        if lo.any():
-            slope = (vals[1, j] - vals[0, j]) / (t[1] - t[0])
-            y[lo] = vals[0, j] + slope * (grid[lo] - t[0])
-        if hi.any():
-            slope = (vals[-1, j] - vals[-2, j]) / (t[-1] - t[-2])
-            y[hi] = vals[-1, j] + slope * (grid[hi] - t[-1])
-        out[:, j] = y
-    return np.where(valid[:, None], out, 0.0), valid
-
-
-def _controls(rows: list[tuple[float, ...]], grid: np.ndarray) -> np.ndarray:
-    """HV controls at the grid times (NaN where not logged)."""
-    n = grid.size
-    if len(rows) < 1:
-        return np.full((n, 3), np.nan)
-    arr = np.asarray(rows, dtype=np.float64)
-    arr = arr[np.argsort(arr[:, 0], kind="stable")]
-    keep = np.append(np.diff(arr[:, 0]) > 0, True)
-    arr = arr[keep]
-    if arr.shape[0] < 2:
-        return np.full((n, 3), np.nan)
-    vals, ok = _on_grid(arr, float(grid[0]), float(grid[1] - grid[0]) if n > 1 else 0.02, n)
-    return np.where(ok[:, None], vals, np.nan)
 
 
 def _float_or_none(v: Any) -> float | None:

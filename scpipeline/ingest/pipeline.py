@@ -33,18 +33,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import pandas as pd
 import polars as pl
 
 from scpipeline.contract import tables
 from scpipeline.core.params import Params, to_dict
-from scpipeline.ingest import commonroad, questionnaires, tracks_csv
-from scpipeline.ingest.episodes import (
-    EpisodeCutter,
-    EpisodeRows,
-    Quarantined,
-)
+from scpipeline.ingest import commonroad, derive, questionnaires, tracks_csv
+from scpipeline.ingest.derive import EpisodeRows
+from scpipeline.ingest.episodes import EpisodeCutter, Quarantined
 from scpipeline.ingest.mapping import Mapping, identity, load_mapping
 from scpipeline.ingest.readers import LogReader, NotALog, Problem, detect, open_log
 from scpipeline.store import PartWriter, Store, StoreError, StoreLocked
@@ -297,18 +293,6 @@ def _one_line(exc: BaseException) -> str:
 # ------------------------------------------------------------------------------ frames
 
 
-_SAMPLE_SCHEMA: dict[str, Any] = dict(tables.table("samples").columns)
-
-
-def _sample_frame(parts: list[dict[str, np.ndarray]]) -> pl.DataFrame:
-    if not parts:
-        return pl.DataFrame(schema=_SAMPLE_SCHEMA)
-    cols = {c: np.concatenate([p[c] for p in parts]) for c in _SAMPLE_SCHEMA}
-    return pl.DataFrame(
-        {c: pl.Series(c, cols[c], dtype=t, strict=False) for c, t in _SAMPLE_SCHEMA.items()}
-    ).with_columns(pl.col(pl.Float64).fill_nan(None))
-
-
 @dataclass(frozen=True)
 class _Compact:
     """An episode's rows as frames, ready to append to its file's part."""
@@ -324,7 +308,7 @@ def _compact(ep: EpisodeRows) -> _Compact:
     return _Compact(
         ep.episode_id,
         ep.episode,
-        _sample_frame([ep.samples]),
+        derive.samples_frame([ep.samples]),
         tables.table("decisions").frame(ep.decisions),
         tables.table("eeg_bandpower").frame(ep.eeg),
     )
@@ -684,7 +668,7 @@ def _read_realdata(
     report.algorithms = {"human": len(kept)} if kept else {}
     frames = {
         "episodes": tables.table("episodes").frame([p.rows.episode for p in kept]),
-        "samples": _sample_frame([p.rows.samples for p in kept]),
+        "samples": derive.samples_frame([p.rows.samples for p in kept]),
         "paths": tables.table("paths").frame([r for p in kept for r in p.paths]),
         "crossings": tables.table("crossings").frame([p.crossing for p in kept]),
         "quarantine": tables.table("quarantine").frame(quarantine),
