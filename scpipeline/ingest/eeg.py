@@ -189,10 +189,8 @@ def band_power(
     if nperseg < 2:
         raise ValueError(f"window_s * fs must give at least 2 samples, got {nperseg}")
     noverlap = round(overlap * nperseg)
-    step = nperseg - noverlap
     names = tuple(bands)
     edges = tuple((float(lo), float(hi)) for lo, hi in bands.values())
-    power = np.full((n_ch, len(names)), np.nan)
     common: dict[str, Any] = {"bands": names, "edges": edges, "fs": float(fs)}
     common.update(nperseg=nperseg, noverlap=noverlap)
 
@@ -202,7 +200,7 @@ def band_power(
             f"({window_s} s at {fs} Hz)"
         )
         return BandPowerResult(
-            power=power,
+            power=np.full((n_ch, len(names)), np.nan),
             valid=np.zeros((n_ch, len(names)), dtype=bool),
             n_segments=np.zeros(n_ch, dtype=np.int64),
             n_rejected=np.zeros(n_ch, dtype=np.int64),
@@ -212,15 +210,38 @@ def band_power(
             **common,
         )
 
+    freqs, psd, n_used, n_seg_total = _clean_psd(arr, fs, nperseg, nperseg - noverlap, artefact_uv)
+    masks, band_reason = _band_bins(freqs, names, edges, fs, nperseg)
+    rejected_all = (
+        f"no clean segment: all {n_seg_total} rejected "
+        f"(peak-to-peak > {artefact_uv} uV or non-finite)"
+    )
+    power, valid, reasons = _integrate(freqs, psd, n_used, masks, band_reason, rejected_all)
+    return BandPowerResult(
+        power=power,
+        valid=valid,
+        n_segments=n_used,
+        n_rejected=(n_seg_total - n_used).astype(np.int64),
+        reason=reasons,
+        freqs=np.asarray(freqs, dtype=np.float64),
+        psd=np.asarray(psd, dtype=np.float64),
+        **common,
+    )
+
+
+def _clean_psd(
+    arr: FloatArray, fs: float, nperseg: int, step: int, artefact_uv: float
+) -> tuple[FloatArray, FloatArray, NDArray[np.int64], int]:
+    """Frequencies (n_freqs,), the PSD averaged over each channel's clean segments
+    (n_channels, n_freqs; NaN for a channel with none), the clean segments per channel and
+    the segments in all."""
     # Same segment starts as scipy.signal.welch: 0, step, 2 step, ... while a full one fits.
     segs = np.lib.stride_tricks.sliding_window_view(arr, nperseg, axis=-1)[:, ::step, :]
     finite = np.all(np.isfinite(segs), axis=-1)  # (n_ch, n_seg)
     clean_segs = np.where(finite[..., None], segs, 0.0)
     ptp = np.ptp(clean_segs, axis=-1)
     keep = finite & (ptp <= artefact_uv)
-    n_seg_total = segs.shape[1]
     n_used = keep.sum(axis=1).astype(np.int64)
-    n_rej = (n_seg_total - n_used).astype(np.int64)
 
     window = signal.get_window(WINDOW, nperseg)
     freqs, pxx = signal.periodogram(
@@ -229,7 +250,17 @@ def band_power(
     summed = np.einsum("csf,cs->cf", pxx, keep.astype(np.float64))
     with np.errstate(invalid="ignore", divide="ignore"):
         psd = np.where(n_used[:, None] > 0, summed / n_used[:, None], np.nan)
+    return freqs, psd, n_used, int(segs.shape[1])
 
+
+def _band_bins(
+    freqs: FloatArray,
+    names: tuple[str, ...],
+    edges: tuple[tuple[float, float], ...],
+    fs: float,
+    nperseg: int,
+) -> tuple[list[NDArray[np.bool_]], list[str]]:
+    """Each band's frequency bins ``[lo, hi)``, and why it cannot be measured ("" if it can)."""
     nyq = fs / 2.0
     df = fs / nperseg
     band_reason: list[str] = []
@@ -243,17 +274,28 @@ def band_power(
             band_reason.append(f"band {name!r} holds fewer than 2 bins at df = {df:.3g} Hz")
         else:
             band_reason.append("")
+    return masks, band_reason
 
+
+def _integrate(
+    freqs: FloatArray,
+    psd: FloatArray,
+    n_used: NDArray[np.int64],
+    masks: list[NDArray[np.bool_]],
+    band_reason: list[str],
+    rejected_all: str,
+) -> tuple[FloatArray, NDArray[np.bool_], tuple[tuple[str, ...], ...]]:
+    """Band power (trapezoid over the band's bins) per channel and band, its validity and
+    the reason where invalid (``rejected_all`` for a channel without a clean segment)."""
+    n_ch = psd.shape[0]
+    power = np.full((n_ch, len(masks)), np.nan)
+    valid = np.zeros((n_ch, len(masks)), dtype=bool)
     reasons: list[tuple[str, ...]] = []
-    valid = np.zeros((n_ch, len(names)), dtype=bool)
     for c in range(n_ch):
         row: list[str] = []
         for b, mask in enumerate(masks):
             if n_used[c] == 0:
-                row.append(
-                    f"no clean segment: all {n_seg_total} rejected "
-                    f"(peak-to-peak > {artefact_uv} uV or non-finite)"
-                )
+                row.append(rejected_all)
             elif band_reason[b]:
                 row.append(band_reason[b])
             else:
@@ -261,17 +303,7 @@ def band_power(
                 valid[c, b] = True
                 row.append("")
         reasons.append(tuple(row))
-
-    return BandPowerResult(
-        power=power,
-        valid=valid,
-        n_segments=n_used,
-        n_rejected=n_rej,
-        reason=tuple(reasons),
-        freqs=np.asarray(freqs, dtype=np.float64),
-        psd=np.asarray(psd, dtype=np.float64),
-        **common,
-    )
+    return power, valid, tuple(reasons)
 
 
 def stage_band_power(

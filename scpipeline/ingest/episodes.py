@@ -405,34 +405,24 @@ class EpisodeCutter:
         d = derive.derive(logged, info, crossing, p)
         warnings += _event_warnings(ep, d, info.episode_id, p.scenario.dt)
         dec_rows = [_decision_row(info.episode_id, dec, d.t_ref) for dec in decisions]
-        eeg_rows = self._eeg_rows(
-            ep,
-            info.episode_id,
-            info.subject_id,
-            info.algorithm,
-            info.t_spawn_s,
-            d.t_switch,
-            d.t_end,
-            p,
-            warnings,
-        )
+        eeg_rows = self._eeg_rows(ep, info, d.t_switch, d.t_end, p, warnings)
         self.warnings.extend(warnings)
         return EpisodeRows(info.episode_id, d.episode, d.samples, dec_rows, eeg_rows, warnings)
 
     def _eeg_rows(
         self,
         ep: _Episode,
-        episode_id: str,
-        subject_id: str,
-        algorithm: str,
-        t_spawn: float,
+        info: derive.EpisodeInfo,
         t_switch: float | None,
         t_end: float | None,
         p: Params,
         warnings: list[str],
     ) -> list[dict[str, Any]]:
+        """EEG band power per stage (Baseline from the previous done or the start of the
+        recording to switch-on, Interaction from spawn to end, After for post_end_s)."""
         if t_end is None:
             return []
+        episode_id, t_spawn = info.episode_id, info.t_spawn_s
         t_after = t_end + p.scenario.post_end_s
         chunks = sorted(
             (c for c in self._eeg if c.t1 > ep.baseline_start and c.t0 < t_after),
@@ -443,31 +433,7 @@ class EpisodeCutter:
                 self._eeg_warned.add("none")
                 warnings.append(f"episode {episode_id}: no /eeg data: no EEG band power")
             return []
-        first = chunks[0]
-        use = [first]
-        for c in chunks[1:]:
-            if c.fs != first.fs or c.channels != first.channels:
-                warnings.append(
-                    f"episode {episode_id}: EEG chunk at t={c.t0:.2f} s has another rate or "
-                    "channel set: left out"
-                )
-                continue
-            if c.t0 < use[-1].t1 - 0.5 / first.fs:
-                warnings.append(
-                    f"episode {episode_id}: EEG chunk at t={c.t0:.2f} s overlaps: left out"
-                )
-                continue
-            if c.t0 > use[-1].t1 + 1.5 / first.fs:
-                if c.t0 <= t_spawn:
-                    # A pause before this interaction's free driving (no EEG by protocol):
-                    # the baseline is the contiguous record after it.
-                    use = [c]
-                    continue
-                warnings.append(
-                    f"episode {episode_id}: EEG gap of {c.t0 - use[-1].t1:.2f} s at "
-                    f"t={use[-1].t1:.2f} s"
-                )
-            use.append(c)
+        use = _contiguous(chunks, t_spawn, episode_id, warnings)
         first = use[0]
         times = np.concatenate([c.t0 + np.arange(c.x.shape[1]) / c.fs for c in use])
         x = np.concatenate([c.x for c in use], axis=1)
@@ -485,9 +451,9 @@ class EpisodeCutter:
         )
         return [
             {
-                "subject_id": subject_id,
+                "subject_id": info.subject_id,
                 "episode_id": episode_id,
-                "algorithm": algorithm,
+                "algorithm": info.algorithm,
                 "channel": rw["channel"],
                 "band": rw["band"],
                 "stage": rw["stage"],
@@ -498,6 +464,38 @@ class EpisodeCutter:
             }
             for rw in rows
         ]
+
+
+def _contiguous(
+    chunks: list[_Chunk], t_spawn: float, episode_id: str, warnings: list[str]
+) -> list[_Chunk]:
+    """The EEG chunks (sorted by start) that make one record with the first's rate and
+    channels: overlapping ones are left out, a pause before spawn restarts the record, a
+    gap after it is warned of."""
+    first = chunks[0]
+    use = [first]
+    for c in chunks[1:]:
+        if c.fs != first.fs or c.channels != first.channels:
+            warnings.append(
+                f"episode {episode_id}: EEG chunk at t={c.t0:.2f} s has another rate or "
+                "channel set: left out"
+            )
+            continue
+        if c.t0 < use[-1].t1 - 0.5 / first.fs:
+            warnings.append(f"episode {episode_id}: EEG chunk at t={c.t0:.2f} s overlaps: left out")
+            continue
+        if c.t0 > use[-1].t1 + 1.5 / first.fs:
+            if c.t0 <= t_spawn:
+                # A pause before this interaction's free driving (no EEG by protocol):
+                # the baseline is the contiguous record after it.
+                use = [c]
+                continue
+            warnings.append(
+                f"episode {episode_id}: EEG gap of {c.t0 - use[-1].t1:.2f} s at "
+                f"t={use[-1].t1:.2f} s"
+            )
+        use.append(c)
+    return use
 
 
 class _Unusable(Exception):

@@ -594,28 +594,14 @@ def _stream_episodes(
         other = run.known_episodes.get(item.episode_id)
         if other is not None and other != str(path):
             report.warnings.append(f"episode {item.episode_id} is also in the store from {other}")
-        ep = _compact(item)  # compact at once: memory ~ the rows, not Python dicts
-        kept.append(ep.episode)
-        for table, df in (("samples", ep.samples), ("decisions", ep.decisions)):
-            rows[table] += df.height
-            if writer is not None:
-                writer.append(table, df)
-        rows["eeg_bandpower"] += ep.eeg.height
-        if writer is not None:
-            writer.append("eeg_bandpower", ep.eeg)
+        kept.append(_append_episode(item, writer, rows))
     problems: list[Problem] = [
         Problem(_strip_name(pr.location, path.name), pr.reason) for pr in log.problems
     ]
     problems += [Problem(f"topic {t} ({n} messages)", r) for (t, r), n in mapper.trouble.items()]
     problems += cutter.problems
-    quarantine = [
-        {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
-    ] + [
-        {"source": str(path), "location": q.location, "reason": q.reason} for q in bad + duplicates
-    ]
-    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+    quarantine = _quarantine(report, path, [*problems, *bad, *duplicates])
     report.warnings += cutter.warnings
-    report.quarantined = len(quarantine)
     report.episodes = len(kept)
     report.failed = sum(bool(ep["failed"]) for ep in kept)
     report.algorithms = dict(sorted(Counter(str(ep["algorithm"]) for ep in kept).items()))
@@ -628,6 +614,23 @@ def _stream_episodes(
         writer.append("quarantine", quarantine_df)
         writer.set_entry(_log_entry(path, sha, size, report, run))
     return kept
+
+
+def _append_episode(
+    item: EpisodeRows, writer: PartWriter | None, rows: dict[str, int]
+) -> dict[str, Any]:
+    """Append the episode's per-step rows to ``writer`` (if any), counted in ``rows``; its
+    ``episodes`` row."""
+    ep = _compact(item)  # compact at once: memory ~ the rows, not Python dicts
+    for table, df in (
+        ("samples", ep.samples),
+        ("decisions", ep.decisions),
+        ("eeg_bandpower", ep.eeg),
+    ):
+        rows[table] += df.height
+        if writer is not None:
+            writer.append(table, df)
+    return ep.episode
 
 
 def _read_realdata(
@@ -657,12 +660,8 @@ def _read_realdata(
         other = run.known_episodes.get(p.rows.episode_id)
         if other is not None and other != str(path):
             report.warnings.append(f"episode {p.rows.episode_id} is also in the store from {other}")
-    quarantine = [
-        {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
-    ]
-    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+    quarantine = _quarantine(report, path, problems)
     report.warnings += notes
-    report.quarantined = len(quarantine)
     report.episodes = len(kept)
     report.failed = sum(bool(p.rows.episode["failed"]) for p in kept)
     report.algorithms = {"human": len(kept)} if kept else {}
@@ -686,6 +685,17 @@ def _read_realdata(
         run.known_episodes[p.rows.episode_id] = str(path)
     report.status = "ingested"
     return report
+
+
+def _quarantine(
+    report: FileReport, path: Path, found: Sequence[Problem | Quarantined]
+) -> list[dict[str, Any]]:
+    """The ``quarantine`` rows of what ``path`` held that was refused or unreadable; the
+    report lists them as its problems (``file: location: reason``)."""
+    rows = [{"source": str(path), "location": q.location, "reason": q.reason} for q in found]
+    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in rows]
+    report.quarantined = len(rows)
+    return rows
 
 
 def _source_attr(path: Path) -> str:
@@ -728,17 +738,7 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
             df, csv_problems = questionnaires.read_subjects(path)
             known_hash = ""
             frame = _csv_frame(df, tables.table("subjects"))
-        quarantine = []
-        for cp in csv_problems:
-            loc = []
-            if cp.row is not None:
-                loc.append(f"row {cp.row}")
-            if cp.column is not None:
-                loc.append(f"column {cp.column}")
-            location = ", ".join(loc) or "file"
-            quarantine.append({"source": str(path), "location": location, "reason": cp.reason})
-        report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
-        report.quarantined = len(quarantine)
+        quarantine = _quarantine(report, path, [_csv_problem(cp) for cp in csv_problems])
         frames = {kind: frame, "quarantine": tables.table("quarantine").frame(quarantine)}
         report.rows = {t: df.height for t, df in frames.items() if df.height}
         entry = {
@@ -766,6 +766,16 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
         report.reason = f"unexpected error: {_one_line(exc)}"
         report.problems.append(f"{path}: {report.reason}")
         return report
+
+
+def _csv_problem(cp: questionnaires.CsvProblem) -> Problem:
+    """A CSV problem located by its row and column (``file`` if neither)."""
+    loc = []
+    if cp.row is not None:
+        loc.append(f"row {cp.row}")
+    if cp.column is not None:
+        loc.append(f"column {cp.column}")
+    return Problem(", ".join(loc) or "file", cp.reason)
 
 
 def _csv_frame(df: pd.DataFrame, table: tables.Table) -> pl.DataFrame:

@@ -216,30 +216,7 @@ def _parse(
     header = raw[start]
     header_row = start + 1
 
-    columns: dict[str, tuple[int, str]] = {}
-    problems: list[CsvProblem] = []
-    extras_raw: list[tuple[int, str]] = []
-    for j, cell in enumerate(header):
-        name = _norm(cell)
-        name = aliases.get(name, name)
-        written = cell.replace("\ufeff", "").strip()
-        if name in required or name in optional:
-            if name in columns:
-                first = columns[name][1]
-                problems.append(
-                    CsvProblem(
-                        fname,
-                        header_row,
-                        written,
-                        f"column {name!r} appears twice (as '{first}' in column "
-                        f"{columns[name][0] + 1} and as '{written}' in column {j + 1})",
-                    )
-                )
-            else:
-                columns[name] = (j, written)
-        else:
-            extras_raw.append((j, written))
-
+    columns, extras_raw, problems = _header(header, header_row, fname, required, optional, aliases)
     if not columns:
         return (
             None,
@@ -263,6 +240,54 @@ def _parse(
     records = [
         (i + 1, rec) for i, rec in enumerate(raw) if i > start and any(c.strip() for c in rec)
     ]
+    extras = _extras(extras_raw, columns, records)
+    table = _Table(columns, extras, len(header), records, encoding, sep)
+    return table, [], attrs
+
+
+def _header(
+    header: list[str],
+    header_row: int,
+    fname: str,
+    required: Sequence[str],
+    optional: Sequence[str],
+    aliases: dict[str, str],
+) -> tuple[dict[str, tuple[int, str]], list[tuple[int, str]], list[CsvProblem]]:
+    """The known columns of a header line (canonical name -> (cell index, header as
+    written)), the other cells (index, as written) and the columns given twice."""
+    columns: dict[str, tuple[int, str]] = {}
+    problems: list[CsvProblem] = []
+    extras_raw: list[tuple[int, str]] = []
+    for j, cell in enumerate(header):
+        name = _norm(cell)
+        name = aliases.get(name, name)
+        written = cell.replace("\ufeff", "").strip()
+        if name in required or name in optional:
+            if name in columns:
+                first = columns[name][1]
+                problems.append(
+                    CsvProblem(
+                        fname,
+                        header_row,
+                        written,
+                        f"column {name!r} appears twice (as '{first}' in column "
+                        f"{columns[name][0] + 1} and as '{written}' in column {j + 1})",
+                    )
+                )
+            else:
+                columns[name] = (j, written)
+        else:
+            extras_raw.append((j, written))
+    return columns, extras_raw, problems
+
+
+def _extras(
+    extras_raw: list[tuple[int, str]],
+    columns: dict[str, tuple[int, str]],
+    records: list[tuple[int, list[str]]],
+) -> list[tuple[int, str]]:
+    """The extra columns kept (cell index, output name): unnamed empty ones are dropped, a
+    name given twice or clashing with a known column gets a suffix."""
     extras: list[tuple[int, str]] = []
     taken = set(columns) | {e for _, e in extras_raw}
     for j, written in extras_raw:
@@ -274,8 +299,7 @@ def _parse(
         while label in taken and label != written:
             label += "_"
         extras.append((j, label))
-    table = _Table(columns, extras, len(header), records, encoding, sep)
-    return table, [], attrs
+    return extras
 
 
 # --------------------------------------------------------------------------- cell checks
