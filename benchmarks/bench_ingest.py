@@ -1,4 +1,4 @@
-"""Ingest throughput against plain MCAP iteration, and ingest's peak memory (issue 4).
+"""Ingest throughput against plain MCAP iteration, and ingest's peak memory.
 
 Measures, in one run and over the same file(s):
 

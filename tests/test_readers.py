@@ -425,10 +425,39 @@ def test_damaged_db3_and_bag_do_not_raise(tmp_path: Path) -> None:
     fake.write_bytes(b"SQLite format 3\x00" + b"\x00" * 100)
     bag = tmp_path / "old.bag"
     bag.write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 10)
+    opened = {"fake.db3": ("db3", "the sqlite3 storage"), "old.bag": ("ros1", "the bag")}
     for p in (fake, bag):
         with open_log(p) as log:
             assert list(log.messages()) == []
             assert log.problems and log.topics() == {}
+            fmt, what = opened[p.name]
+            assert log.format == fmt
+            assert log.problems[0].location == p.name
+            assert log.problems[0].reason.startswith(f"cannot open {what}: ")
+
+
+def test_ros2_dir_rosbags_cannot_open_reads_the_storage_bare(tmp_path: Path) -> None:
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2 import Writer as Writer2
+
+    ts = _simple_typestore()
+    cls = ts.types[SIMPLE_TYPE]
+    bag = tmp_path / "bag"
+    with Writer2(bag, version=9, storage_plugin=StoragePlugin.SQLITE3) as w:
+        conn = w.add_connection("/hv/state", SIMPLE_TYPE, typestore=ts)
+        for i in range(3):
+            w.write(conn, 5000 + i, ts.serialize_cdr(cls(stamp=i * 0.02, x=2.0 * i), SIMPLE_TYPE))
+    meta = bag / "metadata.yaml"
+    meta.write_text(meta.read_text().replace("version: 9", "version: 999"))
+    with open_log(bag) as log:
+        assert log.format == "ros2-dir"
+        assert log.topics()["/hv/state"].message_count == 3
+        msgs = list(log.messages())
+        (problem,) = log.problems
+    assert [m.data for m in msgs] == [{"stamp": 0.02 * i, "x": 2.0 * i} for i in range(3)]
+    assert problem.location == "bag/metadata.yaml"
+    assert problem.reason.startswith("rosbags cannot open the bag directory (")
+    assert problem.reason.endswith("); reading the storage files bare")
 
 
 def test_to_plain() -> None:

@@ -1,4 +1,15 @@
-"""Ingest: readers for recorded logs (MCAP, ROS 1 bags, ROS 2 bags), topic mapping, validation.
+"""Ingest: recorded logs, real traffic and questionnaire CSVs into the store (``scpipe ingest``).
 
-See ``scpipeline.ingest.readers`` for the streaming log readers.
+- :mod:`~scpipeline.ingest.readers`: streaming readers for recorded logs (MCAP, ROS 1 bags,
+  ROS 2 bags), chosen by the content of the file;
+- :mod:`~scpipeline.ingest.mapping`: the topic and field mapping of a foreign log onto the
+  log schema (data_schema/README.md);
+- :mod:`~scpipeline.ingest.episodes`: a study recording cut into episodes;
+- :mod:`~scpipeline.ingest.commonroad`, :mod:`~scpipeline.ingest.tracks_csv`: real traffic
+  (CommonRoad XML, track CSV) into crossing-pair episodes;
+- :mod:`~scpipeline.ingest.derive`: one logged episode replayed in the core, its outcomes
+  and its ``episodes`` and ``samples`` rows, for both kinds of episode;
+- :mod:`~scpipeline.ingest.eeg`: EEG band power per stage;
+- :mod:`~scpipeline.ingest.questionnaires`: the ratings and subjects CSV files;
+- :mod:`~scpipeline.ingest.pipeline`: the ingest run itself, one store part per source.
 """

@@ -2,7 +2,7 @@
 
 Reads the dynamic obstacles of a CommonRoad 2020a scenario (xml.etree, no extra dependency),
 finds every pair of motor vehicles whose paths cross and stores each pair as one episode of
-the ``human`` "algorithm" (issue 9). The CSV track reader (:mod:`scpipeline.ingest.tracks_csv`)
+the ``human`` "algorithm". The CSV track reader (:mod:`scpipeline.ingest.tracks_csv`)
 produces the same :class:`Track` objects and uses :func:`derive_pairs` too.
 
 Decisions (documented here, named as constants):
@@ -24,8 +24,9 @@ Decisions (documented here, named as constants):
   ``follower`` (the one that yielded). ``episode_id = "<scenario>/<leader>-<follower>"``.
 - The stored (logged) episode puts the follower in the core's AV role and the leader in the
   HV role (so ``leader`` of the logged row is ``"hv"``); replay can swap them (``av_replaces``).
-- Outcomes of the human run come from the core exactly as for simulated logs:
-  ``rollout(algorithm="log", hv_mode="log")`` + ``metrics.compute``, on the 0.02 s grid
+- Outcomes of the human run come from the core exactly as for simulated logs
+  (:func:`scpipeline.ingest.derive.derive`: ``rollout(algorithm="log", hv_mode="log")`` +
+  ``metrics.compute``, docs/model.md sections 7 and 9), on the 0.02 s grid
   (arc length interpolated linearly between the 0.2 s samples, speed and acceleration from
   the recorded values), from the first common sample; the core switches on when the HV is
   ``switch_on_distance_m`` from the area or at the start. Because human yielders may wait

@@ -1,6 +1,8 @@
-"""EEG band power at Fz and Cz per study stage (MODEL.md section 8).
+"""EEG band power at Fz and Cz per study stage (the paper's Sec. "HV driver EEG": Baseline,
+Interaction, After; theta, alpha, beta). The ``/eeg`` messages are described in
+data_schema/README.md ("EEG"); the bands are ``vocabulary.EEG_BANDS``.
 
-Recipe (design/notes-stats-airflow.md, "EEG band power"):
+Recipe:
 
 1. ``preprocess``: 0.5-45 Hz Butterworth band-pass (order 4, zero-phase ``sosfiltfilt``, so
    the effective magnitude response is the square of an order-4 filter) plus an

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from scpipeline.contract.vocabulary import DEC_GO, DEC_YIELD
+from scpipeline.contract import vocabulary
 from scpipeline.core import geometry
 from scpipeline.core import params as params_mod
 from scpipeline.core.params import ParamError, Params
@@ -71,7 +71,10 @@ _GEOMETRY_TO_PARAMS = {
 }
 _STATE_FIELDS = ("x", "y", "speed", "accel")
 _CONTROL_FIELDS = ("throttle", "brake", "steering")
-_DECISION_CODES = {"go": DEC_GO, "yield": DEC_YIELD}
+#: The logged decisions held between decision steps (AEB comes from the core's own check).
+_DECISION_CODES = {
+    vocabulary.DECISION_NAMES[c]: c for c in (vocabulary.DEC_GO, vocabulary.DEC_YIELD)
+}
 _isfinite = math.isfinite
 
 

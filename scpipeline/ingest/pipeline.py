@@ -1,4 +1,7 @@
-"""``scpipe ingest``: recordings and questionnaire CSVs into the store (PIPELINE.md).
+"""``scpipe ingest``: recordings and questionnaire CSVs into the store.
+
+The inputs are described in data_schema/README.md (log topics, messages and CSV files), the
+tables written in ``scpipeline.contract.tables``.
 
 :func:`ingest` expands the given paths (folders are walked, hidden entries skipped; a rosbag2
 folder is one source), detects each format from its content, cuts every study recording
@@ -58,6 +61,7 @@ __all__ = [
 
 #: Bumped whenever ingest derives rows differently (part of the configuration hash).
 INGEST_VERSION = "1"
+#: The tables a study log writes to.
 _LOG_TABLES = ("episodes", "samples", "decisions", "eeg_bandpower", "quarantine")
 _HASH_BLOCK = 1 << 20
 
@@ -579,7 +583,7 @@ def _stream_episodes(
     bad: list[Quarantined] = []
     duplicates: list[Quarantined] = []
     seen: set[str] = set()
-    rows = {"episodes": 0, "samples": 0, "decisions": 0, "eeg_bandpower": 0, "quarantine": 0}
+    rows = dict.fromkeys(_LOG_TABLES, 0)
     for item in cutter.run(messages):
         if not isinstance(item, EpisodeRows):
             bad.append(item)
