@@ -301,21 +301,7 @@ def derive_pairs(
     for i in range(len(vehs)):
         for j in range(i + 1, len(vehs)):
             a, b = vehs[i], vehs[j]
-            reach = (a.tr.width + b.tr.width) / 2 + MIN_SPACING_M
-            d = np.hypot(
-                a.path[:, None, 0] - b.path[None, :, 0], a.path[:, None, 1] - b.path[None, :, 1]
-            )
-            if d.min() > reach + 2 * MIN_SPACING_M:
-                continue
-            c = geometry.crossing_from_paths(
-                a.path,
-                b.path,
-                av_length=a.tr.length,
-                av_width=a.tr.width,
-                hv_length=b.tr.length,
-                hv_width=b.tr.width,
-                step=CROSSING_STEP_M,
-            )
+            c = _conflict(a, b)
             if c is None:
                 continue
             pair = f"{a.tr.vehicle_id}/{b.tr.vehicle_id}"
@@ -349,6 +335,24 @@ def derive_pairs(
     for k, ep in enumerate(out):
         ep.rows.episode["episode_index"] = k
     return out, problems, notes
+
+
+def _conflict(a: _Veh, b: _Veh) -> Crossing | None:
+    """The conflict area of two vehicles' paths (``a`` in the AV role), None if they do not
+    cross; paths that never come near each other are not searched."""
+    reach = (a.tr.width + b.tr.width) / 2 + MIN_SPACING_M
+    d = np.hypot(a.path[:, None, 0] - b.path[None, :, 0], a.path[:, None, 1] - b.path[None, :, 1])
+    if d.min() > reach + 2 * MIN_SPACING_M:
+        return None
+    return geometry.crossing_from_paths(
+        a.path,
+        b.path,
+        av_length=a.tr.length,
+        av_width=a.tr.width,
+        hv_length=b.tr.length,
+        hv_width=b.tr.width,
+        step=CROSSING_STEP_M,
+    )
 
 
 def _grid(v: _Veh, t0: float, n: int, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
