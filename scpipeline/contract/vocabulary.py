@@ -61,7 +61,7 @@ OUTCOME_CLASS_RULE: Final = (
 #: holds its stop, AEB's command is 0, m/s.
 STOPPED_SPEED_MPS: Final = 1e-9
 
-#: EEG bands in Hz, half-open ``[lo, hi)`` (docs/model.md section 8).
+#: EEG bands in Hz, half-open ``[lo, hi)`` (the paper, Sec. 4.4 "HV driver EEG").
 EEG_BANDS: Final = {"theta": (4.0, 8.0), "alpha": (8.0, 13.0), "beta": (13.0, 30.0)}
 #: The EEG channels of the study.
 EEG_CHANNELS: Final = ("Fz", "Cz")
