@@ -1,4 +1,4 @@
-"""Ingest over every file and bag folder of /work/shared/data/external (none is a study log).
+"""Ingest over every file and bag folder of the external test data (none is a study log).
 
 No exception may escape; each file is reported (skipped: not a log / not a study log with the
 topics found, or failed with a one-line reason); nothing is written for them; the store stays
@@ -7,16 +7,16 @@ valid.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
+import _external
 import pytest
 
 from scpipeline.ingest.pipeline import expand_paths, ingest
 from scpipeline.ingest.readers import detect
 from scpipeline.store import Store
 
-EXTERNAL = Path(os.environ.get("SCPIPE_EXTERNAL_DATA", "/work/shared/data/external"))
+EXTERNAL = _external.EXTERNAL
 
 pytestmark = pytest.mark.skipif(
     not EXTERNAL.is_dir(), reason=f"external test data not present at {EXTERNAL}"

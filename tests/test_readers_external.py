@@ -1,5 +1,5 @@
-"""Readers on real logs written by other tools (see PROVENANCE.md in the external data folder,
-``SCPIPE_EXTERNAL_DATA``, default /work/shared/data/external).
+"""Readers on real logs written by other tools (see PROVENANCE.md in the external data
+folder, tests/_external.py).
 
 Every file and bag directory under the external folder is opened with ``open_log`` and read
 to the end: only ``NotALog`` may escape, and only for non-logs. Files are read in place (the
@@ -8,14 +8,14 @@ folder may be read-only in CI); the test checks that no side files appear.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
+import _external
 import pytest
 
 from scpipeline.ingest.readers import NotALog, detect, open_log
 
-EXTERNAL = Path(os.environ.get("SCPIPE_EXTERNAL_DATA", "/work/shared/data/external"))
+EXTERNAL = _external.EXTERNAL
 SKIP_REASON = f"external test data folder {EXTERNAL.resolve()} is absent"
 
 #: relative path -> messages decoded (from PROVENANCE.md, "decoded n/m").

@@ -1,16 +1,16 @@
 """Real-data extension: inD Bendplatz CommonRoad scenarios and INTERACTION CSV.
 
-The files are read from the shared external data folder (``SCPIPE_EXTERNAL_DATA``, default
-/work/shared/data/external; licence: inD terms, no redistribution: never copied into the
-repository); tests skip with a reason when absent.
+The files are read from the external test data folder (tests/_external.py; licence: inD
+terms, no redistribution: never copied into the repository); tests skip with a reason when
+absent.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
+import _external
 import numpy as np
 import pytest
 
@@ -22,7 +22,7 @@ from scpipeline.replay import replay
 from scpipeline.replay.whatif import episode_whatif
 from scpipeline.store import Store
 
-EXTERNAL = Path(os.environ.get("SCPIPE_EXTERNAL_DATA", "/work/shared/data/external"))
+EXTERNAL = _external.EXTERNAL
 BENDPLATZ = EXTERNAL / "commonroad-ind-bendplatz"
 CSV = EXTERNAL / "interaction-testscenario" / "vehicle_tracks_000.csv"
 
