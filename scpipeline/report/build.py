@@ -20,7 +20,7 @@ import math
 import re
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,7 @@ from scpipeline.report import figures as F
 from scpipeline.report import html as H
 from scpipeline.report import realdata, stats
 from scpipeline.report import tables3 as T
+from scpipeline.report.context import Context
 from scpipeline.store import Store, StoreError
 from scpipeline.viz import interaction
 
@@ -87,51 +88,7 @@ def _safe_path(out_dir: Path, sub: str, name: str) -> Path:
     return path
 
 
-@dataclass
-class _Ctx:
-    store: Store
-    out_dir: Path
-    params: Params
-    progress: Callable[[str], None]
-    data: dict[str, pd.DataFrame] = field(default_factory=dict)
-    status: dict[str, str] = field(default_factory=dict)
-    missing: list[str] = field(default_factory=list)
-    errors: list[str] = field(default_factory=list)
-    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
-    figures: dict[str, bytes] = field(default_factory=dict)
-    sections: list[tuple[str, str, str]] = field(default_factory=list)
-    md: list[str] = field(default_factory=list)
-    cases: list[str] = field(default_factory=list)
-    samples: pl.DataFrame | None = None
-
-    def df(self, name: str) -> pd.DataFrame:
-        return self.data.get(name, pd.DataFrame())
-
-    def has(self, name: str, *cols: str) -> bool:
-        d = self.data.get(name)
-        return d is not None and not d.empty and all(c in d.columns for c in cols)
-
-    def need(self, name: str, *cols: str) -> str:
-        """'' if table ``name`` has rows and ``cols``; else an HTML 'missing' note."""
-        if self.has(name, *cols):
-            return ""
-        d = self.data.get(name)
-        if d is None or d.empty:
-            why = f"table '{name}' is {self.status.get(name, 'missing')}"
-        else:
-            why = f"table '{name}' lacks columns {sorted(set(cols) - set(d.columns))}"
-        return H.p(f"Not available: {why}.", "missing")
-
-    def table(self, name: str, df: pd.DataFrame) -> str:
-        self.tables[name] = df
-        return f'<p class="method">CSV: tables/{H.esc(name)}.csv</p>'
-
-    def figure(self, name: str, png: bytes, alt: str, caption: str = "") -> str:
-        self.figures[name] = png
-        return H.img(png, alt, caption) + f'<p class="method">PNG: figures/{H.esc(name)}.png</p>'
-
-
-def _load(ctx: _Ctx) -> None:
+def _load(ctx: Context) -> None:
     for t in tables.TABLE_NAMES:
         try:
             df = ctx.store.read(t)
@@ -155,7 +112,7 @@ def _load(ctx: _Ctx) -> None:
         ctx.status[t] = f"{df.height} rows"
 
 
-def _section(ctx: _Ctx, anchor: str, title: str, fn: Callable[[_Ctx], str]) -> None:
+def _section(ctx: Context, anchor: str, title: str, fn: Callable[[Context], str]) -> None:
     ctx.progress(title)
     try:
         inner = fn(ctx)
@@ -172,7 +129,7 @@ def _section(ctx: _Ctx, anchor: str, title: str, fn: Callable[[_Ctx], str]) -> N
 # --------------------------------------------------------------------------------------------
 
 
-def _sec_data(ctx: _Ctx) -> str:
+def _sec_data(ctx: Context) -> str:
     rows = [(t, ctx.status.get(t, "missing")) for t in tables.TABLE_NAMES]
     out = H.table(pd.DataFrame(rows, columns=["table", "status"]))
     if ctx.missing:
@@ -213,7 +170,7 @@ def _sec_data(ctx: _Ctx) -> str:
     return out
 
 
-def _sec_table3(ctx: _Ctx) -> str:
+def _sec_table3(ctx: Context) -> str:
     miss = ctx.need("episodes", "algorithm", "danger", "full_stop")
     if miss:
         return miss
@@ -312,7 +269,7 @@ def _sec_table3(ctx: _Ctx) -> str:
     return out
 
 
-def _sec_fig10(ctx: _Ctx) -> str:
+def _sec_fig10(ctx: Context) -> str:
     miss = ctx.need("episodes", "algorithm", "leader", "lag_distance_m", "lag_speed_mps", "tta_s")
     if miss:
         return miss
@@ -334,7 +291,7 @@ def _sec_fig10(ctx: _Ctx) -> str:
     return out
 
 
-def _select_cases(ctx: _Ctx, ids_with_samples: set[str]) -> tuple[list[str], str]:
+def _select_cases(ctx: Context, ids_with_samples: set[str]) -> tuple[list[str], str]:
     ep = T.effective(ctx.df("episodes"))
     ep = ep[ep["episode_id"].astype(str).isin(ids_with_samples)]
     ep = ep[ep["speed_bin"].fillna("").astype(str).isin(CASE_BINS)]
@@ -362,7 +319,7 @@ def _select_cases(ctx: _Ctx, ids_with_samples: set[str]) -> tuple[list[str], str
     return chosen, f"initial-speed spread {float(spread.min()):.2f} km/h"
 
 
-def _sec_fig11(ctx: _Ctx, requested: Sequence[str] | None) -> str:
+def _sec_fig11(ctx: Context, requested: Sequence[str] | None) -> str:
     miss = ctx.need("episodes", "episode_id", "algorithm")
     if miss:
         return miss
@@ -425,7 +382,7 @@ def _sec_fig11(ctx: _Ctx, requested: Sequence[str] | None) -> str:
     return out
 
 
-def _ratings_frame(ctx: _Ctx) -> tuple[pd.DataFrame, list[str], list[str]]:
+def _ratings_frame(ctx: Context) -> tuple[pd.DataFrame, list[str], list[str]]:
     """Ratings joined with algorithm / speed bin / group; (frame, items, notes)."""
     r, ep = ctx.df("ratings"), ctx.df("episodes")
     notes = []
@@ -462,7 +419,7 @@ def _ratings_frame(ctx: _Ctx) -> tuple[pd.DataFrame, list[str], list[str]]:
     return m.reset_index(drop=True), items, notes
 
 
-def _sec_questionnaires(ctx: _Ctx) -> str:
+def _sec_questionnaires(ctx: Context) -> str:
     miss = ctx.need("ratings", "subject_id", "episode_id") or ctx.need(
         "episodes", "episode_id", "algorithm", "speed_bin"
     )
@@ -706,7 +663,7 @@ def _sec_questionnaires(ctx: _Ctx) -> str:
     return out
 
 
-def _eeg_frame(ctx: _Ctx) -> pd.DataFrame:
+def _eeg_frame(ctx: Context) -> pd.DataFrame:
     bp = ctx.df("eeg_bandpower").copy()
     bp["power"] = pd.to_numeric(bp["power"], errors="coerce").astype(float)
     if "valid" in bp.columns:
@@ -720,7 +677,7 @@ def _eeg_frame(ctx: _Ctx) -> pd.DataFrame:
     return bp.reset_index(drop=True)
 
 
-def _sec_eeg(ctx: _Ctx) -> str:
+def _sec_eeg(ctx: Context) -> str:
     miss = ctx.need(
         "eeg_bandpower",
         "subject_id",
@@ -764,7 +721,7 @@ def _sec_eeg(ctx: _Ctx) -> str:
     return out
 
 
-def _sec_counterfactuals(ctx: _Ctx) -> str:
+def _sec_counterfactuals(ctx: Context) -> str:
     miss = ctx.need("replays", "episode_id", "algorithm", "hv_mode") or ctx.need(
         "episodes", "episode_id", "algorithm"
     )
@@ -857,7 +814,7 @@ def _params_hash(params: Params) -> str:
     return str(paramfile.params_hash(params))
 
 
-def _sec_provenance(ctx: _Ctx) -> str:
+def _sec_provenance(ctx: Context) -> str:
     man = ctx.store.manifest()
     out = H.p(
         f"scpipeline version {scpipeline.__version__}; store '{ctx.store.root.name}', manifest "
@@ -945,7 +902,7 @@ def build_report(
     """
     store = Store(Path(store_dir))
     out_dir = Path(out_dir)
-    ctx = _Ctx(
+    ctx = Context(
         store=store,
         out_dir=out_dir,
         params=params if params is not None else Params(),
