@@ -1,4 +1,4 @@
-"""Figures of the report (Figs. 10-14 and the counterfactual panels), as PNG bytes.
+"""Figures of the report (Figs. 10-14, the counterfactual and real-data panels), as PNG bytes.
 
 Matplotlib with the Agg canvas only (no pyplot state), fixed rcParams and a fixed DPI; the
 PNG metadata carries no software tag or timestamp, so the same data gives the same bytes.
@@ -20,8 +20,7 @@ import pandas as pd
 from matplotlib.axes import Axes
 
 from scpipeline.contract import vocabulary
-from scpipeline.report import stats
-from scpipeline.report.tables3 import LAGGING_CASES, algorithm_levels
+from scpipeline.report import stats, tables3
 from scpipeline.viz import style
 
 
@@ -72,10 +71,12 @@ def fig10(lag: pd.DataFrame) -> bytes:
     ``lag`` is :func:`scpipeline.report.tables3.lagging_frame`. Full stops (TTA = -1) are
     left out of the TTA boxes and counted under each box (``FS``).
     """
-    algs = algorithm_levels(lag["algorithm"]) if len(lag) else list(vocabulary.DISPLAY_ORDER)
+    algs = (
+        tables3.algorithm_levels(lag["algorithm"]) if len(lag) else list(vocabulary.DISPLAY_ORDER)
+    )
     with style.figure(9.0, 5.6) as fig:
         axes = fig.subplots(2, 3)
-        for r, (key, case, lagger) in enumerate(LAGGING_CASES):
+        for r, (key, case, lagger) in enumerate(tables3.LAGGING_CASES):
             sub = lag[lag["leader"] == key]
             for c, (col, ylab) in enumerate(
                 (("L", "L (m)"), ("v", "v (m/s)"), ("tta", "TTA (s), full stops apart"))
@@ -172,7 +173,7 @@ def fig12(
         for ax, it in zip(axes, items, strict=False):
             ba = by_bin[it]
             desc = ba.descriptives
-            algs = algorithm_levels(desc["algorithm"])
+            algs = tables3.algorithm_levels(desc["algorithm"])
             bins = [b for b in vocabulary.SPEED_BINS if b in set(desc["speed_bin"])]
             bins += sorted(set(desc["speed_bin"]) - set(bins))
             idx = desc.set_index(["speed_bin", "algorithm"])
@@ -212,7 +213,7 @@ def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
         for ax, it in zip(axes, items, strict=False):
             gm = groups[it]
             emm = gm.emm
-            algs = algorithm_levels(emm["algorithm"])
+            algs = tables3.algorithm_levels(emm["algorithm"])
             glev = sorted(set(emm["group"].astype(str)))
             idx = emm.assign(group=emm["group"].astype(str)).set_index(["group", "algorithm"])
 
@@ -250,7 +251,7 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
     """EEG GR (%) per algorithm, one panel per channel x band (episode values, box + strip);
     titles give the between-algorithm Friedman test (BH)."""
     ok = ratios[ratios["valid"]]
-    algs = algorithm_levels(ok["algorithm"]) if len(ok) else list(vocabulary.DISPLAY_ORDER)
+    algs = tables3.algorithm_levels(ok["algorithm"]) if len(ok) else list(vocabulary.DISPLAY_ORDER)
     bands = [b for b in vocabulary.EEG_BANDS if b in set(ok["band"])] + sorted(
         set(ok["band"]) - set(vocabulary.EEG_BANDS)
     )
@@ -287,7 +288,7 @@ def fig_counterfactual(summary: pd.DataFrame) -> bytes:
     """Danger / full-stop / collision rates: logged vs replayed per algorithm x HV mode."""
     modes = summary.loc[summary["source"] == "replay", "hv_mode"].astype(str)
     sources = [("logged", ""), *sorted({("replay", str(m)) for m in modes})]
-    algs = algorithm_levels(summary["algorithm"]) if len(summary) else []
+    algs = tables3.algorithm_levels(summary["algorithm"]) if len(summary) else []
     hatches = ["", "//", "..", "xx"]
     with style.figure(11.0, 3.6) as fig:
         axes = fig.subplots(1, 3)
@@ -346,4 +347,25 @@ def fig_fidelity(values: np.ndarray) -> bytes:
         ax.set_ylabel("replays")
         ax.set_title("Self-replay fidelity (algorithm = logged, HV log)")
         fig.tight_layout()
+        return style.to_png(fig)
+
+
+def fig_realdata(table: pd.DataFrame) -> bytes:
+    """PET per real-data pair: the human's and each algorithm's (both HV modes), AV = the
+    yielder. ``table`` is :func:`scpipeline.report.tables3.realdata_table`."""
+    t = table[table["av_replaces"] == "yielder"].reset_index(drop=True)
+    keys = [c[: -len("_pet_s")] for c in t.columns if c.endswith("_pet_s") and c != "human_pet_s"]
+    with style.figure(11.0, 3.8) as fig:
+        ax = fig.subplots(1, 1)
+        x = np.arange(len(t))
+        width = 0.8 / (len(keys) + 1)
+        series = [("human", t["human_pet_s"])] + [(k, t[f"{k}_pet_s"]) for k in keys]
+        for i, (name, vals) in enumerate(series):
+            v = pd.to_numeric(vals, errors="coerce").replace([np.inf, -np.inf], np.nan)
+            ax.bar(x + i * width, v.to_numpy(dtype=float), width, label=name)
+        ax.set_xticks(x + 0.4)
+        ax.set_xticklabels([str(e).split("/")[-1] for e in t["episode_id"]], rotation=30)
+        ax.set_ylabel("PET, s")
+        ax.set_title("Real-data pairs: human PET vs replayed (AV replaces the yielder)")
+        ax.legend(fontsize=6, ncol=4)
         return style.to_png(fig)

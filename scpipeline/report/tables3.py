@@ -1,5 +1,6 @@
-"""Outcome tables of the report: Table 3, Fig. 10's lagging-vehicle statistics, and the
-counterfactual tables (logged vs replayed outcomes, transitions, fidelity, invalid replays).
+"""Outcome tables of the report: Table 3, Fig. 10's lagging-vehicle statistics, the
+counterfactual tables (logged vs replayed outcomes, transitions, fidelity, invalid replays)
+and the real-data pairs.
 
 Pure functions of pandas (or polars) frames with the columns of :mod:`scpipeline.contract.tables`.
 Statistics come from :mod:`scpipeline.report.stats`; nothing here re-derives a test.
@@ -511,3 +512,40 @@ def invalid_replay_counts(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     return c.sort_values(["n", "invalid_reason", "hv_mode"], ascending=[False, True, True])[
         cols
     ].reset_index(drop=True)
+
+
+# --------------------------------------------------------------------------------------------
+# Real-data pairs
+# --------------------------------------------------------------------------------------------
+
+
+def realdata_table(episodes: pd.DataFrame, replays: pd.DataFrame) -> pd.DataFrame:
+    """One row per (real-data episode, av_replaces): the human's PET and TTA, then each
+    algorithm x HV mode's leader, PET, TTA and collision (blank where the replay is invalid).
+
+    The real-data episodes are those of algorithm ``human``; an empty frame if there are none.
+    """
+    human = episodes[episodes["algorithm"] == "human"]
+    if human.empty:
+        return pd.DataFrame()
+    rows: list[dict[str, Any]] = []
+    rp = replays if "av_replaces" in replays.columns else pd.DataFrame(columns=["episode_id"])
+    for ep in human.itertuples(index=False):
+        eid = str(ep.episode_id)
+        for role in ("yielder", "leader"):
+            row: dict[str, Any] = {
+                "episode_id": eid,
+                "av_replaces": role,
+                "human_pet_s": ep.pet_s,
+                "human_tta_s": ep.tta_s,
+            }
+            sel = rp[(rp["episode_id"] == eid) & (rp["av_replaces"] == role)]
+            for r in sel.itertuples(index=False):
+                key = f"{r.algorithm}_{r.hv_mode}"
+                ok = not str(r.invalid_reason)
+                row[f"{key}_leader"] = r.leader if ok else None
+                row[f"{key}_pet_s"] = r.pet_s if ok else np.nan
+                row[f"{key}_tta_s"] = r.tta_s if ok else np.nan
+                row[f"{key}_collision"] = bool(r.collision) if ok else None
+            rows.append(row)
+    return pd.DataFrame(rows)

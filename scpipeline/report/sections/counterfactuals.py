@@ -1,0 +1,91 @@
+"""Section "Counterfactuals": the logged interactions replayed under each algorithm."""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from scpipeline.contract import vocabulary
+from scpipeline.report import figures, html, tables3
+from scpipeline.report.context import Context
+
+METHOD = (
+    "Replays of the logged interactions under each algorithm, with the logged (non-reactive) "
+    "HV or the reactive truck-driver model. Only valid replays (empty invalid_reason) of "
+    "effective interactions count. " + vocabulary.OUTCOME_CLASS_RULE
+)
+
+
+def render(ctx: Context) -> str:
+    """Logged vs replayed outcomes, the transitions between outcome classes, the fidelity of
+    the self-replays and the invalid replays."""
+    miss = ctx.need("replays", "episode_id", "algorithm", "hv_mode") or ctx.need(
+        "episodes", "episode_id", "algorithm"
+    )
+    if miss:
+        return miss
+    ep, rp = ctx.df("episodes"), ctx.df("replays")
+    out = html.p(METHOD, "method")
+    hashes = sorted(set(rp.get("params_hash", pd.Series(dtype=str)).astype(str)))
+    versions = sorted(set(rp.get("version", pd.Series(dtype=str)).astype(str)))
+    out += html.p(
+        f"Replay params_hash: {', '.join(hashes)}; version: {', '.join(versions)}.", "note"
+    )
+    summ = tables3.counterfactual_summary(ep, rp)
+    out += "<h3>Logged vs replayed outcomes</h3>"
+    out += ctx.figure("counterfactuals", figures.fig_counterfactual(summ), "Counterfactual rates")
+    out += html.table(summ) + ctx.table("counterfactuals", summ)
+    out += "<h3>Transitions (logged class -> replayed class)</h3>"
+    out += _transitions(ctx, tables3.transition_table(ep, rp))
+    out += "<h3>Fidelity of the self-replays</h3>" + _fidelity(ctx, rp)
+    out += "<h3>Invalid replays by reason</h3>"
+    inv = tables3.invalid_replay_counts(rp)
+    n_inv = int(inv["n"].sum()) if len(inv) else 0
+    out += html.p(f"{n_inv} of {len(rp)} replays invalid.", "note")
+    if len(inv):
+        out += html.table(inv) + ctx.table("invalid_replays", inv)
+    ctx.md.append(
+        "## Counterfactuals\n\n" + html.md_table(summ) + f"\nInvalid replays: {n_inv}.\n\n"
+    )
+    return out
+
+
+def _transitions(ctx: Context, tr: pd.DataFrame) -> str:
+    """The transition counts, one column per replayed class; in summary.md, what became of
+    RSS's logged danger cases under SC."""
+    if tr.empty:
+        return html.p("No valid replay matches an effective interaction.", "missing")
+    wide = tr.pivot_table(
+        index=["algorithm", "hv_mode", "logged_algorithm", "logged_class"],
+        columns="replayed_class",
+        values="n",
+        aggfunc="sum",
+        fill_value=0,
+        sort=False,
+    ).reset_index()
+    wide.columns.name = None
+    wide = wide.rename(columns={c: f"-> {c}" for c in vocabulary.OUTCOME_CLASSES})
+    out = html.p("Rows: replayed algorithm, HV mode, logged algorithm, logged class.", "note")
+    out += html.table(wide, digits=0) + ctx.table("transitions", tr)
+    rss_d = tr[
+        (tr["logged_algorithm"] == "rss")
+        & (tr["logged_class"] == "danger")
+        & (tr["algorithm"] == "sc")
+    ]
+    if len(rss_d):
+        ctx.md.append(
+            "Logged RSS danger cases replayed under SC:\n\n"
+            + html.md_table(rss_d[["hv_mode", "replayed_class", "n", "share"]])
+            + "\n"
+        )
+    return out
+
+
+def _fidelity(ctx: Context, rp: pd.DataFrame) -> str:
+    """How far the self-replays (algorithm = logged algorithm, HV log) drift from the log."""
+    fid = tables3.fidelity_summary(rp)
+    if fid.empty:
+        return html.p("No self-replay (algorithm = logged algorithm, HV log).", "missing")
+    sr = tables3.self_replays(rp)
+    vals = pd.to_numeric(sr["fidelity_m"], errors="coerce").to_numpy(dtype=float)
+    out = ctx.figure("fidelity", figures.fig_fidelity(vals), "Fidelity")
+    return out + html.table(fid, digits=4) + ctx.table("fidelity", fid)

@@ -1,0 +1,106 @@
+"""Section "Provenance": what the report was built from (the store's manifest, the parameter
+set with its errata switches, docs/model.md section 10) and what ingestion rejected."""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import pandas as pd
+
+import scpipeline
+from scpipeline.common import paramfile
+from scpipeline.core import params
+from scpipeline.report import html
+from scpipeline.report.context import Context
+
+
+def render(ctx: Context) -> str:
+    """The manifest, the parameters and the quarantine."""
+    man = ctx.store.manifest()
+    out = html.p(
+        f"scpipeline version {scpipeline.__version__}; store '{ctx.store.root.name}', manifest "
+        f"generation {man.get('generation')}, {len(man.get('parts', {}))} parts.",
+        "note",
+    )
+    mdf = _manifest_table(man)
+    out += "<h3>Manifest</h3>" + html.table(mdf) + ctx.table("manifest", mdf)
+    errata = _errata_table(ctx.params)
+    ph = paramfile.params_hash(ctx.params)
+    out += "<h3>Parameters</h3>" + html.p("Errata choices:", "note") + html.table(errata)
+    out += html.p(f"Parameter-set hash: {ph} (compare with the replays' params_hash).", "note")
+    out += "<details><summary>Full parameter set (TOML)</summary>"
+    out += html.pre(_toml_like(ctx.params)) + "</details>"
+    out += "<h3>Quarantine</h3>" + _quarantine(ctx)
+    ctx.md.append(
+        "## Provenance\n\n"
+        f"- scpipeline {scpipeline.__version__}\n- manifest generation {man.get('generation')}, "
+        f"{len(mdf)} sources\n- errata: "
+        + ", ".join(f"{r.parameter} = {r.value}" for r in errata.itertuples())
+        + f"\n- params hash {ph}"
+        + "\n"
+    )
+    return out
+
+
+def _manifest_table(man: dict[str, Any]) -> pd.DataFrame:
+    """One row per source of the store: its hash, its rows per table, the rest of its entry."""
+    rows = []
+    for key in sorted(man.get("parts", {})):
+        e = man["parts"][key]
+        extra = {k: v for k, v in e.items() if k not in ("files", "rows", "sha256")}
+        rows.append(
+            {
+                "source": key,
+                "sha256": str(e.get("sha256", "")),
+                "rows": ", ".join(f"{t}={n}" for t, n in sorted(e.get("rows", {}).items())),
+                "entry": json.dumps(extra, sort_keys=True, ensure_ascii=True) if extra else "",
+            }
+        )
+    return pd.DataFrame(rows, columns=["source", "sha256", "rows", "entry"])
+
+
+def _errata_table(tree: params.Params) -> pd.DataFrame:
+    """The switches between the paper's printed formulas and the tool's reading of them."""
+    g = tree.game
+    return pd.DataFrame(
+        [
+            ("game.hv_safety_form", g.hv_safety_form, "Eq. 11 form"),
+            ("game.efficiency_form", g.efficiency_form, "Eqs. 9/12 efficiency form"),
+            ("game.table1_form", g.table1_form, "Table 1 cell (AV Yield, HV Not Yield)"),
+            ("game.visibility_at", g.visibility_at, "F at predicted or current positions"),
+        ],
+        columns=["parameter", "value", "what"],
+    )
+
+
+def _quarantine(ctx: Context) -> str:
+    """What ingestion rejected: counts per source and the first lines."""
+    if not ctx.has("quarantine", "source"):
+        return html.p(
+            f"Quarantine: {ctx.status.get('quarantine', 'missing')} (nothing rejected "
+            "or not recorded).",
+            "note",
+        )
+    q = ctx.df("quarantine")
+    counts = q.groupby(q["source"].astype(str)).size().rename("n").reset_index()
+    out = html.table(counts) + ctx.table("quarantine_summary", counts)
+    return out + html.p(f"First lines (of {len(q)}):", "note") + html.table(q.head(20))
+
+
+def _toml_like(tree: params.Params) -> str:
+    def val(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines = []
+    for sec, values in params.to_dict(tree).items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {val(v)}" for k, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)
