@@ -9,7 +9,8 @@ fitted for one item leaves that item out of that analysis only, and says so.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import pandas as pd
@@ -23,6 +24,13 @@ SCOPE = (
     "the episodes table, group from the subjects table). Failed interactions and interactions "
     "outside the speed bins are excluded, as are ratings without a matching interaction."
 )
+#: The models fitted per item, as the convergence table names them.
+PRIMARY = "items_lmm (primary)"
+BY_BIN = "item_by_bin (simple effects)"
+RANKS = "rank_tests"
+GROUPS = "item_group_lmm (Group A/B)"
+#: The leading columns of the Group A/B table.
+GROUP_LEAD = ("item", "kind", "group", "contrast", "estimate", "se", "z", "p", "p_holm")
 
 
 def ratings_frame(ctx: Context) -> tuple[pd.DataFrame, list[str], list[str]]:
@@ -66,6 +74,118 @@ def ratings_frame(ctx: Context) -> tuple[pd.DataFrame, list[str], list[str]]:
     return m.reset_index(drop=True), items, notes
 
 
+# --------------------------------------------------------------------------------------------
+# Fitting
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _FitLog:
+    """One convergence row per model fitted (or that failed), in the order they were fitted,
+    and why each failed fit failed (keyed ``model/item``)."""
+
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+
+    def record(
+        self, model: str, item: str, converged: bool, optimizer: str, warnings: str, notes: str
+    ) -> None:
+        self.rows.append(
+            {
+                "model": model,
+                "item": item,
+                "converged": converged,
+                "optimizer": optimizer,
+                "warnings": warnings,
+                "notes": notes,
+            }
+        )
+
+    def attempt(
+        self, model: str, item: str, fn: Callable[[pd.DataFrame, str], Any], d: pd.DataFrame
+    ) -> Any:
+        """``fn(d, item)``, or None (recorded as not converged) if the fit raises."""
+        try:
+            return fn(d, item)
+        except Exception as exc:  # a singular fit must not lose the other items
+            why = f"{type(exc).__name__}: {exc}"
+            self.failed[f"{model}/{item}"] = why
+            self.record(
+                model, item, False, "", f"fit failed: {why}", "item left out of this analysis"
+            )
+            return None
+
+
+@dataclass(frozen=True)
+class _Fits:
+    """Every model of the section, per item of the primary analysis."""
+
+    items: list[str]
+    lmm: pd.DataFrame  # stats.items_lmm: one row per item and contrast
+    by_item: pd.DataFrame  # its per-item columns (omnibus test, convergence), indexed by item
+    by_bin: dict[str, stats.BinAnalysis]
+    ranks: dict[str, stats.RankTests]
+    groups: dict[str, stats.GroupModel]
+    group_note: str  # why there is no Group A/B analysis ('' if there is)
+
+
+def _fit_primary(
+    r: pd.DataFrame, items: list[str], log: _FitLog
+) -> tuple[pd.DataFrame | None, list[str]]:
+    """The primary LMMs of the items that can be fitted (BH across them) and those items;
+    (None, []) if none can. The items left out have a failed fit in ``log``."""
+    try:
+        return stats.items_lmm(r, items), list(items)
+    except Exception:  # find the items that cannot be fitted, then redo the others
+        fitted = [it for it in items if log.attempt(PRIMARY, it, stats.item_lmm, r) is not None]
+    return (stats.items_lmm(r, fitted) if fitted else None), fitted
+
+
+def _fit_each(
+    log: _FitLog,
+    model: str,
+    fn: Callable[[pd.DataFrame, str], Any],
+    d: pd.DataFrame,
+    items: list[str],
+    *,
+    converges: bool = True,
+) -> dict[str, Any]:
+    """``fn(d, item)`` of each item that can be fitted; a convergence row for each fit if
+    the model ``converges`` (has ``converged``, ``optimizer``, ``warnings``, ``notes``)."""
+    fits: dict[str, Any] = {}
+    for it in items:
+        fit = log.attempt(model, it, fn, d)
+        if fit is None:
+            continue
+        fits[it] = fit
+        if converges:
+            warnings, notes = "; ".join(fit.warnings), "; ".join(fit.notes)
+            log.record(model, it, fit.converged, fit.optimizer, warnings, notes)
+    return fits
+
+
+def _fit_secondary(r: pd.DataFrame, items: list[str], lmm: pd.DataFrame, log: _FitLog) -> _Fits:
+    """The models beside the primary one (``lmm``), for the ``items`` of the primary analysis."""
+    by_item = lmm.drop_duplicates("item").set_index("item")
+    for it in items:
+        w = by_item.loc[it]
+        log.record(PRIMARY, it, bool(w["converged"]), "", w["warnings"], w["notes"])
+    by_bin = _fit_each(log, BY_BIN, stats.item_by_bin, r, items)
+    ranks = _fit_each(log, RANKS, stats.rank_tests, r, items, converges=False)
+    groups: dict[str, stats.GroupModel] = {}
+    group_note = ""
+    if "group" in r.columns and r["group"].dropna().nunique() >= 2:
+        groups = _fit_each(log, GROUPS, stats.item_group_lmm, r[r["group"].notna()], items)
+    else:
+        group_note = "Group A/B analysis not available: no subjects table or fewer than 2 groups."
+    return _Fits(items, lmm, by_item, by_bin, ranks, groups, group_note)
+
+
+# --------------------------------------------------------------------------------------------
+# The section
+# --------------------------------------------------------------------------------------------
+
+
 def render(ctx: Context) -> str:
     """The questionnaire analyses, item by item (see the module docstring)."""
     miss = ctx.need("ratings", "subject_id", "episode_id") or ctx.need(
@@ -82,118 +202,57 @@ def render(ctx: Context) -> str:
         "0-10 scale (worried and confused are negatively keyed: lower is better).",
         "note",
     )
-    conv: list[dict[str, Any]] = []
-    failed: dict[str, str] = {}
-
-    def attempt(
-        model: str, it: str, fn: Callable[[pd.DataFrame, str], Any], d: pd.DataFrame
-    ) -> Any:
-        try:
-            return fn(d, it)
-        except Exception as exc:  # a singular fit must not lose the other items
-            failed[f"{model}/{it}"] = f"{type(exc).__name__}: {exc}"
-            conv.append(
-                {
-                    "model": model,
-                    "item": it,
-                    "converged": False,
-                    "optimizer": "",
-                    "warnings": f"fit failed: {type(exc).__name__}: {exc}",
-                    "notes": "item left out of this analysis",
-                }
-            )
-            return None
-
-    # primary analysis (BH across the items that can be fitted)
-    try:
-        lmm: pd.DataFrame | None = stats.items_lmm(r, items)
-        ok_items = list(items)
-    except Exception:  # find the items that cannot be fitted, then redo the others
-        lmm = None
-        ok_items = [
-            it for it in items if attempt("items_lmm (primary)", it, stats.item_lmm, r) is not None
-        ]
-    if not ok_items:
-        return out + html.p("No item could be fitted: " + "; ".join(failed.values()), "missing")
-    if len(ok_items) < len(items):
+    log = _FitLog()
+    lmm, fitted = _fit_primary(r, items, log)
+    if lmm is None:
+        return out + html.p("No item could be fitted: " + "; ".join(log.failed.values()), "missing")
+    if len(fitted) < len(items):
         out += html.p(
             "Left out of the primary analysis (fit failed): "
-            + ", ".join(i for i in items if i not in ok_items)
+            + ", ".join(i for i in items if i not in fitted)
             + "; the BH adjustment is over the remaining items.",
             "missing",
         )
-    items = ok_items
-    if lmm is None:
-        lmm = stats.items_lmm(r, items)
-    by_item = lmm.drop_duplicates("item").set_index("item")
-    for it in items:
-        w = by_item.loc[it]
-        conv.append(
-            {
-                "model": "items_lmm (primary)",
-                "item": it,
-                "converged": bool(w["converged"]),
-                "optimizer": "",
-                "warnings": w["warnings"],
-                "notes": w["notes"],
-            }
-        )
-    by_bin: dict[str, stats.BinAnalysis] = {}
-    for it in items:
-        b = attempt("item_by_bin (simple effects)", it, stats.item_by_bin, r)
-        if b is not None:
-            by_bin[it] = b
-            conv.append(
-                {
-                    "model": "item_by_bin (simple effects)",
-                    "item": it,
-                    "converged": b.converged,
-                    "optimizer": b.optimizer,
-                    "warnings": "; ".join(b.warnings),
-                    "notes": "; ".join(b.notes),
-                }
-            )
-    ranks: dict[str, stats.RankTests] = {}
-    for it in items:
-        rk = attempt("rank_tests", it, stats.rank_tests, r)
-        if rk is not None:
-            ranks[it] = rk
-    groups: dict[str, stats.GroupModel] = {}
-    group_note = ""
-    if "group" in r.columns and r["group"].dropna().nunique() >= 2:
-        rg = r[r["group"].notna()]
-        for it in items:
-            g = attempt("item_group_lmm (Group A/B)", it, stats.item_group_lmm, rg)
-            if g is not None:
-                groups[it] = g
-                conv.append(
-                    {
-                        "model": "item_group_lmm (Group A/B)",
-                        "item": it,
-                        "converged": g.converged,
-                        "optimizer": g.optimizer,
-                        "warnings": "; ".join(g.warnings),
-                        "notes": "; ".join(g.notes),
-                    }
-                )
-    else:
-        group_note = "Group A/B analysis not available: no subjects table or fewer than 2 groups."
-    if failed:
+    fits = _fit_secondary(r, fitted, lmm, log)
+    if log.failed:
         out += html.p(
             "Model fits that failed (items left out of that analysis): "
-            + "; ".join(f"{k}: {v}" for k, v in sorted(failed.items())),
+            + "; ".join(f"{k}: {v}" for k, v in sorted(log.failed.items())),
             "missing",
         )
+    summary = _summary_table(fits, log)
+    out += "<h3>Summary per item</h3>" + html.p(stats.LMM_METHOD, "method")
+    out += html.table(summary, digits=4) + ctx.table("questionnaire_summary", summary)
+    out += _by_bin_html(ctx, fits)
+    out += "<h3>Primary analysis: all contrasts</h3>"
+    out += html.table(lmm.drop(columns=["warnings", "notes"]), digits=4) + ctx.table("lmm", lmm)
+    out += _ranks_html(ctx, fits.ranks)
+    out += _groups_html(ctx, fits)
+    conv = pd.DataFrame(log.rows)
+    n_bad = int((~conv["converged"].astype(bool)).sum())
+    out += "<h3>Convergence of every model</h3>"
+    out += html.p(
+        f"{len(conv)} models fitted, {n_bad} not converged"
+        + (" (see the warnings)." if n_bad else ": all converged."),
+        "note" if not n_bad else "missing",
+    )
+    out += html.table(conv) + ctx.table("convergence", conv)
+    ctx.md.append(
+        "## Questionnaires (primary LMM per item)\n\n"
+        + html.md_table(summary, digits=4)
+        + f"\nModels fitted: {len(conv)}, not converged: {n_bad}.\n\n"
+    )
+    return out
 
-    omni = {
-        it: (float(by_item.loc[it, "p_omnibus"]), float(by_item.loc[it, "p_omnibus_bh"]))
-        for it in items
-    }
-    summ = []
-    for it in items:
-        w = by_item.loc[it]
-        c = lmm[lmm["item"] == it].set_index("contrast")
-        rk = ranks.get(it)
+
+def _summary_table(fits: _Fits, log: _FitLog) -> pd.DataFrame:
+    """One row per item: omnibus test, SC's contrasts, rank tests, the Group A/B
+    interaction, and whether every model of the item converged."""
+    rows = []
+    for it in fits.items:
+        w = fits.by_item.loc[it]
+        c = fits.lmm[fits.lmm["item"] == it].set_index("contrast")
+        rk = fits.ranks.get(it)
         row: dict[str, Any] = {
             "item": it,
             "chi2": w["chi2"],
@@ -211,39 +270,40 @@ def render(ctx: Context) -> str:
             kendall_w=rk.kendall_w if rk else math.nan,
             rank_n=rk.n_used if rk else 0,
         )
-        row["alg_x_group_p"] = groups[it].interaction_p if it in groups else math.nan
-        row["converged"] = all(x["converged"] for x in conv if x["item"] == it)
-        summ.append(row)
-    summ_df = pd.DataFrame(summ)
-    out += "<h3>Summary per item</h3>"
-    out += html.p(stats.LMM_METHOD, "method")
-    out += html.table(summ_df, digits=4) + ctx.table("questionnaire_summary", summ_df)
+        row["alg_x_group_p"] = fits.groups[it].interaction_p if it in fits.groups else math.nan
+        row["converged"] = all(x["converged"] for x in log.rows if x["item"] == it)
+        rows.append(row)
+    return pd.DataFrame(rows)
 
-    out += "<h3>Fig. 12: per speed bin</h3>"
-    if by_bin:
-        desc = pd.concat(
-            [b.descriptives.assign(item=it) for it, b in by_bin.items()], ignore_index=True
-        )
-        desc = desc[["item", *[c for c in desc.columns if c != "item"]]]
-        simple = pd.concat(
-            [b.simple_effects.assign(item=it) for it, b in by_bin.items()], ignore_index=True
-        )
-        simple = simple[["item", *[c for c in simple.columns if c != "item"]]]
-        out += html.p(stats.BY_BIN_METHOD, "method")
-        out += ctx.figure("fig12", figures.fig12(by_bin, omni), "Fig. 12")
-        out += ctx.table("means_by_bin", desc) + ctx.table("simple_effects_by_bin", simple)
-        out += (
-            "<details><summary>Means by bin (all items)</summary>" + html.table(desc) + "</details>"
-        )
-        out += "<details><summary>Simple effects by bin (all items)</summary>"
-        out += html.table(simple, digits=4) + "</details>"
-    else:
-        out += html.p("No item could be analysed by speed bin.", "missing")
 
-    out += "<h3>Primary analysis: all contrasts</h3>"
-    out += html.table(lmm.drop(columns=["warnings", "notes"]), digits=4) + ctx.table("lmm", lmm)
+def _item_first(frames: Mapping[str, pd.DataFrame]) -> pd.DataFrame:
+    """The frames of all items stacked, with the item as the first column."""
+    d = pd.concat([f.assign(item=it) for it, f in frames.items()], ignore_index=True)
+    return d[["item", *[c for c in d.columns if c != "item"]]]
 
-    rk_rows = []
+
+def _by_bin_html(ctx: Context, fits: _Fits) -> str:
+    """Fig. 12: means and simple effects per speed bin."""
+    out = "<h3>Fig. 12: per speed bin</h3>"
+    if not fits.by_bin:
+        return out + html.p("No item could be analysed by speed bin.", "missing")
+    desc = _item_first({it: b.descriptives for it, b in fits.by_bin.items()})
+    simple = _item_first({it: b.simple_effects for it, b in fits.by_bin.items()})
+    omni = {
+        it: (float(fits.by_item.loc[it, "p_omnibus"]), float(fits.by_item.loc[it, "p_omnibus_bh"]))
+        for it in fits.items
+    }
+    out += html.p(stats.BY_BIN_METHOD, "method")
+    out += ctx.figure("fig12", figures.fig12(fits.by_bin, omni), "Fig. 12")
+    out += ctx.table("means_by_bin", desc) + ctx.table("simple_effects_by_bin", simple)
+    out += "<details><summary>Means by bin (all items)</summary>" + html.table(desc) + "</details>"
+    out += "<details><summary>Simple effects by bin (all items)</summary>"
+    return out + html.table(simple, digits=4) + "</details>"
+
+
+def _ranks_html(ctx: Context, ranks: Mapping[str, stats.RankTests]) -> str:
+    """The rank tests: every pairwise test with its item's Friedman test."""
+    rows = []
     for it, rk in ranks.items():
         pw = rk.pairwise.copy()
         pw.insert(0, "item", it)
@@ -253,61 +313,49 @@ def render(ctx: Context) -> str:
         pw["n_used"] = rk.n_used
         pw["n_dropped"] = rk.n_dropped
         pw["dropped_subjects"] = ", ".join(rk.dropped_subjects)
-        rk_rows.append(pw)
-    out += "<h3>Robustness: rank tests</h3>" + html.p(stats.RANK_METHOD, "method")
-    if rk_rows:
-        rk_df = pd.concat(rk_rows, ignore_index=True)
-        out += html.table(rk_df, digits=4) + ctx.table("rank_tests", rk_df)
-    else:
-        out += html.p("No rank test could be computed.", "missing")
+        rows.append(pw)
+    out = "<h3>Robustness: rank tests</h3>" + html.p(stats.RANK_METHOD, "method")
+    if not rows:
+        return out + html.p("No rank test could be computed.", "missing")
+    rk_df = pd.concat(rows, ignore_index=True)
+    return out + html.table(rk_df, digits=4) + ctx.table("rank_tests", rk_df)
 
-    out += "<h3>Fig. 13: Group A / B</h3>"
-    if groups:
-        out += html.p(stats.GROUP_METHOD, "method")
-        n_subj = next(iter(groups.values())).n_subjects
-        out += html.p(
-            "Subjects per group: "
-            + ", ".join(f"{g}: {n}" for g, n in n_subj.items())
-            + ". The interaction p-values are not adjusted across items.",
-            "note",
-        )
-        out += ctx.figure("fig13", figures.fig13(groups), "Fig. 13")
-        g_rows = []
-        for it, gm in groups.items():
-            base = {
-                "item": it,
-                "interaction_chi2": gm.interaction_chi2,
-                "interaction_df": gm.interaction_df,
-                "interaction_p": gm.interaction_p,
-                "converged": gm.converged,
-            }
-            for rr in gm.interaction_contrasts.to_dict("records"):
-                g_rows.append({**base, "kind": "interaction", "group": "", **rr})
-            for rr in gm.simple_effects.to_dict("records"):
-                g_rows.append({**base, "kind": "within_group", **rr})
-        g_df = pd.DataFrame(g_rows)
-        lead = ["item", "kind", "group", "contrast", "estimate", "se", "z", "p", "p_holm"]
-        g_df = g_df[[c for c in lead if c in g_df] + [c for c in g_df if c not in lead]]
-        out += html.table(g_df.drop(columns=["a", "b"], errors="ignore"), digits=4)
-        out += ctx.table("group_lmm", g_df)
-        emm = pd.concat([g.emm.assign(item=it) for it, g in groups.items()], ignore_index=True)
-        out += ctx.table("group_emm", emm[["item", *[c for c in emm.columns if c != "item"]]])
-    else:
-        out += html.p(group_note, "missing")
 
-    conv_df = pd.DataFrame(conv)
-    n_bad = int((~conv_df["converged"].astype(bool)).sum())
-    out += "<h3>Convergence of every model</h3>"
+def _groups_html(ctx: Context, fits: _Fits) -> str:
+    """Fig. 13: the algorithm x group interaction and the contrasts within each group."""
+    out = "<h3>Fig. 13: Group A / B</h3>"
+    if not fits.groups:
+        return out + html.p(fits.group_note, "missing")
+    out += html.p(stats.GROUP_METHOD, "method")
+    n_subj = next(iter(fits.groups.values())).n_subjects
     out += html.p(
-        f"{len(conv_df)} models fitted, {n_bad} not converged"
-        + (" (see the warnings)." if n_bad else ": all converged."),
-        "note" if not n_bad else "missing",
+        "Subjects per group: "
+        + ", ".join(f"{g}: {n}" for g, n in n_subj.items())
+        + ". The interaction p-values are not adjusted across items.",
+        "note",
     )
-    out += html.table(conv_df) + ctx.table("convergence", conv_df)
+    out += ctx.figure("fig13", figures.fig13(fits.groups), "Fig. 13")
+    g_df = _group_table(fits.groups)
+    out += html.table(g_df.drop(columns=["a", "b"], errors="ignore"), digits=4)
+    out += ctx.table("group_lmm", g_df)
+    emm = _item_first({it: g.emm for it, g in fits.groups.items()})
+    return out + ctx.table("group_emm", emm)
 
-    ctx.md.append(
-        "## Questionnaires (primary LMM per item)\n\n"
-        + html.md_table(summ_df, digits=4)
-        + f"\nModels fitted: {len(conv_df)}, not converged: {n_bad}.\n\n"
-    )
-    return out
+
+def _group_table(groups: Mapping[str, stats.GroupModel]) -> pd.DataFrame:
+    """One row per item and contrast: the interaction contrasts, then those within a group."""
+    rows = []
+    for it, gm in groups.items():
+        base = {
+            "item": it,
+            "interaction_chi2": gm.interaction_chi2,
+            "interaction_df": gm.interaction_df,
+            "interaction_p": gm.interaction_p,
+            "converged": gm.converged,
+        }
+        for rr in gm.interaction_contrasts.to_dict("records"):
+            rows.append({**base, "kind": "interaction", "group": "", **rr})
+        for rr in gm.simple_effects.to_dict("records"):
+            rows.append({**base, "kind": "within_group", **rr})
+    g_df = pd.DataFrame(rows)
+    return g_df[[c for c in GROUP_LEAD if c in g_df] + [c for c in g_df if c not in GROUP_LEAD]]
