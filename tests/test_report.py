@@ -1,4 +1,4 @@
-"""Tests of the report builder (scpipeline.report.build / tables3 / figures / html)."""
+"""Tests of the report builder (scpipeline.report.build, its sections, tables3, figures, html)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -17,8 +18,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from _fake_store import make_fake_store
 
-from scpipeline.report import tables3 as T
-from scpipeline.report.build import ReportResult, build_report
+from scpipeline.report import build, stats, tables3
 from scpipeline.store import Store
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -32,8 +32,8 @@ def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def report(fake_store: Path, tmp_path_factory: pytest.TempPathFactory) -> ReportResult:
-    return build_report(fake_store, tmp_path_factory.mktemp("out") / "r1")
+def report(fake_store: Path, tmp_path_factory: pytest.TempPathFactory) -> build.ReportResult:
+    return build.build_report(fake_store, tmp_path_factory.mktemp("out") / "r1")
 
 
 def _valid_png(path: Path) -> bool:
@@ -47,7 +47,7 @@ def _valid_png(path: Path) -> bool:
 # ------------------------------------------------------------------------------ Table 3
 
 
-def test_table3_equals_independent_recount(fake_store: Path, report: ReportResult) -> None:
+def test_table3_equals_independent_recount(fake_store: Path, report: build.ReportResult) -> None:
     ep = Store(fake_store).read("episodes").to_pandas()
     got = pd.read_csv(report.out_dir / "tables" / "table3.csv").set_index("algorithm")
     assert list(got.index) == ["sc", "rss", "nosc"]
@@ -89,7 +89,7 @@ def test_outcome_class_and_transitions() -> None:
             "failed": [False, False, False, True],
         }
     )
-    assert list(T.outcome_class(ep)) == ["danger", "full_stop", "safe", "danger"]
+    assert list(tables3.outcome_class(ep)) == ["danger", "full_stop", "safe", "danger"]
     rp = pd.DataFrame(
         {
             "episode_id": ["a", "a", "b", "c", "d"],
@@ -100,7 +100,7 @@ def test_outcome_class_and_transitions() -> None:
             "full_stop": [False, False, False, False, False],
         }
     )
-    tr = T.transition_table(ep, rp)
+    tr = tables3.transition_table(ep, rp)
     pos = tr[tr["n"] > 0]
     got = set(
         zip(pos["hv_mode"], pos["logged_algorithm"], pos["logged_class"], pos["replayed_class"],
@@ -119,7 +119,7 @@ def test_outcome_class_and_transitions() -> None:
 # ------------------------------------------------------------------------------ full build
 
 
-def test_report_builds_with_every_section(report: ReportResult) -> None:
+def test_report_builds_with_every_section(report: build.ReportResult) -> None:
     assert report.errors == ()
     assert report.index_html.is_file() and report.summary_md.is_file()
     names = {p.name for p in report.figures}
@@ -151,16 +151,92 @@ def test_report_builds_with_every_section(report: ReportResult) -> None:
     assert "non-monotonic stamp &lt;b&gt;" in text
 
 
+def test_a_failed_secondary_fit_leaves_out_that_item_only(
+    fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = stats.item_by_bin
+
+    def singular_for_safe(d: pd.DataFrame, item: str, **kw: Any) -> stats.BinAnalysis:
+        if item == "safe":
+            raise np.linalg.LinAlgError("Singular matrix")
+        return real(d, item, **kw)
+
+    monkeypatch.setattr(stats, "item_by_bin", singular_for_safe)
+    r = build.build_report(fake_store, tmp_path / "r")
+    assert r.errors == ()
+    text = r.index_html.read_text()
+    assert "item_by_bin (simple effects)/safe: LinAlgError: Singular matrix" in text
+    conv = pd.read_csv(r.out_dir / "tables" / "convergence.csv", keep_default_na=False)
+    assert len(conv) == 3 * 8  # still one row per model and item
+    bad = conv[~conv["converged"].astype(bool)]
+    assert list(zip(bad["model"], bad["item"], strict=True)) == [
+        ("item_by_bin (simple effects)", "safe")
+    ]
+    assert bad["warnings"].iloc[0] == "fit failed: LinAlgError: Singular matrix"
+    assert "1 not converged" in text
+    means = pd.read_csv(r.out_dir / "tables" / "means_by_bin.csv")
+    assert "safe" not in set(means["item"]) and means["item"].nunique() == 7
+    summary = pd.read_csv(r.out_dir / "tables" / "questionnaire_summary.csv").set_index("item")
+    assert not summary.loc["safe", "converged"] and summary["converged"].sum() == 7
+    assert "group_lmm.csv" in {p.name for p in r.tables}
+
+
+def test_a_failed_primary_fit_leaves_the_item_out_of_every_analysis(
+    fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_all, real_one = stats.items_lmm, stats.item_lmm
+
+    def items_lmm(d: pd.DataFrame, items: list[str], **kw: Any) -> pd.DataFrame:
+        if "worried" in items:
+            raise ValueError("worried cannot be fitted")
+        return real_all(d, items, **kw)
+
+    def item_lmm(d: pd.DataFrame, item: str, **kw: Any) -> stats.ItemModel:
+        if item == "worried":
+            raise ValueError("worried cannot be fitted")
+        return real_one(d, item, **kw)
+
+    monkeypatch.setattr(stats, "items_lmm", items_lmm)
+    monkeypatch.setattr(stats, "item_lmm", item_lmm)
+    r = build.build_report(fake_store, tmp_path / "r")
+    assert r.errors == ()
+    text = r.index_html.read_text()
+    assert "Left out of the primary analysis (fit failed): worried;" in text
+    lmm = pd.read_csv(r.out_dir / "tables" / "lmm.csv")
+    assert "worried" not in set(lmm["item"]) and lmm["item"].nunique() == 7
+    conv = pd.read_csv(r.out_dir / "tables" / "convergence.csv", keep_default_na=False)
+    # the failed primary fit first, then three models for each of the other items
+    assert list(conv.iloc[0][["model", "item"]]) == ["items_lmm (primary)", "worried"]
+    assert len(conv) == 1 + 3 * 7
+    assert set(conv.loc[conv["item"] == "worried", "model"]) == {"items_lmm (primary)"}
+
+
+def test_no_item_fitted_is_said_in_place(
+    fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def never(d: pd.DataFrame, item: object, **kw: Any) -> None:
+        raise ValueError("no fit")
+
+    monkeypatch.setattr(stats, "items_lmm", never)
+    monkeypatch.setattr(stats, "item_lmm", never)
+    r = build.build_report(fake_store, tmp_path / "r")
+    assert r.errors == ()
+    assert "No item could be fitted: ValueError: no fit;" in r.index_html.read_text()
+    assert "lmm.csv" not in {p.name for p in r.tables}
+
+
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     ep = Store(fake_store).read("episodes").to_pandas()
     ids = [*ep["episode_id"][:2], "no/such"]
-    r = build_report(fake_store, tmp_path / "r", cases=ids)
+    r = build.build_report(fake_store, tmp_path / "r", cases=ids)
     assert r.cases == tuple(ids[:2])
     assert "requested case no/such is not in the episodes table" in r.index_html.read_text()
 
 
-def test_byte_identical_builds(fake_store: Path, report: ReportResult, tmp_path: Path) -> None:
-    r2 = build_report(fake_store, tmp_path / "again")
+def test_byte_identical_builds(
+    fake_store: Path, report: build.ReportResult, tmp_path: Path
+) -> None:
+    r2 = build.build_report(fake_store, tmp_path / "again")
 
     def files(root: Path) -> dict[str, bytes]:
         return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
@@ -176,7 +252,7 @@ def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
         tmp_path / "s", seed=3, drop_rss_for=("S05",), with_eeg=False, with_replays=False,
         with_quarantine=False,
     )  # fmt: skip
-    r = build_report(store, tmp_path / "out")
+    r = build.build_report(store, tmp_path / "out")
     assert r.errors == ()
     text = r.index_html.read_text()
     assert "eeg_bandpower: missing" in " ".join(r.missing)
@@ -199,7 +275,7 @@ def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
 
 def test_empty_store_builds(tmp_path: Path) -> None:
     Store.create(tmp_path / "empty")
-    r = build_report(tmp_path / "empty", tmp_path / "out")
+    r = build.build_report(tmp_path / "empty", tmp_path / "out")
     assert r.errors == ()
     assert "episodes: missing" in r.missing
     assert r.index_html.read_text().count("Not available") >= 5
@@ -208,7 +284,7 @@ def test_empty_store_builds(tmp_path: Path) -> None:
 def test_html_escaping(tmp_path: Path) -> None:
     ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
     store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
-    r = build_report(store, tmp_path / "out")
+    r = build.build_report(store, tmp_path / "out")
     text = r.index_html.read_text()
     assert XSS not in text
     assert html.escape(XSS) in text
@@ -220,7 +296,7 @@ def test_html_escaping(tmp_path: Path) -> None:
 
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
-def test_images_load_in_headless_chromium(report: ReportResult, tmp_path: Path) -> None:
+def test_images_load_in_headless_chromium(report: build.ReportResult, tmp_path: Path) -> None:
     # A copy of the page with a script that records each image's naturalWidth in the DOM.
     probe = tmp_path / "probe.html"
     script = (
