@@ -16,26 +16,18 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from scpipeline.contract.questionnaire import ITEMS, NEGATIVE_ITEMS
-from scpipeline.core.metrics import METRIC_NAMES
+from scpipeline.contract import outcomes, questionnaire, vocabulary
+from scpipeline.core import metrics, params
 from scpipeline.store import Store
 
-ALGS = ("sc", "nosc", "rss")
-LIMITS = (20.0, 45.0, 70.0)
-EDGES = (10.0, 30.0, 40.0, 50.0, 70.0)
-BINS = ("Low", "LowMid", "Mid", "High")
 #: Known effect on the positive items (points on 0-10) relative to nosc.
 RATING_EFFECT = {"sc": 1.5, "rss": 0.8, "nosc": 0.0}
 DT = 0.1
 
 
-def _bin(v: float) -> str:
-    if v < EDGES[0] or v > EDGES[-1]:
-        return ""
-    for i in range(4):
-        if v < EDGES[i + 1] or i == 3:
-            return BINS[i]
-    return ""
+def _bin(v_kmh: float) -> str:
+    """The speed bin the tool gives this initial speed (default parameters)."""
+    return str(metrics.speed_bin(np.array([v_kmh]), params.Params())[0])
 
 
 def _episode(
@@ -81,7 +73,7 @@ def _episode(
     blind = (np.abs(av_s - hv_s * 0.8) < 6.0) & (av_s > 0)
     f = np.where(blind, 0.0, f)
     speed_kmh = v0 * 3.6
-    out: dict[str, Any] = {name: None for name in METRIC_NAMES}
+    out: dict[str, Any] = {name: None for name in outcomes.METRIC_NAMES}
     out.update(
         initial_speed_kmh=speed_kmh,
         leader=leader,
@@ -107,7 +99,7 @@ def _episode(
         late_seen_s=float("nan"),
         av_yielded=not av_first,
     )
-    for name in METRIC_NAMES:
+    for name in outcomes.METRIC_NAMES:
         out[f"{name}_valid"] = True
     out["late_seen_s_valid"] = False
     out["pet_s_valid"] = ended
@@ -188,7 +180,7 @@ def make_fake_store(
     all_ratings = []
     for si, sid in enumerate(ids):
         session = f"{sid}-sess"
-        order = [(a, lim) for lim in LIMITS for a in ALGS]
+        order = [(a, lim) for lim in vocabulary.SPEED_LIMITS_KMH for a in vocabulary.ALGORITHMS]
         rng.shuffle(order)
         eps, samp, decs, eeg = [], [], [], []
         for idx, (alg, lim) in enumerate(order):
@@ -222,12 +214,12 @@ def make_fake_store(
             extra = 1.5 if group_of[sid] == "A" else 1.0
             base = 5.0 + RATING_EFFECT[alg] * extra + subj_eff[sid]
             r: dict[str, Any] = {"subject_id": sid, "episode_id": eid}
-            for it in ITEMS:
-                mu = (10.0 - base) if it in NEGATIVE_ITEMS else base
+            for it in questionnaire.ITEMS:
+                mu = (10.0 - base) if it in questionnaire.NEGATIVE_ITEMS else base
                 r[it] = float(np.clip(np.round(mu + rng.normal(0.0, 1.2)), 0, 10))
             all_ratings.append(r)
-            for ch in ("Fz", "Cz"):
-                for band in ("theta", "alpha", "beta"):
+            for ch in vocabulary.EEG_CHANNELS:
+                for band in vocabulary.EEG_BANDS:
                     pb = float(rng.lognormal(2.0, 0.3))
                     ratio = np.exp(rng.normal({"sc": 0.1, "rss": 0.1, "nosc": -0.2}[alg], 0.2))
                     for stage, p in (
@@ -280,10 +272,10 @@ def _write_replays(store: Store, rng: np.random.Generator) -> None:
     ep = store.read("episodes")
     rows = []
     for e in ep.iter_rows(named=True):
-        for alg in ALGS:
-            for mode in ("log", "reactive"):
-                r = {k: e[k] for k in METRIC_NAMES}
-                r.update({f"{k}_valid": e[f"{k}_valid"] for k in METRIC_NAMES})
+        for alg in vocabulary.ALGORITHMS:
+            for mode in vocabulary.REPLAY_HV_MODES:
+                r = {k: e[k] for k in outcomes.METRIC_NAMES}
+                r.update({f"{k}_valid": e[f"{k}_valid"] for k in outcomes.METRIC_NAMES})
                 if alg != e["algorithm"] or mode == "reactive":
                     p_d = {"sc": 0.05, "nosc": 0.2, "rss": 0.12}[alg]
                     r["danger"] = bool(rng.random() < p_d)
