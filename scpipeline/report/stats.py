@@ -419,6 +419,41 @@ class ItemModel:
     method: str = field(default=LMM_METHOD)
 
 
+def _item_design(d: pd.DataFrame, bins: Sequence[str], by: str) -> tuple[str, bool, list[str]]:
+    """The fixed effects of :func:`item_lmm`: ``(rhs, interaction dropped, notes)``.
+
+    The interaction model if its design has full rank; else the additive one (an empty
+    algorithm x bin cell), or the algorithm alone with a single speed bin.
+    """
+    notes: list[str] = []
+    a_term, b_term = "C(algorithm, Sum)", "C(speed_bin, Sum)"
+    if len(bins) < 2:
+        rhs = a_term
+        notes.append(f"only one {by} level: {by} left out of the model")
+        dropped = True
+    elif _full_rank(d, f"{a_term} * {b_term}"):
+        rhs, dropped = f"{a_term} * {b_term}", False
+    else:
+        rhs, dropped = f"{a_term} + {b_term}", True
+        present = d.groupby(["algorithm", "speed_bin"], observed=False).size()
+        empty = [f"{a}/{b}" for (a, b), n in present.items() if n == 0]
+        notes.append(
+            "interaction design rank-deficient (empty cells: "
+            + ", ".join(empty)
+            + "); interaction term dropped, additive model used"
+        )
+    return rhs, dropped, notes
+
+
+def _interaction_wald(fit: _Fit) -> tuple[float, int, float]:
+    """Wald test that every interaction coefficient (a ``:`` term) is zero."""
+    idx = [i for i, n in enumerate(fit.names) if ":" in n]
+    Li = np.zeros((len(idx), len(fit.names)))
+    for r, i in enumerate(idx):
+        Li[r, i] = 1.0
+    return _wald(fit, Li)
+
+
 def item_lmm(
     df: pd.DataFrame,
     item: str,
@@ -445,23 +480,7 @@ def item_lmm(
         raise ValueError(f"item {item!r}: need at least 2 algorithms, got {levels}")
     d["algorithm"] = pd.Categorical(d["algorithm"], categories=levels)
     d["speed_bin"] = pd.Categorical(d["speed_bin"], categories=bins)
-    notes: list[str] = []
-    a_term, b_term = "C(algorithm, Sum)", "C(speed_bin, Sum)"
-    if len(bins) < 2:
-        rhs = a_term
-        notes.append(f"only one {by} level: {by} left out of the model")
-        dropped = True
-    elif _full_rank(d, f"{a_term} * {b_term}"):
-        rhs, dropped = f"{a_term} * {b_term}", False
-    else:
-        rhs, dropped = f"{a_term} + {b_term}", True
-        present = d.groupby(["algorithm", "speed_bin"], observed=False).size()
-        empty = [f"{a}/{b}" for (a, b), n in present.items() if n == 0]
-        notes.append(
-            "interaction design rank-deficient (empty cells: "
-            + ", ".join(empty)
-            + "); interaction term dropped, additive model used"
-        )
+    rhs, dropped, notes = _item_design(d, bins, by)
     n_per = d.groupby(subject)["algorithm"].nunique()
     incomplete = sorted(n_per[n_per < len(levels)].index)
     if incomplete:
@@ -474,14 +493,7 @@ def item_lmm(
     vec = {a: G[i * nb : (i + 1) * nb].mean(axis=0) for i, a in enumerate(levels)}
     L = np.array([vec[a] - vec[levels[-1]] for a in levels[:-1]])
     chi2, dfree, p = _wald(fit, L)
-    if dropped:
-        ichi2, idf, ip = math.nan, 0, math.nan
-    else:
-        idx = [i for i, n in enumerate(fit.names) if ":" in n]
-        Li = np.zeros((len(idx), len(fit.names)))
-        for r, i in enumerate(idx):
-            Li[r, i] = 1.0
-        ichi2, idf, ip = _wald(fit, Li)
+    ichi2, idf, ip = (math.nan, 0, math.nan) if dropped else _interaction_wald(fit)
     formula = f"score ~ {rhs}".replace("algorithm", within).replace("speed_bin", by)
     return ItemModel(
         item=item,
@@ -672,6 +684,62 @@ class GroupModel:
     method: str = field(default=GROUP_METHOD)
 
 
+def _group_emm(fit: _Fit, vec: Mapping[tuple[str, str], np.ndarray]) -> pd.DataFrame:
+    """EMM per (algorithm, group) with its SE and 95 % Wald CI."""
+    emm_rows = []
+    for (a, g), L in vec.items():
+        m = float(L @ fit.params)
+        se = math.sqrt(max(float(L @ fit.cov @ L), 0.0))
+        emm_rows.append((a, g, m, se, m - _Z975 * se, m + _Z975 * se))
+    return pd.DataFrame(emm_rows, columns=["algorithm", "group", "emm", "se", "ci_low", "ci_high"])
+
+
+def _group_interaction(
+    fit: _Fit,
+    vec: Mapping[tuple[str, str], np.ndarray],
+    levels: Sequence[str],
+    glev: Sequence[str],
+) -> tuple[float, int, float, pd.DataFrame]:
+    """The algorithm x group Wald test ``(chi2, df, p)`` and the per-pair
+    difference-of-differences contrasts (first group minus the last)."""
+    ref_a, ref_g = levels[-1], glev[-1]
+    Li = np.array(
+        [
+            (vec[(a, g)] - vec[(ref_a, g)]) - (vec[(a, ref_g)] - vec[(ref_a, ref_g)])
+            for a in levels[:-1]
+            for g in glev[:-1]
+        ]
+    )
+    ichi2, idf, ip = _wald(fit, Li)
+    g1 = glev[0]
+    dod = {a: vec[(a, g1)] - vec[(a, ref_g)] for a in levels}
+    inter = _contrast_rows(fit, dod, levels)
+    inter["contrast"] = inter["contrast"] + f" ({g1} minus {ref_g})"
+    return ichi2, idf, ip, inter
+
+
+def _group_simple_effects(
+    fit: _Fit,
+    vec: Mapping[tuple[str, str], np.ndarray],
+    levels: Sequence[str],
+    glev: Sequence[str],
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Within each group: the omnibus algorithm test and the pairwise contrasts."""
+    ref_a = levels[-1]
+    omni, simple = [], []
+    for g in glev:
+        gv = {a: vec[(a, g)] for a in levels}
+        L = np.array([gv[a] - gv[ref_a] for a in levels[:-1]])
+        omni.append((g, *_wald(fit, L)))
+        c = _contrast_rows(fit, gv, levels)
+        c.insert(0, "group", g)
+        simple.append(c)
+    return (
+        pd.DataFrame(omni, columns=["group", "chi2", "df", "p"]),
+        pd.concat(simple, ignore_index=True),
+    )
+
+
 def item_group_lmm(
     df: pd.DataFrame,
     item: str,
@@ -722,37 +790,13 @@ def item_group_lmm(
         for g in glev:
             vec[(a, g)] = G[i : i + nb].mean(axis=0)
             i += nb
-    emm_rows = []
-    for (a, g), L in vec.items():
-        m = float(L @ fit.params)
-        se = math.sqrt(max(float(L @ fit.cov @ L), 0.0))
-        emm_rows.append((a, g, m, se, m - _Z975 * se, m + _Z975 * se))
-    emm = pd.DataFrame(emm_rows, columns=["algorithm", "group", "emm", "se", "ci_low", "ci_high"])
-    ref_a, ref_g = levels[-1], glev[-1]
+    emm = _group_emm(fit, vec)
     if dropped:
         ichi2, idf, ip = math.nan, 0, math.nan
         inter = pd.DataFrame(columns=["a", "b", "contrast", "estimate", "se", "z", "p", "p_holm"])
     else:
-        Li = np.array(
-            [
-                (vec[(a, g)] - vec[(ref_a, g)]) - (vec[(a, ref_g)] - vec[(ref_a, ref_g)])
-                for a in levels[:-1]
-                for g in glev[:-1]
-            ]
-        )
-        ichi2, idf, ip = _wald(fit, Li)
-        g1 = glev[0]
-        dod = {a: vec[(a, g1)] - vec[(a, ref_g)] for a in levels}
-        inter = _contrast_rows(fit, dod, levels)
-        inter["contrast"] = inter["contrast"] + f" ({g1} minus {ref_g})"
-    omni, simple = [], []
-    for g in glev:
-        gv = {a: vec[(a, g)] for a in levels}
-        L = np.array([gv[a] - gv[ref_a] for a in levels[:-1]])
-        omni.append((g, *_wald(fit, L)))
-        c = _contrast_rows(fit, gv, levels)
-        c.insert(0, "group", g)
-        simple.append(c)
+        ichi2, idf, ip, inter = _group_interaction(fit, vec, levels, glev)
+    omni, simple = _group_simple_effects(fit, vec, levels, glev)
     n_subj = {str(g): int(d.loc[d["group"] == g, subject].nunique()) for g in glev}
     return GroupModel(
         item=item,
@@ -765,8 +809,8 @@ def item_group_lmm(
         interaction_p=ip,
         interaction_contrasts=inter,
         emm=emm,
-        group_omnibus=pd.DataFrame(omni, columns=["group", "chi2", "df", "p"]),
-        simple_effects=pd.concat(simple, ignore_index=True),
+        group_omnibus=omni,
+        simple_effects=simple,
         converged=fit.converged,
         optimizer=fit.optimizer,
         warnings=fit.warnings,
