@@ -66,7 +66,8 @@ def _box_strip(ax: Axes, groups: Sequence[tuple[str, np.ndarray]], seed: int = 0
 
 
 def fig10(lag: pd.DataFrame) -> bytes:
-    """L, v and TTA of the lagging vehicle at the end, by leader, per algorithm.
+    """L (m), v (m/s) and TTA (s) of the lagging vehicle at the end (docs/model.md section 9),
+    by leader, per algorithm.
 
     ``lag`` is :func:`scpipeline.report.tables3.lagging_frame`. Full stops (TTA = -1) are
     left out of the TTA boxes and counted under each box (``FS``).

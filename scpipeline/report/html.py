@@ -107,15 +107,18 @@ def img(png: bytes, alt: str, caption: str = "") -> str:
 
 
 def p(text: str, cls: str = "") -> str:
+    """A paragraph of escaped ``text``; ``cls``: note, missing or method (see ``CSS``)."""
     c = f' class="{esc(cls)}"' if cls else ""
     return f"<p{c}>{esc(text)}</p>"
 
 
 def ul(items: Iterable[str]) -> str:
+    """A bulleted list, each item escaped."""
     return "<ul>" + "".join(f"<li>{esc(i)}</li>" for i in items) + "</ul>"
 
 
 def pre(text: str) -> str:
+    """Preformatted escaped ``text``."""
     return f"<pre>{esc(text)}</pre>"
 
 
@@ -138,6 +141,7 @@ def page(title: str, sections: Sequence[tuple[str, str, str]], preamble: str = "
 
 
 def md_cell(v: Any, digits: int = 3) -> str:
+    """A Markdown table cell: :func:`fmt`, with pipes escaped and newlines as spaces."""
     return fmt(v, digits).replace("|", "\\|").replace("\n", " ")
 
 

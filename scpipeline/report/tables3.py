@@ -7,6 +7,8 @@ Statistics come from :mod:`scpipeline.report.stats`; nothing here re-derives a t
 
 Conventions
 -----------
+The metrics and their validity flags are those of docs/model.md section 9.
+
 - *Failed* interactions (``failed`` true) are counted apart and excluded from everything
   else (the paper's "effective cases").
 - A metric whose ``<name>_valid`` flag is false counts as missing (``danger`` and

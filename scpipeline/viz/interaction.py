@@ -2,6 +2,8 @@
 
 One drawing for the report's case study (:func:`fig11`, from stored samples) and for
 ``sim --plot`` and ``whatif --plot`` (:func:`interaction_figure`, from rollout arrays).
+F is the visibility probability (docs/model.md section 3); the grey spans are the steps the
+AV spends in the truck driver's blind zone (section 2).
 """
 
 from __future__ import annotations
@@ -30,15 +32,15 @@ class InteractionTrace:
     title: str
     algorithm: str
     t: np.ndarray
-    av_dist: np.ndarray
+    av_dist: np.ndarray  # distance L to the conflict area, m
     hv_dist: np.ndarray
-    av_speed: np.ndarray
+    av_speed: np.ndarray  # m/s
     hv_speed: np.ndarray
-    av_cmd: np.ndarray
-    av_accel: np.ndarray
-    visibility: np.ndarray
-    hidden: np.ndarray
-    tta_s: float | None = None
+    av_cmd: np.ndarray  # the decider's commanded acceleration, m/s^2
+    av_accel: np.ndarray  # the AV's actual acceleration, m/s^2
+    visibility: np.ndarray  # F in [0, 1]
+    hidden: np.ndarray  # bool: the AV is in the blind zone
+    tta_s: float | None = None  # TTA at the end, s (-1: full stop)
     initial_speed_kmh: float | None = None
 
 
@@ -127,7 +129,8 @@ def fig11(cases: Sequence[Mapping[str, Any]]) -> bytes:
 
 
 def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
-    """Fig. 11: one column per interaction (L, v, AV command and acceleration, F)."""
+    """Fig. 11 of ``traces``, one column per interaction (L, v, AV command and acceleration,
+    F), written as a PNG to ``path`` (its directory created); returns ``path``."""
     cases = [
         {
             "episode": {
