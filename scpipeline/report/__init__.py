@@ -1,1 +1,10 @@
-"""Reporting: statistics (``scpipeline.report.stats``) for the paper's Table 3 and Figs 12-14."""
+"""The study report (``scpipe report``): the paper's Table 3 and Figs. 10-14 from a store.
+
+- :mod:`.build`: ``build_report`` loads the store, runs the sections in order, writes the files
+- :mod:`.context`: what the sections read from and register their tables and figures in
+- :mod:`.sections`: one module per section of the page
+- :mod:`.tables3`: the outcome tables (Table 3, Fig. 10, counterfactuals, real-data pairs)
+- :mod:`.stats`: the statistics (exact tests, mixed models, rank tests, EEG)
+- :mod:`.figures`: the figures, as PNG bytes (Fig. 11 is :mod:`scpipeline.viz.interaction`)
+- :mod:`.html`: escaping and rendering of the page and of summary.md
+"""
