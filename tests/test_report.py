@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from _fake_store import make_fake_store
 
+from scpipeline.common import paramfile
+from scpipeline.core import params
+from scpipeline.core.params import Params
 from scpipeline.report import build, stats, tables3
 from scpipeline.store import Store
 
@@ -223,6 +227,15 @@ def test_no_item_fitted_is_said_in_place(
     assert r.errors == ()
     assert "No item could be fitted: ValueError: no fit;" in r.index_html.read_text()
     assert "lmm.csv" not in {p.name for p in r.tables}
+
+
+def test_parameter_block_reads_back_as_the_parameter_set(report: build.ReportResult) -> None:
+    text = report.index_html.read_text()
+    m = re.search(r"<summary>Full parameter set \(TOML\)</summary><pre>(.*?)</pre>", text, re.S)
+    assert m is not None
+    block = html.unescape(m.group(1))
+    assert block == paramfile.dumps(Params())  # what `scpipe params show` prints
+    assert params.from_dict(tomllib.loads(block)) == Params()
 
 
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:

@@ -30,7 +30,7 @@ def render(ctx: Context) -> str:
     out += "<h3>Parameters</h3>" + html.p("Errata choices:", "note") + html.table(errata)
     out += html.p(f"Parameter-set hash: {ph} (compare with the replays' params_hash).", "note")
     out += "<details><summary>Full parameter set (TOML)</summary>"
-    out += html.pre(_toml_like(ctx.params)) + "</details>"
+    out += html.pre(paramfile.dumps(ctx.params)) + "</details>"
     out += "<h3>Quarantine</h3>" + _quarantine(ctx)
     ctx.md.append(
         "## Provenance\n\n"
@@ -86,21 +86,3 @@ def _quarantine(ctx: Context) -> str:
     counts = q.groupby(q["source"].astype(str)).size().rename("n").reset_index()
     out = html.table(counts) + ctx.table("quarantine_summary", counts)
     return out + html.p(f"First lines (of {len(q)}):", "note") + html.table(q.head(20))
-
-
-def _toml_like(tree: params.Params) -> str:
-    def val(v: Any) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list | tuple):
-            return "[" + ", ".join(val(x) for x in v) + "]"
-        return repr(v)
-
-    lines = []
-    for sec, values in params.to_dict(tree).items():
-        lines.append(f"[{sec}]")
-        lines += [f"{k} = {val(v)}" for k, v in values.items()]
-        lines.append("")
-    return "\n".join(lines)
