@@ -14,7 +14,7 @@ whose truck overspeeds are ``failed`` and not replayed) is replayed:
     spent in its chunks (``ReplaySummary.seconds``), giving each pair's replays/s;
 (b) with ``--per-call``: ``replay(store, algorithms=(a,), hv_modes=(m,))`` alone per pair,
     end to end (each call reads the logs again), with the time split by wrapping
-    ``load_episodes``, ``rollout.rollout``, ``metrics.compute``, ``_rows`` and
+    ``load_episodes``, ``rollout.rollout``, ``metrics.compute``, ``rows.replays`` and
     ``Store.write_part`` (one process);
 (c) one at a time: ``replay_batch`` + row building on batches of ONE episode for ``--one``
     episodes spread over the store, extrapolated to replays per second.
@@ -47,11 +47,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _store_fixture
 
-import scpipeline.replay as R
 from scpipeline.common import paramfile
 from scpipeline.contract import vocabulary
 from scpipeline.core import metrics, rollout
 from scpipeline.core.params import Params
+from scpipeline.replay import inputs, rows, run
 from scpipeline.store import Store
 
 TARGET_RATE = 10_000.0
@@ -81,15 +81,15 @@ def instrumented(timers: Timers, workers: int) -> Iterator[None]:
     """Time the stages of ``replay`` (patched module attributes, restored afterwards); with
     worker processes only the stages of this process (load, write)."""
     targets: list[tuple[Any, str, str]] = [
-        (R, "load_episodes", "load"),
+        (inputs, "load_episodes", "load"),
         (Store, "write_part", "write"),
     ]
     if workers == 1:
         targets += [
-            (R, "_replay_chunk", "chunk"),
+            (run, "_replay_chunk", "chunk"),
             (rollout, "rollout", "rollout"),
             (metrics, "compute", "metrics"),
-            (R, "_rows", "rows"),
+            (rows, "replays", "rows"),
         ]
     saved = [(obj, name, getattr(obj, name)) for obj, name, _ in targets]
     try:
@@ -103,13 +103,13 @@ def instrumented(timers: Timers, workers: int) -> Iterator[None]:
 
 def batched(
     root: Path, alg: str, mode: str, params: Params, chunk: int, workers: int
-) -> tuple[R.ReplaySummary, dict[str, float]]:
+) -> tuple[run.ReplaySummary, dict[str, float]]:
     """One end-to-end ``replay`` call and its time split (s; with workers, the stages run
     in the worker processes and only load, write and the total are timed here)."""
     timers = Timers()
     c0, w0 = time.process_time(), time.perf_counter()
     with instrumented(timers, workers):
-        summary = R.replay(
+        summary = run.replay(
             root,
             algorithms=(alg,),
             hv_modes=(mode,),
@@ -124,21 +124,21 @@ def batched(
 
 
 def one_at_a_time(
-    episodes: R.LoggedEpisodes, alg: str, mode: str, params: Params, picks: np.ndarray
+    episodes: inputs.LoggedEpisodes, alg: str, mode: str, params: Params, picks: np.ndarray
 ) -> tuple[float, float]:
     """(replays/s wall, replays/s CPU) of ``replay_batch`` + rows on batches of one,
     outcomes only as the command runs them."""
     phash = paramfile.params_hash(params)
 
-    def run(i: int) -> None:
+    def replay_one(i: int) -> None:
         one = episodes.take(np.array([i]))
-        r, out, crossing = R.replay_batch(one, alg, mode, params, record=False)
-        pl.DataFrame(R._rows(one, alg, mode, r, out, crossing, phash))
+        r, out, crossing = run.replay_batch(one, alg, mode, params, record=False)
+        pl.DataFrame(rows.replays(one, alg, mode, r, out, crossing, phash))
 
-    run(int(picks[0]))  # warm-up
+    replay_one(int(picks[0]))  # warm-up
     c0, w0 = time.process_time(), time.perf_counter()
     for i in picks:
-        run(int(i))
+        replay_one(int(i))
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     return picks.size / wall, picks.size / cpu
 
@@ -154,11 +154,11 @@ def best_of(n: int, fn: Callable[[], Any]) -> tuple[float, Any]:
 
 def command(
     root: Path, algorithms: list[str], modes: list[str], params: Params, chunk: int, workers: int
-) -> tuple[R.ReplaySummary, float, float]:
+) -> tuple[run.ReplaySummary, float, float]:
     """One ``replay(store)`` over all pairs, as ``scpipe replay`` runs: (summary, wall s,
     CPU s of this process)."""
     c0, w0 = time.process_time(), time.perf_counter()
-    summary = R.replay(
+    summary = run.replay(
         root, algorithms=algorithms, hv_modes=modes, params=params, chunk=chunk, workers=workers
     )
     return summary, time.perf_counter() - w0, time.process_time() - c0
@@ -171,7 +171,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--one", type=int, default=50, help="episodes replayed one at a time")
     ap.add_argument("--repeat", type=int, default=3, help="best of N for load_episodes")
-    default_chunk = inspect.signature(R.replay).parameters["chunk"].default
+    default_chunk = inspect.signature(run.replay).parameters["chunk"].default
     ap.add_argument(
         "--chunk", type=int, default=default_chunk, help="replay's chunk (most episodes a batch)"
     )
@@ -207,7 +207,7 @@ def main() -> None:
     )
     del eps
 
-    t_load, episodes = best_of(args.repeat, lambda: R.load_episodes(store, params))
+    t_load, episodes = best_of(args.repeat, lambda: inputs.load_episodes(store, params))
     steps = int(episodes.length.sum())
     print(
         f"effective episodes (not failed): {episodes.n} ({n_failed} failed); load_episodes "

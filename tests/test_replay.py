@@ -13,18 +13,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import scpipeline.replay as replay_module
 from scpipeline.contract import outcomes, tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import (
     LoggedEpisodes,
-    _batches,
+    batching,
     load_episodes,
     load_inputs,
     replay,
     replay_batch,
+    run,
 )
 from scpipeline.store import Store
 from scpipeline.synth import study
@@ -82,7 +82,7 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir
 def test_shards_and_workers_give_the_same_rows(
     store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(replay_module, "POOL_MIN_EPISODES", 0)  # workers even for 18
+    monkeypatch.setattr(run, "POOL_MIN_EPISODES", 0)  # workers even for 18
     whole = _copy(store_dir, tmp_path / "a")
     replay(whole, chunk=5)
     ref = Store(whole).read("replays").drop("version").sort(KEY)
@@ -211,7 +211,7 @@ def test_batches_cover_every_episode_within_the_limits(
     lengths: list[int], chunk: int, workers: int, cells: int
 ) -> None:
     length = np.sort(np.array(lengths))
-    ranges = _batches(length, chunk, workers, cells)
+    ranges = batching.plan(length, chunk, workers, cells)
     # Consecutive, in order, covering every episode once.
     assert ranges[0][0] == 0 and ranges[-1][1] == length.size
     assert all(b == c for (_, b), (c, _) in itertools.pairwise(ranges))
@@ -219,6 +219,6 @@ def test_batches_cover_every_episode_within_the_limits(
     for a, b in ranges:  # within the limits, unless a single episode is already over them
         assert b - a == 1 or (b - a <= chunk and (b - a) * (length[b - 1] + 1) <= cells)
     # Generous limits: one batch per worker, with equal shares of the steps.
-    even = _batches(np.full(100, 50), 10_000, workers, 10**9)
+    even = batching.plan(np.full(100, 50), 10_000, workers, 10**9)
     sizes = [b - a for a, b in even]
     assert len(sizes) == workers and max(sizes) - min(sizes) <= 1

@@ -1,0 +1,504 @@
+"""The logged episodes a replay starts from, read from the store ingest wrote.
+
+:class:`ReplayInputs` holds a batch of episodes on the core's step grid from switch-on,
+padded to a common length; :class:`LoggedEpisodes` holds the same episodes ragged (no
+padding) and pads a sub-batch when it is taken. :func:`load_episodes` reads the store's
+effective episodes: the study's (the paper's crossing, docs/model.md section 1) and the
+real-data ones (each its own crossing, replayed once per vehicle of the pair).
+
+Only the store is read (the ``episodes``, ``samples``, ``crossings`` and ``paths`` tables),
+never ingest's code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Collection
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from scpipeline.core import batch, geometry, realdata
+from scpipeline.core.params import Params
+from scpipeline.store import Store
+
+__all__ = ["LoggedEpisodes", "ReplayInputs", "concat_inputs", "load_episodes", "load_inputs"]
+
+
+@dataclass(frozen=True)
+class ReplayInputs:
+    """Logged episodes prepared for the core (B episodes, T steps from switch-on).
+
+    Trajectories ``av_s`` ... ``hv_a`` are (B, T) arrays (arc length m, speed m/s,
+    acceleration m/s^2) with the (B, T) mask ``valid``; ``v_des`` (B,) is the reactive
+    driver's desired speed, m/s; ``invalid_reason`` is "" for a usable episode."""
+
+    episode_id: list[str]
+    logged_algorithm: list[str]
+    speed_limit_kmh: np.ndarray
+    av_s: np.ndarray
+    av_v: np.ndarray
+    av_a: np.ndarray
+    hv_s: np.ndarray
+    hv_v: np.ndarray
+    hv_a: np.ndarray
+    valid: np.ndarray
+    v_des: np.ndarray
+    invalid_reason: list[str]
+    #: Real-data episodes: per row its own Crossing, which vehicle of the pair the AV
+    #: replaces ("yielder"/"leader"; "av" for the study's episodes, whose Crossing is the
+    #: paper's: ``None``) and the HV's cab preset ("" = the parameters' cab). ``None``: a
+    #: batch of study episodes only.
+    crossings: list[geometry.Crossing | None] | None = None
+    av_replaces: list[str] | None = None
+    hv_cab: list[str] | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.episode_id)
+
+    def group_keys(self) -> list[str]:
+        """Rows that can share one batch: the study's ("") or real data by (role, cab)."""
+        if self.crossings is None or self.av_replaces is None or self.hv_cab is None:
+            return [""] * self.n
+        return [
+            "" if c is None else f"{a}|{h}"
+            for c, a, h in zip(self.crossings, self.av_replaces, self.hv_cab, strict=True)
+        ]
+
+    def take(self, idx: np.ndarray) -> ReplayInputs:
+        """Episodes ``idx`` (an index array)."""
+        return batch.take(self, idx)
+
+    @staticmethod
+    def empty() -> ReplayInputs:
+        z = np.zeros((0, 1))
+        return ReplayInputs([], [], np.zeros(0), z, z, z, z, z, z, z.astype(bool), np.zeros(0), [])
+
+
+#: The logged trajectory fields of :class:`ReplayInputs`, on the core's step grid.
+TRAJECTORY = ("av_s", "av_v", "av_a", "hv_s", "hv_v", "hv_a")
+
+
+def _with_real_fields(p: ReplayInputs) -> ReplayInputs:
+    """``p`` with the real-data fields filled for study rows: the paper's crossing
+    (``None``), the AV replacing the AV ("av") and the parameters' cab ("")."""
+    if p.crossings is not None and p.av_replaces is not None and p.hv_cab is not None:
+        return p
+    return dataclasses.replace(
+        p,
+        crossings=list(p.crossings) if p.crossings is not None else [None] * p.n,
+        av_replaces=list(p.av_replaces) if p.av_replaces is not None else ["av"] * p.n,
+        hv_cab=list(p.hv_cab) if p.hv_cab is not None else [""] * p.n,
+    )
+
+
+def _pad_steps(p: ReplayInputs, t_max: int) -> ReplayInputs:
+    """``p`` with ``t_max`` steps: each row padded with its last value, not valid."""
+    extra = t_max - p.av_s.shape[1]
+    if extra == 0:
+        return p
+    pad = ((0, 0), (0, extra))
+    padded: dict[str, Any] = {
+        name: np.pad(getattr(p, name), pad, mode="edge") for name in TRAJECTORY
+    }
+    return dataclasses.replace(p, **padded, valid=np.pad(p.valid, pad, constant_values=False))
+
+
+def concat_inputs(*parts: ReplayInputs) -> ReplayInputs:
+    """The episodes of every part, in order, padded to the longest of them as
+    :meth:`LoggedEpisodes.take` pads (last value, not valid)."""
+    parts = tuple(p for p in parts if p.n)
+    if not parts:
+        return ReplayInputs.empty()
+    if len(parts) == 1 and parts[0].crossings is not None:
+        return parts[0]
+    t_max = max(p.av_s.shape[1] for p in parts)
+    return batch.concat([_pad_steps(_with_real_fields(p), t_max) for p in parts])
+
+
+@dataclass(frozen=True)
+class LoggedEpisodes:
+    """Logged episodes from switch-on, ragged: trajectory field ``name``
+    (:data:`TRAJECTORY`) of episode ``i`` is ``flat[name][start[i] : start[i] + length[i]]``,
+    minus from ``entry[name]`` for the names in ``entry`` (arc length = entry - distance).
+    :meth:`take` pads a sub-batch to its own longest episode, so the memory a batch takes
+    follows its episodes, not the store's longest log. ``flat`` may be the store's whole
+    sample columns (other episodes' rows are never read).
+
+    ``meta``: the per-episode fields of :class:`ReplayInputs`, with (n, 0) trajectories."""
+
+    meta: ReplayInputs
+    flat: dict[str, np.ndarray]
+    start: np.ndarray
+    length: np.ndarray
+    entry: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return self.meta.n
+
+    def _column(self, name: str, at: np.ndarray) -> np.ndarray:
+        x = self.flat[name][at].astype(float, copy=False)
+        return x if name not in self.entry else self.entry[name] - x
+
+    def take(self, idx: np.ndarray) -> ReplayInputs:
+        """Episodes ``idx`` as :class:`ReplayInputs`, padded with each one's last sample
+        (not valid) to one step beyond the longest of them: every log then ends with an
+        invalid step, so a replay sees where each one runs out (``log_exhausted``) whatever
+        the episodes it is batched with."""
+        idx = np.asarray(idx, dtype=np.int64)
+        length = self.length[idx]
+        t_max = int(length.max()) + 1 if idx.size else 1
+        steps = np.arange(t_max)
+        # Column-major (B, T): the rollout reads one step of every episode at a time.
+        at = (self.start[idx][None, :] + np.minimum(steps[:, None], length[None, :] - 1)).T
+        return dataclasses.replace(
+            self.meta.take(idx),
+            av_s=self._column("av_s", at),
+            av_v=self._column("av_v", at),
+            av_a=self._column("av_a", at),
+            hv_s=self._column("hv_s", at),
+            hv_v=self._column("hv_v", at),
+            hv_a=self._column("hv_a", at),
+            valid=(steps[:, None] < length[None, :]).T,
+        )
+
+    def _steps(self) -> np.ndarray:
+        """Positions in ``flat`` of every step of every episode, in episode order."""
+        total = int(self.length.sum())
+        return np.repeat(self.start - (np.cumsum(self.length) - self.length), self.length) + (
+            np.arange(total)
+        )
+
+    def select(self, idx: np.ndarray) -> LoggedEpisodes:
+        """Episodes ``idx``, sharing this one's flat columns (no copy of any step)."""
+        idx = np.asarray(idx, dtype=np.int64)
+        return LoggedEpisodes(
+            self.meta.take(idx), self.flat, self.start[idx], self.length[idx], self.entry
+        )
+
+    def subset(self, idx: np.ndarray) -> LoggedEpisodes:
+        """Episodes ``idx`` with flat columns of their own steps only (to send to another
+        process: no padding, nothing of the other episodes)."""
+        sub = self.select(idx)
+        at = sub._steps()
+        length = sub.length
+        flat = {name: sub._column(name, at) for name in TRAJECTORY}
+        return LoggedEpisodes(sub.meta, flat, np.cumsum(length) - length, length)
+
+    @staticmethod
+    def empty() -> LoggedEpisodes:
+        return LoggedEpisodes.of(ReplayInputs.empty())
+
+    @staticmethod
+    def of(inp: ReplayInputs) -> LoggedEpisodes:
+        """The ragged form of padded inputs (each row's valid steps come first)."""
+        length = inp.valid.sum(axis=1).astype(np.int64)
+        flat = {name: getattr(inp, name)[inp.valid] for name in TRAJECTORY}
+        e = np.zeros((inp.n, 0))
+        meta = dataclasses.replace(
+            inp, av_s=e, av_v=e, av_a=e, hv_s=e, hv_v=e, hv_a=e, valid=e.astype(bool)
+        )
+        return LoggedEpisodes(meta, flat, np.cumsum(length) - length, length)
+
+    @staticmethod
+    def concat(*parts: LoggedEpisodes) -> LoggedEpisodes:
+        parts = tuple(p for p in parts if p.n)
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return LoggedEpisodes.empty()
+        length = np.concatenate([p.length for p in parts])
+        at = [p._steps() for p in parts]
+        flat = {
+            name: np.concatenate([p._column(name, a) for p, a in zip(parts, at, strict=True)])
+            for name in TRAJECTORY
+        }
+        meta = concat_inputs(*(p.meta for p in parts))
+        return LoggedEpisodes(meta, flat, np.cumsum(length) - length, length)
+
+
+#: The ``samples`` column each trajectory field of :class:`ReplayInputs` comes from.
+SAMPLE_COLUMNS = {
+    "av_s": "av_dist",
+    "av_v": "av_speed",
+    "av_a": "av_accel",
+    "hv_s": "hv_dist",
+    "hv_v": "hv_speed",
+    "hv_a": "hv_accel",
+}
+#: The ``samples`` columns a replay reads (the others are never loaded).
+SAMPLE_INPUTS = ("episode_id", "k", "t_s", *SAMPLE_COLUMNS.values())
+
+
+def load_inputs(
+    store: Store,
+    params: Params,
+    shard: tuple[int, int] = (0, 1),
+    only: Collection[str] | None = None,
+) -> ReplayInputs:
+    """Effective episodes of the store (this shard's share, or just ``only``) on the core's
+    step grid, from switch-on, padded to the longest (see :func:`load_episodes`)."""
+    episodes = load_episodes(store, params, shard, only)
+    return episodes.take(np.arange(episodes.n))
+
+
+def load_episodes(
+    store: Store,
+    params: Params,
+    shard: tuple[int, int] = (0, 1),
+    only: Collection[str] | None = None,
+) -> LoggedEpisodes:
+    """:func:`load_inputs` in ragged form (no padding): the study's episodes, then the
+    real-data ones. Shard ``(i, n)`` holds every n-th effective episode by id from i."""
+    eps = store.read("episodes")
+    if eps.height == 0:
+        return LoggedEpisodes.empty()
+    eps = eps.sort("episode_id")
+    if only is not None:
+        eps = eps.filter(pl.col("episode_id").is_in(list(only)))
+    if "failed" in eps.columns:
+        eps = eps.filter(~pl.col("failed").fill_null(False))
+    i, n = shard
+    eps = eps.with_row_index("_row").filter(pl.col("_row") % n == i).drop("_row")
+    samples = store.read("samples", columns=SAMPLE_INPUTS)
+    if eps.height == 0 or samples.height == 0:
+        return LoggedEpisodes.empty()
+    real_ids: set[str] = set()
+    cross = store.read("crossings")
+    if cross.height:
+        real_ids = set(cross["episode_id"].to_list()) & set(eps["episode_id"].to_list())
+    if real_ids:
+        real = _real_inputs(
+            store, eps.filter(pl.col("episode_id").is_in(list(real_ids))), cross, samples, params
+        )
+        eps = eps.filter(~pl.col("episode_id").is_in(list(real_ids)))
+        return LoggedEpisodes.concat(_study_inputs(eps, samples, params), LoggedEpisodes.of(real))
+    return _study_inputs(eps, samples, params)
+
+
+# --------------------------------------------------------------------------------------------
+# The study's episodes
+# --------------------------------------------------------------------------------------------
+
+
+def _runs_sorted(runs: pl.DataFrame, k: pl.Series) -> bool:
+    """Whether samples with these episode runs (``rle`` of ``episode_id``) and steps ``k``
+    are strictly increasing in (episode_id, k), i.e. sorting them would change nothing."""
+    ids = runs["value"]
+    if ids.null_count() or k.null_count():
+        return False
+    if ids.len() > 1 and not bool((ids.slice(1) > ids.slice(0, ids.len() - 1)).all()):
+        return False
+    lens = runs["len"].to_numpy().astype(np.int64)
+    steps = k.to_numpy()
+    up = np.diff(steps) > 0
+    up[(np.cumsum(lens) - lens)[1:] - 1] = True  # the first row of an episode may go down
+    return bool(up.all())
+
+
+def _episode_runs(
+    eps: pl.DataFrame, samples: pl.DataFrame
+) -> tuple[pl.DataFrame, np.ndarray, np.ndarray, np.ndarray]:
+    """``(samples sorted by (episode_id, k), run lengths, run starts, run of each episode)``:
+    each episode's samples are one run of rows, located by a join (vectorised over all
+    episodes; the runs of other episodes are not read); -1: an episode without samples."""
+    # Stores are usually written sorted: the sort is skipped when it would be a no-op.
+    runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
+    if not _runs_sorted(runs, samples["k"]):
+        samples = samples.sort(["episode_id", "k"])
+        runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
+    lens = runs["len"].to_numpy().astype(np.int64)
+    starts = np.cumsum(lens) - lens
+    where = (
+        eps.select("episode_id")
+        .join(
+            pl.DataFrame({"episode_id": runs["value"], "_run": np.arange(runs.height)}),
+            on="episode_id",
+            how="left",
+            maintain_order="left",
+        )["_run"]
+        .fill_null(-1)
+        .to_numpy()
+    )
+    return samples, lens, starts, where
+
+
+def _from_switch_on(
+    samples: pl.DataFrame,
+    on: np.ndarray,
+    n_on: np.ndarray,
+    lens: np.ndarray,
+    run: np.ndarray,
+    length: np.ndarray,
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """``(flat columns, start)`` of :class:`LoggedEpisodes` for the runs ``run`` (of
+    ``lens`` rows, ``n_on`` of them ``on``: from switch-on): one block of rows of the sample
+    columns per episode when its times increase (a stored log's do); else (a NaN or
+    unordered time) the kept rows are gathered into columns of their own."""
+    on_rows = np.flatnonzero(on)
+    on_start = (np.cumsum(n_on) - n_on)[run]
+    first = on_rows[on_start]
+    columns = {key: samples[name].to_numpy() for key, name in SAMPLE_COLUMNS.items()}
+    if bool(np.all(on_rows[on_start + length - 1] - first + 1 == length)):
+        return columns, first
+    kept_run = np.zeros(lens.size, dtype=bool)
+    kept_run[run] = True
+    rows = on & np.repeat(kept_run, lens)
+    return {key: x[rows] for key, x in columns.items()}, np.cumsum(length) - length
+
+
+def _path_reasons(kept: pl.DataFrame) -> np.ndarray:
+    """Why an episode cannot be replayed because a logged vehicle left its path ("": it
+    did not)."""
+
+    def flag(name: str) -> np.ndarray:
+        if name not in kept.columns:
+            return np.zeros(kept.height, dtype=bool)
+        return kept[name].cast(pl.Boolean).fill_null(False).to_numpy().astype(bool)
+
+    hv_off, av_off = flag("hv_off_path"), flag("av_off_path")
+    return np.where(
+        hv_off, "logged truck leaves its path", np.where(av_off, "logged AV leaves its path", "")
+    )
+
+
+def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> LoggedEpisodes:
+    """The study's episodes (the paper's crossing), ragged."""
+    if eps.height == 0:
+        return LoggedEpisodes.empty()
+    crossing = geometry.paper_crossing(1, params.scenario)
+    av_entry = float(crossing.av_entry_s[0])
+    hv_entry = float(crossing.hv_entry_s[0])
+    samples, lens, starts, where = _episode_runs(eps, samples)
+    t = samples["t_s"].to_numpy()
+    on = t >= -1e-9
+    before = t < -1e-9  # NaN times are neither
+    n_on = np.add.reduceat(on.astype(np.int64), starts)
+    n_before = np.add.reduceat(before.astype(np.int64), starts)
+    keep = np.flatnonzero(where >= 0)
+    keep = keep[n_on[where[keep]] > 0]
+    if keep.size == 0:
+        return LoggedEpisodes.empty()
+    run = where[keep]  # increasing: episodes and runs are both sorted by episode_id
+    length = n_on[run]
+    columns, start = _from_switch_on(samples, on, n_on, lens, run, length)
+
+    # v_des: the mean logged truck speed before switch-on (one sum per episode).
+    hv_speed = samples["hv_speed"].to_numpy().astype(float, copy=False)
+    nb = n_before[run]
+    sums = np.add.reduceat(np.where(before, hv_speed, 0.0), starts)[run]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v_des = np.where(nb > 0, sums / nb, hv_speed[starts[run]])
+    v_des = np.maximum(v_des, 1.0)
+    kept = eps[keep]
+    empty = np.zeros((keep.size, 0))
+    meta = ReplayInputs(
+        episode_id=kept["episode_id"].to_list(),
+        logged_algorithm=[str(a) for a in kept["algorithm"].to_list()],
+        speed_limit_kmh=kept["speed_limit_kmh"].cast(pl.Float64).to_numpy().copy(),
+        av_s=empty,
+        av_v=empty,
+        av_a=empty,
+        hv_s=empty,
+        hv_v=empty,
+        hv_a=empty,
+        valid=empty.astype(bool),
+        v_des=v_des,
+        invalid_reason=[str(x) for x in _path_reasons(kept)],
+    )
+    return LoggedEpisodes(meta, columns, start, length, {"av_s": av_entry, "hv_s": hv_entry})
+
+
+# --------------------------------------------------------------------------------------------
+# Real-data episodes
+# --------------------------------------------------------------------------------------------
+
+
+def _real_inputs(
+    store: Store, eps: pl.DataFrame, cross: pl.DataFrame, samples: pl.DataFrame, params: Params
+) -> ReplayInputs:
+    """Real-data episodes, each twice: the AV replaces the yielder, then the leader.
+
+    The stored episode has the yielder as AV and the leader as HV; for ``leader`` the roles
+    (samples and Crossing) are swapped (see :func:`_real_row`)."""
+    paths = store.read("paths")
+    by_id = {r["episode_id"]: r for r in cross.iter_rows(named=True)}
+    pts = {
+        (key[0], key[1]): g.sort("point").select("x", "y").to_numpy()
+        for key, g in paths.group_by(["episode_id", "role"], maintain_order=True)
+    }
+    groups = {
+        key[0]: g.sort("k")
+        for key, g in samples.filter(pl.col("episode_id").is_in(list(by_id))).group_by(
+            ["episode_id"], maintain_order=True
+        )
+    }
+    parts: list[ReplayInputs] = []
+    for ep in eps.sort("episode_id").iter_rows(named=True):
+        eid = ep["episode_id"]
+        g, row = groups.get(eid), by_id[eid]
+        if g is None or (eid, "av") not in pts or (eid, "hv") not in pts:
+            continue
+        for role in ("yielder", "leader"):
+            c = realdata.crossing_of(pts[(eid, "av")], pts[(eid, "hv")], row, swap=role == "leader")
+            parts.append(_real_row(ep, row, g, c, role, params))
+    return concat_inputs(*parts) if parts else ReplayInputs.empty()
+
+
+def _real_row(
+    ep: dict[str, Any],
+    row: dict[str, Any],
+    g: pl.DataFrame,
+    c: geometry.Crossing,
+    role: str,
+    params: Params,
+) -> ReplayInputs:
+    """One real-data episode (its ``episodes`` row ``ep``, ``crossings`` row ``row`` and
+    samples ``g``, sorted by step) with the AV in the place of ``role`` on crossing ``c``.
+
+    Switch-on follows the core's rule: the first sample at which the HV is within
+    ``switch_on_distance_m`` of the area (else the first sample: the data do not reach that
+    far). Beyond its last sample the HV continues at its last speed
+    (``realdata.EXTEND_S``), so that a replay lasting longer than the logged one still has
+    an HV."""
+    dt = params.scenario.dt
+    n_ext = round(realdata.EXTEND_S / dt)
+    swap = role == "leader"
+    a, h = ("hv", "av") if swap else ("av", "hv")
+    av_d, hv_d = g[f"{a}_dist"].to_numpy(), g[f"{h}_dist"].to_numpy()
+    near = np.flatnonzero(hv_d <= params.scenario.switch_on_distance_m)
+    k0 = int(near[0]) if near.size else 0
+    hv_spd = g[f"{h}_speed"].to_numpy()
+    v_des = float(hv_spd[:k0].mean()) if k0 > 0 else float(hv_spd[k0])
+
+    def ext(x: np.ndarray, speed: np.ndarray | None = None) -> np.ndarray:
+        tail = np.full(n_ext, x[-1])
+        if speed is not None:
+            tail = x[-1] + speed[-1] * dt * np.arange(1, n_ext + 1)
+        return np.concatenate([x, tail])
+
+    av_s = float(c.av_entry_s[0]) - av_d[k0:]
+    hv_s = float(c.hv_entry_s[0]) - hv_d[k0:]
+    hv_v = hv_spd[k0:]
+    hv_a = np.concatenate([g[f"{h}_accel"].to_numpy()[k0:], np.zeros(n_ext)])
+    return ReplayInputs(
+        episode_id=[ep["episode_id"]],
+        logged_algorithm=[str(ep["algorithm"])],
+        speed_limit_kmh=np.array([float(ep["speed_limit_kmh"])]),
+        av_s=ext(av_s)[None],
+        av_v=ext(g[f"{a}_speed"].to_numpy()[k0:])[None],
+        av_a=ext(g[f"{a}_accel"].to_numpy()[k0:])[None],
+        hv_s=ext(hv_s, hv_v)[None],
+        hv_v=ext(hv_v)[None],
+        hv_a=hv_a[None],
+        valid=np.ones((1, hv_s.size + n_ext), dtype=bool),
+        v_des=np.array([max(v_des, 1.0)]),
+        invalid_reason=[""],
+        crossings=[c],
+        av_replaces=[role],
+        hv_cab=[str(row["av_cab"] if swap else row["hv_cab"])],
+    )
