@@ -10,10 +10,10 @@ import polars as pl
 
 from scpipeline.contract import vocabulary
 from scpipeline.core.params import Params
-from scpipeline.explore.sim import trace_of
-from scpipeline.replay import load_inputs, replay_batch
+from scpipeline.explore import sim
+from scpipeline.replay import inputs, run
 from scpipeline.store import Store
-from scpipeline.viz.interaction import InteractionTrace, interaction_figure
+from scpipeline.viz import interaction
 
 __all__ = ["WhatIfError", "episode_whatif", "plot_episode", "set_whatif"]
 
@@ -107,7 +107,7 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
     eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
     logged = eps.row(0, named=True) if eps.height else {}
     traces = [
-        InteractionTrace(
+        interaction.InteractionTrace(
             title=f"logged {episode_id}",
             algorithm=str(logged.get("algorithm", "")),
             tta_s=logged.get("tta_s"),
@@ -123,12 +123,12 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
             hidden=s["in_blind_zone"].to_numpy().astype(bool),
         )
     ]
-    one = load_inputs(store, params, only=[episode_id])
+    one = inputs.load_inputs(store, params, only=[episode_id])
     if one.n and eps.height:
         for alg in vocabulary.ALGORITHMS:
             for mode in vocabulary.REPLAY_HV_MODES:
-                r, out, crossing = replay_batch(one, alg, mode, params)
+                r, out, crossing = run.replay_batch(one, alg, mode, params)
                 traces.append(
-                    trace_of(r, 0, crossing, params, f"replay, HV {mode}", alg, out.row(0))
+                    sim.trace_of(r, 0, crossing, params, f"replay, HV {mode}", alg, out.row(0))
                 )
-    return interaction_figure(traces, path)
+    return interaction.interaction_figure(traces, path)
