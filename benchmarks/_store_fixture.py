@@ -6,9 +6,9 @@ logs) and their ``episodes``/``samples`` rows are written straight into a store,
 :mod:`scpipeline.ingest.episodes`:
 
 - spawn state by :func:`scenario.paper_start` (seeded speeds 15-75 km/h, speed limits drawn
-  from {20, 45, 70} km/h), the algorithm drawn from sc/nosc/rss, a rollout with the reactive
-  truck driver (mid-range traits, ``v_des`` = spawn speed, seed = episode number), outcomes
-  by :func:`metrics.compute`;
+  from the study's, ``vocabulary.SPEED_LIMITS_KMH``), the algorithm drawn from
+  ``vocabulary.ALGORITHMS``, a rollout with the reactive truck driver (mid-range traits,
+  ``v_des`` = spawn speed, seed = episode number), outcomes by :func:`metrics.compute`;
 - ``episodes``: the identification columns of the ``episodes`` table that exist
   without a recording (no session times), every outcome column (null where not valid, as
   ingest writes them) and the two path flags (False: the core keeps vehicles on their
@@ -41,7 +41,6 @@ from scpipeline.store import Store
 __all__ = ["FIXTURE_VERSION", "build_store", "core_fingerprint", "episode_frames"]
 
 FIXTURE_VERSION = 1
-LIMITS_KMH = (20.0, 45.0, 70.0)
 EPISODES_PER_SESSION = 20
 
 
@@ -58,7 +57,7 @@ def _plan(n: int, seed: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     return {
         "speed_kmh": rng.uniform(15.0, 75.0, n),
-        "limit_kmh": rng.choice(np.array(LIMITS_KMH), n),
+        "limit_kmh": rng.choice(np.array(vocabulary.SPEED_LIMITS_KMH), n),
         "algorithm": rng.choice(np.array(vocabulary.ALGORITHMS), n),
     }
 
