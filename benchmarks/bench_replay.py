@@ -164,7 +164,7 @@ def command(
     return summary, time.perf_counter() - w0, time.process_time() - c0
 
 
-def main() -> None:
+def arguments() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/scpipe-bench-replay"))
     ap.add_argument("--episodes", type=int, default=16_000, help="simulated episodes in store")
@@ -180,7 +180,139 @@ def main() -> None:
     ap.add_argument("--algorithms", default=",".join(vocabulary.ALGORITHMS))
     ap.add_argument("--hv-modes", default=",".join(vocabulary.REPLAY_HV_MODES))
     ap.add_argument("--json", type=Path, help="also write the figures as JSON here")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def fixture(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
+    """The benchmark store (built or cached) and how it was built; prints a line on it."""
+    t0 = time.perf_counter()
+    root = _store_fixture.build_store(args.workdir, args.episodes, args.seed)
+    built = json.loads((root.parent / f"{root.name}.json").read_text())
+    t_built = time.perf_counter() - t0
+    eps = Store(root).read("episodes")
+    print(
+        f"store: {root} ({eps.height} simulated episodes, {built['samples']} samples; "
+        f"built in {built['build_s']:.0f} s ({'cached' if t_built < 1 else 'now'}); "
+        f"core {built['spec']['core']})"
+    )
+    return root, built
+
+
+def command_run(
+    root: Path,
+    n_episodes: int,
+    algorithms: list[str],
+    modes: list[str],
+    params: Params,
+    chunk: int,
+    workers: int,
+    one: dict[str, tuple[float, float]],
+) -> dict[str, Any]:
+    """One ``replay(store)`` over all pairs with ``workers``: its figures, printed beside
+    the one-at-a-time rates ``one``."""
+    pairs = [f"{a}/{m}" for a in algorithms for m in modes]
+    summary, wall, cpu = command(root, algorithms, modes, params, chunk, workers)
+    rep = Store(root).read("replays")
+    own = rep.filter(
+        (pl.col("logged_algorithm") == pl.col("algorithm")) & (pl.col("hv_mode") == "log")
+    )["fidelity_m"]
+    fid = float(own.max()) if own.len() else float("nan")  # type: ignore[arg-type]
+    busy = sum(summary.seconds.values())
+    per_pair = {
+        key: n_episodes / (wall * summary.seconds[key] / busy) if busy else float("nan")
+        for key in pairs
+    }
+    print(
+        f"\nreplay(store) with workers={workers}, chunk={chunk}: {summary.replays:,} "
+        f"replays ({summary.invalid} flagged invalid) in {wall:.1f} s wall = "
+        f"{summary.replays / wall:,.0f} replays/s; chunks busy {busy:.1f} s; "
+        f"load {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
+    print(f"  {'pair':14s} {'busy s':>7s} {'rep/s':>8s} {'1-by-1':>8s} {'ratio':>7s}")
+    for key in pairs:
+        print(
+            f"  {key:14s} {summary.seconds[key]:7.2f} {per_pair[key]:8,.0f} "
+            f"{one[key][0]:8,.1f} {per_pair[key] / one[key][0]:7.1f}"
+        )
+    return {
+        "workers": workers,
+        "replays": summary.replays,
+        "invalid": summary.invalid,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "rate": summary.replays / wall,
+        "busy_s": busy,
+        "seconds": summary.seconds,
+        "per_pair": per_pair,
+        "fidelity_max_m": fid,
+        "load": os.getloadavg()[0],
+    }
+
+
+def per_call_runs(
+    root: Path, algorithms: list[str], modes: list[str], params: Params, chunk: int
+) -> list[dict[str, Any]]:
+    """``replay(store, algorithms=(a,), hv_modes=(m,))`` alone per pair, with its time split."""
+    calls: list[dict[str, Any]] = []
+    print("\nreplay(store, algorithms=(a,), hv_modes=(m,)) alone, end to end (1 process):")
+    head = f"  {'pair':14s} {'rep/s':>7s} {'load':>5s} {'roll':>6s} {'metric':>6s}"
+    print(f"{head} {'rows':>5s} {'write':>5s} {'other':>5s}")
+    for alg in algorithms:
+        for mode in modes:
+            summary, t = batched(root, alg, mode, params, chunk, 1)
+            other = t["total"] - t["load"] - t["rollout"] - t["metrics"]
+            other -= t["rows"] + t["write"]
+            calls.append({"pair": f"{alg}/{mode}", "replays": summary.replays, **t})
+            print(
+                f"  {alg + '/' + mode:14s} {summary.replays / t['total']:7,.0f} "
+                f"{t['load']:5.2f} {t['rollout']:6.2f} {t['metrics']:6.2f} "
+                f"{t['rows']:5.2f} {t['write']:5.2f} {other:5.2f}",
+                flush=True,
+            )
+    return calls
+
+
+def verdict(
+    runs: list[dict[str, Any]],
+    one: dict[str, tuple[float, float]],
+    pairs: list[str],
+    built: dict[str, Any],
+    n_one: int,
+) -> None:
+    """Print how the figures compare with the targets, and the fixture check."""
+    print()
+    print(
+        "rep/s of a pair: its replays over its share of the command's wall time (the wall "
+        "time split in proportion to the time each pair spent in its chunks: rollouts, "
+        "metrics and rows; the shared read and write are split the same way); 1-by-1: "
+        f"replay_batch + rows on batches of one episode ({n_one} episodes); ratio = "
+        "rep/s / 1-by-1."
+    )
+    fids = [r["fidelity_max_m"] for r in runs if not np.isnan(r["fidelity_max_m"])]
+    ok_fid = bool(fids) and max(fids) < FIDELITY_M
+    ok_rate = all(min(r["per_pair"].values()) >= TARGET_RATE for r in runs)
+    best = max(runs, key=lambda r: r["rate"]) if runs else None
+    ok_ratio = best is not None and all(
+        best["per_pair"][k] / one[k][0] >= TARGET_RATIO for k in pairs
+    )
+    if _store_fixture.core_fingerprint() != built["spec"]["core"]:
+        print("WARNING: the core's sources changed during the run: figures mix core versions")
+    print(
+        f"fixture check (self-replay, hv log): max fidelity_m = "
+        f"{max(fids) if fids else float('nan'):.2e} -> {'OK' if ok_fid else 'FAIL'} (< 1e-6)"
+    )
+    if best is not None:
+        print(
+            f"targets (best run, workers={best['workers']}): >= {TARGET_RATE:,.0f} replays/s "
+            f"per algorithm and HV mode: {'met' if ok_rate else 'NOT met'} (lowest pair "
+            f"{min(best['per_pair'].values()):,.0f}/s); >= {TARGET_RATIO:.0f}x one at a time: "
+            f"{'met' if ok_ratio else 'NOT met'}"
+        )
+
+
+def main() -> None:
+    args = arguments()
     algorithms = [a for a in args.algorithms.split(",") if a]
     modes = [m for m in args.hv_modes.split(",") if m]
     pairs = [f"{a}/{m}" for a in algorithms for m in modes]
@@ -192,20 +324,9 @@ def main() -> None:
         f"numpy {np.__version__}, polars {pl.__version__}"
     )
     print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
-
-    t0 = time.perf_counter()
-    root = _store_fixture.build_store(args.workdir, args.episodes, args.seed)
-    built = json.loads((root.parent / f"{root.name}.json").read_text())
-    t_built = time.perf_counter() - t0
+    root, built = fixture(args)
     store = Store(root)
-    eps = store.read("episodes")
-    n_failed = int(eps["failed"].fill_null(False).sum())
-    print(
-        f"store: {root} ({eps.height} simulated episodes, {built['samples']} samples; "
-        f"built in {built['build_s']:.0f} s ({'cached' if t_built < 1 else 'now'}); "
-        f"core {built['spec']['core']})"
-    )
-    del eps
+    n_failed = int(store.read("episodes")["failed"].fill_null(False).sum())
 
     t_load, episodes = best_of(args.repeat, lambda: inputs.load_episodes(store, params))
     steps = int(episodes.length.sum())
@@ -226,97 +347,14 @@ def main() -> None:
             one[f"{alg}/{mode}"] = one_at_a_time(episodes, alg, mode, params, picks)
             print(f"  {alg}/{mode}: {one[f'{alg}/{mode}'][0]:,.1f} replays/s", flush=True)
 
-    runs: list[dict[str, Any]] = []
-    fid_all: list[float] = []
-    for workers in [int(w) for w in args.workers.split(",") if w]:
-        summary, wall, cpu = command(root, algorithms, modes, params, args.chunk, workers)
-        rep = store.read("replays")
-        own = rep.filter(
-            (pl.col("logged_algorithm") == pl.col("algorithm")) & (pl.col("hv_mode") == "log")
-        )["fidelity_m"]
-        fid = float(own.max()) if own.len() else float("nan")  # type: ignore[arg-type]
-        fid_all.append(fid)
-        busy = sum(summary.seconds.values())
-        per_pair = {
-            key: episodes.n / (wall * summary.seconds[key] / busy) if busy else float("nan")
-            for key in pairs
-        }
-        runs.append(
-            {
-                "workers": workers,
-                "replays": summary.replays,
-                "invalid": summary.invalid,
-                "wall_s": wall,
-                "cpu_s": cpu,
-                "rate": summary.replays / wall,
-                "busy_s": busy,
-                "seconds": summary.seconds,
-                "per_pair": per_pair,
-                "fidelity_max_m": fid,
-                "load": os.getloadavg()[0],
-            }
-        )
-        print(
-            f"\nreplay(store) with workers={workers}, chunk={args.chunk}: {summary.replays:,} "
-            f"replays ({summary.invalid} flagged invalid) in {wall:.1f} s wall = "
-            f"{summary.replays / wall:,.0f} replays/s; chunks busy {busy:.1f} s; "
-            f"load {os.getloadavg()[0]:.2f}",
-            flush=True,
-        )
-        print(f"  {'pair':14s} {'busy s':>7s} {'rep/s':>8s} {'1-by-1':>8s} {'ratio':>7s}")
-        for key in pairs:
-            print(
-                f"  {key:14s} {summary.seconds[key]:7.2f} {per_pair[key]:8,.0f} "
-                f"{one[key][0]:8,.1f} {per_pair[key] / one[key][0]:7.1f}"
-            )
-
-    calls: list[dict[str, Any]] = []
-    if args.per_call:
-        print("\nreplay(store, algorithms=(a,), hv_modes=(m,)) alone, end to end (1 process):")
-        head = f"  {'pair':14s} {'rep/s':>7s} {'load':>5s} {'roll':>6s} {'metric':>6s}"
-        print(f"{head} {'rows':>5s} {'write':>5s} {'other':>5s}")
-        for alg in algorithms:
-            for mode in modes:
-                summary, t = batched(root, alg, mode, params, args.chunk, 1)
-                other = t["total"] - t["load"] - t["rollout"] - t["metrics"]
-                other -= t["rows"] + t["write"]
-                calls.append({"pair": f"{alg}/{mode}", "replays": summary.replays, **t})
-                print(
-                    f"  {alg + '/' + mode:14s} {summary.replays / t['total']:7,.0f} "
-                    f"{t['load']:5.2f} {t['rollout']:6.2f} {t['metrics']:6.2f} "
-                    f"{t['rows']:5.2f} {t['write']:5.2f} {other:5.2f}",
-                    flush=True,
-                )
-
-    print()
-    print(
-        "rep/s of a pair: its replays over its share of the command's wall time (the wall "
-        "time split in proportion to the time each pair spent in its chunks: rollouts, "
-        "metrics and rows; the shared read and write are split the same way); 1-by-1: "
-        f"replay_batch + rows on batches of one episode ({picks.size} episodes); ratio = "
-        "rep/s / 1-by-1."
-    )
-    fids = [f for f in fid_all if not np.isnan(f)]
-    ok_fid = bool(fids) and max(fids) < FIDELITY_M
-    ok_rate = all(min(r["per_pair"].values()) >= TARGET_RATE for r in runs)
-    best = max(runs, key=lambda r: r["rate"]) if runs else None
-    ok_ratio = best is not None and all(
-        best["per_pair"][k] / one[k][0] >= TARGET_RATIO for k in pairs
-    )
+    runs = [
+        command_run(root, episodes.n, algorithms, modes, params, args.chunk, int(w), one)
+        for w in args.workers.split(",")
+        if w
+    ]
+    calls = per_call_runs(root, algorithms, modes, params, args.chunk) if args.per_call else []
+    verdict(runs, one, pairs, built, picks.size)
     load1 = os.getloadavg()
-    if _store_fixture.core_fingerprint() != built["spec"]["core"]:
-        print("WARNING: the core's sources changed during the run: figures mix core versions")
-    print(
-        f"fixture check (self-replay, hv log): max fidelity_m = "
-        f"{max(fids) if fids else float('nan'):.2e} -> {'OK' if ok_fid else 'FAIL'} (< 1e-6)"
-    )
-    if best is not None:
-        print(
-            f"targets (best run, workers={best['workers']}): >= {TARGET_RATE:,.0f} replays/s "
-            f"per algorithm and HV mode: {'met' if ok_rate else 'NOT met'} (lowest pair "
-            f"{min(best['per_pair'].values()):,.0f}/s); >= {TARGET_RATIO:.0f}x one at a time: "
-            f"{'met' if ok_ratio else 'NOT met'}"
-        )
     print(f"load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
     if args.json:
         facts = {
