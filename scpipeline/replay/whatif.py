@@ -3,19 +3,31 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import polars as pl
 
 from scpipeline.contract import vocabulary
+from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
+from scpipeline.core.rollout import Rollout
 from scpipeline.explore.sim import trace_of
 from scpipeline.replay import load_inputs, replay_batch
 from scpipeline.store import Store
 from scpipeline.viz.interaction import InteractionTrace, interaction_figure
 
-__all__ = ["WhatIfError", "episode_whatif", "plot_episode", "set_whatif"]
+__all__ = [
+    "EpisodeRuns",
+    "ReplayRun",
+    "WhatIfError",
+    "episode_runs",
+    "episode_whatif",
+    "plot_episode",
+    "set_whatif",
+]
 
 SHOWN = (
     "leader",
@@ -94,8 +106,38 @@ def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
     }
 
 
-def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -> Path:
-    """Fig. 11 for the logged run and the replays of each algorithm (both HV modes)."""
+@dataclass(frozen=True)
+class ReplayRun:
+    """One replay of an episode in the core: row 0 of ``rollout`` (recorded), its outcome
+    (``Outcomes.row(0)``) and the crossing it ran on."""
+
+    algorithm: str
+    hv_mode: str
+    rollout: Rollout
+    outcome: dict[str, Any]
+    crossing: Crossing
+
+
+@dataclass(frozen=True)
+class EpisodeRuns:
+    """The logged run of an episode and the replays asked for: ``logged`` is its
+    ``episodes`` row (empty if none), ``samples`` every logged sample from spawn, sorted
+    by ``k`` (``t_s`` from switch-on)."""
+
+    episode_id: str
+    logged: dict[str, Any]
+    samples: pl.DataFrame
+    replays: list[ReplayRun]
+
+
+def episode_runs(
+    store_dir: Path,
+    episode_id: str,
+    params: Params,
+    runs: Sequence[tuple[str, str]] | None = None,
+) -> EpisodeRuns:
+    """The logged samples of one episode and a fresh replay of it in the core for each
+    ``(algorithm, hv_mode)`` of ``runs`` (default: every algorithm and HV mode)."""
     store = Store(store_dir)
     samples = store.read("samples")
     if samples.height == 0:
@@ -103,9 +145,29 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
     s = samples.filter(pl.col("episode_id") == episode_id).sort("k")
     if s.height == 0:
         raise WhatIfError(f"no samples for episode {episode_id!r}")
-    s = s.filter(pl.col("t_s") >= -1e-9)
     eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
     logged = eps.row(0, named=True) if eps.height else {}
+    if runs is None:
+        runs = [(a, m) for a in vocabulary.ALGORITHMS for m in vocabulary.REPLAY_HV_MODES]
+    replays: list[ReplayRun] = []
+    one = load_inputs(store, params, only=[episode_id]) if runs else None
+    if one is not None and one.n and eps.height:
+        if one.n > 1:
+            raise WhatIfError(
+                f"episode {episode_id!r} is a real-data pair (replayed in both roles), "
+                "which is not drawn"
+            )
+        for alg, mode in runs:
+            r, out, crossing = replay_batch(one, alg, mode, params)
+            replays.append(ReplayRun(alg, mode, r, out.row(0), crossing))
+    return EpisodeRuns(episode_id, logged, s, replays)
+
+
+def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -> Path:
+    """Fig. 11 for the logged run and the replays of each algorithm (both HV modes)."""
+    runs = episode_runs(store_dir, episode_id, params)
+    s = runs.samples.filter(pl.col("t_s") >= -1e-9)
+    logged = runs.logged
     traces = [
         InteractionTrace(
             title=f"logged {episode_id}",
@@ -123,12 +185,16 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
             hidden=s["in_blind_zone"].to_numpy().astype(bool),
         )
     ]
-    one = load_inputs(store, params, only=[episode_id])
-    if one.n and eps.height:
-        for alg in vocabulary.ALGORITHMS:
-            for mode in vocabulary.REPLAY_HV_MODES:
-                r, out, crossing = replay_batch(one, alg, mode, params)
-                traces.append(
-                    trace_of(r, 0, crossing, params, f"replay, HV {mode}", alg, out.row(0))
-                )
+    for run in runs.replays:
+        traces.append(
+            trace_of(
+                run.rollout,
+                0,
+                run.crossing,
+                params,
+                f"replay, HV {run.hv_mode}",
+                run.algorithm,
+                run.outcome,
+            )
+        )
     return interaction_figure(traces, path)
