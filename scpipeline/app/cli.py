@@ -278,23 +278,36 @@ def whatif(
         typer.Option(help="SQL condition on episodes, e.g. \"algorithm = 'rss' AND danger\"."),
     ] = None,
     plot: Annotated[Path | None, typer.Option(help="Draw Fig. 11 (logged + replays).")] = None,
+    mcap: Annotated[
+        Path | None,
+        typer.Option(
+            help="Write the logged run and every stored replay as a Foxglove MCAP file "
+            "(EPISODE_ID: this file; --where: one file per episode in this folder)."
+        ),
+    ] = None,
     params: ParamsOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the answer as JSON.")] = False,
 ) -> None:
     """What would each algorithm have done? For one episode, or a set (--where)."""
+    from scpipeline import viewer
     from scpipeline.replay import whatif as W
     from scpipeline.store import StoreError
 
     if (episode_id is None) == (where is None):
         fail("give either an EPISODE_ID or --where CONDITION")
+    written: list[Path] = []
     try:
         if episode_id is not None:
             answer = W.episode_whatif(store, episode_id)
             if plot is not None:
                 W.plot_episode(store, episode_id, plot, load_params(params))
+            if mcap is not None:
+                written = [viewer.write_episode_mcap(store, episode_id, mcap, load_params(params))]
         else:
             assert where is not None
             answer = W.set_whatif(store, where)
+            if mcap is not None:
+                written = viewer.write_set_mcaps(store, where, mcap, load_params(params))
     except (W.WhatIfError, StoreError) as err:
         fail(str(err))
     if json_out:
@@ -305,6 +318,9 @@ def whatif(
         _print_transitions(answer)
     if plot is not None and not json_out:
         typer.echo(f"figure: {plot}")
+    if not json_out:
+        for path in written:
+            typer.echo(f"mcap: {path}")
 
 
 @app.command()
