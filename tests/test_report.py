@@ -19,10 +19,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from _fake_store import make_fake_store
 
-from scpipeline.common import paramfile
+from scpipeline.common import outcome_frames, paramfile
 from scpipeline.core import params
 from scpipeline.core.params import Params
-from scpipeline.report import build, stats, tables3
+from scpipeline.report import build, stats
 from scpipeline.store import Store
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -93,7 +93,7 @@ def test_outcome_class_and_transitions() -> None:
             "failed": [False, False, False, True],
         }
     )
-    assert list(tables3.outcome_class(ep)) == ["danger", "full_stop", "safe", "danger"]
+    assert list(outcome_frames.outcome_class(ep)) == ["danger", "full_stop", "safe", "danger"]
     rp = pd.DataFrame(
         {
             "episode_id": ["a", "a", "b", "c", "d"],
@@ -104,7 +104,7 @@ def test_outcome_class_and_transitions() -> None:
             "full_stop": [False, False, False, False, False],
         }
     )
-    tr = tables3.transition_table(ep, rp)
+    tr = outcome_frames.transition_table(ep, rp)
     pos = tr[tr["n"] > 0]
     got = set(
         zip(pos["hv_mode"], pos["logged_algorithm"], pos["logged_class"], pos["replayed_class"],

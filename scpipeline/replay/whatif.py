@@ -10,6 +10,7 @@ from typing import Any
 
 import polars as pl
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import vocabulary
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
@@ -75,7 +76,6 @@ def episode_whatif(store_dir: Path, episode_id: str) -> dict[str, Any]:
 def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
     """Transitions (logged class -> replayed class) for the episodes matching ``where``,
     an SQL condition on the ``episodes`` table (e.g. ``algorithm = 'rss' AND danger``)."""
-    from scpipeline.report.tables3 import outcome_class, transition_table
 
     store = Store(store_dir)
     eps = store.read("episodes")
@@ -92,8 +92,8 @@ def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
         raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")
     ids = chosen["episode_id"].to_list()
     reps = reps.filter(pl.col("episode_id").is_in(ids))
-    table = transition_table(chosen.to_pandas(), reps.to_pandas())
-    classes = outcome_class(chosen.to_pandas())
+    table = outcome_frames.transition_table(chosen.to_pandas(), reps.to_pandas())
+    classes = outcome_frames.outcome_class(chosen.to_pandas())
     episodes = [
         {"episode_id": e, "algorithm": a, "logged_class": c}
         for e, a, c in zip(ids, chosen["algorithm"].to_list(), list(classes), strict=True)

@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 from matplotlib.axes import Axes
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import vocabulary
 from scpipeline.report import stats, tables3
 from scpipeline.viz import style
@@ -73,7 +74,9 @@ def fig10(lag: pd.DataFrame) -> bytes:
     left out of the TTA boxes and counted under each box (``FS``).
     """
     algs = (
-        tables3.algorithm_levels(lag["algorithm"]) if len(lag) else list(vocabulary.DISPLAY_ORDER)
+        outcome_frames.algorithm_levels(lag["algorithm"])
+        if len(lag)
+        else list(vocabulary.DISPLAY_ORDER)
     )
     with style.figure(9.0, 5.6) as fig:
         axes = fig.subplots(2, 3)
@@ -174,7 +177,7 @@ def fig12(
         for ax, it in zip(axes, items, strict=False):
             ba = by_bin[it]
             desc = ba.descriptives
-            algs = tables3.algorithm_levels(desc["algorithm"])
+            algs = outcome_frames.algorithm_levels(desc["algorithm"])
             bins = [b for b in vocabulary.SPEED_BINS if b in set(desc["speed_bin"])]
             bins += sorted(set(desc["speed_bin"]) - set(bins))
             idx = desc.set_index(["speed_bin", "algorithm"])
@@ -214,7 +217,7 @@ def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
         for ax, it in zip(axes, items, strict=False):
             gm = groups[it]
             emm = gm.emm
-            algs = tables3.algorithm_levels(emm["algorithm"])
+            algs = outcome_frames.algorithm_levels(emm["algorithm"])
             glev = sorted(set(emm["group"].astype(str)))
             idx = emm.assign(group=emm["group"].astype(str)).set_index(["group", "algorithm"])
 
@@ -252,7 +255,11 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
     """EEG GR (%) per algorithm, one panel per channel x band (episode values, box + strip);
     titles give the between-algorithm Friedman test (BH)."""
     ok = ratios[ratios["valid"]]
-    algs = tables3.algorithm_levels(ok["algorithm"]) if len(ok) else list(vocabulary.DISPLAY_ORDER)
+    algs = (
+        outcome_frames.algorithm_levels(ok["algorithm"])
+        if len(ok)
+        else list(vocabulary.DISPLAY_ORDER)
+    )
     bands = [b for b in vocabulary.EEG_BANDS if b in set(ok["band"])] + sorted(
         set(ok["band"]) - set(vocabulary.EEG_BANDS)
     )
@@ -289,7 +296,7 @@ def fig_counterfactual(summary: pd.DataFrame) -> bytes:
     """Danger / full-stop / collision rates: logged vs replayed per algorithm x HV mode."""
     modes = summary.loc[summary["source"] == "replay", "hv_mode"].astype(str)
     sources = [("logged", ""), *sorted({("replay", str(m)) for m in modes})]
-    algs = tables3.algorithm_levels(summary["algorithm"]) if len(summary) else []
+    algs = outcome_frames.algorithm_levels(summary["algorithm"]) if len(summary) else []
     hatches = ["", "//", "..", "xx"]
     with style.figure(11.0, 3.6) as fig:
         axes = fig.subplots(1, 3)

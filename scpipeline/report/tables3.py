@@ -19,84 +19,15 @@ The metrics and their validity flags are those of docs/model.md section 9.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import polars as pl
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import vocabulary
 from scpipeline.report import stats
-
-
-def _pd(df: pd.DataFrame | pl.DataFrame | None) -> pd.DataFrame:
-    if df is None:
-        return pd.DataFrame()
-    if isinstance(df, pl.DataFrame):
-        return df.to_pandas() if df.width else pd.DataFrame()
-    return df
-
-
-def algorithm_levels(values: Sequence[Any] | pd.Series) -> list[str]:
-    """Algorithms in report order (sc, rss, nosc, then any other, sorted)."""
-    present = {str(v) for v in values}
-    first = [a for a in vocabulary.DISPLAY_ORDER if a in present]
-    return first + sorted(present - set(first))
-
-
-def flag(df: pd.DataFrame, name: str) -> pd.Series:
-    """Boolean metric ``name`` as a bool Series: null or invalid (``<name>_valid``) is False."""
-    if name not in df.columns:
-        return pd.Series(False, index=df.index, dtype=bool)
-    v = df[name].astype("boolean").fillna(False).astype(bool)
-    ok = f"{name}_valid"
-    if ok in df.columns:
-        v = v & df[ok].astype("boolean").fillna(False).astype(bool)
-    return v
-
-
-def value(df: pd.DataFrame, name: str) -> pd.Series:
-    """Numeric metric ``name`` as float, NaN where missing or invalid."""
-    if name not in df.columns:
-        return pd.Series(np.nan, index=df.index, dtype=float)
-    v = pd.to_numeric(df[name], errors="coerce").astype(float)
-    ok = f"{name}_valid"
-    if ok in df.columns:
-        v = v.where(df[ok].astype("boolean").fillna(False).astype(bool))
-    return v
-
-
-def effective(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
-    """The non-failed interactions (``failed`` false or missing)."""
-    ep = _pd(episodes)
-    if ep.empty:
-        return ep
-    return ep[~flag(ep, "failed")].copy()
-
-
-def outcome_class(df: pd.DataFrame | pl.DataFrame) -> pd.Series:
-    """Outcome class per row (``vocabulary.OUTCOME_CLASS_RULE``): danger, full_stop, safe or
-    unknown.
-
-    Works on ``episodes`` and on ``replays`` (both have the outcome columns and flags).
-    """
-    d = _pd(df)
-    danger, stop = flag(d, "danger"), flag(d, "full_stop")
-    out = pd.Series("safe", index=d.index, dtype=object)
-    out[stop] = "full_stop"
-    out[danger] = "danger"
-    valid_any = pd.Series(False, index=d.index, dtype=bool)
-    for name in ("danger", "full_stop"):
-        if name in d.columns:
-            ok = f"{name}_valid"
-            if ok in d.columns:
-                valid_any |= d[ok].astype("boolean").fillna(False).astype(bool)
-            else:
-                valid_any |= d[name].notna()
-    out[~valid_any] = "unknown"
-    return out.rename("outcome_class")
-
 
 # --------------------------------------------------------------------------------------------
 # Table 3
@@ -115,7 +46,7 @@ TABLE3_METHOD = (
 
 def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     """Table 3: one row per algorithm (see ``TABLE3_METHOD``)."""
-    ep = _pd(episodes)
+    ep = outcome_frames.as_pandas(episodes)
     cols = [
         "algorithm",
         "total_low",
@@ -144,13 +75,13 @@ def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     if ep.empty or "algorithm" not in ep.columns:
         return pd.DataFrame(columns=cols)
     rows = []
-    failed_all = flag(ep, "failed")
-    for alg in algorithm_levels(ep["algorithm"].astype(str)):
+    failed_all = outcome_frames.flag(ep, "failed")
+    for alg in outcome_frames.algorithm_levels(ep["algorithm"].astype(str)):
         sel = ep[ep["algorithm"].astype(str) == alg]
         failed = failed_all.loc[sel.index]
         e = sel[~failed]
         bins = e["speed_bin"].fillna("").astype(str) if "speed_bin" in e else pd.Series("", e.index)
-        danger, stop = flag(e, "danger"), flag(e, "full_stop")
+        danger, stop = outcome_frames.flag(e, "danger"), outcome_frames.flag(e, "full_stop")
         invalid = pd.Series(False, index=e.index, dtype=bool)
         for name in ("danger", "full_stop"):
             ok = f"{name}_valid"
@@ -262,7 +193,7 @@ LAGGING_CASES: tuple[tuple[str, str, str], ...] = (
 def lagging_frame(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     """Effective interactions that ended with a leader: algorithm, leader, case, lagger, L, v,
     tta (NaN for full stops) and full_stop."""
-    ep = effective(episodes)
+    ep = outcome_frames.effective(episodes)
     cols = ["episode_id", "algorithm", "leader", "case", "lagger", "L", "v", "tta", "full_stop"]
     if ep.empty or "leader" not in ep.columns:
         return pd.DataFrame(columns=cols)
@@ -272,8 +203,8 @@ def lagging_frame(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     ep = ep.assign(leader=leader)
     ep = ep[ep["leader"].isin(["av", "hv"])]
     names = {k: (case, lag) for k, case, lag in LAGGING_CASES}
-    stop = flag(ep, "full_stop")
-    tta = value(ep, "tta_s")
+    stop = outcome_frames.flag(ep, "full_stop")
+    tta = outcome_frames.value(ep, "tta_s")
     tta = tta.where(~stop & (tta >= 0))
     return pd.DataFrame(
         {
@@ -282,8 +213,8 @@ def lagging_frame(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
             "leader": ep["leader"],
             "case": ep["leader"].map(lambda x: names[x][0]),
             "lagger": ep["leader"].map(lambda x: names[x][1]),
-            "L": value(ep, "lag_distance_m"),
-            "v": value(ep, "lag_speed_mps"),
+            "L": outcome_frames.value(ep, "lag_distance_m"),
+            "v": outcome_frames.value(ep, "lag_speed_mps"),
             "tta": tta,
             "full_stop": stop,
         },
@@ -298,7 +229,7 @@ def lagging_stats(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     rows = []
     for key, case, lagger in LAGGING_CASES:
         sub = lf[lf["leader"] == key]
-        for alg in algorithm_levels(lf["algorithm"]):
+        for alg in outcome_frames.algorithm_levels(lf["algorithm"]):
             s = sub[sub["algorithm"] == alg]
             r: dict[str, Any] = {
                 "case": case,
@@ -321,93 +252,15 @@ def lagging_stats(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
 # --------------------------------------------------------------------------------------------
 
 
-def valid_replays(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
-    """Replays whose ``invalid_reason`` is empty."""
-    rp = _pd(replays)
-    if rp.empty:
-        return rp
-    reason = rp["invalid_reason"].fillna("").astype(str) if "invalid_reason" in rp else None
-    return rp if reason is None else rp[reason == ""].copy()
-
-
-def transition_table(
-    episodes: pd.DataFrame | pl.DataFrame,
-    replays: pd.DataFrame | pl.DataFrame,
-    *,
-    exclude_failed: bool = True,
-) -> pd.DataFrame:
-    """Logged outcome class -> replayed outcome class, per replayed algorithm x hv_mode x
-    logged algorithm (long form, every class pair present with its count, zeros included).
-
-    Only valid replays (``invalid_reason == ""``) of episodes present in ``episodes`` count;
-    with ``exclude_failed`` the failed logged interactions are left out. Columns: algorithm,
-    hv_mode, logged_algorithm, logged_class, replayed_class, n, share (of the logged class's
-    replays in that algorithm x hv_mode x logged algorithm).
-    """
-    cols = [
-        "algorithm",
-        "hv_mode",
-        "logged_algorithm",
-        "logged_class",
-        "replayed_class",
-        "n",
-        "share",
-    ]
-    ep = effective(episodes) if exclude_failed else _pd(episodes)
-    rp = valid_replays(replays)
-    if ep.empty or rp.empty:
-        return pd.DataFrame(columns=cols)
-    logged = pd.DataFrame(
-        {
-            "episode_id": ep["episode_id"].astype(str),
-            "logged_algorithm_ep": ep["algorithm"].astype(str),
-            "logged_class": outcome_class(ep).to_numpy(),
-        }
-    ).drop_duplicates("episode_id")
-    r = pd.DataFrame(
-        {
-            "episode_id": rp["episode_id"].astype(str),
-            "algorithm": rp["algorithm"].astype(str),
-            "hv_mode": rp["hv_mode"].astype(str),
-            "replayed_class": outcome_class(rp).to_numpy(),
-        }
-    )
-    m = r.merge(logged, on="episode_id", how="inner")
-    m["logged_algorithm"] = m["logged_algorithm_ep"]
-    if m.empty:
-        return pd.DataFrame(columns=cols)
-    classes = list(vocabulary.OUTCOME_CLASSES)
-    extra = sorted((set(m["logged_class"]) | set(m["replayed_class"])) - set(classes))
-    classes += extra
-    counts = m.groupby(
-        ["algorithm", "hv_mode", "logged_algorithm", "logged_class", "replayed_class"]
-    ).size()
-    rows = []
-    combos = m[["algorithm", "hv_mode", "logged_algorithm"]].drop_duplicates()
-    combos = combos.assign(
-        _a=combos["algorithm"].map({a: i for i, a in enumerate(algorithm_levels(m["algorithm"]))}),
-        _l=combos["logged_algorithm"].map(
-            {a: i for i, a in enumerate(algorithm_levels(m["logged_algorithm"]))}
-        ),
-    ).sort_values(["_a", "hv_mode", "_l"])
-    for a, h, la in combos[["algorithm", "hv_mode", "logged_algorithm"]].itertuples(index=False):
-        for lc in classes:
-            tot = sum(int(counts.get((a, h, la, lc, rc), 0)) for rc in classes)
-            for rc in classes:
-                n = int(counts.get((a, h, la, lc, rc), 0))
-                rows.append((a, h, la, lc, rc, n, n / tot if tot else math.nan))
-    return pd.DataFrame(rows, columns=cols)
-
-
 def _rates(df: pd.DataFrame) -> dict[str, Any]:
     n = len(df)
-    tta = value(df, "tta_s")
-    tta = tta.where(~flag(df, "full_stop") & (tta >= 0))
-    coll = flag(df, "collision")
+    tta = outcome_frames.value(df, "tta_s")
+    tta = tta.where(~outcome_frames.flag(df, "full_stop") & (tta >= 0))
+    coll = outcome_frames.flag(df, "collision")
     return {
         "n": n,
-        "danger_rate": float(flag(df, "danger").mean()) if n else math.nan,
-        "full_stop_rate": float(flag(df, "full_stop").mean()) if n else math.nan,
+        "danger_rate": float(outcome_frames.flag(df, "danger").mean()) if n else math.nan,
+        "full_stop_rate": float(outcome_frames.flag(df, "full_stop").mean()) if n else math.nan,
         "collision_rate": float(coll.mean()) if n else math.nan,
         "n_tta": int(tta.notna().sum()),
         "mean_tta_s": float(tta.mean()) if tta.notna().any() else math.nan,
@@ -424,16 +277,16 @@ def counterfactual_summary(
     stops. Columns: source, algorithm, hv_mode, n, danger_rate, full_stop_rate,
     collision_rate, n_tta, mean_tta_s.
     """
-    ep = effective(episodes)
-    rp = valid_replays(replays)
+    ep = outcome_frames.effective(episodes)
+    rp = outcome_frames.valid_replays(replays)
     rows = []
     if not ep.empty:
-        for alg in algorithm_levels(ep["algorithm"].astype(str)):
+        for alg in outcome_frames.algorithm_levels(ep["algorithm"].astype(str)):
             s = ep[ep["algorithm"].astype(str) == alg]
             rows.append({"source": "logged", "algorithm": alg, "hv_mode": "", **_rates(s)})
     if not rp.empty and not ep.empty:
         rp = rp[rp["episode_id"].astype(str).isin(set(ep["episode_id"].astype(str)))]
-        for alg in algorithm_levels(rp["algorithm"].astype(str)):
+        for alg in outcome_frames.algorithm_levels(rp["algorithm"].astype(str)):
             for mode in sorted(set(rp["hv_mode"].astype(str))):
                 s = rp[(rp["algorithm"].astype(str) == alg) & (rp["hv_mode"].astype(str) == mode)]
                 if len(s):
@@ -461,7 +314,7 @@ FIDELITY_QUANTILES: tuple[float, ...] = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
 
 def self_replays(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     """Replays of an episode under its own logged algorithm with the logged HV."""
-    rp = _pd(replays)
+    rp = outcome_frames.as_pandas(replays)
     need = {"algorithm", "logged_algorithm", "hv_mode", "fidelity_m"}
     if rp.empty or not need <= set(rp.columns):
         return pd.DataFrame()
@@ -481,7 +334,7 @@ def fidelity_summary(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     reason = sr["invalid_reason"].fillna("").astype(str) if "invalid_reason" in sr else ""
     for subset, mask in (("all", pd.Series(True, index=sr.index)), ("valid", reason == "")):
         s = sr[mask]
-        for alg in ["all", *algorithm_levels(s["logged_algorithm"].astype(str))]:
+        for alg in ["all", *outcome_frames.algorithm_levels(s["logged_algorithm"].astype(str))]:
             ss = s if alg == "all" else s[s["logged_algorithm"].astype(str) == alg]
             f = pd.to_numeric(ss["fidelity_m"], errors="coerce").astype(float)
             f = f[np.isfinite(f)]
@@ -495,7 +348,7 @@ def fidelity_summary(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
 
 def invalid_replay_counts(replays: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     """Invalid replays counted by reason (and by hv_mode), most frequent first."""
-    rp = _pd(replays)
+    rp = outcome_frames.as_pandas(replays)
     cols = ["invalid_reason", "hv_mode", "n"]
     if rp.empty or "invalid_reason" not in rp.columns:
         return pd.DataFrame(columns=cols)

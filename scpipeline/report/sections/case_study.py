@@ -10,7 +10,8 @@ import numpy as np
 import pandas as pd
 import polars as pl
 
-from scpipeline.report import html, tables3
+from scpipeline.common import outcome_frames
+from scpipeline.report import html
 from scpipeline.report.context import Context
 from scpipeline.viz import interaction
 
@@ -85,12 +86,12 @@ def _requested_cases(
 
 def select_cases(episodes: pd.DataFrame, ids_with_samples: set[str]) -> tuple[list[str], str]:
     """The episodes ``CASE_RULE`` picks (one per algorithm) and how close their speeds are."""
-    ep = tables3.effective(episodes)
+    ep = outcome_frames.effective(episodes)
     ep = ep[ep["episode_id"].astype(str).isin(ids_with_samples)]
     ep = ep[ep["speed_bin"].fillna("").astype(str).isin(CASE_BINS)]
-    v = tables3.value(ep, "initial_speed_kmh")
+    v = outcome_frames.value(ep, "initial_speed_kmh")
     ep = ep[np.isfinite(v)].assign(_v=v[np.isfinite(v)])
-    algs = tables3.algorithm_levels(ep["algorithm"].astype(str)) if len(ep) else []
+    algs = outcome_frames.algorithm_levels(ep["algorithm"].astype(str)) if len(ep) else []
     cands = []
     for a in algs:
         s = ep[ep["algorithm"].astype(str) == a].sort_values("episode_id")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pandas as pd
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import vocabulary
 from scpipeline.report import figures, html, tables3
 from scpipeline.report.context import Context
@@ -35,7 +36,7 @@ def render(ctx: Context) -> str:
     out += ctx.figure("counterfactuals", figures.fig_counterfactual(summ), "Counterfactual rates")
     out += html.table(summ) + ctx.table("counterfactuals", summ)
     out += "<h3>Transitions (logged class -> replayed class)</h3>"
-    out += _transitions(ctx, tables3.transition_table(ep, rp))
+    out += _transitions(ctx, outcome_frames.transition_table(ep, rp))
     out += "<h3>Fidelity of the self-replays</h3>" + _fidelity(ctx, rp)
     out += "<h3>Invalid replays by reason</h3>"
     inv = tables3.invalid_replay_counts(rp)

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pandas as pd
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import tables
-from scpipeline.report import html, tables3
+from scpipeline.report import html
 from scpipeline.report.context import Context
 
 
@@ -33,7 +34,7 @@ def _per_subject(ctx: Context) -> tuple[pd.DataFrame, list[str]]:
     """One row per subject: ``n_<algorithm>`` interactions, ``n_failed``, and the group and
     ``n_ratings`` where those tables exist; and the algorithms, in report order."""
     ep = ctx.df("episodes")
-    algs = tables3.algorithm_levels(ep["algorithm"].astype(str))
+    algs = outcome_frames.algorithm_levels(ep["algorithm"].astype(str))
     per = (
         ep.assign(subject_id=ep["subject_id"].astype(str), algorithm=ep["algorithm"].astype(str))
         .groupby(["subject_id", "algorithm"])
@@ -42,7 +43,9 @@ def _per_subject(ctx: Context) -> tuple[pd.DataFrame, list[str]]:
         .reindex(columns=algs, fill_value=0)
     )
     per.columns = [f"n_{a}" for a in algs]
-    per["n_failed"] = ep.assign(f=tables3.flag(ep, "failed")).groupby("subject_id")["f"].sum()
+    per["n_failed"] = (
+        ep.assign(f=outcome_frames.flag(ep, "failed")).groupby("subject_id")["f"].sum()
+    )
     per = per.reset_index()
     if ctx.has("subjects", "subject_id", "group"):
         g = ctx.df("subjects")

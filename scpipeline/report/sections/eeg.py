@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import questionnaire
-from scpipeline.report import figures, html, stats, tables3
+from scpipeline.report import figures, html, stats
 from scpipeline.report.context import Context
 from scpipeline.report.sections import questionnaires
 
@@ -24,7 +25,7 @@ def eeg_frame(ctx: Context) -> pd.DataFrame:
         bp.loc[~bp["valid"].astype("boolean").fillna(False).astype(bool), "power"] = np.nan
     if ctx.has("episodes", "episode_id"):
         ep = ctx.df("episodes")
-        failed = set(ep.loc[tables3.flag(ep, "failed"), "episode_id"].astype(str))
+        failed = set(ep.loc[outcome_frames.flag(ep, "failed"), "episode_id"].astype(str))
         bp = bp[~bp["episode_id"].astype(str).isin(failed)]
     bp["subject_id"] = bp["subject_id"].astype(str)
     bp["algorithm"] = bp["algorithm"].astype(str)

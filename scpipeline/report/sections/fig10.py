@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from scpipeline.common import outcome_frames
 from scpipeline.report import figures, html, tables3
 from scpipeline.report.context import Context
 
@@ -19,7 +20,7 @@ def render(ctx: Context) -> str:
         return miss
     ep = ctx.df("episodes")
     lag = tables3.lagging_frame(ep)
-    eff = tables3.effective(ep)
+    eff = outcome_frames.effective(ep)
     n_none = int((eff["leader"].fillna("none").astype(str) == "none").sum())
     out = html.p(METHOD, "method")
     if n_none:

@@ -15,8 +15,9 @@ from typing import Any
 
 import pandas as pd
 
+from scpipeline.common import outcome_frames
 from scpipeline.contract import questionnaire
-from scpipeline.report import figures, html, stats, tables3
+from scpipeline.report import figures, html, stats
 from scpipeline.report.context import Context
 
 SCOPE = (
@@ -42,7 +43,7 @@ def ratings_frame(ctx: Context) -> tuple[pd.DataFrame, list[str], list[str]]:
     r, ep = ctx.df("ratings"), ctx.df("episodes")
     notes = []
     keep = ep[["episode_id", "algorithm", "speed_bin"]].copy()
-    keep["failed"] = tables3.flag(ep, "failed").to_numpy()
+    keep["failed"] = outcome_frames.flag(ep, "failed").to_numpy()
     keep["episode_id"] = keep["episode_id"].astype(str)
     r = r.assign(episode_id=r["episode_id"].astype(str), subject_id=r["subject_id"].astype(str))
     m = r.merge(keep, on="episode_id", how="left")
