@@ -15,7 +15,6 @@ from scpipeline.contract import vocabulary
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 from scpipeline.core.rollout import Rollout
-from scpipeline.explore import sim
 from scpipeline.replay import inputs, run
 from scpipeline.store import Store
 from scpipeline.viz import interaction
@@ -187,7 +186,7 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
     ]
     for rep in runs.replays:
         traces.append(
-            sim.trace_of(
+            interaction.trace_of(
                 rep.rollout,
                 0,
                 rep.crossing,

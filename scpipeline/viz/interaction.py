@@ -17,9 +17,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from scpipeline.core import geometry, rollout
+from scpipeline.core.params import Params
 from scpipeline.viz import style
 
-__all__ = ["InteractionTrace", "fig11", "interaction_figure"]
+__all__ = ["InteractionTrace", "fig11", "interaction_figure", "trace_of"]
 
 
 @dataclass(frozen=True)
@@ -126,6 +128,44 @@ def fig11(cases: Sequence[Mapping[str, Any]]) -> bytes:
         )
         fig.tight_layout()
         return style.to_png(fig)
+
+
+def trace_of(
+    r: rollout.Rollout,
+    i: int,
+    crossing: geometry.Crossing,
+    params: Params,
+    title: str,
+    algorithm: str,
+    outcome: dict[str, Any] | None = None,
+    *,
+    from_switch_on: bool = True,
+) -> InteractionTrace:
+    """Episode ``i`` of a rollout as a plot trace (times from switch-on)."""
+    valid = r.valid[i]
+    k0 = max(int(r.k_switch[i]), 0) if from_switch_on else 0
+    sel = np.flatnonzero(valid)
+    sel = sel[sel >= k0]
+    sub = crossing.take(np.array([i]))
+    av_s = r.av_s[i : i + 1, sel]
+    hv_s = r.hv_s[i : i + 1, sel]
+    f, _, hidden = rollout.visibility_now(sub, av_s, hv_s, params)
+    outcome = outcome or {}
+    return InteractionTrace(
+        title=title,
+        algorithm=algorithm,
+        tta_s=outcome.get("tta_s"),
+        initial_speed_kmh=outcome.get("initial_speed_kmh"),
+        t=(sel - k0) * r.dt,
+        av_dist=sub.av_distance(av_s)[0],
+        hv_dist=sub.hv_distance(hv_s)[0],
+        av_speed=r.av_v[i, sel],
+        hv_speed=r.hv_v[i, sel],
+        av_cmd=r.av_cmd[i, sel],
+        av_accel=r.av_a[i, sel],
+        visibility=f[0],
+        hidden=hidden[0],
+    )
 
 
 def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
