@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 import pytest
@@ -86,3 +87,56 @@ def test_take_refuses_a_field_it_does_not_know() -> None:
 
     with pytest.raises(TypeError, match="dict"):
         batch.take(Odd({"a": 1}), np.array([0]))
+
+
+@dataclass(frozen=True)
+class Grouped:
+    pair: tuple[np.ndarray, np.ndarray]
+    hist: tuple[np.ndarray, ...] = field(default=(), metadata=batch.axis(1))
+
+
+def test_a_tuple_is_a_group_of_per_episode_values() -> None:
+    i = np.arange(4)
+    g = Grouped(pair=(i * 1.0, -i), hist=(np.stack([i, i + 10]),))
+    t = batch.take(g, np.array([3, 1]))
+    assert isinstance(t.pair, tuple) and len(t.pair) == 2
+    assert t.pair[0].tolist() == [3.0, 1.0] and t.pair[1].tolist() == [-3, -1]
+    assert t.hist[0].tolist() == [[3, 1], [13, 11]]
+    p = batch.put(g, np.array([0]), batch.take(g, np.array([2])))
+    assert p.pair[0].tolist() == [2.0, 1.0, 2.0, 3.0] and p.hist[0][:, 0].tolist() == [2, 12]
+    c = batch.concat([batch.take(g, slice(0, 1)), batch.take(g, slice(1, 4))])
+    assert c.pair[1].tolist() == [0, -1, -2, -3] and c.hist[0].tolist() == g.hist[0].tolist()
+
+
+class Rows:
+    """A per-episode type with its own take and concat (here: it counts the calls)."""
+
+    calls: ClassVar[list[str]] = []
+
+    def __init__(self, x: np.ndarray) -> None:
+        self.x = x
+
+    def take(self, idx: object) -> Rows:
+        Rows.calls.append("take")
+        return Rows(self.x[idx])  # type: ignore[index]
+
+    @staticmethod
+    def concat(parts: list[Rows]) -> Rows:
+        Rows.calls.append("concat")
+        return Rows(np.concatenate([p.x for p in parts]))
+
+
+@dataclass(frozen=True)
+class Holder:
+    rows: Rows
+    a: np.ndarray
+
+
+def test_a_nested_type_with_its_own_take_and_concat_is_taken_by_them() -> None:
+    Rows.calls.clear()
+    h = Holder(Rows(np.arange(5)), np.arange(5) * 2)
+    t = batch.take(h, np.array([4, 1]))
+    assert t.rows.x.tolist() == [4, 1] and t.a.tolist() == [8, 2]
+    c = batch.concat([h, t])
+    assert c.rows.x.tolist() == [0, 1, 2, 3, 4, 4, 1]
+    assert Rows.calls == ["take", "concat"]
