@@ -13,11 +13,13 @@ All arrays are batched over episodes: shape ``(B,)`` or ``(B, P)`` for ``P`` pat
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
 
+from scpipeline.core import batch
 from scpipeline.core.params import ScenarioParams
 
 __all__ = [
@@ -70,13 +72,34 @@ class Paths:
         return int(self.xy.shape[0])
 
     def take(self, idx: np.ndarray | slice) -> Paths:
-        # Slice the precomputed per-segment arrays instead of recomputing them in
-        # __post_init__ (the rollout takes a sub-batch at every decision step); the
-        # values are the same, the computation is per row.
+        """The paths ``idx``. Not :func:`batch.take`, which would build them afresh: the
+        precomputed per-segment arrays are sliced instead of recomputed in __post_init__
+        (the rollout takes a sub-batch at every decision step); the values are the same,
+        the computation is per row."""
         sub = object.__new__(Paths)
         for name in ("xy", "s", "_ux", "_uy", "_heading"):
             object.__setattr__(sub, name, getattr(self, name)[idx])
         return sub
+
+    @staticmethod
+    def concat(parts: list[Paths]) -> Paths:
+        """The paths of every part, in order: shorter ones are padded to the same number of
+        points (their last segment extended in equal small steps, which keeps each shape
+        exact), hence not :func:`batch.concat`."""
+        n_pts = max(p.xy.shape[1] for p in parts)
+
+        def pad(p: Paths) -> Paths:
+            k = p.xy.shape[1]
+            if k == n_pts:
+                return p
+            d = p.xy[:, -1] - p.xy[:, -2]
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+            steps = np.arange(1, n_pts - k + 1)[None, :, None]
+            extra = p.xy[:, -1:, :] + d[:, None, :] * steps * 1e-3
+            return Paths.from_points(np.concatenate([p.xy, extra], axis=1))
+
+        padded = [pad(p) for p in parts]
+        return Paths(np.concatenate([p.xy for p in padded]), np.concatenate([p.s for p in padded]))
 
     def frame(
         self, s: np.ndarray, broadcast: bool = True
@@ -221,7 +244,7 @@ class Crossing:
     hv_width: np.ndarray
     #: Every row is the same crossing (:func:`paper_crossing`): a sub-batch is then a slice
     #: of the first rows (views, no gathers), which the rollout takes at every decision step.
-    uniform: bool = False
+    uniform: bool = field(default=False, metadata=batch.SHARED)
 
     @property
     def n(self) -> int:
@@ -236,24 +259,14 @@ class Crossing:
         return self.hv_exit_s - self.hv_entry_s
 
     def take(self, idx: np.ndarray | slice) -> Crossing:
-        """The sub-batch of episodes ``idx`` (of a uniform crossing: views of its first
-        rows, to be read only, as every Crossing is)."""
+        """The sub-batch of episodes ``idx``: :func:`batch.take`, except that of a uniform
+        crossing it is a slice of the first rows (views instead of gathers, to be read
+        only, as every Crossing is), and the paths keep their segments (:meth:`Paths.take`).
+        """
         if self.uniform and not isinstance(idx, slice):
             idx = np.asarray(idx)
             idx = slice(0, int(np.count_nonzero(idx)) if idx.dtype == bool else idx.size)
-        return Crossing(
-            av_path=self.av_path.take(idx),
-            hv_path=self.hv_path.take(idx),
-            av_entry_s=self.av_entry_s[idx],
-            av_exit_s=self.av_exit_s[idx],
-            hv_entry_s=self.hv_entry_s[idx],
-            hv_exit_s=self.hv_exit_s[idx],
-            av_length=self.av_length[idx],
-            av_width=self.av_width[idx],
-            hv_length=self.hv_length[idx],
-            hv_width=self.hv_width[idx],
-            uniform=self.uniform,
-        )
+        return batch.take(self, idx)
 
     @cached_property
     def axis_starts(self) -> tuple[float, float, float, float] | None:
@@ -395,41 +408,10 @@ def crossing_from_paths(
 
 
 def concat(crossings: list[Crossing]) -> Crossing:
-    """Stack crossings into one batch (paths padded to the same number of points)."""
-    n_pts = max(c.av_path.xy.shape[1] for c in crossings)
-    n_pts_h = max(c.hv_path.xy.shape[1] for c in crossings)
-
-    def pad(p: Paths, n: int) -> Paths:
-        k = p.xy.shape[1]
-        if k == n:
-            return p
-        # Extend the last segment in equal small steps beyond the end: keeps the shape exact.
-        d = p.xy[:, -1] - p.xy[:, -2]
-        d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        extra = p.xy[:, -1:, :] + d[:, None, :] * np.arange(1, n - k + 1)[None, :, None] * 1e-3
-        return Paths.from_points(np.concatenate([p.xy, extra], axis=1))
-
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(c, name) for c in crossings])
-
-    return Crossing(
-        av_path=Paths(
-            np.concatenate([pad(c.av_path, n_pts).xy for c in crossings]),
-            np.concatenate([pad(c.av_path, n_pts).s for c in crossings]),
-        ),
-        hv_path=Paths(
-            np.concatenate([pad(c.hv_path, n_pts_h).xy for c in crossings]),
-            np.concatenate([pad(c.hv_path, n_pts_h).s for c in crossings]),
-        ),
-        av_entry_s=cat("av_entry_s"),
-        av_exit_s=cat("av_exit_s"),
-        hv_entry_s=cat("hv_entry_s"),
-        hv_exit_s=cat("hv_exit_s"),
-        av_length=cat("av_length"),
-        av_width=cat("av_width"),
-        hv_length=cat("hv_length"),
-        hv_width=cat("hv_width"),
-    )
+    """Stack crossings into one batch: :func:`batch.concat`, with the paths padded to the
+    same number of points (:meth:`Paths.concat`); the result is not uniform, as its rows
+    differ in general."""
+    return dataclasses.replace(batch.concat(crossings), uniform=False)
 
 
 def rectangles_overlap(
