@@ -1,9 +1,13 @@
-"""The reactive truck-driver model (MODEL.md section 9; ours, not the paper's).
+"""The reactive truck-driver model (docs/model.md section 8; ours, not the paper's).
 
 A model of the person in the simulator, used to synthesise studies and to replay
 closed loop. It is deliberately NOT the SC algorithm's own game. Batched over episodes;
-every random draw comes from one seeded generator per episode, drawn up front in blocks so
+every random draw comes from a counter-based stream per episode (:class:`EpisodeNoise`), so
 that the same seed gives the same episode whatever the batch it runs in.
+
+One step of the driver (:func:`step`): the throttle noise, perception (:func:`perceive`),
+the gap evaluations (:func:`evaluate`, :func:`gap_decision`), then the acceleration
+(:func:`acceleration`: yielding or speed keeping).
 """
 
 from __future__ import annotations
@@ -13,14 +17,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
+from scpipeline.core import batch
 from scpipeline.core.params import DriverParams
 
 __all__ = [
     "DriverMemory",
     "DriverTraits",
     "EpisodeNoise",
+    "acceleration",
     "default_traits",
+    "evaluate",
+    "gap_decision",
     "initial_memory",
+    "perceive",
     "speed_keeping",
     "step",
 ]
@@ -44,9 +53,8 @@ class DriverTraits:
         return int(self.v_des.shape[0])
 
     def take(self, idx: np.ndarray) -> DriverTraits:
-        return DriverTraits(
-            self.v_des[idx], self.tau_detect[idx], self.rho[idx], self.g_crit[idx], self.g_0[idx]
-        )
+        """The traits of the episodes ``idx``."""
+        return batch.take(self, idx)
 
 
 def default_traits(v_des: np.ndarray, driver: DriverParams | None = None) -> DriverTraits:
@@ -165,7 +173,7 @@ def ou_update(noise: np.ndarray, normal: np.ndarray, dt: float, driver: DriverPa
     return noise * decay + driver.noise_sigma * np.sqrt(1 - decay * decay) * normal
 
 
-def _gap_decision(
+def gap_decision(
     hv_dist: np.ndarray,
     hv_speed: np.ndarray,
     av_dist: np.ndarray,
@@ -175,7 +183,10 @@ def _gap_decision(
     g_0: np.ndarray,
     driver: DriverParams,
 ) -> np.ndarray:
-    """The result of one evaluation, GO or YIELD (int8), per driver."""
+    """The result of one evaluation, GO or YIELD (int8), per driver: the first test that
+    applies decides (docs/model.md section 8, Decision): cannot stop comfortably, sees the
+    AV yield, ``g >= g_crit``: go; ``g <= -g_crit``: yield; between: go if ``g > g_0``.
+    ``g = t_AV - t_HV`` of constant-speed arrival times (s; positive: the truck first)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         t_hv = np.where(
             hv_dist <= 0, 0.0, np.where(hv_speed > STOPPED_SPEED_MPS, hv_dist / hv_speed, np.inf)
@@ -190,6 +201,85 @@ def _gap_decision(
     yld = ~go & (gap <= -g_crit)
     contested_go = ~go & ~yld & (gap > g_0)
     return np.where(go | contested_go, GO, YIELD).astype(np.int8)
+
+
+def perceive(
+    mem: DriverMemory,
+    t: float,
+    visibility: np.ndarray,
+    uniform: np.ndarray,
+    av_present: np.ndarray,
+    traits: DriverTraits,
+    driver: DriverParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A perception step (docs/model.md section 8, Perception): an unaware driver notices
+    the AV with probability ``1 - exp(-F * perception_period_s / tau_detect)`` (``uniform``
+    the draws in [0, 1)); awareness is kept. Returns ``(aware, t_aware, next_eval)``: the
+    first evaluation is due ``rho`` s after noticing."""
+    p = 1.0 - np.exp(-visibility * driver.perception_period_s / traits.tau_detect)
+    newly = av_present & ~mem.aware & (uniform < p)
+    aware = mem.aware | newly
+    t_aware = np.where(newly, t, mem.t_aware)
+    next_eval = np.where(newly, t + traits.rho, mem.next_eval)
+    return aware, t_aware, next_eval
+
+
+def evaluate(
+    mem: DriverMemory,
+    due: np.ndarray,
+    next_eval: np.ndarray,
+    situation: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    traits: DriverTraits,
+    driver: DriverParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The gap evaluations of the drivers ``due`` (docs/model.md section 8, Decision): the
+    first result is acted on at once, a change of mind needs ``confirmations`` results in a
+    row; the next evaluation is ``reevaluate_s`` later. ``situation``: ``(hv_dist, hv_speed,
+    av_dist, av_speed, av_accel_perceived)`` (B,). Returns ``(pending, pending_count,
+    decision, next_eval)``.
+
+    Only the drivers that evaluate at this step (a few per cent: every ``reevaluate_s``
+    each) need the gap-acceptance result: it is computed on that sub-batch only, with the
+    same element-wise arithmetic, and scattered into copies of the memory."""
+    count, pending, decision = mem.pending_count, mem.pending, mem.decision
+    ev = np.flatnonzero(due)
+    if not ev.size:
+        return pending, count, decision, next_eval
+    hv_dist, hv_speed, av_dist, av_speed, av_accel = (x[ev] for x in situation)
+    result = gap_decision(
+        hv_dist, hv_speed, av_dist, av_speed, av_accel, traits.g_crit[ev], traits.g_0[ev], driver
+    )
+    same = result == mem.pending[ev]
+    count = count.copy()
+    count[ev] = np.where(same, mem.pending_count[ev] + 1, 1)
+    pending = pending.copy()
+    pending[ev] = result
+    decided_ev = mem.decided[ev]
+    first = ~decided_ev
+    change = decided_ev & (result != mem.decision[ev]) & (count[ev] >= driver.confirmations)
+    decision = decision.copy()
+    decision[ev[first | change]] = result[first | change]
+    next_eval = next_eval.copy()
+    next_eval[ev] = next_eval[ev] + driver.reevaluate_s
+    return pending, count, decision, next_eval
+
+
+def acceleration(
+    decision: np.ndarray,
+    hv_dist: np.ndarray,
+    hv_speed: np.ndarray,
+    noise: np.ndarray,
+    traits: DriverTraits,
+    driver: DriverParams,
+) -> np.ndarray:
+    """The HV acceleration, m/s^2 (docs/model.md section 8, Yielding): a yielding driver
+    brakes towards a stop ``stop_margin_m`` before the area, at most ``yield_decel_max``;
+    otherwise speed keeping; never below ``-hard_decel``."""
+    keep = speed_keeping(hv_speed, traits.v_des, noise, driver)
+    stop_dist = np.maximum(hv_dist - driver.stop_margin_m, driver.min_stop_distance_m)
+    brake = -np.minimum(driver.yield_decel_max, hv_speed**2 / (2 * stop_dist))
+    accel = np.where(decision == YIELD, brake, keep)
+    return np.maximum(accel, -driver.hard_decel)
 
 
 def step(
@@ -208,66 +298,31 @@ def step(
     driver: DriverParams,
     normal: np.ndarray,
     uniform: np.ndarray | None,
-    perceive: bool,
+    perceive_now: bool,
     av_present: np.ndarray,
 ) -> tuple[DriverMemory, np.ndarray]:
-    """One integration step of the driver: returns the new memory and the HV acceleration.
+    """One integration step ``k`` (at time ``t``, s) of the driver (docs/model.md section 8):
+    returns the new memory and the HV acceleration (B,).
 
-    ``perceive`` is true on perception steps (every ``perception_period_s``); ``visibility``
-    is F of the AV at the present positions (0 in the blind zone); ``uniform``, the
-    awareness draws, is read on perception steps only (it may be None on the others).
+    ``perceive_now`` is true on perception steps (every ``perception_period_s``);
+    ``visibility`` is F of the AV at the present positions (0 in the blind zone);
+    ``uniform``, the awareness draws, is read on perception steps only (it may be None on
+    the others); ``av_accel_perceived`` is the AV acceleration ``perceived_lag_s`` ago.
+    Inside the conflict area, or once the AV has cleared it, the driver goes.
     """
     noise = ou_update(mem.noise, normal, dt, driver)
-    aware = mem.aware
-    t_aware = mem.t_aware
-    next_eval = mem.next_eval
-    if perceive:
+    aware, t_aware, next_eval = mem.aware, mem.t_aware, mem.next_eval
+    if perceive_now:
         if uniform is None:
             raise ValueError("driver.step: a perception step needs its uniform draws")
-        p = 1.0 - np.exp(-visibility * driver.perception_period_s / traits.tau_detect)
-        newly = av_present & ~aware & (uniform < p)
-        aware = aware | newly
-        t_aware = np.where(newly, t, t_aware)
-        next_eval = np.where(newly, t + traits.rho, next_eval)
-
-    evaluate = aware & (t >= next_eval - 1e-9)
-    # Only the drivers that evaluate at this step (a few per cent: every reevaluate_s
-    # each) need the gap-acceptance result: it is computed on that sub-batch only, with
-    # the same element-wise arithmetic, and scattered into copies of the memory.
-    count, pending, decision = mem.pending_count, mem.pending, mem.decision
-    ev = np.flatnonzero(evaluate)
-    if ev.size:
-        result = _gap_decision(
-            hv_dist[ev],
-            hv_speed[ev],
-            av_dist[ev],
-            av_speed[ev],
-            av_accel_perceived[ev],
-            traits.g_crit[ev],
-            traits.g_0[ev],
-            driver,
+        aware, t_aware, next_eval = perceive(
+            mem, t, visibility, uniform, av_present, traits, driver
         )
-        same = result == mem.pending[ev]
-        count = count.copy()
-        count[ev] = np.where(same, mem.pending_count[ev] + 1, 1)
-        pending = pending.copy()
-        pending[ev] = result
-        decided_ev = mem.decided[ev]
-        first = ~decided_ev
-        change = decided_ev & (result != mem.decision[ev]) & (count[ev] >= driver.confirmations)
-        decision = decision.copy()
-        decision[ev[first | change]] = result[first | change]
-        next_eval = next_eval.copy()
-        next_eval[ev] = next_eval[ev] + driver.reevaluate_s
-    decided = mem.decided | evaluate
+    due = aware & (t >= next_eval - 1e-9)
+    situation = (hv_dist, hv_speed, av_dist, av_speed, av_accel_perceived)
+    pending, count, decision, next_eval = evaluate(mem, due, next_eval, situation, traits, driver)
     # Inside the conflict area, or once the AV has cleared it, the question is settled.
     decision = np.where((hv_dist <= 0) | av_cleared, GO, decision).astype(np.int8)
-
-    keep = speed_keeping(hv_speed, traits.v_des, noise, driver)
-    stop_dist = np.maximum(hv_dist - driver.stop_margin_m, driver.min_stop_distance_m)
-    brake = -np.minimum(driver.yield_decel_max, hv_speed**2 / (2 * stop_dist))
-    accel = np.where(decision == YIELD, brake, keep)
-    accel = np.maximum(accel, -driver.hard_decel)
     new = DriverMemory(
         noise=noise,
         aware=aware,
@@ -276,6 +331,6 @@ def step(
         decision=decision,
         pending=pending,
         pending_count=count,
-        decided=decided,
+        decided=mem.decided | due,
     )
-    return new, accel
+    return new, acceleration(decision, hv_dist, hv_speed, noise, traits, driver)
