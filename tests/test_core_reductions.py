@@ -11,7 +11,7 @@ from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
-from scpipeline.core import driver, geometry, metrics, scenario
+from scpipeline.core import batch, driver, geometry, metrics, scenario
 from scpipeline.core import rollout as ro
 from scpipeline.core.params import Params, from_dict
 
@@ -163,8 +163,8 @@ def test_decision_records_need_the_step_records() -> None:
 
 
 def test_episode_noise_depends_on_seed_and_step_only() -> None:
-    big = driver.EpisodeNoise(np.arange(1000))
-    small = driver.EpisodeNoise(np.array([17, 3, 999]))
+    big = driver.EpisodeNoise.of(np.arange(1000))
+    small = driver.EpisodeNoise.of(np.array([17, 3, 999]))
     for k in (0, 1, 250):
         nb, ub = big.at(k)
         ns, us = small.at(k)
@@ -176,7 +176,7 @@ def test_episode_noise_depends_on_seed_and_step_only() -> None:
 
 
 def test_episode_noise_is_standard_normal_and_uniform() -> None:
-    noise = driver.EpisodeNoise(np.arange(2000))
+    noise = driver.EpisodeNoise.of(np.arange(2000))
     normals, uniforms = zip(*(noise.at(k) for k in range(100)), strict=True)
     z, u = np.concatenate(normals), np.concatenate(uniforms)
     assert stats.kstest(z, "norm").pvalue > 1e-3
@@ -255,4 +255,4 @@ def test_timeline_order_sorts_by_first_arrival() -> None:
     order = ro.timeline_order(crossing, start)
     assert order is not None
     np.testing.assert_array_equal(order, [4, 1, 2, 3, 0, 5])
-    assert ro.timeline_order(crossing.take(order), start.take(order)) is None
+    assert ro.timeline_order(crossing.take(order), batch.take(start, order)) is None

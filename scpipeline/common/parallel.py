@@ -9,15 +9,15 @@ for many batches (pass it to :func:`outcomes`).
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import multiprocessing
 from concurrent.futures import Executor, ProcessPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from scpipeline.core import driver, metrics, rollout
+from scpipeline.core import batch, driver, metrics, rollout
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 
@@ -29,22 +29,32 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
 
 
-def _rows(x: Any, sl: slice) -> Any:
-    """Rows ``sl`` of a per-episode array, or of every per-episode array of a dataclass."""
-    if x is None:
-        return None
-    if isinstance(x, np.ndarray):
-        return x[sl]
-    if isinstance(x, Crossing):
-        return x.take(sl)
-    return dataclasses.replace(x, **{f.name: getattr(x, f.name)[sl] for f in dataclasses.fields(x)})
+@dataclass(frozen=True)
+class _Block:
+    """The per-episode inputs of one block of episodes (:func:`batch.take` selects them)."""
+
+    crossing: Crossing
+    start: rollout.Start
+    hv_log: rollout.Trajectory | None
+    av_log: rollout.Trajectory | None
+    traits: driver.DriverTraits | None
+    seeds: np.ndarray | None
 
 
-def _block(args: tuple[Crossing, rollout.Start, dict[str, Any]]) -> metrics.Outcomes:
-    crossing, start, kw = args
+def _block(args: tuple[_Block, dict[str, Any]]) -> metrics.Outcomes:
+    b, kw = args
     params: Params = kw["params"]
-    r = rollout.rollout(crossing, start, record=False, **kw)
-    return metrics.compute(r, crossing, params, start.speed_limit_kmh)
+    r = rollout.rollout(
+        b.crossing,
+        b.start,
+        record=False,
+        hv_log=b.hv_log,
+        av_log=b.av_log,
+        traits=b.traits,
+        seeds=b.seeds,
+        **kw,
+    )
+    return metrics.compute(r, b.crossing, params, b.start.speed_limit_kmh)
 
 
 def _concat(parts: list[metrics.Outcomes]) -> metrics.Outcomes:
@@ -94,13 +104,10 @@ def outcomes(
     }
     blocks = max(1, min(workers, n))
     edges = np.linspace(0, n, blocks + 1).round().astype(int)
-    jobs = []
-    for lo, hi in itertools.pairwise(edges):
-        sl = slice(int(lo), int(hi))
-        part = {**kw, "hv_log": _rows(hv_log, sl), "av_log": _rows(av_log, sl)}
-        part["traits"] = _rows(traits, sl)
-        part["seeds"] = _rows(seeds, sl)
-        jobs.append((_rows(crossing, sl), _rows(start, sl), part))
+    whole = _Block(crossing, start, hv_log, av_log, traits, seeds)
+    jobs = [
+        (batch.take(whole, slice(int(lo), int(hi))), kw) for lo, hi in itertools.pairwise(edges)
+    ]
     if blocks == 1:
         return _block(jobs[0])
     if pool is not None:

@@ -88,32 +88,32 @@ def _mix64(z: np.ndarray) -> np.ndarray:
     return z ^ (z >> np.uint64(31))
 
 
+@dataclass(frozen=True)
 class EpisodeNoise:
     """Per-episode random streams: OU throttle-noise normals and awareness uniforms.
 
     Counter-based: the numbers of episode ``e`` at step ``k`` are SplitMix64 outputs of
-    the episode's key (a hash of its seed) advanced to the counters ``2k+1`` and ``2k+2``,
-    so they depend on the seed and the step only, never on the batch or on earlier draws,
-    and a step costs a few vectorised integer operations for the whole batch.
+    the episode's ``key`` (a hash of its seed, :meth:`of`) advanced to the counters ``2k+1``
+    and ``2k+2``, so they depend on the seed and the step only, never on the batch or on
+    earlier draws, and a step costs a few vectorised integer operations for the whole batch.
 
     Normals: Box-Muller on the two 32-bit halves of the first output (``u1`` in (0, 1],
     ``u2`` in [0, 1); the cosine in single precision, ample for a throttle noise and
     several times faster). Uniforms: the top 53 bits of the second output, in [0, 1).
     """
 
-    def __init__(self, seeds: np.ndarray) -> None:
-        s = np.asarray(seeds).astype(np.int64).view(np.uint64)
-        self._key = _mix64(s * _KEY + _GOLDEN)
+    #: (B,) uint64, one key per episode.
+    key: np.ndarray
 
-    def take(self, idx: np.ndarray) -> EpisodeNoise:
-        """The streams of the episodes ``idx`` (the same numbers, as they are per episode)."""
-        new = object.__new__(EpisodeNoise)
-        new._key = self._key[idx]
-        return new
+    @staticmethod
+    def of(seeds: np.ndarray) -> EpisodeNoise:
+        """The streams of episodes with these integer seeds (B,)."""
+        s = np.asarray(seeds).astype(np.int64).view(np.uint64)
+        return EpisodeNoise(_mix64(s * _KEY + _GOLDEN))
 
     def _bits(self, counter: int) -> np.ndarray:
         step = np.uint64((counter * int(_GOLDEN)) % 2**64)  # Python ints: no overflow
-        return _mix64(self._key + step)
+        return _mix64(self.key + step)
 
     def at(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Standard normals and uniforms (B,) for step ``k``."""

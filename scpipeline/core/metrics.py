@@ -12,7 +12,6 @@ which they happen. "TTA" is always the paper's time-to-arrive, never time-to-acc
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -20,7 +19,7 @@ from functools import cached_property
 import numpy as np
 
 from scpipeline.contract import outcomes, vocabulary
-from scpipeline.core import reductions
+from scpipeline.core import batch, reductions
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 from scpipeline.core.reductions import Facts
@@ -287,17 +286,6 @@ class Outcomes:
 _BLOCK_ELEMENTS = 1 << 16
 
 
-def _rows(r: Rollout, rows: slice) -> Rollout:
-    """The rollout of a block of episodes (views)."""
-    n = r.av_s.shape[0]
-    changes = {
-        f.name: getattr(r, f.name)[rows]
-        for f in dataclasses.fields(r)
-        if isinstance(getattr(r, f.name), np.ndarray) and getattr(r, f.name).shape[:1] == (n,)
-    }
-    return dataclasses.replace(r, **changes)
-
-
 def facts(r: Rollout, crossing: Crossing, params: Params) -> Facts:
     """The per-episode reductions of a rollout: those it accumulated online
     (``rollout(record=False)``), else from its records, in blocks of rows so that the
@@ -311,8 +299,8 @@ def facts(r: Rollout, crossing: Crossing, params: Params) -> Facts:
     parts = []
     for lo in range(0, n, rows_per_block):
         rows = slice(lo, min(lo + rows_per_block, n))
-        parts.append(reductions.from_records(_rows(r, rows), crossing.take(rows), params))
-    return Facts.concat(parts)
+        parts.append(reductions.from_records(batch.take(r, rows), crossing.take(rows), params))
+    return batch.concat(parts)
 
 
 def compute(

@@ -10,8 +10,9 @@ They are computed in two ways, which give the same bits:
 
 - :func:`from_records`, from the (B, T) records of a :class:`~scpipeline.core.rollout.Rollout`
   (a log, or a rollout that recorded its steps);
-- :class:`Online`, step by step inside the rollout loop, so that a rollout that only needs
-  outcomes never holds (B, T) arrays (``rollout(record=False)``).
+- :class:`Online`, step by step inside the rollout loop (from each recorded step,
+  :class:`~scpipeline.core.recording.Row`), so that a rollout that only needs outcomes
+  never holds (B, T) arrays (``rollout(record=False)``).
 
 Both use the same per-element arithmetic, and their sums run in step order (sequentially,
 not pairwise), so that they agree exactly; a test checks it on random batches of every
@@ -20,18 +21,18 @@ decider and HV source.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from scpipeline.contract.vocabulary import DEC_GO, DEC_YIELD, STOPPED_SPEED_MPS
-from scpipeline.core import geometry, visibility
+from scpipeline.core import batch, geometry, visibility
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 
 if TYPE_CHECKING:
+    from scpipeline.core.recording import Row
     from scpipeline.core.rollout import Rollout
 
 __all__ = ["Facts", "Online", "from_records"]
@@ -39,15 +40,13 @@ __all__ = ["Facts", "Online", "from_records"]
 #: Slack of the collision pre-test: footprints can only touch while each front bumper is
 #: within its conflict range widened by this, m (covers the sampling of the area).
 COLLISION_SLACK_M = 1.0
-#: Below this speed a vehicle has no constant-speed arrival time (min time advantage), m/s:
-#: the AEB's, whose arrival times the rollout passes on (``Online.update``).
 #: Elements per chunk of the scattered geometry in :func:`from_records`.
 _CHUNK = 16384
 
 
 @dataclass(frozen=True)
 class Facts:
-    """Per-episode reductions (B,) of one rollout batch.
+    """Per-episode reductions (B,) of one rollout batch (docs/model.md section 9).
 
     Empty reductions keep their identity element: ``inf`` for minima, ``-inf`` for maxima
     (0 for the jerk, which is non-negative), ``nan`` for event times that never happen.
@@ -89,18 +88,6 @@ class Facts:
     #: Largest |jerk| over consecutive interaction steps (0 if none), m/s^3.
     jerk_max: np.ndarray
     jerk_any: np.ndarray
-
-    def take(self, idx: np.ndarray) -> Facts:
-        """The facts of the episodes ``idx``."""
-        return Facts(**{f.name: getattr(self, f.name)[idx] for f in fields(Facts)})
-
-    @staticmethod
-    def concat(parts: list[Facts]) -> Facts:
-        if len(parts) == 1:
-            return parts[0]
-        return Facts(
-            **{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Facts)}
-        )
 
 
 def _crossing_time(
@@ -178,7 +165,7 @@ def observe_rows(
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(F, in_blind_zone)`` at scattered points: arc lengths (N,) on episodes ``rows``.
 
-    Element by element the arithmetic of ``rollout.visibility_now`` (the same bits)."""
+    Element by element the arithmetic of :func:`visibility.on_paths` (the same bits)."""
     fast = visibility.observe_paper(c, av_s, hv_s, p.cab, p.visibility)
     if fast is not None:
         return fast[0], fast[2]
@@ -209,44 +196,58 @@ def _reduce_rows(
     return out
 
 
-def from_records(r: Rollout, c: Crossing, p: Params) -> Facts:
-    """:class:`Facts` from the (B, T) records of a rollout (its episodes ``c``)."""
-    n, n_steps, dt = int(r.av_s.shape[0]), r.n_steps, r.dt
-    rows = np.arange(n)
+@dataclass(frozen=True)
+class _Steps:
+    """The steps of (B, T) records that the reductions run over.
+
+    ``until_end``: valid steps up to the end (B, T); ``inter``: the interaction steps among
+    them (switch-on to end, inclusive). ``flat_idx``/``flat_rows``: the interaction steps
+    as flat indices into (B, T), in row-major order (each episode's steps form one run),
+    and their rows."""
+
+    until_end: np.ndarray
+    inter: np.ndarray
+    flat_idx: np.ndarray
+    flat_rows: np.ndarray
+
+    def gather(self, a: np.ndarray) -> np.ndarray:
+        """The values of a (B, T) record at the interaction steps, flat."""
+        return a.reshape(-1)[self.flat_idx]
+
+
+def _steps(r: Rollout) -> _Steps:
+    n_steps = r.n_steps
     steps = np.arange(n_steps)[None, :]
     k_end = np.where(r.ended, r.k_end, r.k_done)
     until_end = r.valid & (steps <= k_end[:, None])
     inter = until_end & (steps >= np.maximum(r.k_switch, 0)[:, None]) & (r.k_switch >= 0)[:, None]
-    # The per-step metrics run on the interaction steps only, flat and in row-major order:
-    # each episode's steps form one run.
     flat_idx = np.flatnonzero(inter)
-    flat_rows = flat_idx // max(n_steps, 1)
+    return _Steps(until_end, inter, flat_idx, flat_idx // max(n_steps, 1))
 
-    def gather(a: np.ndarray) -> np.ndarray:
-        return a.reshape(-1)[flat_idx]
 
-    def per_episode(ufunc: np.ufunc, x: np.ndarray, empty: float) -> np.ndarray:
-        return _reduce_rows(ufunc, x, flat_rows, n, empty)
-
-    ks, ke = np.maximum(r.k_switch, 0), np.maximum(r.k_end, 0)
-    av_s, hv_s, av_v, hv_v = gather(r.av_s), gather(r.hv_s), gather(r.av_v), gather(r.hv_v)
-
-    # Visibility on the interaction steps, in chunks (small temporaries).
+def _visibility_of_steps(
+    r: Rollout, c: Crossing, p: Params, st: _Steps
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(F, in_blind_zone)`` at the interaction steps (flat, in chunks: small
+    temporaries) and the sum of F per episode in step order (0 added at the other steps
+    changes no bit)."""
+    av_s, hv_s = st.gather(r.av_s), st.gather(r.hv_s)
     f = np.empty(av_s.shape)
     hidden = np.empty(av_s.shape, dtype=bool)
     for lo in range(0, av_s.size, _CHUNK):
         sl = slice(lo, lo + _CHUNK)
-        f[sl], hidden[sl] = observe_rows(c, av_s[sl], hv_s[sl], flat_rows[sl], p)
-    # The sum of F in step order (0 added at the other steps changes no bit).
+        f[sl], hidden[sl] = observe_rows(c, av_s[sl], hv_s[sl], st.flat_rows[sl], p)
+    n, n_steps = r.av_s.shape[0], r.n_steps
     f_steps = np.zeros((n, n_steps))
-    f_steps.reshape(-1)[flat_idx] = f
+    f_steps.reshape(-1)[st.flat_idx] = f
     f_sum = np.cumsum(f_steps, axis=1)[:, -1] if n_steps else np.zeros(n)
+    return f, hidden, f_sum
 
-    ta, use = _time_advantage(
-        c.av_entry_s[flat_rows] - av_s, av_v, c.hv_entry_s[flat_rows] - hv_s, hv_v
-    )
 
-    # Collision: the separating-axis test on the steps where the footprints can touch.
+def _collisions(r: Rollout, c: Crossing) -> np.ndarray:
+    """Footprints overlapped at a valid step: the separating-axis test on the steps where
+    the footprints can touch (:func:`_near_bounds`)."""
+    n, n_steps = r.av_s.shape[0], r.n_steps
     av_lo, av_hi, hv_lo, hv_hi = _near_bounds(c)
     near = (
         r.valid
@@ -262,20 +263,47 @@ def from_records(r: Rollout, c: Crossing, p: Params) -> Facts:
         i, b = idx[lo : lo + _CHUNK], near_rows[lo : lo + _CHUNK]
         over = _overlap(c, r.av_s.reshape(-1)[i], r.hv_s.reshape(-1)[i], b)
         collision[b[over]] = True
+    return collision
 
-    # Go/yield values in the interaction, in step order per episode; a switch is a pair of
-    # consecutive such values of one episode that differ.
-    d = gather(r.decision)
+
+def _switches(d: np.ndarray, flat_rows: np.ndarray, n: int) -> np.ndarray:
+    """Changes between go and yield per episode: the go/yield values ``d`` of the
+    interaction steps in step order per episode; a switch is a pair of consecutive such
+    values of one episode that differ."""
     dec_use = (d == DEC_GO) | (d == DEC_YIELD)
     vals, vrows = d[dec_use], flat_rows[dec_use]
     switch = (vrows[1:] == vrows[:-1]) & (vals[1:] != vals[:-1])
+    return np.bincount(vrows[1:][switch], minlength=n).astype(np.int64)
 
-    # Pairs of consecutive interaction steps of one episode.
-    a = gather(r.av_a)
-    pair = (flat_rows[1:] == flat_rows[:-1]) & (flat_idx[1:] == flat_idx[:-1] + 1)
+
+def _jerk(a: np.ndarray, st: _Steps, dt: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Largest |jerk| over pairs of consecutive interaction steps of one episode (0 if
+    none) and whether there is such a pair, from the AV accelerations ``a`` at them."""
+    pair = (st.flat_rows[1:] == st.flat_rows[:-1]) & (st.flat_idx[1:] == st.flat_idx[:-1] + 1)
     jerk = np.abs(a[1:][pair] - a[:-1][pair]) / dt
-    pair_rows = flat_rows[1:][pair]
+    pair_rows = st.flat_rows[1:][pair]
+    jerk_max = np.maximum(_reduce_rows(np.maximum, jerk, pair_rows, n, 0.0), 0.0)
+    return jerk_max, np.bincount(pair_rows, minlength=n) > 0
 
+
+def from_records(r: Rollout, c: Crossing, p: Params) -> Facts:
+    """:class:`Facts` from the (B, T) records of a rollout (its episodes ``c``)."""
+    n, dt = int(r.av_s.shape[0]), r.dt
+    rows = np.arange(n)
+    st = _steps(r)
+
+    def per_episode(ufunc: np.ufunc, x: np.ndarray, empty: float) -> np.ndarray:
+        return _reduce_rows(ufunc, x, st.flat_rows, n, empty)
+
+    ks, ke = np.maximum(r.k_switch, 0), np.maximum(r.k_end, 0)
+    f, hidden, f_sum = _visibility_of_steps(r, c, p, st)
+    av_s, hv_s = st.gather(r.av_s), st.gather(r.hv_s)
+    fr = st.flat_rows
+    ta, use = _time_advantage(
+        c.av_entry_s[fr] - av_s, st.gather(r.av_v), c.hv_entry_s[fr] - hv_s, st.gather(r.hv_v)
+    )
+    a = st.gather(r.av_a)
+    jerk_max, jerk_any = _jerk(a, st, dt, n)
     return Facts(
         init_hv_v=r.hv_v[rows, ks],
         init_av_s=r.av_s[rows, ks],
@@ -289,155 +317,154 @@ def from_records(r: Rollout, c: Crossing, p: Params) -> Facts:
         t_clear_av=_first_reach_time(r.av_s, c.av_exit_s + c.av_length, r.valid, dt),
         t_clear_hv=_first_reach_time(r.hv_s, c.hv_exit_s + c.hv_length, r.valid, dt),
         aeb_any=(r.aeb & r.valid).any(axis=1),
-        hv_v_max_until_end=np.where(until_end, r.hv_v, -np.inf).max(axis=1, initial=-np.inf),
+        hv_v_max_until_end=np.where(st.until_end, r.hv_v, -np.inf).max(axis=1, initial=-np.inf),
         min_ta=per_episode(np.minimum, np.where(use, ta, np.inf), np.inf),
-        min_ta_any=np.bincount(flat_rows[use], minlength=n) > 0,
-        collision=collision,
-        inter_steps=inter.sum(axis=1),
-        hidden_steps=np.bincount(flat_rows[hidden], minlength=n),
+        min_ta_any=np.bincount(fr[use], minlength=n) > 0,
+        collision=_collisions(r, c),
+        inter_steps=st.inter.sum(axis=1),
+        hidden_steps=np.bincount(fr[hidden], minlength=n),
         f_min=per_episode(np.minimum, f, np.inf),
         f_sum=f_sum,
-        switches=np.bincount(vrows[1:][switch], minlength=n).astype(np.int64),
+        switches=_switches(st.gather(r.decision), fr, n),
         av_neg_a_max=per_episode(np.maximum, -a, -np.inf),
-        hv_neg_a_max=per_episode(np.maximum, -gather(r.hv_a), -np.inf),
-        jerk_max=np.maximum(_reduce_rows(np.maximum, jerk, pair_rows, n, 0.0), 0.0),
-        jerk_any=np.bincount(pair_rows, minlength=n) > 0,
+        hv_neg_a_max=per_episode(np.maximum, -st.gather(r.hv_a), -np.inf),
+        jerk_max=jerk_max,
+        jerk_any=jerk_any,
     )
 
 
+@dataclass
 class Online:
     """:class:`Facts` accumulated step by step in the rollout loop (no (B, T) arrays).
 
-    :meth:`update` takes the state of step ``j`` (in step order, every recorded step once)
-    and the episode flags of that step; :meth:`result` returns the facts. The arithmetic
-    per element is that of :func:`from_records`.
+    :meth:`update` takes every recorded step once, in step order; :meth:`result` returns the
+    facts. The arithmetic per element is that of :func:`from_records`. The accumulators are
+    updated in place; each field holds one value per episode (B,), or a group of such
+    (tuples), so that :func:`batch.take` selects episodes (a rollout dropping finished ones
+    takes its online reductions with the rest of its state).
     """
 
-    def __init__(self, c: Crossing, dt: float) -> None:
+    dt: float = field(metadata=batch.SHARED)
+    #: Arc lengths of the events (AV entry, HV entry, AV clear, HV clear), m.
+    thresholds: tuple[np.ndarray, ...]
+    #: Arc-length ranges in which the footprints can touch (:func:`_near_bounds`), m.
+    near: tuple[np.ndarray, ...]
+    #: The events' times, s (nan until found), and whether found.
+    t_event: tuple[np.ndarray, ...]
+    found: tuple[np.ndarray, ...]
+    aeb_any: np.ndarray
+    hv_vmax: np.ndarray
+    min_ta: np.ndarray
+    min_ta_any: np.ndarray
+    collision: np.ndarray
+    inter_steps: np.ndarray
+    hidden_steps: np.ndarray
+    f_min: np.ndarray
+    f_sum: np.ndarray
+    switches: np.ndarray
+    #: The last go/yield value of the interaction (-1: none yet).
+    last_dec: np.ndarray
+    av_neg: np.ndarray
+    hv_neg: np.ndarray
+    jerk_max: np.ndarray
+    jerk_any: np.ndarray
+    #: HV speed, AV arc length and speed at switch-on; AV/HV arc length and speed at the
+    #: end (both at step 0 until then; set at the first update).
+    init: tuple[np.ndarray, ...] | None = None
+    end: tuple[np.ndarray, ...] | None = None
+    #: The previous step's AV and HV arc lengths, AV acceleration and interaction flags.
+    prev: tuple[np.ndarray, ...] | None = None
+    #: The number of steps accumulated.
+    j: int = field(default=0, metadata=batch.SHARED)
+
+    @staticmethod
+    def start(c: Crossing, dt: float) -> Online:
+        """No step accumulated yet, for the episodes of ``c``."""
         n = c.n
-        self.c, self.dt, self.n = c, dt, n
-        self.thresholds = (
-            c.av_entry_s,
-            c.hv_entry_s,
-            c.av_exit_s + c.av_length,
-            c.hv_exit_s + c.hv_length,
+
+        def full(value: float, dtype: type = float) -> np.ndarray:
+            return np.full(n, value, dtype=dtype)
+
+        return Online(
+            dt=dt,
+            thresholds=(
+                c.av_entry_s,
+                c.hv_entry_s,
+                c.av_exit_s + c.av_length,
+                c.hv_exit_s + c.hv_length,
+            ),
+            near=_near_bounds(c),
+            t_event=tuple(full(np.nan) for _ in range(4)),
+            found=tuple(full(False, bool) for _ in range(4)),
+            aeb_any=full(False, bool),
+            hv_vmax=full(-np.inf),
+            min_ta=full(np.inf),
+            min_ta_any=full(False, bool),
+            collision=full(False, bool),
+            inter_steps=full(0, np.int64),
+            hidden_steps=full(0, np.int64),
+            f_min=full(np.inf),
+            f_sum=full(0.0),
+            switches=full(0, np.int64),
+            last_dec=full(-1, np.int8),
+            av_neg=full(-np.inf),
+            hv_neg=full(-np.inf),
+            jerk_max=full(0.0),
+            jerk_any=full(False, bool),
         )
-        self.near = _near_bounds(c)
-        self.t_event = [np.full(n, np.nan) for _ in range(4)]
-        self.found = [np.zeros(n, dtype=bool) for _ in range(4)]
-        self.aeb_any = np.zeros(n, dtype=bool)
-        self.hv_vmax = np.full(n, -np.inf)
-        self.min_ta = np.full(n, np.inf)
-        self.min_ta_any = np.zeros(n, dtype=bool)
-        self.collision = np.zeros(n, dtype=bool)
-        self.inter_steps = np.zeros(n, dtype=np.int64)
-        self.hidden_steps = np.zeros(n, dtype=np.int64)
-        self.f_min = np.full(n, np.inf)
-        self.f_sum = np.zeros(n)
-        self.switches = np.zeros(n, dtype=np.int64)
-        self.last_dec = np.full(n, -1, dtype=np.int8)
-        self.av_neg = np.full(n, -np.inf)
-        self.hv_neg = np.full(n, -np.inf)
-        self.jerk_max = np.zeros(n)
-        self.jerk_any = np.zeros(n, dtype=bool)
-        self.j = 0
-        self.prev: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    #: The per-episode accumulators (B,), single or in lists/tuples, that :meth:`take`
-    #: slices (every attribute but the crossing, ``dt``, ``n`` and the step count ``j``).
-    _PER_EPISODE = (
-        "thresholds",
-        "near",
-        "t_event",
-        "found",
-        "aeb_any",
-        "hv_vmax",
-        "min_ta",
-        "min_ta_any",
-        "collision",
-        "inter_steps",
-        "hidden_steps",
-        "f_min",
-        "f_sum",
-        "switches",
-        "last_dec",
-        "av_neg",
-        "hv_neg",
-        "jerk_max",
-        "jerk_any",
-        "init",
-        "end",
-        "prev",
-    )
+    def update(self, row: Row, c: Crossing, p: Params) -> None:
+        """Accumulate step ``j`` (the number of earlier updates), recorded as ``row``, of
+        the episodes of ``c``.
 
-    def take(self, idx: np.ndarray) -> Online:
-        """The accumulators of the episodes ``idx`` (a rollout dropping finished ones)."""
-        new = object.__new__(Online)
-        new.c, new.dt, new.n, new.j = self.c.take(idx), self.dt, int(idx.size), self.j
-        for name in self._PER_EPISODE:
-            if not hasattr(self, name):  # init/end: set at the first update
-                continue
-            x = getattr(self, name)
-            if x is None:
-                setattr(new, name, None)
-            elif isinstance(x, np.ndarray):
-                setattr(new, name, x[idx])
-            else:
-                setattr(new, name, type(x)(a[idx] for a in x))
-        unknown = set(vars(self)) - set(vars(new))
-        if unknown:  # a new accumulator must be listed above
-            raise AssertionError(f"Online.take: attributes not taken: {sorted(unknown)}")
-        return new
+        The interaction steps are those from the decider's switch-on to the end
+        (``row.k_switch``, ``row.k_end``: -1 if not yet). F is taken from
+        ``row.visibility`` when the rollout computed it at this step, else computed for
+        the episodes that need it; the time advantage from ``row.arrival_gap`` when given
+        (:func:`dynamics.aeb_trigger_gap`: where both distances are positive, the time
+        advantage's own arithmetic)."""
+        j = self.j
+        self._snapshots(row, j)
+        until = row.valid & ((row.k_end < 0) | (row.k_end == j))
+        inter = until & (row.k_switch >= 0)
+        self._event_times(row, j)
+        self.aeb_any |= row.aeb & row.valid
+        self.hv_vmax = np.maximum(self.hv_vmax, np.where(until, row.hv_v, -np.inf))
+        self._collisions(row, c)
+        if inter.any():
+            self._interaction(row, inter, c, p)
+        self.prev = (row.av_s, row.hv_s, row.av_a, inter)
+        self.j = j + 1
 
-    def update(
-        self,
-        state: dict[str, np.ndarray],
-        av_dist: np.ndarray,
-        hv_dist: np.ndarray,
-        valid: np.ndarray,
-        switched_at: np.ndarray,
-        ended_at: np.ndarray,
-        visibility_fn: Callable[[np.ndarray | None], tuple[np.ndarray, np.ndarray]],
-        arrival_gap: np.ndarray | None = None,
-    ) -> None:
-        """Step ``j`` (the number of earlier updates).
-
-        ``state``: the recorded arrays of step ``j`` (``av_s av_v av_a hv_s hv_v hv_a dec
-        aeb``); ``av_dist``/``hv_dist``: distances to the entry at step ``j``; ``valid``: step
-        ``j`` belongs to the episode; ``switched_at``/``ended_at``: the step at which the
-        decider switched on / the interaction ended, -1 if not (yet); ``visibility_fn``:
-        ``(F, in_blind_zone)`` of step ``j`` for the episodes ``rows`` (None: all of them),
-        called only if needed; ``arrival_gap``: ``|t_AV - t_HV|`` of the AEB's constant-speed
-        arrival times at step ``j`` if the caller has it (:func:`dynamics.aeb_trigger_gap`:
-        where both distances are positive, the time advantage's own arithmetic).
-        """
-        j, dt = self.j, self.dt
-        av_s, av_v, av_a = state["av_s"], state["av_v"], state["av_a"]
-        hv_s, hv_v = state["hv_s"], state["hv_v"]
+    def _snapshots(self, row: Row, j: int) -> None:
+        """The state at switch-on and at the end (that of step 0 until then)."""
         if j == 0:
-            self.init = [hv_v.copy(), av_s.copy(), av_v.copy()]
-            self.end = [av_s.copy(), av_v.copy(), hv_s.copy(), hv_v.copy()]
-        else:
-            on = switched_at == j
-            if on.any():
-                o = np.flatnonzero(on)
-                for store, x in zip(self.init, (hv_v, av_s, av_v), strict=True):
-                    store[o] = x[o]
-        at_end = ended_at == j
-        if j > 0 and at_end.any():
+            self.init = (row.hv_v.copy(), row.av_s.copy(), row.av_v.copy())
+            self.end = (row.av_s.copy(), row.av_v.copy(), row.hv_s.copy(), row.hv_v.copy())
+            return
+        assert self.init is not None and self.end is not None
+        on = row.k_switch == j
+        if on.any():
+            o = np.flatnonzero(on)
+            for store, x in zip(self.init, (row.hv_v, row.av_s, row.av_v), strict=True):
+                store[o] = x[o]
+        at_end = row.k_end == j
+        if at_end.any():
             e = np.flatnonzero(at_end)
-            for store, x in zip(self.end, (av_s, av_v, hv_s, hv_v), strict=True):
+            for store, x in zip(self.end, (row.av_s, row.av_v, row.hv_s, row.hv_v), strict=True):
                 store[e] = x[e]
-        until = valid & ((ended_at < 0) | at_end)
-        inter = until & (switched_at >= 0)
 
-        # Entering and clearing times (first valid step at or beyond the threshold).
+    def _event_times(self, row: Row, j: int) -> None:
+        """Entering and clearing times: the first valid step at or beyond each threshold,
+        interpolated within the step."""
         prev = self.prev
-        for i, (s, thr) in enumerate(zip((av_s, hv_s, av_s, hv_s), self.thresholds, strict=True)):
-            new = (s >= thr) & valid & ~self.found[i]
+        positions = (row.av_s, row.hv_s, row.av_s, row.hv_s)
+        for i, (s, thr) in enumerate(zip(positions, self.thresholds, strict=True)):
+            found = self.found[i]
+            new = (s >= thr) & row.valid & ~found
             if not new.any():
                 continue
-            self.found[i] |= new
+            found |= new
             m = np.flatnonzero(new)
             if prev is None:
                 self.t_event[i][m] = 0.0
@@ -445,65 +472,74 @@ class Online:
                 s_prev = prev[0] if i % 2 == 0 else prev[1]
                 k = np.full(m.size, j)
                 self.t_event[i][m] = _crossing_time(
-                    np.ones(m.size, dtype=bool), k, thr[m] - s_prev[m], thr[m] - s[m], dt
+                    np.ones(m.size, dtype=bool), k, thr[m] - s_prev[m], thr[m] - s[m], self.dt
                 )
 
-        self.aeb_any |= state["aeb"] & valid
-        self.hv_vmax = np.maximum(self.hv_vmax, np.where(until, hv_v, -np.inf))
-
-        # Collision pre-test, then the separating-axis test on the few near episodes.
+    def _collisions(self, row: Row, c: Crossing) -> None:
+        """The collision pre-test, then the separating-axis test on the few near episodes
+        not yet known to have collided."""
+        av_s, hv_s = row.av_s, row.hv_s
         av_lo, av_hi, hv_lo, hv_hi = self.near
-        near = valid & (av_s >= av_lo) & (av_s <= av_hi) & (hv_s >= hv_lo) & (hv_s <= hv_hi)
-        near &= ~self.collision  # already known
+        near = row.valid & (av_s >= av_lo) & (av_s <= av_hi) & (hv_s >= hv_lo) & (hv_s <= hv_hi)
+        near &= ~self.collision
         if near.any():
             b = np.flatnonzero(near)
-            over = _overlap(self.c, av_s[b], hv_s[b], b)
+            over = _overlap(c, av_s[b], hv_s[b], b)
             self.collision[b[over]] = True
 
-        if inter.any():
-            if arrival_gap is None:
-                ta, use = _time_advantage(av_dist, av_v, hv_dist, hv_v)
-            else:
-                ta, use = arrival_gap, (av_dist > 0) & (hv_dist > 0) & np.isfinite(arrival_gap)
-            use &= inter
-            self.min_ta = np.minimum(self.min_ta, np.where(use, ta, np.inf))
-            self.min_ta_any |= use
+    def _interaction(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
+        """The reductions over the interaction steps ``inter``: time advantage, visibility,
+        decision switches, decelerations and jerk."""
+        if row.arrival_gap is None:
+            ta, use = _time_advantage(row.av_dist, row.av_v, row.hv_dist, row.hv_v)
+        else:
+            gap = row.arrival_gap
+            ta, use = gap, (row.av_dist > 0) & (row.hv_dist > 0) & np.isfinite(gap)
+        use &= inter
+        self.min_ta = np.minimum(self.min_ta, np.where(use, ta, np.inf))
+        self.min_ta_any |= use
 
-            self.inter_steps += inter
-            if inter.all():
-                f, hidden = visibility_fn(None)
-                self.hidden_steps += hidden
-                self.f_min = np.minimum(self.f_min, f)
-                self.f_sum = self.f_sum + f
-            elif np.count_nonzero(inter) >= SUBSET_SHARE * inter.size:
-                f, hidden = visibility_fn(None)
-                self.hidden_steps += inter & hidden
-                self.f_min = np.minimum(self.f_min, np.where(inter, f, np.inf))
-                self.f_sum = self.f_sum + np.where(inter, f, 0.0)
-            else:  # the interaction episodes only
-                b = np.flatnonzero(inter)
-                f, hidden = visibility_fn(b)
-                self.hidden_steps[b] += hidden
-                self.f_min[b] = np.minimum(self.f_min[b], f)
-                self.f_sum[b] = self.f_sum[b] + f
+        self.inter_steps += inter
+        self._visibility(row, inter, c, p)
 
-            d = state["dec"]
-            use = inter & ((d == DEC_GO) | (d == DEC_YIELD))
-            self.switches += use & (self.last_dec >= 0) & (d != self.last_dec)
-            self.last_dec = np.where(use, d, self.last_dec)
+        d = row.decision
+        use = inter & ((d == DEC_GO) | (d == DEC_YIELD))
+        self.switches += use & (self.last_dec >= 0) & (d != self.last_dec)
+        self.last_dec = np.where(use, d, self.last_dec)
 
-            self.av_neg = np.maximum(self.av_neg, np.where(inter, -av_a, -np.inf))
-            self.hv_neg = np.maximum(self.hv_neg, np.where(inter, -state["hv_a"], -np.inf))
-            if prev is not None:
-                pair = inter & prev[3]
-                if pair.any():
-                    jerk = np.abs(av_a - prev[2]) / dt
-                    self.jerk_max = np.maximum(self.jerk_max, np.where(pair, jerk, 0.0))
-                    self.jerk_any |= pair
-        self.prev = (av_s, hv_s, av_a, inter)
-        self.j = j + 1
+        self.av_neg = np.maximum(self.av_neg, np.where(inter, -row.av_a, -np.inf))
+        self.hv_neg = np.maximum(self.hv_neg, np.where(inter, -row.hv_a, -np.inf))
+        prev = self.prev
+        if prev is not None:
+            pair = inter & prev[3]
+            if pair.any():
+                jerk = np.abs(row.av_a - prev[2]) / self.dt
+                self.jerk_max = np.maximum(self.jerk_max, np.where(pair, jerk, 0.0))
+                self.jerk_any |= pair
+
+    def _visibility(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
+        """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``: on
+        the whole batch, or (below :data:`SUBSET_SHARE` of it) on those episodes only."""
+        if inter.all():
+            f, hidden = _visibility_at(row, c, p, None)
+            self.hidden_steps += hidden
+            self.f_min = np.minimum(self.f_min, f)
+            self.f_sum = self.f_sum + f
+        elif np.count_nonzero(inter) >= SUBSET_SHARE * inter.size:
+            f, hidden = _visibility_at(row, c, p, None)
+            self.hidden_steps += inter & hidden
+            self.f_min = np.minimum(self.f_min, np.where(inter, f, np.inf))
+            self.f_sum = self.f_sum + np.where(inter, f, 0.0)
+        else:
+            b = np.flatnonzero(inter)
+            f, hidden = _visibility_at(row, c, p, b)
+            self.hidden_steps[b] += hidden
+            self.f_min[b] = np.minimum(self.f_min[b], f)
+            self.f_sum[b] = self.f_sum[b] + f
 
     def result(self) -> Facts:
+        """The facts of the steps accumulated so far (at least one)."""
+        assert self.init is not None and self.end is not None
         t = self.t_event
         return Facts(
             init_hv_v=self.init[0],
@@ -532,3 +568,17 @@ class Online:
             jerk_max=self.jerk_max,
             jerk_any=self.jerk_any,
         )
+
+
+def _visibility_at(
+    row: Row, c: Crossing, p: Params, rows: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(F, in_blind_zone)`` of a recorded step for the episodes ``rows`` (None: all):
+    from ``row.visibility`` if the rollout computed it for the whole batch."""
+    if row.visibility is not None:
+        f, _, hidden = row.visibility
+        return (f, hidden) if rows is None else (f[rows], hidden[rows])
+    if rows is None:
+        f, _, hidden = visibility.on_paths(c, row.av_s, row.hv_s, p.cab, p.visibility)
+        return f, hidden
+    return observe_rows(c, row.av_s[rows], row.hv_s[rows], rows, p)

@@ -1,7 +1,7 @@
 """The truck driver's blind zone and the AV's visibility probability F(theta).
 
-Eq. 1 (blind-zone extents), the blind-zone region (MODEL.md section 2, Decision) and
-Eqs. 2-4 (F(theta), MODEL.md section 3). Bearings are in degrees, 0 straight ahead,
+Eq. 1 (blind-zone extents), the blind-zone region (docs/model.md section 2) and
+Eqs. 2-4 (F(theta), docs/model.md section 3). Bearings are in degrees, 0 straight ahead,
 positive to the driver's right, in (-180, 180].
 
 Truck frame: ``u`` forward from the front bumper plane, ``v`` to the left of the centreline.
@@ -22,6 +22,7 @@ __all__ = [
     "observe",
     "observe_paper",
     "observe_truck_frame",
+    "on_paths",
     "paper_truck_frame",
     "probability",
     "truck_frame",
@@ -173,7 +174,7 @@ def av_reference_point(
     hv_sin: np.ndarray,
     cab: CabParams,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The AV point that decides visibility, in the truck frame (MODEL.md section 2).
+    """The AV point that decides visibility, in the truck frame (docs/model.md section 2).
 
     ``front_center``: centre of the front bumper; ``center``: the footprint centre;
     ``nearest_corner``: the footprint corner nearest to the driver's eye.
@@ -240,3 +241,22 @@ def observe_truck_frame(
     f = probability(theta, vis)
     np.copyto(f, 0.0, where=hidden)  # F = 0 in the blind zone
     return f, theta, hidden
+
+
+def on_paths(
+    crossing: Crossing,
+    av_s: np.ndarray,
+    hv_s: np.ndarray,
+    cab: CabParams,
+    vis: VisibilityParams,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`observe` for AV/HV arc lengths (B,) or (B, T) on the paths of ``crossing``:
+    ``(F, theta_deg, in_blind_zone)`` (on the paper's layout by :func:`observe_paper`)."""
+    fast = observe_paper(crossing, av_s, hv_s, cab, vis)
+    if fast is not None:
+        return fast
+    ax, ay, ac, as_ = crossing.av_path.frame(av_s, broadcast=False)
+    hx, hy, hc, hs = crossing.hv_path.frame(hv_s, broadcast=False)
+    al = crossing.av_length if av_s.ndim == 1 else crossing.av_length[:, None]
+    aw = crossing.av_width if av_s.ndim == 1 else crossing.av_width[:, None]
+    return observe(ax, ay, ac, as_, al, aw, hx, hy, hc, hs, cab, vis)

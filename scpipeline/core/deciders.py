@@ -1,0 +1,167 @@
+"""The AV deciders the rollout calls on decision steps (docs/model.md sections 4, 6 and 7.1).
+
+A decider is told what the AV sees of the episodes that decide at this step
+(:class:`Observation`, a sub-batch) and returns their new commands and decision codes, which
+the rollout then holds until the next decision. ``sc`` and ``nosc`` are the game of
+:mod:`scpipeline.core.game` with two presets, ``rss`` the RSS baseline of
+:mod:`scpipeline.core.rss`; the ``log`` algorithm has no decider (the AV follows its log).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from scpipeline.contract import vocabulary
+from scpipeline.contract.vocabulary import DEC_GO, DEC_YIELD
+from scpipeline.core import game, rss
+from scpipeline.core.params import Params
+
+__all__ = ["Decider", "Decision", "GameDecider", "Observation", "RSSDecider", "make"]
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a decider sees at one decision step, for the b episodes deciding (b,).
+
+    Distances to the conflict-area entry (m), speeds and speed limits (m/s), vehicle
+    lengths and the conflict area's extent along each path (m), whether each vehicle has
+    cleared the area; ``f_now``: F at the present positions (None where the decider does
+    not read it, :attr:`Decider.uses_f_now`); ``visibility_fn``: F at other distances.
+    """
+
+    av_dist: np.ndarray
+    av_speed: np.ndarray
+    hv_dist: np.ndarray
+    hv_speed: np.ndarray
+    av_vmax: np.ndarray
+    hv_vmax: np.ndarray
+    f_now: np.ndarray | None
+    av_length: np.ndarray
+    hv_length: np.ndarray
+    av_conflict: np.ndarray
+    hv_conflict: np.ndarray
+    av_cleared: np.ndarray
+    hv_cleared: np.ndarray
+    visibility_fn: game.VisibilityFn
+
+
+class Decision(NamedTuple):
+    """A decider's answer for the b episodes deciding (b,): the acceleration command (m/s^2)
+    and decision code (``DEC_GO``/``DEC_YIELD``); for the decision record, the utilities
+    ``u_av``/``u_hv`` (b, 4) in the order (Y,Y), (Y,N), (N,Y), (N,N) (None: no game, or not
+    asked for) and the RSS rule code (-1 for the game)."""
+
+    cmd: np.ndarray
+    code: np.ndarray
+    u_av: np.ndarray | None
+    u_hv: np.ndarray | None
+    rule: np.ndarray
+
+
+class Decider(Protocol):
+    """An AV decision algorithm: ``init`` its memory, then ``select`` at decision steps."""
+
+    #: Whether :meth:`select` reads ``Observation.f_now`` (else it may be None).
+    uses_f_now: bool
+
+    def init(self, n: int) -> object:
+        """The memory of ``n`` episodes before their first decision (None: stateless)."""
+        ...
+
+    def select(self, memory: object, obs: Observation) -> tuple[object, Decision]:
+        """The new memory and the decision of the deciding episodes."""
+        ...
+
+
+def _flat(u: np.ndarray) -> np.ndarray:
+    """(B, 2, 2) -> (B, 4) in the order (Y,Y), (Y,N), (N,Y), (N,N)."""
+    # The reverse of the row-major cell order (0,0), (0,1), (1,0), (1,1); one copy.
+    return np.ascontiguousarray(u.reshape(u.shape[0], 4)[:, ::-1])
+
+
+class GameDecider:
+    """SC or noSC: the game of :mod:`scpipeline.core.game` with one preset (section 4)."""
+
+    def __init__(self, algorithm: str, params: Params, record: bool = False) -> None:
+        self.game, self.use_visibility = game.preset(params.game, algorithm)
+        #: The utilities are returned for the decision record only.
+        self.record = record
+        #: The game reads F at the present positions only with visibility_at="current"
+        #: (game.utilities; "predicted" evaluates F at predicted positions instead).
+        self.uses_f_now = self.use_visibility and self.game.visibility_at == "current"
+
+    def init(self, n: int) -> object:
+        return None
+
+    def settled_command(self, av_speed: np.ndarray, av_vmax: np.ndarray) -> np.ndarray:
+        """The command once a vehicle has cleared the area (:func:`game.settled_command`):
+        the rollout skips the game for those episodes unless it records the utilities."""
+        return game.settled_command(av_speed, av_vmax, self.game)
+
+    def select(self, memory: object, obs: Observation) -> tuple[object, Decision]:
+        inp = game.GameInputs(
+            av_dist=obs.av_dist,
+            av_speed=obs.av_speed,
+            hv_dist=obs.hv_dist,
+            hv_speed=obs.hv_speed,
+            av_vmax=obs.av_vmax,
+            hv_vmax=obs.hv_vmax,
+            av_conflict=obs.av_conflict,
+            hv_conflict=obs.hv_conflict,
+            av_length=obs.av_length,
+            hv_length=obs.hv_length,
+            av_cleared=obs.av_cleared,
+            hv_cleared=obs.hv_cleared,
+        )
+        res = game.decide(
+            inp, self.game, self.use_visibility, obs.visibility_fn, obs.f_now, full=self.record
+        )
+        code = np.where(res.av_yields, DEC_YIELD, DEC_GO)
+        rule = np.full(obs.av_dist.shape[0], -1)
+        if res.u_av is None or res.u_hv is None:
+            return memory, Decision(res.accel_cmd, code, None, None, rule)
+        return memory, Decision(res.accel_cmd, code, _flat(res.u_av), _flat(res.u_hv), rule)
+
+
+class RSSDecider:
+    """RSS with ad-rss-lib's intersection semantics and proper response (section 6)."""
+
+    def __init__(self, params: Params) -> None:
+        self.params = params.rss
+        self.uses_f_now = False  # RSS has no visibility model
+
+    def init(self, n: int) -> object:
+        return rss.initial_memory(n)
+
+    def select(self, memory: object, obs: Observation) -> tuple[object, Decision]:
+        assert isinstance(memory, rss.RSSMemory)
+        memory, check, must_brake = rss.step(
+            memory,
+            obs.av_dist,
+            obs.av_speed,
+            obs.hv_dist,
+            obs.hv_speed,
+            self.params,
+            av_length=obs.av_length,
+            hv_length=obs.hv_length,
+            av_conflict_length=obs.av_conflict,
+            hv_conflict_length=obs.hv_conflict,
+        )
+        cmd = rss.decide(must_brake, obs.av_speed, obs.av_vmax, self.params)
+        code = np.where(must_brake, DEC_YIELD, DEC_GO)
+        return memory, Decision(cmd, code, None, None, np.asarray(check.rule_code))
+
+
+def make(algorithm: str, params: Params, record: bool = False) -> Decider | None:
+    """The decider of ``algorithm`` (None for ``log``: the AV follows its log); ``record``:
+    it returns the utilities for the decision record."""
+    if algorithm in ("sc", "nosc"):  # the game, with or without its social terms
+        return GameDecider(algorithm, params, record)
+    if algorithm == "rss":
+        return RSSDecider(params)
+    if algorithm == vocabulary.LOG_DECIDER:
+        return None
+    raise ValueError(f"unknown algorithm {algorithm!r} (expected one of {vocabulary.DECIDERS})")

@@ -1,0 +1,514 @@
+"""One integration step of the protocol, on the state of every working episode.
+
+docs/model.md section 7.3 orders a step ``k -> k+1``; :func:`step` is that step, in two
+halves because the rollout records step ``k`` between them:
+
+- :func:`decide` (items 1-4): read the state at ``k``, switch the decider on, AEB, the
+  decision on decision steps, the command applied (:class:`Command`);
+- :func:`advance` (items 5-6): the HV update (log, reactive driver or constant speed), the
+  AV update (docs/model.md section 5), the end check on the state at ``k+1``.
+
+Neither records nor drops anything: :mod:`scpipeline.core.recording` keeps what a step did,
+:mod:`scpipeline.core.rollout` runs the loop. Everything per episode is in :class:`State`
+(arrays (B,)), everything shared by the episodes of one rollout in :class:`Config`.
+Episodes that are done stay in the batch, frozen, until the rollout drops them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+from scpipeline.contract.vocabulary import DEC_AEB, DEC_GO, DEC_NONE
+from scpipeline.core import batch, deciders, dynamics, visibility
+from scpipeline.core import driver as drv
+from scpipeline.core.geometry import Crossing
+from scpipeline.core.params import Params
+from scpipeline.core.reductions import Online
+
+if TYPE_CHECKING:
+    from scpipeline.core.rollout import Trajectory
+
+__all__ = ["Command", "Config", "State", "advance", "decide", "step"]
+
+
+@dataclass(frozen=True)
+class Config:
+    """What every step of one rollout shares: parameters, the AV's decider (None: the AV
+    follows ``av_log``), the HV source (``hv_mode``: ``log``, ``reactive`` or
+    ``constant``), the logs (B, T) indexed from the rollout's step 0, and periods in steps.
+
+    ``record_decisions``: the decider's utilities and F are wanted for the decision
+    record (then every due episode is decided, and F is computed for it). ``settled``: the
+    decider's command once a vehicle has cleared the area, known without deciding (None:
+    always decide).
+    """
+
+    params: Params
+    algorithm: str
+    hv_mode: str
+    decider: deciders.Decider | None
+    record_decisions: bool
+    hv_log: Trajectory | None
+    av_log: Trajectory | None
+    av_reference: Trajectory | None
+    settled: Callable[[np.ndarray, np.ndarray], np.ndarray] | None
+    #: Steps between decisions, between the driver's perceptions; the lag of the driver's
+    #: perceived AV acceleration; the steps after the end of the interaction.
+    every: int
+    perception_every: int
+    lag_steps: int
+    post_steps: int
+
+    @staticmethod
+    def of(
+        params: Params,
+        algorithm: str,
+        hv_mode: str,
+        *,
+        hv_log: Trajectory | None = None,
+        av_log: Trajectory | None = None,
+        av_reference: Trajectory | None = None,
+        record_decisions: bool = False,
+    ) -> Config:
+        decider = deciders.make(algorithm, params, record_decisions)
+        settled = None if record_decisions else getattr(decider, "settled_command", None)
+        sc, dt = params.scenario, params.scenario.dt
+        return Config(
+            params=params,
+            algorithm=algorithm,
+            hv_mode=hv_mode,
+            decider=decider,
+            record_decisions=record_decisions,
+            hv_log=hv_log,
+            av_log=av_log,
+            av_reference=av_reference,
+            settled=settled,
+            every=round(sc.decision_period_s / dt),
+            perception_every=max(1, round(params.driver.perception_period_s / dt)),
+            lag_steps=round(params.driver.perceived_lag_s / dt),
+            post_steps=round(sc.post_end_s / dt),
+        )
+
+
+@dataclass(frozen=True)
+class State:
+    """Every per-episode quantity of a rollout at the start of a step, one entry per
+    working episode (arrays (B,) unless stated), so that :func:`batch.take` selects
+    episodes (a rollout dropping those that are done).
+    """
+
+    #: The vehicles: arc lengths (m), speeds (m/s), accelerations (m/s^2), and distances
+    #: from the front bumper to the conflict-area entry (m, negative once inside).
+    av_s: np.ndarray
+    av_v: np.ndarray
+    av_a: np.ndarray
+    hv_s: np.ndarray
+    hv_v: np.ndarray
+    hv_a: np.ndarray
+    av_dist: np.ndarray
+    hv_dist: np.ndarray
+    #: The protocol (docs/model.md section 7.1): the decider switched on, the interaction
+    #: ended, the episode done, and the steps at which (-1: not yet); a log ran out.
+    switched: np.ndarray
+    k_switch: np.ndarray
+    ended: np.ndarray
+    k_end: np.ndarray
+    done: np.ndarray
+    k_done: np.ndarray
+    exhausted: np.ndarray
+    #: The AV's command: AEB engaged (latched until the end), the decider's command
+    #: (m/s^2) and decision code (``DEC_*``) held between decisions, the decider's memory.
+    aeb_on: np.ndarray
+    cmd: np.ndarray
+    code: np.ndarray
+    memory: object
+    #: The reactive driver (None for the other HV sources): memory, traits, random
+    #: streams, and the AV's accelerations at steps ``k - lag_steps`` to ``k``, oldest
+    #: first (m/s^2; (B,) each, the start's before step 0), for its lagged perception.
+    driver: drv.DriverMemory | None
+    traits: drv.DriverTraits | None
+    noise: drv.EpisodeNoise | None
+    av_hist: tuple[np.ndarray, ...] | None
+    #: Per-episode constants: the crossing, the speed limits in the game (m/s), the arc
+    #: lengths at which each vehicle has cleared the conflict area and its extent (m).
+    crossing: Crossing
+    av_vmax: np.ndarray
+    hv_vmax: np.ndarray
+    av_clear_s: np.ndarray
+    hv_clear_s: np.ndarray
+    av_conflict: np.ndarray
+    hv_conflict: np.ndarray
+    #: Each working episode's row in the logs and in the results (None: the i-th).
+    rows: np.ndarray | None
+    #: What the recording accumulates (:mod:`scpipeline.core.recording`): the online
+    #: reductions (updated in place) and the largest deviation from a reference (m).
+    online: Online | None
+    deviation: np.ndarray | None
+
+    @property
+    def n(self) -> int:
+        return int(self.av_s.shape[0])
+
+    def evolve(self, **changes: object) -> State:
+        """A copy with ``changes``: :func:`dataclasses.replace` without its per-call checks,
+        which cost more than a step's arithmetic on small batches."""
+        assert changes.keys() <= _STATE_FIELDS, set(changes) - _STATE_FIELDS
+        new = object.__new__(State)
+        new.__dict__.update(self.__dict__)
+        new.__dict__.update(changes)
+        return new
+
+
+_STATE_FIELDS = frozenset(f.name for f in fields(State))
+
+
+class Command(NamedTuple):
+    """The AV command of one step ``k`` and what the step saw to make it (B,).
+
+    ``applied``: the command applied (m/s^2); ``shown``: the decision code shown (int8,
+    ``DEC_AEB`` while AEB is engaged); ``arrival_gap``: ``|t_AV - t_HV|`` of AEB's
+    constant-speed arrival times; ``visibility``: ``(F, theta, in_blind_zone)`` at the
+    present positions if the step computed it (the reactive driver's perception steps);
+    ``av_cleared``: the AV has cleared the conflict area. ``dec_now``: decision step of the
+    episode; ``deciding``: the indices of the episodes whose decider ran, ``decision`` its
+    answer and ``f_decided`` the F they saw (None: not computed).
+    """
+
+    applied: np.ndarray
+    shown: np.ndarray
+    arrival_gap: np.ndarray
+    visibility: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    av_cleared: np.ndarray
+    dec_now: np.ndarray
+    deciding: np.ndarray
+    decision: deciders.Decision | None
+    f_decided: np.ndarray | None
+
+
+def step(state: State, k: int, config: Config) -> State:
+    """One integration step ``k -> k+1`` of every working episode (docs/model.md 7.3)."""
+    state, command = decide(state, k, config)
+    return advance(state, command, k, config)
+
+
+def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
+    """Items 1-4 of docs/model.md section 7.3: the state at step ``k`` with the decider
+    switched on, AEB and the decision updated, and the command applied at ``k``."""
+    live = ~state.done
+    params = config.params
+    newly_on = live & ~state.switched & (state.hv_dist <= params.scenario.switch_on_distance_m)
+    switched = state.switched | newly_on
+    k_switch = np.where(newly_on, k, state.k_switch)
+    aeb_on, arrival_gap = _aeb(state, live & switched & ~state.ended, params)
+
+    perceive = config.hv_mode == "reactive" and k % config.perception_every == 0
+    vis = _visibility_now(state, params) if perceive else None
+    av_cleared = state.av_s >= state.av_clear_s  # crossing.av_cleared, threshold computed once
+    hv_cleared = state.hv_s >= state.hv_clear_s
+    dec_now = live & switched & ((k - k_switch) % config.every == 0)
+    deciding = _Deciding(state, dec_now, vis, av_cleared, hv_cleared, config)
+    code = deciding.code
+    if config.algorithm == "log":
+        code = np.where(switched, code, DEC_NONE).astype(np.int8)
+
+    applied = np.where(switched, deciding.cmd, 0.0)
+    if params.av.commit_inside:
+        # Inside the conflict area the AV clears it: stopping in the other's path is
+        # never the safer choice (AEB, below, still overrides).
+        applied = np.where((state.av_dist <= 0) & ~av_cleared, np.maximum(applied, 0.0), applied)
+    applied = np.where(aeb_on, dynamics.aeb_command(state.av_v, params.aeb), applied)
+    shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
+    new = state.evolve(
+        switched=switched,
+        k_switch=k_switch,
+        aeb_on=aeb_on,
+        cmd=deciding.cmd,
+        code=code,
+        memory=deciding.memory,
+    )
+    return new, Command(
+        applied=applied,
+        shown=shown,
+        arrival_gap=arrival_gap,
+        visibility=vis,
+        av_cleared=av_cleared,
+        dec_now=dec_now,
+        deciding=deciding.idx,
+        decision=deciding.decision,
+        f_decided=deciding.f,
+    )
+
+
+def _aeb(state: State, active: np.ndarray, params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """The AEB latch (docs/model.md section 7.2): engaged where triggered while ``active``
+    (switched on, not ended), released once the interaction has ended; and the gap of the
+    arrival times it compares."""
+    trigger, arrival_gap = dynamics.aeb_trigger_gap(
+        state.av_dist, state.av_v, state.hv_dist, state.hv_v, params.aeb
+    )
+    aeb_on = state.aeb_on | (active & trigger)
+    aeb_on &= ~state.ended  # AEB overrides the decider until the interaction ends
+    return aeb_on, arrival_gap
+
+
+def _visibility_now(state: State, params: Params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return visibility.on_paths(
+        state.crossing, state.av_s, state.hv_s, params.cab, params.visibility
+    )
+
+
+def _put(a: np.ndarray, idx: np.ndarray | int, values: object) -> np.ndarray:
+    """A copy of ``a`` with ``a[idx] = values``."""
+    out = a.copy()
+    out[idx] = values
+    return out
+
+
+class _Deciding:
+    """The decision of one step (item 3 of docs/model.md section 7.3): the decider runs for
+    the episodes due (``dec_now``) and its new commands and codes are held.
+
+    A stateless game with no conflict left has a known command (``Config.settled``): those
+    episodes are not decided. The others decide as a sub-batch (episodes switch on at
+    different steps), whose crossing is taken once and only if the visibility is
+    evaluated. After construction: ``cmd``, ``code``, ``memory`` of every episode;
+    ``idx``, ``decision`` and ``f`` of the episodes decided.
+    """
+
+    def __init__(
+        self,
+        state: State,
+        dec_now: np.ndarray,
+        vis: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        av_cleared: np.ndarray,
+        hv_cleared: np.ndarray,
+        config: Config,
+    ) -> None:
+        self.cmd, self.code, self.memory = state.cmd, state.code, state.memory
+        self.decision: deciders.Decision | None = None
+        self.f: np.ndarray | None = None
+        decider = config.decider
+        idx = np.flatnonzero(dec_now) if decider is not None else np.empty(0, dtype=np.intp)
+        if idx.size and config.settled is not None:
+            clear = av_cleared[idx] | hv_cleared[idx]
+            if clear.any():
+                done_idx = idx[clear]
+                settled = config.settled(state.av_v[done_idx], state.av_vmax[done_idx])
+                self.cmd = _put(self.cmd, done_idx, settled)
+                self.code = _put(self.code, done_idx, DEC_GO)
+                idx = idx[~clear]
+        self.idx = idx
+        if idx.size:
+            assert decider is not None
+            self.whole = idx.size == state.n
+            self._state, self._params = state, config.params
+            self._crossing: Crossing | None = None
+            self._select(decider, vis, av_cleared, hv_cleared, config.record_decisions)
+
+    def pick(self, a: np.ndarray) -> np.ndarray:
+        """The values of the deciding episodes."""
+        return a if self.whole else a[self.idx]
+
+    @property
+    def crossing(self) -> Crossing:
+        """The crossing of the deciding episodes (taken at the first call)."""
+        if self._crossing is None:
+            c = self._state.crossing
+            self._crossing = c if self.whole else c.take(self.idx)
+        return self._crossing
+
+    def visibility(self, av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
+        """F at these distances, (b,) or (K, b) for the b deciding episodes."""
+        sub, p = self.crossing, self._params
+        av_s, hv_s = sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist
+        fast = visibility.observe_paper(sub, av_s, hv_s, p.cab, p.visibility)
+        if fast is not None:  # element-wise: any shape, the batch as the last axis
+            return fast[0]
+        if av_dist.ndim == 2:  # on_paths takes (b, K)
+            return visibility.on_paths(sub, av_s.T, hv_s.T, p.cab, p.visibility)[0].T
+        return visibility.on_paths(sub, av_s, hv_s, p.cab, p.visibility)[0]
+
+    def _select(
+        self,
+        decider: deciders.Decider,
+        vis: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+        av_cleared: np.ndarray,
+        hv_cleared: np.ndarray,
+        record_decisions: bool,
+    ) -> None:
+        state, pick, p = self._state, self.pick, self._params
+        # F at the present positions, computed only if it is used: by the decider
+        # (``uses_f_now``) or for the decision record.
+        if vis is not None:
+            self.f = pick(vis[0])
+        elif record_decisions or decider.uses_f_now:
+            on = visibility.on_paths(
+                self.crossing, pick(state.av_s), pick(state.hv_s), p.cab, p.visibility
+            )
+            self.f = on[0]
+        obs = deciders.Observation(
+            av_dist=pick(state.av_dist),
+            av_speed=pick(state.av_v),
+            hv_dist=pick(state.hv_dist),
+            hv_speed=pick(state.hv_v),
+            av_vmax=pick(state.av_vmax),
+            hv_vmax=pick(state.hv_vmax),
+            f_now=self.f,
+            av_length=pick(state.crossing.av_length),
+            hv_length=pick(state.crossing.hv_length),
+            av_conflict=pick(state.av_conflict),
+            hv_conflict=pick(state.hv_conflict),
+            av_cleared=pick(av_cleared),
+            hv_cleared=pick(hv_cleared),
+            visibility_fn=self.visibility,
+        )
+        memory = self.memory
+        whole = self.whole or memory is None
+        sub_mem = memory if whole else batch.take(memory, self.idx)
+        sub_mem, self.decision = decider.select(sub_mem, obs)
+        self.memory = sub_mem if whole else batch.put(memory, self.idx, sub_mem)
+        self.cmd = _put(self.cmd, self.idx, self.decision.cmd)
+        self.code = _put(self.code, self.idx, self.decision.code)
+
+
+def advance(state: State, command: Command, k: int, config: Config) -> State:
+    """Items 5-6 of docs/model.md section 7.3: the HV and AV updates under the command of
+    step ``k``, then the end check on the state at ``k+1``. Episodes already done keep
+    their state (the reactive driver's memory runs on)."""
+    live = ~state.done
+    hv_s, hv_v, hv_a, driver, hv_out = _hv_update(state, command, k, config)
+    av_s, av_v, av_a, av_out = _av_update(state, command, k, config)
+    exhausted = state.exhausted
+    for out in (hv_out, av_out):
+        if out is not None:
+            exhausted = exhausted | (live & out)
+    if state.done.any():
+        # Done episodes are frozen: their old values go back into the new arrays (each made
+        # afresh this step, or the old array itself for the constant-speed truck's speed).
+        frozen = np.flatnonzero(state.done)
+        for new, old in (
+            (av_s, state.av_s),
+            (av_v, state.av_v),
+            (av_a, state.av_a),
+            (hv_s, state.hv_s),
+            (hv_v, state.hv_v),
+            (hv_a, state.hv_a),
+        ):
+            if new is not old:
+                new[frozen] = old[frozen]
+    av_hist = state.av_hist
+    if av_hist is not None:  # in the dtype of the start's accelerations, as they came
+        av_hist = (*av_hist[1:], av_a.astype(av_hist[-1].dtype, copy=False))
+
+    # The end check on the state at k + 1.
+    crossing = state.crossing
+    av_dist, hv_dist = crossing.av_distance(av_s), crossing.hv_distance(hv_s)
+    reached = (av_dist <= 0) | (hv_dist <= 0)
+    newly_end = live & ~state.ended & reached & ~exhausted
+    ended = state.ended | newly_end
+    k_end = np.where(newly_end, k + 1, state.k_end)
+    finish = live & ((ended & (k + 1 - k_end >= config.post_steps)) | exhausted)
+    return state.evolve(
+        av_s=av_s,
+        av_v=av_v,
+        av_a=av_a,
+        hv_s=hv_s,
+        hv_v=hv_v,
+        hv_a=hv_a,
+        av_dist=av_dist,
+        hv_dist=hv_dist,
+        ended=ended,
+        k_end=k_end,
+        done=state.done | finish,
+        k_done=np.where(finish, np.where(exhausted, k, k + 1), state.k_done),
+        exhausted=exhausted,
+        driver=driver,
+        av_hist=av_hist,
+    )
+
+
+def column(x: np.ndarray, k: int, rows: np.ndarray | None) -> np.ndarray:
+    """Column ``k`` of a (B, T) array for the working episodes ``rows`` (None: all), as a
+    contiguous copy (cheapest from a column-major array, as replays pass their logs)."""
+    return x[:, k].copy() if rows is None else x[rows, k]
+
+
+def _from_log(
+    log: Trajectory, k: int, rows: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Arc length, speed and acceleration at step ``k`` of a log, as floats, and where the
+    log has run out."""
+    # Contiguous copies, not column views of the log.
+    s, v, a = (column(x, k, rows).astype(float, copy=False) for x in (log.s, log.v, log.a))
+    return s, v, a, ~column(log.valid, k, rows)
+
+
+def _hv_update(
+    state: State, command: Command, k: int, config: Config
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, drv.DriverMemory | None, np.ndarray | None]:
+    """The HV at step ``k+1``: ``(s, v, a, driver memory, where the log ran out)`` (the last
+    None but for a logged HV)."""
+    dt = config.params.scenario.dt
+    if config.hv_mode == "log":
+        assert config.hv_log is not None
+        s, v, a, out = _from_log(config.hv_log, k + 1, state.rows)
+        return s, v, a, state.driver, out
+    if config.hv_mode == "reactive":
+        driver, a_new = _driver_step(state, command, k, config)
+        hv_s, hv_v = dynamics.integrate(state.hv_s, state.hv_v, a_new, dt)
+        hv_a = np.where(hv_v <= 0, np.maximum(a_new, 0.0), a_new)
+        return hv_s, hv_v, hv_a, driver, None
+    # Constant speed.
+    return state.hv_s + state.hv_v * dt, state.hv_v, np.zeros(state.n), state.driver, None
+
+
+def _driver_step(
+    state: State, command: Command, k: int, config: Config
+) -> tuple[drv.DriverMemory, np.ndarray]:
+    """The reactive driver's step ``k`` (docs/model.md section 8): its new memory and the HV
+    acceleration. It perceives the AV's acceleration ``lag_steps`` ago (the oldest in
+    ``State.av_hist``) and F at the present positions (computed by :func:`decide` on perception
+    steps)."""
+    assert state.driver is not None and state.noise is not None and state.traits is not None
+    assert state.av_hist is not None
+    p, n = config.params, state.n
+    perceive = k % config.perception_every == 0
+    # The awareness draws are read on perception steps only.
+    normal, uniform = state.noise.normal(k), state.noise.uniform(k) if perceive else None
+    f_now = command.visibility[0] if command.visibility is not None else np.zeros(n)
+    return drv.step(
+        state.driver,
+        k * p.scenario.dt,
+        k,
+        p.scenario.dt,
+        state.hv_dist,
+        state.hv_v,
+        state.av_dist,
+        state.av_v,
+        state.av_hist[0],
+        command.av_cleared,
+        f_now,
+        state.traits,
+        p.driver,
+        normal,
+        uniform,
+        perceive,
+        np.ones(n, dtype=bool),
+    )
+
+
+def _av_update(
+    state: State, command: Command, k: int, config: Config
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The AV at step ``k+1`` (docs/model.md section 5, or its log): ``(s, v, a, where the
+    log ran out)`` (the last None but for a logged AV)."""
+    if config.algorithm == "log":
+        assert config.av_log is not None
+        return _from_log(config.av_log, k + 1, state.rows)
+    p = config.params
+    av_a, av_v = dynamics.av_step(state.av_v, state.av_a, command.applied, p.scenario.dt, p.av)
+    return state.av_s + av_v * p.scenario.dt, av_v, av_a, None
