@@ -1,4 +1,4 @@
-"""The decision game (Table 1, Eqs. 5-13, Appendix A; MODEL.md section 4).
+"""The decision game (Table 1, Eqs. 5-13, Appendix A; docs/model.md section 4).
 
 Players AV and HV, strategies Yield (index 1) and Not Yield (index 0), as in the paper's
 ``U_mn`` notation: ``U[..., m, n]`` is the utility when the AV plays ``m`` and the HV ``n``.
@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,7 +52,7 @@ def preset(game: GameParams, algorithm: str) -> tuple[GameParams, bool]:
 def arrival_time(
     dist: np.ndarray, v: np.ndarray, a: float | np.ndarray, horizon: float, v_max: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Time until ``dist`` reaches 0 and the speed then (MODEL.md section 4, closed form).
+    """Time until ``dist`` reaches 0 and the speed then (docs/model.md section 4.2).
 
     Constant acceleration ``a`` for ``horizon`` s (or until ``v_max`` or a stop), then
     constant speed. A vehicle that stops never arrives (``t = inf``); one already inside
@@ -237,6 +238,82 @@ def utilities(
 _TACIT = np.array([[0.0, 1.0], [1.0, 0.0]])[:, :, None]
 
 
+class _Motion(NamedTuple):
+    """The predicted motion of both vehicles under both of their strategies
+    (docs/model.md section 4.2): ``acc`` (2, 2, 1) per vehicle (AV, HV) and strategy
+    (NOT_YIELD = 0, YIELD = 1); ``dist``, ``speed``, ``vmax`` (2, 1, B) per vehicle; the
+    arrival time and speed, the end and speed of the constant-acceleration phase (2, 2, B)."""
+
+    acc: np.ndarray
+    dist: np.ndarray
+    speed: np.ndarray
+    vmax: np.ndarray
+    t_arr: np.ndarray
+    v_arr: np.ndarray
+    t1: np.ndarray
+    v1: np.ndarray
+
+
+def _motion(inp: GameInputs, game: GameParams) -> _Motion:
+    acc = np.empty((2, 2, 1))
+    acc[0, YIELD], acc[0, NOT_YIELD] = game.av_yield_accel, game.av_go_accel
+    acc[1, YIELD], acc[1, NOT_YIELD] = game.hv_yield_accel, game.hv_go_accel
+    dist = np.stack([inp.av_dist, inp.hv_dist])[:, None, :]
+    speed = np.stack([inp.av_speed, inp.hv_speed])[:, None, :]
+    vmax = np.stack([inp.av_vmax, inp.hv_vmax])[:, None, :]
+    t_arr, v_arr, t1, v1 = _motions(dist, speed, acc, game.horizon_s, vmax)
+    return _Motion(acc, dist, speed, vmax, t_arr, v_arr, t1, v1)
+
+
+def _profile_visibility(
+    m: _Motion,
+    game: GameParams,
+    use_visibility: bool,
+    visibility: VisibilityFn | None,
+    f_now: np.ndarray | None,
+) -> np.ndarray:
+    """The F the game uses (docs/model.md section 4.5): 1 without the visibility model,
+    F now (``visibility_at="current"``), or F at each profile's predicted positions
+    (2, 2, B), ``t_vis_s`` ahead at most."""
+    b = m.dist.shape[2]
+    predicted = use_visibility and game.visibility_at != "current" and visibility is not None
+    if not use_visibility:
+        return np.ones(b)
+    if not predicted:
+        return f_now if f_now is not None else np.ones(b)
+    # F at the predicted positions of the four profiles, in one (4, B) call.
+    assert visibility is not None
+    ta, th = m.t_arr[0][:, None], m.t_arr[1][None]
+    first = np.minimum(ta, th)
+    tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
+    acc, t1, v1 = m.acc, m.t1, m.v1
+    av_pred = m.dist[0] - _travel(m.speed[0], acc[0][:, None], t1[0][:, None], v1[0][:, None], tau)
+    hv_pred = m.dist[1] - _travel(m.speed[1], acc[1][None], t1[1][None], v1[1][None], tau)
+    return visibility(av_pred.reshape(4, b), hv_pred.reshape(4, b)).reshape(2, 2, b)
+
+
+def _profile_safety(inp: GameInputs, m: _Motion, game: GameParams) -> np.ndarray:
+    """``u_s`` per profile (2, 2, B) (docs/model.md section 4.3, Eqs. 7-8): from the gap of
+    the arrival times and the leader's time to clear the area; 1 when neither arrives or
+    no conflict is left (a vehicle has cleared the area)."""
+    ta, th = m.t_arr[0][:, None], m.t_arr[1][None]
+    no_conflict = inp.av_cleared | inp.hv_cleared
+    av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
+    hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
+    av_leads = ta <= th
+    with np.errstate(invalid="ignore"):
+        dt = np.abs(ta - th)
+    both_never = np.isinf(ta) & np.isinf(th)
+    dt = np.where(np.isnan(dt), np.inf, dt)
+    v_arr = m.v_arr
+    v_lead = np.maximum(np.where(av_leads, v_arr[0][:, None], v_arr[1][None]), game.v_lead_floor)
+    rem = np.where(av_leads, av_rem, hv_rem)
+    dt_rsk = rem / v_lead
+    dt_saf = (rem + game.d_safe) / v_lead
+    u_s = safety_utility(dt, dt_rsk, dt_saf)
+    return np.where(both_never | no_conflict, 1.0, u_s)
+
+
 def _utility_cells(
     inp: GameInputs,
     game: GameParams,
@@ -256,50 +333,15 @@ def _utility_cells(
     All four profiles are computed at once on (2, 2, B) arrays indexed ``[m, n]``
     (broadcasting the AV's per-``m`` and the HV's per-``n`` quantities, the batch as the
     contiguous last axis), with element by element the arithmetic of one profile at a
-    time."""
-    b = inp.av_dist.shape[0]
-    # Acceleration per vehicle (AV, HV) and strategy (index NOT_YIELD = 0, YIELD = 1).
-    acc = np.empty((2, 2, 1))
-    acc[0, YIELD], acc[0, NOT_YIELD] = game.av_yield_accel, game.av_go_accel
-    acc[1, YIELD], acc[1, NOT_YIELD] = game.hv_yield_accel, game.hv_go_accel
-    dist = np.stack([inp.av_dist, inp.hv_dist])[:, None, :]
-    speed = np.stack([inp.av_speed, inp.hv_speed])[:, None, :]
-    vmax = np.stack([inp.av_vmax, inp.hv_vmax])[:, None, :]
-    t_arr, v_arr, t1, v1 = _motions(dist, speed, acc, game.horizon_s, vmax)
+    time: efficiency (docs/model.md section 4.4), the F used (4.5), safety (4.3), then
+    the social terms and the utilities (4.6, 4.7)."""
+    m = _motion(inp, game)
     with np.errstate(divide="ignore", invalid="ignore"):
-        teff = np.maximum(dist, 0.0) / vmax  # (2, 1, B): t_eff = L / v_max per vehicle
-    u_t = efficiency_utility(t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
+        teff = np.maximum(m.dist, 0.0) / m.vmax  # (2, 1, B): t_eff = L / v_max per vehicle
+    u_t = efficiency_utility(m.t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
+    f = _profile_visibility(m, game, use_visibility, visibility, f_now)
+    u_s = _profile_safety(inp, m, game)
     # Per profile (m, n): the AV's quantities of strategy m, the HV's of strategy n.
-    ta, th = t_arr[0][:, None], t_arr[1][None]
-    no_conflict = inp.av_cleared | inp.hv_cleared
-    av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
-    hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
-    predicted = use_visibility and game.visibility_at != "current" and visibility is not None
-    f: np.ndarray
-    if not use_visibility:
-        f = np.ones(b)
-    elif not predicted:
-        f = f_now if f_now is not None else np.ones(b)
-    else:
-        # F at the predicted positions of the four profiles, in one (4, B) call.
-        assert visibility is not None
-        first = np.minimum(ta, th)
-        tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
-        av_pred = dist[0] - _travel(speed[0], acc[0][:, None], t1[0][:, None], v1[0][:, None], tau)
-        hv_pred = dist[1] - _travel(speed[1], acc[1][None], t1[1][None], v1[1][None], tau)
-        f = visibility(av_pred.reshape(4, b), hv_pred.reshape(4, b)).reshape(2, 2, b)
-
-    av_leads = ta <= th
-    with np.errstate(invalid="ignore"):
-        dt = np.abs(ta - th)
-    both_never = np.isinf(ta) & np.isinf(th)
-    dt = np.where(np.isnan(dt), np.inf, dt)
-    v_lead = np.maximum(np.where(av_leads, v_arr[0][:, None], v_arr[1][None]), game.v_lead_floor)
-    rem = np.where(av_leads, av_rem, hv_rem)
-    dt_rsk = rem / v_lead
-    dt_saf = (rem + game.d_safe) / v_lead
-    u_s = safety_utility(dt, dt_rsk, dt_saf)
-    u_s = np.where(both_never | no_conflict, 1.0, u_s)
     u_sf_av = f * _TACIT
     u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
     u_t_av = u_t[0][:, None]
@@ -325,7 +367,7 @@ def _utility_cells(
 def solve(
     u_av: np.ndarray, u_hv: np.ndarray, mixed_threshold: float = 0.5
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Equilibrium selection (MODEL.md section 4, "Solving the game").
+    """Equilibrium selection (docs/model.md section 4.8, "Solving the game").
 
     Pure Nash equilibria of the bimatrix; with several, the larger ``U_AV``, then the
     larger ``U_HV``, then AV Yield. With none, the mixed equilibrium: the AV yields when

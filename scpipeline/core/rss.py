@@ -1,10 +1,10 @@
-"""RSS baseline at the unsignalized intersection, batched over episodes (MODEL.md section 6).
+"""RSS baseline at the unsignalized intersection, batched over episodes (docs/model.md section 6).
 
 Responsibility-Sensitive Safety (Shalev-Shwartz, Shammah, Shashua, arXiv 1708.06374,
 definitions 16-18) with the intersection semantics of Intel's reference library ad-rss-lib
 5.0.0, which the test suite uses as an oracle (this module never imports it).
 
-Geometry, per vehicle (MODEL.md section 1): ``dist`` is the distance from the front bumper to
+Geometry, per vehicle (docs/model.md section 1): ``dist`` is the distance from the front bumper to
 the conflict-area entry along the vehicle's path (m; negative once inside), ``speed`` >= 0
 (m/s), ``length`` (m), ``conflict_length`` the conflict area's extent along the path (m; the
 lane width 3.5 for the right-angle crossing). Then
@@ -34,7 +34,7 @@ FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 IntArray = NDArray[np.int64]
 
-# Rule codes: the first rule that holds makes the situation safe (MODEL.md section 6).
+# Rule codes: the first rule that holds makes the situation safe (docs/model.md section 6.2).
 NON_PRIO_ABLE_TO_BREAK = 0
 SAFE_LONGITUDINAL_DISTANCE = 1
 NO_TIME_OVERLAP = 2
@@ -171,13 +171,14 @@ def check(
     av_conflict_length: ArrayLike = 3.5,
     hv_conflict_length: ArrayLike = 3.5,
 ) -> RSSCheck:
-    """RSS intersection check for a batch of situations (MODEL.md section 6, RSS defs. 16-18).
+    """RSS intersection check for a batch of situations (docs/model.md section 6.2, RSS
+    defs. 16-18).
 
     Rules, in order; the first that holds makes the situation safe:
     1. NonPrioAbleToBreak: every vehicle without priority can stop before the entry,
        ``s(v) < d_enter`` (``priority="same"``: both are tested).
     2. SafeLongitudinalDistance: both projected on "distance to entry" as intervals
-       ``[dist, dist + length]`` (signed ``dist``, as ad-rss projects; MODEL.md writes
+       ``[dist, dist + length]`` (signed ``dist``, as ad-rss projects; docs/model.md writes
        ``d_enter``, which differs only once a vehicle is inside); leader l (overlap: the
        HV), follower f:
        ``gap > max(0, s_f(v_f) - v_l^2 / (2 B_l))``.
@@ -189,71 +190,23 @@ def check(
     """
     p = params or RSSParams()
     av_prio, hv_prio = _priorities(priority)
-    tol_m, tol_s = p.tolerance_m, p.tolerance_s
-    (x_av, v_av, x_hv, v_hv, l_av, l_hv, c_av, c_hv) = np.broadcast_arrays(
-        *(
-            _f(x)
-            for x in (
-                av_dist,
-                av_speed,
-                hv_dist,
-                hv_speed,
-                av_length,
-                hv_length,
-                av_conflict_length,
-                hv_conflict_length,
-            )
-        )
-    )
-
-    d_enter_av = np.maximum(0.0, x_av)
-    d_enter_hv = np.maximum(0.0, x_hv)
-    d_leave_av = np.maximum(0.0, x_av + c_av + l_av)
-    d_leave_hv = np.maximum(0.0, x_hv + c_hv + l_hv)
+    av = [_f(x) for x in (av_dist, av_speed, av_length, av_conflict_length)]
+    hv = [_f(x) for x in (hv_dist, hv_speed, hv_length, hv_conflict_length)]
+    x_av, v_av, l_av, c_av, x_hv, v_hv, l_hv, c_hv = np.broadcast_arrays(*av, *hv)
+    d_enter_av, d_leave_av = _extent(x_av, c_av, l_av)
+    d_enter_hv, d_leave_hv = _extent(x_hv, c_hv, l_hv)
     checked = (d_leave_av > 0.0) & (d_leave_hv > 0.0)
 
     s_av = stated_braking_distance(v_av, p.rho_av, p.a_av, p.b_av)
     s_hv = stated_braking_distance(v_hv, p.rho_hv, p.a_hv, p.b_hv)
-
-    # Rule 1: the non-priority vehicle(s) can stop in front of the conflict area.
-    av_can_stop = d_enter_av - s_av >= tol_m
-    hv_can_stop = d_enter_hv - s_hv >= tol_m
-    if av_prio:
-        rule1 = hv_can_stop
-    elif hv_prio:
-        rule1 = av_can_stop
-    else:
-        rule1 = av_can_stop | hv_can_stop
-
-    # Rule 2: safe longitudinal distance as if both drove in one lane. The projection uses
-    # the signed distance of the front bumper (negative inside), as ad-rss does: a vehicle
-    # inside the area is that much further "ahead" than one clamped at the entry.
-    av_in_front = x_av + l_av < x_hv
-    hv_in_front = ~av_in_front & (x_hv + l_hv < x_av)
-    gap = np.where(
-        av_in_front,
-        x_hv - (x_av + l_av),
-        np.where(hv_in_front, x_av - (x_hv + l_hv), 0.0),
+    rule1 = _able_to_brake(d_enter_av, d_enter_hv, s_av, s_hv, av_prio, hv_prio, p)
+    av_in_front, hv_in_front, gap, safe_gap = _longitudinal(
+        x_av, x_hv, l_av, l_hv, s_av, s_hv, v_av, v_hv, p
     )
-    # Follower's stated braking distance minus the leader's braking distance at B.
-    safe_gap = np.where(
-        av_in_front,
-        np.maximum(0.0, s_hv - v_av**2 / (2.0 * p.B_av)),
-        np.maximum(0.0, s_av - v_hv**2 / (2.0 * p.B_hv)),
-    )
-    rule2 = gap - safe_gap >= tol_m
-
-    # Rule 3: no overlap of the time intervals in the conflict area.
-    t_reach_av = time_to_reach(d_enter_av, v_av, p.rho_av, p.a_av, p.b_av, tol_m)
-    t_reach_hv = time_to_reach(d_enter_hv, v_hv, p.rho_hv, p.a_hv, p.b_hv, tol_m)
-    t_leave_av = time_to_leave(d_leave_av, v_av, p.B_av, tol_m)
-    t_leave_hv = time_to_leave(d_leave_hv, v_hv, p.B_hv, tol_m)
-    with np.errstate(invalid="ignore"):  # inf - inf: the interval never ends, no rule
-        rule3 = (
-            (t_reach_av - t_leave_hv >= tol_s)
-            | (t_reach_hv - t_leave_av >= tol_s)
-            | (np.isinf(t_reach_av) & np.isinf(t_reach_hv))
-        )
+    rule2 = gap - safe_gap >= p.tolerance_m
+    times = _times(d_enter_av, d_enter_hv, d_leave_av, d_leave_hv, v_av, v_hv, p)
+    t_reach_av, t_reach_hv, t_leave_av, t_leave_hv = times
+    rule3 = _no_time_overlap(*times, p)
 
     code = np.select(
         [~checked, rule1, rule2, rule3],
@@ -282,9 +235,105 @@ def check(
     )
 
 
+def _extent(x: FloatArray, c: FloatArray, length: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """``(d_enter, d_leave)`` of a vehicle (docs/model.md section 6.1), m: to the entry
+    and until its rear has cleared the conflict area (0 once reached, once cleared)."""
+    return np.maximum(0.0, x), np.maximum(0.0, x + c + length)
+
+
+def _able_to_brake(
+    d_enter_av: FloatArray,
+    d_enter_hv: FloatArray,
+    s_av: FloatArray,
+    s_hv: FloatArray,
+    av_prio: bool,
+    hv_prio: bool,
+    p: RSSParams,
+) -> BoolArray:
+    """Rule 1 (NonPrioAbleToBreak): the non-priority vehicle(s) can stop in front of the
+    conflict area, their stated braking distance ``s`` short of ``d_enter``."""
+    av_can_stop = d_enter_av - s_av >= p.tolerance_m
+    hv_can_stop = d_enter_hv - s_hv >= p.tolerance_m
+    if av_prio:
+        return hv_can_stop
+    if hv_prio:
+        return av_can_stop
+    return av_can_stop | hv_can_stop
+
+
+def _longitudinal(
+    x_av: FloatArray,
+    x_hv: FloatArray,
+    l_av: FloatArray,
+    l_hv: FloatArray,
+    s_av: FloatArray,
+    s_hv: FloatArray,
+    v_av: FloatArray,
+    v_hv: FloatArray,
+    p: RSSParams,
+) -> tuple[BoolArray, BoolArray, FloatArray, FloatArray]:
+    """Rule 2 (SafeLongitudinalDistance) as if both drove in one lane: ``(av_in_front,
+    hv_in_front, gap, safe_gap)``.
+
+    The projection uses the signed distance of the front bumper (negative inside), as
+    ad-rss does: a vehicle inside the area is that much further "ahead" than one clamped
+    at the entry. The safe gap is the follower's stated braking distance minus the
+    leader's braking distance at B."""
+    av_in_front = x_av + l_av < x_hv
+    hv_in_front = ~av_in_front & (x_hv + l_hv < x_av)
+    gap = np.where(
+        av_in_front,
+        x_hv - (x_av + l_av),
+        np.where(hv_in_front, x_av - (x_hv + l_hv), 0.0),
+    )
+    safe_gap = np.where(
+        av_in_front,
+        np.maximum(0.0, s_hv - v_av**2 / (2.0 * p.B_av)),
+        np.maximum(0.0, s_av - v_hv**2 / (2.0 * p.B_hv)),
+    )
+    return av_in_front, hv_in_front, gap, safe_gap
+
+
+def _times(
+    d_enter_av: FloatArray,
+    d_enter_hv: FloatArray,
+    d_leave_av: FloatArray,
+    d_leave_hv: FloatArray,
+    v_av: FloatArray,
+    v_hv: FloatArray,
+    p: RSSParams,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """For rule 3 (NoTimeOverlap), the time intervals in the conflict area:
+    ``(t_reach_av, t_reach_hv, t_leave_av, t_leave_hv)``."""
+    tol_m = p.tolerance_m
+    return (
+        time_to_reach(d_enter_av, v_av, p.rho_av, p.a_av, p.b_av, tol_m),
+        time_to_reach(d_enter_hv, v_hv, p.rho_hv, p.a_hv, p.b_hv, tol_m),
+        time_to_leave(d_leave_av, v_av, p.B_av, tol_m),
+        time_to_leave(d_leave_hv, v_hv, p.B_hv, tol_m),
+    )
+
+
+def _no_time_overlap(
+    t_reach_av: FloatArray,
+    t_reach_hv: FloatArray,
+    t_leave_av: FloatArray,
+    t_leave_hv: FloatArray,
+    p: RSSParams,
+) -> BoolArray:
+    """Rule 3 (NoTimeOverlap): one vehicle reaches the area after the other has left it,
+    or neither ever reaches it."""
+    with np.errstate(invalid="ignore"):  # inf - inf: the interval never ends, no rule
+        return (
+            (t_reach_av - t_leave_hv >= p.tolerance_s)
+            | (t_reach_hv - t_leave_av >= p.tolerance_s)
+            | (np.isinf(t_reach_av) & np.isinf(t_reach_hv))
+        )
+
+
 @dataclass(frozen=True)
 class RSSMemory:
-    """Per-episode RSS history (the blame time of MODEL.md section 6). Shapes ``(n,)``.
+    """Per-episode RSS history (the blame time of docs/model.md section 6.3). Shapes ``(n,)``.
 
     ``last_safe_rule``: the rule code that held at the last *checked* safe step
     (``NO_SAFE_HISTORY`` = -1 before the first one). ``av_in_front_at_last_safe``: whether
@@ -318,7 +367,7 @@ def step(
     av_conflict_length: ArrayLike = 3.5,
     hv_conflict_length: ArrayLike = 3.5,
 ) -> tuple[RSSMemory, RSSCheck, BoolArray]:
-    """One RSS step with the proper response for the AV (MODEL.md section 6, RSS def. 18).
+    """One RSS step with the proper response for the AV (docs/model.md section 6.3, RSS def. 18).
 
     Returns ``(new_memory, check, av_must_brake)``. Safe: the AV is free. Dangerous: the rule
     that held at the last safe step decides:
@@ -368,7 +417,7 @@ def step(
 def decide(
     must_brake: ArrayLike, av_speed: ArrayLike, v_max: ArrayLike, params: RSSParams | None = None
 ) -> FloatArray:
-    """The RSS decider's acceleration command, m/s^2 (MODEL.md section 6, proper response).
+    """The RSS decider's acceleration command, m/s^2 (docs/model.md section 6.3).
 
     Must brake: ``params.brake_accel`` (-3, inside ``[-B, -b]``), or 0 once stopped (speed
     <= 1e-9 m/s: "stay stopped"). Otherwise drive on towards ``v_max`` at ``params.go_accel``
