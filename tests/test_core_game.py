@@ -1,4 +1,4 @@
-"""The decision game (scpipeline.core.game) against MODEL.md section 4 and scalar oracles."""
+"""The decision game (scpipeline.core.game) against docs/model.md section 4 and scalar oracles."""
 
 from __future__ import annotations
 
@@ -22,8 +22,9 @@ Y, N = game.YIELD, game.NOT_YIELD
 
 
 def arrival_fine(L: float, v: float, a: float, horizon: float, v_max: float) -> tuple[float, float]:
-    """Step-by-step integration (h = 1e-3 s, exact within a sub-step) of MODEL.md's predicted
-    motion: constant ``a`` for ``horizon`` s within ``0 <= v <= v_max``, then constant speed."""
+    """Step-by-step integration (h = 1e-3 s, exact within a sub-step) of the predicted motion
+    of docs/model.md section 4.2: constant ``a`` for ``horizon`` s within
+    ``0 <= v <= v_max``, then constant speed."""
     if L <= 0:
         return 0.0, v
     h = 1e-3
@@ -54,7 +55,7 @@ def arrival_fine(L: float, v: float, a: float, horizon: float, v_max: float) -> 
 def arrival_closed(
     L: float, v: float, a: float, horizon: float, v_max: float
 ) -> tuple[float, float]:
-    """A scalar closed form of the same motion (written from MODEL.md)."""
+    """A scalar closed form of the same motion (written from docs/model.md section 4.2)."""
     if L <= 0:
         return 0.0, v
     if a > 0:
@@ -339,10 +340,10 @@ def test_mixed_equilibrium(x: list[float], flip: bool) -> None:
     assert 0 < p < 1 and 0 < q < 1
     hv_indiff = p * uh[1, 1] + (1 - p) * uh[0, 1] - (p * uh[1, 0] + (1 - p) * uh[0, 0])
     assert hv_indiff == pytest.approx(0.0, abs=1e-9)
-    if abs(p - 0.5) > 1e-9:
-        assert bool(av_y[0]) is bool(p >= 0.5)
-    if abs(q - 0.5) > 1e-9:
-        assert bool(hv_y[0]) is bool(q >= 0.5)
+    # Away from the thresholds (p or q = 0.5 exactly is decided by the last bit):
+    assume(abs(p - 0.5) > 1e-9 and abs(q - 0.5) > 1e-9)
+    assert bool(av_y[0]) is bool(p >= 0.5)
+    assert bool(hv_y[0]) is bool(q >= 0.5)
     # the threshold is honoured
     assert bool(game.solve(ua[None], uh[None], mixed_threshold=0.0)[0][0]) is True
     assert bool(game.solve(ua[None], uh[None], mixed_threshold=1.0)[0][0]) is False
@@ -410,14 +411,15 @@ def test_utilities_match_the_scalar_oracle(s: dict[str, float], algorithm: str) 
     np.testing.assert_allclose(u_s[0], us, atol=1e-9)
     np.testing.assert_allclose(u_av[0], ua, atol=1e-9)
     np.testing.assert_allclose(u_hv[0], uh, atol=1e-9)
-    # decide(): equilibrium and command (Fig. 7)
+    # decide(): equilibrium and command (Fig. 7), away from near ties of the utilities
+    # (where the last bits of the two computations may pick different equilibria)
+    near_tie = np.min(np.abs(ua[0] - ua[1])) < 1e-7 or np.min(np.abs(uh[:, 0] - uh[:, 1])) < 1e-7
+    assume(not near_tie)
     res = game.decide(inp, g, use_vis, None, np.array([s["f"]]))
     exp_av, exp_hv = solve_oracle(ua, uh, g.mixed_yield_threshold)
-    near_tie = np.min(np.abs(ua[0] - ua[1])) < 1e-7 or np.min(np.abs(uh[:, 0] - uh[:, 1])) < 1e-7
-    if not near_tie:
-        assert bool(res.av_yields[0]) is exp_av
-        if exp_hv is not None and len(exp_hv) == 1:
-            assert bool(res.hv_yields[0]) in exp_hv
+    assert bool(res.av_yields[0]) is exp_av
+    if exp_hv is not None and len(exp_hv) == 1:  # the HV's strategy, where it is unique
+        assert bool(res.hv_yields[0]) in exp_hv
     n_star = Y if res.hv_yields[0] else N
     u_go = us[N, n_star]
     assert res.u_go[0] == pytest.approx(u_go, abs=1e-9)

@@ -1,4 +1,4 @@
-"""Geometry in path coordinates (scpipeline.core.geometry), MODEL.md section 1."""
+"""Geometry in path coordinates (scpipeline.core.geometry), docs/model.md section 1."""
 
 from __future__ import annotations
 
@@ -88,20 +88,31 @@ def test_pose_on_a_polyline_with_corners() -> None:
 
 
 @settings(max_examples=100, deadline=None)
-@given(s=st.floats(0.0, 25.0), lat=st.floats(-0.4, 0.4))
-def test_project_inverts_pose(s: float, lat: float) -> None:
+@given(s=st.floats(0.0, 25.0))
+def test_project_inverts_pose(s: float) -> None:
     p = Paths.from_points(CORNER)
-    x, y, h = p.pose(np.array([s]))
+    x, y, _ = p.pose(np.array([s]))
     s2, lat2 = p.project(x, y)
     assert s2[0] == pytest.approx(s, abs=1e-9)
     assert lat2[0] == pytest.approx(0.0, abs=1e-9)
-    # a lateral offset to the left (positive) keeps s away from corners
-    if min(abs(s - 10.0), abs(s - 15.0)) > 1.0:
-        px = x - np.sin(h) * lat
-        py = y + np.cos(h) * lat
-        s3, lat3 = p.project(px, py)
-        assert s3[0] == pytest.approx(s, abs=1e-9)
-        assert lat3[0] == pytest.approx(lat, abs=1e-9)
+
+
+#: Arc lengths on CORNER more than 1 m from its corners (at 10 and 15 m), where a point
+#: off the path by up to 0.4 m projects back onto the same segment.
+AWAY_FROM_CORNERS = st.floats(0.0, 9.0) | st.floats(11.0, 14.0) | st.floats(16.0, 25.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(s=AWAY_FROM_CORNERS, lat=st.floats(-0.4, 0.4))
+def test_project_recovers_a_lateral_offset(s: float, lat: float) -> None:
+    """An offset to the left (positive) of the path is recovered with the arc length."""
+    p = Paths.from_points(CORNER)
+    x, y, h = p.pose(np.array([s]))
+    px = x - np.sin(h) * lat
+    py = y + np.cos(h) * lat
+    s3, lat3 = p.project(px, py)
+    assert s3[0] == pytest.approx(s, abs=1e-9)
+    assert lat3[0] == pytest.approx(lat, abs=1e-9)
 
 
 def test_repeated_points_are_refused() -> None:

@@ -3,11 +3,15 @@ metrics, bit for bit, as the reductions from the records (scpipeline.core.reduct
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+from collections.abc import Iterator
+from typing import Any
+from unittest import mock
 
 import numpy as np
 import pytest
-from hypothesis import Phase, given, settings
+from hypothesis import Phase, assume, given, settings
 from hypothesis import strategies as st
 from scipy import stats
 
@@ -80,12 +84,27 @@ def _mixed_start(
     return start, lim
 
 
+@contextlib.contextmanager
+def _counting_drops(drops: list[int]) -> Iterator[None]:
+    """Records the steps at which an outcomes-only rollout drops finished episodes."""
+    real = ro._compact
+
+    def compact(state: Any, k: int, dropped: list[Any]) -> Any:
+        new = real(state, k, dropped)
+        if new.n < state.n:
+            drops.append(k)
+        return new
+
+    with mock.patch.object(ro, "_compact", compact):
+        yield
+
+
 @settings(max_examples=12, deadline=None, phases=NO_SHRINK)
 @given(
     seed=st.integers(0, 2**31 - 1),
     algorithm=st.sampled_from(["sc", "nosc", "rss"]),
     hv_mode=st.sampled_from(["constant", "reactive"]),
-    n=st.integers(1, 40),
+    n=st.integers(2, 40),
 )
 def test_online_outcomes_equal_recorded_outcomes(
     seed: int, algorithm: str, hv_mode: str, n: int
@@ -95,11 +114,16 @@ def test_online_outcomes_equal_recorded_outcomes(
     rng = np.random.default_rng(seed)
     crossing = geometry.paper_crossing(n)
     start, _ = _mixed_start(crossing, rng, n)
-    r1, o1, r2, o2 = _both(
-        crossing, start, P_FAST, algorithm=algorithm, hv_mode=hv_mode, max_steps=700
-    )
+    drops: list[int] = []
+    with _counting_drops(drops):
+        r1, o1, r2, o2 = _both(
+            crossing, start, P_FAST, algorithm=algorithm, hv_mode=hv_mode, max_steps=700
+        )
     _assert_same_outcomes(o1, o2)
     assert r2.n_steps == 0 and r2.facts is not None and r1.facts is None
+    # Counted where the outcomes-only rollout did drop finished episodes as it went (not
+    # where every episode ran to the same step).
+    assume(drops)
 
 
 def test_online_outcomes_cover_every_event() -> None:

@@ -1,4 +1,5 @@
-"""The rollout loop and AV dynamics (scpipeline.core.rollout / dynamics), MODEL.md 4, 5, 7, 9."""
+"""The rollout loop and AV dynamics (scpipeline.core.rollout / dynamics), docs/model.md
+sections 5, 7 and 8."""
 
 from __future__ import annotations
 
@@ -162,18 +163,32 @@ def _check_protocol(r: ro.Rollout, crossing: object, start: ro.Start, limit: flo
         ke = int(np.argmax(reached))
         assert r.ended[i] and r.k_end[i] == ke
         assert kd == ke + post
-        # AEB: engages at the first step the rule holds, then commands -5 (0 once stopped)
-        trig = [_aeb_oracle(l_av[k], av_v[k], l_hv[k], hv_v[k]) for k in range(ks, ke)]
-        if any(trig):
-            k0 = ks + trig.index(True)
-            assert not aeb[:k0].any()
-            assert aeb[k0:ke].all()
-            expected = np.where(av_v[k0:ke] > 0, -5.0, 0.0)
-            np.testing.assert_array_equal(cmd[k0:ke], expected)
-            assert (dec[k0:ke] == vocabulary.DEC_AEB).all()
-        else:
-            assert not aeb.any()
-        assert not aeb[ke:].any()
+        _check_aeb(r, crossing, i)
+
+
+def _check_aeb(r: ro.Rollout, crossing: object, i: int) -> int | None:
+    """AEB engages at the first step of the interaction at which its rule holds, then
+    commands -5 (0 once stopped) and shows DEC_AEB until the end, and is off otherwise.
+    Returns that step (None: the rule never held)."""
+    # (an interaction that never ends keeps AEB on to the last step)
+    ks = int(r.k_switch[i])
+    ke = int(r.k_end[i]) if r.ended[i] else int(r.k_done[i]) + 1
+    av_s, av_v, hv_s, hv_v = (_episode(r, i, x) for x in ("av_s", "av_v", "hv_s", "hv_v"))
+    cmd, dec, aeb = (_episode(r, i, x) for x in ("av_cmd", "decision", "aeb"))
+    l_av = crossing.av_entry_s[i] - av_s  # type: ignore[attr-defined]
+    l_hv = crossing.hv_entry_s[i] - hv_s  # type: ignore[attr-defined]
+    trig = [_aeb_oracle(l_av[k], av_v[k], l_hv[k], hv_v[k]) for k in range(ks, ke)]
+    assert not aeb[ke:].any()
+    if not any(trig):
+        assert not aeb.any()
+        return None
+    k0 = ks + trig.index(True)
+    assert not aeb[:k0].any()
+    assert aeb[k0:ke].all()
+    expected = np.where(av_v[k0:ke] > 0, -5.0, 0.0)
+    np.testing.assert_array_equal(cmd[k0:ke], expected)
+    assert (dec[k0:ke] == vocabulary.DEC_AEB).all()
+    return k0
 
 
 @settings(max_examples=10, deadline=None, phases=NO_SHRINK)
@@ -183,6 +198,35 @@ def test_protocol_properties(
 ) -> None:
     r, crossing, start = _run(speeds, limit, algorithm, hv_mode, record_decisions=True)
     _check_protocol(r, crossing, start, limit)
+
+
+@settings(max_examples=10, deadline=None, phases=NO_SHRINK)
+@given(
+    v=st.floats(3.0, 20.0),
+    t_hv=st.floats(0.8, 1.9),
+    gap=st.floats(-0.75, 0.75),
+    algorithm=alg_st,
+    hv_mode=mode_st,
+)
+def test_aeb_engages_when_its_rule_holds_and_holds_until_the_end(
+    v: float, t_hv: float, gap: float, algorithm: str, hv_mode: str
+) -> None:
+    """Both vehicles switched on and close to the area with arrival times ``gap`` apart
+    (|gap| < 0.83 s, the first within 2 s): the AEB rule holds at step 0, whatever the
+    decider and the truck do next."""
+    crossing, start = scenario.paper_start(np.array([v * 3.6]), 50.0, P_FAST)
+    t_av = t_hv + gap
+    start = ro.Start(
+        **{
+            **start.__dict__,
+            "av_s": crossing.av_entry_s - v * t_av,
+            "hv_s": crossing.hv_entry_s - v * t_hv,
+            "switched_on": np.ones(1, dtype=bool),
+        }
+    )
+    r = ro.rollout(crossing, start, algorithm=algorithm, hv_mode=hv_mode, params=P_FAST)
+    assert r.k_switch[0] == 0
+    assert _check_aeb(r, crossing, 0) == 0
 
 
 @settings(max_examples=5, deadline=None, phases=NO_SHRINK)

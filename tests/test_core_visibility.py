@@ -1,4 +1,5 @@
-"""Blind zone (Eq. 1) and visibility probability F(theta) (Eqs. 2-4), MODEL.md sections 2-3."""
+"""Blind zone (Eq. 1) and visibility probability F(theta) (Eqs. 2-4), docs/model.md
+sections 2-3."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from scpipeline.core import visibility as vis
@@ -16,7 +17,7 @@ CAB = CabParams()
 VIS = VisibilityParams()
 
 
-# --- an independent scalar oracle of Eqs. 2-4 (MODEL.md section 3) ----------------------------
+# --- an independent scalar oracle of Eqs. 2-4 (docs/model.md section 3) ----------------------
 
 
 def f_oracle(theta: float, p: VisibilityParams = VIS) -> float:
@@ -173,7 +174,11 @@ def test_blind_zone_region(u: float, v: float, inside: bool) -> None:
 
 
 @settings(max_examples=150, deadline=None)
-@given(st.floats(-20, 20), st.floats(-20, 20))
+@given(
+    # The zone's bounding box with a 2 m margin: inside and outside both occur often.
+    st.floats(-2.3 - 2.0, L_FRONT + 2.0),
+    st.floats(-(HALF + L_RIGHT) - 2.0, HALF + L_LEFT + 2.0),
+)
 def test_blind_zone_region_matches_description(u: float, v: float) -> None:
     front = 0 <= u <= L_FRONT and -(HALF + L_RIGHT) <= v <= HALF + L_LEFT
     side = -2.3 <= u < 0 and (HALF <= v <= HALF + L_LEFT or -(HALF + L_RIGHT) <= v <= -HALF)
@@ -186,8 +191,7 @@ def test_blind_zone_region_matches_description(u: float, v: float) -> None:
         abs(v - HALF - L_LEFT),
         abs(v + HALF + L_RIGHT),
     )
-    if near < 1e-9:
-        return
+    assume(near >= 1e-9)
     assert bool(vis.in_blind_zone(np.array([u]), np.array([v]))[0]) is (front or side)
 
 
@@ -211,8 +215,7 @@ def test_bearing_sign_convention() -> None:
 @given(st.floats(-50, 50), st.floats(-50, 50))
 def test_bearing_matches_geometry(u: float, v: float) -> None:
     du, dv = u - EYE_U, v - EYE_V
-    if math.hypot(du, dv) < 1e-6:
-        return
+    assume(math.hypot(du, dv) >= 1e-6)  # (no bearing at the eye itself)
     th = float(vis.bearing_deg(np.array([u]), np.array([v]))[0])
     assert -180.0 <= th <= 180.0
     # the direction of the bearing (clockwise from ahead) reproduces the point
@@ -283,12 +286,9 @@ def test_observe_f_is_zero_in_the_right_side_band(u: float, v: float) -> None:
 @given(u=st.floats(-40, 60), v=st.floats(-60, 60))
 def test_observe_outside_the_blind_zone_is_f_of_the_bearing(u: float, v: float) -> None:
     f, theta, hidden = _observe_at(u, v)
-    if bool(hidden[0]):
-        assert f[0] == 0.0
-        return
+    assume(not bool(hidden[0]))  # (F = 0 in the zone: the two tests above)
     du, dv = u - EYE_U, v - EYE_V
-    if math.hypot(du, dv) < 1e-6:
-        return
+    assume(math.hypot(du, dv) >= 1e-6)
     th = math.degrees(math.atan2(-dv, du))
     assert float(theta[0]) == pytest.approx(th, abs=1e-9) or abs(abs(th) - 180) < 1e-9
     assert float(f[0]) == pytest.approx(f_oracle(th), abs=1e-9)
