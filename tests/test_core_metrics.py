@@ -1,4 +1,4 @@
-"""Outcome metrics (scpipeline.core.metrics, MODEL.md section 7) on hand-built rollouts."""
+"""Outcome metrics (scpipeline.core.metrics, docs/model.md section 9) on hand-built rollouts."""
 
 from __future__ import annotations
 

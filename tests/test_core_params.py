@@ -1,4 +1,4 @@
-"""The parameter tree (scpipeline.core.params) against the defaults stated in MODEL.md."""
+"""The parameter tree (scpipeline.core.params) against the defaults in docs/model.md."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from scpipeline.core.params import (
 
 P = Params()
 
-# (section, key as in TOML, MODEL.md default)
+# (section, key as in TOML, docs/model.md default)
 DEFAULTS: list[tuple[str, str, Any]] = [
     # section 1: geometry
     ("scenario", "lane_width", 3.5),
@@ -30,7 +30,7 @@ DEFAULTS: list[tuple[str, str, Any]] = [
     ("scenario", "av_width", 1.8),
     ("scenario", "hv_length", 12.0),
     ("scenario", "hv_width", 2.5),
-    # section 7: protocol
+    # section 7.1: protocol
     ("scenario", "spawn_distance_m", 120.0),
     ("scenario", "av_spawn_distance_m", 120.0),
     ("scenario", "switch_on_distance_m", 100.0),
@@ -85,7 +85,7 @@ DEFAULTS: list[tuple[str, str, Any]] = [
     ("av", "tau_s", 0.2),
     ("av", "accel_min", -5.0),
     ("av", "accel_max", 3.5),
-    # section 7: AEB
+    # section 7.2: AEB
     ("aeb", "horizon_s", 2.0),
     ("aeb", "tta_threshold_s", 0.83),
     ("aeb", "decel", -5.0),
@@ -103,7 +103,7 @@ DEFAULTS: list[tuple[str, str, Any]] = [
     ("rss", "tolerance_s", 1e-3),
     ("rss", "go_accel", 1.5),
     ("rss", "brake_accel", -3.0),
-    # section 9: driver
+    # section 8: driver
     ("driver", "k_v", 0.3),
     ("driver", "accel_min", -2.0),
     ("driver", "accel_max", 1.2),
@@ -125,7 +125,7 @@ DEFAULTS: list[tuple[str, str, Any]] = [
     ("driver", "min_stop_distance_m", 0.5),
     ("driver", "hard_decel", 8.0),
     ("driver", "confirmations", 2),
-    # section 7: metrics
+    # section 9: metrics
     ("metrics", "full_stop_speed", 0.1),
     ("metrics", "speed_bin_edges_kmh", (10.0, 30.0, 40.0, 50.0, 70.0)),
 ]

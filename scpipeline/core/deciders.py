@@ -83,7 +83,8 @@ def _flat(u: np.ndarray) -> np.ndarray:
 
 
 class GameDecider:
-    """SC or noSC: the game of :mod:`scpipeline.core.game` with one preset (section 4)."""
+    """SC or noSC: the game of :mod:`scpipeline.core.game` with one preset (docs/model.md
+    section 4)."""
 
     def __init__(self, algorithm: str, params: Params, record: bool = False) -> None:
         self.game, self.use_visibility = game.preset(params.game, algorithm)
@@ -127,7 +128,8 @@ class GameDecider:
 
 
 class RSSDecider:
-    """RSS with ad-rss-lib's intersection semantics and proper response (section 6)."""
+    """RSS with ad-rss-lib's intersection semantics and proper response
+    (docs/model.md section 6)."""
 
     def __init__(self, params: Params) -> None:
         self.params = params.rss

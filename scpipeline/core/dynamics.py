@@ -1,4 +1,4 @@
-"""AV dynamics with the lower-level lag (MODEL.md section 5) and AEB (section 7)."""
+"""AV dynamics with the lower-level lag (docs/model.md section 5) and AEB (section 7.2)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Geometry in path coordinates (MODEL.md section 1).
+"""Geometry in path coordinates (docs/model.md section 1).
 
 Each vehicle moves by arc length ``s`` (its front bumper) along a polyline path. A crossing
 is described per episode by the two paths and, on each, the arc lengths at which the front
@@ -314,7 +314,7 @@ def _col(per_episode: np.ndarray, like: np.ndarray) -> np.ndarray:
 
 
 def paper_crossing(n: int, scenario: ScenarioParams | None = None) -> Crossing:
-    """The paper's crossing (MODEL.md section 1), repeated for ``n`` episodes.
+    """The paper's crossing (docs/model.md section 1), repeated for ``n`` episodes.
 
     HV along +x on ``y = -c/2``, AV along +y on ``x = +c/2``; conflict area
     ``x in [0, c], y in [-c, 0]``. Arc length 0 is ``ROAD_HALF_LENGTH`` before the centre.

@@ -1,4 +1,4 @@
-"""Outcome metrics of an episode (MODEL.md section 7).
+"""Outcome metrics of an episode (docs/model.md section 9).
 
 Each metric is a function in :data:`REGISTRY` returning ``(value, valid)`` arrays (B,);
 :func:`compute` evaluates all of them on a :class:`~scpipeline.core.rollout.Rollout`.

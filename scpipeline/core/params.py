@@ -111,7 +111,7 @@ class _Section:
 
 @dataclass(frozen=True)
 class ScenarioParams(_Section):
-    """Scenario geometry and protocol (MODEL.md sections 1 and 7)."""
+    """Scenario geometry and protocol (docs/model.md sections 1 and 7.1)."""
 
     lane_width: float = _p(3.5, *POS, doc="lane width c, m; the conflict area is c x c")
     av_length: float = _p(4.6, *POS, doc="AV length, m")
@@ -151,7 +151,7 @@ class ScenarioParams(_Section):
 
 @dataclass(frozen=True)
 class CabParams(_Section):
-    """Truck cab geometry for the blind zone (Eq. 1, MODEL.md section 2)."""
+    """Truck cab geometry for the blind zone (Eq. 1, docs/model.md section 2)."""
 
     w: float = _p(2.5, *POS, doc="cab width, m")
     w_e: float = _p(0.75, *POS, doc="eye point to the cab's left side, m")
@@ -178,7 +178,7 @@ class CabParams(_Section):
 
 @dataclass(frozen=True)
 class VisibilityParams(_Section):
-    """Visibility probability F(theta) (Eqs. 2-4, MODEL.md section 3)."""
+    """Visibility probability F(theta) (Eqs. 2-4, docs/model.md section 3)."""
 
     omega_left: float = _p(0.0, *UNIT, doc="attention probability, left")
     omega_center: float = _p(0.17, *UNIT, doc="attention probability, centre")
@@ -217,7 +217,7 @@ class VisibilityParams(_Section):
 
 @dataclass(frozen=True)
 class GameParams(_Section):
-    """The decision game (Table 1, Eqs. 5-13, MODEL.md section 4)."""
+    """The decision game (Table 1, Eqs. 5-13, docs/model.md section 4)."""
 
     alpha: float = _p(0.6, *NONNEG, doc="safety weight")
     beta: float = _p(0.4, *NONNEG, doc="efficiency weight")
@@ -262,7 +262,7 @@ class GameParams(_Section):
 
 @dataclass(frozen=True)
 class AVParams(_Section):
-    """AV dynamics and lower-level controller (MODEL.md section 5)."""
+    """AV dynamics and lower-level controller (docs/model.md section 5)."""
 
     tau_s: float = _p(0.2, *POS, doc="first-order lag of the actual acceleration, s")
     accel_min: float = _p(-5.0, *NEG, doc="maximum braking, m/s^2")
@@ -276,7 +276,7 @@ class AVParams(_Section):
 
 @dataclass(frozen=True)
 class AEBParams(_Section):
-    """Automated emergency braking and the danger threshold (MODEL.md section 7)."""
+    """Automated emergency braking and the danger threshold (docs/model.md sections 7.2 and 9)."""
 
     horizon_s: float = _p(2.0, *POS, doc="AEB engages when min(t_AV, t_HV) <= this, s")
     tta_threshold_s: float = _p(
@@ -287,7 +287,7 @@ class AEBParams(_Section):
 
 @dataclass(frozen=True)
 class RSSParams(_Section):
-    """RSS baseline (Table 2, MODEL.md section 6). Braking values are positive magnitudes."""
+    """RSS baseline (Table 2, docs/model.md section 6). Braking values are positive magnitudes."""
 
     rho_av: float = _p(0.5, *POS, doc="AV response time, s")
     rho_hv: float = _p(2.0, *POS, doc="HV response time, s")
@@ -316,7 +316,7 @@ class RSSParams(_Section):
 
 @dataclass(frozen=True)
 class DriverParams(_Section):
-    """The reactive truck-driver model (MODEL.md section 9). Ranges are per-subject draws."""
+    """The reactive truck-driver model (docs/model.md section 8). Ranges are per-subject draws."""
 
     k_v: float = _p(0.3, *POS, doc="speed-keeping gain, 1/s")
     accel_min: float = _p(-2.0, *NEG, doc="speed-keeping braking bound, m/s^2")
@@ -350,7 +350,7 @@ class DriverParams(_Section):
 
 @dataclass(frozen=True)
 class MetricsParams(_Section):
-    """Outcome metrics and speed bins (MODEL.md section 7)."""
+    """Outcome metrics and speed bins (docs/model.md section 9)."""
 
     full_stop_speed: float = _p(0.1, *NONNEG, doc="lagging speed below this is a full stop, m/s")
     speed_bin_edges_kmh: tuple[float, ...] = _p(

@@ -1,4 +1,4 @@
-"""The paper's protocol as rollout inputs (MODEL.md section 7).
+"""The paper's protocol as rollout inputs (docs/model.md section 7.1).
 
 At spawn the HV is ``spawn_distance_m`` from the conflict area and the AV
 ``av_spawn_distance_m``, with the truck's speed; the decider switches on at
