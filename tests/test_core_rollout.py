@@ -3,6 +3,8 @@ sections 5, 7 and 8."""
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +13,7 @@ from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
 from scpipeline.contract import vocabulary
-from scpipeline.core import dynamics, metrics, scenario
+from scpipeline.core import dynamics, metrics, protocol, scenario
 from scpipeline.core import rollout as ro
 from scpipeline.core.params import AVParams, Params, from_dict
 
@@ -426,3 +428,38 @@ def test_trajectory_take_keeps_each_episodes_rows() -> None:
     for name in ("s", "v", "a", "valid"):
         np.testing.assert_array_equal(getattr(got, name), getattr(log, name)[idx])
     assert log.take(slice(1, 2)).s.tolist() == [s[1].tolist()]
+
+
+def _arrays(x: object, name: str = "") -> dict[str, np.ndarray]:
+    """Every array of a state (nested dataclasses and tuples flattened), by path."""
+    if isinstance(x, np.ndarray):
+        return {name: x}
+    if isinstance(x, tuple):
+        return {k: v for i, y in enumerate(x) for k, v in _arrays(y, f"{name}[{i}]").items()}
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {
+            k: v
+            for f in dataclasses.fields(x)
+            for k, v in _arrays(getattr(x, f.name), f"{name}.{f.name}").items()
+        }
+    return {}
+
+
+@pytest.mark.parametrize("algorithm,hv_mode", [("sc", "reactive"), ("rss", "constant")])
+def test_a_protocol_step_leaves_its_state_as_it_was(algorithm: str, hv_mode: str) -> None:
+    """protocol.step returns a new state and changes nothing of the one it is given (done
+    episodes included), so that stepping the same state twice gives the same state."""
+    crossing, start = scenario.paper_start(np.array([20.0, 45.0, 70.0]), 50.0, P_FAST)
+    config = protocol.Config.of(P_FAST, algorithm, hv_mode)
+    state = ro._initial_state(crossing, start, config, None, None, None, record=True)
+    k = 0
+    while not state.done.all():
+        before = copy.deepcopy(_arrays(state))
+        new = protocol.step(state, k, config)
+        for name, a in _arrays(state).items():
+            np.testing.assert_array_equal(a, before[name], err_msg=name)
+        again = _arrays(protocol.step(state, k, config))
+        for name, a in _arrays(new).items():
+            np.testing.assert_array_equal(a, again[name], err_msg=name)
+        state, k = new, k + 1
+    assert 0 < state.k_done.min() < state.k_done.max()  # some steps with done episodes

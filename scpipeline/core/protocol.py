@@ -198,30 +198,26 @@ def step(state: State, k: int, config: Config) -> State:
 def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
     """Items 1-4 of docs/model.md section 7.3: the state at step ``k`` with the decider
     switched on, AEB and the decision updated, and the command applied at ``k``."""
+    p = config.params
     live = ~state.done
-    params = config.params
-    newly_on = live & ~state.switched & (state.hv_dist <= params.scenario.switch_on_distance_m)
+    # 1. The state at k (and F on the driver's perception steps); switch-on.
+    newly_on = live & ~state.switched & (state.hv_dist <= p.scenario.switch_on_distance_m)
     switched = state.switched | newly_on
     k_switch = np.where(newly_on, k, state.k_switch)
-    aeb_on, arrival_gap = _aeb(state, live & switched & ~state.ended, params)
-
     perceive = config.hv_mode == "reactive" and k % config.perception_every == 0
-    vis = _visibility_now(state, params) if perceive else None
+    vis = _visibility_now(state, p) if perceive else None
     av_cleared = state.av_s >= state.av_clear_s  # crossing.av_cleared, threshold computed once
     hv_cleared = state.hv_s >= state.hv_clear_s
+    # 2. AEB.
+    aeb_on, arrival_gap = _aeb(state, live & switched & ~state.ended, p)
+    # 3. The decision, every decision_period_s from switch-on.
     dec_now = live & switched & ((k - k_switch) % config.every == 0)
     deciding = _Deciding(state, dec_now, vis, av_cleared, hv_cleared, config)
     code = deciding.code
     if config.algorithm == "log":
         code = np.where(switched, code, DEC_NONE).astype(np.int8)
-
-    applied = np.where(switched, deciding.cmd, 0.0)
-    if params.av.commit_inside:
-        # Inside the conflict area the AV clears it: stopping in the other's path is
-        # never the safer choice (AEB, below, still overrides).
-        applied = np.where((state.av_dist <= 0) & ~av_cleared, np.maximum(applied, 0.0), applied)
-    applied = np.where(aeb_on, dynamics.aeb_command(state.av_v, params.aeb), applied)
-    shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
+    # 4. The command applied.
+    applied, shown = _applied(state, switched, aeb_on, deciding.cmd, code, av_cleared, p)
     new = state.evolve(
         switched=switched,
         k_switch=k_switch,
@@ -241,6 +237,27 @@ def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
         decision=deciding.decision,
         f_decided=deciding.f,
     )
+
+
+def _applied(
+    state: State,
+    switched: np.ndarray,
+    aeb_on: np.ndarray,
+    cmd: np.ndarray,
+    code: np.ndarray,
+    av_cleared: np.ndarray,
+    p: Params,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The AV command applied (m/s^2): 0 before switch-on, AEB's while it is engaged,
+    otherwise the decider's held command ``cmd``; and the decision code shown."""
+    applied = np.where(switched, cmd, 0.0)
+    if p.av.commit_inside:
+        # Inside the conflict area the AV clears it: stopping in the other's path is
+        # never the safer choice (AEB, below, still overrides).
+        applied = np.where((state.av_dist <= 0) & ~av_cleared, np.maximum(applied, 0.0), applied)
+    applied = np.where(aeb_on, dynamics.aeb_command(state.av_v, p.aeb), applied)
+    shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
+    return applied, shown
 
 
 def _aeb(state: State, active: np.ndarray, params: Params) -> tuple[np.ndarray, np.ndarray]:
@@ -380,6 +397,7 @@ def advance(state: State, command: Command, k: int, config: Config) -> State:
     step ``k``, then the end check on the state at ``k+1``. Episodes already done keep
     their state (the reactive driver's memory runs on)."""
     live = ~state.done
+    # 5. The HV, then the AV (a logged one may run out).
     hv_s, hv_v, hv_a, driver, hv_out = _hv_update(state, command, k, config)
     av_s, av_v, av_a, av_out = _av_update(state, command, k, config)
     exhausted = state.exhausted
@@ -404,7 +422,7 @@ def advance(state: State, command: Command, k: int, config: Config) -> State:
     if av_hist is not None:  # in the dtype of the start's accelerations, as they came
         av_hist = (*av_hist[1:], av_a.astype(av_hist[-1].dtype, copy=False))
 
-    # The end check on the state at k + 1.
+    # 6. The end check on the state at k + 1, and the post-end time.
     crossing = state.crossing
     av_dist, hv_dist = crossing.av_distance(av_s), crossing.hv_distance(hv_s)
     reached = (av_dist <= 0) | (hv_dist <= 0)
