@@ -169,15 +169,17 @@ _STATE_FIELDS = frozenset(f.name for f in fields(State))
 class Command(NamedTuple):
     """The AV command of one step ``k`` and what the step saw to make it (B,).
 
-    ``applied``: the command applied (m/s^2); ``shown``: the decision code shown (int8,
-    ``DEC_AEB`` while AEB is engaged); ``arrival_gap``: ``|t_AV - t_HV|`` of AEB's
-    constant-speed arrival times; ``visibility``: ``(F, theta, in_blind_zone)`` at the
-    present positions if the step computed it (the reactive driver's perception steps);
-    ``av_cleared``: the AV has cleared the conflict area. ``dec_now``: decision step of the
-    episode; ``deciding``: the indices of the episodes whose decider ran, ``decision`` its
-    answer and ``f_decided`` the F they saw (None: not computed).
+    ``live``: the episodes not done at ``k`` (those the step moves); ``applied``: the
+    command applied (m/s^2); ``shown``: the decision code shown (int8, ``DEC_AEB`` while
+    AEB is engaged); ``arrival_gap``: ``|t_AV - t_HV|`` of AEB's constant-speed arrival
+    times; ``visibility``: ``(F, theta, in_blind_zone)`` at the present positions if the
+    step computed it (the reactive driver's perception steps); ``av_cleared``: the AV has
+    cleared the conflict area. ``dec_now``: decision step of the episode; ``deciding``:
+    the indices of the episodes whose decider ran, ``decision`` its answer and
+    ``f_decided`` the F they saw (None: not computed).
     """
 
+    live: np.ndarray
     applied: np.ndarray
     shown: np.ndarray
     arrival_gap: np.ndarray
@@ -212,7 +214,7 @@ def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
     aeb_on, arrival_gap = _aeb(state, live & switched & ~state.ended, p)
     # 3. The decision, every decision_period_s from switch-on.
     dec_now = live & switched & ((k - k_switch) % config.every == 0)
-    deciding = _Deciding(state, dec_now, vis, av_cleared, hv_cleared, config)
+    deciding = _decision(state, dec_now, vis, av_cleared, hv_cleared, config)
     code = deciding.code
     if config.algorithm == "log":
         code = np.where(switched, code, DEC_NONE).astype(np.int8)
@@ -227,6 +229,7 @@ def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
         memory=deciding.memory,
     )
     return new, Command(
+        live=live,
         applied=applied,
         shown=shown,
         arrival_gap=arrival_gap,
@@ -285,46 +288,75 @@ def _put(a: np.ndarray, idx: np.ndarray | int, values: object) -> np.ndarray:
     return out
 
 
-class _Deciding:
-    """The decision of one step (item 3 of docs/model.md section 7.3): the decider runs for
-    the episodes due (``dec_now``) and its new commands and codes are held.
+#: No episode decided at a step.
+_NO_EPISODES = np.empty(0, dtype=np.intp)
+_NO_EPISODES.flags.writeable = False
 
-    A stateless game with no conflict left has a known command (``Config.settled``): those
-    episodes are not decided. The others decide as a sub-batch (episodes switch on at
-    different steps), whose crossing is taken once and only if the visibility is
-    evaluated. After construction: ``cmd``, ``code``, ``memory`` of every episode;
-    ``idx``, ``decision`` and ``f`` of the episodes decided.
-    """
 
-    def __init__(
-        self,
-        state: State,
-        dec_now: np.ndarray,
-        vis: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
-        av_cleared: np.ndarray,
-        hv_cleared: np.ndarray,
-        config: Config,
-    ) -> None:
-        self.cmd, self.code, self.memory = state.cmd, state.code, state.memory
-        self.decision: deciders.Decision | None = None
-        self.f: np.ndarray | None = None
-        decider = config.decider
-        idx = np.flatnonzero(dec_now) if decider is not None else np.empty(0, dtype=np.intp)
-        if idx.size and config.settled is not None:
-            clear = av_cleared[idx] | hv_cleared[idx]
-            if clear.any():
-                done_idx = idx[clear]
-                settled = config.settled(state.av_v[done_idx], state.av_vmax[done_idx])
-                self.cmd = _put(self.cmd, done_idx, settled)
-                self.code = _put(self.code, done_idx, DEC_GO)
-                idx = idx[~clear]
-        self.idx = idx
-        if idx.size:
-            assert decider is not None
-            self.whole = idx.size == state.n
-            self._state, self._params = state, config.params
-            self._crossing: Crossing | None = None
-            self._select(decider, vis, av_cleared, hv_cleared, config.record_decisions)
+class _Decided(NamedTuple):
+    """The outcome of item 3 of docs/model.md section 7.3: the command, code and decider
+    memory of every episode (B,) after the step's decision; the indices of the episodes
+    whose decider ran, its answer and the F they saw (None: not computed)."""
+
+    cmd: np.ndarray
+    code: np.ndarray
+    memory: object
+    idx: np.ndarray
+    decision: deciders.Decision | None
+    f: np.ndarray | None
+
+
+def _decision(
+    state: State,
+    dec_now: np.ndarray,
+    vis: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    av_cleared: np.ndarray,
+    hv_cleared: np.ndarray,
+    config: Config,
+) -> _Decided:
+    """The decider runs for the episodes due (``dec_now``) and its commands and codes are
+    held. A stateless game with no conflict left has a known command (``Config.settled``):
+    those episodes are not decided. The others decide as one sub-batch (episodes switch on
+    at different steps)."""
+    cmd, code, memory = state.cmd, state.code, state.memory
+    decider = config.decider
+    if decider is None:
+        return _Decided(cmd, code, memory, _NO_EPISODES, None, None)
+    idx = np.flatnonzero(dec_now)
+    if idx.size and config.settled is not None:
+        clear = av_cleared[idx] | hv_cleared[idx]
+        if clear.any():
+            done_idx = idx[clear]
+            cmd = _put(cmd, done_idx, config.settled(state.av_v[done_idx], state.av_vmax[done_idx]))
+            code = _put(code, done_idx, DEC_GO)
+            idx = idx[~clear]
+    if not idx.size:
+        return _Decided(cmd, code, memory, idx, None, None)
+    sub = _SubBatch(state, idx, config.params)
+    # F at the present positions, computed only if it is used: by the decider
+    # (``uses_f_now``) or for the decision record.
+    f = None
+    if vis is not None:
+        f = sub.pick(vis[0])
+    elif config.record_decisions or decider.uses_f_now:
+        f = sub.visibility_now()
+    whole = sub.whole or memory is None
+    sub_mem = memory if whole else batch.take(memory, idx)
+    sub_mem, decision = decider.select(sub_mem, sub.observation(f, av_cleared, hv_cleared))
+    memory = sub_mem if whole else batch.put(memory, idx, sub_mem)
+    return _Decided(
+        _put(cmd, idx, decision.cmd), _put(code, idx, decision.code), memory, idx, decision, f
+    )
+
+
+class _SubBatch:
+    """The episodes ``idx`` deciding at one step: their values, and their crossing, taken
+    once and only if the visibility is evaluated."""
+
+    def __init__(self, state: State, idx: np.ndarray, params: Params) -> None:
+        self.state, self.idx, self.params = state, idx, params
+        self.whole = idx.size == state.n
+        self._crossing: Crossing | None = None
 
     def pick(self, a: np.ndarray) -> np.ndarray:
         """The values of the deciding episodes."""
@@ -334,13 +366,20 @@ class _Deciding:
     def crossing(self) -> Crossing:
         """The crossing of the deciding episodes (taken at the first call)."""
         if self._crossing is None:
-            c = self._state.crossing
+            c = self.state.crossing
             self._crossing = c if self.whole else c.take(self.idx)
         return self._crossing
 
+    def visibility_now(self) -> np.ndarray:
+        """F at the present positions."""
+        st, p, pick = self.state, self.params, self.pick
+        return visibility.on_paths(
+            self.crossing, pick(st.av_s), pick(st.hv_s), p.cab, p.visibility
+        )[0]
+
     def visibility(self, av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
         """F at these distances, (b,) or (K, b) for the b deciding episodes."""
-        sub, p = self.crossing, self._params
+        sub, p = self.crossing, self.params
         av_s, hv_s = sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist
         fast = visibility.observe_paper(sub, av_s, hv_s, p.cab, p.visibility)
         if fast is not None:  # element-wise: any shape, the batch as the last axis
@@ -349,54 +388,34 @@ class _Deciding:
             return visibility.on_paths(sub, av_s.T, hv_s.T, p.cab, p.visibility)[0].T
         return visibility.on_paths(sub, av_s, hv_s, p.cab, p.visibility)[0]
 
-    def _select(
-        self,
-        decider: deciders.Decider,
-        vis: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
-        av_cleared: np.ndarray,
-        hv_cleared: np.ndarray,
-        record_decisions: bool,
-    ) -> None:
-        state, pick, p = self._state, self.pick, self._params
-        # F at the present positions, computed only if it is used: by the decider
-        # (``uses_f_now``) or for the decision record.
-        if vis is not None:
-            self.f = pick(vis[0])
-        elif record_decisions or decider.uses_f_now:
-            on = visibility.on_paths(
-                self.crossing, pick(state.av_s), pick(state.hv_s), p.cab, p.visibility
-            )
-            self.f = on[0]
-        obs = deciders.Observation(
-            av_dist=pick(state.av_dist),
-            av_speed=pick(state.av_v),
-            hv_dist=pick(state.hv_dist),
-            hv_speed=pick(state.hv_v),
-            av_vmax=pick(state.av_vmax),
-            hv_vmax=pick(state.hv_vmax),
-            f_now=self.f,
-            av_length=pick(state.crossing.av_length),
-            hv_length=pick(state.crossing.hv_length),
-            av_conflict=pick(state.av_conflict),
-            hv_conflict=pick(state.hv_conflict),
+    def observation(
+        self, f: np.ndarray | None, av_cleared: np.ndarray, hv_cleared: np.ndarray
+    ) -> deciders.Observation:
+        """What the deciders see, with F now ``f``."""
+        st, pick = self.state, self.pick
+        return deciders.Observation(
+            av_dist=pick(st.av_dist),
+            av_speed=pick(st.av_v),
+            hv_dist=pick(st.hv_dist),
+            hv_speed=pick(st.hv_v),
+            av_vmax=pick(st.av_vmax),
+            hv_vmax=pick(st.hv_vmax),
+            f_now=f,
+            av_length=pick(st.crossing.av_length),
+            hv_length=pick(st.crossing.hv_length),
+            av_conflict=pick(st.av_conflict),
+            hv_conflict=pick(st.hv_conflict),
             av_cleared=pick(av_cleared),
             hv_cleared=pick(hv_cleared),
             visibility_fn=self.visibility,
         )
-        memory = self.memory
-        whole = self.whole or memory is None
-        sub_mem = memory if whole else batch.take(memory, self.idx)
-        sub_mem, self.decision = decider.select(sub_mem, obs)
-        self.memory = sub_mem if whole else batch.put(memory, self.idx, sub_mem)
-        self.cmd = _put(self.cmd, self.idx, self.decision.cmd)
-        self.code = _put(self.code, self.idx, self.decision.code)
 
 
 def advance(state: State, command: Command, k: int, config: Config) -> State:
     """Items 5-6 of docs/model.md section 7.3: the HV and AV updates under the command of
     step ``k``, then the end check on the state at ``k+1``. Episodes already done keep
     their state (the reactive driver's memory runs on)."""
-    live = ~state.done
+    live = command.live
     # 5. The HV, then the AV (a logged one may run out).
     hv_s, hv_v, hv_a, driver, hv_out = _hv_update(state, command, k, config)
     av_s, av_v, av_a, av_out = _av_update(state, command, k, config)

@@ -78,7 +78,7 @@ def step_row(state: State, command: Command, k: int, config: Config) -> Row:
         aeb=state.aeb_on,
         av_dist=state.av_dist,
         hv_dist=state.hv_dist,
-        valid=~state.done | (state.k_done == k),
+        valid=command.live | (state.k_done == k),
         k_switch=state.k_switch,
         k_end=state.k_end,
         arrival_gap=command.arrival_gap,
