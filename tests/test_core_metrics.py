@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from scpipeline.contract.vocabulary import DEC_AEB, DEC_GO, DEC_NONE, DEC_YIELD
-from scpipeline.core import geometry, metrics
+from scpipeline.core import geometry, metrics, visibility
 from scpipeline.core.params import Params, from_dict
 from scpipeline.core.rollout import Rollout
 
@@ -84,6 +85,56 @@ def test_full_stop_gives_tta_minus_one() -> None:
     o = outcome(r)
     assert o["tta_s"] == -1.0 and o["full_stop"] is True
     assert o["danger"] is False  # TTA -1 is not "0 <= TTA < 0.83"
+
+
+def test_a_stop_after_aeb_is_danger_not_a_full_stop_under_courtesy() -> None:
+    # the AV stops short after AEB; the truck led
+    aeb = [False, True, True]
+    r = mk([9.0, 6.0, 5.0], [8, 2, 0.0], [0.5, -0.5, -2.0], [9, 9, 9], k_end=1, aeb=aeb)
+    r = dataclasses.replace(r, av_v=np.array([[8.0, 0.05, 0.0]]))
+    o = outcome(r)
+    assert o["tta_s"] == -1.0 and o["danger"] is True
+    assert o["full_stop"] is False and o["full_stop_by"] == "none"
+    legacy = from_dict({"metrics": {"full_stop_rule": "any"}})
+    o = outcome(r, params=legacy)
+    assert o["full_stop"] is True and o["full_stop_by"] == "av" and o["danger"] is True
+
+
+def test_full_stop_by_names_the_stopping_vehicle() -> None:
+    r = mk([1.0, -0.5, -2.0], [8, 8, 8], [5.0, 4.99, 4.99], [0.5, 0.09, 0.0], k_end=1)
+    assert outcome(r)["full_stop_by"] == "hv"
+    r = mk([9.0, 6.0, 5.0], [8, 0.05, 0.0], [0.5, -0.5, -2.0], [9, 9, 9], k_end=1)
+    o = outcome(r)
+    assert o["full_stop"] is True and o["full_stop_by"] == "av"
+    r = mk([1.0, 0.5, -0.1, -1.0], [5, 5, 5, 5], [14.0, 12.0, 10.0, 8.0], [4, 4.5, 5, 6], k_end=2)
+    assert outcome(r)["full_stop_by"] == "none"
+
+
+def test_full_stop_and_danger_are_disjoint_under_courtesy() -> None:
+    rng = np.random.default_rng(7)
+    rows = []
+    for _ in range(200):
+        av_d, hv_d = rng.uniform(-1, 6, 2)
+        av_v, hv_v = rng.choice([0.0, 0.05, 0.5, 5.0], 2)
+        aeb = [False, bool(rng.random() < 0.5), False]
+        rows.append(
+            outcome(
+                mk([9, av_d, av_d], [8, av_v, 0], [9, hv_d, hv_d], [8, hv_v, 0], k_end=1, aeb=aeb)
+            )
+        )
+    stops = [o for o in rows if o["full_stop"]]
+    assert stops and all(not o["danger"] and not o["aeb"] for o in stops)
+    assert any(o["danger"] for o in rows)
+    legacy = from_dict({"metrics": {"full_stop_rule": "any"}})
+    assert legacy.metrics.full_stop_rule == "any"
+
+
+def test_f_end_is_f_at_the_end_positions() -> None:
+    r = mk([1.0, 0.5, -0.1, -1.0], [5, 5, 5, 5], [14.0, 12.0, 10.0, 8.0], [4, 4.5, 5, 6], k_end=2)
+    o = outcome(r)
+    f, _, _ = visibility.on_paths(C, r.av_s[:, 2], r.hv_s[:, 2], P.cab, P.visibility)
+    assert o["f_end"] == pytest.approx(float(f[0])) and 0 <= o["f_end"] <= 1
+    assert outcome(mk([9.0, 8.0], [3, 3], [9.0, 8.0], [3, 3], k_end=-1))["f_end_valid"] is False
 
 
 def test_both_arriving_in_the_same_step_gives_zero() -> None:

@@ -53,7 +53,8 @@ SPEED_LIMITS_KMH: Final = (20.0, 45.0, 70.0)
 OUTCOME_CLASSES: Final = ("danger", "full_stop", "safe")
 OUTCOME_CLASS_RULE: Final = (
     "Outcome class of an interaction: 'danger' if danger (AEB engaged or 0 <= TTA < 0.83 s), "
-    "else 'full_stop' if the lagging vehicle stopped (TTA = -1), else 'safe'; 'unknown' when "
+    "else 'full_stop' if the full-stop flag is set (the lagging vehicle stopped, TTA = -1; "
+    "under metrics.full_stop_rule 'courtesy' never after AEB), else 'safe'; 'unknown' when "
     "neither the danger nor the full-stop flag is valid."
 )
 

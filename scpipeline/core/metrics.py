@@ -90,11 +90,20 @@ class _Context:
         lag_d = np.where(lead_av, hv_d, av_d)
         lag_v = np.where(lead_av, hv_v, av_v)
         both = (av_d <= 0) & (hv_d <= 0)
-        full_stop = (lag_v < self.p.metrics.full_stop_speed) & ~both
+        stopped = (lag_v < self.p.metrics.full_stop_speed) & ~both
         with np.errstate(divide="ignore", invalid="ignore"):
             tta = np.where(both, 0.0, np.maximum(lag_d, 0.0) / lag_v)
-        tta = np.where(full_stop, -1.0, tta)
-        return tta, full_stop, np.maximum(lag_d, 0.0), lag_v
+        tta = np.where(stopped, -1.0, tta)
+        return tta, stopped, np.maximum(lag_d, 0.0), lag_v
+
+    @cached_property
+    def full_stop(self) -> np.ndarray:
+        """The lagging vehicle stopped at the end (TTA = -1); with ``metrics.full_stop_rule``
+        ``courtesy`` only where AEB never engaged (a stop forced by AEB is a danger case)."""
+        stop = self.tta[1] & self.r.ended
+        if self.p.metrics.full_stop_rule == "courtesy":
+            stop = stop & ~self.f.aeb_any
+        return stop
 
 
 MetricFn = Callable[[_Context], tuple[np.ndarray, np.ndarray]]
@@ -131,7 +140,14 @@ def _tta(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
 
 @metric("full_stop")
 def _full_stop(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
-    return ctx.tta[1] & ctx.r.ended, _ok(ctx)
+    return ctx.full_stop.copy(), _ok(ctx)
+
+
+@metric("full_stop_by")
+def _full_stop_by(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
+    """The vehicle that made the full stop: the lagging one (the AV leads: the truck)."""
+    by = np.where(ctx.leader_is_av, "hv", "av").astype(object)
+    return np.where(ctx.full_stop, by, "none").astype(object), _ok(ctx)
 
 
 @metric("lag_distance_m")
@@ -208,6 +224,19 @@ def _f_mean(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = ctx.f.f_sum / cnt
     return mean, cnt > 0
+
+
+@metric("f_end")
+def _f_end(ctx: _Context) -> tuple[np.ndarray, np.ndarray]:
+    """F of the AV as the truck driver sees it at the end (positions at the end step)."""
+    ok = _ok(ctx) & (ctx.r.k_switch >= 0)
+    f = np.full(ctx.n, np.nan)
+    rows = np.flatnonzero(ok)
+    if rows.size:
+        f[rows] = reductions.observe_rows(
+            ctx.c, ctx.f.end_av_s[rows], ctx.f.end_hv_s[rows], rows, ctx.p
+        )[0]
+    return f, ok
 
 
 @metric("decision_switches")

@@ -353,6 +353,12 @@ class MetricsParams(_Section):
     """Outcome metrics and speed bins (docs/model.md section 9)."""
 
     full_stop_speed: float = _p(0.1, *NONNEG, doc="lagging speed below this is a full stop, m/s")
+    full_stop_rule: str = _p(
+        "courtesy",
+        _one_of("courtesy", "any"),
+        "one of courtesy, any",
+        doc="full stop: courtesy = lagging vehicle stopped and AEB never engaged; any = stopped",
+    )
     speed_bin_edges_kmh: tuple[float, ...] = _p(
         (10.0, 30.0, 40.0, 50.0, 70.0),
         lambda x: (
