@@ -15,6 +15,7 @@ from scpipeline.core.params import (
     ParamError,
     Params,
     VisibilityParams,
+    fit_bounds,
     from_dict,
     replace,
     to_dict,
@@ -128,6 +129,15 @@ DEFAULTS: list[tuple[str, str, Any]] = [
     # section 9: metrics
     ("metrics", "full_stop_speed", 0.1),
     ("metrics", "speed_bin_edges_kmh", (10.0, 30.0, 40.0, 50.0, 70.0)),
+    ("metrics", "full_stop_rule", "courtesy"),
+    # the revised protocol, RSS response and driver
+    ("rss", "response", "blame_time"),
+    ("study", "approach", "run_up"),
+    ("study", "run_up_m", 150.0),
+    ("driver", "a_run_mps2", (0.3, 0.9)),
+    ("driver", "b_yield_mps2", (0.0, 0.5)),
+    ("driver", "run_up_bound", True),
+    ("population", "name", "default"),
 ]
 
 
@@ -201,6 +211,19 @@ def _err(data: dict[str, dict[str, Any]]) -> ParamError:
             "increasing",
         ),
         ({"metrics": {"bins_open_ended": 1}}, "metrics.bins_open_ended", "true or false"),
+        ({"metrics": {"full_stop_rule": "all"}}, "metrics.full_stop_rule", "courtesy"),
+        ({"rss": {"response": "ad-rss"}}, "rss.response", "blame_time"),
+        ({"study": {"approach": "fast"}}, "study.approach", "run_up"),
+        ({"study": {"run_up_m": 0.0}}, "study.run_up_m", "> 0"),
+        ({"driver": {"a_run_mps2": [0.0, 0.5]}}, "driver.a_run_mps2", "> 0"),
+        ({"driver": {"b_yield_mps2": [-0.1, 0.5]}}, "driver.b_yield_mps2", ">= 0"),
+        ({"population": {"fit_seed": 1.5}}, "population.fit_seed", "integer"),
+        ({"population": {"fit_deviance": math.inf}}, "population.fit_deviance", "number"),
+        (
+            {"scenario": {"dt": 5e-5, "decision_period_s": 1e-4}},
+            "scenario.dt",
+            ">= 0.0001",
+        ),
     ],
 )
 def test_invalid_value_is_refused_naming_field_and_rule(
@@ -247,8 +270,13 @@ def test_partial_override_changes_only_the_given_fields() -> None:
     assert q.game.lambda_ == 0.4
     assert q.game.alpha == 1.0 and isinstance(q.game.alpha, float)  # int accepted for float
     d_new, d_old = to_dict(q), to_dict(P)
-    changed = {(s, k) for s in d_old for k in d_old[s] if d_old[s][k] != d_new[s][k]}
+    changed = {(s, k) for s in d_old for k in d_old[s] if not _same(d_old[s][k], d_new[s][k])}
     assert changed == {("visibility", "p_min"), ("game", "lambda"), ("game", "alpha")}
+
+
+def _same(a: Any, b: Any) -> bool:
+    """Equal values, nan (not known) equal to nan."""
+    return bool(a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)))
 
 
 def test_override_over_a_base_keeps_the_base() -> None:
@@ -289,6 +317,29 @@ def test_to_dict_from_dict_round_trip() -> None:
     assert q.driver.rho_s == (0.5, 1.5)
     # to_dict gives plain values (tuples as lists)
     assert isinstance(to_dict(q)["driver"]["rho_s"], list)
+
+
+def test_fit_bounds_hold_the_defaults_of_the_free_parameters() -> None:
+    bounds = fit_bounds()
+    d = to_dict(P)
+    assert bounds["study.run_up_m"] == (50.0, 300.0)
+    assert bounds["driver.b_yield_mps2"] == (0.0, 3.0)
+    assert {"driver.a_run_mps2", "driver.g_0_s", "driver.tau_detect_s", "driver.g_crit_s"} <= set(
+        bounds
+    )
+    assert {"driver.delta_mean", "driver.delta_sd"} <= set(bounds)
+    for name, (lo, hi) in bounds.items():
+        sec, key = name.split(".")
+        values = d[sec][key] if isinstance(d[sec][key], list) else [d[sec][key]]
+        assert lo < hi and all(lo <= v <= hi for v in values), name
+
+
+def test_unfitted_population_survives_the_round_trip() -> None:
+    d = to_dict(P)
+    assert math.isnan(d["population"]["fit_deviance"]) and d["population"]["fit_seed"] == -1
+    assert from_dict(copy.deepcopy(d)) == P
+    fitted = from_dict({"population": {"name": "paper", "fit_deviance": 12.5, "fit_seed": 3}})
+    assert fitted != P and from_dict(to_dict(fitted)) == fitted
 
 
 def test_params_are_frozen() -> None:

@@ -25,9 +25,12 @@ __all__ = [
     "MetricsParams",
     "ParamError",
     "Params",
+    "PopulationParams",
     "RSSParams",
     "ScenarioParams",
+    "StudyParams",
     "VisibilityParams",
+    "fit_bounds",
     "from_dict",
     "replace",
     "to_dict",
@@ -47,9 +50,16 @@ class ParamError(ValueError):
 Check = Callable[[Any], bool]
 
 
-def _p(default: Any, check: Check | None = None, rule: str = "", doc: str = "") -> Any:
-    """A field with a default, a validity check and the rule in words."""
-    return field(default=default, metadata={"check": check, "rule": rule, "doc": doc})
+def _p(
+    default: Any,
+    check: Check | None = None,
+    rule: str = "",
+    doc: str = "",
+    fit: tuple[float, float] | None = None,
+) -> Any:
+    """A field with a default, a validity check and the rule in words; ``fit``: the bounds
+    of a population-fit parameter (of its value, or of both ends of a range)."""
+    return field(default=default, metadata={"check": check, "rule": rule, "doc": doc, "fit": fit})
 
 
 def _finite(x: Any) -> bool:
@@ -72,6 +82,14 @@ def _unit(x: Any) -> bool:
     return _finite(x) and 0 <= x <= 1
 
 
+def _float_or_nan(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and not math.isinf(x)
+
+
+def _int(x: Any) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
 def _one_of(*options: str) -> Check:
     return lambda x: x in options
 
@@ -89,6 +107,11 @@ UNIT = (_unit, "a number in [0, 1]")
 FINITE = (_finite, "a finite number")
 PAIR = (_range_pair, "a pair [low, high] of finite numbers with low <= high")
 BOOL = (lambda x: isinstance(x, bool), "true or false")
+STR = (lambda x: isinstance(x, str), "a string")
+INT = (_int, "an integer")
+FLOAT_OR_NAN = (_float_or_nan, "a number (nan: not known)")
+#: The smallest integration step accepted, s.
+DT_MIN_S = 1e-4
 
 
 class _Section:
@@ -133,6 +156,8 @@ class ScenarioParams(_Section):
     max_duration_s: float = _p(60.0, *POS, doc="hard cap on one rollout from its first step, s")
 
     def _cross_check(self) -> None:
+        if self.dt < DT_MIN_S:
+            raise ParamError("dt", f">= {DT_MIN_S} s", self.dt)
         if self.switch_on_distance_m > self.spawn_distance_m:
             raise ParamError(
                 "switch_on_distance_m",
@@ -304,6 +329,13 @@ class RSSParams(_Section):
     tolerance_s: float = _p(1e-3, *NONNEG, doc="time tolerance at the rule bounds, s")
     go_accel: float = _p(1.5, *NONNEG, doc="AV command when free to go, m/s^2")
     brake_accel: float = _p(-3.0, *NEG, doc="AV command when it must brake, m/s^2")
+    response: str = _p(
+        "blame_time",
+        _one_of("blame_time", "per_step"),
+        "one of blame_time, per_step",
+        doc="proper response: blame_time (ad-rss, the rule at the last safe step) or "
+        "per_step (brake at every Dangerous step)",
+    )
 
     def _cross_check(self) -> None:
         if self.b_av > self.B_av:
@@ -321,12 +353,16 @@ class DriverParams(_Section):
     k_v: float = _p(0.3, *POS, doc="speed-keeping gain, 1/s")
     accel_min: float = _p(-2.0, *NEG, doc="speed-keeping braking bound, m/s^2")
     accel_max: float = _p(1.2, *POS, doc="speed-keeping acceleration bound, m/s^2")
-    delta_mean: float = _p(0.04, *FINITE, doc="mean relative overspeed of v_des")
-    delta_sd: float = _p(0.08, *NONNEG, doc="between-subject sd of the relative overspeed")
+    delta_mean: float = _p(0.04, *FINITE, doc="mean relative overspeed of v_des", fit=(-0.10, 0.20))
+    delta_sd: float = _p(
+        0.08, *NONNEG, doc="between-subject sd of the relative overspeed", fit=(0.0, 0.20)
+    )
     noise_sigma: float = _p(0.15, *NONNEG, doc="OU throttle-noise sd, m/s^2")
     noise_tau_s: float = _p(2.0, *POS, doc="OU throttle-noise time constant, s")
     perception_period_s: float = _p(0.1, *POS, doc="awareness draw period, s")
-    tau_detect_s: tuple[float, float] = _p((0.3, 1.0), *PAIR, doc="detection time range, s")
+    tau_detect_s: tuple[float, float] = _p(
+        (0.3, 1.0), *PAIR, doc="detection time range, s", fit=(0.1, 3.0)
+    )
     rho_s: tuple[float, float] = _p((0.8, 2.0), *PAIR, doc="reaction time range, s")
     reevaluate_s: float = _p(0.5, *POS, doc="re-evaluation period after the first decision, s")
     comfortable_decel: float = _p(2.5, *POS, doc="comfortable-stop deceleration, m/s^2")
@@ -334,18 +370,92 @@ class DriverParams(_Section):
         -1.0, *NEG, doc="perceived AV acceleration at or below this reads as yielding"
     )
     perceived_lag_s: float = _p(0.5, *NONNEG, doc="lag of the perceived AV acceleration, s")
-    g_crit_s: tuple[float, float] = _p((1.0, 3.0), *PAIR, doc="critical gap range, s")
-    g_0_s: tuple[float, float] = _p((-1.5, 1.5), *PAIR, doc="assertiveness range, s")
+    g_crit_s: tuple[float, float] = _p(
+        (1.0, 3.0), *PAIR, doc="critical gap range, s", fit=(0.5, 5.0)
+    )
+    g_0_s: tuple[float, float] = _p(
+        (-1.5, 1.5), *PAIR, doc="assertiveness range, s", fit=(-3.0, 3.0)
+    )
     stop_margin_m: float = _p(2.0, *NONNEG, doc="yielding stops this far before the area, m")
     yield_decel_max: float = _p(4.43, *POS, doc="strongest planned yielding braking, m/s^2")
     min_stop_distance_m: float = _p(0.5, *POS, doc="floor of the stopping distance, m")
     hard_decel: float = _p(8.0, *POS, doc="hard braking limit, m/s^2")
+    a_run_mps2: tuple[float, float] = _p(
+        (0.3, 0.9),
+        *PAIR,
+        doc="run-up acceleration range a_run (also the speed-keeping bound), m/s^2",
+        fit=(0.05, 1.5),
+    )
+    b_yield_mps2: tuple[float, float] = _p(
+        (0.0, 0.5),
+        *PAIR,
+        doc="comfortable yielding deceleration range b_yield, m/s^2",
+        fit=(0.0, 3.0),
+    )
+    run_up_bound: bool = _p(
+        True, *BOOL, doc="speed keeping accelerates at most min(accel_max, a_run)"
+    )
     confirmations: int = _p(
         2,
         lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
         "an integer >= 1",
         doc="evaluations in a row needed to change mind",
     )
+
+    def _cross_check(self) -> None:
+        if self.a_run_mps2[0] <= 0:
+            raise ParamError("a_run_mps2", "a range of accelerations > 0", self.a_run_mps2)
+        if self.b_yield_mps2[0] < 0:
+            raise ParamError("b_yield_mps2", "a range of decelerations >= 0", self.b_yield_mps2)
+
+
+@dataclass(frozen=True)
+class StudyParams(_Section):
+    """The study protocol of a synthetic study (docs/model.md section 7.1)."""
+
+    approach: str = _p(
+        "run_up",
+        _one_of("run_up", "timed"),
+        "one of run_up, timed",
+        doc="run_up: the truck starts at rest run_up_m before its spawn point; "
+        "timed: it spawns at its drawn speed",
+    )
+    run_up_m: float = _p(
+        150.0, *POS, doc="run-up distance D_run before the spawn point, m", fit=(50.0, 300.0)
+    )
+
+
+@dataclass(frozen=True)
+class PopulationParams(_Section):
+    """Which driver population is in force, and the fit that produced it (docs/model.md
+    section 10); the fit's fields are empty (nan, -1) when the population was not fitted."""
+
+    name: str = _p("default", *STR, doc="population name (a population file sets it)")
+    fit_target: str = _p("", *STR, doc="the Table 3 fitted to (paper, or a store)")
+    fit_command: str = _p("", *STR, doc="the command that produced the fit")
+    fit_seed: int = _p(-1, *INT, doc="the fit's base seed (-1: not fitted)")
+    fit_replicates: int = _p(0, *INT, doc="replicate studies per evaluation")
+    fit_evaluations: int = _p(0, *INT, doc="parameter sets evaluated")
+    fit_deviance: float = _p(math.nan, *FLOAT_OR_NAN, doc="Poisson deviance on held-out seeds")
+    fit_p_value: float = _p(math.nan, *FLOAT_OR_NAN, doc="parametric-bootstrap p-value")
+    fit_heldout_seeds: str = _p("", *STR, doc="held-out seeds of the validation, comma-separated")
+    fit_code_version: str = _p("", *STR, doc="scpipeline version of the fit")
+
+    def __eq__(self, other: object) -> bool:
+        # nan (not fitted) equals nan here, so that a tree read back from TOML equals itself.
+        if not isinstance(other, PopulationParams):
+            return NotImplemented
+        return all(
+            _same(getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self)
+        )
+
+    def __hash__(self) -> int:
+        return hash(tuple(str(getattr(self, f.name)) for f in dataclasses.fields(self)))
+
+
+def _same(a: Any, b: Any) -> bool:
+    both_nan = isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)
+    return bool(both_nan or a == b)
 
 
 @dataclass(frozen=True)
@@ -390,6 +500,8 @@ class Params:
     rss: RSSParams = field(default_factory=RSSParams)
     driver: DriverParams = field(default_factory=DriverParams)
     metrics: MetricsParams = field(default_factory=MetricsParams)
+    study: StudyParams = field(default_factory=StudyParams)
+    population: PopulationParams = field(default_factory=PopulationParams)
 
 
 # TOML keys that differ from Python attribute names.
@@ -419,6 +531,18 @@ def field_docs() -> dict[str, dict[str, str]]:
             _REVERSE_ALIASES.get(f.name, f.name): f"{f.metadata.get('doc', '')}".strip()
             for f in dataclasses.fields(cls)  # type: ignore[arg-type]
         }
+    return out
+
+
+def fit_bounds() -> dict[str, tuple[float, float]]:
+    """The population fit's free parameters (docs/model.md section 10) and their bounds:
+    dotted name -> ``(low, high)``, of the value, or of both ends of a range parameter."""
+    out: dict[str, tuple[float, float]] = {}
+    for sec in dataclasses.fields(Params):
+        for f in dataclasses.fields(sec.default_factory):  # type: ignore[arg-type]
+            bounds = f.metadata.get("fit")
+            if bounds is not None:
+                out[f"{sec.name}.{_REVERSE_ALIASES.get(f.name, f.name)}"] = bounds
     return out
 
 
