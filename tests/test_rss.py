@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scpipeline.core import rss
-from scpipeline.core.params import RSSParams
+from scpipeline.contract.vocabulary import DEC_YIELD
+from scpipeline.core import rollout, rss, scenario
+from scpipeline.core.params import RSSParams, from_dict
 
 P = RSSParams()
 
@@ -312,3 +313,69 @@ def test_batch_of_n_equals_n_batches_of_one(
         assert n1.av_in_front_at_last_safe[0] == new.av_in_front_at_last_safe[i]
         for f in dataclasses.fields(rss.RSSCheck):
             np.testing.assert_array_equal(getattr(r1, f.name)[0], getattr(res, f.name)[i])
+
+
+# --- response mode -----------------------------------------------------------------------------
+
+PER_STEP = dataclasses.replace(P, response="per_step")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    steps=st.lists(st.tuples(dist, speed, dist, speed), min_size=1, max_size=20),
+    priority=st.sampled_from(rss.PRIORITIES),
+)
+def test_per_step_brakes_on_every_dangerous_step(
+    steps: list[tuple[float, float, float, float]], priority: str
+) -> None:
+    mem_ps, mem_bt = rss.initial_memory(1), rss.initial_memory(1)
+    for av_d, av_v, hv_d, hv_v in steps:
+        mem_ps, res, brake = rss.step(
+            mem_ps, [av_d], [av_v], [hv_d], [hv_v], PER_STEP, priority=priority
+        )
+        assert bool(brake[0]) is (not bool(res.is_safe[0]))
+        mem_bt, res_bt, _ = rss.step(mem_bt, [av_d], [av_v], [hv_d], [hv_v], P, priority=priority)
+        # the check and the memory do not depend on the response mode
+        assert res_bt.rule_code[0] == res.rule_code[0]
+        assert mem_bt.last_safe_rule[0] == mem_ps.last_safe_rule[0]
+
+
+def test_per_step_brakes_where_blame_time_lets_the_priority_av_go() -> None:
+    mem = _memory(rss.NON_PRIO_ABLE_TO_BREAK)
+    assert _step(mem, SIDE_BY_SIDE, "av")[1] is False
+    _, res, brake = rss.step(
+        mem,
+        [SIDE_BY_SIDE["av_dist"]],
+        [SIDE_BY_SIDE["av_speed"]],
+        [SIDE_BY_SIDE["hv_dist"]],
+        [SIDE_BY_SIDE["hv_speed"]],
+        PER_STEP,
+        priority="av",
+    )
+    assert res.rule[0] == "Dangerous" and brake[0]
+
+
+@pytest.mark.parametrize("response", ["blame_time", "per_step"])
+def test_rss_rollout_yields_on_exactly_the_dangerous_decision_steps_per_step(
+    response: str,
+) -> None:
+    params = from_dict({"rss": {"response": response}, "scenario": {"post_end_s": 1.0}})
+    crossing, start = scenario.paper_start(np.array([25.0, 40.0, 55.0, 65.0]), 70.0, params)
+    r = rollout.rollout(
+        crossing,
+        start,
+        algorithm="rss",
+        hv_mode="reactive",
+        params=params,
+        seeds=np.arange(4),
+        record_decisions=True,
+    )
+    assert r.dec_rule is not None
+    decided = r.dec_step & (r.dec_rule >= 0)
+    dangerous = decided & (r.dec_rule == rss.DANGEROUS)
+    yields = r.decision[:, : r.dec_step.shape[1]] == DEC_YIELD
+    assert decided.any()
+    if response == "per_step":
+        assert np.array_equal(yields[decided], dangerous[decided])
+    else:  # blame time: yielding only ever on dangerous steps
+        assert not (yields & decided & ~dangerous).any()

@@ -175,8 +175,9 @@ def check(
     defs. 16-18).
 
     Rules, in order; the first that holds makes the situation safe:
-    1. NonPrioAbleToBreak: every vehicle without priority can stop before the entry,
-       ``s(v) < d_enter`` (``priority="same"``: both are tested).
+    1. NonPrioAbleToBreak: the vehicle without priority can stop before the entry,
+       ``s(v) < d_enter`` (``priority="same"``: both are tested, and the rule holds when
+       either of them can stop, as ad-rss has it).
     2. SafeLongitudinalDistance: both projected on "distance to entry" as intervals
        ``[dist, dist + length]`` (signed ``dist``, as ad-rss projects; docs/model.md writes
        ``d_enter``, which differs only once a vehicle is inside); leader l (overlap: the
@@ -369,8 +370,9 @@ def step(
 ) -> tuple[RSSMemory, RSSCheck, BoolArray]:
     """One RSS step with the proper response for the AV (docs/model.md section 6.3, RSS def. 18).
 
-    Returns ``(new_memory, check, av_must_brake)``. Safe: the AV is free. Dangerous: the rule
-    that held at the last safe step decides:
+    Returns ``(new_memory, check, av_must_brake)``. Safe: the AV is free. Dangerous, with
+    ``params.response`` "per_step": the AV brakes, whatever held before. Dangerous, with
+    "blame_time" (ad-rss), the rule that held at the last safe step decides:
     - NonPrioAbleToBreak: the priority vehicle may continue, a vehicle without priority brakes
       (AV brakes iff priority is "hv" or "same");
     - SafeLongitudinalDistance: the vehicle in front *now* continues, the other brakes (with
@@ -404,6 +406,8 @@ def step(
         [np.full(last.shape, not av_prio), ~res.av_in_front],
         default=True,
     )
+    if p.response == "per_step":
+        brake_when_dangerous = np.ones(last.shape, dtype=np.bool_)
     must_brake = ~res.is_safe & brake_when_dangerous
 
     update = res.is_safe & res.checked
