@@ -84,8 +84,8 @@ def test_written_toml_loads_and_differs_only_in_searched_keys(
         f"{sec}.{key}"
         for sec, values in got.items()
         for key, v in values.items()
-        if v != default[sec][key]
-    }
+        if v != default[sec][key] and not (v != v and default[sec][key] != default[sec][key])
+    }  # nan (a population that was not fitted) equals nan
     assert changed <= set(C.SEARCH_SPACE)
     chosen = result.candidates[result.chosen]
     for name, value in chosen.items():

@@ -30,11 +30,21 @@ def _traits(
     rho: float = 1.0,
     g_crit: float = 2.0,
     g_0: float = 0.0,
+    a_run: float = 1.2,
+    b_yield: float = 0.0,
 ) -> drv.DriverTraits:
     def full(x: float) -> np.ndarray:
         return np.full(n, x)
 
-    return drv.DriverTraits(full(v_des), full(tau_detect), full(rho), full(g_crit), full(g_0))
+    return drv.DriverTraits(
+        full(v_des),
+        full(tau_detect),
+        full(rho),
+        full(g_crit),
+        full(g_0),
+        full(a_run),
+        full(b_yield),
+    )
 
 
 def _a(*x: float) -> np.ndarray:
@@ -398,3 +408,34 @@ def test_a_driver_in_a_batch_drives_as_alone() -> None:
         a_one, t_one = run(np.array([i]))
         np.testing.assert_array_equal(a_one[0], a_all[i])
         np.testing.assert_array_equal(t_one, t_all[i : i + 1])
+
+
+def test_yielding_brakes_at_least_at_b_yield_while_moving_and_waits_when_stopped() -> None:
+    """a = -min(4.43, max(b_yield, v^2 / (2 max(L - 2, 0.5)))) while moving, 0 at rest."""
+    v = np.array([10.0, 10.0, 12.0, 0.0, 3.0])
+    L = np.array([200.0, 25.0, 2.1, 30.0, 1.0])
+    b_yield = 1.5
+    a = drv.acceleration(np.full(5, YIELD), L, v, np.zeros(5), _traits(5, b_yield=b_yield), D)
+    stop = np.maximum(L - D.stop_margin_m, D.min_stop_distance_m)
+    planned = v**2 / (2 * stop)
+    assert planned[0] < b_yield and a[0] == -b_yield  # comfortable braking early on
+    assert planned[1] > b_yield and a[1] == -planned[1]  # as hard as needed later
+    assert a[2] == -D.yield_decel_max
+    assert a[3] == 0.0  # stopped short of the area: it waits
+    assert a[4] == -D.yield_decel_max
+    # b_yield = 0 is the earlier form: the stop timed for the line itself
+    a0 = drv.acceleration(np.full(5, YIELD), L, v, np.zeros(5), _traits(5), D)
+    np.testing.assert_array_equal(a0, -np.minimum(D.yield_decel_max, planned))
+
+
+def test_speed_keeping_is_bounded_by_a_run_with_run_up_bound() -> None:
+    v, L = np.array([0.0, 5.0]), np.array([80.0, 80.0])
+    traits = _traits(2, v_des=14.0, a_run=0.4)
+    go = drv.acceleration(np.full(2, GO), L, v, np.zeros(2), traits, D)
+    assert D.run_up_bound and (go == 0.4).all()
+    free = dataclasses.replace(D, run_up_bound=False)
+    go = drv.acceleration(np.full(2, GO), L, v, np.zeros(2), traits, free)
+    np.testing.assert_array_equal(go, drv.speed_keeping(v, traits.v_des, np.zeros(2), D))
+    # a_run above accel_max: accel_max bounds
+    go = drv.acceleration(np.full(1, GO), L[:1], v[:1], np.zeros(1), _traits(a_run=3.0), D)
+    assert go[0] == D.accel_max

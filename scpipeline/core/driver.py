@@ -40,13 +40,17 @@ YIELD = 1
 
 @dataclass(frozen=True)
 class DriverTraits:
-    """Per-episode driver parameters (B,): desired speed (m/s) and the drawn ranges (s)."""
+    """Per-episode driver parameters (B,): desired speed (m/s), the drawn times (s), the
+    run-up acceleration ``a_run`` and the comfortable yielding deceleration ``b_yield``
+    (m/s^2, per subject and block)."""
 
     v_des: np.ndarray
     tau_detect: np.ndarray
     rho: np.ndarray
     g_crit: np.ndarray
     g_0: np.ndarray
+    a_run: np.ndarray
+    b_yield: np.ndarray
 
     @property
     def n(self) -> int:
@@ -71,6 +75,8 @@ def default_traits(v_des: np.ndarray, driver: DriverParams | None = None) -> Dri
         rho=mid(d.rho_s),
         g_crit=mid(d.g_crit_s),
         g_0=mid(d.g_0_s),
+        a_run=mid(d.a_run_mps2),
+        b_yield=mid(d.b_yield_mps2),
     )
 
 
@@ -161,10 +167,17 @@ def initial_memory(n: int) -> DriverMemory:
 
 
 def speed_keeping(
-    v: np.ndarray, v_des: np.ndarray, noise: np.ndarray, driver: DriverParams
+    v: np.ndarray,
+    v_des: np.ndarray,
+    noise: np.ndarray,
+    driver: DriverParams,
+    a_run: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``a = k_v (v_des - v) + e``, bounded to ``[accel_min, accel_max]``."""
-    return np.clip(driver.k_v * (v_des - v) + noise, driver.accel_min, driver.accel_max)
+    """``a = k_v (v_des - v) + e``, bounded to ``[accel_min, accel_max]``, and above by the
+    run-up acceleration ``a_run`` (B,) when given (docs/model.md section 8, acceleration
+    bound), m/s^2."""
+    upper = driver.accel_max if a_run is None else np.minimum(driver.accel_max, a_run)
+    return np.clip(driver.k_v * (v_des - v) + noise, driver.accel_min, upper)
 
 
 def ou_update(noise: np.ndarray, normal: np.ndarray, dt: float, driver: DriverParams) -> np.ndarray:
@@ -273,11 +286,17 @@ def acceleration(
     driver: DriverParams,
 ) -> np.ndarray:
     """The HV acceleration, m/s^2 (docs/model.md section 8, Yielding): a yielding driver
-    brakes towards a stop ``stop_margin_m`` before the area, at most ``yield_decel_max``;
-    otherwise speed keeping; never below ``-hard_decel``."""
-    keep = speed_keeping(hv_speed, traits.v_des, noise, driver)
+    brakes at least at its comfortable deceleration ``b_yield`` while moving and as hard
+    as needed to stop ``stop_margin_m`` before the area, at most ``yield_decel_max``
+    (``-min(4.43, max(b_yield, v^2 / (2 max(L - 2, 0.5))))``); a truck that stopped short
+    waits; otherwise speed keeping (bounded by ``a_run`` with ``driver.run_up_bound``);
+    never below ``-hard_decel``."""
+    a_run = traits.a_run if driver.run_up_bound else None
+    keep = speed_keeping(hv_speed, traits.v_des, noise, driver, a_run)
     stop_dist = np.maximum(hv_dist - driver.stop_margin_m, driver.min_stop_distance_m)
-    brake = -np.minimum(driver.yield_decel_max, hv_speed**2 / (2 * stop_dist))
+    floor = np.where(hv_speed > STOPPED_SPEED_MPS, traits.b_yield, 0.0)
+    need = np.maximum(floor, hv_speed**2 / (2 * stop_dist))
+    brake = -np.minimum(driver.yield_decel_max, need)
     accel = np.where(decision == YIELD, brake, keep)
     return np.maximum(accel, -driver.hard_decel)
 

@@ -174,6 +174,8 @@ def sample_scenarios(samples: int, seed: int, params: Params) -> Scenarios:
         rho=col("rho_s"),
         g_crit=col("g_crit_s"),
         g_0=col("g_0_s"),
+        a_run=np.full(samples, float(np.mean(params.driver.a_run_mps2))),
+        b_yield=np.full(samples, float(np.mean(params.driver.b_yield_mps2))),
     )
     return Scenarios(crossing, start, speed, limit, av_dist, traits, seeds)
 

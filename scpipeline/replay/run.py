@@ -123,8 +123,7 @@ def replay_batch(
         switched_on=np.ones(n, dtype=bool),
     )
     hv_log = rollout.Trajectory(inp.hv_s, inp.hv_v, inp.hv_a, inp.valid)
-    mid = driver.default_traits(inp.v_des, params.driver)
-    traits = driver.DriverTraits(inp.v_des, mid.tau_detect, mid.rho, mid.g_crit, mid.g_0)
+    traits = driver.default_traits(inp.v_des, params.driver)
     seeds = np.array([_seed(e) for e in inp.episode_id], dtype=np.int64)
     r = rollout.rollout(
         crossing,

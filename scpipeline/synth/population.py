@@ -84,6 +84,7 @@ __all__ = [
     "SENSITIVE_CENTRES",
     "DriverRanges",
     "Subject",
+    "draw_block_traits",
     "draw_population",
     "subjects_frame",
 ]
@@ -163,13 +164,15 @@ class DriverRanges:
     rho_s: tuple[float, float] = (0.8, 2.0)
     g_crit_s: tuple[float, float] = (1.0, 3.0)
     g_0_s: tuple[float, float] = (-1.5, 1.5)
+    a_run_mps2: tuple[float, float] = (0.3, 0.9)
+    b_yield_mps2: tuple[float, float] = (0.0, 0.5)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.delta_mean) and math.isfinite(self.delta_sd)):
             raise ValueError("delta_mean and delta_sd must be finite")
         if self.delta_sd < 0:
             raise ValueError(f"delta_sd must be >= 0, got {self.delta_sd}")
-        for name in ("tau_detect_s", "rho_s", "g_crit_s", "g_0_s"):
+        for name in ("tau_detect_s", "rho_s", "g_crit_s", "g_0_s", "a_run_mps2", "b_yield_mps2"):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
                 raise ValueError(f"{name} must be a finite (low, high) with low <= high")
@@ -184,6 +187,8 @@ class DriverRanges:
             rho_s=(float(driver.rho_s[0]), float(driver.rho_s[1])),
             g_crit_s=(float(driver.g_crit_s[0]), float(driver.g_crit_s[1])),
             g_0_s=(float(driver.g_0_s[0]), float(driver.g_0_s[1])),
+            a_run_mps2=(float(driver.a_run_mps2[0]), float(driver.a_run_mps2[1])),
+            b_yield_mps2=(float(driver.b_yield_mps2[0]), float(driver.b_yield_mps2[1])),
         )
 
 
@@ -289,6 +294,18 @@ def draw_population(
             )
         )
     return out
+
+
+def draw_block_traits(
+    rng: np.random.Generator, n_subjects: int, n_blocks: int, driver: DriverRanges
+) -> tuple[np.ndarray, np.ndarray]:
+    """The run-up acceleration ``a_run`` and the comfortable yielding deceleration
+    ``b_yield`` (m/s^2) of every subject in every block, ``(n_subjects, n_blocks)`` each,
+    uniform in their ranges (docs/model.md section 8). A generator of its own (not the one
+    of :func:`draw_population`), so that adding these draws changed no other draw."""
+    u = rng.random((2, n_subjects, n_blocks))
+    (a_lo, a_hi), (b_lo, b_hi) = driver.a_run_mps2, driver.b_yield_mps2
+    return a_lo + (a_hi - a_lo) * u[0], b_lo + (b_hi - b_lo) * u[1]
 
 
 def subjects_frame(subjects: Sequence[Subject], rng: np.random.Generator) -> pd.DataFrame:

@@ -5,9 +5,13 @@ The paper's study is the template: every subject drives one session of 9 interac
 (Lowspd, Midspd, Highspd); within a block the algorithm order is counterbalanced across
 subjects (the six permutations of sc, nosc, rss, shifted by subject and block).
 
-Per interaction (docs/model.md section 7): free driving of the truck alone (compact: 20 s; full:
-180-300 s), starting from rest with the speed-keeping model of docs/model.md section 8, ending at
-spawn (HV 120 m from the conflict area; the AV appears 120 m away with the truck's speed);
+Per interaction (docs/model.md section 7): the truck's approach alone
+(:mod:`scpipeline.synth.approach`; ``study.approach``): with ``run_up`` it starts at rest
+``study.run_up_m`` before spawn and accelerates by speed keeping bounded by its ``a_run``
+(standing first when the run-up is shorter than the free-driving time, compact: 20 s; full:
+180-300 s); with ``timed`` it drives from rest for that time with the speed-keeping model of
+docs/model.md section 8; either way ending at spawn (HV 120 m from the conflict area;
+the AV appears 120 m away with the truck's speed);
 the algorithm switches on at 100 m; the interaction ends when a vehicle reaches the conflict
 area; the log goes on 6 s; then a 30 s questionnaire pause with no messages. The whole
 study's interactions run as ONE batch of the core's rollout with the reactive truck driver
@@ -46,7 +50,7 @@ from scpipeline.contract import vocabulary
 from scpipeline.core import batch, geometry, metrics, rollout, rss, scenario
 from scpipeline.core import driver as drv
 from scpipeline.core.params import Params
-from scpipeline.synth import csvfiles, population, ratings, writers
+from scpipeline.synth import approach, csvfiles, population, ratings, writers
 from scpipeline.synth import eeg as synth_eeg
 
 __all__ = ["PROTOCOLS", "StudyFiles", "simulate_study"]
@@ -84,19 +88,31 @@ class _Plan:
     v_des: np.ndarray
     free_s: np.ndarray
     seeds: np.ndarray
+    #: Per episode: the subject's run-up acceleration and yielding deceleration in the
+    #: block (m/s^2), and the seed of the run-up's throttle noise.
+    a_run: np.ndarray
+    b_yield: np.ndarray
+    run_up_seeds: np.ndarray
 
 
 def _plan(n_subjects: int, seed: int, protocol: str, params: Params) -> _Plan:
     root = np.random.SeedSequence(seed)
-    pop_seq, plan_seq, ep_seq = root.spawn(3)
+    # Streams 0-2 as before; 3 and 4 (block traits, run-up noise) were added later and
+    # leave the first three, and so every earlier draw, unchanged.
+    pop_seq, plan_seq, ep_seq, block_seq, run_up_seq = root.spawn(5)
+    ranges = population.DriverRanges.from_params(params.driver)
     subjects = population.draw_population(
         np.random.default_rng(pop_seq),
         n_subjects,
-        population.DriverRanges.from_params(params.driver),
+        ranges,
+    )
+    n_blocks = len(vocabulary.SPEED_LIMITS_KMH)
+    a_run, b_yield = population.draw_block_traits(
+        np.random.default_rng(block_seq), n_subjects, n_blocks, ranges
     )
     rng = np.random.default_rng(plan_seq)
     perms = list(itertools.permutations(vocabulary.ALGORITHMS))
-    subj, idx, alg, lim = [], [], [], []
+    subj, idx, alg, lim, blk = [], [], [], [], []
     for i in range(n_subjects):
         k = 0
         for b, limit in enumerate(vocabulary.SPEED_LIMITS_KMH):
@@ -105,6 +121,7 @@ def _plan(n_subjects: int, seed: int, protocol: str, params: Params) -> _Plan:
                 idx.append(k)
                 alg.append(a)
                 lim.append(limit)
+                blk.append(b)
                 k += 1
     n = len(subj)
     subj_a = np.array(subj)
@@ -112,6 +129,8 @@ def _plan(n_subjects: int, seed: int, protocol: str, params: Params) -> _Plan:
     limit_a = np.array(lim)
     free = np.full(n, 20.0) if protocol == "compact" else np.round(rng.uniform(180, 300, n), 0)
     seeds = np.array([int(s.generate_state(1)[0]) for s in ep_seq.spawn(n)], dtype=np.int64)
+    run_up_seeds = run_up_seq.generate_state(n, np.uint64).view(np.int64)
+    block = np.array(blk)
     return _Plan(
         subjects=subjects,
         subject_idx=subj_a,
@@ -121,29 +140,44 @@ def _plan(n_subjects: int, seed: int, protocol: str, params: Params) -> _Plan:
         v_des=limit_a / 3.6 * (1 + delta),
         free_s=free,
         seeds=seeds,
+        a_run=a_run[subj_a, block],
+        b_yield=b_yield[subj_a, block],
+        run_up_seeds=run_up_seeds,
     )
 
 
-def _free_drive(plan: _Plan, params: Params) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Speed-keeping from rest for each episode's free-driving time: (speeds, accels)."""
-    d = params.driver
-    dt = params.scenario.dt
+def spawn_approach(plan: _Plan, params: Params, *, record: bool = False) -> approach.Approach:
+    """Every episode's approach to its spawn point (``params.study.approach``;
+    :mod:`scpipeline.synth.approach`). With ``record`` the traces for the logs; a run-up
+    shorter than the episode's free-driving time is preceded by the truck standing."""
+    if params.study.approach == "timed":
+        return approach.timed(plan.v_des, plan.free_s, plan.seeds, params, record=record)
+    out = approach.run_up(plan.v_des, plan.a_run, plan.run_up_seeds, params, record=record)
+    if not record:
+        return out
+    assert out.speeds is not None and out.accels is not None
+    idle = np.maximum(np.round(plan.free_s / params.scenario.dt).astype(int), 0)
     speeds, accels = [], []
-    for j in range(plan.v_des.size):
-        rng = np.random.default_rng([int(plan.seeds[j]), 1])
-        n = round(plan.free_s[j] / dt)
-        v = np.zeros(n + 1)
-        a = np.zeros(n + 1)
-        noise = 0.0
-        normals = rng.standard_normal(n)
-        for k in range(n):
-            noise = float(drv.ou_update(np.array(noise), normals[k], dt, d))
-            a[k] = float(drv.speed_keeping(np.array(v[k]), plan.v_des[j], np.array(noise), d))
-            v[k + 1] = max(v[k] + a[k] * dt, 0.0)
-        a[n] = a[n - 1]
-        speeds.append(v)
-        accels.append(a)
-    return speeds, accels
+    for v, a, m in zip(out.speeds, out.accels, idle, strict=True):
+        pad = max(int(m) - (v.size - 1), 0)
+        speeds.append(np.concatenate([np.zeros(pad), v]))
+        accels.append(np.concatenate([np.zeros(pad), a]))
+    return approach.Approach(out.v, out.a, speeds, accels)
+
+
+def driver_traits(plan: _Plan) -> drv.DriverTraits:
+    """The reactive truck driver's traits of every episode (B,): the subject's, with the
+    block's ``a_run`` and ``b_yield``."""
+    s = plan.subjects
+    return drv.DriverTraits(
+        v_des=plan.v_des,
+        tau_detect=np.array([s[i].tau_detect_s for i in plan.subject_idx]),
+        rho=np.array([s[i].rho_s for i in plan.subject_idx]),
+        g_crit=np.array([s[i].g_crit_s for i in plan.subject_idx]),
+        g_0=np.array([s[i].g_0_s for i in plan.subject_idx]),
+        a_run=plan.a_run,
+        b_yield=plan.b_yield,
+    )
 
 
 def _strain(out: metrics.Outcomes, sensitivity: np.ndarray) -> np.ndarray:
@@ -431,7 +465,9 @@ def simulate_study(
     out_dir.mkdir(parents=True, exist_ok=True)
 
     plan = _plan(n_subjects, seed, protocol, params)
-    free = _free_drive(plan, params)
+    way = spawn_approach(plan, params, record=True)
+    assert way.speeds is not None and way.accels is not None
+    free = (way.speeds, way.accels)
     runs = _interactions(plan, free, params)
     n = plan.v_des.size
     ids = _episode_ids(plan)
@@ -473,14 +509,7 @@ def _interactions(
     algorithm (the decider differs), from the end of each episode's free drive."""
     v0_kmh = np.array([v[-1] for v in free[0]]) * 3.6
     crossing, start = scenario.paper_start(v0_kmh, plan.limit_kmh, params)
-    s = plan.subjects
-    traits = drv.DriverTraits(
-        v_des=plan.v_des,
-        tau_detect=np.array([s[i].tau_detect_s for i in plan.subject_idx]),
-        rho=np.array([s[i].rho_s for i in plan.subject_idx]),
-        g_crit=np.array([s[i].g_crit_s for i in plan.subject_idx]),
-        g_0=np.array([s[i].g_0_s for i in plan.subject_idx]),
-    )
+    traits = driver_traits(plan)
     # The AV starts at the truck's speed; its v_max is the block's limit.
     start = dataclasses.replace(
         start, hv_a=np.array([a[-1] for a in free[1]]), speed_limit_kmh=plan.limit_kmh
