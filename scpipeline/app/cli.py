@@ -30,14 +30,26 @@ ParamsOpt = Annotated[
 ]
 
 
+PopulationOpt = Annotated[
+    str,
+    typer.Option(
+        "--population",
+        help="Truck-driver population: a shipped preset (paper, legacy) or a population "
+        "TOML file; --params applies on top.",
+    ),
+]
+
+
 def fail(message: str, code: int = 2) -> NoReturn:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
 
 
-def load_params(path: Path | None) -> Params:
+def load_params(path: Path | None, population: str | None = None) -> Params:
+    """The parameters: the defaults, with the population file (if any), then ``path``."""
     try:
-        return paramfile.load(path)
+        base = None if population is None else paramfile.load_population(population)
+        return paramfile.load(path, base=base)
     except paramfile.ParamFileError as err:
         fail(str(err))
 
@@ -49,9 +61,18 @@ def _jsonable(v: Any) -> Any:
 
 
 @params_app.command("show")
-def params_show(params: ParamsOpt = None) -> None:
-    """Print the parameter set (defaults, or overridden by --params) as TOML."""
-    typer.echo(paramfile.dumps(load_params(params)))
+def params_show(
+    params: ParamsOpt = None,
+    population: Annotated[
+        str | None,
+        typer.Option(
+            "--population", help="Show with this population (paper, legacy or a file) laid over."
+        ),
+    ] = None,
+) -> None:
+    """Print the parameter set (defaults, or with --population, overridden by --params) as
+    TOML."""
+    typer.echo(paramfile.dumps(load_params(params, population)))
 
 
 @app.command()
@@ -141,11 +162,12 @@ def simulate(
     ] = "compact",
     workers: Annotated[int, typer.Option(help="Worker processes for writing.")] = 1,
     params: ParamsOpt = None,
+    population: PopulationOpt = "paper",
 ) -> None:
     """Synthesise a whole study (sessions as logs, ratings.csv, subjects.csv, truth.parquet)."""
     from scpipeline.synth.study import simulate_study
 
-    p = load_params(params)
+    p = load_params(params, population)
     formats = format or ["mcap"]
     try:
         files = simulate_study(
@@ -361,11 +383,12 @@ def demo(
     seed: Annotated[int, typer.Option(help="Seed of the synthetic study.")] = 0,
     workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
     params: ParamsOpt = None,
+    population: PopulationOpt = "paper",
 ) -> None:
     """The whole pipeline on a synthetic study: simulate -> ingest -> replay -> report."""
     from scpipeline.app.demo import run_demo
 
-    p = load_params(params)
+    p = load_params(params, population)
     try:
         res = run_demo(
             out,

@@ -5,30 +5,72 @@ from __future__ import annotations
 import hashlib
 import json
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from scpipeline.core import params as P
 
-__all__ = ["ParamFileError", "dumps", "load", "params_hash"]
+__all__ = [
+    "POPULATIONS",
+    "ParamFileError",
+    "dumps",
+    "load",
+    "load_population",
+    "params_hash",
+    "population_path",
+]
+
+#: The population presets shipped with the package (``scpipeline/data/population-NAME.toml``).
+POPULATIONS = ("paper", "legacy")
 
 
 class ParamFileError(ValueError):
     """A parameter file that cannot be read or holds an invalid value."""
 
 
-def load(path: Path | None) -> P.Params:
-    """The defaults overridden by the TOML file ``path`` (any subset of sections/keys)."""
-    if path is None:
-        return P.Params()
+def _read(path: Path, what: str) -> dict[str, Any]:
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ParamFileError(f"{path}: no such parameter file") from None
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (FileNotFoundError, IsADirectoryError):
+        raise ParamFileError(f"{path}: no such {what}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ParamFileError(f"{path}: not valid TOML: {err}") from None
+
+
+def load(path: Path | None, base: P.Params | None = None) -> P.Params:
+    """``base`` (default: the defaults) overridden by the TOML file ``path`` (any subset of
+    sections/keys)."""
+    if path is None:
+        return base or P.Params()
+    data = _read(path, "parameter file")
     try:
-        return P.from_dict(data)
+        return P.from_dict(data, base=base)
+    except P.ParamError as err:
+        raise ParamFileError(f"{path}: {err}") from None
+
+
+def population_path(spec: str | Path) -> Path:
+    """The file of a population: a shipped preset's name (:data:`POPULATIONS`) or a path."""
+    if str(spec) in POPULATIONS:
+        ref = resources.files("scpipeline") / "data" / f"population-{spec}.toml"
+        return Path(str(ref))
+    return Path(spec)
+
+
+def load_population(spec: str | Path, base: P.Params | None = None) -> P.Params:
+    """``base`` (default: the defaults) with the population file ``spec`` (a preset's name or
+    a path) laid over it: a TOML overlay of the parameter tree that sets only its own
+    sections and keys and must have a ``[population]`` table with a ``name``."""
+    path = population_path(spec)
+    data = _read(path, "population file")
+    pop = data.get("population")
+    if not isinstance(pop, dict) or not isinstance(pop.get("name"), str) or not pop["name"]:
+        raise ParamFileError(
+            f"{path}: not a population file: needs a [population] table with a name"
+        )
+    try:
+        return P.from_dict(data, base=base)
     except P.ParamError as err:
         raise ParamFileError(f"{path}: {err}") from None
 

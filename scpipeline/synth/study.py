@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from scpipeline.common import paramfile
 from scpipeline.common.parallel import process_pool
 from scpipeline.contract import logschema as schema
 from scpipeline.contract import vocabulary
@@ -438,12 +439,18 @@ def _merge(
 
 
 def _write_session(args: tuple[Any, ...]) -> dict[str, Path]:
-    out_dir, session_id, formats, msgs = args
+    out_dir, session_id, formats, msgs, meta = args
     written: dict[str, Path] = {}
     for fmt in formats:
         path = writers.output_path(out_dir / session_id, fmt)
-        written[fmt] = writers.write_recording(path, fmt, msgs)
+        written[fmt] = writers.write_recording(path, fmt, msgs, profile_metadata=meta)
     return written
+
+
+def session_metadata(params: Params) -> dict[str, str]:
+    """The ``scpipe`` metadata record of a simulated session: the study's whole parameter
+    tree as TOML (``params_toml``) and the population's name (``population``)."""
+    return {"params_toml": paramfile.dumps(params), "population": params.population.name}
 
 
 def simulate_study(
@@ -606,6 +613,7 @@ def _write_sessions(
         for row, j in enumerate(run.sel):
             episodes[int(j)] = _episode_arrays(run.rollout, row)
     recordings: dict[str, list[Path]] = {f: [] for f in formats}
+    meta = session_metadata(params)
     one = geometry.paper_crossing(1, params.scenario)  # every episode's crossing
     jobs = []
     for i, subj in enumerate(plan.subjects):
@@ -617,7 +625,7 @@ def _write_sessions(
                 js, plan, episodes, one, free, strain, params, session_id, subj.subject_id
             )
         )
-        jobs.append((out_dir, session_id, tuple(formats), msgs))
+        jobs.append((out_dir, session_id, tuple(formats), msgs, meta))
         if progress:
             progress("simulate", i + 1, len(plan.subjects))
     total = len(jobs)
