@@ -5,8 +5,13 @@ Runs a fixed, seeded set of scenarios through :func:`scpipeline.core.rollout.rol
 marker and every metric value / valid flag to an ``.npz``. ``check`` re-runs the same set and
 compares each array with ``np.array_equal(..., equal_nan=True)`` (shape, dtype kind and bits).
 
-    python benchmarks/_regression_core.py save  [/tmp/lead-perf/reference.npz]
-    python benchmarks/_regression_core.py check [/tmp/lead-perf/reference.npz]
+    python benchmarks/_regression_core.py save  [/tmp/lead-perf/reference.npz] [POPULATION]
+    python benchmarks/_regression_core.py check [/tmp/lead-perf/reference.npz] [POPULATION]
+
+``POPULATION`` (a preset name or a population file) replaces the default parameters as the
+base of every scenario: ``legacy`` is the model before its revisions (the earlier RSS
+response, protocol, yielding and full-stop rule), against which a reference saved before
+them stays bit-identical. Metrics added since a reference was saved are listed, not compared.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scpipeline.common import paramfile
 from scpipeline.core import geometry, metrics, scenario
 from scpipeline.core import params as P
 from scpipeline.core import rollout as R
@@ -84,9 +90,9 @@ def _store(out: dict[str, np.ndarray], prefix: str, r: R.Rollout, o: metrics.Out
     out[f"{prefix}/m/speed_bin"] = np.asarray(o.speed_bin).astype(str)
 
 
-def run_all() -> dict[str, np.ndarray]:
+def run_all(base: P.Params | None = None) -> dict[str, np.ndarray]:
     out: dict[str, np.ndarray] = {}
-    base = P.Params()
+    base = base or P.Params()
     speeds, limits = _paper_inputs(N_MAIN, 20261213)
     variants = {
         "default": base,
@@ -181,8 +187,9 @@ def run_all() -> dict[str, np.ndarray]:
 def main() -> int:
     mode = sys.argv[1] if len(sys.argv) > 1 else "check"
     path = Path(sys.argv[2]) if len(sys.argv) > 2 else DEFAULT_PATH
+    base = paramfile.load_population(sys.argv[3]) if len(sys.argv) > 3 else None
     t0 = time.perf_counter()
-    out = run_all()
+    out = run_all(base)
     elapsed = time.perf_counter() - t0
     if mode == "save":
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -191,8 +198,9 @@ def main() -> int:
         return 0
     ref = np.load(path)
     bad = []
-    for key in sorted(set(ref.files) | set(out)):
-        if key not in out or key not in ref.files:
+    new = sorted(set(out) - set(ref.files))
+    for key in sorted(ref.files):
+        if key not in out:
             bad.append(f"{key}: missing")
             continue
         a, b = ref[key], out[key]
@@ -209,6 +217,8 @@ def main() -> int:
         for line in bad[:40]:
             print("  ", line)
         return 1
+    if new:
+        print(f"not in the reference (added since): {len(new)} arrays, e.g. {new[0]}")
     print(f"bit-identical: {len(ref.files)} arrays ({elapsed:.1f}s)")
     return 0
 

@@ -428,7 +428,7 @@ class StudyParams(_Section):
 @dataclass(frozen=True)
 class PopulationParams(_Section):
     """Which driver population is in force, and the fit that produced it (docs/model.md
-    section 10); the fit's fields are empty (nan, -1) when the population was not fitted."""
+    section 8.1); the fit's fields are empty (nan, -1) when the population was not fitted."""
 
     name: str = _p("default", *STR, doc="population name (a population file sets it)")
     fit_target: str = _p("", *STR, doc="the Table 3 fitted to (paper, or a store)")
@@ -535,7 +535,7 @@ def field_docs() -> dict[str, dict[str, str]]:
 
 
 def fit_bounds() -> dict[str, tuple[float, float]]:
-    """The population fit's free parameters (docs/model.md section 10) and their bounds:
+    """The population fit's free parameters (docs/model.md section 8.1) and their bounds:
     dotted name -> ``(low, high)``, of the value, or of both ends of a range parameter."""
     out: dict[str, tuple[float, float]] = {}
     for sec in dataclasses.fields(Params):

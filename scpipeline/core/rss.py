@@ -371,7 +371,8 @@ def step(
     """One RSS step with the proper response for the AV (docs/model.md section 6.3, RSS def. 18).
 
     Returns ``(new_memory, check, av_must_brake)``. Safe: the AV is free. Dangerous, with
-    ``params.response`` "per_step": the AV brakes, whatever held before. Dangerous, with
+    ``params.response`` "per_step" (docs/model.md section 6.4): the AV brakes, whatever
+    held before. Dangerous, with
     "blame_time" (ad-rss), the rule that held at the last safe step decides:
     - NonPrioAbleToBreak: the priority vehicle may continue, a vehicle without priority brakes
       (AV brakes iff priority is "hv" or "same");
