@@ -27,6 +27,15 @@ def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+def test_params_show_with_the_paper_population() -> None:
+    res = runner.invoke(app, ["params", "show", "--population", "paper"])
+    assert res.exit_code == 0
+    data = tomllib.loads(res.output)
+    assert data["population"]["name"] == "paper" and data["rss"]["response"] == "per_step"
+    res = runner.invoke(app, ["params", "show", "--population", "/nonexistent/pop.toml"])
+    assert res.exit_code == 2 and "pop.toml" in res.output
+
+
 def test_params_show_is_valid_toml_of_the_defaults() -> None:
     res = runner.invoke(app, ["params", "show"])
     assert res.exit_code == 0
@@ -63,11 +72,19 @@ def test_sim_compare_json_and_plot(tmp_path: Path) -> None:
     assert res.exit_code == 2 and "sc, nosc or rss" in res.output
 
 
-def test_ingest_again_is_unchanged_and_json(demo_dir: Path) -> None:
+def test_ingest_again_is_unchanged_and_json(demo_dir: Path, tmp_path: Path) -> None:
     store = demo_dir / "store"
     files = sorted((demo_dir / "study").glob("*.mcap"))
     before = Store(store).manifest()
-    res = runner.invoke(app, ["ingest", *map(str, files), "--store", str(store), "--json"])
+    # the demo ingested with its population's parameters (the paper preset): again so
+    shown = runner.invoke(app, ["params", "show", "--population", "paper"])
+    assert shown.exit_code == 0
+    params = tmp_path / "paper.toml"
+    params.write_text(shown.output, encoding="utf-8")
+    res = runner.invoke(
+        app,
+        ["ingest", *map(str, files), "--store", str(store), "--json", "--params", str(params)],
+    )
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
     assert summary["files"] and all(f["status"] == "unchanged" for f in summary["files"])
