@@ -219,6 +219,15 @@ REGISTRY: Final = {
             key=("episode_id", "algorithm", "hv_mode", "k"),
         ),
         Table(
+            "sources",
+            {"source": pl.String, "format": pl.String, "metadata": pl.String},
+            doc="one row per ingested study log: its format and its metadata records as a "
+            "JSON object {name: {key: value}} (simulated sessions carry the study's "
+            "parameters in the record scpipe: params_toml, population)",
+            absent="written by ingest of study logs (a store ingested before has none)",
+            key=("source",),
+        ),
+        Table(
             "quarantine",
             {"source": pl.String, "location": pl.String, "reason": pl.String},
             doc="what ingest refused or could not read, with where and why",

@@ -60,9 +60,9 @@ __all__ = [
 ]
 
 #: Bumped whenever ingest derives rows differently (part of the configuration hash).
-INGEST_VERSION = "1"
+INGEST_VERSION = "2"
 #: The tables a study log writes to.
-_LOG_TABLES = ("episodes", "samples", "decisions", "eeg_bandpower", "quarantine")
+_LOG_TABLES = ("episodes", "samples", "decisions", "eeg_bandpower", "quarantine", "sources")
 _HASH_BLOCK = 1 << 20
 
 Status = Literal["ingested", "unchanged", "skipped", "failed"]
@@ -611,13 +611,25 @@ def _stream_episodes(
     report.algorithms = dict(sorted(Counter(str(ep["algorithm"]) for ep in kept).items()))
     episodes = tables.table("episodes").frame(kept)
     quarantine_df = tables.table("quarantine").frame(quarantine)
+    source = _source_frame(path, log)
     rows["episodes"], rows["quarantine"] = episodes.height, quarantine_df.height
+    rows["sources"] = source.height
     report.rows = {t: n for t, n in rows.items() if n}
     if writer is not None:
         writer.append("episodes", episodes)
         writer.append("quarantine", quarantine_df)
+        writer.append("sources", source)
         writer.set_entry(_log_entry(path, sha, size, report, run))
     return kept
+
+
+def _source_frame(path: Path, log: LogReader) -> pl.DataFrame:
+    """The log's ``sources`` row: its format and metadata records (the study's parameters
+    travel in them), as canonical JSON."""
+    meta = json.dumps(log.metadata(), sort_keys=True, ensure_ascii=False)
+    return tables.table("sources").frame(
+        [{"source": str(path), "format": log.format, "metadata": meta}]
+    )
 
 
 def _append_episode(

@@ -93,6 +93,8 @@ class LogReader(Protocol):
 
     def messages(self, topics: Collection[str] | None = None) -> Iterator[Message]: ...
 
+    def metadata(self) -> dict[str, dict[str, str]]: ...
+
     def close(self) -> None: ...
 
     def __enter__(self) -> Self: ...
@@ -204,6 +206,11 @@ class BaseReader:
     @property
     def name(self) -> str:
         return self._path.name
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The log's named metadata records, ``{name: {key: value}}`` (none by default: only
+        MCAP files have them)."""
+        return {}
 
     def _problem(self, location: str, reason: str) -> None:
         problem = Problem(location, reason)

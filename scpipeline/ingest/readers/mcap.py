@@ -28,7 +28,7 @@ from typing import IO, Any
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Chunk, ChunkIndex, McapRecord, Schema
+from mcap.records import Channel, Chunk, ChunkIndex, McapRecord, Metadata, Schema
 from mcap.records import Message as McapMessage
 from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
@@ -203,6 +203,7 @@ class McapLogReader(base.BaseReader):
         self._topics: dict[str, TopicInfo] | None = None
         self._ros2_factory: Any = None
         self._ros1_factory: Any = None
+        self._metadata: dict[str, dict[str, str]] | None = None
 
     # -- summary ---------------------------------------------------------------------------
 
@@ -594,3 +595,40 @@ class McapLogReader(base.BaseReader):
                 yield Message(topic, log_time, plain if type(plain) is dict else {"value": plain})
         finally:
             self._finish_trouble(trouble)
+
+    # -- metadata records --------------------------------------------------------------------
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """The file's metadata records, ``{name: {key: value}}`` (a later record of one name
+        replaces an earlier one).
+
+        Metadata records sit between the chunks, never inside one, so the top-level records
+        are walked by their lengths (chunks are skipped, not read) up to the footer; a file
+        cut short gives the records before the cut. An unreadable record is a Problem.
+        """
+        if self._metadata is not None:
+            return self._metadata
+        out: dict[str, dict[str, str]] = {}
+        with self._path.open("rb") as f:
+            pos = len(MCAP_MAGIC)
+            while pos + _RECORD_HEADER.size <= self._size:
+                f.seek(pos)
+                opcode, length = _RECORD_HEADER.unpack(f.read(_RECORD_HEADER.size))
+                end = pos + _RECORD_HEADER.size + length
+                if opcode == Opcode.FOOTER:
+                    break
+                if end > self._size:
+                    break  # cut short: messages() reports where
+                if opcode == Opcode.METADATA:
+                    try:
+                        rec = Metadata.read(ReadDataStream(io.BytesIO(f.read(length))))
+                    except Exception as exc:
+                        self._problem(
+                            f"{self.name}: metadata at byte {pos}",
+                            f"unreadable metadata record ({base.one_line(exc)})",
+                        )
+                    else:
+                        out[rec.name] = dict(rec.metadata)
+                pos = end
+        self._metadata = out
+        return out
