@@ -42,6 +42,7 @@ from scpipeline.report.sections import (
     provenance,
     questionnaires,
     realdata,
+    replication,
     table3,
 )
 from scpipeline.store import Store, StoreError
@@ -94,6 +95,7 @@ def build_report(
     ctx.progress("loading the store")
     _load(ctx)
     _section(ctx, "data", "Data", data.render)
+    _section(ctx, "replication", "Replication", lambda c: replication.render(c, cases))
     _section(ctx, "table3", "Table 3: safety and efficiency", table3.render)
     _section(ctx, "fig10", "Fig. 10: lagging vehicle at the end", fig10.render)
     _section(ctx, "fig11", "Fig. 11: case study", lambda c: case_study.render(c, cases))

@@ -7,6 +7,7 @@ returns its HTML (appending its lines of ``summary.md`` to ``ctx.md``). The numb
 :mod:`scpipeline.report.figures` and :mod:`scpipeline.viz`: a section only composes them.
 
 - :mod:`.data`: which tables were read, interactions per subject
+- :mod:`.replication`: the study beside the paper: Table 3, the claims, the parameters
 - :mod:`.table3`: Table 3 (safety and efficiency) and its exact tests
 - :mod:`.fig10`: Fig. 10, the lagging vehicle at the end
 - :mod:`.case_study`: Fig. 11, one interaction per algorithm

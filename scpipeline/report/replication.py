@@ -1,0 +1,504 @@
+"""The study beside the paper (docs/model.md section 12): Table 3 cell by cell, and the
+paper's claims as a checklist with the study's figures.
+
+Pure functions of the ``episodes`` frame (and the rated interactions for the questionnaire
+claim). Intervals are exact and 95 %: Clopper-Pearson for a rate (``scipy.stats.binomtest``),
+the chi-square form of the Poisson interval for a count, t for a mean. A claim's verdict is
+read off the study's point estimates, as the paper states its claims; the interval beside it
+shows how firmly the study decides it. A claim that does not hold is shown with its numbers,
+never hidden; one the study has no data for is "undecided".
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+import pandas as pd
+import scipy.stats as sps
+
+from scpipeline.common import outcome_frames, table3
+from scpipeline.contract import paper, questionnaire, vocabulary
+from scpipeline.report import stats, tables3
+
+__all__ = [
+    "CONFIDENCE",
+    "F_HIGH",
+    "F_ZERO",
+    "ClaimResult",
+    "binomial_interval",
+    "check_claims",
+    "claims_frame",
+    "poisson_interval",
+    "study_cells",
+    "table3_comparison",
+]
+
+#: Confidence level of every interval shown.
+CONFIDENCE: Final = 0.95
+#: The case-study claim (C7): F at the end counts as "high" at or above this ...
+F_HIGH: Final = 0.5
+#: ... and as having "dropped to 0" at or below this.
+F_ZERO: Final = 0.05
+#: Each Table 3 cell's denominator: all interactions of the algorithm, the effective ones,
+#: or the effective ones in Low+LowMid / Mid+High.
+CELL_OF: Final = {
+    "total_low": "all",
+    "total_lowmid": "all",
+    "total_mid": "all",
+    "total_high": "all",
+    "danger_low_lowmid": "low",
+    "danger_mid_high": "high",
+    "full_stop": "effective",
+    "failed": "all",
+}
+
+
+def binomial_interval(k: int, n: int) -> tuple[float, float]:
+    """Exact (Clopper-Pearson) interval of the rate ``k / n``; NaN for ``n == 0``."""
+    if n <= 0:
+        return math.nan, math.nan
+    ci = sps.binomtest(int(k), int(n)).proportion_ci(CONFIDENCE, method="exact")
+    return float(ci.low), float(ci.high)
+
+
+def poisson_interval(k: int) -> tuple[float, float]:
+    """Exact interval of a Poisson mean from one count ``k`` (chi-square form)."""
+    alpha = 1.0 - CONFIDENCE
+    lo = 0.0 if k == 0 else float(sps.chi2.ppf(alpha / 2, 2 * k)) / 2
+    return lo, float(sps.chi2.ppf(1 - alpha / 2, 2 * k + 2)) / 2
+
+
+def study_cells(episodes: pd.DataFrame) -> table3.Cells:
+    """The study's Table 3 cells (invalid danger / full-stop flags count as not happened)."""
+    ep = episodes
+    return table3.cells(
+        ep["algorithm"].astype(str).to_numpy(),
+        ep["speed_bin"].fillna("").astype(str).to_numpy(),
+        outcome_frames.flag(ep, "danger").to_numpy(),
+        outcome_frames.flag(ep, "full_stop").to_numpy(),
+        outcome_frames.flag(ep, "failed").to_numpy(),
+    )
+
+
+def _study_design(episodes: pd.DataFrame, cells: table3.Cells) -> dict[str, dict[str, int]]:
+    algs = episodes["algorithm"].astype(str)
+    out = {}
+    for a in vocabulary.ALGORITHMS:
+        n_all = int((algs == a).sum())
+        out[a] = {
+            "all": n_all,
+            "effective": n_all - int(cells[(a, "failed")]),  # unbinned ones included
+            "low": int(cells[(a, "total_low")] + cells[(a, "total_lowmid")]),
+            "high": int(cells[(a, "total_mid")] + cells[(a, "total_high")]),
+        }
+    return out
+
+
+def _paper_design(row: paper.Table3Row) -> dict[str, int]:
+    return {
+        "all": paper.INTERACTIONS_PER_ALGORITHM,
+        "effective": row.effective,
+        "low": row.total_low + row.total_lowmid,
+        "high": row.total_mid + row.total_high,
+    }
+
+
+def table3_comparison(episodes: pd.DataFrame) -> pd.DataFrame:
+    """One row per algorithm and cell of the paper's Table 3 beside the study's.
+
+    Columns: ``algorithm``, ``cell``, ``of`` (the cell's denominator, :data:`CELL_OF`),
+    the paper's ``paper`` count of ``paper_n`` and ``paper_rate``; the study's ``study``
+    count of ``study_n``, ``study_rate`` with its exact binomial interval
+    (``rate_ci_low``, ``rate_ci_high``) and ``paper_rate_inside``; ``expected`` = the
+    paper's rate times ``study_n``, the exact Poisson interval of the study's count
+    (``count_ci_low``, ``count_ci_high``), ``expected_inside`` and the Pearson
+    ``residual`` ``(o - e) / sqrt(e)`` (``e`` floored at ``table3.EXPECTED_FLOOR``).
+    """
+    obs = study_cells(episodes)
+    design = _study_design(episodes, obs)
+    rows = []
+    for alg in vocabulary.DISPLAY_ORDER:
+        p_design = _paper_design(paper.TABLE3[alg])
+        for cell in paper.TABLE3_CELLS:
+            of = CELL_OF[cell]
+            k, n = int(obs[(alg, cell)]), design[alg][of]
+            p_count, p_n = int(getattr(paper.TABLE3[alg], cell)), p_design[of]
+            p_rate = p_count / p_n if p_n else math.nan
+            lo, hi = binomial_interval(k, n)
+            e = p_rate * n if p_n else math.nan
+            c_lo, c_hi = poisson_interval(k)
+            rows.append(
+                {
+                    "algorithm": alg,
+                    "cell": cell,
+                    "of": of,
+                    "paper": p_count,
+                    "paper_n": p_n,
+                    "paper_rate": p_rate,
+                    "study": k,
+                    "study_n": n,
+                    "study_rate": k / n if n else math.nan,
+                    "rate_ci_low": lo,
+                    "rate_ci_high": hi,
+                    "paper_rate_inside": bool(lo <= p_rate <= hi) if n else False,
+                    "expected": e,
+                    "count_ci_low": c_lo,
+                    "count_ci_high": c_hi,
+                    "expected_inside": bool(c_lo <= e <= c_hi) if n else False,
+                    "residual": table3.pearson_residuals({(alg, cell): k}, {(alg, cell): e})[
+                        (alg, cell)
+                    ]
+                    if n
+                    else math.nan,
+                }
+            )
+    return pd.DataFrame(rows)
+
+
+def comparison_deviance(comparison: pd.DataFrame) -> float:
+    """The Poisson deviance of the study's cells from the counts the paper's rates predict
+    (``table3.poisson_deviance``, the fit's objective); NaN without any interaction."""
+    ok = comparison[comparison["study_n"] > 0]
+    if ok.empty:
+        return math.nan
+    keys = list(zip(ok["algorithm"], ok["cell"], strict=True))
+    observed = dict(zip(keys, ok["study"].astype(float), strict=True))
+    expected = dict(zip(keys, ok["expected"].astype(float), strict=True))
+    return table3.poisson_deviance(observed, expected)
+
+
+@dataclass(frozen=True)
+class ClaimResult:
+    """A claim's verdict: the study's figures, whether it holds, and the deciding interval."""
+
+    id: str
+    claim: str
+    paper: str
+    study: str
+    holds: bool | None  # None: the study has no data to decide it
+    interval: str
+    note: str = ""
+
+
+def _rate_text(k: int, n: int) -> str:
+    if n <= 0:
+        return f"{k}/0"
+    lo, hi = binomial_interval(k, n)
+    return f"{k}/{n} = {100 * k / n:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _mean_text(x: pd.Series, unit: str = "") -> str:
+    m, lo, hi, n = stats.mean_ci(x.to_numpy(dtype=float))
+    if n == 0:
+        return "no data"
+    if n == 1:
+        return f"{m:.2f}{unit} (n=1, no interval)"
+    return f"{m:.2f}{unit} [{lo:.2f}, {hi:.2f}] (n={n})"
+
+
+def _by_alg(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    a = df["algorithm"].astype(str) if "algorithm" in df.columns else pd.Series([], dtype=str)
+    return {alg: df[a == alg] for alg in vocabulary.ALGORITHMS}
+
+
+def _each(text: Callable[[str], str], sep: str = "; ") -> str:
+    """``text(algorithm)`` for every algorithm, in report order, each led by its label."""
+    return sep.join(f"{vocabulary.ALGORITHM_LABELS[a]} {text(a)}" for a in vocabulary.DISPLAY_ORDER)
+
+
+def _per_alg(values: Mapping[str, float], digits: int = 2) -> str:
+    return _each(lambda a: f"{values[a]:.{digits}f}", ", ")
+
+
+def _stat(frames: Mapping[str, pd.DataFrame], col: str, how: str) -> dict[str, float]:
+    """``how`` (mean / min) of column ``col`` per algorithm; NaN without data."""
+    out = {}
+    for a, d in frames.items():
+        x = d[col].dropna()
+        out[a] = float(getattr(x, how)()) if len(x) else math.nan
+    return out
+
+
+def _lowest(values: Mapping[str, float]) -> str | None:
+    finite = {a: v for a, v in values.items() if np.isfinite(v)}
+    return min(finite, key=finite.__getitem__) if finite else None
+
+
+def _highest(values: Mapping[str, float]) -> str | None:
+    finite = {a: v for a, v in values.items() if np.isfinite(v)}
+    return max(finite, key=finite.__getitem__) if finite else None
+
+
+def _strictly(values: Mapping[str, float], best: str, pick: Callable[..., str | None]) -> bool:
+    """``best`` is the extreme of ``values`` and no other algorithm ties it."""
+    if pick(values) != best:
+        return False
+    return sum(np.isclose(v, values[best]) for v in values.values() if np.isfinite(v)) == 1
+
+
+def _stopper(ep: pd.DataFrame) -> pd.Series:
+    """Which vehicle made the full stop (av / hv / none); '' where not recorded."""
+    if "full_stop_by" not in ep.columns:
+        return pd.Series("", index=ep.index, dtype=object)
+    by = ep["full_stop_by"].astype(object).where(ep["full_stop_by"].notna(), "")
+    return by.astype(str).where(outcome_frames.flag(ep, "full_stop"), "none")
+
+
+def _c1(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
+    eff = _by_alg(outcome_frames.effective(ep))
+    k = {a: int(outcome_frames.flag(d, "danger").sum()) for a, d in eff.items()}
+    n = {a: len(d) for a, d in eff.items()}
+    rate = {a: k[a] / n[a] if n[a] else math.nan for a in k}
+    low = int(cells[("sc", "danger_low_lowmid")])
+    n_low = int(cells[("sc", "total_low")] + cells[("sc", "total_lowmid")])
+    holds = _strictly(rate, "sc", _lowest) and low == 0
+    return ClaimResult(
+        "C1",
+        paper.CLAIMS[0].text,
+        "danger SC 6, RSS 11, noSC 15; SC below 40 km/h 0",
+        f"danger SC {k['sc']}, RSS {k['rss']}, noSC {k['nosc']}; SC below 40 km/h {low}",
+        holds if all(n.values()) else None,
+        "danger rate "
+        + _each(lambda a: f"{_rate_text(k[a], n[a])}")
+        + f"; SC below 40 km/h {_rate_text(low, n_low)}",
+    )
+
+
+def _c2(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
+    def low_high(a: str) -> tuple[int, int, int, int]:
+        return (
+            int(cells[(a, "danger_low_lowmid")]),
+            int(cells[(a, "total_low")] + cells[(a, "total_lowmid")]),
+            int(cells[(a, "danger_mid_high")]),
+            int(cells[(a, "total_mid")] + cells[(a, "total_high")]),
+        )
+
+    nosc_low, n_nosc_low, _, _ = low_high("nosc")
+    rss_low, n_rss_low, rss_high, n_rss_high = low_high("rss")
+    holds = nosc_low > 0 and rss_low == 0 and rss_high > 0
+    return ClaimResult(
+        "C2",
+        paper.CLAIMS[1].text,
+        "noSC below 40 km/h 6; RSS below 40 km/h 0, 40-70 km/h 11",
+        f"noSC below 40 km/h {nosc_low}; RSS below 40 km/h {rss_low}, 40-70 km/h {rss_high}",
+        holds if n_rss_high and n_nosc_low and n_rss_low else None,
+        f"noSC below 40 {_rate_text(nosc_low, n_nosc_low)}; RSS below 40 "
+        f"{_rate_text(rss_low, n_rss_low)}; RSS 40-70 {_rate_text(rss_high, n_rss_high)}",
+    )
+
+
+def _c3(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
+    eff = _by_alg(outcome_frames.effective(ep))
+    k = {a: int(cells[(a, "full_stop")]) for a in vocabulary.ALGORITHMS}
+    n = {a: len(d) for a, d in eff.items()}
+    rate = {a: k[a] / n[a] if n[a] else math.nan for a in k}
+    holds = _strictly(rate, "rss", _highest) and k["sc"] > 0 and k["nosc"] == 0
+    by = {a: _stopper(d) for a, d in eff.items()}
+    recorded = all((s != "").all() for s in by.values())
+    who = (
+        "; stopped by AV / truck: "
+        + ", ".join(
+            f"{vocabulary.ALGORITHM_LABELS[a]} {int((by[a] == 'av').sum())} / "
+            f"{int((by[a] == 'hv').sum())}"
+            for a in vocabulary.DISPLAY_ORDER
+        )
+        if recorded
+        else ""
+    )
+    return ClaimResult(
+        "C3",
+        paper.CLAIMS[2].text,
+        "full stops RSS 16, SC 3, noSC 0",
+        f"full stops RSS {k['rss']}, SC {k['sc']}, noSC {k['nosc']}{who}",
+        holds if all(n.values()) else None,
+        "full-stop rate " + _each(lambda a: f"{_rate_text(k[a], n[a])}"),
+        "" if recorded else "the episodes table does not record which vehicle stopped",
+    )
+
+
+def _c4(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
+    lag = tables3.lagging_frame(ep)
+    first = _by_alg(lag[lag["leader"] == "av"])
+    speed, tta = _stat(first, "v", "mean"), _stat(first, "tta", "mean")
+    low = _stat(first, "tta", "min")
+    stops = {a: int(d["full_stop"].sum()) for a, d in first.items()}
+    decided = all(np.isfinite(v) for v in (*speed.values(), *tta.values()))
+    holds = (
+        _strictly(speed, "rss", _lowest)
+        and tta["rss"] > 10.0
+        and _strictly(tta, "sc", _lowest)
+        and _strictly(low, "sc", _highest)
+    )
+    return ClaimResult(
+        "C4",
+        paper.CLAIMS[3].text,
+        "truck's end speed lowest with RSS; RSS mean TTA > 10 s; SC mean TTA lowest, its "
+        "minimum highest",
+        f"truck's end speed (m/s) {_per_alg(speed)}; mean TTA (s) {_per_alg(tta)}; "
+        f"min TTA (s) {_per_alg(low)}; truck full stops (no TTA) "
+        + _each(lambda a: str(stops[a]), ", "),
+        holds if decided else None,
+        "AV first, truck's end speed: "
+        + _each(lambda a: _mean_text(first[a]["v"], " m/s"))
+        + "; mean TTA: "
+        + _each(lambda a: _mean_text(first[a]["tta"], " s")),
+    )
+
+
+def _c5(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
+    lag = tables3.lagging_frame(ep)
+    first = _by_alg(lag[lag["leader"] == "hv"])
+    speed = {a: float(d["v"].mean()) if len(d) else math.nan for a, d in first.items()}
+    decided = all(np.isfinite(v) for v in speed.values())
+    return ClaimResult(
+        "C5",
+        paper.CLAIMS[4].text,
+        "AV's end speed lowest with RSS",
+        f"AV's end speed (m/s) {_per_alg(speed)}",
+        _strictly(speed, "rss", _lowest) if decided else None,
+        "truck first, AV's end speed: " + _each(lambda a: f"{_mean_text(first[a]['v'], ' m/s')}"),
+    )
+
+
+def _c6(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
+    eff = _by_alg(outcome_frames.effective(ep))
+    sw = {a: outcome_frames.value(d, "decision_switches") for a, d in eff.items()}
+    mean = {a: float(s.mean()) if s.notna().any() else math.nan for a, s in sw.items()}
+    decided = all(np.isfinite(v) for v in mean.values())
+    return ClaimResult(
+        "C6",
+        paper.CLAIMS[5].text,
+        "RSS switches most",
+        f"switches per interaction {_per_alg(mean)}",
+        _strictly(mean, "rss", _highest) if decided else None,
+        _each(lambda a: f"{_mean_text(sw[a])}"),
+    )
+
+
+def _c7(ep: pd.DataFrame, cases: Sequence[str]) -> ClaimResult:
+    text, want = paper.CLAIMS[6].text, "F at the end: SC 0.85, noSC 0, RSS 0"
+    if "f_end" not in ep.columns:
+        note = "the episodes table has no f_end column"
+        return ClaimResult("C7", text, want, "no data", None, "", note)
+    chosen = ep[ep["episode_id"].astype(str).isin(list(cases))]
+    f = outcome_frames.value(chosen, "f_end")
+    f_end = {a: math.nan for a in vocabulary.ALGORITHMS}
+    for alg, v in zip(chosen["algorithm"].astype(str), f, strict=True):
+        f_end[alg] = float(v)
+    eff = _by_alg(outcome_frames.effective(ep))
+    means = {
+        a: outcome_frames.value(d, "f_end")[d["speed_bin"].isin(["Mid", "High"])]
+        for a, d in eff.items()
+    }
+    decided = all(np.isfinite(v) for v in f_end.values())
+    holds = f_end["sc"] >= F_HIGH and f_end["nosc"] <= F_ZERO and f_end["rss"] <= F_ZERO
+    return ClaimResult(
+        "C7",
+        text,
+        want,
+        f"F at the end of the Fig. 11 cases ({', '.join(cases) or 'none'}): {_per_alg(f_end)} "
+        f"(high: >= {F_HIGH}, dropped: <= {F_ZERO})",
+        holds if decided else None,
+        "mean F at the end, Mid+High: " + _each(lambda a: f"{_mean_text(means[a])}"),
+    )
+
+
+def _better(sc: float, other: float, item: str) -> bool:
+    return sc < other if item in questionnaire.NEGATIVE_ITEMS else sc > other
+
+
+#: The items claim 8 exempts from "SC better than noSC overall".
+C8_EXEMPT: Final = ("comfortable", "calm")
+
+
+def _c8(rated: pd.DataFrame | None, synthetic: bool) -> ClaimResult:
+    text = paper.CLAIMS[7].text
+    want = "SC > noSC on the 6 items other than comfort and calm; at High SC > both on all 8"
+    note = (
+        "synthetic study: the ratings come from the tool's ratings model, so this claim "
+        "checks that model, not people"
+        if synthetic
+        else ""
+    )
+    if rated is None or rated.empty:
+        return ClaimResult("C8", text, want, "no ratings", None, "", note)
+    items = [it for it in questionnaire.ITEMS if it in rated.columns]
+    means = rated.groupby("algorithm")[items].mean()
+    high = rated[rated["speed_bin"] == "High"].groupby("algorithm")[items].mean()
+    algs = set(vocabulary.ALGORITHMS)
+    if not algs <= set(means.index) or not algs <= set(high.index):
+        return ClaimResult("C8", text, want, "ratings lack an algorithm", None, "", note)
+    overall = [it for it in items if it not in C8_EXEMPT]
+    over_ok = [it for it in overall if _better(means.at["sc", it], means.at["nosc", it], it)]
+    high_ok = [
+        it
+        for it in items
+        if _better(high.at["sc", it], high.at["nosc", it], it)
+        and _better(high.at["sc", it], high.at["rss", it], it)
+    ]
+    fails = [it for it in overall if it not in over_ok]
+    fails += [f"{it} (High)" for it in items if it not in high_ok]
+    return ClaimResult(
+        "C8",
+        text,
+        want,
+        f"SC > noSC on {len(over_ok)} of the {len(overall)} items other than comfort and "
+        f"calm; at High SC > both on {len(high_ok)} of {len(items)}",
+        len(over_ok) == len(overall) and len(high_ok) == len(items),
+        "items where it fails: " + (", ".join(fails) or "none"),
+        note,
+    )
+
+
+def check_claims(
+    episodes: pd.DataFrame,
+    rated: pd.DataFrame | None,
+    cases: Sequence[str],
+    *,
+    synthetic: bool = False,
+) -> list[ClaimResult]:
+    """Every claim of :data:`scpipeline.contract.paper.CLAIMS` on the study.
+
+    ``episodes``: the ``episodes`` table (failed interactions included: counted apart);
+    ``rated``: rated effective interactions with ``algorithm``, ``speed_bin`` and the item
+    columns (None: no ratings); ``cases``: the report's Fig. 11 episode ids; ``synthetic``:
+    the study was simulated (claim 8 then follows the ratings model, and says so).
+    """
+    cells = study_cells(episodes)
+    return [
+        _c1(episodes, cells),
+        _c2(episodes, cells),
+        _c3(episodes, cells),
+        _c4(episodes, cells),
+        _c5(episodes, cells),
+        _c6(episodes, cells),
+        _c7(episodes, cases),
+        _c8(rated, synthetic),
+    ]
+
+
+def verdict(holds: bool | None) -> str:
+    """How the checklist shows a verdict."""
+    return "undecided" if holds is None else ("holds" if holds else "does not hold")
+
+
+def claims_frame(results: Sequence[ClaimResult]) -> pd.DataFrame:
+    """The checklist as a table (``tables/replication.csv``): id, paper, study, holds
+    (yes / no / undecided), then the deciding interval, a note and the claim's text."""
+    return pd.DataFrame(
+        {
+            "id": [r.id for r in results],
+            "paper": [r.paper for r in results],
+            "study": [r.study for r in results],
+            "holds": [
+                "undecided" if r.holds is None else ("yes" if r.holds else "no") for r in results
+            ],
+            "interval": [r.interval for r in results],
+            "note": [r.note for r in results],
+            "claim": [r.claim for r in results],
+        }
+    )
