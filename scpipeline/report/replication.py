@@ -11,6 +11,7 @@ never hidden; one the study has no data for is "undecided".
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -237,7 +238,7 @@ def _strictly(values: Mapping[str, float], best: str, pick: Callable[..., str | 
     """``best`` is the extreme of ``values`` and no other algorithm ties it."""
     if pick(values) != best:
         return False
-    return sum(np.isclose(v, values[best]) for v in values.values() if np.isfinite(v)) == 1
+    return bool(sum(np.isclose(v, values[best]) for v in values.values() if np.isfinite(v)) == 1)
 
 
 def _stopper(ep: pd.DataFrame) -> pd.Series:
@@ -469,7 +470,7 @@ def check_claims(
     the study was simulated (claim 8 then follows the ratings model, and says so).
     """
     cells = study_cells(episodes)
-    return [
+    results = [
         _c1(episodes, cells),
         _c2(episodes, cells),
         _c3(episodes, cells),
@@ -478,6 +479,10 @@ def check_claims(
         _c6(episodes, cells),
         _c7(episodes, cases),
         _c8(rated, synthetic),
+    ]
+    # numpy comparisons give numpy booleans: the verdicts are plain ones
+    return [
+        dataclasses.replace(r, holds=None if r.holds is None else bool(r.holds)) for r in results
     ]
 
 
