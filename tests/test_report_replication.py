@@ -204,6 +204,12 @@ def test_claims_follow_the_data() -> None:
     ep["danger"] = True  # SC ties the others: not the fewest
     c1 = replication.check_claims(ep, None, [])[0]
     assert c1.holds is False and f"danger SC {int(sc.sum())}," in c1.study
+    c3 = replication.check_claims(ep, None, [])[2]
+    rss = ep[(ep["algorithm"] == "rss") & ep["full_stop"]]
+    by = rss["full_stop_by"]
+    assert f"RSS {int((by == 'av').sum())} / {int((by == 'hv').sum())}" in c3.study
+    c3 = replication.check_claims(ep.drop(columns=["full_stop_by"]), None, [])[2]
+    assert "stopped by" not in c3.study and "which vehicle stopped" in c3.note
     c7 = replication.check_claims(ep.drop(columns=["f_end", "f_end_valid"]), None, [])[6]
     assert c7.holds is None and "f_end" in c7.note
 

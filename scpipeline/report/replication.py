@@ -326,7 +326,12 @@ def _c4(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
     first = _by_alg(lag[lag["leader"] == "av"])
     speed, tta = _stat(first, "v", "mean"), _stat(first, "tta", "mean")
     low = _stat(first, "tta", "min")
-    stops = {a: int(d["full_stop"].sum()) for a, d in first.items()}
+    # the truck's courtesy stops for an AV keeping its right of way (no TTA: not averaged)
+    eff = _by_alg(outcome_frames.effective(ep))
+    stops = {
+        a: int(((_stopper(d) == "hv") & (d.get("leader", pd.Series("", d.index)) == "av")).sum())
+        for a, d in eff.items()
+    }
     decided = all(np.isfinite(v) for v in (*speed.values(), *tta.values()))
     holds = (
         _strictly(speed, "rss", _lowest)
@@ -340,7 +345,7 @@ def _c4(ep: pd.DataFrame, cells: table3.Cells) -> ClaimResult:
         "truck's end speed lowest with RSS; RSS mean TTA > 10 s; SC mean TTA lowest, its "
         "minimum highest",
         f"truck's end speed (m/s) {_per_alg(speed)}; mean TTA (s) {_per_alg(tta)}; "
-        f"min TTA (s) {_per_alg(low)}; truck full stops (no TTA) "
+        f"min TTA (s) {_per_alg(low)}; truck full stops (full_stop_by hv) "
         + _each(lambda a: str(stops[a]), ", "),
         holds if decided else None,
         "AV first, truck's end speed: "
