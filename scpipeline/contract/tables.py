@@ -6,6 +6,10 @@ and lists tables from this registry; ingest and replay build their frames with
 :meth:`Table.frame`; the report reads what is listed here. docs/architecture.md shows where
 each table is written and read.
 
+The episode-keyed tables are partitioned by :data:`BUCKET`, a column the store derives from
+``episode_id`` (:func:`bucket_of`) and keeps to itself: a replay shard reads only the buckets
+:func:`shard_buckets` gives it, so its reads do not grow with the rest of the store.
+
 Times are seconds; ``t_*_s`` columns of ``episodes`` are session times (seconds since the
 start of the recording); per-step tables use ``t_s`` relative to the episode's switch-on.
 ``episode_id`` is ``"<session_id>/<episode_index:02d>"``.
@@ -13,6 +17,7 @@ start of the recording); per-step tables use ``t_s`` relative to the episode's s
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -23,11 +28,33 @@ from scpipeline.contract import outcomes, questionnaire
 
 _KIND: Final = {"float": pl.Float64, "bool": pl.Boolean, "int": pl.Int64, "str": pl.String}
 
+#: The partition column of the episode-keyed tables (derived by the store, never written by
+#: callers) and the number of its values.
+BUCKET: Final = "bucket"
+N_BUCKETS: Final = 64
+
+
+def bucket_of(episode_id: str | None) -> int:
+    """``sha256(episode_id) mod N_BUCKETS`` (the digest as a big-endian integer, UTF-8 id); a
+    null id goes to bucket 0."""
+    if episode_id is None:
+        return 0
+    digest = hashlib.sha256(episode_id.encode("utf-8", "surrogatepass")).digest()
+    return int.from_bytes(digest, "big") % N_BUCKETS
+
+
+def shard_buckets(i: int, n: int) -> tuple[int, ...]:
+    """The buckets of shard ``i`` of ``n`` (``0 <= i < n``): those with ``bucket % n == i``."""
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard {i}/{n} is not valid (need 0 <= I < N)")
+    return tuple(b for b in range(N_BUCKETS) if b % n == i)
+
 
 @dataclass(frozen=True)
 class Table:
-    """One store table: ``columns`` (name -> polars dtype, in order), its partitioning, the
-    columns that identify a row (``key``), and when it may be empty (``absent``)."""
+    """One store table: ``columns`` (name -> polars dtype, in order), its partitioning
+    (``partition_by``: columns, or :data:`BUCKET`, which the store derives), the columns that
+    identify a row (``key``), and when it may be empty (``absent``)."""
 
     name: str
     columns: Mapping[str, Any]
@@ -121,12 +148,14 @@ REGISTRY: Final = {
                 "hv_off_path": pl.Boolean,
                 "av_off_path": pl.Boolean,
             },
+            partition_by=(BUCKET,),
             doc="one row per logged interaction: protocol times and outcome metrics",
             key=("episode_id",),
         ),
         Table(
             "samples",
             _SAMPLES,
+            partition_by=(BUCKET,),
             doc="the logged episode on the core's step grid, one row per step from spawn",
             key=("episode_id", "k"),
         ),
@@ -142,6 +171,7 @@ REGISTRY: Final = {
                 **{f"u_av_{c}": pl.Float64 for c in ("yy", "yn", "ny", "nn")},
                 **{f"u_hv_{c}": pl.Float64 for c in ("yy", "yn", "ny", "nn")},
             },
+            partition_by=(BUCKET,),
             doc="the logged AV decisions (10 Hz), with the game's utilities where logged",
             key=("episode_id", "t_s"),
         ),
@@ -159,6 +189,7 @@ REGISTRY: Final = {
                 "n_rejected": pl.Int64,
                 "valid": pl.Boolean,
             },
+            partition_by=(BUCKET,),
             doc="EEG band power per episode, channel, band and stage",
             key=("episode_id", "channel", "band", "stage"),
         ),
@@ -199,6 +230,7 @@ REGISTRY: Final = {
                 "av_switch_on_dist_m": pl.Float64,
                 "hv_switch_on_dist_m": pl.Float64,
             },
+            partition_by=(BUCKET,),
             doc="one row per logged episode, algorithm and truck mode: the counterfactuals",
             key=("episode_id", "algorithm", "hv_mode", "av_replaces"),
         ),
@@ -214,6 +246,7 @@ REGISTRY: Final = {
                 "av_cmd": pl.Float64,
                 "decision": pl.String,
             },
+            partition_by=(BUCKET,),
             doc="the per-step arrays of each replay (scpipe replay --samples), from switch-on",
             absent="written by scpipe replay --samples only",
             key=("episode_id", "algorithm", "hv_mode", "k"),
