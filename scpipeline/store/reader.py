@@ -1,0 +1,173 @@
+"""Snapshots: the committed parts of one ``_parts`` version and the data tables' versions
+that go with it, and the reads through them.
+
+A data row is visible when its (``_part``, ``_txn``) is committed in the snapshot's
+``_parts`` version: rows of a write in progress, of a crashed write and of a superseded
+write are never seen, whatever the data tables hold.
+
+Which version of a data table goes with ``_parts`` version V:
+
+- the rows of a part committed at V were appended at or before the version its record
+  names (``versions``), and they are deleted only after a later ``_parts`` commit has
+  superseded or removed the part. So the largest version the records of V name is a
+  version that holds every committed row of V: :meth:`Store.snapshot` with ``as_of``
+  reads each table there (until ``vacuum`` removes its files, see the retention);
+- for the latest state the table's latest version is used if ``_parts`` is still at V once
+  it is known (no deletion can follow V's commits before a newer ``_parts`` commit), so
+  compaction and vacuum never make a current read fail; otherwise the rule above.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import polars as pl
+from deltalake import DeltaTable
+
+from scpipeline.contract import tables
+from scpipeline.store import delta, frames, parts
+from scpipeline.store.errors import StoreError, translated
+
+
+class Snapshot:
+    """The committed state of a store at one ``_parts`` version; made by
+    :meth:`Store.snapshot`. Reads through one snapshot are consistent across tables."""
+
+    def __init__(
+        self,
+        root: str,
+        version: int,
+        records: Mapping[str, parts.PartRecord],
+        *,
+        parts_version: Callable[[], int] | None = None,
+    ) -> None:
+        """``parts_version``: for a snapshot of the latest state, how to read ``_parts``'s
+        current version (``None``: a snapshot ``as_of`` an older version)."""
+        self._root = root
+        self._version = version
+        self._records = dict(records)
+        self._parts_version = parts_version
+        self._pinned: dict[str, DeltaTable] = {}
+
+    @property
+    def version(self) -> int:
+        """The ``_parts`` version (bumped by every committed write or removal)."""
+        return self._version
+
+    @property
+    def records(self) -> dict[str, parts.PartRecord]:
+        """The committed parts' full records, by key (sorted)."""
+        return dict(self._records)
+
+    def parts(self) -> dict[str, dict[str, Any]]:
+        """Each committed part's entry with its ``rows`` per table, sorted by key."""
+        return {k: r.public() for k, r in self._records.items()}
+
+    def tables(self) -> list[str]:
+        """Sorted names of the tables that hold rows of at least one part."""
+        return sorted({t for r in self._records.values() for t, n in r.rows.items() if n})
+
+    def versions(self) -> dict[str, int]:
+        """The Delta version each table with rows is read at (``{table: version}``, sorted),
+        to record beside what was computed from this snapshot."""
+        return {t: self._pin(t) for t in self.tables()}
+
+    def manifest(self) -> dict[str, Any]:
+        """``{"generation": version, "parts": parts()}``, the shape of the old manifest."""
+        return {"generation": self._version, "parts": self.parts()}
+
+    def _pin(self, table: str) -> int:
+        """The version ``table`` is read at (see the module docstring)."""
+        return int(self._table(table).version())
+
+    def _table(self, table: str) -> DeltaTable:
+        """``table`` opened at the version this snapshot reads it at."""
+        pinned = self._pinned.get(table)
+        if pinned is not None:
+            return pinned
+        recorded = max(
+            (r.versions[table] for r in self._records.values() if table in r.versions),
+            default=None,
+        )
+        if recorded is None:
+            raise StoreError(f"table {table!r} has no rows in this snapshot")
+        uri = delta.join(self._root, table)
+        dt = None
+        if self._parts_version is not None:
+            dt = delta.open_latest(uri)
+            if dt is not None and (
+                dt.version() < recorded or self._parts_version() != self._version
+            ):
+                dt = None
+        if dt is None:
+            dt = delta.open_table(uri, recorded)
+        self._pinned[table] = dt
+        return dt
+
+    def scan(
+        self,
+        table: str,
+        columns: Sequence[str] | None = None,
+        where: pl.Expr | None = None,
+        *,
+        ordered: bool = False,
+    ) -> pl.LazyFrame:
+        """The committed rows of ``table`` as a lazy frame (``pl.LazyFrame()`` if there are
+        none). ``where`` may use the table's columns, ``bucket`` (partitioned tables: only
+        the matching partitions are read) and ``_part``/``_txn``/``_row``; it and the column
+        selection are pushed down to the files. Unordered unless ``ordered`` (then as
+        :meth:`read`, which needs the selected rows in memory to sort them)."""
+        spec = frames.check_table_name(table)
+        names = _columns(spec, columns)
+        txns = parts.committed_txns(self._records, table)
+        if not txns:
+            return pl.LazyFrame()
+        lf = delta.read(self._table(table)).filter(pl.col(frames.TXN).is_in(txns))
+        if where is not None:
+            lf = lf.filter(where)
+        if ordered:
+            rank = {frames.encode_key(k): i for i, k in enumerate(self._records)}
+            order = pl.col(frames.PART).replace_strict(rank, return_dtype=pl.Int64)
+            lf = lf.sort(order, pl.col(frames.ROW))
+        return lf.select(names)
+
+    def read(
+        self,
+        table: str,
+        columns: Sequence[str] | None = None,
+        where: pl.Expr | None = None,
+    ) -> pl.DataFrame:
+        """The committed rows of ``table`` (only ``columns``; only those matching ``where``)
+        in the order they were written: parts in sorted-key order, each part's rows in its
+        append order. ``pl.DataFrame()`` (no columns) if no part has rows there."""
+        lf = self.scan(table, columns, where, ordered=True)
+        if not parts.committed_txns(self._records, table):
+            return pl.DataFrame()
+        uri = delta.join(self._root, table)
+        with translated(f"cannot read table {table!r} at {uri} version {self._pin(table)}"):
+            df = lf.collect()
+        if where is None:
+            expected = sum(r.rows.get(table, 0) for r in self._records.values())
+            if df.height != expected:
+                raise StoreError(
+                    f"table {table!r} at {uri} version {self._pin(table)}: {df.height} "
+                    f"committed rows found, the part table records {expected}; the store is "
+                    "damaged (were files removed by hand?)"
+                )
+        return df
+
+
+def _columns(spec: tables.Table, columns: Sequence[str] | None) -> list[str]:
+    """The registry columns to return; ``StoreError`` naming any unknown one."""
+    if columns is None:
+        return list(spec.names)
+    if isinstance(columns, str):
+        raise StoreError(f"table {spec.name!r}: columns must be a list of names, not a str")
+    missing = [c for c in columns if c not in spec.columns]
+    if missing:
+        raise StoreError(
+            f"table {spec.name!r} has no column(s) {', '.join(missing)} "
+            f"(registry columns: {', '.join(spec.names)})"
+        )
+    return list(columns)

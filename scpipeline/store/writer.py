@@ -1,0 +1,237 @@
+"""Writing one part: the protocol, and :class:`PartWriter`, which streams a part's rows.
+
+Writing part P (``Store.write_part``, ``Store.part_writer``):
+
+1. a new write id T (:func:`~scpipeline.store.frames.new_txn`); P's rows are appended to
+   each data table with ``_txn = T`` (buffered up to ``flush_rows`` rows per table, then one
+   Delta append; the rest in the registry's table order at the end). Nobody sees them yet;
+2. P's record is committed in ``_parts`` (the commit point): from now on readers see T's
+   rows and no longer the rows of the write it replaced (O);
+3. cleanup: O's rows are deleted from each table O had rows in.
+
+A crash (even ``kill -9``) before 2 leaves P as it was, after it the new P; either way every
+table reads whole parts only. What a crash leaves behind (T's rows before 2, O's after it)
+is invisible and removed by ``Store.vacuum``. If P's entry and every table's content hash
+are those of the committed P, step 2 is skipped: nothing is committed (and if rows were
+already appended, because the part was larger than the buffer, they are deleted again).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Final
+
+import polars as pl
+
+from scpipeline.contract import tables
+from scpipeline.store import delta, frames, parts
+from scpipeline.store.errors import StoreError
+
+if TYPE_CHECKING:
+    from scpipeline.store.store import Store
+
+#: Rows buffered per table before one Delta append (a samples row is ~150 bytes).
+FLUSH_ROWS: Final = 1_000_000
+#: A write older than this at its commit is refused: ``vacuum`` may already have taken its
+#: rows for a crash's leftovers (it waits twice as long, ``LEFTOVER_HOURS``).
+MAX_WRITE_HOURS: Final = 12.0
+
+
+def _crash_point(name: str) -> None:
+    """Test hook called between the protocol's steps; does nothing in production.
+
+    Tests replace it (in a subprocess) with a function that ``os._exit``s at ``name``.
+    Names, in order: ``appended_one`` (after the first Delta append), ``appended`` (all rows
+    appended), ``committed`` (the part's record committed), ``cleaned_one`` (the first
+    cleanup delete), ``cleaned`` (all cleanup done). A removal has ``committed``,
+    ``cleaned_one``, ``cleaned``.
+    """
+
+
+@dataclass
+class _TableBuffer:
+    """One table of a :class:`PartWriter`: rows waiting for an append, and what was sent."""
+
+    spec: tables.Table
+    frames: list[pl.DataFrame] = field(default_factory=list)
+    buffered: int = 0
+    rows: int = 0
+    flushed: int = 0
+    hasher: Any = field(default_factory=hashlib.sha256)
+    version: int | None = None
+    buckets: set[int] = field(default_factory=set)
+
+
+class PartWriter:
+    """Appends frames of one part as they come; made by :meth:`Store.part_writer`."""
+
+    def __init__(self, store: Store, key: str, *, flush_rows: int = FLUSH_ROWS) -> None:
+        self._store = store
+        self._key = frames.check_key(key)
+        self._stored_key = frames.encode_key(key)
+        self._txn = frames.new_txn()
+        self._flush_rows = max(1, flush_rows)
+        self._buffers: dict[str, _TableBuffer] = {}
+        self._tables: set[str] = set()  # the tables this write appended to
+        self._entry: dict[str, Any] = {}
+        self._appended = False
+        self._closed = False
+
+    @property
+    def key(self) -> str:
+        """The part being written."""
+        return self._key
+
+    @property
+    def txn(self) -> str:
+        """This write's id (the ``_txn`` of its rows)."""
+        return self._txn
+
+    @property
+    def rows(self) -> dict[str, int]:
+        """Rows appended so far, by table (tables with rows only), sorted by table."""
+        return {t: b.rows for t, b in sorted(self._buffers.items()) if b.rows}
+
+    def set_entry(self, manifest_entry: Mapping[str, Any] | None) -> None:
+        """The part's entry (strict JSON; the last call wins)."""
+        self._entry = frames.normalise_entry(manifest_entry)
+
+    def append(self, table: str, data: frames.TableData) -> None:
+        """Append ``data``'s rows to ``table``; an empty frame appends nothing.
+
+        ``StoreError`` naming the table, column and problem if its columns or dtypes differ
+        from the registry's (columns in another order are reordered).
+        """
+        if self._closed:
+            raise StoreError(f"part {self._key!r}: the part writer is closed")
+        spec = frames.check_table_name(table)
+        df = frames.to_polars(table, data)
+        if df.height == 0:
+            return
+        df = frames.conform(spec, df, self._key)
+        buf = self._buffers.setdefault(table, _TableBuffer(spec))
+        frames.update_hash(buf.hasher, df)
+        buf.frames.append(df)
+        buf.buffered += df.height
+        buf.rows += df.height
+        if buf.buffered >= self._flush_rows:
+            self._flush(table)
+
+    def _flush(self, table: str) -> None:
+        """One Delta append of ``table``'s buffered rows (with the internal columns)."""
+        buf = self._buffers[table]
+        if not buf.frames:
+            return
+        df = pl.concat(buf.frames, how="vertical") if len(buf.frames) > 1 else buf.frames[0]
+        buf.frames, buf.buffered = [], 0
+        df = frames.with_internals(buf.spec, df, self._stored_key, self._txn, buf.flushed)
+        uri = delta.join(self._store.uri, table)
+        dt = self._store._appendable(table, buf.spec)
+        self._tables.add(table)
+        buf.version = delta.append(dt, df, f"cannot write table {table!r} at {uri}")
+        buf.flushed += df.height
+        if frames.partitioned(buf.spec):
+            buf.buckets.update(df[tables.BUCKET].unique().to_list())
+        first = not self._appended
+        self._appended = True
+        if first:
+            _crash_point("appended_one")
+
+    def _record(self) -> parts.PartRecord:
+        """The record this write commits (versions are known once everything is appended)."""
+        with_rows = {t: b for t, b in sorted(self._buffers.items()) if b.rows}
+        return parts.PartRecord(
+            self._key,
+            self._txn,
+            self._entry,
+            rows={t: b.rows for t, b in with_rows.items()},
+            hashes={t: b.hasher.hexdigest() for t, b in with_rows.items()},
+            versions={t: b.version for t, b in with_rows.items() if b.version is not None},
+            buckets={t: sorted(b.buckets) for t, b in with_rows.items() if b.buckets},
+        )
+
+    def _finish(self, known: tuple[int, parts.PartRecord | None] | None = None) -> bool:
+        """Commit the part (see the module docstring); whether anything was committed. On
+        any error before the commit, this write's rows are deleted again. ``known``: the
+        ``_parts`` version and the part's record there, as the caller has just compared
+        them with this write's content."""
+        self._closed = True
+        try:
+            if known is None:
+                known = self._store._known(self._key)
+                if known[1] is not None and known[1].same_content(self._record()):
+                    self._discard()
+                    return False
+            for table in tables.TABLE_NAMES:  # the fixed order of the protocol
+                if table in self._buffers:
+                    self._flush(table)
+            _crash_point("appended")
+            self._check_age()
+            replaced = parts.put(self._store._parts_cached(), self._record(), known)
+        except BaseException:
+            if not self._appended or not self._is_committed():
+                self._discard()
+            raise
+        _crash_point("committed")
+        if replaced is not None and replaced.txn != self._txn:
+            cleanup(self._store.uri, replaced)
+        _crash_point("cleaned")
+        return True
+
+    def abort(self) -> None:
+        """Give the write up: nothing is committed, and rows already appended are deleted."""
+        self._discard()
+
+    def _check_age(self) -> None:
+        age_h = frames.txn_age_s(self._txn) / 3600.0
+        if age_h > MAX_WRITE_HOURS:
+            raise StoreError(
+                f"part {self._key!r}: the write took {age_h:.1f} h, longer than "
+                f"{MAX_WRITE_HOURS:g} h; not committed (vacuum may have taken its rows): "
+                "write the part again"
+            )
+
+    def _is_committed(self) -> bool:
+        """Whether this write is the committed one (a failure may come after the commit)."""
+        try:
+            record = self._store._record(self._key)
+        except StoreError:
+            return True  # cannot tell: keep the rows (vacuum removes them if uncommitted)
+        return record is not None and record.txn == self._txn
+
+    def _discard(self) -> None:
+        """Forget the buffers and delete this write's rows already appended (best effort:
+        what stays is invisible, and ``vacuum`` removes it)."""
+        self._closed = True
+        self._buffers = {t: _TableBuffer(b.spec) for t, b in self._buffers.items()}
+        if not self._appended:
+            return
+        for table in self._tables:
+            try:
+                delta.delete_where(
+                    delta.join(self._store.uri, table),
+                    f"{frames.TXN} = {delta.literal(self._txn)}",
+                    f"cannot delete the rows of an abandoned write from {table!r}",
+                )
+            except StoreError:
+                pass
+
+
+def cleanup(root: str, record: parts.PartRecord) -> None:
+    """Delete the rows of a superseded or removed part's write from every table it had
+    rows in (only the buckets it wrote, for the partitioned tables)."""
+    first = True
+    for table in tables.TABLE_NAMES:
+        if not record.rows.get(table):
+            continue
+        predicate = f"{frames.TXN} = {delta.literal(record.txn)}"
+        chosen = record.buckets.get(table)
+        if chosen:
+            predicate = f"{tables.BUCKET} IN ({', '.join(map(str, chosen))}) AND {predicate}"
+        uri = delta.join(root, table)
+        delta.delete_where(uri, predicate, f"cannot delete superseded rows from {uri}")
+        if first:
+            _crash_point("cleaned_one")
+            first = False
