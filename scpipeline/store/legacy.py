@@ -29,8 +29,6 @@ from scpipeline.store.store import Store
 MANIFEST: Final = "manifest.json"
 _FILE_RE: Final = re.compile(r"part-[0-9a-f]{16}-[0-9]{10,}\.parquet")
 _TABLE_RE: Final = re.compile(r"[a-z_]+")
-# Rows per frame handed to the new store: memory holds one batch of the old file.
-_BATCH_ROWS: Final = 262_144
 
 
 def is_legacy(root: str | Path) -> bool:
@@ -72,11 +70,12 @@ def part_files(root: str | Path, entry: dict[str, Any], key: str) -> dict[str, P
 
 
 def batches(path: Path) -> Iterator[pl.DataFrame]:
-    """The rows of one old Parquet file, in order, a batch at a time."""
+    """The rows of one old Parquet file, in order, a row group at a time (the old writer
+    made one per append, at most about a million rows)."""
     with translated(f"cannot read {path}"):
         reader = pq.ParquetFile(path)
-        for batch in reader.iter_batches(batch_size=_BATCH_ROWS):
-            out = pl.from_arrow(batch)
+        for i in range(reader.num_row_groups):
+            out = pl.from_arrow(reader.read_row_group(i))
             assert isinstance(out, pl.DataFrame)
             yield out
 
@@ -100,8 +99,9 @@ def migrate(
 ) -> Store:
     """Write every part of the old-layout store ``old`` into the Delta store ``new``
     (created if absent): same keys, entries and rows, in sorted-key order, each part
-    streamed (memory holds one batch). A part already in ``new`` with the same content
-    commits nothing, so an interrupted migration can simply be run again."""
+    streamed a row group at a time (so the new store reads it back in the same chunks).
+    A part already in ``new`` with the same content commits nothing, so an interrupted
+    migration can simply be run again."""
     manifest = read_manifest(old)
     store = Store.create(new)
     keys = sorted(manifest["parts"])

@@ -9,7 +9,9 @@ Columns (all strings; the JSON is canonical: sorted keys, ASCII):
 - ``hashes``: ``{table: sha256 of the rows as appended}`` (unchanged re-writes commit nothing);
 - ``versions``: ``{table: Delta version right after the part's last append there}``, so a
   snapshot of an earlier ``_parts`` version knows at which version to read each table;
-- ``buckets``: ``{table: [bucket, ...]}`` of the partitioned tables, to prune the deletes.
+- ``buckets``: ``{table: [bucket, ...]}`` of the partitioned tables, to prune the deletes;
+- ``chunks``: ``{table: [rows of each append, ...]}``: ``read`` returns one chunk per append,
+  as the Parquet row groups of the old layout gave (same frames, memory layout included).
 
 Committing part P overwrites the rows matching ``part = P`` (a predicate overwrite, one Delta
 commit); delta-rs refuses the commit if another one touched P's row since we read it, and
@@ -31,7 +33,8 @@ from scpipeline.store.errors import StoreError, translated
 
 NAME: Final = "_parts"
 SCHEMA: Final[dict[str, pl.DataType]] = {
-    name: pl.String() for name in ("part", "txn", "entry", "rows", "hashes", "versions", "buckets")
+    name: pl.String()
+    for name in ("part", "txn", "entry", "rows", "hashes", "versions", "buckets", "chunks")
 }
 
 
@@ -46,6 +49,7 @@ class PartRecord:
     hashes: dict[str, str] = field(default_factory=dict)
     versions: dict[str, int] = field(default_factory=dict)
     buckets: dict[str, list[int]] = field(default_factory=dict)
+    chunks: dict[str, list[int]] = field(default_factory=dict)
 
     def public(self) -> dict[str, Any]:
         """The part as :meth:`Store.parts` shows it: the caller's entry and ``rows``."""
@@ -65,6 +69,7 @@ def _row(record: PartRecord) -> pl.DataFrame:
         "hashes": frames.dumps(record.hashes),
         "versions": frames.dumps(record.versions),
         "buckets": frames.dumps(record.buckets),
+        "chunks": frames.dumps(record.chunks),
     }
     return pl.DataFrame({k: [v] for k, v in values.items()}, schema=SCHEMA)
 
@@ -83,6 +88,7 @@ def _records(df: pl.DataFrame, uri: str) -> dict[str, PartRecord]:
                 json.loads(row["hashes"]),
                 json.loads(row["versions"]),
                 json.loads(row["buckets"]),
+                json.loads(row["chunks"]),
             )
     except (ValueError, TypeError, pl.exceptions.PolarsError) as exc:
         raise StoreError(f"corrupt part table {uri}: {exc}") from exc

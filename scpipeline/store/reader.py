@@ -140,7 +140,8 @@ class Snapshot:
     ) -> pl.DataFrame:
         """The committed rows of ``table`` (only ``columns``; only those matching ``where``)
         in the order they were written: parts in sorted-key order, each part's rows in its
-        append order. ``pl.DataFrame()`` (no columns) if no part has rows there."""
+        append order, one chunk per append (without ``where``). ``pl.DataFrame()`` (no
+        columns) if no part has rows there."""
         lf = self.scan(table, columns, where, ordered=True)
         if not parts.committed_txns(self._records, table):
             return pl.DataFrame()
@@ -155,7 +156,22 @@ class Snapshot:
                     f"committed rows found, the part table records {expected}; the store is "
                     "damaged (were files removed by hand?)"
                 )
+            df = _as_appended(
+                df, [n for r in self._records.values() for n in r.chunks.get(table, [])]
+            )
         return df
+
+
+def _as_appended(df: pl.DataFrame, sizes: Sequence[int]) -> pl.DataFrame:
+    """``df`` as one compact chunk per append (``sizes``, in order), the frame the old
+    layout's row groups gave: same values, same memory layout."""
+    if sum(sizes) != df.height or len(sizes) <= 1:
+        return df.rechunk()
+    pieces, offset = [], 0
+    for n in sizes:
+        pieces.append(df.slice(offset, n).rechunk())
+        offset += n
+    return pl.concat(pieces, how="vertical", rechunk=False)
 
 
 def _columns(spec: tables.Table, columns: Sequence[str] | None) -> list[str]:

@@ -62,6 +62,7 @@ class _TableBuffer:
     hasher: Any = field(default_factory=hashlib.sha256)
     version: int | None = None
     buckets: set[int] = field(default_factory=set)
+    chunks: list[int] = field(default_factory=list)  # rows of each append
 
 
 class PartWriter:
@@ -114,6 +115,7 @@ class PartWriter:
         buf = self._buffers.setdefault(table, _TableBuffer(spec))
         frames.update_hash(buf.hasher, df)
         buf.frames.append(df)
+        buf.chunks.append(df.height)
         buf.buffered += df.height
         buf.rows += df.height
         if buf.buffered >= self._flush_rows:
@@ -150,6 +152,7 @@ class PartWriter:
             hashes={t: b.hasher.hexdigest() for t, b in with_rows.items()},
             versions={t: b.version for t, b in with_rows.items() if b.version is not None},
             buckets={t: sorted(b.buckets) for t, b in with_rows.items() if b.buckets},
+            chunks={t: list(b.chunks) for t, b in with_rows.items()},
         )
 
     def _finish(self, known: tuple[int, parts.PartRecord | None] | None = None) -> bool:
