@@ -149,6 +149,9 @@ def test_open_nonexistent_store_raises(tmp_path: Path) -> None:
     (tmp_path / "plain").mkdir()
     with pytest.raises(StoreError, match="no store"):
         Store(tmp_path / "plain")
+    assert not Store.exists(tmp_path / "plain")
+    Store.create(tmp_path / "plain")
+    assert Store.exists(tmp_path / "plain")
 
 
 @pytest.mark.parametrize(
@@ -506,6 +509,11 @@ def test_migrate_reads_back_the_same_values_and_order(tmp_path: Path) -> None:
     before = new.versions()
     migrate(old, new.root)
     assert new.versions() == before
+    # The old store itself is not taken for (or turned into) a Delta store.
+    for make in (Store, Store.create):
+        with pytest.raises(StoreError, match=r"old Parquet layout.*scpipe store migrate"):
+            make(old)
+    assert not (old / "_parts").exists()
 
 
 def test_migrate_refuses_what_the_registry_does_not_know(tmp_path: Path) -> None:
@@ -902,6 +910,15 @@ def test_samples_are_partitioned_by_bucket_and_a_shard_reads_its_buckets(store: 
         assert {tables.bucket_of(e) % 4 for e in shard["episode_id"]} <= {i}
         shards.append(shard)
     assert pl.concat(shards).sort("episode_id", "k").equals(samples.sort("episode_id", "k"))
+    # Batch by batch, the same rows; only the chosen buckets' files are opened.
+    snap = store.snapshot()
+    mine = tables.shard_buckets(1, 4)
+    got = pl.concat(list(snap.batches("samples", ["episode_id", "k"], buckets=mine)))
+    assert got.sort("episode_id", "k").equals(
+        shards[1].select("episode_id", "k").sort("episode_id", "k")
+    )
+    picked = pl.concat(list(snap.batches("samples", where=pl.col("k") == 2)))
+    assert picked.sort("episode_id").equals(samples.filter(pl.col("k") == 2).sort("episode_id"))
     with pytest.raises(ValueError, match="shard 4/4"):
         tables.shard_buckets(4, 4)
 

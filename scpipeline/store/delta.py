@@ -26,8 +26,13 @@ T = TypeVar("T")
 #: Attempts of one commit that keeps conflicting with concurrent ones (about a minute in all).
 COMMIT_ATTEMPTS: Final = 40
 _BACKOFF_S: Final = (0.02, 2.0)
-# zstd level 3, as the Parquet store before it: small files, fast enough to write.
-WRITER: Final = WriterProperties(compression="ZSTD", compression_level=3)
+# zstd level 3, as the Parquet store before it: small files, fast enough to write. Row
+# groups of at most 128 Ki rows: a streaming read holds a few of them, whatever the table's
+# size (a samples row group decodes to about 20 MB).
+ROW_GROUP_ROWS: Final = 131_072
+WRITER: Final = WriterProperties(
+    compression="ZSTD", compression_level=3, max_row_group_size=ROW_GROUP_ROWS
+)
 
 
 def is_url(root: str) -> bool:

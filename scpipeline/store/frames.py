@@ -1,8 +1,7 @@
 """The rows a caller hands over: conversion to polars, the check against the registry, the
 store's own columns, part keys as values, entries as strict JSON and content hashes.
 
-Every data row carries three internal columns besides the registry's (docs/model.md does
-not cover the store; see :mod:`scpipeline.store`):
+Every data row carries three internal columns besides the registry's:
 
 - ``_part``: the part key as a JSON string literal (ASCII, :func:`encode_key`), so any key
   (quotes, ``..``, ``/``, NUL, lone surrogates) is a plain value, never a path;

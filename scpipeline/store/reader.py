@@ -19,7 +19,8 @@ Which version of a data table goes with ``_parts`` version V:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+import bisect
+from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from typing import Any
 
 import polars as pl
@@ -131,6 +132,56 @@ class Snapshot:
             order = pl.col(frames.PART).replace_strict(rank, return_dtype=pl.Int64)
             lf = lf.sort(order, pl.col(frames.ROW))
         return lf.select(names)
+
+    def batches(
+        self,
+        table: str,
+        columns: Sequence[str] | None = None,
+        where: pl.Expr | None = None,
+        *,
+        buckets: Collection[int] | None = None,
+    ) -> Iterator[pl.DataFrame]:
+        """The committed rows of ``table``, one row group of a file (``ROW_GROUP_ROWS``
+        rows) at a time, so memory holds one batch whatever the table's size.
+
+        ``buckets`` (partitioned tables; e.g. ``tables.shard_buckets(i, n)``) selects the
+        partitions before any file is opened, files without a committed write are skipped
+        by their statistics, and ``where`` (the table's columns, ``bucket``, ``_part``,
+        ``_txn``, ``_row``) filters each batch. Unordered: one part's rows, even one
+        episode's, may come in several frames; an empty batch is not yielded.
+        """
+        spec = frames.check_table_name(table)
+        names = _columns(spec, columns)
+        txns = sorted(parts.committed_txns(self._records, table))
+        if not txns:
+            return
+        dt = self._table(table)
+        bucket = f"partition.{tables.BUCKET}"
+        with translated(f"cannot list the files of table {table!r} at {dt.table_uri}"):
+            files = pl.DataFrame(dt.get_add_actions(flatten=True)).with_columns(
+                pl.Series("uri", dt.file_uris())
+            )
+        if buckets is not None and frames.partitioned(spec):
+            files = files.filter(pl.col(bucket).is_in(list(buckets)))
+        for row in files.iter_rows(named=True):
+            low, high = row.get(f"min.{frames.TXN}"), row.get(f"max.{frames.TXN}")
+            if low is not None and high is not None:
+                i = bisect.bisect_left(txns, low)
+                if i == len(txns) or txns[i] > high:
+                    continue  # no committed write in this file
+            for offset in range(0, int(row["num_records"]), delta.ROW_GROUP_ROWS):
+                # A slice first: polars reads only the row group(s) it covers.
+                lf = pl.scan_parquet(row["uri"]).slice(offset, delta.ROW_GROUP_ROWS)
+                if frames.partitioned(spec):
+                    value = pl.lit(row[bucket], frames.BUCKET_DTYPE)
+                    lf = lf.with_columns(value.alias(tables.BUCKET))
+                lf = lf.filter(pl.col(frames.TXN).is_in(txns))
+                if where is not None:
+                    lf = lf.filter(where)
+                with translated(f"cannot read table {table!r} file {row['uri']}"):
+                    batch = lf.select(names).collect()
+                if batch.height:
+                    yield batch
 
     def read(
         self,

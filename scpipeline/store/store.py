@@ -29,6 +29,7 @@ class Store:
         # (so a Store object is not to be shared between threads).
         self._open: dict[str, DeltaTable] = {}
         if self._latest(parts.NAME) is None:
+            _refuse_old_layout(self._uri)
             raise StoreError(f"no store at {self._uri} (use Store.create)")
 
     @staticmethod
@@ -41,6 +42,7 @@ class Store:
         """Create the store (a local folder with its parents, or at a URL) unless it
         exists; open it."""
         uri = delta.root_uri(root)
+        _refuse_old_layout(uri)
         if not delta.is_url(uri):
             try:
                 Path(uri).mkdir(parents=True, exist_ok=True)
@@ -274,3 +276,12 @@ class Store:
     def optimize(self) -> dict[str, dict[str, int]]:
         """Compact each table's small files (one Delta commit per table that had any)."""
         return maintenance.optimize(self._uri)
+
+
+def _refuse_old_layout(uri: str) -> None:
+    """``StoreError`` if ``uri`` is a store of the old Parquet layout (its manifest.json)."""
+    if not delta.is_url(uri) and (Path(uri) / "manifest.json").is_file():
+        raise StoreError(
+            f"{uri} is a store of the old Parquet layout: copy it into a Delta store first "
+            f"(scpipe store migrate {uri} NEW)"
+        )
