@@ -64,6 +64,11 @@ def partitioned(spec: tables.Table) -> bool:
     return tables.BUCKET in spec.partition_by
 
 
+def partition_columns(spec: tables.Table) -> list[str]:
+    """The Delta partition columns of the table (``[bucket]`` or none)."""
+    return [tables.BUCKET] if partitioned(spec) else []
+
+
 def storage_schema(spec: tables.Table) -> dict[str, pl.DataType]:
     """The columns of the table's Delta files: internal, registry, then the bucket."""
     schema: dict[str, Any] = {**INTERNAL, **dict(spec.columns)}

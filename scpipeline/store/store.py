@@ -10,7 +10,6 @@ from typing import Any
 import polars as pl
 from deltalake import DeltaTable
 
-from scpipeline.contract import tables as registry
 from scpipeline.store import delta, frames, maintenance, parts, reader, writer
 from scpipeline.store.errors import StoreError
 from scpipeline.store.parts import PartRecord
@@ -107,19 +106,20 @@ class Store:
 
     def _parts_cached(self) -> DeltaTable:
         """``_parts`` at the version it was last read at (not brought up to date)."""
-        return self._open.get(parts.NAME) or self._parts_table()
+        dt = self._open.get(parts.NAME)
+        return dt if dt is not None else self._parts_table()
 
     def _parts_version(self) -> int:
         return int(self._parts_table().version())
 
-    def _appendable(self, table: str, spec: registry.Table) -> DeltaTable:
+    def _appendable(self, table: str) -> DeltaTable:
         """Data table ``table`` to append to, created (empty, partitioned) if absent. Not
         brought up to date: an append commits on top of whatever came in between."""
         dt = self._open.get(table)
         if dt is None:
             uri = delta.join(self._uri, table)
-            partition_by = [registry.BUCKET] if frames.partitioned(spec) else []
-            delta.create(uri, frames.storage_schema(spec), partition_by)
+            spec = frames.check_table_name(table)
+            delta.create(uri, frames.storage_schema(spec), frames.partition_columns(spec))
             dt = self._open[table] = delta.open_table(uri)
         return dt
 
@@ -205,9 +205,7 @@ class Store:
         w = writer.PartWriter(self, key)
         w.set_entry(entry)
         try:
-            for table in registry.TABLE_NAMES:
-                if table in conformed:
-                    w.append(table, conformed[table])
+            w.append_all(conformed)
         except BaseException:
             w.abort()
             raise

@@ -55,7 +55,7 @@ class _TableBuffer:
     """One table of a :class:`PartWriter`: rows waiting for an append, and what was sent."""
 
     spec: tables.Table
-    frames: list[pl.DataFrame] = field(default_factory=list)
+    pending: list[pl.DataFrame] = field(default_factory=list)
     buffered: int = 0
     rows: int = 0
     flushed: int = 0
@@ -114,23 +114,28 @@ class PartWriter:
         df = frames.conform(spec, df, self._key)
         buf = self._buffers.setdefault(table, _TableBuffer(spec))
         frames.update_hash(buf.hasher, df)
-        buf.frames.append(df)
+        buf.pending.append(df)
         buf.chunks.append(df.height)
         buf.buffered += df.height
         buf.rows += df.height
         if buf.buffered >= self._flush_rows:
             self._flush(table)
 
+    def append_all(self, frames_by_table: Mapping[str, frames.TableData]) -> None:
+        """:meth:`append` each table's frame, in the registry's table order."""
+        for table in sorted(frames_by_table, key=_registry_order):
+            self.append(table, frames_by_table[table])
+
     def _flush(self, table: str) -> None:
         """One Delta append of ``table``'s buffered rows (with the internal columns)."""
         buf = self._buffers[table]
-        if not buf.frames:
+        if not buf.pending:
             return
-        df = pl.concat(buf.frames, how="vertical") if len(buf.frames) > 1 else buf.frames[0]
-        buf.frames, buf.buffered = [], 0
+        df = pl.concat(buf.pending, how="vertical") if len(buf.pending) > 1 else buf.pending[0]
+        buf.pending, buf.buffered = [], 0
         df = frames.with_internals(buf.spec, df, self._stored_key, self._txn, buf.flushed)
         uri = delta.join(self._store.uri, table)
-        dt = self._store._appendable(table, buf.spec)
+        dt = self._store._appendable(table)
         self._tables.add(table)
         buf.version = delta.append(dt, df, f"cannot write table {table!r} at {uri}")
         buf.flushed += df.height
@@ -220,6 +225,11 @@ class PartWriter:
                 )
             except StoreError:
                 pass
+
+
+def _registry_order(table: str) -> tuple[int, str]:
+    order = tables.TABLE_NAMES
+    return (order.index(table), table) if table in order else (len(order), table)
 
 
 def cleanup(root: str, record: parts.PartRecord) -> None:
