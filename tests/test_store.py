@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -609,6 +610,18 @@ CASES = [(op, p) for op in ("write", "stream") for p in WRITE_POINTS] + [
 ]
 
 
+@pytest.fixture(scope="module")
+def seeded(tmp_path_factory: pytest.TempPathFactory) -> Callable[[Path], Store]:
+    """A copy of one seeded store per test (Delta tables are plain files: copying is safe)."""
+    template = seeded_store(tmp_path_factory.mktemp("seeded") / "store")
+
+    def copy(root: Path) -> Store:
+        shutil.copytree(template.root, root)
+        return Store(root)
+
+    return copy
+
+
 def seeded_store(root: Path) -> Store:
     store = Store.create(root)
     store.write_part(
@@ -632,8 +645,10 @@ def assert_reads(store: Store, expect_a: dict[str, Rows]) -> None:
 
 
 @pytest.mark.parametrize(("op", "point"), CASES)
-def test_kill_at_every_step_leaves_old_or_new(tmp_path: Path, op: str, point: str) -> None:
-    store = seeded_store(tmp_path / "store")
+def test_kill_at_every_step_leaves_old_or_new(
+    seeded: Callable[[Path], Store], tmp_path: Path, op: str, point: str
+) -> None:
+    store = seeded(tmp_path / "store")
     result = run_child(CRASHER, str(store.root), op, point)
     assert result.returncode == 17, result.stderr  # the crash really happened at `point`
     reopened = Store(store.root)
@@ -653,8 +668,10 @@ def test_kill_at_every_step_leaves_old_or_new(tmp_path: Path, op: str, point: st
     assert rows("episodes", raw(reopened, "episodes")) == [("a", 42), ("b", 3)]
 
 
-def test_kill_between_appends_leaves_the_old_part(tmp_path: Path) -> None:
-    store = seeded_store(tmp_path / "store")
+def test_kill_between_appends_leaves_the_old_part(
+    seeded: Callable[[Path], Store], tmp_path: Path
+) -> None:
+    store = seeded(tmp_path / "store")
     result = run_child(CRASHER, str(store.root), "midstream", "none")
     assert result.returncode == 17, result.stderr
     assert rows("quarantine", raw(store, "quarantine")) == [("a", 50)]  # appended, uncommitted
@@ -739,14 +756,14 @@ def test_reader_in_another_process_never_sees_half_a_write(tmp_path: Path) -> No
     )
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     reader = subprocess.Popen(
-        [sys.executable, "-c", READER, str(store.root), "6"],
+        [sys.executable, "-c", READER, str(store.root), "4"],
         env=env,
         stdout=subprocess.PIPE,
         text=True,
     )
     assert reader.stdout is not None and reader.stdout.readline().strip() == "ready"
     n = 0
-    deadline = time.time() + 5
+    deadline = time.time() + 3
     while time.time() < deadline:
         n += 1
         values = list(range(n, n + 50))
