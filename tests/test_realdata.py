@@ -1,7 +1,8 @@
-"""Real-data extension (issue 9): inD Bendplatz CommonRoad scenarios and INTERACTION CSV.
+"""Real-data extension: inD Bendplatz CommonRoad scenarios and INTERACTION CSV.
 
-The files are read from ``../shared`` relative to the repository (licence: inD terms, no
-redistribution: never copied into the repository); tests skip with a reason when absent.
+The files are read from the external test data folder (tests/_external.py; licence: inD
+terms, no redistribution: never copied into the repository); tests skip with a reason when
+absent.
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import _external
 import numpy as np
 import pytest
 
@@ -20,8 +22,7 @@ from scpipeline.replay import replay
 from scpipeline.replay.whatif import episode_whatif
 from scpipeline.store import Store
 
-REPO = Path(__file__).resolve().parents[1]
-EXTERNAL = REPO.parent / "shared" / "data" / "external"
+EXTERNAL = _external.EXTERNAL
 BENDPLATZ = EXTERNAL / "commonroad-ind-bendplatz"
 CSV = EXTERNAL / "interaction-testscenario" / "vehicle_tracks_000.csv"
 

@@ -1,4 +1,7 @@
-"""``scpipe ingest``: recordings and questionnaire CSVs into the store (PIPELINE.md).
+"""``scpipe ingest``: recordings and questionnaire CSVs into the store.
+
+The inputs are described in data_schema/README.md (log topics, messages and CSV files), the
+tables written in ``scpipeline.contract.tables``.
 
 :func:`ingest` expands the given paths (folders are walked, hidden entries skipped; a rosbag2
 folder is one source), detects each format from its content, cuts every study recording
@@ -33,18 +36,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import numpy as np
 import pandas as pd
 import polars as pl
 
 from scpipeline.contract import tables
 from scpipeline.core.params import Params, to_dict
-from scpipeline.ingest import commonroad, questionnaires, tracks_csv
-from scpipeline.ingest.episodes import (
-    EpisodeCutter,
-    EpisodeRows,
-    Quarantined,
-)
+from scpipeline.ingest import commonroad, derive, questionnaires, tracks_csv
+from scpipeline.ingest.derive import EpisodeRows
+from scpipeline.ingest.episodes import EpisodeCutter, Quarantined
 from scpipeline.ingest.mapping import Mapping, identity, load_mapping
 from scpipeline.ingest.readers import LogReader, NotALog, Problem, detect, open_log
 from scpipeline.store import PartWriter, Store, StoreError, StoreLocked
@@ -62,6 +61,7 @@ __all__ = [
 
 #: Bumped whenever ingest derives rows differently (part of the configuration hash).
 INGEST_VERSION = "1"
+#: The tables a study log writes to.
 _LOG_TABLES = ("episodes", "samples", "decisions", "eeg_bandpower", "quarantine")
 _HASH_BLOCK = 1 << 20
 
@@ -297,18 +297,6 @@ def _one_line(exc: BaseException) -> str:
 # ------------------------------------------------------------------------------ frames
 
 
-_SAMPLE_SCHEMA: dict[str, Any] = dict(tables.table("samples").columns)
-
-
-def _sample_frame(parts: list[dict[str, np.ndarray]]) -> pl.DataFrame:
-    if not parts:
-        return pl.DataFrame(schema=_SAMPLE_SCHEMA)
-    cols = {c: np.concatenate([p[c] for p in parts]) for c in _SAMPLE_SCHEMA}
-    return pl.DataFrame(
-        {c: pl.Series(c, cols[c], dtype=t, strict=False) for c, t in _SAMPLE_SCHEMA.items()}
-    ).with_columns(pl.col(pl.Float64).fill_nan(None))
-
-
 @dataclass(frozen=True)
 class _Compact:
     """An episode's rows as frames, ready to append to its file's part."""
@@ -324,7 +312,7 @@ def _compact(ep: EpisodeRows) -> _Compact:
     return _Compact(
         ep.episode_id,
         ep.episode,
-        _sample_frame([ep.samples]),
+        derive.samples_frame([ep.samples]),
         tables.table("decisions").frame(ep.decisions),
         tables.table("eeg_bandpower").frame(ep.eeg),
     )
@@ -595,7 +583,7 @@ def _stream_episodes(
     bad: list[Quarantined] = []
     duplicates: list[Quarantined] = []
     seen: set[str] = set()
-    rows = {"episodes": 0, "samples": 0, "decisions": 0, "eeg_bandpower": 0, "quarantine": 0}
+    rows = dict.fromkeys(_LOG_TABLES, 0)
     for item in cutter.run(messages):
         if not isinstance(item, EpisodeRows):
             bad.append(item)
@@ -610,28 +598,14 @@ def _stream_episodes(
         other = run.known_episodes.get(item.episode_id)
         if other is not None and other != str(path):
             report.warnings.append(f"episode {item.episode_id} is also in the store from {other}")
-        ep = _compact(item)  # compact at once: memory ~ the rows, not Python dicts
-        kept.append(ep.episode)
-        for table, df in (("samples", ep.samples), ("decisions", ep.decisions)):
-            rows[table] += df.height
-            if writer is not None:
-                writer.append(table, df)
-        rows["eeg_bandpower"] += ep.eeg.height
-        if writer is not None:
-            writer.append("eeg_bandpower", ep.eeg)
+        kept.append(_append_episode(item, writer, rows))
     problems: list[Problem] = [
         Problem(_strip_name(pr.location, path.name), pr.reason) for pr in log.problems
     ]
     problems += [Problem(f"topic {t} ({n} messages)", r) for (t, r), n in mapper.trouble.items()]
     problems += cutter.problems
-    quarantine = [
-        {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
-    ] + [
-        {"source": str(path), "location": q.location, "reason": q.reason} for q in bad + duplicates
-    ]
-    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+    quarantine = _quarantine(report, path, [*problems, *bad, *duplicates])
     report.warnings += cutter.warnings
-    report.quarantined = len(quarantine)
     report.episodes = len(kept)
     report.failed = sum(bool(ep["failed"]) for ep in kept)
     report.algorithms = dict(sorted(Counter(str(ep["algorithm"]) for ep in kept).items()))
@@ -644,6 +618,23 @@ def _stream_episodes(
         writer.append("quarantine", quarantine_df)
         writer.set_entry(_log_entry(path, sha, size, report, run))
     return kept
+
+
+def _append_episode(
+    item: EpisodeRows, writer: PartWriter | None, rows: dict[str, int]
+) -> dict[str, Any]:
+    """Append the episode's per-step rows to ``writer`` (if any), counted in ``rows``; its
+    ``episodes`` row."""
+    ep = _compact(item)  # compact at once: memory ~ the rows, not Python dicts
+    for table, df in (
+        ("samples", ep.samples),
+        ("decisions", ep.decisions),
+        ("eeg_bandpower", ep.eeg),
+    ):
+        rows[table] += df.height
+        if writer is not None:
+            writer.append(table, df)
+    return ep.episode
 
 
 def _read_realdata(
@@ -673,18 +664,14 @@ def _read_realdata(
         other = run.known_episodes.get(p.rows.episode_id)
         if other is not None and other != str(path):
             report.warnings.append(f"episode {p.rows.episode_id} is also in the store from {other}")
-    quarantine = [
-        {"source": str(path), "location": pr.location, "reason": pr.reason} for pr in problems
-    ]
-    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
+    quarantine = _quarantine(report, path, problems)
     report.warnings += notes
-    report.quarantined = len(quarantine)
     report.episodes = len(kept)
     report.failed = sum(bool(p.rows.episode["failed"]) for p in kept)
     report.algorithms = {"human": len(kept)} if kept else {}
     frames = {
         "episodes": tables.table("episodes").frame([p.rows.episode for p in kept]),
-        "samples": _sample_frame([p.rows.samples for p in kept]),
+        "samples": derive.samples_frame([p.rows.samples for p in kept]),
         "paths": tables.table("paths").frame([r for p in kept for r in p.paths]),
         "crossings": tables.table("crossings").frame([p.crossing for p in kept]),
         "quarantine": tables.table("quarantine").frame(quarantine),
@@ -702,6 +689,17 @@ def _read_realdata(
         run.known_episodes[p.rows.episode_id] = str(path)
     report.status = "ingested"
     return report
+
+
+def _quarantine(
+    report: FileReport, path: Path, found: Sequence[Problem | Quarantined]
+) -> list[dict[str, Any]]:
+    """The ``quarantine`` rows of what ``path`` held that was refused or unreadable; the
+    report lists them as its problems (``file: location: reason``)."""
+    rows = [{"source": str(path), "location": q.location, "reason": q.reason} for q in found]
+    report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in rows]
+    report.quarantined = len(rows)
+    return rows
 
 
 def _source_attr(path: Path) -> str:
@@ -744,17 +742,7 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
             df, csv_problems = questionnaires.read_subjects(path)
             known_hash = ""
             frame = _csv_frame(df, tables.table("subjects"))
-        quarantine = []
-        for cp in csv_problems:
-            loc = []
-            if cp.row is not None:
-                loc.append(f"row {cp.row}")
-            if cp.column is not None:
-                loc.append(f"column {cp.column}")
-            location = ", ".join(loc) or "file"
-            quarantine.append({"source": str(path), "location": location, "reason": cp.reason})
-        report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in quarantine]
-        report.quarantined = len(quarantine)
+        quarantine = _quarantine(report, path, [_csv_problem(cp) for cp in csv_problems])
         frames = {kind: frame, "quarantine": tables.table("quarantine").frame(quarantine)}
         report.rows = {t: df.height for t, df in frames.items() if df.height}
         entry = {
@@ -782,6 +770,16 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
         report.reason = f"unexpected error: {_one_line(exc)}"
         report.problems.append(f"{path}: {report.reason}")
         return report
+
+
+def _csv_problem(cp: questionnaires.CsvProblem) -> Problem:
+    """A CSV problem located by its row and column (``file`` if neither)."""
+    loc = []
+    if cp.row is not None:
+        loc.append(f"row {cp.row}")
+    if cp.column is not None:
+        loc.append(f"column {cp.column}")
+    return Problem(", ".join(loc) or "file", cp.reason)
 
 
 def _csv_frame(df: pd.DataFrame, table: tables.Table) -> pl.DataFrame:

@@ -2,6 +2,8 @@
 
 One drawing for the report's case study (:func:`fig11`, from stored samples) and for
 ``sim --plot`` and ``whatif --plot`` (:func:`interaction_figure`, from rollout arrays).
+F is the visibility probability (docs/model.md section 3); the grey spans are the steps the
+AV spends in the truck driver's blind zone (section 2).
 """
 
 from __future__ import annotations
@@ -15,9 +17,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from scpipeline.core import geometry, rollout
+from scpipeline.core.params import Params
 from scpipeline.viz import style
 
-__all__ = ["InteractionTrace", "fig11", "interaction_figure"]
+__all__ = ["InteractionTrace", "fig11", "interaction_figure", "trace_of"]
 
 
 @dataclass(frozen=True)
@@ -30,15 +34,15 @@ class InteractionTrace:
     title: str
     algorithm: str
     t: np.ndarray
-    av_dist: np.ndarray
+    av_dist: np.ndarray  # distance L to the conflict area, m
     hv_dist: np.ndarray
-    av_speed: np.ndarray
+    av_speed: np.ndarray  # m/s
     hv_speed: np.ndarray
-    av_cmd: np.ndarray
-    av_accel: np.ndarray
-    visibility: np.ndarray
-    hidden: np.ndarray
-    tta_s: float | None = None
+    av_cmd: np.ndarray  # the decider's commanded acceleration, m/s^2
+    av_accel: np.ndarray  # the AV's actual acceleration, m/s^2
+    visibility: np.ndarray  # F in [0, 1]
+    hidden: np.ndarray  # bool: the AV is in the blind zone
+    tta_s: float | None = None  # TTA at the end, s (-1: full stop)
     initial_speed_kmh: float | None = None
 
 
@@ -126,8 +130,47 @@ def fig11(cases: Sequence[Mapping[str, Any]]) -> bytes:
         return style.to_png(fig)
 
 
+def trace_of(
+    r: rollout.Rollout,
+    i: int,
+    crossing: geometry.Crossing,
+    params: Params,
+    title: str,
+    algorithm: str,
+    outcome: dict[str, Any] | None = None,
+    *,
+    from_switch_on: bool = True,
+) -> InteractionTrace:
+    """Episode ``i`` of a rollout as a plot trace (times from switch-on)."""
+    valid = r.valid[i]
+    k0 = max(int(r.k_switch[i]), 0) if from_switch_on else 0
+    sel = np.flatnonzero(valid)
+    sel = sel[sel >= k0]
+    sub = crossing.take(np.array([i]))
+    av_s = r.av_s[i : i + 1, sel]
+    hv_s = r.hv_s[i : i + 1, sel]
+    f, _, hidden = rollout.visibility_now(sub, av_s, hv_s, params)
+    outcome = outcome or {}
+    return InteractionTrace(
+        title=title,
+        algorithm=algorithm,
+        tta_s=outcome.get("tta_s"),
+        initial_speed_kmh=outcome.get("initial_speed_kmh"),
+        t=(sel - k0) * r.dt,
+        av_dist=sub.av_distance(av_s)[0],
+        hv_dist=sub.hv_distance(hv_s)[0],
+        av_speed=r.av_v[i, sel],
+        hv_speed=r.hv_v[i, sel],
+        av_cmd=r.av_cmd[i, sel],
+        av_accel=r.av_a[i, sel],
+        visibility=f[0],
+        hidden=hidden[0],
+    )
+
+
 def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
-    """Fig. 11: one column per interaction (L, v, AV command and acceleration, F)."""
+    """Fig. 11 of ``traces``, one column per interaction (L, v, AV command and acceleration,
+    F), written as a PNG to ``path`` (its directory created); returns ``path``."""
     cases = [
         {
             "episode": {
