@@ -26,7 +26,7 @@ Maintenance (:mod:`scpipeline.store.maintenance`, ``scpipe store ...``): ``vacuu
 """
 
 from scpipeline.store.errors import StoreError
-from scpipeline.store.frames import check_table_name
+from scpipeline.store.frames import check_table_name, episode_filter
 from scpipeline.store.legacy import migrate
 from scpipeline.store.maintenance import VacuumResult
 from scpipeline.store.parts import PartRecord
@@ -42,5 +42,6 @@ __all__ = [
     "StoreError",
     "VacuumResult",
     "check_table_name",
+    "episode_filter",
     "migrate",
 ]

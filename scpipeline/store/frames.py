@@ -20,7 +20,7 @@ import json
 import re
 import time
 import uuid
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import TYPE_CHECKING, Any, Final, TypeAlias
 
 import polars as pl
@@ -230,6 +230,17 @@ def with_internals(
     if partitioned(spec):
         out = out.with_columns(buckets(df["episode_id"]).alias(tables.BUCKET))
     return out.select(list(storage_schema(spec)))
+
+
+def episode_filter(table: str, episode_ids: Collection[str]) -> pl.Expr:
+    """A ``where`` selecting the rows of ``episode_ids`` in ``table``; on a partitioned table
+    it names their buckets first, so only those partitions are read."""
+    ids = sorted(set(episode_ids))
+    expr = pl.col("episode_id").is_in(ids)
+    if partitioned(check_table_name(table)):
+        chosen = sorted({tables.bucket_of(e) for e in ids})
+        expr = pl.col(tables.BUCKET).is_in(chosen) & expr
+    return expr
 
 
 def buckets(episode_ids: pl.Series) -> pl.Series:

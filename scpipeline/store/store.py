@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,12 @@ class Store:
         if self._latest(parts.NAME) is None:
             _refuse_old_layout(self._uri)
             raise StoreError(f"no store at {self._uri} (use Store.create)")
+
+    @staticmethod
+    def location(root: str | Path) -> str:
+        """Where a store at ``root`` is (an absolute local path or the URL), as
+        :attr:`uri` names it, whether or not one is there."""
+        return delta.root_uri(root)
 
     @staticmethod
     def exists(root: str | Path) -> bool:
@@ -233,6 +240,24 @@ class Store:
             w.abort()
             raise
         w._finish()
+
+    def prepared_writer(
+        self, key: str, *, flush_rows: int = writer.FLUSH_ROWS
+    ) -> writer.PartWriter:
+        """A :class:`PartWriter` for part ``key`` that the caller ends with
+        ``PartWriter.prepare()`` (rows appended, nothing committed) or ``abort()``; the
+        prepared record is committed by :meth:`commit_prepared`, in any process."""
+        return writer.PartWriter(self, key, flush_rows=flush_rows)
+
+    def commit_prepared(
+        self, record: PartRecord, manifest_entry: Mapping[str, Any] | None = None
+    ) -> bool:
+        """Commit a prepared write (see :meth:`prepared_writer`), with ``manifest_entry``
+        instead of the one it was prepared with if given; whether anything was committed
+        (the same entry and rows as the committed part commit nothing)."""
+        if manifest_entry is not None:
+            record = dataclasses.replace(record, entry=frames.normalise_entry(manifest_entry))
+        return writer.commit(self, record)
 
     def remove_part(self, key: str, *, missing_ok: bool = False) -> bool:
         """Remove part ``key`` and its rows; whether it was there (``StoreError`` if not,

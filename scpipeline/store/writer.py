@@ -172,59 +172,107 @@ class PartWriter:
                 if known[1] is not None and known[1].same_content(self._record()):
                     self._discard()
                     return False
-            for table in tables.TABLE_NAMES:  # the fixed order of the protocol
-                if table in self._buffers:
-                    self._flush(table)
-            _crash_point("appended")
-            self._check_age()
-            replaced = parts.put(self._store._parts_cached(), self._record(), known)
+            self._flush_all()
         except BaseException:
-            if not self._appended or not self._is_committed():
-                self._discard()
+            self._discard()
             raise
-        _crash_point("committed")
-        if replaced is not None and replaced.txn != self._txn:
-            cleanup(self._store.uri, replaced)
-        _crash_point("cleaned")
-        return True
+        return commit(self._store, self._record(), known)
+
+    def _flush_all(self) -> None:
+        for table in tables.TABLE_NAMES:  # the fixed order of the protocol
+            if table in self._buffers:
+                self._flush(table)
+        _crash_point("appended")
+
+    def prepare(self) -> parts.PartRecord:
+        """Append every buffered row and close the writer *without* committing: the record
+        to hand to :meth:`Store.commit_prepared` (in this process or another one, e.g. the
+        parent of decoding workers, which commits in a fixed order). Until then the rows are
+        invisible; a prepared write never committed is removed by ``vacuum``."""
+        self._closed = True
+        try:
+            self._flush_all()
+        except BaseException:
+            self._discard()
+            raise
+        return self._record()
 
     def abort(self) -> None:
         """Give the write up: nothing is committed, and rows already appended are deleted."""
         self._discard()
-
-    def _check_age(self) -> None:
-        age_h = frames.txn_age_s(self._txn) / 3600.0
-        if age_h > MAX_WRITE_HOURS:
-            raise StoreError(
-                f"part {self._key!r}: the write took {age_h:.1f} h, longer than "
-                f"{MAX_WRITE_HOURS:g} h; not committed (vacuum may have taken its rows): "
-                "write the part again"
-            )
-
-    def _is_committed(self) -> bool:
-        """Whether this write is the committed one (a failure may come after the commit)."""
-        try:
-            record = self._store._record(self._key)
-        except StoreError:
-            return True  # cannot tell: keep the rows (vacuum removes them if uncommitted)
-        return record is not None and record.txn == self._txn
 
     def _discard(self) -> None:
         """Forget the buffers and delete this write's rows already appended (best effort:
         what stays is invisible, and ``vacuum`` removes it)."""
         self._closed = True
         self._buffers = {t: _TableBuffer(b.spec) for t, b in self._buffers.items()}
-        if not self._appended:
-            return
-        for table in self._tables:
-            try:
-                delta.delete_where(
-                    delta.join(self._store.uri, table),
-                    f"{frames.TXN} = {delta.literal(self._txn)}",
-                    f"cannot delete the rows of an abandoned write from {table!r}",
-                )
-            except StoreError:
-                pass
+        if self._appended:
+            _delete_txn(self._store.uri, self._txn, sorted(self._tables))
+
+
+def commit(
+    store: Store,
+    record: parts.PartRecord,
+    known: tuple[int, parts.PartRecord | None] | None = None,
+) -> bool:
+    """Step 2 and 3 of the protocol for a write whose rows are all appended: commit
+    ``record`` in ``_parts``, then delete the rows of the write it replaced. The same
+    content as the committed part commits nothing (and deletes the write's rows again);
+    whether anything was committed. ``known``: as :meth:`PartWriter._finish`'s."""
+    try:
+        if known is None:
+            known = store._known(record.key)
+            if known[1] is not None and known[1].same_content(record):
+                discard(store.uri, record)
+                return False
+        _check_age(record)
+        replaced = parts.put(store._parts_cached(), record, known)
+    except BaseException:
+        if record.rows and not _is_committed(store, record):
+            discard(store.uri, record)
+        raise
+    _crash_point("committed")
+    if replaced is not None and replaced.txn != record.txn:
+        cleanup(store.uri, replaced)
+    _crash_point("cleaned")
+    return True
+
+
+def _check_age(record: parts.PartRecord) -> None:
+    age_h = frames.txn_age_s(record.txn) / 3600.0
+    if age_h > MAX_WRITE_HOURS:
+        raise StoreError(
+            f"part {record.key!r}: the write took {age_h:.1f} h, longer than "
+            f"{MAX_WRITE_HOURS:g} h; not committed (vacuum may have taken its rows): "
+            "write the part again"
+        )
+
+
+def _is_committed(store: Store, record: parts.PartRecord) -> bool:
+    """Whether ``record``'s write is the committed one (a failure may come after the
+    commit)."""
+    try:
+        current = store._record(record.key)
+    except StoreError:
+        return True  # cannot tell: keep the rows (vacuum removes them if uncommitted)
+    return current is not None and current.txn == record.txn
+
+
+def discard(root: str, record: parts.PartRecord) -> None:
+    """Delete the rows of an uncommitted write (best effort, as :meth:`PartWriter.abort`)."""
+    _delete_txn(root, record.txn, [t for t, n in record.rows.items() if n])
+
+
+def _delete_txn(root: str, txn: str, names: list[str]) -> None:
+    for table in names:
+        try:
+            delta.delete_where(
+                delta.join(root, table),
+                f"{frames.TXN} = {delta.literal(txn)}",
+                f"cannot delete the rows of an abandoned write from {table!r}",
+            )
+        except StoreError:
+            pass
 
 
 def _registry_order(table: str) -> tuple[int, str]:
