@@ -17,9 +17,12 @@ into episodes (:mod:`scpipeline.ingest.episodes`) and writes one store part per 
 
 Bad input never raises: each problem becomes one line ``file: location: reason`` in the
 summary and a ``quarantine`` row; complete episodes of a damaged file are kept. Files that are
-not study logs are reported as ``skipped`` with what they are (and nothing is written). The
-store's writer lock is held for the whole run; a second ingest fails fast with
-:class:`IngestLocked`.
+not study logs are reported as ``skipped`` with what they are (and nothing is written).
+
+There is no lock: other ingests (of other files) and replays may write the same store at
+once (docs/store.md). With ``workers > 1`` the recordings are decoded in worker processes,
+each appending its file's rows without committing them; this process then commits the
+parts in input order, with the entries (and warnings) a serial run would have written.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import json
 import os
 import re
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -39,6 +42,7 @@ from typing import Any, Literal
 import pandas as pd
 import polars as pl
 
+from scpipeline.common import parallel
 from scpipeline.contract import tables
 from scpipeline.core.params import Params, to_dict
 from scpipeline.ingest import commonroad, derive, questionnaires, tracks_csv
@@ -46,13 +50,12 @@ from scpipeline.ingest.derive import EpisodeRows
 from scpipeline.ingest.episodes import EpisodeCutter, Quarantined
 from scpipeline.ingest.mapping import Mapping, identity, load_mapping
 from scpipeline.ingest.readers import LogReader, NotALog, Problem, detect, open_log
-from scpipeline.store import PartWriter, Store, StoreError, StoreLocked
+from scpipeline.store import PartRecord, PartWriter, Store, StoreError
 
 __all__ = [
     "INGEST_VERSION",
     "FileReport",
     "IngestError",
-    "IngestLocked",
     "IngestSummary",
     "ProgressEvent",
     "expand_paths",
@@ -69,11 +72,7 @@ Status = Literal["ingested", "unchanged", "skipped", "failed"]
 
 
 class IngestError(Exception):
-    """An ingest that cannot run at all (bad mapping file, store unusable or locked)."""
-
-
-class IngestLocked(IngestError):
-    """Another writer holds the store's lock."""
+    """An ingest that cannot run at all (bad mapping file, store unusable)."""
 
 
 @dataclass(frozen=True)
@@ -332,11 +331,16 @@ class _Run:
     dry_run: bool
     known_subjects: set[str] = field(default_factory=set)
     known_episodes: dict[str, str] = field(default_factory=dict)  # episode_id -> source
+    #: In a decoding worker: the file's part is prepared (rows appended, not committed) and
+    #: left in ``prepared``; a part to remove is flagged in ``remove``. See ``_Decoded``.
+    prepare: bool = False
+    prepared: PartRecord | None = None
+    remove: bool = False
 
 
 def ingest(
     paths: Sequence[Path],
-    store_dir: Path,
+    store_dir: Path | str,
     *,
     ratings: Path | None = None,
     subjects: Path | None = None,
@@ -344,30 +348,32 @@ def ingest(
     dry_run: bool = False,
     params: Params | None = None,
     progress: Callable[[ProgressEvent], None] | None = None,
+    workers: int = 1,
 ) -> IngestSummary:
-    """Ingest recordings (files or folders) and the questionnaire CSVs into ``store_dir``.
+    """Ingest recordings (files or folders) and the questionnaire CSVs into ``store_dir``
+    (a folder, or a URL the store accepts: docs/store.md).
 
-    Raises :class:`IngestError` (or :class:`IngestLocked`) only when nothing can be ingested:
-    an invalid mapping file, an unusable store, or another writer holding the lock. Every
-    problem with the input itself is reported in the returned :class:`IngestSummary`.
-    ``dry_run`` reads and derives everything but writes nothing (the store is not created).
+    Raises :class:`IngestError` only when nothing can be ingested: an invalid mapping file
+    or an unusable store. Every problem with the input itself is reported in the returned
+    :class:`IngestSummary`. ``dry_run`` reads and derives everything but writes nothing
+    (the store is not created). ``workers > 1`` decodes the recordings in that many
+    processes; the store and the summary are those of ``workers=1``.
     """
     p = params or Params()
     try:
         mp = load_mapping(mapping) if mapping is not None else identity()
     except ValueError as exc:
         raise IngestError(f"invalid mapping file: {exc}") from None
-    store_dir = Path(store_dir).absolute()
-    summary = IngestSummary(str(store_dir), dry_run)
     extra = [q for q in (ratings, subjects) if q is not None]
     sources = expand_paths(paths, exclude=extra)
     try:
         if dry_run:
-            store = Store(store_dir) if (store_dir / "manifest.json").is_file() else None
+            store = Store(store_dir) if Store.exists(store_dir) else None
         else:
             store = Store.create(store_dir)
     except StoreError as exc:
         raise IngestError(f"cannot open the store: {exc}") from None
+    summary = IngestSummary(Store.location(store_dir), dry_run)
     run = _Run(
         store,
         store.manifest() if store is not None else {"parts": {}},
@@ -377,17 +383,7 @@ def ingest(
         _config_hash(mp, p),
         dry_run,
     )
-    if store is None:
-        return _ingest_all(run, sources, ratings, subjects, progress)
-    try:
-        with store.lock("ingest"):
-            run.manifest = store.manifest()
-            return _ingest_all(run, sources, ratings, subjects, progress)
-    except StoreLocked as exc:
-        raise IngestLocked(
-            f"{exc}; another ingest (or writer) is running on this store: wait for it to "
-            "finish and run again"
-        ) from None
+    return _ingest_all(run, sources, ratings, subjects, progress, workers)
 
 
 def _ingest_all(
@@ -396,6 +392,7 @@ def _ingest_all(
     ratings: Path | None,
     subjects: Path | None,
     progress: Callable[[ProgressEvent], None] | None,
+    workers: int = 1,
 ) -> IngestSummary:
     _load_known(run)
     csvs = [(q, kind) for q, kind in ((subjects, "subjects"), (ratings, "ratings")) if q]
@@ -403,11 +400,12 @@ def _ingest_all(
     sizes = [_size(q) for q in all_files]
     total = sum(sizes)
     done = 0
+    decoded = _decode_parallel(run, sources, workers) if workers > 1 and len(sources) > 1 else None
     for i, src in enumerate(all_files):
         if progress is not None:
             progress(ProgressEvent("start", str(src), i, len(all_files), sizes[i], done, total))
         if i < len(sources):
-            report = _ingest_log(run, src)
+            report = _ingest_log(run, src) if decoded is None else _settle(run, src, next(decoded))
         else:
             report = _ingest_csv(run, src, csvs[i - len(sources)][1])
         run.summary.files.append(report)
@@ -419,6 +417,103 @@ def _ingest_all(
                 )
             )
     return run.summary
+
+
+@contextlib.contextmanager
+def _log_writer(run: _Run, key: str) -> Iterator[PartWriter | None]:
+    """The part writer of one recording: ``None`` without a store or in a dry run; in a
+    decoding worker one that prepares the part (``run.prepared``) instead of committing."""
+    if run.store is None or run.dry_run:
+        yield None
+    elif not run.prepare:
+        with run.store.part_writer(key) as w:
+            yield w
+    else:
+        w = run.store.prepared_writer(key)
+        try:
+            yield w
+        except BaseException:
+            w.abort()
+            raise
+        run.prepared = w.prepare()
+
+
+@dataclass(frozen=True)
+class _Decoded:
+    """What a decoding worker hands back for one recording: its report, its part prepared
+    (``None``: nothing to write), whether its old part is to go, and the episode ids and
+    subjects it holds, in order (for the checks against the files before it)."""
+
+    report: FileReport
+    prepared: PartRecord | None
+    remove: bool
+    episodes: list[str]
+    subjects: set[str]
+
+
+def _decode_one(job: tuple[str | None, dict[str, Any], Mapping, Params, str, Path]) -> _Decoded:
+    """A worker's :func:`_ingest_log` of one recording, preparing its part (no commit)."""
+    uri, parts, mapping, params, config_hash, path = job
+    store = Store(uri) if uri is not None else None
+    run = _Run(
+        store,
+        {"parts": parts},
+        IngestSummary("", uri is None),
+        mapping,
+        params,
+        config_hash,
+        uri is None,
+        prepare=True,
+    )
+    report = _ingest_log(run, path)
+    return _Decoded(report, run.prepared, run.remove, list(run.known_episodes), run.known_subjects)
+
+
+def _decode_parallel(run: _Run, sources: list[Path], workers: int) -> Iterator[_Decoded]:
+    """The recordings decoded by ``workers`` processes, in input order (lazily)."""
+    uri = run.store.uri if run.store is not None and not run.dry_run else None
+    jobs = [
+        (uri, _old_parts(run, f"log:{src}"), run.mapping, run.params, run.config_hash, src)
+        for src in sources
+    ]
+    with parallel.process_pool(min(workers, len(jobs))) as pool:
+        yield from pool.map(_decode_one, jobs)
+
+
+def _old_parts(run: _Run, key: str) -> dict[str, Any]:
+    old = run.manifest["parts"].get(key)
+    return {key: old} if old is not None else {}
+
+
+def _settle(run: _Run, path: Path, decoded: _Decoded) -> FileReport:
+    """Commit one decoded recording as the serial run would have: the warnings about
+    episodes already in the store or in an earlier file first, then its part."""
+    report = decoded.report
+    key = f"log:{path}"
+    seen = [
+        f"episode {eid} is also in the store from {other}"
+        for eid in decoded.episodes
+        if (other := run.known_episodes.get(eid)) is not None and other != str(path)
+    ]
+    report.warnings[:0] = seen
+    try:
+        if decoded.remove and run.store is not None:
+            run.store.remove_part(key, missing_ok=True)
+            run.manifest["parts"].pop(key, None)
+        if decoded.prepared is not None and run.store is not None:
+            entry = decoded.prepared.entry
+            if seen:
+                entry = {**entry, "warnings": report.warnings}
+            run.store.commit_prepared(decoded.prepared, entry)
+    except StoreError as exc:
+        report.status = "failed"
+        report.reason = f"cannot write to the store: {_one_line(exc)}"
+        report.problems.append(f"{path}: {report.reason}")
+        return report
+    for eid in decoded.episodes:
+        run.known_episodes[eid] = str(path)
+    run.known_subjects.update(decoded.subjects)
+    return report
 
 
 def _load_known(run: _Run) -> None:
@@ -496,7 +591,10 @@ def _skip(run: _Run, key: str, report: FileReport, reason: str) -> FileReport:
     report.reason = reason
     if key in run.manifest["parts"] and run.store is not None and not run.dry_run:
         # The path held a study log before; it no longer does: its rows go.
-        run.store.remove_part(key)
+        if run.prepare:
+            run.remove = True
+        else:
+            run.store.remove_part(key)
         run.manifest["parts"].pop(key)
         report.warnings.append("was a study log before: its old rows were removed")
     return report
@@ -540,13 +638,10 @@ def _read_log(
             if event_src != "/episode/event":
                 what += f" (mapped from {event_src})"
             return _skip(run, key, report, f"not a study log: no {what}; topics found: {found}")
-        with contextlib.ExitStack() as stack:
-            writer: PartWriter | None = None
-            if run.store is not None and not run.dry_run:
-                # Streaming: each episode's rows go to the staged files as it is cut, so
-                # memory holds one episode whatever the file size; the part is committed
-                # (atomically, as write_part) only when the block ends without an error.
-                writer = stack.enter_context(run.store.part_writer(key))
+        # Streaming: each episode's rows go to the store (invisible) as it is cut, so
+        # memory holds one episode whatever the file size; the part is committed
+        # (atomically, as write_part) only when the block ends without an error.
+        with _log_writer(run, key) as writer:
             kept = _stream_episodes(run, path, sha, size, log, sources, topics, writer, report)
     for ep in kept:
         run.known_episodes[str(ep["episode_id"])] = str(path)
@@ -684,7 +779,13 @@ def _read_realdata(
     )
     entry = {**_log_entry(path, sha, size, report, run), "realdata": True, "licence": licence}
     if run.store is not None and not run.dry_run:
-        run.store.write_part(key, frames, entry)
+        if run.prepare:
+            with _log_writer(run, key) as w:
+                assert w is not None
+                w.append_all(frames)
+                w.set_entry(entry)
+        else:
+            run.store.write_part(key, frames, entry)
     for p in kept:
         run.known_episodes[p.rows.episode_id] = str(path)
     report.status = "ingested"
