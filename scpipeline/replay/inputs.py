@@ -7,12 +7,14 @@ effective episodes: the study's (the paper's crossing, docs/model.md section 1) 
 real-data ones (each its own crossing, replayed once per vehicle of the pair).
 
 Only the store is read (the ``episodes``, ``samples``, ``crossings`` and ``paths`` tables),
-never ingest's code.
+never ingest's code; a shard, or a group of buckets (:func:`bucket_groups`), reads only its
+own partitions.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections import Counter
 from collections.abc import Collection
 from dataclasses import dataclass
 from typing import Any
@@ -20,11 +22,21 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from scpipeline.contract import tables
 from scpipeline.core import batch, geometry, realdata
 from scpipeline.core.params import Params
 from scpipeline.store import Store
+from scpipeline.store import episode_filter as _of_episodes
 
-__all__ = ["LoggedEpisodes", "ReplayInputs", "concat_inputs", "load_episodes", "load_inputs"]
+__all__ = [
+    "LoggedEpisodes",
+    "ReplayInputs",
+    "bucket_groups",
+    "concat_inputs",
+    "load_episodes",
+    "load_inputs",
+    "shard_buckets",
+]
 
 
 @dataclass(frozen=True)
@@ -246,15 +258,47 @@ def load_inputs(
     return episodes.take(np.arange(episodes.n))
 
 
+def shard_buckets(shard: tuple[int, int], buckets: Collection[int] | None = None) -> list[int]:
+    """The store partitions (``tables.BUCKET``) shard ``(i, n)`` reads: those with
+    ``bucket % n == i``, and only ``buckets`` of them if given."""
+    chosen = tables.shard_buckets(*shard)
+    return [b for b in chosen if buckets is None or b in buckets]
+
+
+def bucket_groups(store: Store, shard: tuple[int, int], max_episodes: int) -> list[list[int]]:
+    """The shard's buckets in groups of at most ``max_episodes`` effective episodes (a
+    bucket with more is a group of its own), in bucket order: a replay loads one group at
+    a time, so its memory follows the group, not the store. Reads two episode columns."""
+    where = pl.col(tables.BUCKET).is_in(shard_buckets(shard))
+    eps = store.read("episodes", columns=["episode_id", "failed"], where=where)
+    if eps.height == 0:
+        return []
+    ids = eps.filter(~pl.col("failed").fill_null(False))["episode_id"]
+    counts = Counter(tables.bucket_of(e) for e in ids.to_list())
+    groups: list[list[int]] = []
+    size = 0
+    for b in sorted(counts):
+        if not groups or size + counts[b] > max_episodes:
+            groups.append([])
+            size = 0
+        groups[-1].append(b)
+        size += counts[b]
+    return groups
+
+
 def load_episodes(
     store: Store,
     params: Params,
     shard: tuple[int, int] = (0, 1),
     only: Collection[str] | None = None,
+    buckets: Collection[int] | None = None,
 ) -> LoggedEpisodes:
     """:func:`load_inputs` in ragged form (no padding): the study's episodes, then the
-    real-data ones. Shard ``(i, n)`` holds every n-th effective episode by id from i."""
-    eps = store.read("episodes")
+    real-data ones, each part sorted by id. Shard ``(i, n)`` holds the effective episodes
+    of the buckets :func:`shard_buckets` names (``buckets``: only those of them): only
+    those partitions of ``episodes`` and ``samples`` are read."""
+    where = pl.col(tables.BUCKET).is_in(shard_buckets(shard, buckets))
+    eps = store.read("episodes", where=where)
     if eps.height == 0:
         return LoggedEpisodes.empty()
     eps = eps.sort("episode_id")
@@ -262,13 +306,14 @@ def load_episodes(
         eps = eps.filter(pl.col("episode_id").is_in(list(only)))
     if "failed" in eps.columns:
         eps = eps.filter(~pl.col("failed").fill_null(False))
-    i, n = shard
-    eps = eps.with_row_index("_row").filter(pl.col("_row") % n == i).drop("_row")
-    samples = store.read("samples", columns=SAMPLE_INPUTS)
-    if eps.height == 0 or samples.height == 0:
+    if eps.height == 0:
+        return LoggedEpisodes.empty()
+    ids = eps["episode_id"].to_list()
+    samples = store.read("samples", columns=SAMPLE_INPUTS, where=_of_episodes("samples", ids))
+    if samples.height == 0:
         return LoggedEpisodes.empty()
     real_ids: set[str] = set()
-    cross = store.read("crossings")
+    cross = store.read("crossings", where=pl.col("episode_id").is_in(ids))
     if cross.height:
         real_ids = set(cross["episode_id"].to_list()) & set(eps["episode_id"].to_list())
     if real_ids:
@@ -425,7 +470,7 @@ def _real_inputs(
 
     The stored episode has the yielder as AV and the leader as HV; for ``leader`` the roles
     (samples and Crossing) are swapped (see :func:`_real_row`)."""
-    paths = store.read("paths")
+    paths = store.read("paths", where=pl.col("episode_id").is_in(eps["episode_id"].to_list()))
     by_id = {r["episode_id"]: r for r in cross.iter_rows(named=True)}
     pts = {
         (key[0], key[1]): g.sort("point").select("x", "y").to_numpy()

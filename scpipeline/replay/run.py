@@ -38,6 +38,8 @@ REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other trait
 
 #: Effective episodes (per shard) from which ``replay(workers=N > 1)`` uses worker processes.
 POOL_MIN_EPISODES = 1000
+#: Effective episodes loaded at a time (whole store buckets; ~1 M sample rows, ~100 MB).
+GROUP_EPISODES = 1200
 
 #: What a batch gives back: ``(replays rows, replay_samples rows or None, seconds per
 #: "algorithm/mode")``, the rows with their episode's position in the inputs (``_pos``).
@@ -201,7 +203,7 @@ def _check(algorithms: Sequence[str], hv_modes: Sequence[str], shard: tuple[int,
 
 def _effective_episodes(store: Store) -> int:
     """The store's episodes that are not failed (all shards)."""
-    eps = store.read("episodes")
+    eps = store.read("episodes", columns=["failed"])
     failed = int(eps["failed"].fill_null(False).sum()) if "failed" in eps.columns else 0
     return eps.height - failed
 
@@ -254,21 +256,81 @@ def _tables(results: list[ChunkResult], samples: bool) -> dict[str, pl.DataFrame
 def _write(
     store: Store, shard: tuple[int, int], out: dict[str, pl.DataFrame], phash: str, n_eps: int
 ) -> None:
-    """Store the shard's tables as part ``replay:<i>/<n>``; other shardings' parts go."""
+    """Store the shard's tables as part ``replay:<i>/<n>``; other shardings' parts go.
+    Shards of one sharding write different parts, so they may run at once."""
     i, n = shard
-    with store.lock("replay"):
-        for key in list(store.parts()):
-            if key.startswith("replay:") and not key.endswith(f"/{n}"):
-                store.remove_part(key)
-        store.write_part(
-            f"replay:{i}/{n}",
-            out,
-            {"kind": "replay", "params_hash": phash, "version": __version__, "episodes": n_eps},
-        )
+    for key in list(store.parts()):
+        if key.startswith("replay:") and not key.endswith(f"/{n}"):
+            store.remove_part(key, missing_ok=True)
+    store.write_part(
+        f"replay:{i}/{n}",
+        out,
+        {"kind": "replay", "params_hash": phash, "version": __version__, "episodes": n_eps},
+    )
+
+
+def _global_order(keys: list[tuple[bool, str, int]]) -> np.ndarray:
+    """The rank of every input (of all bucket groups, in the order they ran) in the order
+    one load of the whole shard gives: study episodes by id, then real-data ones by id,
+    each yielder before leader."""
+    order = sorted(range(len(keys)), key=keys.__getitem__)
+    rank = np.empty(len(keys), dtype=np.int64)
+    rank[np.asarray(order, dtype=np.int64)] = np.arange(len(keys))
+    return rank
+
+
+def _input_keys(episodes: inputs.LoggedEpisodes) -> list[tuple[bool, str, int]]:
+    """(real-data, episode id, role) of every input, the key of :func:`_global_order`."""
+    roles = episodes.meta.av_replaces or ["av"] * episodes.n
+    return [
+        (role != "av", eid, int(role == "leader"))
+        for eid, role in zip(episodes.meta.episode_id, roles, strict=True)
+    ]
+
+
+def _renumbered(results: list[ChunkResult], rank: np.ndarray) -> list[ChunkResult]:
+    """``results`` with each row's ``_pos`` (an index into all groups' inputs) replaced by
+    its rank in the whole shard's order."""
+    ranks = pl.Series(rank)
+
+    def renumber(df: pl.DataFrame) -> pl.DataFrame:
+        return df.with_columns(_pos=ranks.gather(df["_pos"]))
+
+    return [(renumber(t), None if s is None else renumber(s), sec) for t, s, sec in results]
+
+
+def _replay_groups(
+    store: Store,
+    params: Params,
+    shard: tuple[int, int],
+    job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
+    plan: Callable[[np.ndarray], list[tuple[int, int]]],
+    pool: ProcessPoolExecutor | None,
+    progress: Callable[[str, int, int], None] | None,
+) -> tuple[list[ChunkResult], int]:
+    """Every bucket group of the shard (:func:`inputs.bucket_groups`) loaded and replayed
+    in turn, so only one group's logs are in memory; the results (rows numbered in the
+    whole shard's input order) and the number of inputs."""
+    results: list[ChunkResult] = []
+    keys: list[tuple[bool, str, int]] = []
+    for group in inputs.bucket_groups(store, shard, GROUP_EPISODES):
+        episodes = inputs.load_episodes(store, params, shard, buckets=group)
+        # A batch runs until its longest episode is done, so batches hold episodes of
+        # similar logged length (a stable sort), each padded to its own longest; the rows
+        # are put back in episode order afterwards.
+        order = np.argsort(episodes.length, kind="stable")
+        done = _run_batches(episodes, job, plan(episodes.length[order]), order, pool, progress)
+        shift = pl.col("_pos") + len(keys)
+        for t, smp, sec in done:
+            results.append(
+                (t.with_columns(shift), None if smp is None else smp.with_columns(shift), sec)
+            )
+        keys += _input_keys(episodes)
+    return _renumbered(results, _global_order(keys)), len(keys)
 
 
 def replay(
-    store_dir: Path,
+    store_dir: Path | str,
     *,
     algorithms: Sequence[str] = vocabulary.ALGORITHMS,
     hv_modes: Sequence[str] = vocabulary.REPLAY_HV_MODES,
@@ -300,17 +362,14 @@ def replay(
     try:
         for _ in range(workers if pool is not None else 0):
             pool.submit(_warm)  # type: ignore[union-attr]
-        episodes = inputs.load_episodes(store, params, shard)
-        # A batch runs until its longest episode is done, so batches hold episodes of
-        # similar logged length (a stable sort), each padded to its own longest; the rows
-        # are put back in episode order afterwards.
-        order = np.argsort(episodes.length, kind="stable")
         cells = max_cells // 4 if samples else max_cells
-        ranges = batching.plan(
-            episodes.length[order], chunk, workers if pool is not None else 1, cells
-        )
+        n_batch = workers if pool is not None else 1
+
+        def plan(lengths: np.ndarray) -> list[tuple[int, int]]:
+            return batching.plan(lengths, chunk, n_batch, cells)
+
         job = (tuple(algorithms), tuple(hv_modes), params, samples)
-        results = _run_batches(episodes, job, ranges, order, pool, progress)
+        results, n_inputs = _replay_groups(store, params, shard, job, plan, pool, progress)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -320,12 +379,12 @@ def replay(
         for key, x in sec.items():
             seconds[key] += x
     out = _tables(results, samples)
-    _write(store, shard, out, phash, episodes.n)
+    _write(store, shard, out, phash, n_inputs)
     table = out["replays"]
     fid = table["fidelity_m"].drop_nans().drop_nulls() if table.height else pl.Series([])
     invalid = int((table["invalid_reason"] != "").sum()) if table.height else 0
     return ReplaySummary(
-        episodes=episodes.n,
+        episodes=n_inputs,
         replays=table.height,
         invalid=invalid,
         fidelity_max_m=float(fid.max()) if fid.len() else float("nan"),  # type: ignore[arg-type]

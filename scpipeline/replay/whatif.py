@@ -16,7 +16,7 @@ from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 from scpipeline.core.rollout import Rollout
 from scpipeline.replay import inputs, run
-from scpipeline.store import Store
+from scpipeline.store import Store, episode_filter
 from scpipeline.viz import interaction
 
 __all__ = [
@@ -54,7 +54,7 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def episode_whatif(store_dir: Path, episode_id: str) -> dict[str, Any]:
+def episode_whatif(store_dir: Path | str, episode_id: str) -> dict[str, Any]:
     """Logged outcome and every replay of one episode, as plain values."""
     store = Store(store_dir)
     eps = store.read("episodes")
@@ -72,7 +72,7 @@ def episode_whatif(store_dir: Path, episode_id: str) -> dict[str, Any]:
     return {"episode_id": episode_id, "logged": logged, "replays": replays}
 
 
-def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
+def set_whatif(store_dir: Path | str, where: str) -> dict[str, Any]:
     """Transitions (logged class -> replayed class) for the episodes matching ``where``,
     an SQL condition on the ``episodes`` table (e.g. ``algorithm = 'rss' AND danger``)."""
 
@@ -130,7 +130,7 @@ class EpisodeRuns:
 
 
 def episode_runs(
-    store_dir: Path,
+    store_dir: Path | str,
     episode_id: str,
     params: Params,
     runs: Sequence[tuple[str, str]] | None = None,
@@ -138,10 +138,10 @@ def episode_runs(
     """The logged samples of one episode and a fresh replay of it in the core for each
     ``(algorithm, hv_mode)`` of ``runs`` (default: every algorithm and HV mode)."""
     store = Store(store_dir)
-    samples = store.read("samples")
-    if samples.height == 0:
+    if "samples" not in store.tables():
         raise WhatIfError(f"store {store_dir} has no samples")
-    s = samples.filter(pl.col("episode_id") == episode_id).sort("k")
+    # Only the episode's partition is read.
+    s = store.read("samples", where=episode_filter("samples", [episode_id])).sort("k")
     if s.height == 0:
         raise WhatIfError(f"no samples for episode {episode_id!r}")
     eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
@@ -162,7 +162,7 @@ def episode_runs(
     return EpisodeRuns(episode_id, logged, s, replays)
 
 
-def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -> Path:
+def plot_episode(store_dir: Path | str, episode_id: str, path: Path, params: Params) -> Path:
     """Fig. 11 for the logged run and the replays of each algorithm (both HV modes)."""
     runs = episode_runs(store_dir, episode_id, params)
     s = runs.samples.filter(pl.col("t_s") >= -1e-9)

@@ -183,7 +183,7 @@ def write_scene_mcap(ep: EpisodeScene, path: Path, params: Params) -> Path:
     return path
 
 
-def write_episode_mcap(store_dir: Path, episode_id: str, path: Path, params: Params) -> Path:
+def write_episode_mcap(store_dir: Path | str, episode_id: str, path: Path, params: Params) -> Path:
     """One episode's logged run and every replay of it in the store, as the MCAP file
     ``path`` (an existing folder: a file named by :func:`mcap_name` in it)."""
     if path.is_dir():
@@ -191,7 +191,7 @@ def write_episode_mcap(store_dir: Path, episode_id: str, path: Path, params: Par
     return write_scene_mcap(episode_scene(store_dir, episode_id, params), path, params)
 
 
-def write_set_mcaps(store_dir: Path, where: str, folder: Path, params: Params) -> list[Path]:
+def write_set_mcaps(store_dir: Path | str, where: str, folder: Path, params: Params) -> list[Path]:
     """One MCAP file per episode matching ``where`` (see
     :func:`scpipeline.replay.whatif.set_whatif`), in ``folder``, named by
     :func:`mcap_name`; no file is written outside ``folder``."""

@@ -134,6 +134,6 @@ def draw_preview(ep: EpisodeScene, path: Path) -> Path:
     return path
 
 
-def preview_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -> Path:
+def preview_episode(store_dir: Path | str, episode_id: str, path: Path, params: Params) -> Path:
     """:func:`draw_preview` of one episode of the store."""
     return draw_preview(episode_scene(store_dir, episode_id, params), path)

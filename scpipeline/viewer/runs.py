@@ -23,7 +23,7 @@ from scpipeline.contract import vocabulary
 from scpipeline.core import geometry, rollout
 from scpipeline.core.params import CabParams, Params
 from scpipeline.replay import whatif
-from scpipeline.store import Store
+from scpipeline.store import Store, episode_filter
 
 __all__ = ["EpisodeScene", "Poses", "Run", "episode_scene"]
 
@@ -109,9 +109,9 @@ def _logged_run(
     t_s = s["t_s"].to_numpy().astype(float)
     av_dist = s["av_dist"].to_numpy().astype(float)
     hv_dist = s["hv_dist"].to_numpy().astype(float)
-    dec = store.read("decisions")
+    dec = store.read("decisions", where=episode_filter("decisions", [runs.episode_id]))
     if dec.height:
-        dec = dec.filter(pl.col("episode_id") == runs.episode_id).sort("t_s")
+        dec = dec.sort("t_s")
     t_dec = dec["t_s"].to_numpy().astype(float) if dec.height else np.zeros(0)
     labels = dec["decision"].to_numpy() if dec.height else np.zeros(0, dtype=object)
     cmds = dec["accel_cmd"].to_numpy().astype(float) if dec.height else np.zeros(0)
@@ -223,7 +223,7 @@ def _stored_replays(store: Store, episode_id: str) -> list[tuple[str, str]]:
     ]
 
 
-def episode_scene(store_dir: Path, episode_id: str, params: Params) -> EpisodeScene:
+def episode_scene(store_dir: Path | str, episode_id: str, params: Params) -> EpisodeScene:
     """The logged run and every replay of ``episode_id`` in the store's ``replays``.
 
     Study episodes only (the paper's crossing); a real-data pair is refused with
@@ -236,9 +236,7 @@ def episode_scene(store_dir: Path, episode_id: str, params: Params) -> EpisodeSc
             f"episode {episode_id!r} is a real-data pair: only study episodes are written"
         )
     wanted = _stored_replays(store, episode_id)
-    stored = store.read("replay_samples")
-    if stored.height:
-        stored = stored.filter(pl.col("episode_id") == episode_id)
+    stored = store.read("replay_samples", where=episode_filter("replay_samples", [episode_id]))
     have = set()
     if stored.height:
         have = set(zip(stored["algorithm"].to_list(), stored["hv_mode"].to_list(), strict=True))
