@@ -44,7 +44,7 @@ from scpipeline.report.sections import (
     realdata,
     table3,
 )
-from scpipeline.store import Store, StoreError
+from scpipeline.store import Snapshot, Store, StoreError
 
 _NAME_RE = re.compile(r"[a-z0-9][a-z0-9_]*\.(csv|png)")
 _CSV_FLOAT = "%.10g"
@@ -69,14 +69,18 @@ class ReportPathError(ValueError):
 
 
 def build_report(
-    store_dir: Path,
+    store_dir: Path | str,
     out_dir: Path,
     *,
     cases: Sequence[str] | None = None,
     params: Params | None = None,
     progress: Callable[[str], None] | None = None,
+    as_of: int | None = None,
 ) -> ReportResult:
-    """Build the report of the store at ``store_dir`` into ``out_dir`` (created).
+    """Build the report of the store at ``store_dir`` (a folder or URL) into ``out_dir``
+    (created), from the store as it is now or, with ``as_of``, as it was at that version
+    (``scpipe store versions``; time travel as far back as ``vacuum`` allows). The
+    provenance names the version of every table read.
 
     ``cases``: episode ids for Fig. 11 (default: chosen automatically, see
     ``sections.case_study.CASE_RULE``).
@@ -85,11 +89,13 @@ def build_report(
     Files of a previous build that this build does not write are left in place except the
     ``tables/*.csv`` and ``figures/*.png`` files, which are replaced as a set.
     """
+    store = Store(store_dir)
     ctx = Context(
-        store=Store(Path(store_dir)),
+        store=store,
         out_dir=Path(out_dir),
         params=params if params is not None else Params(),
         progress=progress or (lambda _s: None),
+        snapshot=store.snapshot(as_of),
     )
     ctx.progress("loading the store")
     _load(ctx)
@@ -121,29 +127,46 @@ def build_report(
     )
 
 
+#: Tables of one row per step: read for the episodes a section draws, never loaded whole.
+STEPWISE = ("samples", "decisions", "replay_samples")
+
+
 def _load(ctx: Context) -> None:
-    """Every table of the registry into ``ctx``, with its status (rows, missing, ...)."""
+    """Every table of the registry into ``ctx`` (the per-step ones only counted), with its
+    status (rows, missing, ...), all at the snapshot's version."""
+    assert ctx.snapshot is not None
+    recorded = {t: n for t, n in _recorded_rows(ctx.snapshot).items() if n}
     for t in tables.TABLE_NAMES:
         try:
-            df = ctx.store.read(t)
+            if t in STEPWISE:
+                rows, width = recorded.get(t, 0), int(t in recorded)
+            else:
+                df = ctx.snapshot.read(t)
+                rows, width = df.height, df.width
         except StoreError as exc:
             ctx.status[t] = f"unreadable ({exc})"
             ctx.missing.append(f"{t}: unreadable ({exc})")
             continue
-        if df.width == 0 or df.height == 0:
+        if width == 0 or rows == 0:
             absent = tables.table(t).absent
-            ctx.status[t] = absent or ("missing" if df.width == 0 else "empty")
+            ctx.status[t] = absent or ("missing" if width == 0 else "empty")
             if not absent:
                 ctx.missing.append(f"{t}: {ctx.status[t]}")
             continue
-        if t in ("samples", "replay_samples"):
-            # large: kept as polars and filtered on demand (replay_samples is not used)
-            ctx.status[t] = f"{df.height} rows"
-            if t == "samples":
-                ctx.samples = df
-            continue
-        ctx.data[t] = df.to_pandas()
-        ctx.status[t] = f"{df.height} rows"
+        ctx.status[t] = f"{rows} rows"
+        if t in STEPWISE:
+            ctx.stepwise[t] = rows
+        else:
+            ctx.data[t] = df.to_pandas()
+
+
+def _recorded_rows(snapshot: Snapshot) -> dict[str, int]:
+    """Rows per table as the snapshot's parts record them."""
+    out: dict[str, int] = {}
+    for entry in snapshot.parts().values():
+        for t, n in entry.get("rows", {}).items():
+            out[t] = out.get(t, 0) + int(n)
+    return out
 
 
 def _section(ctx: Context, anchor: str, title: str, fn: Callable[[Context], str]) -> None:
@@ -197,8 +220,7 @@ def _write_files(ctx: Context) -> tuple[list[Path], list[Path]]:
 def _index_html(ctx: Context) -> str:
     """The page: what it was built from, what was missing or failed, then the sections."""
     preamble = html.p(
-        f"Study report built from store '{ctx.store.root.name}' by scpipeline "
-        f"{scpipeline.__version__}.",
+        f"Study report built from store '{ctx.store.name}' by scpipeline {scpipeline.__version__}.",
         "note",
     )
     if ctx.missing:
@@ -211,7 +233,7 @@ def _index_html(ctx: Context) -> str:
 def _summary_md(ctx: Context) -> str:
     """summary.md: the same header as the page, then the sections' Markdown."""
     md = ["# scpipeline study report\n\n"]
-    md.append(f"Store `{ctx.store.root.name}`, scpipeline {scpipeline.__version__}.\n\n")
+    md.append(f"Store `{ctx.store.name}`, scpipeline {scpipeline.__version__}.\n\n")
     if ctx.missing:
         md.append("Missing inputs:\n\n" + "".join(f"- {m}\n" for m in ctx.missing) + "\n")
     if ctx.errors:

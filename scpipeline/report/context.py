@@ -1,6 +1,10 @@
 """What every section of the report reads from and writes to while the report is built.
 
-The store's tables are loaded once (``build._load``) into a :class:`Context`; each section
+The store is read at one version (a :class:`~scpipeline.store.Snapshot`: the latest, or the
+one ``--as-of`` names) and its episode-level tables loaded once (``build._load``) into a
+:class:`Context`; the per-step tables (``samples``, ``decisions``, ``replay_samples``) are not
+loaded but read for the episodes a section asks for (:meth:`Context.steps`), so memory does
+not grow with the store. Each section
 (:mod:`scpipeline.report.sections`) reads them through it and hands back its HTML, while the
 tables, figures and Markdown lines it registers are written out at the end by
 :func:`scpipeline.report.build.build_report`.
@@ -8,16 +12,17 @@ tables, figures and Markdown lines it registers are written out at the end by
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import pandas as pd
 import polars as pl
 
+from scpipeline import store as store_pkg
 from scpipeline.core.params import Params
 from scpipeline.report import html
-from scpipeline.store import Store
+from scpipeline.store import Snapshot, Store
 
 __all__ = ["Context"]
 
@@ -39,7 +44,26 @@ class Context:
     sections: list[tuple[str, str, str]] = field(default_factory=list)  # anchor, title, HTML
     md: list[str] = field(default_factory=list)  # summary.md, after its header
     cases: list[str] = field(default_factory=list)  # the Fig. 11 episodes
-    samples: pl.DataFrame | None = None  # kept as polars: large, filtered on demand
+    snapshot: Snapshot | None = None  # the store state read; its versions are recorded
+    stepwise: dict[str, int] = field(default_factory=dict)  # per-step tables: rows, not loaded
+
+    def step_episodes(self, name: str) -> set[str]:
+        """The episode ids that per-step table ``name`` has rows of (read one column, a
+        batch at a time)."""
+        if self.snapshot is None or not self.stepwise.get(name):
+            return set()
+        ids: set[str] = set()
+        for batch in self.snapshot.batches(name, ["episode_id"]):
+            ids.update(batch.get_column("episode_id").cast(pl.Utf8).unique().to_list())
+        return ids
+
+    def steps(self, name: str, episode_ids: Collection[str]) -> pl.DataFrame:
+        """The rows of per-step table ``name`` of ``episode_ids`` only (their partitions),
+        in the store's read order; an empty frame if there are none."""
+        if self.snapshot is None or not self.stepwise.get(name):
+            return pl.DataFrame()
+        where = store_pkg.episode_filter(name, episode_ids)
+        return self.snapshot.read(name, where=where)
 
     def df(self, name: str) -> pd.DataFrame:
         """Store table ``name`` (an empty frame if it is missing or empty)."""

@@ -8,7 +8,6 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import polars as pl
 
 from scpipeline.common import outcome_frames
 from scpipeline.report import html
@@ -46,10 +45,9 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
     miss = ctx.need("episodes", "episode_id", "algorithm")
     if miss:
         return miss
-    samples = ctx.samples
-    if samples is None:
+    if not ctx.stepwise.get("samples"):
         return html.p(f"Not available: table 'samples' is {ctx.status.get('samples')}.", "missing")
-    ids = set(samples.get_column("episode_id").cast(pl.Utf8).unique().to_list())
+    ids = ctx.step_episodes("samples")
     notes: list[str] = []
     if requested:
         chosen, notes = _requested_cases(ctx.df("episodes"), requested, ids)
@@ -61,8 +59,8 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
     out = html.p(how, "method") + "".join(html.p(n, "missing") for n in notes)
     if not chosen:
         return out + html.p("No case to show.", "missing")
-    cases, info = _cases(ctx, samples, chosen)
-    if ctx.df("decisions").empty:
+    cases, info = _cases(ctx, chosen)
+    if not ctx.stepwise.get("decisions"):
         out += html.p("Table 'decisions' missing: the AV command is not drawn.", "missing")
     out += ctx.figure("fig11", interaction.fig11(cases), "Fig. 11")
     out += html.table(info) + ctx.table("fig11_cases", info)
@@ -113,12 +111,11 @@ def select_cases(episodes: pd.DataFrame, ids_with_samples: set[str]) -> tuple[li
     return chosen, f"initial-speed spread {float(spread.min()):.2f} km/h"
 
 
-def _cases(
-    ctx: Context, samples: pl.DataFrame, chosen: list[str]
-) -> tuple[list[dict[str, Any]], pd.DataFrame]:
-    """The drawing's input per case (episode row, samples, decisions) and the table of cases."""
-    ep, dec = ctx.df("episodes"), ctx.df("decisions")
-    sel = samples.filter(pl.col("episode_id").cast(pl.Utf8).is_in(chosen)).to_pandas()
+def _cases(ctx: Context, chosen: list[str]) -> tuple[list[dict[str, Any]], pd.DataFrame]:
+    """The drawing's input per case (episode row, samples, decisions) and the table of cases
+    (only the chosen episodes' samples and decisions are read)."""
+    ep, dec = ctx.df("episodes"), ctx.steps("decisions", chosen).to_pandas()
+    sel = ctx.steps("samples", chosen).to_pandas()
     cases = []
     rows = []
     for c in chosen:

@@ -1,5 +1,6 @@
-"""Section "Provenance": what the report was built from (the store's manifest, the parameter
-set with its errata switches, docs/model.md section 10) and what ingestion rejected."""
+"""Section "Provenance": what the report was built from (the store's manifest and the Delta
+version of every table read, the parameter set with its errata switches, docs/model.md
+section 10) and what ingestion rejected."""
 
 from __future__ import annotations
 
@@ -17,14 +18,18 @@ from scpipeline.report.context import Context
 
 def render(ctx: Context) -> str:
     """The manifest, the parameters and the quarantine."""
-    man = ctx.store.manifest()
+    assert ctx.snapshot is not None
+    man = ctx.snapshot.manifest()
     out = html.p(
-        f"scpipeline version {scpipeline.__version__}; store '{ctx.store.root.name}', manifest "
+        f"scpipeline version {scpipeline.__version__}; store '{ctx.store.name}', manifest "
         f"generation {man.get('generation')}, {len(man.get('parts', {}))} parts.",
         "note",
     )
     mdf = _manifest_table(man)
     out += "<h3>Manifest</h3>" + html.table(mdf) + ctx.table("manifest", mdf)
+    vdf = _versions_table(ctx)
+    out += "<h3>Table versions read</h3>" + html.p(VERSIONS_NOTE, "method")
+    out += html.table(vdf) + ctx.table("store_versions", vdf)
     errata = _errata_table(ctx.params)
     ph = paramfile.params_hash(ctx.params)
     out += "<h3>Parameters</h3>" + html.p("Errata choices:", "note") + html.table(errata)
@@ -41,6 +46,21 @@ def render(ctx: Context) -> str:
         + "\n"
     )
     return out
+
+
+VERSIONS_NOTE = (
+    "The Delta Lake version of each store table this report read; the generation is the "
+    "version of the part table (_parts). `scpipe report --as-of GENERATION` rebuilds this "
+    "report from the same versions (until `scpipe store vacuum` removes their files)."
+)
+
+
+def _versions_table(ctx: Context) -> pd.DataFrame:
+    """One row per table read: its Delta version (``_parts``: the generation)."""
+    assert ctx.snapshot is not None
+    rows = [("_parts", ctx.snapshot.version)]
+    rows += sorted(ctx.snapshot.versions().items())
+    return pd.DataFrame(rows, columns=["table", "version"])
 
 
 def _manifest_table(man: dict[str, Any]) -> pd.DataFrame:
