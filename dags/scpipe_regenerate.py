@@ -1,7 +1,7 @@
 """Regenerate the study report when raw files arrive, and daily (Airflow 3, ``airflow.sdk``).
 
 find_new_files -> anything_new (short-circuit) -> recordings -> ingest_file.expand(path=...)
-(one mapped task per new/changed recording, one at a time) -> ingest_questionnaires ->
+(one mapped task per new/changed recording, all at once) -> ingest_questionnaires ->
 store_changed (short-circuit) -> plan_shards -> replay_shard.expand(shard=...) ->
 build_report -> publish.
 
@@ -77,7 +77,9 @@ def _cfg() -> pt.Config:
     schedule=schedule,
     start_date=pendulum.datetime(2026, 1, 1, tz=TIMEZONE),
     catchup=False,
-    max_active_runs=1,  # two runs would race on the store (its lock is fail-fast)
+    # The store takes concurrent writers, but two runs would replay and report the same
+    # changes twice: one run at a time.
+    max_active_runs=1,
     default_args={
         "retries": 2,
         "retry_delay": timedelta(minutes=2),
@@ -100,7 +102,6 @@ def _cfg() -> pt.Config:
         "params_file": Param(
             DEFAULTS["params_file"], type="string", description="TOML parameter file or empty"
         ),
-        "lock_timeout_s": Param(DEFAULTS["lock_timeout_s"], type="number", minimum=0),
         "force": Param(
             False, type="boolean", description="re-ingest every recording and rebuild the report"
         ),
@@ -123,8 +124,8 @@ def scpipe_regenerate() -> None:
     def recordings(plan: dict[str, Any]) -> list[str]:
         return list(plan["logs"])  # (a mapped task cannot expand over a key of a dict XCom)
 
-    # One ingest at a time per run: the store's writer lock is exclusive and fail-fast.
-    @task(max_active_tis_per_dagrun=1, map_index_template="{{ source_name }}")
+    # Mapped ingests run concurrently: each commits its own part of the store (no lock).
+    @task(map_index_template="{{ source_name }}")
     def ingest_file(path: str) -> dict[str, Any]:
         get_current_context()["source_name"] = Path(path).name  # type: ignore[typeddict-unknown-key]
         return pt.ingest_file(_cfg(), path)
@@ -142,6 +143,7 @@ def scpipe_regenerate() -> None:
     def plan_shards() -> list[list[int]]:
         return pt.plan_shards(_cfg())
 
+    # Each shard reads only its own buckets of the store and commits its own part.
     @task
     def replay_shard(shard: list[int]) -> dict[str, Any]:
         return pt.replay_shard(_cfg(), shard)

@@ -11,6 +11,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
+from scpipeline.app import store_cli
 from scpipeline.common import paramfile
 from scpipeline.contract import vocabulary
 from scpipeline.core.params import Params
@@ -23,6 +24,7 @@ app = typer.Typer(
 )
 params_app = typer.Typer(help="The model's parameter set.", no_args_is_help=True)
 app.add_typer(params_app, name="params")
+app.add_typer(store_cli.app, name="store")
 
 ParamsOpt = Annotated[
     Path | None,
@@ -166,7 +168,9 @@ def simulate(
     typer.echo(f"  {files.ratings.name}, {files.subjects.name}, {files.truth.name}")
 
 
-StoreOpt = Annotated[Path, typer.Option("--store", help="The store folder.")]
+StoreOpt = Annotated[
+    str, typer.Option("--store", help="The store: a folder, or a URL such as s3://bucket/store.")
+]
 
 
 def _parse_shard(text: str) -> tuple[int, int]:
@@ -193,6 +197,9 @@ def ingest(
     ] = False,
     params: ParamsOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    workers: Annotated[
+        int, typer.Option(min=1, help="Processes decoding the recordings (same result as 1).")
+    ] = 1,
 ) -> None:
     """Read logged episodes (MCAP, ROS 1/2 bags) and questionnaires into the store."""
     from scpipeline.ingest.pipeline import IngestError, ProgressEvent
@@ -215,6 +222,7 @@ def ingest(
             dry_run=dry_run,
             params=p,
             progress=progress,
+            workers=workers,
         )
     except IngestError as err:
         fail(str(err))
@@ -331,16 +339,28 @@ def report(
         list[str] | None, typer.Option(help="Episode id for Fig. 11 (repeat; default: automatic).")
     ] = None,
     params: ParamsOpt = None,
+    as_of: Annotated[
+        int | None,
+        typer.Option(
+            "--as-of",
+            min=0,
+            help="Build from the store as it was at this version (its generation, as a "
+            "report's provenance or `scpipe store versions` names it).",
+        ),
+    ] = None,
 ) -> None:
     """Build the paper's tables, figures and statistics from the store (index.html ...)."""
     from scpipeline.report.build import build_report
-    from scpipeline.store import StoreError
+    from scpipeline.store import Store, StoreError, legacy
 
     p = load_params(params)
-    if not store.is_dir():
+    # (an old-layout store is refused below, with how to convert it)
+    if not Store.exists(store) and not legacy.is_legacy(store):
         fail(f"no store at {store}")
     try:
-        result = build_report(store, out, cases=case or None, params=p, progress=_echo_err)
+        result = build_report(
+            store, out, cases=case or None, params=p, progress=_echo_err, as_of=as_of
+        )
     except StoreError as err:
         fail(str(err))
     for what in result.missing:

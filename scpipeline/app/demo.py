@@ -76,6 +76,7 @@ def run_demo(
         subjects=files.subjects,
         params=params,
         progress=(lambda ev: progress("ingest", ev.index + 1, ev.n_files)) if progress else None,
+        workers=workers,
     )
     seconds["ingest"] = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -36,12 +36,11 @@ import hashlib
 import json
 import logging
 import os
-import random
 import re
 import shutil
 import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -49,7 +48,6 @@ from typing import Any, TypeVar
 from scpipeline.common import paramfile
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import (
-    IngestLocked,
     IngestSummary,
     _sha256,
     expand_paths,
@@ -57,7 +55,7 @@ from scpipeline.ingest.pipeline import (
 )
 from scpipeline.replay import replay
 from scpipeline.report import build as report_build
-from scpipeline.store import Store, StoreLocked
+from scpipeline.store import Store
 
 __all__ = [
     "BUILD_INFO",
@@ -95,7 +93,7 @@ _T = TypeVar("_T")
 
 
 class InfrastructureError(RuntimeError):
-    """Not the data's fault (store unwritable, file unreadable, lock held too long): retry."""
+    """Not the data's fault (store unwritable, file unreadable): retry."""
 
 
 # ------------------------------------------------------------------------------ config
@@ -104,13 +102,12 @@ class InfrastructureError(RuntimeError):
 @dataclass(frozen=True)
 class Config:
     raw: Path
-    store: Path
+    store: Path | str  # a folder, or a URL (s3://...): docs/store.md
     reports: Path
     shards: int
     min_age_s: float = 0.0
     keep_reports: int = 10
     params_file: Path | None = None
-    lock_timeout_s: float = 600.0
 
     def params(self) -> Params:
         return paramfile.load(self.params_file)
@@ -124,7 +121,6 @@ class Config:
             "min_age_s": self.min_age_s,
             "keep_reports": self.keep_reports,
             "params_file": str(self.params_file) if self.params_file else "",
-            "lock_timeout_s": self.lock_timeout_s,
         }
 
 
@@ -150,7 +146,6 @@ def env_defaults(env: Mapping[str, str] | None = None) -> dict[str, Any]:
         "min_age_s": float(env.get("SCPIPE_MIN_AGE_S") or 120),
         "keep_reports": int(env.get("SCPIPE_KEEP_REPORTS") or 10),
         "params_file": env.get("SCPIPE_PARAMS") or "",
-        "lock_timeout_s": float(env.get("SCPIPE_LOCK_TIMEOUT_S") or 600),
     }
 
 
@@ -167,14 +162,18 @@ def config_from(
         raise ValueError(f"shards must be at least 1, got {shards}")
     return Config(
         raw=Path(values["raw"]).expanduser().absolute(),
-        store=Path(values["store"]).expanduser().absolute(),
+        store=_store_location(str(values["store"])),
         reports=Path(values["reports"]).expanduser().absolute(),
         shards=shards,
         min_age_s=float(values["min_age_s"]),
         keep_reports=max(1, int(values["keep_reports"])),
         params_file=Path(values["params_file"]).expanduser() if values["params_file"] else None,
-        lock_timeout_s=float(values["lock_timeout_s"]),
     )
+
+
+def _store_location(text: str) -> Path | str:
+    """A store URL as given (a ``Path`` would fold its ``//``), a folder made absolute."""
+    return text.rstrip("/") if "://" in text else Path(text).expanduser().absolute()
 
 
 # ------------------------------------------------------------------------------ helpers
@@ -247,9 +246,9 @@ def _newest_mtime(path: Path) -> float:
     return path.stat().st_mtime
 
 
-def store_digest(store_dir: Path) -> str:
+def store_digest(store_dir: Path | str) -> str:
     """sha256 of the store's manifest entries (``""`` if there is no store yet)."""
-    if not (Path(store_dir) / "manifest.json").is_file():
+    if not Store.exists(store_dir):
         return ""
     parts = Store(store_dir).parts()
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()
@@ -262,22 +261,6 @@ def _published_digest(reports: Path) -> str | None:
         return None
     digest = info.get("store_digest") if isinstance(info, dict) else None
     return digest if isinstance(digest, str) else None
-
-
-def _retry_locked(what: str, fn: Callable[[], _T], timeout_s: float) -> _T:
-    """Run ``fn``; while the store's writer lock is held elsewhere, wait and run it again."""
-    deadline = time.monotonic() + timeout_s
-    delay = 1.0
-    while True:
-        try:
-            return fn()
-        except (StoreLocked, IngestLocked) as exc:
-            if time.monotonic() + delay > deadline:
-                msg = f"{what}: store still locked after {timeout_s} s: {exc}"
-                raise InfrastructureError(msg) from exc
-            log.info("%s: store locked (%s); retrying in %.1f s", what, exc, delay)
-            time.sleep(delay * (0.5 + random.random()))
-            delay = min(delay * 2, 30.0)
 
 
 # ------------------------------------------------------------------------------ tasks
@@ -315,7 +298,7 @@ def find_new_files(cfg: Config, *, force: bool = False, now: float | None = None
         raise FileNotFoundError(f"raw folder {cfg.raw} does not exist (SCPIPE_RAW / param raw)")
     now = time.time() if now is None else now
     known: dict[str, str] = {}
-    if (cfg.store / "manifest.json").is_file():
+    if Store.exists(cfg.store):
         for entry in Store(cfg.store).parts().values():
             if isinstance(entry.get("path"), str) and isinstance(entry.get("sha256"), str):
                 known[entry["path"]] = entry["sha256"]
@@ -390,11 +373,8 @@ def ingest_file(cfg: Config, path: str) -> dict[str, Any]:
     be read (so the task is retried), ``IngestError`` for an unusable store.
     """
     src = Path(path)
-    summary = _retry_locked(
-        f"ingest {src}",
-        lambda: ingest([src], cfg.store, params=cfg.params()),
-        cfg.lock_timeout_s,
-    )
+    # No lock: ingests of other files (other mapped tasks) commit into the store at once.
+    summary = ingest([src], cfg.store, params=cfg.params())
     if not summary.files:  # the file vanished before expand_paths saw it
         log.warning("%s: no such file any more; nothing ingested", src)
         return {"path": path, "status": "gone", "exit_code": 0}
@@ -452,7 +432,7 @@ def ingest_questionnaires(cfg: Config) -> list[dict[str, Any]]:
                 params=cfg.params(),
             )
 
-        summary = _retry_locked(f"ingest {q}", run, cfg.lock_timeout_s)
+        summary = run()
         rep = summary.files[0]
         if rep.status == "failed" and not rep.reason.startswith("unexpected error"):
             raise InfrastructureError(f"{q}: {rep.reason}")
@@ -489,18 +469,14 @@ def plan_shards(cfg: Config) -> list[list[int]]:
 def replay_shard(cfg: Config, shard: tuple[int, int] | list[int]) -> dict[str, Any]:
     """Replay one shard (part ``replay:<i>/<n>``; identical results change nothing).
 
-    The replay takes the store's lock only to write; when another shard holds it, the shard
-    is replayed and written again after a short, jittered wait.
+    The shard reads only its own partitions of the store (its buckets) and commits its own
+    part, so the shards of a run replay at once, on any workers that reach the store.
     """
     i, n = int(shard[0]), int(shard[1])
-    if not (cfg.store / "manifest.json").is_file():
+    if not Store.exists(cfg.store):
         log.warning("no store at %s yet: nothing to replay", cfg.store)
         return {"shard": [i, n], "episodes": 0, "replays": 0}
-    summary = _retry_locked(
-        f"replay shard {i}/{n}",
-        lambda: replay(cfg.store, params=cfg.params(), shard=(i, n)),
-        cfg.lock_timeout_s,
-    )
+    summary = replay(cfg.store, params=cfg.params(), shard=(i, n))
     return summary.to_dict()
 
 
