@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -15,7 +17,7 @@ from mcap.writer import Writer
 
 from scpipeline.contract import outcomes, questionnaire, tables
 from scpipeline.ingest.mapping import MappingError, load_mapping, parse_mapping
-from scpipeline.ingest.pipeline import IngestLocked, ProgressEvent, ingest
+from scpipeline.ingest.pipeline import ProgressEvent, ingest
 from scpipeline.store import Store
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -235,11 +237,52 @@ def test_truncated_file_keeps_complete_episodes(
         assert len(line.split(": ")) >= 3
 
 
-def test_lock_conflict_is_a_clear_error(recordings: dict[str, Path], tmp_path: Path) -> None:
-    root = tmp_path / "store"
-    holder = Store.create(root)
-    with holder.lock("other"), pytest.raises(IngestLocked, match="locked by pid"):
-        ingest([recordings["mcap"]], root)
+def _tables(root: Path) -> dict[str, pl.DataFrame]:
+    store = Store(root)
+    return {t: store.read(t) for t in store.tables()}
+
+
+def test_workers_give_the_store_and_summary_of_one_worker(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    # The same session in two formats: the second file's episodes are also in the first,
+    # so the warnings that depend on the files before it are exercised too.
+    files = [recordings["mcap"], recordings["ros1"], recordings["ros2"]]
+    one = ingest(files, tmp_path / "one", workers=1)
+    two = ingest(files, tmp_path / "two", workers=2)
+    assert any("is also in the store from" in w for w in one.all_warnings)
+    a, b = one.as_dict(), two.as_dict()
+    assert a.pop("store") != b.pop("store")
+    assert a == b
+    assert Store(tmp_path / "one").parts() == Store(tmp_path / "two").parts()
+    ta, tb = _tables(tmp_path / "one"), _tables(tmp_path / "two")
+    assert ta.keys() == tb.keys() and len(ta) >= 4
+    for t in ta:
+        assert ta[t].equals(tb[t]), t
+    again = ingest(files, tmp_path / "two", workers=2)
+    assert again.count("unchanged") == len(files)
+    assert Store(tmp_path / "two").manifest()["generation"] == len(files)
+
+
+def test_two_ingest_processes_on_one_store_lose_nothing(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    files = [recordings["mcap"], recordings["ros1"]]
+    serial = tmp_path / "serial"
+    ingest(files, serial)
+    shared = tmp_path / "shared"
+    Store.create(shared)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "scpipeline.app.cli", "ingest"]
+    procs = [
+        subprocess.Popen([*cmd, str(f), "--store", str(shared)], env=env, cwd=tmp_path)
+        for f in files
+    ]
+    assert [p.wait(timeout=600) for p in procs] == [0, 0]
+    ta, tb = _tables(serial), _tables(shared)
+    assert ta.keys() == tb.keys()
+    for t in ta:
+        assert ta[t].equals(tb[t]), t  # read order is by part key, whoever committed first
 
 
 def test_dry_run_writes_nothing(recordings: dict[str, Path], tmp_path: Path) -> None:

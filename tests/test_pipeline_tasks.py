@@ -11,7 +11,7 @@ import pytest
 
 from scpipeline.app import tasks as pt
 from scpipeline.ingest.pipeline import IngestError
-from scpipeline.store import Store, StoreLocked
+from scpipeline.store import Store
 from scpipeline.synth.study import StudyFiles, simulate_study
 
 REPO = Path(__file__).resolve().parents[1]
@@ -216,29 +216,6 @@ def test_infrastructure_errors_raise(study: StudyFiles, tmp_path: Path) -> None:
     # (IngestError is documented; Store.create currently lets FileExistsError through)
     with pytest.raises((IngestError, OSError)):
         pt.ingest_file(cfg, str(logs[0]))
-
-
-def test_locked_store_is_waited_for(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(pt.time, "sleep", lambda _s: None)
-    calls: list[int] = []
-
-    def flaky() -> str:
-        calls.append(1)
-        if len(calls) < 3:
-            raise StoreLocked("held by pid 1")
-        return "done"
-
-    assert pt._retry_locked("x", flaky, timeout_s=60) == "done"
-    assert len(calls) == 3
-
-    def always() -> str:
-        raise StoreLocked("held by pid 1")
-
-    with pytest.raises(pt.InfrastructureError, match="still locked"):
-        pt._retry_locked("x", always, timeout_s=0)
-
-
-# ------------------------------------------------------------------------------ publish
 
 
 def test_publish_switches_latest_atomically(tmp_path: Path) -> None:

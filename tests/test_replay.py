@@ -4,7 +4,10 @@ outcomes-only path and ``replay_samples``, on a small simulated and ingested stu
 from __future__ import annotations
 
 import itertools
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +23,7 @@ from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import (
     LoggedEpisodes,
     batching,
+    inputs,
     load_episodes,
     load_inputs,
     replay,
@@ -222,3 +226,46 @@ def test_batches_cover_every_episode_within_the_limits(
     even = batching.plan(np.full(100, 50), 10_000, workers, 10**9)
     sizes = [b - a for a, b in even]
     assert len(sizes) == workers and max(sizes) - min(sizes) <= 1
+
+
+def test_bucket_groups_give_the_rows_of_one_load(
+    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    whole = _copy(store_dir, tmp_path / "a")
+    replay(whole, samples=True)
+    ref = Store(whole)
+    monkeypatch.setattr(run, "GROUP_EPISODES", 2)  # a group per bucket or two
+    grouped = _copy(store_dir, tmp_path / "b")
+    groups = inputs.bucket_groups(Store(grouped), (0, 1), 2)
+    assert len(groups) > 3
+    assert sorted(b for g in groups for b in g) == sorted(set(b for g in groups for b in g))
+    replay(grouped, samples=True)
+    for table in ("replays", "replay_samples"):
+        assert Store(grouped).read(table).drop("version").equals(ref.read(table).drop("version")), (
+            table
+        )
+
+
+def test_a_shard_reads_only_its_buckets(store_dir: Path) -> None:
+    eps = Store(store_dir).read("episodes").filter(~pl.col("failed"))
+    for i in range(3):
+        loaded = inputs.load_episodes(Store(store_dir), P, (i, 3))
+        mine = {e for e in eps["episode_id"] if tables.bucket_of(e) % 3 == i}
+        assert set(loaded.meta.episode_id) == mine
+
+
+def test_two_replay_shard_processes_at_once_lose_nothing(store_dir: Path, tmp_path: Path) -> None:
+    whole = _copy(store_dir, tmp_path / "a")
+    replay(whole)
+    ref = Store(whole).read("replays").drop("version").sort(KEY)
+    shared = _copy(store_dir, tmp_path / "b")
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    cmd = [sys.executable, "-m", "scpipeline.app.cli", "replay", "--store", str(shared)]
+    procs = [
+        subprocess.Popen([*cmd, "--shard", f"{i}/2"], env=env, stdout=subprocess.DEVNULL)
+        for i in range(2)
+    ]
+    assert [p.wait(timeout=600) for p in procs] == [0, 0]
+    got = Store(shared)
+    assert sorted(k for k in got.parts() if k.startswith("replay:")) == ["replay:0/2", "replay:1/2"]
+    assert got.read("replays").drop("version").sort(KEY).equals(ref)
