@@ -50,8 +50,8 @@ def render(ctx: Context) -> str:
 
 VERSIONS_NOTE = (
     "The Delta Lake version of each store table this report read; the generation is the "
-    "version of the part table (_parts). `scpipe report --as-of GENERATION` rebuilds this "
-    "report from the same versions (until `scpipe store vacuum` removes their files)."
+    "version of the part table (_parts). scpipe report --as-of GENERATION rebuilds this "
+    "report from the same versions (until scpipe store vacuum removes their files)."
 )
 
 
