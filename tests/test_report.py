@@ -333,3 +333,26 @@ def test_images_load_in_headless_chromium(report: build.ReportResult, tmp_path: 
     assert len(states) == len(report.figures)
     assert all(s == "ok" for s in states), states
     shutil.rmtree(profile, ignore_errors=True)
+
+
+def test_as_of_rebuilds_the_earlier_report(
+    fake_store: Path, report: build.ReportResult, tmp_path: Path
+) -> None:
+    store_dir = tmp_path / "store"
+    shutil.copytree(fake_store, store_dir)
+    store = Store(store_dir)
+    generation = store.snapshot().version
+    versions = pd.read_csv(report.out_dir / "tables" / "store_versions.csv")
+    assert versions.iloc[0].to_dict() == {"table": "_parts", "version": generation}
+    assert set(versions["table"]) >= {"episodes", "samples", "decisions"}
+    store.remove_part("ratings.csv")  # a later change the earlier report must not see
+    then = build.build_report(store_dir, tmp_path / "then", as_of=generation)
+    now = build.build_report(store_dir, tmp_path / "now")
+    for name in ("table3.csv", "means_by_bin.csv", "manifest.csv"):
+        before = (report.out_dir / "tables" / name).read_bytes()
+        assert (then.out_dir / "tables" / name).read_bytes() == before, name
+    assert not (now.out_dir / "tables" / "means_by_bin.csv").is_file() or (
+        (now.out_dir / "tables" / "means_by_bin.csv").read_bytes()
+        != (report.out_dir / "tables" / "means_by_bin.csv").read_bytes()
+    )
+    assert any("ratings" in m for m in now.missing)
