@@ -6,6 +6,7 @@
   :func:`scpipeline.ingest.readers.open_log`);
 - :class:`BaseReader`, the machinery the readers share: context manager, problems and the
   per-topic counts of undecodable messages;
+- :class:`LogTimeWindow`, the bounded re-ordering of a sequential read into log-time order;
 - :func:`to_plain`, decoded ROS/JSON objects as plain Python.
 """
 
@@ -13,18 +14,23 @@ from __future__ import annotations
 
 import array
 import dataclasses
+import heapq
 from collections.abc import Callable, Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any, Protocol, Self
+from typing import Any, Generic, Protocol, Self, TypeVar
 
 import numpy as np
 
 __all__ = [
+    "WINDOW_BYTES",
+    "WINDOW_MESSAGES",
+    "WINDOW_S",
     "BaseReader",
     "Decoder",
     "LogReader",
+    "LogTimeWindow",
     "Message",
     "NotALog",
     "Problem",
@@ -36,6 +42,14 @@ __all__ = [
 
 #: Raw message bytes -> the decoded object.
 Decoder = Callable[[bytes], Any]
+_T = TypeVar("_T")
+
+#: The re-order window of a read without an index (:class:`LogTimeWindow`): 10 s of log
+#: time, far more than a recorder delays a message by its buffering (a chunk of a 50 Hz
+#: study log spans about 40 s but is sorted whole), at most 2**17 messages or 256 MiB held.
+WINDOW_S = 10.0
+WINDOW_MESSAGES = 1 << 17
+WINDOW_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True)
@@ -65,12 +79,18 @@ class TopicInfo:
 
 
 class NotALog(Exception):
-    """The path is not a recorded log (a CSV table, a CommonRoad scenario, empty, unknown)."""
+    """The path is not a recorded log (a CSV table, a CommonRoad scenario, empty, unknown).
 
-    def __init__(self, path: Path, kind: str, reason: str) -> None:
+    ``problem`` is set when the path's name says it is a log (``.mcap``, ``.bag``, ``.db3``)
+    but its content is not one (empty, or no known format): a recording lost or damaged,
+    which is a problem of the input, not a file to skip quietly.
+    """
+
+    def __init__(self, path: Path, kind: str, reason: str, problem: Problem | None = None) -> None:
         self.path = path
         self.kind = kind
         self.reason = reason
+        self.problem = problem
         super().__init__(f"{path}: not a recorded log ({kind}): {reason}")
 
 
@@ -249,3 +269,80 @@ class BaseReader:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+# --------------------------------------------------------------------------------------------
+# re-ordering of a sequential read
+
+
+class LogTimeWindow(Generic[_T]):
+    """Items read in file order, given back in log-time order through a bounded window.
+
+    A file read without an index (an MCAP file without a usable summary, a ROS 1 bag whose
+    index is lost) may hold messages out of log-time order: MCAP allows any order, and a
+    recorder writes a message late by as much as its own buffering (a chunk being filled,
+    a per-topic queue). The window holds every item until the newest log time pushed is more
+    than ``span_s`` past it, so a message written up to ``span_s`` late is put in place
+    whatever the message rate; ``max_items`` and ``max_bytes`` bound the memory of a dense
+    log (past them the oldest items go first). The caller pushes a whole chunk before asking
+    for :meth:`ready` items, so the records of one chunk are always sorted together.
+
+    Ties keep the order of pushing. An item older than one already given back cannot be put
+    in place: it is left out and counted in :attr:`late`, for the caller to report.
+    """
+
+    def __init__(
+        self,
+        span_s: float = WINDOW_S,
+        max_items: int = WINDOW_MESSAGES,
+        max_bytes: int = WINDOW_BYTES,
+    ) -> None:
+        self.span_ns = round(span_s * 1e9)
+        self.max_items = max_items
+        self.max_bytes = max_bytes
+        self.late = 0
+        self._heap: list[tuple[int, int, int, _T]] = []  # log time, push order, size, item
+        self._seq = 0
+        self._held = 0
+        self._newest: int | None = None
+        self._released: int | None = None
+
+    def push(self, log_time: int, item: _T, size: int = 0) -> None:
+        """Hold ``item`` (``size`` bytes) until its turn; a late one is counted, not held."""
+        if self._released is not None and log_time < self._released:
+            self.late += 1
+            return
+        heapq.heappush(self._heap, (log_time, self._seq, size, item))
+        self._seq += 1
+        self._held += size
+        if self._newest is None or log_time > self._newest:
+            self._newest = log_time
+
+    def ready(self) -> Iterator[tuple[int, _T]]:
+        """The ``(log_time, item)`` pairs no later item can precede within the window."""
+        heap = self._heap
+        while heap and (
+            heap[0][0] < (self._newest or 0) - self.span_ns
+            or len(heap) > self.max_items
+            or self._held > self.max_bytes
+        ):
+            yield self._pop()
+
+    def drain(self) -> Iterator[tuple[int, _T]]:
+        """Every item still held, in order (at the end of the file)."""
+        while self._heap:
+            yield self._pop()
+
+    def late_reason(self) -> str:
+        """The Problem's reason for the :attr:`late` items."""
+        return (
+            f"{self.late} messages out of log-time order by more than the re-order window "
+            f"({self.span_ns / 1e9:g} s of log time, at most {self.max_items} messages): "
+            "left out"
+        )
+
+    def _pop(self) -> tuple[int, _T]:
+        log_time, _seq, size, item = heapq.heappop(self._heap)
+        self._held -= size
+        self._released = log_time
+        return log_time, item

@@ -1,12 +1,16 @@
 """MCAP files: indexed reading through the summary, sequential reading, salvage of damage.
 
 :class:`McapLogReader` reads through the summary's chunk index when it is complete, else the
-file sequentially (a bounded window re-orders messages by log time). Chunks in the common
-form (only messages on known channels, zstd/lz4/no compression) are split by a fast path
-(:func:`_fast_chunk_messages`); every other chunk, and every damaged record, goes through
-the mcap library, whose failures become :class:`~scpipeline.ingest.readers.base.Problem`
-entries. A file cut short or damaged yields every message complete before the damage
-(:func:`_salvage_cut_chunk`, :func:`_parse_records_tolerant`).
+file sequentially (:class:`~scpipeline.ingest.readers.base.LogTimeWindow` re-orders messages
+by log time). Chunks in the common form (only messages on known channels, zstd/lz4/no
+compression) are split by a fast path (:func:`_fast_chunk_messages`); every other chunk, and
+every damaged record, goes through the mcap library, whose failures become
+:class:`~scpipeline.ingest.readers.base.Problem` entries.
+
+Every chunk's content is checked against its CRC (``uncompressed_crc``, when the writer
+stored one): a chunk that fails it, or cannot be decompressed to be checked, gives none of
+its messages, and a Problem names its byte range. A file cut short yields every message
+complete before the cut (:func:`_salvage_cut_chunk`, :func:`_parse_records_tolerant`).
 
 Channels are decoded by encoding: ``json``, ``cdr`` with ``ros2msg`` schemas (mcap_ros2)
 and ``ros1`` with ``ros1msg`` schemas (mcap_ros1); other channels are listed, not decoded.
@@ -16,11 +20,11 @@ from __future__ import annotations
 
 import bisect
 import contextlib
-import heapq
 import io
 import json
 import operator
 import struct
+import zlib
 from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import IO, Any
@@ -30,7 +34,7 @@ from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Channel, Chunk, ChunkIndex, McapRecord, Schema
 from mcap.records import Message as McapMessage
-from mcap.stream_reader import breakup_chunk, get_chunk_data_stream
+from mcap.stream_reader import CRCValidationError, breakup_chunk, get_chunk_data_stream
 from mcap.summary import Summary
 
 from scpipeline.ingest.readers import base
@@ -38,10 +42,6 @@ from scpipeline.ingest.readers.base import Message, Problem, TopicInfo
 from scpipeline.ingest.readers.detect import MCAP_MAGIC
 
 __all__ = ["McapLogReader"]
-
-#: Streaming MCAP reads (no usable index) re-order messages inside this window.
-_WINDOW_MESSAGES = 8192
-_WINDOW_BYTES = 64 * 2**20
 
 
 def _opcode_name(opcode: int) -> str:
@@ -143,14 +143,16 @@ def _fast_chunk_messages(
 
     The common case only, with no side effect: a chunk holding anything else (channel or
     schema records, a message on an unknown channel, a record cut short, a short message,
-    an undecompressable body) gives None, and the caller reads it through mcap
-    (``breakup_chunk``), which handles and reports every such case.
+    an undecompressable body, content that fails the chunk's CRC) gives None, and the caller
+    reads it through mcap (``breakup_chunk``), which handles and reports every such case.
     """
     try:
         data = _decompress_chunk(chunk)
     except Exception:
         return None
     if data is None:
+        return None
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         return None
     out: list[tuple[int, int, bytes]] = []
     append = out.append
@@ -275,7 +277,7 @@ class McapLogReader(base.BaseReader):
             counts = dict(stats.channel_message_counts) if stats is not None else None
         else:
             channels, schemas, counts = {}, {}, {}
-            for rec in self._scan():
+            for rec in (r for batch in self._scan() for r in batch):
                 if isinstance(rec, McapMessage):
                     counts[rec.channel_id] = counts.get(rec.channel_id, 0) + 1
                 elif isinstance(rec, Channel):
@@ -295,8 +297,9 @@ class McapLogReader(base.BaseReader):
 
     # -- low-level record iteration ----------------------------------------------------------
 
-    def _scan(self) -> Iterator[McapRecord]:
-        """Schema, Channel and Message records in file order; damage -> Problem, stop."""
+    def _scan(self) -> Iterator[list[McapRecord]]:
+        """The Schema, Channel and Message records of each top-level record (a chunk's all at
+        once), in file order; damage -> Problem, and the scan stops at a cut."""
         name, size = self.name, self._size
         with self._path.open("rb") as f:
             pos = len(MCAP_MAGIC)
@@ -313,62 +316,90 @@ class McapLogReader(base.BaseReader):
                     return
                 opcode, length = struct.unpack("<BQ", hdr)
                 end = pos + 9 + length
-                what = _opcode_name(opcode)
                 if end > size:
-                    if opcode == Opcode.CHUNK:
-                        rest = f.read(size - pos - 9)
-                        salvaged = _salvage_cut_chunk(rest)
-                        yield from salvaged
-                        n_msgs = sum(isinstance(r, McapMessage) for r in salvaged)
-                        extra = f"; {n_msgs} complete messages of it recovered" if n_msgs else ""
-                    else:
-                        extra = ""
-                    self._problem(
-                        f"{name}: {what} at byte {pos}",
-                        f"truncated at byte {size}: file ends inside a {what} record "
-                        f"({length} bytes declared){extra}",
-                    )
+                    yield self._cut_record(f, opcode, pos, length)
                     self._bytes_read = size
                     return
                 if opcode == Opcode.FOOTER:
                     self._bytes_read = size
                     return
                 if opcode in (Opcode.MESSAGE, Opcode.CHANNEL, Opcode.SCHEMA, Opcode.CHUNK):
-                    body = f.read(length)
-                    stream = ReadDataStream(io.BytesIO(body))
-                    try:
-                        if opcode == Opcode.MESSAGE:
-                            yield McapMessage.read(stream, length)
-                        elif opcode == Opcode.CHANNEL:
-                            yield Channel.read(stream)
-                        elif opcode == Opcode.SCHEMA:
-                            yield Schema.read(stream)
-                        else:
-                            yield from self._chunk_records(Chunk.read(stream), pos)
-                    except Exception as exc:
-                        self._problem(
-                            f"{name}: {what} at byte {pos}", f"unreadable: {base.one_line(exc)}"
-                        )
+                    yield self._top_record(opcode, f.read(length), pos, end)
                 else:
                     f.seek(length, io.SEEK_CUR)
                 pos = end
 
-    def _chunk_records(self, chunk: Chunk, pos: int) -> list[McapRecord]:
+    def _top_record(self, opcode: int, body: bytes, pos: int, end: int) -> list[McapRecord]:
+        """The records of one complete top-level record (bytes ``pos``..``end``)."""
+        stream = ReadDataStream(io.BytesIO(body))
         try:
-            return breakup_chunk(chunk)
+            if opcode == Opcode.MESSAGE:
+                return [McapMessage.read(stream, len(body))]
+            if opcode == Opcode.CHANNEL:
+                return [Channel.read(stream)]
+            if opcode == Opcode.SCHEMA:
+                return [Schema.read(stream)]
+            return self._chunk_records(Chunk.read(stream), pos, end)
         except Exception as exc:
-            try:
-                stream, _ = get_chunk_data_stream(chunk)
-                data = stream.read(chunk.uncompressed_size)
-            except Exception:
-                data = _decompress_partial(chunk.compression, chunk.data)
-            salvaged = _parse_records_tolerant(data)
-            n = sum(isinstance(r, McapMessage) for r in salvaged)
-            self._problem(
-                f"{self.name}: chunk at byte {pos}",
-                f"damaged chunk ({base.one_line(exc)}); {n} messages recovered",
-            )
-            return salvaged
+            what = _opcode_name(opcode)
+            self._problem(f"{self.name}: {what} at byte {pos}", f"unreadable: {base.one_line(exc)}")
+            return []
+
+    def _cut_record(self, f: IO[bytes], opcode: int, pos: int, length: int) -> list[McapRecord]:
+        """What the complete part of a record cut by the end of the file holds (the messages
+        complete before the cut, for a chunk), with the Problem of the cut."""
+        size = self._size
+        what = _opcode_name(opcode)
+        salvaged: list[McapRecord] = []
+        extra = ""
+        if opcode == Opcode.CHUNK:
+            salvaged = _salvage_cut_chunk(f.read(size - pos - 9))
+            n_msgs = sum(isinstance(r, McapMessage) for r in salvaged)
+            extra = f"; {n_msgs} complete messages of it recovered" if n_msgs else ""
+        self._problem(
+            f"{self.name}: {what} at byte {pos}",
+            f"truncated at byte {size}: file ends inside a {what} record "
+            f"({length} bytes declared){extra}",
+        )
+        return salvaged
+
+    def _chunk_records(self, chunk: Chunk, start: int, end: int) -> list[McapRecord]:
+        """The records of the complete chunk record at bytes ``start``..``end``, its content
+        checked against its CRC by mcap. A chunk that fails the check, or cannot be
+        decompressed for it, gives no record: its bytes cannot be trusted. Verified content
+        (or content the writer stored no CRC for) whose records are damaged gives the records
+        before the damage."""
+        try:
+            return breakup_chunk(chunk, validate_crc=True)
+        except CRCValidationError as exc:
+            why = f"fail the chunk's CRC (stored {exc.expected:#010x}, computed {exc.actual:#010x})"
+            return self._bad_chunk(chunk, start, end, why)
+        except Exception as exc:
+            damage = base.one_line(exc)
+        try:
+            stream, _ = get_chunk_data_stream(chunk, validate_crc=True)
+            data = stream.read(chunk.uncompressed_size)
+        except Exception:
+            if chunk.uncompressed_crc != 0:
+                return self._bad_chunk(chunk, start, end, f"cannot be read ({damage})")
+            data = _decompress_partial(chunk.compression, chunk.data)
+        salvaged = _parse_records_tolerant(data)
+        n = sum(isinstance(r, McapMessage) for r in salvaged)
+        self._problem(
+            f"{self.name}: chunk at byte {start}",
+            f"damaged chunk ({damage}); {n} messages recovered",
+        )
+        return salvaged
+
+    def _bad_chunk(self, chunk: Chunk, start: int, end: int, why: str) -> list[McapRecord]:
+        """No record of a chunk whose content cannot be trusted, and the Problem saying so."""
+        t0, t1 = chunk.message_start_time / 1e9, chunk.message_end_time / 1e9
+        self._problem(
+            f"{self.name}: chunk at byte {start}",
+            f"bytes {start}-{end} ({chunk.compression or 'uncompressed'}) {why}: the chunk's "
+            f"messages (log time {t0:.3f} s to {t1:.3f} s) are left out",
+        )
+        return []
 
     def _indexed(
         self,
@@ -429,7 +460,8 @@ class McapLogReader(base.BaseReader):
     ) -> list[tuple[int, int, bytes]]:
         """Every record of the chunk in order (channels, schemas, damage) through mcap."""
         out: list[tuple[int, int, bytes]] = []
-        for rec in self._chunk_records(chunk, ci.chunk_start_offset):
+        start = ci.chunk_start_offset
+        for rec in self._chunk_records(chunk, start, start + ci.chunk_length):
             if isinstance(rec, McapMessage):
                 ch_ = channels.get(rec.channel_id)
                 if ch_ is None:
@@ -472,50 +504,32 @@ class McapLogReader(base.BaseReader):
         schemas: dict[int, Schema],
     ) -> Iterator[tuple[int, int, bytes]]:
         """(log_time, channel id, data) by a sequential read, re-ordered by log time inside a
-        bounded window; fills ``channels``/``schemas`` as records are met."""
-        heap: list[tuple[int, int, McapMessage]] = []
-        held = 0
-        seq = 0
-        last = -(2**63)
-        late = 0
-
-        def pop() -> tuple[int, int, bytes]:
-            nonlocal held, last, late
-            _, _, m = heapq.heappop(heap)
-            held -= len(m.data)
-            if m.log_time < last:
-                late += 1
-            else:
-                last = m.log_time
-            return m.log_time, m.channel_id, m.data
-
-        for rec in self._scan():
-            if isinstance(rec, McapMessage):
-                ch_ = channels.get(rec.channel_id)
-                if ch_ is None:
-                    self._problem(
-                        f"{self.name}: channel {rec.channel_id}",
-                        "messages before (or without) their channel record skipped",
-                    )
-                    continue
-                if wanted is not None and ch_.topic not in wanted:
-                    continue
-                heapq.heappush(heap, (rec.log_time, seq, rec))
-                seq += 1
-                held += len(rec.data)
-                while len(heap) > _WINDOW_MESSAGES or held > _WINDOW_BYTES:
-                    yield pop()
-            elif isinstance(rec, Channel):
-                channels.setdefault(rec.id, rec)
-            elif isinstance(rec, Schema):
-                schemas.setdefault(rec.id, rec)
-        while heap:
-            yield pop()
-        if late:
-            self._problem(
-                f"{self.name}: log time",
-                f"{late} messages out of log-time order beyond the re-order window",
-            )
+        bounded window (``base.LogTimeWindow``, which always spans the chunk being read; a
+        message later than the window is left out and counted in a Problem); fills
+        ``channels``/``schemas`` as records are met."""
+        window: base.LogTimeWindow[McapMessage] = base.LogTimeWindow()
+        for batch in self._scan():
+            for rec in batch:
+                if isinstance(rec, McapMessage):
+                    ch_ = channels.get(rec.channel_id)
+                    if ch_ is None:
+                        self._problem(
+                            f"{self.name}: channel {rec.channel_id}",
+                            "messages before (or without) their channel record skipped",
+                        )
+                        continue
+                    if wanted is None or ch_.topic in wanted:
+                        window.push(rec.log_time, rec, len(rec.data))
+                elif isinstance(rec, Channel):
+                    channels.setdefault(rec.id, rec)
+                elif isinstance(rec, Schema):
+                    schemas.setdefault(rec.id, rec)
+            for log_time, m in window.ready():
+                yield log_time, m.channel_id, m.data
+        for log_time, m in window.drain():
+            yield log_time, m.channel_id, m.data
+        if window.late:
+            self._problem(f"{self.name}: log time", window.late_reason())
 
     # -- decoding ----------------------------------------------------------------------------
 

@@ -7,6 +7,11 @@ the library opens the path, and what a failure to open is reported as (:data:`RO
 :data:`DB3_STORAGE`, :data:`ROS2_DIRECTORY`). Types come from the definitions stored in the
 bag; a ROS 2 type the bag does not define, or defines wrongly, is decoded with the ROS 2
 distro's typestore (:class:`_RosTypes`).
+
+A ROS 1 bag rosbags cannot open (its index lost: cut short, never closed, damaged) is read
+without the index, record by record (:class:`~scpipeline.ingest.readers.ros1scan.
+SequentialBag`): what is recovered is read as usual, and the Problem that rosbags' error
+becomes says what was recovered and what is lost.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from scpipeline.ingest.readers import base
+from scpipeline.ingest.readers import base, ros1scan
 from scpipeline.ingest.readers.base import Message, Problem, TopicInfo
 
 __all__ = ["DB3_STORAGE", "ROS1_BAG", "ROS2_DIRECTORY", "BagLayout", "RosbagsReader"]
@@ -176,17 +181,20 @@ class BagLayout:
 
     ``open`` gives the library's opened reader of a path (its ``connections`` and
     ``messages(connections)`` are read); ``cannot_open`` names what failed to open in the
-    Problem recorded then, or is None to let the error propagate to the caller.
+    Problem recorded then, or is None to let the error propagate to the caller; ``salvage``,
+    if any, gives a reader of what can still be read when ``open`` fails (with the same two
+    members and a ``report()`` of what it recovered), or raises.
     """
 
     format: str
     ros1: bool
     open: Callable[[Path], Any]
     cannot_open: str | None
+    salvage: Callable[[Path], Any] | None = None
 
 
 #: A ROS 1 bag (v2.0; bz2/lz4 chunks), types built from the bag's own definitions.
-ROS1_BAG = BagLayout("ros1", True, _open_ros1_bag, "the bag")
+ROS1_BAG = BagLayout("ros1", True, _open_ros1_bag, "the bag", ros1scan.SequentialBag)
 #: A bare rosbag2 sqlite3 storage file (.db3), opened read-only and immutable.
 DB3_STORAGE = BagLayout("db3", False, _open_sqlite3_storage, "the sqlite3 storage")
 #: A rosbag2 directory through rosbags' directory reader (sqlite3 or compressed storage); an
@@ -225,10 +233,24 @@ class RosbagsReader(base.BaseReader):
         except Exception as exc:
             if layout.cannot_open is None:
                 raise
-            self._problem(self.name, f"cannot open {layout.cannot_open}: {base.one_line(exc)}")
-            return
+            reason = f"cannot open {layout.cannot_open}: {base.one_line(exc)}"
+            handle = self._salvage(layout)
+            if handle is not None:
+                reason += f"; {handle.report()}"
+            self._problem(self.name, reason)
+            if handle is None or not handle.connections:
+                return
         self._handle = handle
         self._connections = list(handle.connections)
+
+    def _salvage(self, layout: BagLayout) -> Any:
+        """The layout's reader of what is left of a log that does not open; None if none."""
+        if layout.salvage is None:
+            return None
+        try:
+            return layout.salvage(self._path)
+        except Exception:  # nothing can be read: the failure to open says it all
+            return None
 
     @staticmethod
     def _size_of(path: Path) -> int:
@@ -292,6 +314,9 @@ class RosbagsReader(base.BaseReader):
                     decoders[key] = alt
                 yield Message(conn.topic, timestamp, base.as_dict(data))
             self._bytes_read = self._total_bytes
+            late = getattr(self._handle, "late_reason", "")
+            if late:
+                self._problem(f"{self.name}: log time", late)
         except Exception as exc:
             self._problem(self.name, f"reading stopped: {base.one_line(exc)}")
         finally:
