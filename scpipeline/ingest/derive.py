@@ -65,6 +65,8 @@ class Logged:
     ``(t, throttle, brake, steering)`` rows, at any rate (none: NaN). ``decisions``: the
     logged decision codes by step, held until the next one and overridden by AEB where the
     core's check fires; None: the rollout's own. ``*_off_path``: the vehicle left its path.
+    ``controls_max_gap_s``: the steps inside a gap between logged controls longer than this
+    (s) have none (NaN); None: every step between the first and the last is interpolated.
     """
 
     t0: float
@@ -77,6 +79,7 @@ class Logged:
     decisions: Mapping[int, int] | None = None
     av_off_path: bool = False
     hv_off_path: bool = False
+    controls_max_gap_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -172,7 +175,8 @@ def _samples(
     av_x, av_y = _positions(logged.av_xy, crossing.av_path, r.av_s, ks)
     hv_x, hv_y = _positions(logged.hv_xy, crossing.hv_path, r.hv_s, ks)
     f, _, hidden = rollout.visibility_now(crossing, r.av_s, r.hv_s, params)
-    ctrl = controls_on_grid(logged.controls, logged.t0 + np.arange(r.n_steps) * dt)
+    grid = logged.t0 + np.arange(r.n_steps) * dt
+    ctrl = controls_on_grid(logged.controls, grid, logged.controls_max_gap_s)
     return {
         "episode_id": np.full(ks.size, episode_id, dtype=object),
         "k": ks.astype(np.int32),
@@ -258,9 +262,12 @@ def on_grid(arr: np.ndarray, t0: float, dt: float, n: int) -> tuple[np.ndarray, 
     return np.where(valid[:, None], out, 0.0), valid
 
 
-def controls_on_grid(rows: Sequence[tuple[float, ...]], grid: np.ndarray) -> np.ndarray:
+def controls_on_grid(
+    rows: Sequence[tuple[float, ...]], grid: np.ndarray, max_gap_s: float | None = None
+) -> np.ndarray:
     """HV controls ``(throttle, brake, steering)`` at the grid times (n, 3); NaN where not
-    logged."""
+    logged, and strictly inside a gap of more than ``max_gap_s`` (s) between two logged rows
+    (nothing is interpolated across it)."""
     n = grid.size
     if len(rows) < 1:
         return np.full((n, 3), np.nan)
@@ -271,4 +278,8 @@ def controls_on_grid(rows: Sequence[tuple[float, ...]], grid: np.ndarray) -> np.
     if arr.shape[0] < 2:
         return np.full((n, 3), np.nan)
     vals, ok = on_grid(arr, float(grid[0]), float(grid[1] - grid[0]) if n > 1 else 0.02, n)
+    if max_gap_s is not None:
+        t = arr[:, 0]
+        for i in np.flatnonzero(np.diff(t) > max_gap_s):
+            ok = ok & ~((grid > t[i]) & (grid < t[i + 1]))
     return np.where(ok[:, None], vals, np.nan)

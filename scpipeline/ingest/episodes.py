@@ -5,7 +5,15 @@
 interaction, either an :class:`~scpipeline.ingest.derive.EpisodeRows` (rows for
 ``episodes``, ``samples``, ``decisions``, ``eeg_bandpower``) or a :class:`Quarantined` (an
 incomplete or unusable episode, with the reason). Memory is bounded: only the current
-episode's buffers and the EEG since the previous ``done`` are held.
+episode's buffers, the EEG since the previous ``done`` and the messages of one log time are
+held.
+
+The messages of one log time are taken in a fixed order, whatever their order in the file
+(:data:`TIE_ORDER`): ``/hv/geometry``; then the ``end`` and ``done`` events, so that an
+episode closed at that instant still gets the states of that instant (the ``done`` episode
+takes rows until the stream is past it); then ``spawn`` and ``switch_on``, so that an
+episode opened at that instant starts with the states of that instant; then every other
+message, in file order. A ``done`` and the next ``spawn`` at one instant both get its states.
 
 Per episode everything is computed by the core's own functions:
 
@@ -21,11 +29,18 @@ Per episode everything is computed by the core's own functions:
 The per-step ``decision`` array of a log replay is filled from the logged ``/av/decision``
 (held between decision steps, ``aeb`` where the core's AEB check fires), so that
 ``decision_switches`` counts the logged algorithm's decisions.
+
+Damage inside an episode quarantines it rather than being smoothed over: a gap of more than
+``max_gap_s`` (:data:`MAX_GAP_S`) in ``/hv/state`` or ``/av/state`` between spawn and done,
+two messages of a topic with one stamp and different values (identical copies are dropped),
+or a non-finite number in one of its events. A gap in ``/hv/controls`` leaves the controls
+of the steps inside it empty (with a warning).
 """
 
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -44,13 +59,30 @@ from scpipeline.ingest.derive import EpisodeRows
 from scpipeline.ingest.readers import Message, Problem
 
 __all__ = [
+    "MAX_GAP_S",
     "OFF_PATH_M",
+    "TIE_ORDER",
     "EpisodeCutter",
     "Quarantined",
 ]
 
 #: A lateral offset from the path above this (m) means the vehicle left its path.
 OFF_PATH_M = 1.0
+#: The longest gap (s) between consecutive ``/hv/state`` or ``/av/state`` samples of an
+#: episode (spawn to done) that is interpolated; a longer one quarantines the episode.
+MAX_GAP_S = 0.2
+#: The order in which the messages of one log time are taken: ``/hv/geometry``, then the
+#: ``/episode/event`` kinds in this order, then every other message (file order within each).
+TIE_ORDER = ("/hv/geometry", "end", "done", "spawn", "switch_on")
+_EVENT_RANK = {kind: i for i, kind in enumerate(TIE_ORDER) if not kind.startswith("/")}
+_UNKNOWN_EVENT_RANK = len(TIE_ORDER)
+_OTHER_RANK = len(TIE_ORDER) + 1
+#: At most this many messages of one log time are held (a log whose log times do not advance
+#: is taken in batches of this size).
+_TIE_GROUP_MAX = 4096
+#: Two stamps this close (s) are one instant (stamps are floats: one instant written by two
+#: computations may differ in the last bits).
+_SAME_INSTANT_S = 1e-6
 #: An episode is finalised once the stream is this far (s) past its ``done`` marker.
 _SETTLE_S = 0.5
 _LINE_HZ = 50.0
@@ -97,6 +129,7 @@ class _Episode:
     dec: list[dict[str, Any]] = field(default_factory=list)
     baseline_start: float = 0.0
     geometry: dict[str, Any] | None = None
+    refused: str | None = None  # why the episode cannot be used, found while it was open
 
     @property
     def info(self) -> dict[str, Any]:
@@ -140,6 +173,23 @@ def _fast_row(t: float, data: dict[str, Any], names: tuple[str, ...]) -> tuple[f
     return (t, *vals)
 
 
+def _rank(msg: Message) -> int:
+    """The place of ``msg`` among the messages of its log time (:data:`TIE_ORDER`)."""
+    topic = msg.topic
+    if topic == "/episode/event":
+        kind = msg.data.get("kind")
+        return _EVENT_RANK.get(kind, _UNKNOWN_EVENT_RANK) if type(kind) is str else _OTHER_RANK
+    return 0 if topic == "/hv/geometry" else _OTHER_RANK
+
+
+def _non_finite(data: dict[str, Any]) -> tuple[str, float] | None:
+    """The first field of ``data`` holding a non-finite float, and its value; None if none."""
+    for name, v in data.items():
+        if type(v) is float and not _isfinite(v):
+            return name, v
+    return None
+
+
 def _num(data: dict[str, Any], name: str) -> float:
     v = data.get(name)
     if isinstance(v, bool) or not isinstance(v, int | float):
@@ -163,9 +213,12 @@ class EpisodeCutter:
     event-time mismatches).
     """
 
-    def __init__(self, source: str, params: Params | None = None) -> None:
+    def __init__(
+        self, source: str, params: Params | None = None, *, max_gap_s: float = MAX_GAP_S
+    ) -> None:
         self.source = source
         self.params = params or Params()
+        self.max_gap_s = max_gap_s
         self.problems: list[Problem] = []
         self.warnings: list[str] = []
         self._trouble: dict[tuple[str, str], int] = {}
@@ -180,32 +233,72 @@ class EpisodeCutter:
         self._last_done: float | None = None
         self._first_stamp: float | None = None
         self._last_stamp = 0.0
+        # the messages of the latest log time: (log time, rank, arrival, message)
+        self._group: list[tuple[int, int, int, Message]] = []
+        self._group_ns = -(2**63)
+        self._arrivals = 0
 
     # ------------------------------------------------------------------ streaming
 
     def run(self, messages: Iterable[Message]) -> Iterator[EpisodeRows | Quarantined]:
-        step = self._step
+        take = self._take
         for msg in messages:
-            out = step(msg)
+            out = take(msg)
             if out:
                 yield from out
         yield from self.finish()
 
     def feed(self, msg: Message) -> Iterator[EpisodeRows | Quarantined]:
-        yield from self._step(msg) or ()
+        """Take one message; what completes (messages of one log time are taken together,
+        when a later log time arrives or at :meth:`finish`)."""
+        yield from self._take(msg) or ()
+
+    def _take(self, msg: Message) -> list[EpisodeRows | Quarantined] | None:
+        """Hold ``msg`` with the other messages of its log time; once a later log time
+        arrives, step through the held ones in :data:`TIE_ORDER`. What completes, in order."""
+        ns = msg.log_time_ns
+        out = None
+        if self._group and (ns > self._group_ns or len(self._group) >= _TIE_GROUP_MAX):
+            out = self._release()
+        if ns > self._group_ns:
+            self._group_ns = ns
+        self._group.append((ns, _rank(msg), self._arrivals, msg))
+        self._arrivals += 1
+        return out
+
+    def _release(self) -> list[EpisodeRows | Quarantined] | None:
+        """Step through the held messages: by log time (a late one first), rank, arrival."""
+        group, self._group = self._group, []
+        group.sort(key=_group_key)
+        out: list[EpisodeRows | Quarantined] | None = None
+        step = self._step
+        for item in group:
+            done = step(item[3])
+            if done:
+                out = done if out is None else out + done
+        return out
+
+    def _time(self, msg: Message) -> float:
+        """The message's time (s): its ``stamp``, else (absent, or not finite: counted) its
+        log time."""
+        stamp: Any = msg.data.get("stamp")
+        ts = type(stamp)
+        if ts is float:
+            if _isfinite(stamp):
+                return float(stamp)
+        elif ts is int or (ts is not bool and isinstance(stamp, int | float)):
+            t = float(stamp)
+            if _isfinite(t):
+                return t
+        else:
+            return msg.log_time_ns / 1e9
+        self._count(msg.topic, f"field 'stamp' is not finite ({stamp}): the log time is used")
+        return msg.log_time_ns / 1e9
 
     def _step(self, msg: Message) -> list[EpisodeRows | Quarantined] | None:
         """Take one message; what it completes (None: nothing), in order."""
         data = msg.data
-        stamp: Any = data.get("stamp")
-        ts = type(stamp)
-        t: float
-        if ts is float:
-            t = stamp
-        elif ts is int or (ts is not bool and isinstance(stamp, int | float)):
-            t = float(stamp)
-        else:
-            t = msg.log_time_ns / 1e9
+        t = self._time(msg)
         if self._first_stamp is None:
             self._first_stamp = t
         if t > self._last_stamp:
@@ -230,26 +323,23 @@ class EpisodeCutter:
                     pending.ctrl.append(row)
         elif topic == "/av/state":
             row = _fast_row(t, data, _STATE_FIELDS) or self._slow_row(t, msg, _STATE_FIELDS)
-            target = self._open or pending
-            if row is not None and target is not None:
-                target.av.append(row)
+            if row is not None:
+                for target in (self._open, pending):
+                    if target is not None:
+                        target.av.append(row)
         elif topic == "/av/decision":
-            target = self._open or pending
-            if target is not None:
-                target.dec.append({**data, "stamp": t})
+            for target in (self._open, pending):
+                if target is not None:
+                    target.dec.append({**data, "stamp": t})
         elif topic == "/eeg":
             try:
                 self._add_eeg(t, data)
             except _BadMessage as exc:
                 self._count(topic, str(exc))
         elif topic == "/episode/event":
-            try:
-                done = list(self._event(t, data))
-            except _BadMessage as exc:  # pragma: no cover - _event raises none
-                self._count(topic, str(exc))
-            else:
-                if done:
-                    out = done if out is None else out + done
+            done = list(self._event(t, data))
+            if done:
+                out = done if out is None else out + done
         elif topic == "/hv/geometry":
             self._geometry = dict(data)
         return out
@@ -263,6 +353,9 @@ class EpisodeCutter:
             return None
 
     def finish(self) -> Iterator[EpisodeRows | Quarantined]:
+        """What the end of the stream completes: the held messages' episodes, the episode
+        waiting after its ``done``, the open one (incomplete); then the problems."""
+        yield from self._release() or ()
         if self._pending is not None:
             yield self._finalise(self._pending)
             self._pending = None
@@ -306,27 +399,7 @@ class EpisodeCutter:
     def _event(self, t: float, data: dict[str, Any]) -> Iterator[EpisodeRows | Quarantined]:
         kind = data.get("kind")
         if kind == "spawn":
-            if self._pending is not None:
-                yield self._finalise(self._pending)
-                self._pending = None
-            if self._open is not None:
-                old = self._open
-                missing = [k for k in ("end", "done") if k not in old.events]
-                yield Quarantined(
-                    f"episode {old.label} (t={old.events['spawn'][0]:.2f} s)",
-                    f"incomplete: no {'/'.join(repr(m) for m in missing)} marker before the "
-                    f"next spawn at t={t:.2f} s",
-                )
-            ep = _Episode()
-            ep.events["spawn"] = (t, dict(data))
-            ep.hv.extend(self._tail_hv)
-            ep.ctrl.extend(self._tail_ctrl)
-            self._tail_hv.clear()
-            self._tail_ctrl.clear()
-            start = self._last_done if self._last_done is not None else self._first_stamp
-            ep.baseline_start = float(start if start is not None else t)
-            ep.geometry = self._geometry
-            self._open = ep
+            yield from self._spawn(t, data)
         elif kind in ("switch_on", "end", "done"):
             cur = self._open
             if cur is None:
@@ -338,6 +411,7 @@ class EpisodeCutter:
                 )
                 return
             cur.events[kind] = (t, dict(data))
+            _refuse_non_finite(cur, str(kind), data)
             for name in _EVENT_FIELDS:
                 if name in data and name in cur.info and data[name] != cur.info[name]:
                     self.warnings.append(
@@ -351,12 +425,43 @@ class EpisodeCutter:
         else:
             self._count("/episode/event", f"unknown event kind {kind!r}")
 
+    def _spawn(self, t: float, data: dict[str, Any]) -> Iterator[EpisodeRows | Quarantined]:
+        """Open an episode at ``t``: the one waiting after its ``done`` is finalised first,
+        unless that ``done`` is at this same instant (it still takes this instant's states,
+        see :data:`TIE_ORDER`); an open one is incomplete."""
+        pending = self._pending
+        if pending is not None and t > pending.events["done"][0] + _SAME_INSTANT_S:
+            yield self._finalise(pending)
+            self._pending = None
+        if self._open is not None:
+            old = self._open
+            missing = [k for k in ("end", "done") if k not in old.events]
+            yield Quarantined(
+                f"episode {old.label} (t={old.events['spawn'][0]:.2f} s)",
+                f"incomplete: no {'/'.join(repr(m) for m in missing)} marker before the "
+                f"next spawn at t={t:.2f} s",
+            )
+        ep = _Episode()
+        ep.events["spawn"] = (t, dict(data))
+        _refuse_non_finite(ep, "spawn", data)
+        ep.hv.extend(self._tail_hv)
+        ep.ctrl.extend(self._tail_ctrl)
+        self._tail_hv.clear()
+        self._tail_ctrl.clear()
+        start = self._last_done if self._last_done is not None else self._first_stamp
+        ep.baseline_start = float(start if start is not None else t)
+        ep.geometry = self._geometry
+        self._open = ep
+
     # ------------------------------------------------------------------ one episode
 
     def _finalise(self, ep: _Episode) -> EpisodeRows | Quarantined:
         where = f"episode {ep.label} (t={ep.events['spawn'][0]:.2f} s)"
         if "end" not in ep.events:
             return Quarantined(where, "incomplete: no 'end' marker before its 'done' marker")
+        if ep.refused is not None:
+            self._trim_eeg(ep)
+            return Quarantined(where, ep.refused)
         try:
             return self._derive(ep)
         except _Unusable as exc:
@@ -404,7 +509,9 @@ class EpisodeCutter:
         info, limit = _episode_info(ep, self.source)
         p = self._episode_params(ep, warnings)
         crossing = geometry.paper_crossing(1, p.scenario)
-        logged, decisions = _logged(ep, crossing, p, limit, info.episode_id, warnings)
+        logged, decisions = _logged(
+            ep, crossing, p, limit, info.episode_id, warnings, self.max_gap_s
+        )
         d = derive.derive(logged, info, crossing, p)
         warnings += _event_warnings(ep, d, info.episode_id, p.scenario.dt)
         dec_rows = [_decision_row(info.episode_id, dec, d.t_ref) for dec in decisions]
@@ -505,6 +612,18 @@ class _Unusable(Exception):
     """The episode cannot be derived (the message says why)."""
 
 
+def _refuse_non_finite(ep: _Episode, kind: str, data: dict[str, Any]) -> None:
+    """Mark ``ep`` unusable if its ``kind`` event holds a non-finite number (the first one
+    found is named)."""
+    bad = _non_finite(data)
+    if bad is not None and ep.refused is None:
+        name, value = bad
+        ep.refused = f"the {kind!r} event's field {name!r} is not finite ({value}): refused"
+
+
+_group_key = operator.itemgetter(0, 1, 2)
+
+
 def _episode_info(ep: _Episode, source: str) -> tuple[derive.EpisodeInfo, float]:
     """The episode's identification from its spawn event, and its speed limit (km/h)."""
     info = ep.info
@@ -518,6 +637,8 @@ def _episode_info(ep: _Episode, source: str) -> tuple[derive.EpisodeInfo, float]
         raise _Unusable(
             "the spawn event lacks session_id/subject_id/episode_index/algorithm/speed_limit_kmh"
         ) from None
+    if not math.isfinite(limit):
+        raise _Unusable(f"the 'spawn' event's field 'speed_limit_kmh' is not finite ({limit})")
     episode_id = f"{session_id}/{index:02d}"
     t_spawn = ep.events["spawn"][0]
     return (
@@ -533,9 +654,12 @@ def _logged(
     limit: float,
     episode_id: str,
     warnings: list[str],
+    max_gap_s: float = MAX_GAP_S,
 ) -> tuple[derive.Logged, list[dict[str, Any]]]:
     """The logged states on the core's step grid from spawn (on the grid when spawn is),
-    and the logged decisions within it, sorted by stamp; warns of a vehicle off its path."""
+    and the logged decisions within it, sorted by stamp; warns of a vehicle off its path.
+    Unusable when a state topic has a gap of more than ``max_gap_s`` (s) before done, or
+    conflicting copies of a message (:func:`_prepare`)."""
     dt = p.scenario.dt
     t_spawn = ep.events["spawn"][0]
     t_done_logged = ep.events["done"][0]
@@ -554,6 +678,11 @@ def _logged(
         raise _Unusable(
             f"no /hv/state or /av/state at spawn (t={t_spawn:.2f} s): cannot start the replay"
         )
+    for arr, topic in ((hv, "/hv/state"), (av, "/av/state")):
+        gap = _gap(arr[:, 0], t0, t_done_logged, max_gap_s, topic)
+        if gap is not None:
+            raise _Unusable(f"{gap}: not interpolated across")
+    controls = _controls(ep.ctrl, t0, t_done_logged, max_gap_s, episode_id, warnings)
     hv_s, hv_lat = crossing.hv_path.project(hv_g[None, :, 0], hv_g[None, :, 1])
     av_s, av_lat = crossing.av_path.project(av_g[None, :, 0], av_g[None, :, 1])
     hv_off = bool(np.any(np.abs(hv_lat[0][hv_ok]) > OFF_PATH_M))
@@ -562,9 +691,11 @@ def _logged(
         warnings.append(f"episode {episode_id}: the HV left its path (> {OFF_PATH_M} m)")
     if av_off:
         warnings.append(f"episode {episode_id}: the AV left its path (> {OFF_PATH_M} m)")
-    decisions = sorted(
-        (d for d in ep.dec if t0 - dt / 2 <= d["stamp"] <= t_grid[-1] + dt / 2),
-        key=lambda d: float(d["stamp"]),
+    decisions = _unique_decisions(
+        sorted(
+            (d for d in ep.dec if t0 - dt / 2 <= d["stamp"] <= t_grid[-1] + dt / 2),
+            key=lambda d: float(d["stamp"]),
+        )
     )
     marks: dict[int, int] = {}
     for d in decisions:
@@ -578,10 +709,11 @@ def _logged(
         hv=Trajectory(hv_s, hv_g[None, :, 2], hv_g[None, :, 3], hv_ok[None, :]),
         av_xy=av_g[:, :2],
         hv_xy=hv_g[:, :2],
-        controls=ep.ctrl,
+        controls=controls,
         decisions=marks,
         av_off_path=av_off,
         hv_off_path=hv_off,
+        controls_max_gap_s=max_gap_s,
     )
     return logged, decisions
 
@@ -605,13 +737,83 @@ def _event_warnings(ep: _Episode, d: derive.Derived, episode_id: str, dt: float)
 
 
 def _prepare(rows: list[tuple[float, ...]], t_min: float, t_max: float, topic: str) -> np.ndarray:
-    """Rows in [t_min, t_max], sorted by stamp, one per stamp (the last wins)."""
+    """Rows in [t_min, t_max], sorted by stamp, one per stamp (:func:`_unique_stamps`)."""
     arr = np.asarray([r for r in rows if t_min <= r[0] <= t_max], dtype=np.float64)
     if arr.shape[0] < 2:
         raise _Unusable(f"fewer than two {topic} messages in the episode")
-    arr = arr[np.argsort(arr[:, 0], kind="stable")]
-    keep = np.append(np.diff(arr[:, 0]) > 0, True)
-    return np.asarray(arr[keep])
+    return _unique_stamps(arr[np.argsort(arr[:, 0], kind="stable")], topic)
+
+
+def _unique_stamps(arr: np.ndarray, topic: str) -> np.ndarray:
+    """Rows ``(t, ...)`` sorted by stamp, one per stamp: identical copies of a row are
+    dropped; copies with other values make the episode unusable (no copy is more right)."""
+    same = np.diff(arr[:, 0]) == 0
+    if same.any():
+        differ = same & np.any(arr[1:, 1:] != arr[:-1, 1:], axis=1)
+        if differ.any():
+            i = int(np.argmax(differ))
+            raise _Unusable(
+                f"conflicting {topic} messages at t={arr[i, 0]:.3f} s: one stamp, different values"
+            )
+    return np.asarray(arr[np.append(~same, True)])
+
+
+def _unique_decisions(decisions: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Decisions sorted by stamp, identical copies dropped; unusable if two differ."""
+    out: list[dict[str, Any]] = []
+    for d in decisions:
+        if out and float(out[-1]["stamp"]) == float(d["stamp"]):
+            if out[-1] != d:
+                raise _Unusable(
+                    f"conflicting /av/decision messages at t={float(d['stamp']):.3f} s: one "
+                    "stamp, different values"
+                )
+            continue
+        out.append(d)
+    return out
+
+
+def _gap(t: np.ndarray, t0: float, t1: float, max_gap_s: float, topic: str) -> str | None:
+    """Where the sorted stamps ``t`` leave more than ``max_gap_s`` (s) of [t0, t1] without a
+    sample (between two samples, or from the last one to ``t1``); None if nowhere."""
+    d = np.diff(t)
+    wide = (d > max_gap_s) & (t[1:] > t0) & (t[:-1] < t1)
+    if wide.any():
+        i = int(np.argmax(wide))
+        return f"a gap of {d[i]:.2f} s in {topic} after t={t[i]:.2f} s (more than {max_gap_s:g} s)"
+    if t1 - t[-1] > max_gap_s:
+        return (
+            f"{topic} ends at t={t[-1]:.2f} s, {t1 - t[-1]:.2f} s before the 'done' marker "
+            f"(more than {max_gap_s:g} s)"
+        )
+    return None
+
+
+def _controls(
+    rows: list[tuple[float, ...]],
+    t0: float,
+    t1: float,
+    max_gap_s: float,
+    episode_id: str,
+    warnings: list[str],
+) -> list[tuple[float, ...]]:
+    """The HV's controls, one row per stamp (:func:`_unique_stamps`); warns of a gap of
+    more than ``max_gap_s`` between ``t0`` and ``t1`` (its steps get no controls)."""
+    if not rows:
+        return []
+    arr = np.asarray(rows, dtype=np.float64)
+    arr = _unique_stamps(arr[np.argsort(arr[:, 0], kind="stable")], "/hv/controls")
+    if arr.shape[0] > 1:
+        t = arr[:, 0]
+        d = np.diff(t)
+        wide = (d > max_gap_s) & (t[1:] > t0) & (t[:-1] < t1)
+        if wide.any():
+            i = int(np.argmax(wide))
+            warnings.append(
+                f"episode {episode_id}: a gap of {d[i]:.2f} s in /hv/controls after "
+                f"t={t[i]:.2f} s: no controls there"
+            )
+    return [tuple(float(v) for v in r) for r in arr]
 
 
 def _float_or_none(v: Any) -> float | None:

@@ -1,0 +1,326 @@
+"""Ingest of study recordings damaged here (tests/_recordings.py sessions, rewritten): the
+order of one instant's messages, damage inside an episode, a chunk that fails its CRC."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import struct
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, IndexType, Writer
+
+from scpipeline.ingest import episodes
+from scpipeline.ingest.episodes import EpisodeCutter, Quarantined
+from scpipeline.ingest.pipeline import IngestSummary, ingest
+from scpipeline.ingest.readers import Message, open_log
+from scpipeline.store import Store
+
+sys.path.insert(0, str(Path(__file__).parent))
+import _recordings as rec
+
+Msg = tuple[str, int, dict[str, Any]]
+TABLES = ("episodes", "samples", "decisions", "eeg_bandpower")
+
+
+@pytest.fixture(scope="module")
+def session() -> rec.Session:
+    return rec.build_session()
+
+
+@pytest.fixture(scope="module")
+def reference(session: rec.Session, tmp_path_factory: pytest.TempPathFactory) -> Store:
+    """The session as written, ingested: what every harmless rewrite must give."""
+    folder = tmp_path_factory.mktemp("ref")
+    root = folder / "store"
+    summary = ingest([write_mcap(folder / "S01-1.mcap", session.messages)], root)
+    assert summary.exit_code == 0 and summary.episodes == 3, summary.lines()
+    return Store(root)
+
+
+def write_mcap(
+    path: Path,
+    messages: list[Msg],
+    *,
+    indexed: bool = True,
+    compression: CompressionType = CompressionType.ZSTD,
+    chunk_size: int = 1 << 20,
+) -> Path:
+    """A JSON MCAP of ``messages`` in the order given (any order, NaN allowed)."""
+    with path.open("wb") as f:
+        w = Writer(
+            f,
+            chunk_size=chunk_size,
+            compression=compression,
+            index_types=IndexType.ALL if indexed else IndexType.NONE,
+            use_summary_offsets=indexed,
+            use_statistics=indexed,
+        )
+        w.start(profile="", library="test")
+        channels: dict[str, int] = {}
+        for topic, ns, data in messages:
+            if topic not in channels:
+                sid = w.register_schema(topic.strip("/"), "jsonschema", b"{}")
+                channels[topic] = w.register_channel(topic, "json", sid)
+            w.add_message(channels[topic], ns, json.dumps(data).encode(), ns)
+        w.finish()
+    return path
+
+
+def ingest_into(tmp_path: Path, messages: list[Msg], **kw: Any) -> tuple[IngestSummary, Store]:
+    path = write_mcap(tmp_path / "S01-1.mcap", messages, **kw)
+    summary = ingest([path], tmp_path / "store")
+    return summary, Store(tmp_path / "store")
+
+
+def assert_same_tables(store: Store, reference: Store, only: set[str] | None = None) -> None:
+    """Every table of ``store`` equals the reference's (for the episodes ``only``, if given)."""
+    for table in TABLES:
+        got, ref = store.read(table).drop("source", strict=False), reference.read(table)
+        ref = ref.drop("source", strict=False)
+        if only is not None:
+            ref = ref.filter(pl.col("episode_id").is_in(sorted(only)))
+        assert got.equals(ref, null_equal=True), table
+
+
+def quarantined(store: Store) -> dict[str, str]:
+    """location -> reason of the quarantine table."""
+    q = store.read("quarantine")
+    return dict(zip(q["location"].to_list(), q["reason"].to_list(), strict=True))
+
+
+def episode_span(session: rec.Session, i: int) -> tuple[int, int]:
+    """Log times (ns) of the ``spawn`` and ``done`` events of episode ``i``."""
+    events = [ns for topic, ns, _ in session.messages if topic == "/episode/event"]
+    return events[4 * i], events[4 * i + 3]
+
+
+# ------------------------------------------------------------------------ one instant's order
+
+
+def _events_last(messages: list[Msg]) -> list[Msg]:
+    """The messages with each instant's events written after its other messages."""
+    out: list[Msg] = []
+    i = 0
+    while i < len(messages):
+        j = i
+        while j < len(messages) and messages[j][1] == messages[i][1]:
+            j += 1
+        group = messages[i:j]
+        out += [m for m in group if m[0] != "/episode/event"]
+        out += [m for m in group if m[0] == "/episode/event"]
+        i = j
+    return out
+
+
+def test_events_written_after_their_instant_give_the_same_episodes(
+    session: rec.Session, reference: Store, tmp_path: Path
+) -> None:
+    summary, store = ingest_into(tmp_path, _events_last(session.messages))
+    assert summary.exit_code == 0 and summary.episodes == 3, summary.lines()
+    assert_same_tables(store, reference)
+
+
+def test_an_unindexed_file_shuffled_within_2_s_gives_the_same_episodes(
+    session: rec.Session, reference: Store, tmp_path: Path
+) -> None:
+    rng = random.Random(5)
+    msgs = list(session.messages)
+    shuffled: list[Msg] = []
+    i = 0
+    while i < len(msgs):
+        j = i
+        while j < len(msgs) and msgs[j][1] < msgs[i][1] + 2_000_000_000:
+            j += 1
+        block = msgs[i:j]
+        rng.shuffle(block)
+        shuffled += block
+        i = j
+    summary, store = ingest_into(tmp_path, shuffled, indexed=False, chunk_size=50_000)
+    assert summary.exit_code == 0 and summary.episodes == 3, summary.lines()
+    assert_same_tables(store, reference)
+
+
+def test_a_done_and_the_next_spawn_at_one_instant_both_keep_their_episode(
+    tmp_path: Path,
+) -> None:
+    sess = rec.build_session(free_s=0.0, pause_s=0.0, eeg=False)
+    msgs = list(sess.messages)
+    events = [k for k, m in enumerate(msgs) if m[0] == "/episode/event"]
+    done, spawn = msgs[events[3]], msgs[events[4]]
+    assert spawn[1] - done[1] == 20_000_000  # one step apart as written
+    del msgs[events[3]]
+    moved = (done[0], spawn[1], {**done[2], "stamp": spawn[2]["stamp"]})
+    msgs.insert(events[4], moved)  # at the spawn's instant, written after it
+    summary, store = ingest_into(tmp_path, msgs)
+    assert summary.episodes == 3 and summary.quarantined == 0, summary.lines()
+    row = store.read("episodes").filter(pl.col("episode_id") == "S01-1/00").row(0, named=True)
+    assert row["t_done_s"] <= spawn[2]["stamp"] + 1e-9
+
+
+def test_the_order_of_one_instant_is_the_documented_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    cutter = EpisodeCutter("x")
+    seen: list[str] = []
+    monkeypatch.setattr(cutter, "_step", lambda msg: seen.append(msg.data.get("kind") or msg.topic))
+    instant = [
+        Message("/av/state", 5, {}),
+        Message("/episode/event", 5, {"kind": "switch_on"}),
+        Message("/episode/event", 5, {"kind": "spawn"}),
+        Message("/hv/state", 5, {}),
+        Message("/episode/event", 5, {"kind": "done"}),
+        Message("/hv/geometry", 5, {}),
+        Message("/episode/event", 5, {"kind": "end"}),
+    ]
+    for msg in instant:
+        assert list(cutter.feed(msg)) == []
+    assert seen == []  # held until a later log time, or the end
+    list(cutter.finish())
+    assert seen == ["/hv/geometry", "end", "done", "spawn", "switch_on", "/av/state", "/hv/state"]
+    assert episodes.TIE_ORDER == ("/hv/geometry", "end", "done", "spawn", "switch_on")
+
+
+# ------------------------------------------------------------------------ damage in an episode
+
+
+def test_a_gap_in_the_hv_state_quarantines_its_episode(
+    session: rec.Session, reference: Store, tmp_path: Path
+) -> None:
+    t0, _ = episode_span(session, 1)
+    a, b = t0 + 3_000_000_000, t0 + 8_000_000_000  # 5 s without /hv/state
+    msgs = [m for m in session.messages if not (m[0] == "/hv/state" and a < m[1] < b)]
+    summary, store = ingest_into(tmp_path, msgs)
+    assert summary.exit_code == 1 and summary.episodes == 2
+    reason = quarantined(store)[f"episode S01-1/01 (t={t0 / 1e9:.2f} s)"]
+    assert reason.startswith("a gap of 5.0") and "in /hv/state" in reason
+    assert "(more than 0.2 s): not interpolated across" in reason
+    assert_same_tables(store, reference, only={"S01-1/00", "S01-1/02"})
+
+
+def test_the_longest_gap_is_a_parameter(session: rec.Session, tmp_path: Path) -> None:
+    t0, _ = episode_span(session, 0)
+    a, b = t0 + 3_000_000_000, t0 + 3_500_000_000  # 0.5 s without /av/state
+    msgs = [m for m in session.messages if not (m[0] == "/av/state" and a < m[1] < b)]
+    path = write_mcap(tmp_path / "gap.mcap", msgs)
+    for max_gap, kept in ((episodes.MAX_GAP_S, 2), (1.0, 3)):
+        with open_log(path) as log:
+            out = list(EpisodeCutter("gap", max_gap_s=max_gap).run(log.messages()))
+        assert sum(not isinstance(o, Quarantined) for o in out) == kept, out
+    (bad,) = [
+        o for o in EpisodeCutter("gap").run(open_log(path).messages()) if isinstance(o, Quarantined)
+    ]
+    assert "in /av/state" in bad.reason
+
+
+def test_conflicting_copies_quarantine_identical_copies_do_not(
+    session: rec.Session, reference: Store, tmp_path: Path
+) -> None:
+    t0, t1 = episode_span(session, 2)
+    msgs: list[Msg] = []
+    conflict_done = False
+    for m in session.messages:
+        msgs.append(m)
+        if t0 <= m[1] <= t1:  # episode 2: every message twice, as a recorder may write
+            msgs.append((m[0], m[1], dict(m[2])))
+        elif m[0] == "/av/state" and not conflict_done and m[1] > episode_span(session, 0)[0]:
+            msgs.append((m[0], m[1], {**m[2], "x": m[2]["x"] + 1.0}))  # episode 0: conflict
+            conflict_done = True
+    summary, store = ingest_into(tmp_path, msgs)
+    assert summary.episodes == 2
+    reasons = quarantined(store)
+    (reason,) = [r for loc, r in reasons.items() if loc.startswith("episode S01-1/00")]
+    assert reason.startswith("conflicting /av/state messages at t=")
+    assert reason.endswith("one stamp, different values")
+    assert_same_tables(store, reference, only={"S01-1/01", "S01-1/02"})
+
+
+@pytest.mark.parametrize(("kind", "field"), [("spawn", "speed_limit_kmh"), ("done", "stamp")])
+def test_a_non_finite_event_field_is_refused(
+    session: rec.Session, reference: Store, tmp_path: Path, kind: str, field: str
+) -> None:
+    msgs: list[Msg] = []
+    for m in session.messages:
+        if m[0] == "/episode/event" and m[2]["kind"] == kind and m[2]["episode_index"] == 1:
+            m = (m[0], m[1], {**m[2], field: math.nan})
+        msgs.append(m)
+    summary, store = ingest_into(tmp_path, msgs)
+    assert summary.exit_code == 1 and summary.episodes == 2
+    (reason,) = [r for loc, r in quarantined(store).items() if "S01-1/01" in loc]
+    assert reason == f"the {kind!r} event's field {field!r} is not finite (nan): refused"
+    assert_same_tables(store, reference, only={"S01-1/00", "S01-1/02"})
+
+
+def test_a_gap_in_the_controls_leaves_them_empty_there(
+    session: rec.Session, reference: Store, tmp_path: Path
+) -> None:
+    t0, _ = episode_span(session, 0)
+    a, b = t0 + 2_000_000_000, t0 + 3_000_000_000
+    msgs = [m for m in session.messages if not (m[0] == "/hv/controls" and a < m[1] < b)]
+    summary, store = ingest_into(tmp_path, msgs)
+    assert summary.exit_code == 0 and summary.episodes == 3
+    assert any("a gap of 1.0" in w and "in /hv/controls" in w for w in summary.all_warnings)
+    samples = store.read("samples").filter(pl.col("episode_id") == "S01-1/00")
+    ref = reference.read("samples").filter(pl.col("episode_id") == "S01-1/00")
+    t_switch = reference.read("episodes")["t_switch_on_s"][0]
+    inside = (pl.col("t_s") + t_switch > a / 1e9 + 1e-9) & (pl.col("t_s") + t_switch < b / 1e9)
+    assert samples.filter(inside)["hv_throttle"].null_count() == samples.filter(inside).height > 0
+    controls = ["hv_throttle", "hv_brake", "hv_steering"]
+    outside, ref_outside = samples.filter(~inside), ref.filter(~inside)
+    assert outside.drop(controls).equals(ref_outside.drop(controls), null_equal=True)
+    for c in controls:  # interpolated around the gap, the same values up to rounding
+        assert np.allclose(outside[c].to_numpy(), ref_outside[c].to_numpy(), equal_nan=True)
+
+
+# ------------------------------------------------------------------------ a chunk fails its CRC
+
+
+def test_a_flipped_digit_quarantines_its_chunk_and_episode(
+    session: rec.Session, reference: Store, tmp_path: Path
+) -> None:
+    path = write_mcap(
+        tmp_path / "S01-1.mcap",
+        session.messages,
+        compression=CompressionType.NONE,
+        chunk_size=20_000,
+    )
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    t0, t1 = episode_span(session, 1)
+    inside = [
+        c
+        for c in summary.chunk_indexes
+        if t0 + 2e9 < c.message_start_time and c.message_end_time < t1 - 2e9
+    ]
+    chunk = inside[len(inside) // 2]
+    start, end = chunk.chunk_start_offset, chunk.chunk_start_offset + chunk.chunk_length
+    data = bytearray(path.read_bytes())
+    at = data.index(b'"speed": ', start) + len(b'"speed": ')
+    assert at < end and chr(data[at]).isdigit()
+    data[at] = ord(str((int(chr(data[at])) + 8) % 10))
+    path.write_bytes(bytes(data))
+    result = ingest([path], tmp_path / "store")
+    store = Store(tmp_path / "store")
+    assert result.exit_code == 1 and result.episodes == 2
+    reasons = quarantined(store)
+    crc = reasons[f"chunk at byte {start}"]
+    assert crc.startswith(f"bytes {start}-{end} (uncompressed) fail the chunk's CRC")
+    (why,) = [r for loc, r in reasons.items() if loc.startswith("episode S01-1/01")]
+    assert why.startswith("a gap of")
+    assert_same_tables(store, reference, only={"S01-1/00", "S01-1/02"})
+
+
+def test_chunk_times_are_what_the_test_assumes(tmp_path: Path, session: rec.Session) -> None:
+    """Sanity: the chunk index's times are log times of this session (ns)."""
+    path = write_mcap(tmp_path / "s.mcap", session.messages, chunk_size=20_000)
+    with path.open("rb") as f:
+        s = make_reader(f).get_summary()
+    assert s is not None and len(s.chunk_indexes) > 10
+    assert min(c.message_start_time for c in s.chunk_indexes) == session.messages[0][1]
+    assert struct.calcsize("<BQ") == 9
