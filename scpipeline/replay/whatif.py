@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,6 +28,7 @@ __all__ = [
     "episode_whatif",
     "plot_episode",
     "set_whatif",
+    "where_filter",
 ]
 
 SHOWN = (
@@ -46,6 +48,106 @@ SHOWN = (
 
 class WhatIfError(ValueError):
     """A question the store cannot answer (unknown episode, bad condition, no replays)."""
+
+
+#: The words a ``--where`` condition may use besides the episodes' columns.
+WHERE_KEYWORDS = frozenset(
+    "AND OR NOT IS NULL TRUE FALSE IN BETWEEN LIKE ILIKE CASE WHEN THEN ELSE END".split()
+)
+#: The (pure, scalar) functions a ``--where`` condition may call.
+WHERE_FUNCTIONS = frozenset(
+    "ABS ROUND FLOOR CEIL CEILING SQRT LOWER UPPER LENGTH COALESCE NULLIF".split()
+)
+#: Words of queries and statements, named in the refusal of a ``--where`` that holds one.
+_QUERY_WORDS = frozenset(
+    "SELECT FROM WITH JOIN UNION EXCEPT INTERSECT EXISTS VALUES TABLE INTO INSERT UPDATE "
+    "DELETE DROP CREATE ALTER COPY ATTACH PRAGMA LIMIT OFFSET ORDER GROUP HAVING OVER".split()
+)
+_WHERE_TOKEN = re.compile(
+    r"""(?P<space>\s+)
+    |(?P<string>'(?:[^']|'')*')
+    |(?P<quoted>"(?:[^"]|"")+")
+    |(?P<comment>--|/\*|\*/)
+    |(?P<number>(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?)
+    |(?P<word>[A-Za-z_][A-Za-z0-9_]*)
+    |(?P<op><=|>=|<>|!=|=|<|>|\+|-|\*|/|%|\(|\)|,)""",
+    re.VERBOSE,
+)
+
+
+def where_filter(where: str, columns: Sequence[str]) -> pl.Expr:
+    """The polars expression of ``where``, a condition on the episodes' ``columns`` only.
+
+    The condition is checked token by token before polars sees it: literals, the columns,
+    comparison and arithmetic operators, parentheses, :data:`WHERE_KEYWORDS` and calls of
+    :data:`WHERE_FUNCTIONS`. Anything else (a subquery, a table function such as
+    ``read_csv``, another table, a comment, a semicolon, an unknown column) is refused with a
+    :class:`WhatIfError` of one line, so no file is read and no query runs; only then is it
+    parsed by ``pl.sql_expr`` (which parses an expression, not a query; it runs the
+    subqueries it meets, so it never sees one here).
+    """
+    known = set(columns)
+    tokens = [(m.lastgroup or "", m.group()) for m in _where_tokens(where)]
+    tokens = [(kind, text) for kind, text in tokens if kind != "space"]
+    for i, (kind, text) in enumerate(tokens):
+        called = i + 1 < len(tokens) and tokens[i + 1][1] == "("
+        why = _token_refusal(kind, text, called, known)
+        if why is not None:
+            raise _refused(where, why)
+    try:
+        expr = pl.sql_expr(where)
+    except Exception as err:  # polars raises several error types for bad SQL
+        raise _refused(where, " ".join(str(err).split())) from None
+    outside = set(expr.meta.root_names()) - known
+    if outside:
+        raise _refused(where, f"unknown columns {sorted(outside)}")
+    return expr
+
+
+def _token_refusal(kind: str, text: str, called: bool, known: set[str]) -> str | None:
+    """Why a token cannot be in a ``--where`` condition (``called``: a ``(`` follows it);
+    None if it can."""
+    if kind == "comment":
+        return "comments are not allowed"
+    if kind == "quoted":
+        name = text[1:-1].replace('""', '"')
+        if called or name not in known:
+            return f"unknown column {text} (not a column of the episodes table)"
+    if kind != "word":
+        return None
+    upper = text.upper()
+    if upper in WHERE_KEYWORDS or (called and upper in WHERE_FUNCTIONS):
+        return None
+    if upper in _QUERY_WORDS:
+        return f"{text} is not allowed: a condition on the episodes' columns, not a query"
+    if called:
+        return f"function {text}() is not allowed (only {', '.join(sorted(WHERE_FUNCTIONS))})"
+    if text in known:
+        return None
+    return f"unknown column {text!r} (not a column of the episodes table)"
+
+
+def _where_tokens(where: str) -> list[re.Match[str]]:
+    """The tokens of ``where``; refused at the first character no token starts with."""
+    out: list[re.Match[str]] = []
+    pos = 0
+    while pos < len(where):
+        m = _WHERE_TOKEN.match(where, pos)
+        if m is None:
+            what = (
+                "a string literal is not closed"
+                if where[pos] in "'\""
+                else (f"{where[pos]!r} is not allowed (one condition on the episodes' columns)")
+            )
+            raise _refused(where, f"at character {pos + 1}: {what}")
+        out.append(m)
+        pos = m.end()
+    return out
+
+
+def _refused(where: str, why: str) -> WhatIfError:
+    """The one-line error of a ``--where`` condition that cannot be evaluated."""
+    return WhatIfError(f"cannot evaluate --where {where!r}: {why}")
 
 
 def _clean(v: Any) -> Any:
@@ -74,18 +176,20 @@ def episode_whatif(store_dir: Path, episode_id: str) -> dict[str, Any]:
 
 def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
     """Transitions (logged class -> replayed class) for the episodes matching ``where``,
-    an SQL condition on the ``episodes`` table (e.g. ``algorithm = 'rss' AND danger``)."""
+    an SQL condition on the columns of the ``episodes`` table (e.g. ``algorithm = 'rss' AND
+    danger``; what it may hold: :func:`where_filter`)."""
 
     store = Store(store_dir)
     eps = store.read("episodes")
     if eps.height == 0:
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    expr = where_filter(where, eps.columns)
     try:
-        chosen = pl.SQLContext(episodes=eps).execute(
-            f"SELECT * FROM episodes WHERE {where}", eager=True
-        )
+        chosen = eps.filter(expr)
     except Exception as err:  # polars raises several error types for bad SQL
-        raise WhatIfError(f"cannot evaluate --where {where!r}: {err}") from None
+        raise WhatIfError(
+            f"cannot evaluate --where {where!r}: {' '.join(str(err).split())}"
+        ) from None
     reps = store.read("replays")
     if reps.height == 0:
         raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")

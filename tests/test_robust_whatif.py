@@ -1,0 +1,93 @@
+"""``whatif --where`` takes one condition on the episodes' columns, and nothing else."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import polars as pl
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _fake_store import make_fake_store
+
+from scpipeline.replay import whatif
+from scpipeline.replay.whatif import WhatIfError
+from scpipeline.store import Store
+
+SECRET = "TOPSECRET-7f3a"
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_fake_store(tmp_path_factory.mktemp("store") / "s", seed=2, n_subjects=4)
+
+
+@pytest.fixture(scope="module")
+def secret(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("secret") / "secret.csv"
+    path.write_text(f"column_1\n{SECRET}\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("where", "expected"),
+    [
+        ("algorithm = 'rss'", pl.col("algorithm") == "rss"),
+        ("algorithm = 'rss' AND danger", (pl.col("algorithm") == "rss") & pl.col("danger")),
+        ("lower(algorithm) IN ('sc', 'nosc')", pl.col("algorithm").is_in(["sc", "nosc"])),
+        ("speed_limit_kmh BETWEEN 40 AND 50", pl.col("speed_limit_kmh").is_between(40, 50)),
+        ("NOT (danger OR full_stop)", ~(pl.col("danger") | pl.col("full_stop"))),
+        ("\"episode_id\" LIKE 'S01%'", pl.col("episode_id").str.starts_with("S01")),
+        ("algorithm = 'a--b' OR algorithm = 'x;y'", pl.lit(False)),
+    ],
+)
+def test_conditions_on_the_columns_choose_the_episodes(
+    store: Path, where: str, expected: pl.Expr
+) -> None:
+    eps = Store(store).read("episodes")
+    answer = whatif.set_whatif(store, where)
+    assert [e["episode_id"] for e in answer["episodes"]] == (
+        eps.filter(expected)["episode_id"].to_list()
+    )
+
+
+@pytest.mark.parametrize(
+    ("where", "why"),
+    [
+        ("episode_id IN (SELECT column_1 FROM read_csv('{secret}'))", "SELECT is not allowed"),
+        ("(SELECT count(*) FROM read_csv('{secret}')) > 0", "SELECT is not allowed"),
+        ("EXISTS (SELECT 1 FROM read_csv('{secret}'))", "EXISTS is not allowed"),
+        ("read_csv('{secret}') IS NOT NULL", "function read_csv() is not allowed"),
+        ("read_parquet('{secret}') IS NOT NULL", "function read_parquet() is not allowed"),
+        ("scan_csv('{secret}') IS NULL", "function scan_csv() is not allowed"),
+        ("\"read_csv\"('{secret}') IS NULL", 'unknown column "read_csv"'),
+        ("algorithm = 'rss'; SELECT * FROM read_csv('{secret}')", "';' is not allowed"),
+        ("algorithm = 'rss' -- AND danger", "comments are not allowed"),
+        ("algorithm = 'rss' /* x */", "comments are not allowed"),
+        ("replays.algorithm = 'rss'", "'.' is not allowed"),
+        ("hv_mode = 'log'", "unknown column 'hv_mode'"),
+        ("nosuch > 1", "unknown column 'nosuch'"),
+        ("algorithm = 'rss", "a string literal is not closed"),
+        ("algorithm = 'x' UNION SELECT 1", "UNION is not allowed"),
+    ],
+)
+def test_anything_else_is_refused_in_one_line_without_reading_a_file(
+    store: Path, secret: Path, where: str, why: str
+) -> None:
+    where = where.replace("{secret}", str(secret))
+    with pytest.raises(WhatIfError) as err:
+        whatif.set_whatif(store, where)
+    text = str(err.value)
+    assert text.startswith(f"cannot evaluate --where {where!r}: ")
+    assert why in text
+    assert "\n" not in text and SECRET not in text
+
+
+def test_the_filter_alone_refuses_before_polars_parses(secret: Path) -> None:
+    columns = ["episode_id", "algorithm"]
+    with pytest.raises(WhatIfError, match="SELECT is not allowed"):
+        whatif.where_filter(f"episode_id IN (SELECT * FROM read_csv('{secret}'))", columns)
+    expr = whatif.where_filter("upper(algorithm) = 'RSS'", columns)
+    assert expr.meta.root_names() == ["algorithm"]
