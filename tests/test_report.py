@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import html
 import re
 import shutil
@@ -303,6 +304,49 @@ def test_html_escaping(tmp_path: Path) -> None:
     assert html.escape(XSS) in text
     assert "<script" not in text.lower()
     assert r.errors == ()
+    md = r.summary_md.read_text()
+    assert "<" not in md and ">" not in md  # summary.md has no HTML of its own
+    assert html.escape(XSS) in md  # the id is there, as text
+
+
+def test_summary_md_header_keeps_store_text_as_text(tmp_path: Path) -> None:
+    root = tmp_path / "<img src=x onerror=alert(1)>`x"
+    Store.create(root)
+    r = build.build_report(root, tmp_path / "out")
+    md = r.summary_md.read_text()
+    assert "Store ``<img src=x onerror=alert(1)>`x``, scpipeline" in md  # a code span
+    assert "<img" not in md.replace("``<img src=x onerror=alert(1)>`x``", "")
+    assert "- episodes: missing" in md
+
+
+def test_csv_cells_that_start_like_formulas_are_neutralised(tmp_path: Path) -> None:
+    formulas = ['=HYPERLINK("http://x","y")', "+SUM(1;2)", "-2+3", "@cmd", "\tx", "\ry"]
+    ids = [*formulas, "-5", "S08", "S09", "S10", "S11", "S12"]
+    store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
+    r = build.build_report(store, tmp_path / "out")
+    with (r.out_dir / "tables" / "subjects_summary.csv").open(newline="") as f:
+        cells = {c for row in csv.reader(f) for c in row}
+    for cell in formulas:
+        shown = "'" + cell.replace("\r", "\n")  # a carriage return would split the row
+        assert cell not in cells and shown in cells, cell
+    assert "-5" in cells  # a number stays a number
+    for path in r.tables:
+        with path.open(newline="") as f:
+            for row in csv.reader(f):
+                for cell in row:
+                    assert not cell.startswith(("=", "+", "@", "\t", "\r")), (path.name, cell)
+                    if cell.startswith("-"):
+                        float(cell)  # only numbers start with a minus
+
+
+def test_csv_safe() -> None:
+    for number in ("-1", "-0.5", "+3", "-1e-05", "-inf", "+NaN", "12", "-.5"):
+        assert build.csv_safe(number) == number
+    for text in ("=1+2", "+a", "-a", "-1+2", "@SUM(A1)", "\t=1", "- 1"):
+        assert build.csv_safe(text) == "'" + text
+    assert build.csv_safe("\r=1") == "'\n=1"
+    assert build.csv_safe("a\r\nb\rc") == "a\nb\nc"
+    assert build.csv_safe("sc-rss") == "sc-rss" and build.csv_safe("") == ""
 
 
 # ------------------------------------------------------------------------------ browser

@@ -48,6 +48,10 @@ from scpipeline.store import Store, StoreError
 
 _NAME_RE = re.compile(r"[a-z0-9][a-z0-9_]*\.(csv|png)")
 _CSV_FLOAT = "%.10g"
+#: The first characters that make a spreadsheet read a CSV cell as a formula (OWASP's CSV
+#: injection rule); such a cell that is not a number is written with a leading quote.
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+_NUMBER_RE = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(inf|nan)", re.IGNORECASE)
 
 
 @dataclass(frozen=True)
@@ -170,8 +174,25 @@ def _safe_path(out_dir: Path, sub: str, name: str) -> Path:
 
 
 def _write_csv(path: Path, df: pd.DataFrame) -> None:
-    text = df.to_csv(index=False, lineterminator="\n", float_format=_CSV_FLOAT)
+    """``df`` as CSV, its text cells and column names made safe (:func:`csv_safe`)."""
+    safe = df.rename(columns=lambda c: csv_safe(c) if isinstance(c, str) else c)
+    for col in safe.columns:
+        if safe[col].dtype == object or pd.api.types.is_string_dtype(safe[col].dtype):
+            safe[col] = safe[col].map(lambda v: csv_safe(v) if isinstance(v, str) else v)
+    text = safe.to_csv(index=False, lineterminator="\n", float_format=_CSV_FLOAT)
     path.write_text(text, encoding="utf-8")
+
+
+def csv_safe(text: str) -> str:
+    """``text`` as a CSV cell a spreadsheet shows as text: one that starts like a formula
+    (:data:`_FORMULA_START`) and is not a number gets a leading single quote; a carriage
+    return becomes a line feed (the writer quotes a cell for the line feeds its line
+    terminator holds, but not for a bare carriage return, which would split the row)."""
+    if text.startswith(_FORMULA_START) and _NUMBER_RE.fullmatch(text) is None:
+        text = "'" + text
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    return text
 
 
 def _write_files(ctx: Context) -> tuple[list[Path], list[Path]]:
@@ -209,13 +230,40 @@ def _index_html(ctx: Context) -> str:
 
 
 def _summary_md(ctx: Context) -> str:
-    """summary.md: the same header as the page, then the sections' Markdown."""
+    """summary.md: the same header as the page, then the sections' Markdown.
+
+    What comes from the store (the store's name, episode ids, table values, error texts)
+    reaches it as text, never as HTML: the Markdown of summary.md has no HTML of its own, so
+    every ``&``, ``<`` and ``>`` in it is written as an entity (:func:`md_text`); the
+    store's name is a code span, and a header line keeps to one line.
+    """
     md = ["# scpipeline study report\n\n"]
-    md.append(f"Store `{ctx.store.root.name}`, scpipeline {scpipeline.__version__}.\n\n")
+    md.append(f"Store {_md_code(ctx.store.root.name)}, scpipeline {scpipeline.__version__}.\n\n")
     if ctx.missing:
-        md.append("Missing inputs:\n\n" + "".join(f"- {m}\n" for m in ctx.missing) + "\n")
+        md.append("Missing inputs:\n\n" + "".join(f"- {_md_line(m)}\n" for m in ctx.missing) + "\n")
     if ctx.errors:
-        md.append("Sections that failed:\n\n" + "".join(f"- {e}\n" for e in ctx.errors) + "\n")
+        items = "".join(f"- {_md_line(e)}\n" for e in ctx.errors)
+        md.append("Sections that failed:\n\n" + items + "\n")
     if ctx.cases:
-        md.append("Fig. 11 cases: " + ", ".join(ctx.cases) + "\n\n")
-    return "".join(md + ctx.md)
+        md.append("Fig. 11 cases: " + ", ".join(_md_line(c) for c in ctx.cases) + "\n\n")
+    return "".join(md + [md_text(part) for part in ctx.md])
+
+
+def md_text(text: str) -> str:
+    """Markdown text with ``&``, ``<`` and ``>`` as entities: no raw HTML gets through."""
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+
+
+def _md_line(text: str) -> str:
+    """:func:`md_text` of ``text`` on one line (line breaks as spaces)."""
+    return md_text(" ".join(str(text).splitlines()))
+
+
+def _md_code(text: str) -> str:
+    """``text`` on one line as a Markdown code span (shown as it is, never as HTML), its
+    fence longer than any run of backticks in it."""
+    line = " ".join(text.splitlines())
+    runs = re.findall(r"`+", line)
+    fence = "`" * (max((len(r) for r in runs), default=0) + 1)
+    pad = " " if line.startswith("`") or line.endswith("`") else ""
+    return f"{fence}{pad}{line}{pad}{fence}"
