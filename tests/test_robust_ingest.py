@@ -324,3 +324,19 @@ def test_chunk_times_are_what_the_test_assumes(tmp_path: Path, session: rec.Sess
     assert s is not None and len(s.chunk_indexes) > 10
     assert min(c.message_start_time for c in s.chunk_indexes) == session.messages[0][1]
     assert struct.calcsize("<BQ") == 9
+
+
+def test_the_data_schema_states_the_rule_ingest_applies() -> None:
+    """data_schema/README.md (generated from the log schema) says what the code does."""
+    from scpipeline.contract import export
+    from scpipeline.ingest.readers import base
+
+    text = export.readme_text()
+    part = text.split("## Order and gaps", 1)[1].split("##", 1)[0]
+    assert f"more than {episodes.MAX_GAP_S:g} s in `/hv/state` or `/av/state`" in part
+    assert f"up to {base.WINDOW_S:g} s late" in part
+    names = [f"`{n}`" for n in episodes.TIE_ORDER]
+    where = [part.index(n) for n in names]
+    assert where == sorted(where)
+    readme = Path(__file__).resolve().parents[1] / "data_schema" / "README.md"
+    assert readme.read_text() == text

@@ -121,15 +121,20 @@ def msg_text(mtype: schema.MessageType) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _frames_text() -> str:
+def _doc_paragraph(title: str) -> str:
+    """The paragraph of the log schema's docstring led by ``title:``, as Markdown text."""
     doc = schema.__doc__ or ""
-    paragraphs = [p for p in doc.split("\n\n") if p.strip().startswith("Units and frames")]
+    paragraphs = [p for p in doc.split("\n\n") if p.strip().startswith(title)]
     if not paragraphs:
-        raise ValueError("the log schema's docstring lost its 'Units and frames' paragraph")
+        raise ValueError(f"the log schema's docstring lost its {title!r} paragraph")
     text = " ".join(line.strip() for line in paragraphs[0].splitlines())
-    text = text.removeprefix("Units and frames:").strip()
+    text = text.removeprefix(f"{title}:").strip()
     text = text[:1].upper() + text[1:]
     return re.sub(r"``([^`]+)``", r"`\1`", text)
+
+
+def _frames_text() -> str:
+    return _doc_paragraph("Units and frames")
 
 
 def _cell(text: str) -> str:
@@ -154,6 +159,10 @@ def readme_text() -> str:
         "## Units and frames",
         "",
         _frames_text(),
+        "",
+        "## Order and gaps",
+        "",
+        _doc_paragraph("Order and gaps"),
         "",
         "## Topics",
         "",

@@ -8,6 +8,14 @@ frame of docs/model.md section 1 (origin at the conflict-area corner where the t
 x east along the HV's road, y north along the AV's road); ``heading`` counter-clockwise from
 +x; ``stamp`` in seconds since the start of the session recording (the container's log time
 is the same instant, in integer nanoseconds).
+
+Order and gaps: a recorder may write the messages in any order (MCAP allows it); ingest takes
+them by log time, and puts a message written up to 10 s late back in place in a file read
+without an index. The messages of one log time are taken in a fixed order: ``/hv/geometry``,
+then the ``end``, ``done``, ``spawn`` and ``switch_on`` events, then the others, so that an
+event goes with the states of its own instant. Between an episode's ``spawn`` and ``done``
+a gap of more than 0.2 s in ``/hv/state`` or ``/av/state``, two messages of one topic with
+one stamp and different values, or a non-finite number in an event quarantine the episode.
 """
 
 from __future__ import annotations
