@@ -141,6 +141,27 @@ def test_flipped_bytes_in_a_zstd_chunk_leave_that_chunk_out(tmp_path: Path) -> N
     assert "CRC" in problem.reason or "cannot be read" in problem.reason
 
 
+def test_a_summary_that_fails_its_crc_is_not_trusted(tmp_path: Path) -> None:
+    written = _messages(300)
+    p = write_mcap(tmp_path / "s.mcap", written)
+    data = bytearray(p.read_bytes())
+    footer = len(data) - 8 - 29
+    (pos,) = struct.unpack_from("<Q", data, footer + 9)  # the summary's start
+    while data[pos] != 0x08:  # to its first chunk index record
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    data[pos + 9 + 1] ^= 0x01  # its chunk's first log time, off by 256 ns: still parses
+    p.write_bytes(bytes(data))
+    msgs, problems = read_all(p)
+    assert as_written(msgs) == written  # read sequentially instead
+    assert (
+        Problem(
+            "s.mcap: summary",
+            "the summary fails its CRC (footer's summary_crc); reading the file sequentially",
+        )
+        in problems
+    )
+
+
 def test_an_intact_file_passes_its_crcs(tmp_path: Path) -> None:
     written = _messages(300)
     for compression in (CompressionType.NONE, CompressionType.ZSTD, CompressionType.LZ4):

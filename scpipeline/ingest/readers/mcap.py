@@ -112,6 +112,21 @@ def _salvage_cut_chunk(body: bytes) -> list[McapRecord]:
         return []
 
 
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, offsets start, summary CRC
+
+
+def _summary_crc_fails(f: IO[bytes], size: int) -> bool:
+    """Whether the summary section (from its start to the footer's CRC field) fails the
+    footer's ``summary_crc``; False when the writer stored none (0)."""
+    at = size - len(MCAP_MAGIC) - _FOOTER.size
+    f.seek(at)
+    opcode, _length, start, _offsets, crc = _FOOTER.unpack(f.read(_FOOTER.size))
+    if opcode != Opcode.FOOTER or crc == 0 or not 0 < start <= at:
+        return False
+    f.seek(start)
+    return zlib.crc32(f.read(at + _FOOTER.size - 4 - start)) != crc
+
+
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
 _MESSAGE_HEADER = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
 _MESSAGE_FIXED = 22  # channel id, sequence, log time, publish time
@@ -226,10 +241,17 @@ class McapLogReader(base.BaseReader):
                     return None
                 f.seek(0)
                 summary = SeekingReader(f).get_summary()
+                bad_crc = summary is not None and _summary_crc_fails(f, self._size)
         except Exception as exc:
             self._problem(
                 f"{self.name}: summary",
                 f"summary unreadable ({base.one_line(exc)}); reading the file sequentially",
+            )
+            return None
+        if bad_crc:
+            self._problem(
+                f"{self.name}: summary",
+                "the summary fails its CRC (footer's summary_crc); reading the file sequentially",
             )
             return None
         if summary is None or not summary.chunk_indexes:
