@@ -287,7 +287,10 @@ class EpisodeCutter:
             if _isfinite(stamp):
                 return float(stamp)
         elif ts is int or (ts is not bool and isinstance(stamp, int | float)):
-            t = float(stamp)
+            try:
+                t = float(stamp)
+            except OverflowError:  # an integer beyond any float
+                t = math.inf
             if _isfinite(t):
                 return t
         else:

@@ -284,8 +284,9 @@ class LogTimeWindow(Generic[_T]):
     a per-topic queue). The window holds every item until the newest log time pushed is more
     than ``span_s`` past it, so a message written up to ``span_s`` late is put in place
     whatever the message rate; ``max_items`` and ``max_bytes`` bound the memory of a dense
-    log (past them the oldest items go first). The caller pushes a whole chunk before asking
-    for :meth:`ready` items, so the records of one chunk are always sorted together.
+    log (past them the oldest items go first). A caller that pushes a whole chunk before
+    asking for :meth:`ready` items (the MCAP reader does) has that chunk's records sorted
+    together whatever their span.
 
     Ties keep the order of pushing. An item older than one already given back cannot be put
     in place: it is left out and counted in :attr:`late`, for the caller to report.
