@@ -249,8 +249,10 @@ def test_dry_run_writes_nothing(recordings: dict[str, Path], tmp_path: Path) -> 
     assert not root.exists()
     ingest([recordings["ros1"]], root)
     before = snapshot(root)
-    summary = ingest([recordings["mcap"]], root, dry_run=True)
+    # The same session in another format: would replace the stored one, and writes nothing.
+    summary = ingest([recordings["mcap"]], root, dry_run=True, replace=True)
     assert summary.files[0].status == "ingested"
+    assert summary.files[0].warnings == [f"would replace {recordings['ros1']} (its 3 episodes)"]
     assert snapshot(root) == before
 
 
@@ -457,7 +459,7 @@ def test_mapping_reads_a_lab_log(session: rec.Session, tmp_path: Path) -> None:
         assert row["hv_off_path"] is False and row["av_off_path"] is False
     # without the mapping the lab's log is not a study log
     plain = ingest([log], tmp_path / "store2")
-    assert plain.files[0].status == "skipped"
+    assert plain.files[0].status == "refused"  # given by name, and no study log
     assert "/sim/marker" in plain.files[0].reason
 
 

@@ -1,8 +1,8 @@
 """Ingest over every file and bag folder of the external test data (none is a study log).
 
 No exception may escape; each file is reported (skipped: not a log / not a study log with the
-topics found, or failed with a one-line reason); nothing is written for them; the store stays
-valid.
+topics found, or failed with a one-line reason); nothing is written for them but a quarantine
+row for a file named as a log that holds none; the store stays valid.
 """
 
 from __future__ import annotations
@@ -65,9 +65,13 @@ def test_external_files_are_reported_not_ingested(tmp_path: Path) -> None:
     assert summary.episodes == sum(f.episodes for f in realdata) > 0
     store = Store(root)
     parts = store.parts()
-    assert len(parts) == len(realdata)
-    for entry in parts.values():
-        assert entry.get("realdata") is True and entry.get("licence")
+    # A file named as a log that holds none is data lost: a quarantine row says so.
+    lost = {f"log:{f.path}" for f in summary.files if f.rows == {"quarantine": 1}}
+    assert all(f.status == "failed" for f in summary.files if f"log:{f.path}" in lost)
+    assert len(parts) == len(realdata) + len(lost)
+    for key, entry in parts.items():
+        if key not in lost:
+            assert entry.get("realdata") is True and entry.get("licence")
     episodes = store.read("episodes")
     assert set(episodes["algorithm"].to_list()) == {"human"}
     print()

@@ -123,7 +123,7 @@ def test_new_and_changed_files_then_idempotence(study: StudyFiles, tmp_path: Pat
     assert sorted(Path(q).name for q in plan.questionnaires) == ["ratings.csv", "subjects.csv"]
 
     results = ingest_all(cfg, plan)
-    assert [r["status"] for r in results] == ["ingested", "skipped"]
+    assert [r["status"] for r in results] == ["ingested", "refused"]  # named, not a log
     assert results[0]["exit_code"] == 0 and results[0]["episodes"] == 9
     parts = Store(cfg.store).parts()
     assert set(parts) == {
@@ -204,7 +204,7 @@ def test_bad_file_is_quarantined_and_does_not_block_the_others(
     truncated = results[logs[1].name]
     assert truncated["status"] == "ingested" and truncated["exit_code"] == 1
     assert 0 < int(str(truncated["episodes"])) < 9 and int(str(truncated["quarantined"])) >= 1
-    assert results["notes.mcap"]["status"] in ("skipped", "failed", "ingested")
+    assert results["notes.mcap"]["status"] in ("refused", "failed", "ingested")
     assert Store(cfg.store).read("quarantine").height >= 1
     assert pt.find_new_files(cfg).logs == []  # bad files are not retried while unchanged
 

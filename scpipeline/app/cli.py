@@ -193,8 +193,28 @@ def ingest(
     ] = False,
     params: ParamsOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
+    replace: Annotated[
+        bool,
+        typer.Option(
+            "--replace",
+            help="Let a recording replace the source that stored its episode ids before "
+            "(without it such a recording is refused: one recording under two paths).",
+        ),
+    ] = False,
+    max_problems: Annotated[
+        int, typer.Option(help="Problems listed (and stored) per source; the rest counted.")
+    ] = 20,
+    max_gap_s: Annotated[
+        float,
+        typer.Option(help="Longest gap in an episode's states that is interpolated, s."),
+    ] = 0.2,
 ) -> None:
-    """Read logged episodes (MCAP, ROS 1/2 bags) and questionnaires into the store."""
+    """Read logged episodes (MCAP, ROS 1/2 bags) and questionnaires into the store.
+
+    Exit status: 0 every source went in; 1 something was quarantined or lost (see the
+    quarantine table); 2 refused (a missing path, a file that is not a log, a recording
+    already stored from another source, a full disk...): docs/ingest.md.
+    """
     from scpipeline.ingest.pipeline import IngestError, ProgressEvent
     from scpipeline.ingest.pipeline import ingest as run_ingest
 
@@ -215,6 +235,9 @@ def ingest(
             dry_run=dry_run,
             params=p,
             progress=progress,
+            replace=replace,
+            max_problems=max_problems,
+            max_gap_s=max_gap_s,
         )
     except IngestError as err:
         fail(str(err))

@@ -405,7 +405,7 @@ def ingest_file(cfg: Config, path: str) -> dict[str, Any]:
         if rep.reason.startswith("no such file"):
             log.warning("%s: vanished before it was read; nothing ingested", src)
             return {"path": path, "status": "gone", "exit_code": 0}
-    if rep.status in ("skipped", "failed"):
+    if rep.status in ("skipped", "failed", "refused"):
         try:
             sha, _size = _sha256(src)
         except OSError as exc:

@@ -22,6 +22,9 @@ import polars as pl
 from scpipeline.contract import outcomes, questionnaire
 
 _KIND: Final = {"float": pl.Float64, "bool": pl.Boolean, "int": pl.Int64, "str": pl.String}
+#: The column of ``ratings`` and ``subjects`` that keeps a CSV row's other columns: a JSON
+#: object of their text (empty cells left out), null when there is none.
+EXTRA_COLUMN: Final = "extra"
 
 
 @dataclass(frozen=True)
@@ -168,18 +171,26 @@ REGISTRY: Final = {
                 "subject_id": pl.String,
                 "episode_id": pl.String,
                 **{item: pl.Int64 for item in questionnaire.ITEMS},
+                EXTRA_COLUMN: pl.String,
             },
-            doc="the questionnaire after each interaction (scores 0-10)",
+            doc="the questionnaire after each interaction (scores 0-10); ``extra``: the "
+            "file's other columns (JSON object of text)",
             key=("subject_id", "episode_id"),
         ),
         Table(
             "subjects",
             {
                 "subject_id": pl.String,
+                "age": pl.Int64,
+                "sex": pl.String,
+                "years_licensed": pl.Int64,
                 **{c: pl.Int64 for c in questionnaire.SELF_ASSESSMENT_COLUMNS},
                 "group": pl.String,
+                EXTRA_COLUMN: pl.String,
             },
-            doc="the subjects' self-assessment and group (A sensitive, B normal)",
+            doc="the subjects' self-assessment and group (A sensitive, B normal), age, sex "
+            "and years licensed when given; ``extra``: the file's other columns (JSON object "
+            "of text)",
             key=("subject_id",),
         ),
         Table(

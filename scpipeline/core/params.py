@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 __all__ = [
+    "MIN_DT_S",
     "AEBParams",
     "AVParams",
     "CabParams",
@@ -82,6 +83,9 @@ def _range_pair(x: Any) -> bool:
     )
 
 
+#: The smallest integration step accepted (s): 0.1 ms is far below any vehicle dynamics.
+MIN_DT_S = 1e-4
+
 POS = (_pos, "a finite number > 0")
 NONNEG = (_nonneg, "a finite number >= 0")
 NEG = (_neg, "a finite number < 0")
@@ -122,7 +126,13 @@ class ScenarioParams(_Section):
     av_spawn_distance_m: float = _p(120.0, *POS, doc="AV distance to the conflict area at spawn")
     switch_on_distance_m: float = _p(100.0, *POS, doc="HV distance at which the decider starts")
     post_end_s: float = _p(6.0, *NONNEG, doc="time simulated after the interaction ends, s")
-    dt: float = _p(0.02, *POS, doc="integration step, s (50 Hz)")
+    dt: float = _p(
+        0.02,
+        lambda x: _finite(x) and x >= MIN_DT_S,
+        f"a finite number >= {MIN_DT_S} s (a smaller step only costs time: 60 s of "
+        "simulation would take millions of steps)",
+        doc="integration step, s (50 Hz)",
+    )
     decision_period_s: float = _p(0.1, *POS, doc="decision step, s (10 Hz)")
     hv_vmax_margin_kmh: float = _p(
         15.0, *NONNEG, doc="HV v_max in the game = speed limit + this margin, km/h"

@@ -16,20 +16,36 @@ into episodes (:mod:`scpipeline.ingest.episodes`) and writes one store part per 
   with the file).
 
 Bad input never raises: each problem becomes one line ``file: location: reason`` in the
-summary and a ``quarantine`` row; complete episodes of a damaged file are kept. Files that are
-not study logs are reported as ``skipped`` with what they are (and nothing is written). The
-store's writer lock is held for the whole run; a second ingest fails fast with
-:class:`IngestLocked`.
+summary and a ``quarantine`` row (at most ``max_problems`` per source, then one row counting
+the rest; the manifest holds counts only); complete episodes of a damaged file are kept.
+Files met in a folder that are not study logs are reported as ``skipped`` with what they are
+(and nothing is written); a file named as a log (``.mcap``, ``.bag``, ``.db3``) that holds
+none is data lost (``failed``, with a quarantine row).
+
+Refused before anything is written (:class:`IngestError`, nothing created): a path that does
+not exist, a path that is neither a regular file nor a folder (FIFO, device, socket: never
+opened), a mapping file or setting that is invalid. Refused per source (status ``refused``,
+nothing of it written): a file given by name that is not a log, a CSV without a usable
+header, and a recording holding an episode id the store already has from another source
+(one recording under two paths or formats), unless ``replace`` is given: then the new source
+replaces the old one (within one run, the second copy is always refused). A failed write (a
+full disk) fails its source with one line naming the store; that source leaves nothing
+behind. ``IngestSummary.exit_code``: 0 all in, 1 something quarantined or lost, 2 a
+source refused (docs/ingest.md). The store's writer lock is held for the whole run; a second
+ingest fails fast with :class:`IngestLocked`.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import hashlib
 import json
+import math
 import os
 import re
+import stat
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -41,7 +57,7 @@ import polars as pl
 
 from scpipeline.contract import tables
 from scpipeline.core.params import Params, to_dict
-from scpipeline.ingest import commonroad, derive, questionnaires, tracks_csv
+from scpipeline.ingest import commonroad, derive, episodes, questionnaires, tracks_csv
 from scpipeline.ingest.derive import EpisodeRows
 from scpipeline.ingest.episodes import EpisodeCutter, Quarantined
 from scpipeline.ingest.mapping import Mapping, identity, load_mapping
@@ -50,6 +66,7 @@ from scpipeline.store import PartWriter, Store, StoreError, StoreLocked
 
 __all__ = [
     "INGEST_VERSION",
+    "MAX_PROBLEMS",
     "FileReport",
     "IngestError",
     "IngestLocked",
@@ -64,12 +81,20 @@ INGEST_VERSION = "1"
 #: The tables a study log writes to.
 _LOG_TABLES = ("episodes", "samples", "decisions", "eeg_bandpower", "quarantine")
 _HASH_BLOCK = 1 << 20
+#: Problems listed (printed and stored in ``quarantine``) per source; the rest are counted.
+MAX_PROBLEMS = 20
 
-Status = Literal["ingested", "unchanged", "skipped", "failed"]
+Status = Literal["ingested", "unchanged", "skipped", "failed", "refused"]
+_STATUSES: tuple[Status, ...] = ("ingested", "unchanged", "skipped", "failed", "refused")
+
+
+class _Refused(Exception):
+    """This source is refused as a whole (its reason is the message); nothing of it is kept."""
 
 
 class IngestError(Exception):
-    """An ingest that cannot run at all (bad mapping file, store unusable or locked)."""
+    """An ingest that cannot run at all (a missing or non-regular path, a bad mapping file
+    or setting, the store unusable, locked or not writable): one line, exit status 2."""
 
 
 class IngestLocked(IngestError):
@@ -146,7 +171,10 @@ class IngestSummary:
 
     @property
     def exit_code(self) -> int:
-        """0 when every file went in cleanly; 1 if anything was quarantined or failed."""
+        """0: every source went in (or was in already) whole; 1: something was quarantined,
+        lost or unreadable; 2: a source was refused (nothing of it written)."""
+        if self.count("refused"):
+            return 2
         return 1 if (self.problems or self.quarantined or self.count("failed")) else 0
 
     def as_dict(self) -> dict[str, Any]:
@@ -158,9 +186,7 @@ class IngestSummary:
             "failed_interactions": self.failed_interactions,
             "quarantined": self.quarantined,
             "per_algorithm": self.per_algorithm,
-            "status_counts": {
-                s: self.count(s) for s in ("ingested", "unchanged", "skipped", "failed")
-            },
+            "status_counts": {s: self.count(s) for s in _STATUSES},
             "files": [dataclasses.asdict(f) for f in self.files],
             "problems": self.problems,
             "warnings": self.all_warnings,
@@ -170,8 +196,10 @@ class IngestSummary:
         return json.dumps(self.as_dict(), indent=2, sort_keys=True, default=str)
 
     def lines(self) -> list[str]:
-        """A human summary: one line per file, then problems and warnings."""
+        """A human summary: one line per file, then problems and warnings (each once: a file's
+        reason is on its own line)."""
         out = []
+        shown: set[str] = set()
         for f in self.files:
             what = f"{f.status:9s} {f.path}"
             if f.status in ("ingested", "unchanged") and f.kind == "log":
@@ -180,13 +208,14 @@ class IngestSummary:
                 if f.quarantined:
                     what += f", {f.quarantined} quarantined"
             elif f.status in ("ingested", "unchanged"):
-                what += f": {sum(f.rows.values())} rows"
+                what += f": {f.rows.get(f.kind, 0)} rows"
                 if f.quarantined:
                     what += f", {f.quarantined} quarantined"
             elif f.reason:
                 what += f": {f.reason}"
+                shown.update(q for q in f.problems if q.endswith(f": {f.reason}"))
             out.append(what)
-        out += self.problems
+        out += [p for p in self.problems if p not in shown]
         out += [f"warning: {w}" for w in self.all_warnings]
         return out
 
@@ -226,7 +255,8 @@ def expand_paths(paths: Iterable[Path], exclude: Iterable[Path] = ()) -> list[Pa
     seen: set[Path] = set()
 
     def add(p: Path) -> None:
-        rp = p.resolve()
+        # A symlink to a FIFO or device keeps its name: it is refused under that name.
+        rp = p.resolve() if irregular(p) is None else p.absolute()
         if rp not in seen and rp not in skip:
             seen.add(rp)
             out.append(rp)
@@ -269,6 +299,48 @@ def _sha256(path: Path) -> tuple[str, int]:
     return h.hexdigest(), size
 
 
+_KINDS_OF_FILE = (
+    (stat.S_ISFIFO, "a FIFO (named pipe)"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def irregular(path: Path) -> str | None:
+    """Why ``path`` is not read: it is (or, in a folder, holds; also behind a symlink) a FIFO,
+    a device or a socket, which could block or never end. None for a regular file, a folder
+    of regular files and folders, or a path that does not exist."""
+    try:
+        mode = path.stat().st_mode
+    except OSError:
+        return None
+    if stat.S_ISDIR(mode):
+        for q in sorted(path.rglob("*")):
+            why = irregular(q) if not q.is_dir() else None
+            if why is not None:
+                return f"holds {q.relative_to(path)}, {why}"
+        return None
+    for test, what in _KINDS_OF_FILE:
+        if test(mode):
+            target = f"a symlink to {os.readlink(path)}, " if path.is_symlink() else ""
+            return f"{target}{what}, not a regular file: not read"
+    return None
+
+
+def _no_space(exc: BaseException) -> bool:
+    """Whether ``exc`` (or what caused it) says the disk is full or a size limit was met."""
+    seen: BaseException | None = exc
+    while seen is not None:
+        if getattr(seen, "errno", None) in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            return True
+        text = str(seen).lower()
+        if any(t in text for t in ("no space left", "quota exceeded", "file too large")):
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 def _size(path: Path) -> int:
     try:
         if path.is_dir():
@@ -278,12 +350,18 @@ def _size(path: Path) -> int:
         return 0
 
 
-def _config_hash(mapping: Mapping, params: Params) -> str:
-    text = json.dumps(
-        {"version": INGEST_VERSION, "mapping": mapping.canonical, "params": to_dict(params)},
-        sort_keys=True,
-        default=str,
-    )
+def _config_hash(mapping: Mapping, params: Params, max_gap_s: float, max_problems: int) -> str:
+    what: dict[str, Any] = {
+        "version": INGEST_VERSION,
+        "mapping": mapping.canonical,
+        "params": to_dict(params),
+    }
+    # Defaults hash as before, so that a store is not read again only for them.
+    if max_gap_s != episodes.MAX_GAP_S:
+        what["max_gap_s"] = max_gap_s
+    if max_problems != MAX_PROBLEMS:
+        what["max_problems"] = max_problems
+    text = json.dumps(what, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -330,8 +408,14 @@ class _Run:
     params: Params
     config_hash: str
     dry_run: bool
-    known_subjects: set[str] = field(default_factory=set)
+    replace: bool = False
+    max_problems: int = MAX_PROBLEMS
+    max_gap_s: float = episodes.MAX_GAP_S
+    named: set[Path] = field(default_factory=set)  # files given by name (not met in a walk)
+    subjects_table: set[str] = field(default_factory=set)  # subject ids of ``subjects``
+    known_subjects: set[str] = field(default_factory=set)  # subject ids of ``episodes``
     known_episodes: dict[str, str] = field(default_factory=dict)  # episode_id -> source
+    this_run: set[str] = field(default_factory=set)  # sources written by this run
 
 
 def ingest(
@@ -344,15 +428,29 @@ def ingest(
     dry_run: bool = False,
     params: Params | None = None,
     progress: Callable[[ProgressEvent], None] | None = None,
+    replace: bool = False,
+    max_problems: int = MAX_PROBLEMS,
+    max_gap_s: float = episodes.MAX_GAP_S,
 ) -> IngestSummary:
     """Ingest recordings (files or folders) and the questionnaire CSVs into ``store_dir``.
 
     Raises :class:`IngestError` (or :class:`IngestLocked`) only when nothing can be ingested:
-    an invalid mapping file, an unusable store, or another writer holding the lock. Every
-    problem with the input itself is reported in the returned :class:`IngestSummary`.
+    a path that does not exist or is not a regular file or folder, an invalid mapping file or
+    setting, an unusable store (or one whose lock cannot be written: a full disk), another
+    writer holding the lock. Nothing is created before these checks; a write that fails
+    later fails its source only (``failed``, nothing of it written).
+    Every problem with the input itself is reported in the returned :class:`IngestSummary`.
     ``dry_run`` reads and derives everything but writes nothing (the store is not created).
+    ``replace``: a source may take over episode ids that another source stored earlier (that
+    source's rows are removed). ``max_problems`` (>= 1): problems listed per source.
+    ``max_gap_s`` (s, > 0): the longest gap in an episode's states that is interpolated.
     """
     p = params or Params()
+    if isinstance(max_problems, bool) or not isinstance(max_problems, int) or max_problems < 1:
+        raise IngestError(f"max_problems must be a whole number >= 1, not {max_problems!r}")
+    if not (isinstance(max_gap_s, int | float) and math.isfinite(max_gap_s) and max_gap_s > 0):
+        raise IngestError(f"max_gap_s must be a finite number of seconds > 0, not {max_gap_s!r}")
+    _check_paths([*paths, *(q for q in (ratings, subjects) if q is not None)])
     try:
         mp = load_mapping(mapping) if mapping is not None else identity()
     except ValueError as exc:
@@ -366,16 +464,20 @@ def ingest(
             store = Store(store_dir) if (store_dir / "manifest.json").is_file() else None
         else:
             store = Store.create(store_dir)
-    except StoreError as exc:
-        raise IngestError(f"cannot open the store: {exc}") from None
+    except (StoreError, OSError) as exc:
+        raise IngestError(f"cannot open the store {store_dir}: {_one_line(exc)}") from None
     run = _Run(
         store,
         store.manifest() if store is not None else {"parts": {}},
         summary,
         mp,
         p,
-        _config_hash(mp, p),
+        _config_hash(mp, p, max_gap_s, max_problems),
         dry_run,
+        replace,
+        max_problems,
+        max_gap_s,
+        {Path(q).resolve() for q in paths if not Path(q).is_dir()},
     )
     if store is None:
         return _ingest_all(run, sources, ratings, subjects, progress)
@@ -388,6 +490,36 @@ def ingest(
             f"{exc}; another ingest (or writer) is running on this store: wait for it to "
             "finish and run again"
         ) from None
+    except (StoreError, OSError) as exc:  # taking the lock on a full disk, say
+        raise IngestError(_write_failed(store_dir, exc)) from None
+
+
+def _check_paths(paths: Iterable[Path]) -> None:
+    """Refuse the run (:class:`IngestError`) for a path that does not exist or that is not a
+    regular file or folder, before anything is created or opened."""
+    given = [Path(q).absolute() for q in paths]
+    missing = [str(q) for q in given if not q.exists()]
+    if missing:
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise IngestError(f"{missing[0]}: no such file or directory{more}; nothing ingested")
+    for q in given:
+        why = None if q.is_dir() else irregular(q)  # a folder's entries: each in its turn
+        if why is not None:
+            raise IngestError(f"{q}: {why}; nothing ingested")
+
+
+def _write_failed(store_dir: Path, exc: BaseException) -> str:
+    """The one line of a failed write to the store (what it held before is kept)."""
+    what = "no space left on device (or a file size limit)" if _no_space(exc) else _one_line(exc)
+    return f"cannot write to the store {store_dir}: {what}; it keeps what it held before"
+
+
+def _write_failure(run: _Run, report: FileReport, exc: BaseException) -> FileReport:
+    """``report`` as failed by a write to the store (nothing of the source was written)."""
+    report.status = "failed"
+    report.reason = _write_failed(Path(run.summary.store), exc) + " (without this file)"
+    report.problems = [f"{report.path}: {report.reason}"]
+    return report
 
 
 def _ingest_all(
@@ -432,6 +564,10 @@ def _load_known(run: _Run) -> None:
         for eid, sid, src in eps.select("episode_id", "subject_id", "source").iter_rows():
             run.known_episodes[str(eid)] = str(src)
             run.known_subjects.add(str(sid))
+    with contextlib.suppress(StoreError, pl.exceptions.PolarsError):
+        subj = run.store.read("subjects")
+        if "subject_id" in subj.columns:
+            run.subjects_table.update(str(s) for s in subj["subject_id"].to_list())
 
 
 def _entry_report(path: Path, kind: str, entry: dict[str, Any]) -> FileReport:
@@ -446,7 +582,6 @@ def _entry_report(path: Path, kind: str, entry: dict[str, Any]) -> FileReport:
         quarantined=int(entry.get("quarantined", 0)),
         algorithms=dict(entry.get("algorithms", {})),
         rows=dict(entry.get("rows", {})),
-        problems=list(entry.get("problems", [])),
         warnings=list(entry.get("warnings", [])),
     )
 
@@ -464,6 +599,9 @@ def _ingest_log(run: _Run, path: Path) -> FileReport:
             report.reason = "no such file or directory"
             report.problems.append(f"{path}: {report.reason}")
             return report
+        why = irregular(path)
+        if why is not None:  # before hashing: reading a FIFO or /dev/zero never ends
+            return _refuse(report, why)
         sha, size = _sha256(path)
         report.size = size
         old = run.manifest["parts"].get(key)
@@ -474,21 +612,32 @@ def _ingest_log(run: _Run, path: Path) -> FileReport:
         ):
             return _entry_report(path, "log", old)
         return _read_log(run, path, key, sha, size, report)
-    except OSError as exc:
+    except _Refused as exc:
+        return _refuse(report, str(exc))
+    except (OSError, StoreError) as exc:
+        if isinstance(exc, StoreError) or _no_space(exc):
+            return _write_failure(run, report, exc)
         report.status = "failed"
         report.reason = f"cannot read: {exc.strerror or exc}"
         report.problems.append(f"{path}: {report.reason}")
         return report
-    except StoreError as exc:
-        report.status = "failed"
-        report.reason = f"cannot write to the store: {_one_line(exc)}"
-        report.problems.append(f"{path}: {report.reason}")
-        return report
     except Exception as exc:  # never a traceback for one bad file: record and go on
+        if _no_space(exc):
+            return _write_failure(run, report, exc)
         report.status = "failed"
         report.reason = f"unexpected error: {_one_line(exc)}"
         report.problems.append(f"{path}: {report.reason}")
         return report
+
+
+def _refuse(report: FileReport, reason: str) -> FileReport:
+    """``report`` as refused for ``reason`` (nothing of the source is written)."""
+    report.status = "refused"
+    report.reason = reason
+    report.problems, report.warnings = [f"{report.path}: {reason}"], []
+    report.episodes = report.failed = report.quarantined = 0
+    report.algorithms, report.rows = {}, {}
+    return report
 
 
 def _skip(run: _Run, key: str, report: FileReport, reason: str) -> FileReport:
@@ -500,6 +649,29 @@ def _skip(run: _Run, key: str, report: FileReport, reason: str) -> FileReport:
         run.manifest["parts"].pop(key)
         report.warnings.append("was a study log before: its old rows were removed")
     return report
+
+
+def _not_a_log(
+    run: _Run, path: Path, key: str, sha: str, size: int, report: FileReport, exc: NotALog
+) -> FileReport:
+    """A source that is no log: lost data if its name says it is one (``failed``, with a
+    quarantine row unless the store holds an earlier version's rows, which are kept);
+    refused if given by name; else skipped."""
+    if exc.problem is not None:
+        report.format = exc.kind
+        quarantine = _quarantine(report, path, [exc.problem], run.max_problems)
+        report.status, report.reason = "failed", exc.problem.reason
+        if key in run.manifest["parts"]:
+            report.warnings.append("the rows of its earlier version are kept")
+        elif run.store is not None and not run.dry_run:
+            frames = {"quarantine": tables.table("quarantine").frame(quarantine)}
+            report.rows = {"quarantine": len(quarantine)}
+            run.store.write_part(key, frames, _log_entry(path, sha, size, report, run))
+        return report
+    reason = f"not a log: {exc.kind} ({exc.reason})"
+    if path in run.named:
+        return _refuse(report, reason)
+    return _skip(run, key, report, reason)
 
 
 def _log_entry(path: Path, sha: str, size: int, report: FileReport, run: _Run) -> dict[str, Any]:
@@ -515,7 +687,6 @@ def _log_entry(path: Path, sha: str, size: int, report: FileReport, run: _Run) -
         "failed": report.failed,
         "quarantined": report.quarantined,
         "algorithms": report.algorithms,
-        "problems": report.problems,
         "warnings": report.warnings,
     }
 
@@ -528,7 +699,7 @@ def _read_log(
     except NotALog as exc:
         if exc.kind == "commonroad-xml" or (exc.kind == "csv" and tracks_csv.is_tracks_csv(path)):
             return _read_realdata(run, path, key, sha, size, report, exc.kind)
-        return _skip(run, key, report, f"not a log: {exc.kind} ({exc.reason})")
+        return _not_a_log(run, path, key, sha, size, report, exc)
     with log:
         report.format = log.format
         topics = log.topics()
@@ -539,7 +710,10 @@ def _read_log(
             what = "/episode/event topic"
             if event_src != "/episode/event":
                 what += f" (mapped from {event_src})"
-            return _skip(run, key, report, f"not a study log: no {what}; topics found: {found}")
+            reason = f"not a study log: no {what}; topics found: {found}"
+            if path in run.named:
+                return _refuse(report, reason)
+            return _skip(run, key, report, reason)
         with contextlib.ExitStack() as stack:
             writer: PartWriter | None = None
             if run.store is not None and not run.dry_run:
@@ -547,12 +721,52 @@ def _read_log(
                 # memory holds one episode whatever the file size; the part is committed
                 # (atomically, as write_part) only when the block ends without an error.
                 writer = stack.enter_context(run.store.part_writer(key))
-            kept = _stream_episodes(run, path, sha, size, log, sources, topics, writer, report)
+            kept, replaced = _stream_episodes(
+                run, path, sha, size, log, sources, topics, writer, report
+            )
+    _remove_replaced(run, replaced, report)
     for ep in kept:
         run.known_episodes[str(ep["episode_id"])] = str(path)
         run.known_subjects.add(str(ep["subject_id"]))
+    run.this_run.add(str(path))
     report.status = "ingested"
     return report
+
+
+def _claim(run: _Run, path: Path, episode_id: str, replaced: set[str]) -> None:
+    """Check that ``episode_id`` is no other source's: raise :class:`_Refused` if it is
+    (unless ``replace``, for a source stored before this run: added to ``replaced``)."""
+    other = run.known_episodes.get(episode_id)
+    if other is None or other == str(path):
+        return
+    twice = "one recording under two paths (a copy, or another format) would count twice"
+    if other in run.this_run:
+        raise _Refused(
+            f"episode {episode_id} was read from {other} in this run: {twice}; "
+            "ingest only one of them"
+        )
+    if not run.replace:
+        raise _Refused(
+            f"episode {episode_id} is already in the store from {other}: {twice}; "
+            f"give --replace to replace {other} by this file"
+        )
+    replaced.add(other)
+
+
+def _remove_replaced(run: _Run, replaced: set[str], report: FileReport) -> None:
+    """Remove the sources this one replaces (after it was written: nothing is ever missing)."""
+    for other in sorted(replaced):
+        gone = [e for e, src in run.known_episodes.items() if src == other]
+        verb = "would replace" if run.dry_run else "replaces"
+        report.warnings.append(f"{verb} {other} (its {len(gone)} episodes)")
+        if run.dry_run:
+            continue
+        for key in (k for k in list(run.manifest["parts"]) if k == f"log:{other}"):
+            if run.store is not None:
+                run.store.remove_part(key)
+            run.manifest["parts"].pop(key)
+        for e in gone:
+            run.known_episodes.pop(e)
 
 
 def _stream_episodes(
@@ -565,12 +779,13 @@ def _stream_episodes(
     topics: Iterable[str],
     writer: PartWriter | None,
     report: FileReport,
-) -> list[dict[str, Any]]:
+) -> tuple[list[dict[str, Any]], set[str]]:
     """Cut ``log`` into episodes, appending each one's rows to ``writer`` (if any) as it
     comes; then the episodes and quarantine tables and the manifest entry. Returns the kept
-    episodes' rows (one dict each: the only per-episode state kept to the end)."""
+    episodes' rows (one dict each: the only per-episode state kept to the end) and the
+    sources this one replaces. Raises :class:`_Refused` for an episode of another source."""
     mapper = run.mapping.mapper()
-    cutter = EpisodeCutter(str(path), run.params)
+    cutter = EpisodeCutter(str(path), run.params, max_gap_s=run.max_gap_s)
     wanted = set(sources) & set(topics)
 
     def stream() -> Iterable[Any]:
@@ -583,6 +798,7 @@ def _stream_episodes(
     bad: list[Quarantined] = []
     duplicates: list[Quarantined] = []
     seen: set[str] = set()
+    replaced: set[str] = set()
     rows = dict.fromkeys(_LOG_TABLES, 0)
     for item in cutter.run(messages):
         if not isinstance(item, EpisodeRows):
@@ -595,17 +811,17 @@ def _stream_episodes(
             )
             continue
         seen.add(item.episode_id)
-        other = run.known_episodes.get(item.episode_id)
-        if other is not None and other != str(path):
-            report.warnings.append(f"episode {item.episode_id} is also in the store from {other}")
+        _claim(run, path, item.episode_id, replaced)
         kept.append(_append_episode(item, writer, rows))
     problems: list[Problem] = [
         Problem(_strip_name(pr.location, path.name), pr.reason) for pr in log.problems
     ]
     problems += [Problem(f"topic {t} ({n} messages)", r) for (t, r), n in mapper.trouble.items()]
     problems += cutter.problems
-    quarantine = _quarantine(report, path, [*problems, *bad, *duplicates])
-    report.warnings += cutter.warnings
+    if not kept and not problems and not bad:
+        problems.append(Problem("topic /episode/event", "no episode events: nothing recorded"))
+    quarantine = _quarantine(report, path, [*problems, *bad, *duplicates], run.max_problems)
+    report.warnings += _bounded(cutter.warnings, run.max_problems, "warnings")
     report.episodes = len(kept)
     report.failed = sum(bool(ep["failed"]) for ep in kept)
     report.algorithms = dict(sorted(Counter(str(ep["algorithm"]) for ep in kept).items()))
@@ -617,7 +833,7 @@ def _stream_episodes(
         writer.append("episodes", episodes)
         writer.append("quarantine", quarantine_df)
         writer.set_entry(_log_entry(path, sha, size, report, run))
-    return kept
+    return kept, replaced
 
 
 def _append_episode(
@@ -660,12 +876,11 @@ def _read_realdata(
             "no crossing pair of vehicles",
         )
     kept = pairs  # episode ids are unique within a scenario by construction
+    replaced: set[str] = set()
     for p in kept:
-        other = run.known_episodes.get(p.rows.episode_id)
-        if other is not None and other != str(path):
-            report.warnings.append(f"episode {p.rows.episode_id} is also in the store from {other}")
-    quarantine = _quarantine(report, path, problems)
-    report.warnings += notes
+        _claim(run, path, p.rows.episode_id, replaced)
+    quarantine = _quarantine(report, path, problems, run.max_problems)
+    report.warnings += _bounded(notes, run.max_problems, "warnings")
     report.episodes = len(kept)
     report.failed = sum(bool(p.rows.episode["failed"]) for p in kept)
     report.algorithms = {"human": len(kept)} if kept else {}
@@ -685,21 +900,42 @@ def _read_realdata(
     entry = {**_log_entry(path, sha, size, report, run), "realdata": True, "licence": licence}
     if run.store is not None and not run.dry_run:
         run.store.write_part(key, frames, entry)
+    _remove_replaced(run, replaced, report)
     for p in kept:
         run.known_episodes[p.rows.episode_id] = str(path)
+    run.this_run.add(str(path))
     report.status = "ingested"
     return report
 
 
 def _quarantine(
-    report: FileReport, path: Path, found: Sequence[Problem | Quarantined]
+    report: FileReport, path: Path, found: Sequence[Problem | Quarantined], limit: int
 ) -> list[dict[str, Any]]:
-    """The ``quarantine`` rows of what ``path`` held that was refused or unreadable; the
-    report lists them as its problems (``file: location: reason``)."""
-    rows = [{"source": str(path), "location": q.location, "reason": q.reason} for q in found]
+    """The ``quarantine`` rows of what ``path`` held that was refused or unreadable: the
+    first ``limit``, then one row counting the rest; the report lists the same as its
+    problems (``file: location: reason``) and counts them all in ``quarantined``."""
+    rows = [
+        {"source": str(path), "location": q.location, "reason": q.reason} for q in found[:limit]
+    ]
+    if len(found) > limit:
+        rows.append(
+            {
+                "source": str(path),
+                "location": "file",
+                "reason": f"{len(found) - limit} more problems, not listed (the first "
+                f"{limit} are; see --max-problems)",
+            }
+        )
     report.problems = [f"{path}: {q['location']}: {q['reason']}" for q in rows]
-    report.quarantined = len(rows)
+    report.quarantined = len(found)
     return rows
+
+
+def _bounded(lines: Sequence[str], limit: int, what: str) -> list[str]:
+    """The first ``limit`` of ``lines``, then one line counting the rest."""
+    if len(lines) <= limit:
+        return list(lines)
+    return [*lines[:limit], f"{len(lines) - limit} more {what}, not listed"]
 
 
 def _source_attr(path: Path) -> str:
@@ -720,18 +956,27 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
     key = f"{kind}:{path}"
     report = FileReport(str(path), kind, "failed", format="csv")
     try:
-        if not path.is_file():
+        if not path.exists():
             report.reason = "no such file"
             report.problems.append(f"{path}: {report.reason}")
             return report
+        why = "a folder, not a CSV file" if path.is_dir() else irregular(path)
+        if why is not None:
+            return _refuse(report, why)
         sha, size = _sha256(path)
         report.size = size
         if kind == "ratings":
-            known_s = sorted(run.known_subjects) if run.known_subjects else None
+            # Subjects must be in the subjects table (subjects.csv); without one, in episodes.
+            subjects = run.subjects_table or run.known_subjects
+            known_s = sorted(subjects) if subjects else None
             known_e = sorted(run.known_episodes) if run.known_episodes else None
             if known_e is None:
+                checked = "subjects checked" if subjects else "subjects and episodes not checked"
+                report.warnings.append(f"no episodes in the store: the ratings' {checked}")
+            elif not run.subjects_table:
                 report.warnings.append(
-                    "no episodes in the store: subjects and episodes of the ratings not checked"
+                    "no subjects table in the store: the ratings' subjects were checked "
+                    "against the episodes only (ingest subjects.csv first)"
                 )
             df, csv_problems = questionnaires.read_ratings(
                 path, known_subjects=known_s, known_episodes=known_e
@@ -742,7 +987,12 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
             df, csv_problems = questionnaires.read_subjects(path)
             known_hash = ""
             frame = _csv_frame(df, tables.table("subjects"))
-        quarantine = _quarantine(report, path, [_csv_problem(cp) for cp in csv_problems])
+        if frame.height == 0 and csv_problems and all(cp.row is None for cp in csv_problems):
+            # Nothing of the file could be read (no usable header, binary data...): it is
+            # not a table of this kind at all.
+            return _refuse(report, f"not a {kind} table: {csv_problems[0].reason}")
+        problems = [_csv_problem(cp) for cp in csv_problems]
+        quarantine = _quarantine(report, path, problems, run.max_problems)
         frames = {kind: frame, "quarantine": tables.table("quarantine").frame(quarantine)}
         report.rows = {t: df.height for t, df in frames.items() if df.height}
         entry = {
@@ -754,7 +1004,6 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
             "config_hash": run.config_hash,
             "known_hash": known_hash,
             "quarantined": report.quarantined,
-            "problems": report.problems,
             "warnings": report.warnings,
         }
         old = run.manifest["parts"].get(key)
@@ -762,10 +1011,12 @@ def _ingest_csv(run: _Run, path: Path, kind: str) -> FileReport:
         if run.store is not None and not run.dry_run and not unchanged:
             run.store.write_part(key, frames, entry)
         if kind == "subjects":
-            run.known_subjects.update(str(s) for s in frame["subject_id"].to_list())
+            run.subjects_table.update(str(s) for s in frame["subject_id"].to_list())
         report.status = "unchanged" if unchanged else "ingested"
         return report
     except Exception as exc:  # never a traceback for one bad file: record and go on
+        if isinstance(exc, StoreError) or _no_space(exc):
+            return _write_failure(run, report, exc)
         report.status = "failed"
         report.reason = f"unexpected error: {_one_line(exc)}"
         report.problems.append(f"{path}: {report.reason}")
@@ -783,8 +1034,14 @@ def _csv_problem(cp: questionnaires.CsvProblem) -> Problem:
 
 
 def _csv_frame(df: pd.DataFrame, table: tables.Table) -> pl.DataFrame:
-    rows = [
-        {c: (None if pd.isna(v) else v) for c, v in rec.items()}
-        for rec in df.reindex(columns=list(table.names)).to_dict("records")
-    ]
+    """The table's rows of ``df``; the file's other columns go to ``extra``, as a JSON object
+    of their text (empty cells left out; null when none has a value)."""
+    known = [c for c in table.names if c != tables.EXTRA_COLUMN]
+    others = [c for c in df.columns if c not in known]
+    rows = []
+    for rec in df.to_dict("records"):
+        row = {c: (None if pd.isna(rec.get(c)) else rec.get(c)) for c in known}
+        extra = {c: str(rec[c]) for c in others if not pd.isna(rec[c]) and str(rec[c]) != ""}
+        row[tables.EXTRA_COLUMN] = json.dumps(extra, ensure_ascii=False) if extra else None
+        rows.append(row)
     return table.frame(rows)
