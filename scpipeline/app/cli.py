@@ -213,7 +213,7 @@ def ingest(
 
     Exit status: 0 every source went in; 1 something was quarantined or lost (see the
     quarantine table); 2 refused (a missing path, a file that is not a log, a recording
-    already stored from another source, a full disk...): docs/ingest.md.
+    already stored from another source...): docs/ingest.md.
     """
     from scpipeline.ingest.pipeline import IngestError, ProgressEvent
     from scpipeline.ingest.pipeline import ingest as run_ingest
