@@ -165,10 +165,9 @@ def test_changed_file_replaces_exactly_its_rows(tmp_path: Path) -> None:
 def test_log_rows_stream_one_episode_at_a_time(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Each episode's rows are appended as it is cut (one row group each); a store failure
-    in the middle of a file leaves that file's old rows whole, and the next ingest works."""
-    import pyarrow.parquet as pq
-
+    """Each episode's rows are appended as it is cut (one chunk each); a store failure in
+    the middle of a file, after an episode's rows went to the tables, leaves that file's
+    old rows whole and no row of the failed write behind, and the next ingest works."""
     import scpipeline.store as st
 
     folder = tmp_path / "rec"
@@ -184,13 +183,18 @@ def test_log_rows_stream_one_episode_at_a_time(
 
     appends: list[tuple[str, int]] = []
     real_append = st.PartWriter.append
+    real_init = st.PartWriter.__init__
+
+    def eager_init(self: st.PartWriter, store: Store, key: str, **_: Any) -> None:
+        real_init(self, store, key, flush_rows=1)  # every append goes to its table at once
 
     def failing_append(self: st.PartWriter, table: str, data: Any) -> None:
         appends.append((table, len(data)))
-        if len(appends) == 4:  # the second episode's samples: the first is already staged
+        if len(appends) == 4:  # the second episode's samples: the first is already appended
             raise st.StoreError("disk full (simulated)")
         real_append(self, table, data)
 
+    monkeypatch.setattr(st.PartWriter, "__init__", eager_init)
     monkeypatch.setattr(st.PartWriter, "append", failing_append)
     failed = ingest([path], root)
     assert failed.files[0].status == "failed"
@@ -198,14 +202,15 @@ def test_log_rows_stream_one_episode_at_a_time(
     assert {t: store.read(t) for t in store.tables()}.keys() == before.keys()
     for table, df in before.items():
         assert store.read(table).equals(df), table
-    assert not any((root / ".staging").iterdir())
+        # The failed write's rows were appended, then deleted again.
+        assert pl.read_delta(str(root / table)).height == df.height, table
     monkeypatch.setattr(st.PartWriter, "append", real_append)
+    monkeypatch.setattr(st.PartWriter, "__init__", real_init)
 
     summary = ingest([path], root)
     assert summary.files[0].status == "ingested" and summary.episodes == 3
-    (samples_file,) = (root / "samples").glob("*.parquet")
-    assert pq.ParquetFile(samples_file).metadata.num_row_groups == 3  # one per episode
     samples = store.read("samples")
+    assert samples.n_chunks() == 3  # one per episode
     assert samples["episode_id"].unique(maintain_order=True).to_list() == sorted(
         store.read("episodes")["episode_id"].to_list()
     )
@@ -242,15 +247,23 @@ def _tables(root: Path) -> dict[str, pl.DataFrame]:
     return {t: store.read(t) for t in store.tables()}
 
 
+@pytest.fixture(scope="module")
+def other_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A recording of another session (other episode ids than ``recordings``)."""
+    other = rec.build_session("S02-1", "S02", rec.DEFAULT_PLAN[:2], seed=4)
+    return rec.write_session(other, tmp_path_factory.mktemp("other"), "mcap")
+
+
 def test_workers_give_the_store_and_summary_of_one_worker(
-    recordings: dict[str, Path], tmp_path: Path
+    recordings: dict[str, Path], other_recording: Path, tmp_path: Path
 ) -> None:
-    # The same session in two formats: the second file's episodes are also in the first,
-    # so the warnings that depend on the files before it are exercised too.
-    files = [recordings["mcap"], recordings["ros1"], recordings["ros2"]]
+    # The same session in three formats among another session: the second and third
+    # copies are refused (checks that depend on the files before them, settled in order).
+    files = [recordings["mcap"], recordings["ros1"], other_recording, recordings["ros2"]]
     one = ingest(files, tmp_path / "one", workers=1)
     two = ingest(files, tmp_path / "two", workers=2)
-    assert any("is also in the store from" in w for w in one.all_warnings)
+    assert [f.status for f in one.files] == ["ingested", "refused", "ingested", "refused"]
+    assert f"was read from {recordings['mcap']} in this run" in one.files[1].reason
     a, b = one.as_dict(), two.as_dict()
     assert a.pop("store") != b.pop("store")
     assert a == b
@@ -259,15 +272,18 @@ def test_workers_give_the_store_and_summary_of_one_worker(
     assert ta.keys() == tb.keys() and len(ta) >= 4
     for t in ta:
         assert ta[t].equals(tb[t]), t
+        # Refused copies were decoded (and appended) by the workers, then deleted again.
+        assert pl.read_delta(str(tmp_path / "two" / t)).height == ta[t].height, t
     again = ingest(files, tmp_path / "two", workers=2)
-    assert again.count("unchanged") == len(files)
-    assert Store(tmp_path / "two").manifest()["generation"] == len(files)
+    assert [f.status for f in again.files] == ["unchanged", "refused", "unchanged", "refused"]
+    assert "give --replace" in again.files[1].reason
+    assert Store(tmp_path / "two").manifest()["generation"] == 2
 
 
 def test_two_ingest_processes_on_one_store_lose_nothing(
-    recordings: dict[str, Path], tmp_path: Path
+    recordings: dict[str, Path], other_recording: Path, tmp_path: Path
 ) -> None:
-    files = [recordings["mcap"], recordings["ros1"]]
+    files = [recordings["mcap"], other_recording]
     serial = tmp_path / "serial"
     ingest(files, serial)
     shared = tmp_path / "shared"
@@ -285,6 +301,70 @@ def test_two_ingest_processes_on_one_store_lose_nothing(
         assert ta[t].equals(tb[t]), t  # read order is by part key, whoever committed first
 
 
+def test_two_ingest_processes_of_one_recording_store_it_once(
+    recordings: dict[str, Path], tmp_path: Path
+) -> None:
+    """One recording in two formats, ingested at once by two processes (no lock): one goes
+    in, the other is refused (exit 2), whichever commits first."""
+    files = [recordings["mcap"], recordings["ros1"]]
+    shared = tmp_path / "shared"
+    Store.create(shared)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "scpipeline.app.cli", "ingest", "--json"]
+    procs = [
+        subprocess.Popen(
+            [*cmd, str(f), "--store", str(shared)], env=env, cwd=tmp_path, stdout=subprocess.PIPE
+        )
+        for f in files
+    ]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert sorted(p.returncode for p in procs) == [0, 2]
+    statuses = sorted(json.loads(o)["files"][0]["status"] for o in outs)
+    assert statuses == ["ingested", "refused"]
+    episodes = Store(shared).read("episodes")
+    assert episodes.height == 3 and episodes["episode_id"].n_unique() == 3
+    (source,) = set(episodes["source"].to_list())
+    assert list(Store(shared).parts()) == [f"log:{source}"]
+    for t in Store(shared).tables():
+        assert pl.read_delta(str(shared / t)).height == Store(shared).read(t).height, t
+
+
+@pytest.mark.parametrize("replace", [False, True])
+def test_a_copy_committed_during_the_ingest_is_seen_at_the_commit(
+    recordings: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, replace: bool
+) -> None:
+    """Another ingest commits a copy after this one checked the store and before it
+    commits: the check made inside the commit sees it. Without ``replace`` this commit is
+    undone (refused, none of its rows left); with it, the copy is removed."""
+    root = tmp_path / "store"
+    mine, copy = recordings["ros1"], recordings["mcap"]
+    real_commit = Store.commit_prepared
+    raced: list[str] = []
+
+    def racing_commit(self: Store, record: Any, *args: Any, **kwargs: Any) -> bool:
+        if not raced:
+            raced.append(record.key)
+            assert ingest([copy], root).exit_code == 0  # "another process", just in time
+        return real_commit(self, record, *args, **kwargs)
+
+    monkeypatch.setattr(Store, "commit_prepared", racing_commit)
+    summary = ingest([mine], root, replace=replace)
+    assert raced == [f"log:{mine}"]
+    store = Store(root)
+    sources = set(store.read("episodes")["source"].to_list())
+    if replace:
+        assert summary.exit_code == 0 and summary.files[0].status == "ingested"
+        assert summary.files[0].warnings == [f"replaces {copy} (its 3 episodes)"]
+        assert sources == {str(mine)} and list(store.parts()) == [f"log:{mine}"]
+    else:
+        assert summary.exit_code == 2 and summary.files[0].status == "refused"
+        assert f"already in the store from {copy}" in summary.files[0].reason
+        assert sources == {str(copy)} and list(store.parts()) == [f"log:{copy}"]
+    assert store.read("episodes").height == 3
+    for t in store.tables():
+        assert pl.read_delta(str(root / t)).height == store.read(t).height, t
+
+
 def test_dry_run_writes_nothing(recordings: dict[str, Path], tmp_path: Path) -> None:
     root = tmp_path / "store"
     summary = ingest([recordings["mcap"]], root, dry_run=True)
@@ -292,8 +372,10 @@ def test_dry_run_writes_nothing(recordings: dict[str, Path], tmp_path: Path) -> 
     assert not root.exists()
     ingest([recordings["ros1"]], root)
     before = snapshot(root)
-    summary = ingest([recordings["mcap"]], root, dry_run=True)
+    # The same session in another format: would replace the stored one, and writes nothing.
+    summary = ingest([recordings["mcap"]], root, dry_run=True, replace=True)
     assert summary.files[0].status == "ingested"
+    assert summary.files[0].warnings == [f"would replace {recordings['ros1']} (its 3 episodes)"]
     assert snapshot(root) == before
 
 
@@ -500,7 +582,7 @@ def test_mapping_reads_a_lab_log(session: rec.Session, tmp_path: Path) -> None:
         assert row["hv_off_path"] is False and row["av_off_path"] is False
     # without the mapping the lab's log is not a study log
     plain = ingest([log], tmp_path / "store2")
-    assert plain.files[0].status == "skipped"
+    assert plain.files[0].status == "refused"  # given by name, and no study log
     assert "/sim/marker" in plain.files[0].reason
 
 

@@ -25,7 +25,7 @@ from typer.testing import CliRunner
 
 from scpipeline.app import store_cli
 from scpipeline.contract import questionnaire, tables
-from scpipeline.store import Store, StoreError, legacy, migrate
+from scpipeline.store import PartRecord, Store, StoreError, legacy, migrate
 
 REPO = Path(__file__).resolve().parents[1]
 Rows = list[tuple[str, int]]
@@ -779,6 +779,41 @@ def test_reader_in_another_process_never_sees_half_a_write(tmp_path: Path) -> No
     seen = json.loads(out)
     assert seen and all(ok for _, ok in seen), [s for s in seen if not s[1]][:3]
     assert len({s[0] for s in seen}) > 2  # the reader saw several writes go by
+
+
+# --------------------------------------------------------------------------- prepared writes
+
+
+def test_a_prepared_write_commits_with_a_check_that_can_undo_it(store: Store) -> None:
+    """``commit_prepared(check=...)`` runs the check right after the commit, with the
+    ``_parts`` version it made; if the check fails the part is as it was before (its old
+    rows readable again), and none of the undone write's rows is left in the tables."""
+    store.write_part("a", {"quarantine": frame("quarantine", "a", [1])})
+    before = store.manifest()["generation"]
+
+    def prepared(key: str, values: list[int]) -> PartRecord:
+        w = store.prepared_writer(key)
+        w.append("quarantine", frame("quarantine", key, values))
+        return w.prepare()
+
+    seen: list[tuple[int, list[str]]] = []
+
+    def refusing(version: int) -> None:
+        seen.append((version, list(store.parts())))
+        raise ValueError("refused by the check")
+
+    for key, values in (("a", [2, 3]), ("b", [4])):
+        with pytest.raises(ValueError, match="refused by the check"):
+            store.commit_prepared(prepared(key, values), check=refusing)
+    assert seen == [(before + 1, ["a"]), (before + 3, ["a", "b"])]
+    assert list(store.parts()) == ["a"]
+    assert rows("quarantine", store.read("quarantine")) == [("a", 1)]
+    assert pl.read_delta(str(store.root / "quarantine")).height == 1
+
+    passed: list[int] = []
+    assert store.commit_prepared(prepared("b", [5]), check=passed.append)
+    assert passed == [store.manifest()["generation"]]
+    assert rows("quarantine", store.read("quarantine")) == [("a", 1), ("b", 5)]
 
 
 # --------------------------------------------------------------------------- concurrency

@@ -222,8 +222,28 @@ def ingest(
     workers: Annotated[
         int, typer.Option(min=1, help="Processes decoding the recordings (same result as 1).")
     ] = 1,
+    replace: Annotated[
+        bool,
+        typer.Option(
+            "--replace",
+            help="Let a recording replace the source that stored its episode ids before "
+            "(without it such a recording is refused: one recording under two paths).",
+        ),
+    ] = False,
+    max_problems: Annotated[
+        int, typer.Option(help="Problems listed (and stored) per source; the rest counted.")
+    ] = 20,
+    max_gap_s: Annotated[
+        float,
+        typer.Option(help="Longest gap in an episode's states that is interpolated, s."),
+    ] = 0.2,
 ) -> None:
-    """Read logged episodes (MCAP, ROS 1/2 bags) and questionnaires into the store."""
+    """Read logged episodes (MCAP, ROS 1/2 bags) and questionnaires into the store.
+
+    Exit status: 0 every source went in; 1 something was quarantined or lost (see the
+    quarantine table); 2 refused (a missing path, a file that is not a log, a recording
+    already stored from another source...): docs/ingest.md.
+    """
     from scpipeline.ingest.pipeline import IngestError, ProgressEvent
     from scpipeline.ingest.pipeline import ingest as run_ingest
 
@@ -245,6 +265,9 @@ def ingest(
             params=p,
             progress=progress,
             workers=workers,
+            replace=replace,
+            max_problems=max_problems,
+            max_gap_s=max_gap_s,
         )
     except IngestError as err:
         fail(str(err))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -250,14 +250,24 @@ class Store:
         return writer.PartWriter(self, key, flush_rows=flush_rows)
 
     def commit_prepared(
-        self, record: PartRecord, manifest_entry: Mapping[str, Any] | None = None
+        self,
+        record: PartRecord,
+        manifest_entry: Mapping[str, Any] | None = None,
+        *,
+        check: Callable[[int], None] | None = None,
     ) -> bool:
         """Commit a prepared write (see :meth:`prepared_writer`), with ``manifest_entry``
         instead of the one it was prepared with if given; whether anything was committed
-        (the same entry and rows as the committed part commit nothing)."""
+        (the same entry and rows as the committed part commit nothing). ``check(version)``
+        runs right after the commit; if it raises, the commit is undone and the write's
+        rows deleted (see :func:`writer.commit`)."""
         if manifest_entry is not None:
             record = dataclasses.replace(record, entry=frames.normalise_entry(manifest_entry))
-        return writer.commit(self, record)
+        return writer.commit(self, record, check=check)
+
+    def discard_prepared(self, record: PartRecord) -> None:
+        """Give a prepared write up: nothing is committed, its rows are deleted."""
+        writer.discard(self._uri, record)
 
     def remove_part(self, key: str, *, missing_ok: bool = False) -> bool:
         """Remove part ``key`` and its rows; whether it was there (``StoreError`` if not,

@@ -19,7 +19,7 @@ already appended, because the part was larger than the buffer, they are deleted 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
 
@@ -214,11 +214,18 @@ def commit(
     store: Store,
     record: parts.PartRecord,
     known: tuple[int, parts.PartRecord | None] | None = None,
+    check: Callable[[int], None] | None = None,
 ) -> bool:
     """Step 2 and 3 of the protocol for a write whose rows are all appended: commit
     ``record`` in ``_parts``, then delete the rows of the write it replaced. The same
     content as the committed part commits nothing (and deletes the write's rows again);
-    whether anything was committed. ``known``: as :meth:`PartWriter._finish`'s."""
+    whether anything was committed. ``known``: as :meth:`PartWriter._finish`'s.
+
+    ``check(version)``, if given, runs right after the commit (``version``: the ``_parts``
+    version it made), before the replaced write's rows go: if it raises, the commit is
+    undone (the replaced record is committed again, or the part removed), this write's
+    rows are deleted, and the exception propagates. It lets a writer verify a rule across
+    parts that concurrent writers could break, against what was committed before it."""
     try:
         if known is None:
             known = store._known(record.key)
@@ -226,16 +233,34 @@ def commit(
                 discard(store.uri, record)
                 return False
         _check_age(record)
-        replaced = parts.put(store._parts_cached(), record, known)
+        dt = store._parts_cached()
+        replaced = parts.put(dt, record, known)
     except BaseException:
         if record.rows and not _is_committed(store, record):
             discard(store.uri, record)
         raise
     _crash_point("committed")
+    if check is not None:
+        try:
+            check(int(dt.version()))
+        except BaseException:
+            _undo(store, record, replaced)
+            raise
     if replaced is not None and replaced.txn != record.txn:
         cleanup(store.uri, replaced)
     _crash_point("cleaned")
     return True
+
+
+def _undo(store: Store, record: parts.PartRecord, replaced: parts.PartRecord | None) -> None:
+    """Take back the commit of ``record`` (whose check failed): the part as it was before
+    (``replaced``, whose rows are still there) or no part; then ``record``'s rows go."""
+    dt = store._parts_table()
+    if replaced is not None:
+        parts.put(dt, replaced)
+    else:
+        parts.remove(dt, record.key)
+    discard(store.uri, record)
 
 
 def _check_age(record: parts.PartRecord) -> None:
