@@ -232,7 +232,9 @@ def test_a_hostile_population_name_is_escaped(report: build.ReportResult) -> Non
     assert HOSTILE not in text and "<script" not in text.lower()
     assert html.escape(HOSTILE) in text
     md = report.summary_md.read_text()
-    assert "Population in force: " + HOSTILE.replace("|", "\\|") in md
+    # summary.md prints it as text: the table's pipe escaped, no raw HTML
+    assert "Population in force: " + build.md_text(HOSTILE.replace("|", "\\|")) in md
+    assert "<script" not in md.lower()
     assert "## Replication" in md and "| C1: " in md
 
 
