@@ -8,12 +8,12 @@ folder is one source), detects each format from its content, cuts every study re
 into episodes (:mod:`scpipeline.ingest.episodes`) and writes one store part per source:
 
 - part key ``log:<absolute path>`` (``ratings:<path>``, ``subjects:<path>`` for the CSVs);
-- manifest entry: path, sha256, size, format, rows per table, episodes, problems, warnings
-  and the hash of the configuration (mapping + parameters + ingest version);
+- manifest entry: path, sha256, size, format, rows per table, episodes, problem counts,
+  warnings and the hash of the configuration (mapping + parameters + ingest version);
 - an unchanged source (same sha256, same configuration) is not read again and reported as
-  ``unchanged``; a changed one replaces exactly its own rows (``Store.write_part``; a log's
-  rows stream through ``Store.part_writer``, one episode at a time, so memory does not grow
-  with the file).
+  ``unchanged``; a changed one replaces exactly its own rows (``Store.write_part`` for the
+  CSVs; a log's rows stream through ``Store.prepared_writer``, one episode at a time, so
+  memory does not grow with the file, and are committed by ``Store.commit_prepared``).
 
 Bad input never raises: each problem becomes one line ``file: location: reason`` in the
 summary and a ``quarantine`` row (at most ``max_problems`` per source, then one row counting
