@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from scpipeline.contract import outcomes, questionnaire, vocabulary
+from scpipeline.contract import outcomes, questionnaire, tables, vocabulary
 from scpipeline.core import metrics, params
 from scpipeline.store import Store
 
@@ -172,9 +172,18 @@ def make_fake_store(
                 "anger_proneness": int(rng.integers(1, 6)),
                 "careless_driving": int(rng.integers(1, 6)),
                 "group": grp,
+                # not given by the fake study's subjects.csv (as a file may omit them)
+                "age": None,
+                "sex": None,
+                "years_licensed": None,
+                "extra": None,
             }
         )
-    store.write_part("subjects.csv", {"subjects": pl.DataFrame(subjects)}, {"sha256": "0" * 64})
+    store.write_part(
+        "subjects.csv",
+        {"subjects": _registry("subjects", pl.DataFrame(subjects))},
+        {"sha256": "0" * 64},
+    )
     subj_eff = {s["subject_id"]: rng.normal(0.0, 1.0) for s in subjects}
     group_of = {s["subject_id"]: s["group"] for s in subjects}
     all_ratings = []
@@ -202,6 +211,8 @@ def make_fake_store(
                     "t_end_s": 60.0 * idx + 5.0 + float(out["interaction_time_s"]),
                     "t_done_s": 60.0 * idx + 20.0,
                     "speed_bin": _bin(float(out["initial_speed_kmh"])),
+                    "hv_off_path": False,
+                    "av_off_path": False,
                     **out,
                 }
             )
@@ -213,7 +224,7 @@ def make_fake_store(
                 decs.append(pl.DataFrame([{"episode_id": eid, **x} for x in d]))
             extra = 1.5 if group_of[sid] == "A" else 1.0
             base = 5.0 + RATING_EFFECT[alg] * extra + subj_eff[sid]
-            r: dict[str, Any] = {"subject_id": sid, "episode_id": eid}
+            r: dict[str, Any] = {"subject_id": sid, "episode_id": eid, "extra": None}
             for it in questionnaire.ITEMS:
                 mu = (10.0 - base) if it in questionnaire.NEGATIVE_ITEMS else base
                 r[it] = float(np.clip(np.round(mu + rng.normal(0.0, 1.2)), 0, 10))
@@ -241,19 +252,23 @@ def make_fake_store(
                                 "valid": True,
                             }
                         )
-        tables: dict[str, pl.DataFrame] = {
+        per_log: dict[str, pl.DataFrame] = {
             "episodes": pl.DataFrame(eps, infer_schema_length=None),
             "samples": pl.concat(samp),
             "decisions": pl.concat(decs),
         }
         if with_eeg:
-            tables["eeg_bandpower"] = pl.DataFrame(eeg)
+            per_log["eeg_bandpower"] = pl.DataFrame(eeg)
         store.write_part(
             f"{session}.mcap",
-            tables,
+            {name: _registry(name, df) for name, df in per_log.items()},
             {"sha256": f"{si:064x}", "kind": "mcap", "episodes": len(eps)},
         )
-    store.write_part("ratings.csv", {"ratings": pl.DataFrame(all_ratings)}, {"sha256": "1" * 64})
+    store.write_part(
+        "ratings.csv",
+        {"ratings": _registry("ratings", pl.DataFrame(all_ratings))},
+        {"sha256": "1" * 64},
+    )
     if with_replays:
         _write_replays(store, rng)
     if with_quarantine:
@@ -264,8 +279,17 @@ def make_fake_store(
                 "reason": ["non-monotonic stamp <b>", "non-monotonic stamp", "score 11 > 10"],
             }
         )
-        store.write_part("quarantine", {"quarantine": q}, {"sha256": "2" * 64})
+        store.write_part(
+            "quarantine", {"quarantine": _registry("quarantine", q)}, {"sha256": "2" * 64}
+        )
     return root
+
+
+def _registry(name: str, df: pl.DataFrame) -> pl.DataFrame:
+    """``df`` as the registry's table ``name``: its columns in order, cast to its dtypes
+    (the store refuses other dtypes; every registry column must be in ``df``)."""
+    spec = tables.table(name)
+    return df.select([pl.col(c).cast(t) for c, t in spec.columns.items()])
 
 
 def _write_replays(store: Store, rng: np.random.Generator) -> None:
@@ -302,8 +326,14 @@ def _write_replays(store: Store, rng: np.random.Generator) -> None:
                         "params_hash": "abcd1234abcd1234",
                         "version": "0.1.0",
                         **r,
+                        "speed_bin": e["speed_bin"],
+                        "av_replaces": "av",
+                        "av_switch_on_dist_m": None,
+                        "hv_switch_on_dist_m": None,
                     }
                 )
     store.write_part(
-        "replays", {"replays": pl.DataFrame(rows, infer_schema_length=None)}, {"kind": "replay"}
+        "replays",
+        {"replays": _registry("replays", pl.DataFrame(rows, infer_schema_length=None))},
+        {"kind": "replay"},
     )

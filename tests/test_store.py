@@ -64,7 +64,10 @@ def rows(table: str, df: pl.DataFrame) -> Rows:
 def subjects_frame(ids: list[str]) -> pl.DataFrame:
     """Subjects with every column set (a null would change dtype through pandas)."""
     scores = {c: 3 for c in questionnaire.SELF_ASSESSMENT_COLUMNS}
-    return tables.table("subjects").frame([{"subject_id": i, **scores, "group": "A"} for i in ids])
+    person = {"age": 30, "sex": "f", "years_licensed": 12, "extra": '{"site": "lab 2"}'}
+    return tables.table("subjects").frame(
+        [{"subject_id": i, **scores, "group": "A", **person} for i in ids]
+    )
 
 
 def raw(store: Store, table: str) -> pl.DataFrame:
