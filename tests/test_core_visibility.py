@@ -82,6 +82,30 @@ def test_f_in_unit_interval_and_matches_oracle(theta: float) -> None:
     assert f == pytest.approx(f_oracle(theta), abs=1e-12)
 
 
+def _wrapped(theta: float) -> float:
+    """``theta`` (deg) as the equal bearing in (-180, 180] (IEEE remainder: exact)."""
+    r = math.remainder(theta, 360.0)
+    return 180.0 if r == -180.0 else r
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.floats(allow_nan=False, allow_infinity=False))
+def test_any_finite_bearing_gives_f_of_the_wrapped_bearing(theta: float) -> None:
+    f = float(vis.probability(theta))
+    assert 0.0 <= f <= 1.0
+    assert f == pytest.approx(f_oracle(_wrapped(theta)), abs=1e-12)
+    assert float(vis.probability(np.array([theta]))[0]) == f
+
+
+@pytest.mark.parametrize(
+    ("theta", "same_as"),
+    [(405.0, 45.0), (360.0, 0.0), (-360.0, 0.0), (-315.0, 45.0), (720.0 + 85.0, 85.0),
+     (-180.0, 180.0), (1e6 * 360.0 - 30.0, -30.0)],
+)  # fmt: skip
+def test_bearings_a_turn_or_more_away(theta: float, same_as: float) -> None:
+    assert float(vis.probability(theta)) == float(vis.probability(same_as))
+
+
 @settings(max_examples=100, deadline=None)
 @given(
     theta=st.floats(min_value=-180.0, max_value=180.0),

@@ -71,10 +71,17 @@ def probability(
 
     ``F = sum_i omega_i f_i``, ``f_i = xi`` within ``A_c/2`` of the head angle ``mu_i``,
     ``xi * p_min ** (((2d - A_c) / (A_max - A_c)) ** 2)`` out to ``A_max/2``, else 0,
-    with ``d = |theta - mu_i|`` (angles wrapped). Returns an array shaped like the input.
+    with ``d`` the angular distance ``|theta - mu_i|`` wrapped into [0, 180]. Any finite
+    bearing is accepted (taken modulo 360); NaN gives NaN. Returns an array shaped like the
+    input.
     """
     vis = params or VisibilityParams()
     theta = np.asarray(theta_deg, dtype=float)
+    outside = (theta <= -180.0) | (theta > 180.0)
+    if outside.any():  # any real bearing into (-180, 180]; the usual range stays untouched
+        turned = np.remainder(theta, 360.0)  # exact, in [0, 360)
+        turned = np.where(turned > 180.0, turned - 360.0, turned)
+        theta = np.where(outside, turned, theta)
     total: np.ndarray | None = None
     half_max = vis.a_max_deg / 2
     width = vis.a_max_deg - vis.a_c_deg
@@ -86,7 +93,8 @@ def probability(
         wrap = d > 180.0
         if wrap.any():  # wrapped angular distance; the (slow) remainder only where needed
             d = np.where(wrap, d, d)  # a copy, of the shape of theta
-            d[wrap] = np.abs(360.0 - d[wrap] % 360.0)
+            r = d[wrap] % 360.0
+            d[wrap] = np.minimum(r, 360.0 - r)
         # z <= 0 within A_c/2 of the head angle, where xi * p_min ** 0 is exactly xi; beyond
         # A_max/2 the factor (d <= A_max/2) is 0 (the same values as a two-way where).
         z = np.maximum((2 * d - vis.a_c_deg) / width, 0.0)
