@@ -11,18 +11,25 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
+import scpipeline
+from scpipeline.app import episodes_cmd, progress
 from scpipeline.common import paramfile
 from scpipeline.contract import vocabulary
 from scpipeline.core.params import Params
 
+# rich_markup_mode=None: the plain help, which shows a flag as `--compare`, not `<bool>`
 app = typer.Typer(
     help="scpipeline: analysis and replay of AV-truck interaction studies.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,
 )
-params_app = typer.Typer(help="The model's parameter set.", no_args_is_help=True)
+params_app = typer.Typer(
+    help="The model's parameter set.", no_args_is_help=True, rich_markup_mode=None
+)
 app.add_typer(params_app, name="params")
+app.command("episodes")(episodes_cmd.episodes)
 
 ParamsOpt = Annotated[
     Path | None,
@@ -33,6 +40,33 @@ ParamsOpt = Annotated[
 def fail(message: str, code: int = 2) -> NoReturn:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"scpipeline {scpipeline.__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+) -> None:
+    """scpipeline: analysis and replay of AV-truck interaction studies."""
+
+
+WorkersOpt = Annotated[int, typer.Option(min=1, help="Worker processes.")]
+
+
+def need_store(path: Path) -> None:
+    """Exit with a message a user can act on when ``path`` holds no store."""
+    if not path.is_dir():
+        fail(f"no store at {path} (scpipe ingest creates one; scpipe demo builds a whole one)")
 
 
 def load_params(path: Path | None) -> Params:
@@ -86,6 +120,8 @@ def sim(
             fail(f"--algorithm must be sc, nosc or rss, not {a!r}")
     if not 0 < speed_kmh <= 200:
         fail(f"--speed-kmh must be in (0, 200], not {speed_kmh}")
+    if limit_kmh is not None and not 0 < limit_kmh <= 200:
+        fail(f"--limit-kmh must be in (0, 200], not {limit_kmh}")
     limit = speed_kmh if limit_kmh is None else limit_kmh
     results = run_scenario(algorithms, speed_kmh, limit, hv, seed, p)
     if plot is not None:
@@ -105,26 +141,16 @@ def sim(
         _print_outcomes([(r.algorithm, r.outcome) for r in results])
     if plot is not None and not json_out:
         typer.echo(f"figure: {plot}")
-
-
-class _Bar:
-    """A one-line progress bar on stderr (silent when stderr is not a terminal)."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.tty = sys.stderr.isatty()
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        if not self.tty:
-            if done == total:
-                typer.echo(f"{self.label}: {stage} {done}/{total}", err=True)
-            return
-        width = 30
-        fill = int(width * done / max(total, 1))
-        bar = "#" * fill + "-" * (width - fill)
-        end = "\n" if done == total else ""
-        sys.stderr.write(f"\r{self.label}: {stage} [{bar}] {done}/{total}{end}")
-        sys.stderr.flush()
+    failed = [r.algorithm for r in results if r.outcome.get("failed")]
+    if failed:
+        margin = p.scenario.failed_overspeed_kmh
+        typer.echo(
+            f"error: failed interaction ({', '.join(failed)}): the truck exceeded the "
+            f"{limit:g} km/h limit by more than {margin:g} km/h, so the study would leave it "
+            "out of Table 3 (give --limit-kmh at or above --speed-kmh)",
+            err=True,
+        )
+        raise typer.Exit(1)
 
 
 @app.command()
@@ -139,7 +165,7 @@ def simulate(
     protocol: Annotated[
         str, typer.Option(help="compact (20 s free driving) or full (3-5 min, as the paper).")
     ] = "compact",
-    workers: Annotated[int, typer.Option(help="Worker processes for writing.")] = 1,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes for writing.")] = 1,
     params: ParamsOpt = None,
 ) -> None:
     """Synthesise a whole study (sessions as logs, ratings.csv, subjects.csv, truth.parquet)."""
@@ -156,7 +182,7 @@ def simulate(
             protocol=protocol,
             workers=workers,
             params=p,
-            progress=_Bar("simulate"),
+            progress=progress.Bar("simulate"),
         )
     except (ValueError, FileExistsError) as err:
         fail(str(err))
@@ -199,9 +225,9 @@ def ingest(
     from scpipeline.ingest.pipeline import ingest as run_ingest
 
     p = load_params(params)
-    bar = _Bar("ingest")
+    bar = progress.Bar("ingest")
 
-    def progress(ev: ProgressEvent) -> None:
+    def on_file(ev: ProgressEvent) -> None:
         if not json_out and ev.kind == "end":
             bar("files", ev.index + 1, ev.n_files)
 
@@ -214,7 +240,7 @@ def ingest(
             mapping=mapping,
             dry_run=dry_run,
             params=p,
-            progress=progress,
+            progress=on_file,
         )
     except IngestError as err:
         fail(str(err))
@@ -234,7 +260,7 @@ def replay(
     ] = "log,reactive",
     params: ParamsOpt = None,
     shard: Annotated[str, typer.Option(help="This process's share I/N of the episodes.")] = "0/1",
-    workers: Annotated[int, typer.Option(help="Worker processes.")] = 1,
+    workers: WorkersOpt = 1,
     samples: Annotated[
         bool, typer.Option("--samples", help="Also store the per-step arrays (replay_samples).")
     ] = False,
@@ -245,6 +271,7 @@ def replay(
     from scpipeline.store import StoreError
 
     p = load_params(params)
+    need_store(store)
     try:
         summary = run_replay(
             store,
@@ -254,7 +281,7 @@ def replay(
             shard=_parse_shard(shard),
             workers=workers,
             samples=samples,
-            progress=None if json_out else _Bar("replay"),
+            progress=None if json_out else progress.Bar("replay"),
         )
     except (ValueError, StoreError) as err:
         fail(str(err))
@@ -277,7 +304,13 @@ def whatif(
         str | None,
         typer.Option(help="SQL condition on episodes, e.g. \"algorithm = 'rss' AND danger\"."),
     ] = None,
-    plot: Annotated[Path | None, typer.Option(help="Draw Fig. 11 (logged + replays).")] = None,
+    plot: Annotated[
+        Path | None,
+        typer.Option(
+            help="Draw Fig. 11 (logged + replays) as a PNG (EPISODE_ID: this file; "
+            "--where: one file per episode in this folder)."
+        ),
+    ] = None,
     mcap: Annotated[
         Path | None,
         typer.Option(
@@ -295,17 +328,21 @@ def whatif(
 
     if (episode_id is None) == (where is None):
         fail("give either an EPISODE_ID or --where CONDITION")
+    need_store(store)
     written: list[Path] = []
+    figures: list[Path] = []
     try:
         if episode_id is not None:
             answer = W.episode_whatif(store, episode_id)
             if plot is not None:
-                W.plot_episode(store, episode_id, plot, load_params(params))
+                figures = [W.plot_episode(store, episode_id, plot, load_params(params))]
             if mcap is not None:
                 written = [viewer.write_episode_mcap(store, episode_id, mcap, load_params(params))]
         else:
             assert where is not None
             answer = W.set_whatif(store, where)
+            if plot is not None:
+                figures = W.plot_set(store, where, plot, load_params(params))
             if mcap is not None:
                 written = viewer.write_set_mcaps(store, where, mcap, load_params(params))
     except (W.WhatIfError, StoreError) as err:
@@ -316,9 +353,9 @@ def whatif(
         _print_whatif(answer)
     else:
         _print_transitions(answer)
-    if plot is not None and not json_out:
-        typer.echo(f"figure: {plot}")
     if not json_out:
+        for path in figures:
+            typer.echo(f"figure: {path}")
         for path in written:
             typer.echo(f"mcap: {path}")
 
@@ -330,18 +367,39 @@ def report(
     case: Annotated[
         list[str] | None, typer.Option(help="Episode id for Fig. 11 (repeat; default: automatic).")
     ] = None,
+    mcap_cases: Annotated[
+        bool,
+        typer.Option(
+            "--mcap-cases",
+            help="Also write each shown case as a Foxglove MCAP file (OUT/mcap/), linked "
+            "from the counterfactual section.",
+        ),
+    ] = False,
     params: ParamsOpt = None,
 ) -> None:
     """Build the paper's tables, figures and statistics from the store (index.html ...)."""
-    from scpipeline.report.build import build_report
+    from scpipeline import viewer
+    from scpipeline.report import build
     from scpipeline.store import StoreError
 
     p = load_params(params)
-    if not store.is_dir():
-        fail(f"no store at {store}")
+    need_store(store)
+
+    def case_file(episode_id: str, folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        return viewer.write_episode_mcap(store, episode_id, folder, p)
+
     try:
-        result = build_report(store, out, cases=case or None, params=p, progress=_echo_err)
-    except StoreError as err:
+        build.check_out_dir(out)
+        result = build.build_report(
+            store,
+            out,
+            cases=case or None,
+            params=p,
+            progress=progress.Bar("report"),
+            case_files=case_file if mcap_cases else None,
+        )
+    except (StoreError, build.ReportPathError, build.ReportCaseError) as err:
         fail(str(err))
     for what in result.missing:
         typer.echo(f"missing: {what}")
@@ -359,7 +417,7 @@ def demo(
     ),
     subjects: Annotated[int, typer.Option(help="Number of subjects.")] = 24,
     seed: Annotated[int, typer.Option(help="Seed of the synthetic study.")] = 0,
-    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    workers: WorkersOpt = 2,
     params: ParamsOpt = None,
 ) -> None:
     """The whole pipeline on a synthetic study: simulate -> ingest -> replay -> report."""
@@ -374,7 +432,7 @@ def demo(
             workers=workers,
             params=p,
             say=typer.echo,
-            progress=_Bar("demo"),
+            progress=progress.Bar("demo"),
         )
     except FileExistsError as err:
         fail(str(err))
@@ -396,7 +454,7 @@ def calibrate(
         "params.toml"
     ),
     candidates: Annotated[int, typer.Option(help="Candidates of the random search.")] = 32,
-    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    workers: WorkersOpt = 2,
     plot: Annotated[
         Path | None, typer.Option(help="Pareto plot PNG (default: next to --out).")
     ] = None,
@@ -414,7 +472,7 @@ def calibrate(
         candidates=candidates,
         base=base,
         workers=workers,
-        progress=_Bar("calibrate"),
+        progress=progress.Bar("calibrate"),
         out=out,
     )
     png = plot or out.with_suffix(".pareto.png")
@@ -431,7 +489,7 @@ def sensitivity(
     ],
     samples: Annotated[int, typer.Option(help="Sampled scenarios per value.")] = 500,
     seed: Annotated[int, typer.Option(help="Seed of the scenarios.")] = 0,
-    workers: Annotated[int, typer.Option(help="Worker processes.")] = 2,
+    workers: WorkersOpt = 2,
     plot: Annotated[Path | None, typer.Option(help="Plot PNG.")] = None,
     csv: Annotated[Path | None, typer.Option(help="Write the table as CSV.")] = None,
     params: ParamsOpt = None,
@@ -448,7 +506,7 @@ def sensitivity(
             seed=seed,
             base=base,
             workers=workers,
-            progress=_Bar("sensitivity"),
+            progress=progress.Bar("sensitivity"),
         )
     except (sensitivity.SpecError, ParamError) as err:
         fail(str(err))
@@ -460,33 +518,42 @@ def sensitivity(
         typer.echo(f"plot: {plot}")
 
 
-def _echo_err(message: str) -> None:
-    typer.echo(message, err=True)
-
-
 def _print_whatif(answer: dict[str, Any]) -> None:
+    """The logged run beside each replay, one column each; an invalid replay's outcomes are
+    not shown (its reason is a footnote under the table)."""
     from scpipeline.replay.whatif import SHOWN as KEYS
 
     def label(r: dict[str, Any]) -> str:
-        role = (
-            r.get("av_replaces") or "av"
-        )  # real data: the AV took the yielder's or leader's place
+        role = r.get("av_replaces") or "av"  # real data: the AV took the yielder's or leader's
         return f"{r['algorithm']}/{r['hv_mode']}" + ("" if role == "av" else f" ({role})")
 
     cols = [("logged", answer["logged"])] + [(label(r), r) for r in answer["replays"]]
+    notes: list[str] = []
+    shown: list[tuple[str, dict[str, Any]]] = []
+    for name, c in cols:
+        reason = c.get("invalid_reason") if name != "logged" else None
+        if reason:
+            notes.append(f"[{len(notes) + 1}] {name}: {reason}")
+            c = {"invalid_reason": f"yes [{len(notes)}]"}
+        elif name != "logged":
+            c = {**c, "invalid_reason": "no"}
+        shown.append((name, c))
     typer.echo(
         f"episode {answer['episode_id']} (logged algorithm {answer['logged'].get('algorithm')})"
     )
-    width = max(len(k) for k in KEYS) + 2
-    widths = [max(12, len(name) + 2) for name, _ in cols]
+    names = {"invalid_reason": "invalid"}
+    width = max(len(names.get(k, k)) for k in KEYS) + 2
+    widths = [max(12, len(name) + 2) for name, _ in shown]
     typer.echo(
-        "".ljust(width) + "".join(n.rjust(w) for (n, _), w in zip(cols, widths, strict=True))
+        "".ljust(width) + "".join(n.rjust(w) for (n, _), w in zip(shown, widths, strict=True))
     )
     for key in KEYS:
         typer.echo(
-            key.ljust(width)
-            + "".join(_cell(c.get(key)).rjust(w) for (_, c), w in zip(cols, widths, strict=True))
+            names.get(key, key).ljust(width)
+            + "".join(_cell(c.get(key)).rjust(w) for (_, c), w in zip(shown, widths, strict=True))
         )
+    for line in notes:
+        typer.echo(line)
 
 
 def _print_transitions(answer: dict[str, Any]) -> None:
@@ -494,9 +561,19 @@ def _print_transitions(answer: dict[str, Any]) -> None:
     rows = [r for r in answer["transitions"] if r.get("n")]  # the transitions that occur
     if rows:
         keys = list(rows[0])
-        typer.echo("  ".join(k.rjust(12) for k in keys))
-        for r in rows:
-            typer.echo("  ".join(_cell(r[k]).rjust(12) for k in keys))
+        cells = [[_cell(r[k]) for k in keys] for r in rows]
+        numeric = [isinstance(rows[0][k], int | float) for k in keys]
+        widths = [max([len(k), *(len(c[i]) for c in cells)]) for i, k in enumerate(keys)]
+
+        def line(values: list[str]) -> str:
+            return "  ".join(
+                v.rjust(w) if num else v.ljust(w)
+                for v, w, num in zip(values, widths, numeric, strict=True)
+            ).rstrip()
+
+        typer.echo(line(keys))
+        for c in cells:
+            typer.echo(line(c))
     typer.echo("episodes:")
     for e in answer["episodes"]:
         typer.echo(f"  {e['episode_id']}  {e['algorithm']}  {e['logged_class']}")

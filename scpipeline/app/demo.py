@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from scpipeline.core.params import Params
-from scpipeline.ingest.pipeline import ingest
+from scpipeline.ingest.pipeline import ProgressEvent, ingest
 from scpipeline.replay import replay
 from scpipeline.report.build import build_report
 from scpipeline.synth.study import simulate_study
@@ -38,6 +38,21 @@ def _prepare(out: Path) -> None:
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text("output of scpipe demo; safe to delete\n")
+
+
+def _files_done(
+    progress: Callable[[str, int, int], None] | None,
+) -> Callable[[ProgressEvent], None] | None:
+    """Ingest's per-file events as ``progress("ingest", files done, files)``: one call per
+    file, when it is done (a file's start is not progress)."""
+    if progress is None:
+        return None
+
+    def on_event(ev: ProgressEvent) -> None:
+        if ev.kind == "end":
+            progress("ingest", ev.index + 1, ev.n_files)
+
+    return on_event
 
 
 def run_demo(
@@ -75,7 +90,7 @@ def run_demo(
         ratings=files.ratings,
         subjects=files.subjects,
         params=params,
-        progress=(lambda ev: progress("ingest", ev.index + 1, ev.n_files)) if progress else None,
+        progress=_files_done(progress),
     )
     seconds["ingest"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -84,7 +99,7 @@ def run_demo(
     seconds["replay"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     say("4/4 report: tables, figures, statistics")
-    result = build_report(out / "store", out / "report", params=params, progress=None)
+    result = build_report(out / "store", out / "report", params=params, progress=progress)
     seconds["report"] = time.perf_counter() - t0
     return DemoResult(
         index_html=result.index_html,

@@ -227,10 +227,12 @@ def _run_batches(
     )
     done = pool.map(_replay_chunk, jobs) if pool is not None else map(_replay_chunk, jobs)
     results: list[ChunkResult] = []
-    for k, res in enumerate(done, start=1):
+    n_done, n_all = 0, sum(b - a for a, b in ranges)
+    for (a, b), res in zip(ranges, done, strict=True):
         results.append(res)
-        if progress:
-            progress("replay", k, len(ranges))
+        n_done += b - a
+        if progress:  # in episodes: a run of few batches would show only 1/1
+            progress("replay", n_done, n_all)
     return results
 
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import difflib
+import hashlib
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +28,11 @@ __all__ = [
     "WhatIfError",
     "episode_runs",
     "episode_whatif",
+    "list_episodes",
     "plot_episode",
+    "plot_name",
+    "plot_set",
+    "select_episodes",
     "set_whatif",
 ]
 
@@ -72,20 +79,65 @@ def episode_whatif(store_dir: Path, episode_id: str) -> dict[str, Any]:
     return {"episode_id": episode_id, "logged": logged, "replays": replays}
 
 
-def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
-    """Transitions (logged class -> replayed class) for the episodes matching ``where``,
-    an SQL condition on the ``episodes`` table (e.g. ``algorithm = 'rss' AND danger``)."""
+def _sql_error(eps: pl.DataFrame, err: Exception) -> str:
+    """The first line of a polars SQL error; an unknown column named with the close ones."""
+    if isinstance(err, pl.exceptions.ColumnNotFoundError):
+        m = re.search(r'column "([^"]+)"', str(err))
+        if m is not None:
+            close = difflib.get_close_matches(m.group(1), eps.columns, n=3)
+            hint = f" (did you mean {', '.join(close)}?)" if close else ""
+            return f"the episodes table has no column {m.group(1)!r}{hint}"
+    lines = str(err).strip().splitlines()
+    return lines[0] if lines else type(err).__name__
 
-    store = Store(store_dir)
-    eps = store.read("episodes")
+
+def select_episodes(store_dir: Path, where: str | None) -> pl.DataFrame:
+    """The rows of the ``episodes`` table matching ``where``, an SQL condition on its
+    columns (e.g. ``algorithm = 'rss' AND danger``; None: every row), sorted by id."""
+    eps = Store(store_dir).read("episodes")
     if eps.height == 0:
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    if where is None:
+        return eps.sort("episode_id")
     try:
         chosen = pl.SQLContext(episodes=eps).execute(
             f"SELECT * FROM episodes WHERE {where}", eager=True
         )
     except Exception as err:  # polars raises several error types for bad SQL
-        raise WhatIfError(f"cannot evaluate --where {where!r}: {err}") from None
+        raise WhatIfError(f"cannot evaluate --where {where!r}: {_sql_error(eps, err)}") from None
+    return chosen.sort("episode_id")
+
+
+#: The columns ``scpipe episodes`` lists (``outcome`` is the outcome class).
+LISTED = ("episode_id", "subject_id", "algorithm", "speed_bin", "initial_speed_kmh", "failed")
+
+
+def list_episodes(store_dir: Path, where: str | None = None) -> list[dict[str, Any]]:
+    """One dict per episode matching ``where`` (see :func:`select_episodes`): the
+    ``LISTED`` columns the table has, the outcome class and the number of stored replays."""
+    chosen = select_episodes(store_dir, where)
+    classes = outcome_frames.outcome_class(chosen.to_pandas())
+    reps = Store(store_dir).read("replays")
+    counts: dict[str, int] = {}
+    if reps.height and "episode_id" in reps.columns:
+        per = reps.group_by("episode_id").len()
+        counts = dict(zip(per["episode_id"].to_list(), per["len"].to_list(), strict=True))
+    cols = [c for c in LISTED if c in chosen.columns]
+    rows = []
+    for r, cls in zip(chosen.select(cols).iter_rows(named=True), list(classes), strict=True):
+        row = {k: _clean(v) for k, v in r.items()}
+        row["outcome"] = str(cls)
+        row["replays"] = counts.get(str(r["episode_id"]), 0)
+        rows.append(row)
+    return rows
+
+
+def set_whatif(store_dir: Path, where: str) -> dict[str, Any]:
+    """Transitions (logged class -> replayed class) for the episodes matching ``where``,
+    an SQL condition on the ``episodes`` table (e.g. ``algorithm = 'rss' AND danger``)."""
+
+    store = Store(store_dir)
+    chosen = select_episodes(store_dir, where)
     reps = store.read("replays")
     if reps.height == 0:
         raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")
@@ -197,3 +249,29 @@ def plot_episode(store_dir: Path, episode_id: str, path: Path, params: Params) -
             )
         )
     return interaction.interaction_figure(traces, path)
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def plot_name(episode_id: str) -> str:
+    """A PNG file name for an episode that stays in its folder whatever the id holds: the
+    id with other characters than ``A-Za-z0-9._-`` as ``_``, then 8 hex digits of its
+    SHA-256 (ids that sanitise alike still get their own files)."""
+    stem = _UNSAFE.sub("_", episode_id).lstrip(".")[:80] or "episode"
+    return f"{stem}.{hashlib.sha256(episode_id.encode('utf-8')).hexdigest()[:8]}.png"
+
+
+def plot_set(store_dir: Path, where: str, folder: Path, params: Params) -> list[Path]:
+    """:func:`plot_episode` for each episode matching ``where``, as ``folder/<plot_name>``
+    (the folder created); the paths written, in episode order."""
+    ids = [str(e) for e in select_episodes(store_dir, where)["episode_id"].to_list()]
+    folder.mkdir(parents=True, exist_ok=True)
+    root = folder.resolve()
+    out = []
+    for eid in ids:
+        path = root / plot_name(eid)
+        if path.parent != root:
+            raise WhatIfError(f"episode id {eid!r} gives no file name inside {folder}")
+        out.append(plot_episode(store_dir, eid, path, params))
+    return out

@@ -6,7 +6,9 @@ sections 9 and 10), the counterfactual replays, the real-data pairs and the prov
     out_dir/index.html        self-contained (figures as data URIs, inline CSS)
     out_dir/summary.md        the headline numbers in Markdown
     out_dir/tables/*.csv      every table shown (and a few more)
-    out_dir/figures/*.png     every figure shown
+    out_dir/figures/*.png     every figure shown, and the same figure as *.svg (for papers)
+    out_dir/mcap/*.mcap       with ``case_files``: the counterfactual cases for Foxglove
+    out_dir/.scpipe-report    the marker that lets a later build replace this folder
 
 Any store table may be missing or empty: the sections that need it say so and the rest is
 built. A section that fails unexpectedly is reported in place (with the error) instead of
@@ -46,7 +48,11 @@ from scpipeline.report.sections import (
 )
 from scpipeline.store import Store, StoreError
 
-_NAME_RE = re.compile(r"[a-z0-9][a-z0-9_]*\.(csv|png)")
+_NAME_RE = re.compile(r"[a-z0-9][a-z0-9_]*\.(csv|png|svg)")
+#: Written into every report folder: a folder without it is never built into.
+MARKER = ".scpipe-report"
+#: The files a build replaces as a set, by sub-folder.
+_OWNED = {"tables": ("*.csv",), "figures": ("*.png", "*.svg"), "mcap": ("*.mcap",)}
 _CSV_FLOAT = "%.10g"
 
 
@@ -65,7 +71,38 @@ class ReportResult:
 
 
 class ReportPathError(ValueError):
-    """A file name for the report that is not a safe plain name inside the output dir."""
+    """An output folder that cannot take the report (a file, or a folder of other things),
+    or a file name for the report that is not a safe plain name inside it."""
+
+
+class ReportCaseError(ValueError):
+    """A requested Fig. 11 case that is not an episode of the store."""
+
+
+def check_out_dir(out_dir: Path) -> None:
+    """Raise :class:`ReportPathError` unless ``out_dir`` is new, empty or a previous report
+    (it has the ``MARKER``): a build never deletes files it did not write."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ReportPathError(f"--out {out_dir} is a file, not a folder")
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / MARKER).exists():
+        raise ReportPathError(
+            f"--out {out_dir} is a folder that holds other files and no previous report "
+            f"(no {MARKER}); give a new or empty folder"
+        )
+
+
+def _check_cases(ctx: Context, cases: Sequence[str] | None) -> None:
+    """Every requested case must be an episode of the store."""
+    if not cases:
+        return
+    ep = ctx.df("episodes")
+    known = set(ep["episode_id"].astype(str)) if "episode_id" in ep.columns else set()
+    unknown = [c for c in cases if c not in known]
+    if unknown:
+        raise ReportCaseError(
+            f"--case {', '.join(unknown)}: no such episode in the store "
+            "(scpipe episodes --store STORE lists them)"
+        )
 
 
 def build_report(
@@ -74,41 +111,58 @@ def build_report(
     *,
     cases: Sequence[str] | None = None,
     params: Params | None = None,
-    progress: Callable[[str], None] | None = None,
+    progress: Callable[[str, int, int], None] | None = None,
+    case_files: Callable[[str, Path], Path] | None = None,
 ) -> ReportResult:
     """Build the report of the store at ``store_dir`` into ``out_dir`` (created).
 
     ``cases``: episode ids for Fig. 11 (default: chosen automatically, see
-    ``sections.case_study.CASE_RULE``).
+    ``sections.case_study.CASE_RULE``); an id the store does not hold raises
+    :class:`ReportCaseError` before anything is written.
     ``params``: the parameter set to record in the provenance (default ``Params()``).
-    ``progress``: called with each section's title as it starts.
-    Files of a previous build that this build does not write are left in place except the
-    ``tables/*.csv`` and ``figures/*.png`` files, which are replaced as a set.
+    ``progress``: ``progress(stage, done, total)`` over the steps (load, each section, write).
+    ``case_files``: ``case_files(episode_id, folder)`` writes a file of a shown case into
+    ``folder`` (``out_dir/mcap``) and returns its path; the counterfactual section links it.
+    ``out_dir`` must be new, empty or a previous report (:func:`check_out_dir`); of a previous
+    build, the ``tables/*.csv``, ``figures/*.png|svg`` and ``mcap/*.mcap`` files are replaced
+    as a set and other files are left in place.
     """
+    check_out_dir(Path(out_dir))
     ctx = Context(
         store=Store(Path(store_dir)),
         out_dir=Path(out_dir),
         params=params if params is not None else Params(),
-        progress=progress or (lambda _s: None),
+        progress=lambda _s: None,
+        case_files=case_files,
     )
-    ctx.progress("loading the store")
+    sections: list[tuple[str, str, Callable[[Context], str]]] = [
+        ("data", "Data", data.render),
+        ("table3", "Table 3: safety and efficiency", table3.render),
+        ("fig10", "Fig. 10: lagging vehicle at the end", fig10.render),
+        ("fig11", "Fig. 11: case study", lambda c: case_study.render(c, cases)),
+        ("questionnaires", "Figs. 12-13: questionnaires", questionnaires.render),
+        ("eeg", "Fig. 14: EEG", eeg.render),
+        ("counterfactuals", "Counterfactuals", counterfactuals.render),
+        ("realdata", "Real-data episodes", realdata.render),
+        ("provenance", "Provenance", provenance.render),
+    ]
+    step = progress or (lambda _stage, _done, _total: None)
+    n_steps = len(sections) + 2  # loading, the sections, writing: each called as it starts
+    step("loading the store", 0, n_steps)
     _load(ctx)
-    _section(ctx, "data", "Data", data.render)
-    _section(ctx, "table3", "Table 3: safety and efficiency", table3.render)
-    _section(ctx, "fig10", "Fig. 10: lagging vehicle at the end", fig10.render)
-    _section(ctx, "fig11", "Fig. 11: case study", lambda c: case_study.render(c, cases))
-    _section(ctx, "questionnaires", "Figs. 12-13: questionnaires", questionnaires.render)
-    _section(ctx, "eeg", "Fig. 14: EEG", eeg.render)
-    _section(ctx, "counterfactuals", "Counterfactuals", counterfactuals.render)
-    _section(ctx, "realdata", "Real-data episodes", realdata.render)
-    _section(ctx, "provenance", "Provenance", provenance.render)
-
-    ctx.progress("writing")
+    _check_cases(ctx, cases)
+    _clear_previous(ctx.out_dir)
+    for k, (anchor, title, render) in enumerate(sections, start=1):
+        step(title, k, n_steps)
+        _section(ctx, anchor, title, render)
+    step("writing the files", n_steps - 1, n_steps)
     table_paths, fig_paths = _write_files(ctx)
     index = ctx.out_dir / "index.html"
     index.write_text(_index_html(ctx), encoding="utf-8")
     summary = ctx.out_dir / "summary.md"
     summary.write_text(_summary_md(ctx), encoding="utf-8")
+    (ctx.out_dir / MARKER).write_text("a report of scpipe report; safe to rebuild\n")
+    step("written", n_steps, n_steps)
     return ReportResult(
         out_dir=ctx.out_dir,
         index_html=index,
@@ -148,7 +202,6 @@ def _load(ctx: Context) -> None:
 
 def _section(ctx: Context, anchor: str, title: str, fn: Callable[[Context], str]) -> None:
     """Run one section; one that fails shows its error in place of its content."""
-    ctx.progress(title)
     try:
         inner = fn(ctx)
     except Exception as exc:  # a broken section must not break the report
@@ -175,12 +228,10 @@ def _write_csv(path: Path, df: pd.DataFrame) -> None:
 
 
 def _write_files(ctx: Context) -> tuple[list[Path], list[Path]]:
-    """The registered tables and figures, replacing those of a previous build; their paths."""
+    """The registered tables and figures (PNG and SVG), replacing those of a previous build;
+    their paths (the figures' PNGs)."""
     for sub in ("tables", "figures"):
-        d = ctx.out_dir / sub
-        d.mkdir(parents=True, exist_ok=True)
-        for old in sorted(d.glob("*.csv" if sub == "tables" else "*.png")):
-            old.unlink()
+        (ctx.out_dir / sub).mkdir(parents=True, exist_ok=True)
     table_paths = []
     for name, df in sorted(ctx.tables.items()):
         path = _safe_path(ctx.out_dir, "tables", f"{name}.csv")
@@ -191,7 +242,18 @@ def _write_files(ctx: Context) -> tuple[list[Path], list[Path]]:
         path = _safe_path(ctx.out_dir, "figures", f"{name}.png")
         path.write_bytes(png)
         fig_paths.append(path)
+        svg = ctx.vectors.get(name)
+        if svg is not None:
+            _safe_path(ctx.out_dir, "figures", f"{name}.svg").write_bytes(svg)
     return table_paths, fig_paths
+
+
+def _clear_previous(out_dir: Path) -> None:
+    """Remove the files a previous build wrote that a build replaces as a set."""
+    for sub, patterns in _OWNED.items():
+        for pattern in patterns:
+            for old in sorted((out_dir / sub).glob(pattern)):
+                old.unlink()
 
 
 def _index_html(ctx: Context) -> str:

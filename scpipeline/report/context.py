@@ -18,6 +18,7 @@ import polars as pl
 from scpipeline.core.params import Params
 from scpipeline.report import html
 from scpipeline.store import Store
+from scpipeline.viz import style
 
 __all__ = ["Context"]
 
@@ -36,10 +37,12 @@ class Context:
     errors: list[str] = field(default_factory=list)  # sections that failed
     tables: dict[str, pd.DataFrame] = field(default_factory=dict)  # written as tables/*.csv
     figures: dict[str, bytes] = field(default_factory=dict)  # written as figures/*.png
+    vectors: dict[str, bytes] = field(default_factory=dict)  # written as figures/*.svg
     sections: list[tuple[str, str, str]] = field(default_factory=list)  # anchor, title, HTML
     md: list[str] = field(default_factory=list)  # summary.md, after its header
     cases: list[str] = field(default_factory=list)  # the Fig. 11 episodes
     samples: pl.DataFrame | None = None  # kept as polars: large, filtered on demand
+    case_files: Callable[[str, Path], Path] | None = None  # (episode id, folder) -> file
 
     def df(self, name: str) -> pd.DataFrame:
         """Store table ``name`` (an empty frame if it is missing or empty)."""
@@ -66,9 +69,13 @@ class Context:
         self.tables[name] = df
         return f'<p class="method">CSV: tables/{html.esc(name)}.csv</p>'
 
-    def figure(self, name: str, png: bytes, alt: str, caption: str = "") -> str:
-        """Register ``png`` as ``figures/<name>.png``; the embedded figure and its file name."""
+    def figure(self, name: str, drawing: style.Drawing | bytes, alt: str, caption: str = "") -> str:
+        """Register ``drawing`` as ``figures/<name>.png`` (and ``.svg`` when it has one); the
+        embedded figure, its caption and its file names."""
+        png = drawing.png if isinstance(drawing, style.Drawing) else drawing
         self.figures[name] = png
-        return (
-            html.img(png, alt, caption) + f'<p class="method">PNG: figures/{html.esc(name)}.png</p>'
-        )
+        files = f"PNG: figures/{html.esc(name)}.png"
+        if isinstance(drawing, style.Drawing):
+            self.vectors[name] = drawing.svg
+            files += f", SVG: figures/{html.esc(name)}.svg"
+        return html.img(png, alt, caption) + f'<p class="method">{files}</p>'

@@ -1,4 +1,5 @@
-"""Figures of the report (Figs. 10-14, the counterfactual and real-data panels), as PNG bytes.
+"""Figures of the report (Figs. 10-14, the counterfactual and real-data panels), each as PNG
+and SVG (:class:`scpipeline.viz.style.Drawing`).
 
 Matplotlib with the Agg canvas only (no pyplot state), fixed rcParams and a fixed DPI; the
 PNG metadata carries no software tag or timestamp, so the same data gives the same bytes.
@@ -66,7 +67,7 @@ def _box_strip(ax: Axes, groups: Sequence[tuple[str, np.ndarray]], seed: int = 0
 # --------------------------------------------------------------------------------------------
 
 
-def fig10(lag: pd.DataFrame) -> bytes:
+def fig10(lag: pd.DataFrame) -> style.Drawing:
     """L (m), v (m/s) and TTA (s) of the lagging vehicle at the end (docs/model.md section 9),
     by leader, per algorithm.
 
@@ -104,7 +105,7 @@ def fig10(lag: pd.DataFrame) -> bytes:
                     ax.axhline(0.83, color="red", lw=0.8, ls="--")
         fig.suptitle("Fig. 10  Lagging vehicle at the end of the interaction (diamond = mean)")
         fig.tight_layout()
-        return style.to_png(fig)
+        return style.render(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -167,7 +168,7 @@ def _bars(
 
 def fig12(
     by_bin: Mapping[str, stats.BinAnalysis], omnibus: Mapping[str, tuple[float, float]]
-) -> bytes:
+) -> style.Drawing:
     """Per item: mean score (95 % CI) per algorithm within each speed bin; brackets mark
     pairs with Holm-adjusted simple-effect p < 0.05; the title gives the LMM omnibus test
     (``omnibus``: item -> (p, p_BH))."""
@@ -205,10 +206,10 @@ def fig12(
             "simple effects p < .05 / .01 / .001"
         )
         fig.tight_layout()
-        return style.to_png(fig)
+        return style.render(fig)
 
 
-def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
+def fig13(groups: Mapping[str, stats.GroupModel]) -> style.Drawing:
     """Per item: LMM estimated marginal means (95 % CI) per algorithm in Group A and B;
     brackets: Holm-adjusted within-group pairs p < 0.05; title: algorithm x group test."""
     items = list(groups)
@@ -243,7 +244,7 @@ def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
             "within-group Holm p < .05; the group judgement is the interaction test"
         )
         fig.tight_layout()
-        return style.to_png(fig)
+        return style.render(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -251,7 +252,7 @@ def fig13(groups: Mapping[str, stats.GroupModel]) -> bytes:
 # --------------------------------------------------------------------------------------------
 
 
-def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
+def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> style.Drawing:
     """EEG GR (%) per algorithm, one panel per channel x band (episode values, box + strip);
     titles give the between-algorithm Friedman test (BH)."""
     ok = ratios[ratios["valid"]]
@@ -284,7 +285,7 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
                 ax.set_ylabel("GR (%)")
         fig.suptitle("Fig. 14  EEG GR = (P_base - P_int) / P_base x 100 % (diamond = mean)")
         fig.tight_layout()
-        return style.to_png(fig)
+        return style.render(fig)
 
 
 # --------------------------------------------------------------------------------------------
@@ -292,7 +293,7 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> bytes:
 # --------------------------------------------------------------------------------------------
 
 
-def fig_counterfactual(summary: pd.DataFrame) -> bytes:
+def fig_counterfactual(summary: pd.DataFrame) -> style.Drawing:
     """Danger / full-stop / collision rates: logged vs replayed per algorithm x HV mode."""
     modes = summary.loc[summary["source"] == "replay", "hv_mode"].astype(str)
     sources = [("logged", ""), *sorted({("replay", str(m)) for m in modes})]
@@ -338,10 +339,10 @@ def fig_counterfactual(summary: pd.DataFrame) -> bytes:
         axes[0].legend(loc="upper right", frameon=False)
         fig.suptitle("Counterfactuals: logged vs replayed outcomes (effective interactions)")
         fig.tight_layout()
-        return style.to_png(fig)
+        return style.render(fig)
 
 
-def fig_fidelity(values: np.ndarray) -> bytes:
+def fig_fidelity(values: np.ndarray) -> style.Drawing:
     """Histogram of ``fidelity_m`` of the self-replays (log-spaced bins)."""
     v = values[np.isfinite(values)]
     with style.figure(5.0, 3.0) as fig:
@@ -355,10 +356,10 @@ def fig_fidelity(values: np.ndarray) -> bytes:
         ax.set_ylabel("replays")
         ax.set_title("Self-replay fidelity (algorithm = logged, HV log)")
         fig.tight_layout()
-        return style.to_png(fig)
+        return style.render(fig)
 
 
-def fig_realdata(table: pd.DataFrame) -> bytes:
+def fig_realdata(table: pd.DataFrame) -> style.Drawing:
     """PET per real-data pair: the human's and each algorithm's (both HV modes), AV = the
     yielder. ``table`` is :func:`scpipeline.report.tables3.realdata_table`."""
     t = table[table["av_replaces"] == "yielder"].reset_index(drop=True)
@@ -376,4 +377,4 @@ def fig_realdata(table: pd.DataFrame) -> bytes:
         ax.set_ylabel("PET, s")
         ax.set_title("Real-data pairs: human PET vs replayed (AV replaces the yielder)")
         ax.legend(fontsize=6, ncol=4)
-        return style.to_png(fig)
+        return style.render(fig)

@@ -33,6 +33,12 @@ figcaption{font-size:.85em;color:#555}
 .method{font-size:.85em;color:#444;background:#f6f8fa;padding:.4em .8em;border-radius:4px}
 pre{background:#f6f8fa;padding:.6em;overflow-x:auto;font-size:.8em}
 nav ul{columns:2;font-size:.9em}
+details{margin:.6em 0}summary{cursor:pointer;color:#1a4f8b}
+@media print{body{background:#fff;font-size:9pt}main{max-width:none;padding:0}
+.scroll{overflow:visible}table{font-size:7pt;page-break-inside:auto}tr{page-break-inside:avoid}
+th,td{padding:.1em .25em}figure{page-break-inside:avoid}nav{display:none}
+details::details-content{content-visibility:visible;display:block}
+pre{white-space:pre-wrap}}
 """
 
 
@@ -110,6 +116,19 @@ def p(text: str, cls: str = "") -> str:
     """A paragraph of escaped ``text``; ``cls``: note, missing or method (see ``CSS``)."""
     c = f' class="{esc(cls)}"' if cls else ""
     return f"<p{c}>{esc(text)}</p>"
+
+
+def link(href: str, text: str) -> str:
+    """A link to a file of the report (``href`` relative, no scheme, escaped)."""
+    if ":" in href or href.startswith(("/", "\\")) or ".." in href.split("/"):
+        raise ValueError(f"not a relative link inside the report: {href!r}")
+    return f'<a href="{esc(href)}">{esc(text)}</a>'
+
+
+def details(summary: str, inner: str) -> str:
+    """``inner`` HTML collapsed under the escaped ``summary`` (opened by a click; printed
+    in full)."""
+    return f"<details><summary>{esc(summary)}</summary>{inner}</details>"
 
 
 def ul(items: Iterable[str]) -> str:

@@ -27,6 +27,7 @@ import polars as pl
 
 from scpipeline.common import outcome_frames
 from scpipeline.contract import vocabulary
+from scpipeline.core.params import MetricsParams
 from scpipeline.report import stats
 
 # --------------------------------------------------------------------------------------------
@@ -35,13 +36,34 @@ from scpipeline.report import stats
 
 TABLE3_METHOD = (
     "Per algorithm: interactions per speed bin (initial speed = HV speed at switch-on; bins "
-    "Low [10, 30), LowMid [30, 40), Mid [40, 50), High [50, 70] km/h), danger cases (AEB "
-    "engaged or 0 <= TTA < 0.83 s) per bin and for Low+LowMid / Mid+High, full stops (lagging "
-    "vehicle below 0.1 m/s at the end). Failed interactions (HV more than 15 km/h over the "
-    "limit) are counted apart and excluded from every other column; n_effective = non-failed "
-    "interactions (including any outside the bins, column total_unbinned). Rates are over "
-    "n_effective with Wilson score 95 % intervals."
+    "{bins}), danger cases (AEB engaged or 0 <= TTA < 0.83 s) per bin and for Low+LowMid / "
+    "Mid+High, full stops (lagging vehicle below 0.1 m/s at the end) and collisions. Failed "
+    "interactions (HV more than 15 km/h over the limit) are counted apart and excluded from "
+    "every other column; n_effective = non-failed interactions (including any outside the "
+    "bins, column total_unbinned). Rates are over n_effective with Wilson score 95 % intervals."
 )
+
+
+def bin_ranges(metrics: MetricsParams) -> dict[str, str]:
+    """Each speed bin's initial-speed range in km/h as text, from ``speed_bin_edges_kmh``
+    (left-closed, the last closed; with ``bins_open_ended`` the outer bins have no bound)."""
+    e = [f"{x:g}" for x in metrics.speed_bin_edges_kmh]
+    out = {}
+    last = len(vocabulary.SPEED_BINS) - 1
+    for i, b in enumerate(vocabulary.SPEED_BINS):
+        if metrics.bins_open_ended and i == 0:
+            out[b] = f"< {e[1]} km/h"
+        elif metrics.bins_open_ended and i == last:
+            out[b] = f">= {e[i]} km/h"
+        else:
+            out[b] = f"[{e[i]}, {e[i + 1]}{']' if i == last else ')'} km/h"
+    return out
+
+
+def table3_method(metrics: MetricsParams) -> str:
+    """``TABLE3_METHOD`` with the bins of ``metrics``."""
+    bins = ", ".join(f"{b} {r}" for b, r in bin_ranges(metrics).items())
+    return TABLE3_METHOD.format(bins=bins)
 
 
 def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
@@ -62,6 +84,7 @@ def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
         "danger_high",
         "danger",
         "full_stop",
+        "collision",
         "failed",
         "n_effective",
         "n_outcome_invalid",
@@ -100,6 +123,7 @@ def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
         r.update(
             danger=kd,
             full_stop=ks,
+            collision=int(outcome_frames.flag(e, "collision").sum()),
             failed=int(failed.sum()),
             n_effective=n,
             n_outcome_invalid=int(invalid.sum()),

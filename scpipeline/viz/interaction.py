@@ -2,13 +2,15 @@
 
 One drawing for the report's case study (:func:`fig11`, from stored samples) and for
 ``sim --plot`` and ``whatif --plot`` (:func:`interaction_figure`, from rollout arrays).
-F is the visibility probability (docs/model.md section 3); the grey spans are the steps the
-AV spends in the truck driver's blind zone (section 2).
+F is the visibility probability (docs/model.md section 3); grey spans are the steps the AV
+spends in the truck driver's blind zone (section 2), orange spans those it spends outside the
+driver's field of view (F = 0 by Eq. 4 without the blind zone).
 """
 
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,12 +18,14 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
 
 from scpipeline.core import geometry, rollout
 from scpipeline.core.params import Params
 from scpipeline.viz import style
 
-__all__ = ["InteractionTrace", "fig11", "interaction_figure", "trace_of"]
+__all__ = ["CAPTION", "InteractionTrace", "fig11", "interaction_figure", "out_of_view", "trace_of"]
 
 
 @dataclass(frozen=True)
@@ -60,74 +64,113 @@ def _intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
     return out
 
 
-def fig11(cases: Sequence[Mapping[str, Any]]) -> bytes:
+#: The shading of Fig. 11: the AV in the truck driver's blind zone (F = 0 by docs/model.md
+#: section 2) and the AV outside the driver's field of view (F = 0 by Eq. 4, section 3).
+BLIND_ZONE_COLOR = "#8c8c8c"
+OUT_OF_VIEW_COLOR = "#f0b45a"
+CAPTION = (
+    "Fig. 11. One interaction per column, times from the AV's switch-on (dotted line) to the "
+    "first vehicle reaching the conflict area (dashed). Rows: distance L to the conflict area "
+    "(m), speed (km/h), the AV's acceleration and its decider's command (m/s²), and the "
+    "visibility probability F of the AV to the truck driver. Shaded: grey, the AV is in the "
+    "truck driver's blind zone (F = 0); orange, the AV is outside the driver's field of view "
+    "(more than A_max/2 from every attention direction, so F = 0 by Eq. 4)."
+)
+
+
+def out_of_view(visibility: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """Steps where F = 0 although the AV is not in the blind zone (outside the field of
+    view): ``visibility`` (T,) in [0, 1], ``hidden`` (T,) bool."""
+    f = np.nan_to_num(np.asarray(visibility, dtype=float), nan=1.0)
+    return (f <= 0.0) & ~np.asarray(hidden, dtype=bool)
+
+
+def _title(ep: Mapping[str, Any], alg: str) -> str:
+    """``SC: id`` / ``v0 = .., TTA = ..``; a full stop's TTA (the flag -1) is not a time."""
+    tta = ep.get("tta_s")
+    full_stop = bool(ep.get("full_stop")) or (tta is not None and np.isfinite(tta) and tta < 0)
+    if full_stop:
+        tta_s = "none (full stop)"
+    elif tta is None or not np.isfinite(tta):
+        tta_s = "n/a"
+    else:
+        tta_s = f"{float(tta):.2f} s"
+    v0 = ep.get("initial_speed_kmh")
+    v0_s = "n/a" if v0 is None or not np.isfinite(v0) else f"{float(v0):.1f} km/h"
+    danger = ", danger" if bool(ep.get("danger")) else ""
+    return f"{style.label(alg)}: {ep.get('episode_id', '')}\nv0 = {v0_s}, TTA = {tta_s}{danger}"
+
+
+def _legend(fig: Any, n: int, height: float) -> float:
+    """One legend under the panels (none over the data); the fraction of the height it takes."""
+    handles = [
+        Line2D([], [], color="#333333", label="AV (colour of its algorithm)"),
+        Line2D([], [], color="black", lw=1.4, label="HV (truck)"),
+        Line2D([], [], color="black", lw=0.8, drawstyle="steps-post", label="AV command"),
+        Patch(color=BLIND_ZONE_COLOR, alpha=0.35, label="AV in the blind zone"),
+        Patch(color=OUT_OF_VIEW_COLOR, alpha=0.35, label="AV out of the field of view"),
+    ]
+    ncol = 2 if n == 1 else 3 if n == 2 else 5
+    rows = math.ceil(len(handles) / ncol)
+    fig.legend(handles=handles, loc="lower center", ncol=ncol, frameon=False)
+    return (0.22 * rows + 0.1) / height
+
+
+def fig11(cases: Sequence[Mapping[str, Any]]) -> style.Drawing:
     """Case study: one column per case (dict with ``episode``: the episodes row as a dict,
     ``samples`` and ``decisions`` frames); rows: distances, speeds, AV command/accel, F."""
     n = max(len(cases), 1)
-    with style.figure(3.4 * n + 0.6, 8.4) as fig:
+    width, height = 3.4 * n + 0.6, 8.8
+    with style.figure(width, height) as fig:
         axes = np.asarray(fig.subplots(4, n, squeeze=False))
         for j, case in enumerate(cases):
-            ep: Mapping[str, Any] = case["episode"]
-            s: pd.DataFrame = case["samples"].sort_values("t_s")
-            d: pd.DataFrame = case["decisions"]
-            t = s["t_s"].to_numpy(dtype=float)
-            blind = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
-            spans = _intervals(t, blind)
-            reach = (s["av_dist"].to_numpy(float) <= 0) | (s["hv_dist"].to_numpy(float) <= 0)
-            t_end = float(t[np.argmax(reach)]) if reach.any() else math.nan
-            alg = str(ep.get("algorithm", ""))
-            tta = ep.get("tta_s")
-            tta_s = "n/a" if tta is None or not np.isfinite(tta) else f"{float(tta):.2f} s"
-            v0 = ep.get("initial_speed_kmh")
-            v0_s = "n/a" if v0 is None or not np.isfinite(v0) else f"{float(v0):.1f} km/h"
-            for i in range(4):
-                ax = axes[i, j]
-                for a0, a1 in spans:
-                    ax.axvspan(a0, a1, color="grey", alpha=0.25, lw=0)
-                ax.axvline(0.0, color="black", lw=0.7, ls=":")
-                if np.isfinite(t_end):
-                    ax.axvline(t_end, color="red", lw=0.7, ls="--")
-            ax = axes[0, j]
-            ax.plot(t, s["av_dist"], color=style.color(alg), label="L_AV")
-            ax.plot(t, s["hv_dist"], color="black", label="L_HV")
-            ax.axhline(0.0, color="grey", lw=0.6)
-            ax.set_ylabel("distance to conflict (m)")
-            ax.set_title(
-                f"{style.label(alg)}: {ep.get('episode_id', '')}\nv0 = {v0_s}, TTA = {tta_s}"
-                + (", full stop" if bool(ep.get("full_stop")) else "")
-                + (", danger" if bool(ep.get("danger")) else "")
-            )
-            ax.legend(loc="upper right")
-            ax = axes[1, j]
-            ax.plot(t, s["av_speed"] * 3.6, color=style.color(alg), label="AV")
-            ax.plot(t, s["hv_speed"] * 3.6, color="black", label="HV")
-            ax.set_ylabel("speed (km/h)")
-            ax.legend(loc="upper right")
-            ax = axes[2, j]
-            ax.plot(t, s["av_accel"], color=style.color(alg), label="AV accel")
-            if len(d) and "accel_cmd" in d.columns:
-                dd = d.sort_values("t_s")
-                ax.step(
-                    dd["t_s"],
-                    dd["accel_cmd"],
-                    where="post",
-                    color="black",
-                    lw=0.8,
-                    label="AV command",
-                )
-            ax.set_ylabel("AV accel (m/s²)")
-            ax.legend(loc="lower left")
-            ax = axes[3, j]
-            ax.plot(t, s["visibility"], color=style.color(alg))
-            ax.set_ylim(-0.05, 1.05)
-            ax.set_ylabel("visibility F")
-            ax.set_xlabel("t since switch-on (s)")
-        fig.suptitle(
-            "Fig. 11  Case study (grey: AV in the HV driver's blind zone; dotted: switch-on; "
-            "dashed: end)"
-        )
-        fig.tight_layout()
-        return style.to_png(fig)
+            _column(axes[:, j], case)
+        title = "Fig. 11  Case study: distances, speeds, AV acceleration and visibility F"
+        fig.suptitle(textwrap.fill(title, max(int(width * 13), 40)))
+        bottom = _legend(fig, n, height)
+        fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
+        return style.render(fig)
+
+
+def _column(axes: np.ndarray, case: Mapping[str, Any]) -> None:
+    """One case's four panels (``axes`` (4,))."""
+    ep: Mapping[str, Any] = case["episode"]
+    s: pd.DataFrame = case["samples"].sort_values("t_s")
+    d: pd.DataFrame = case["decisions"]
+    t = s["t_s"].to_numpy(dtype=float)
+    blind = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
+    unseen = out_of_view(s["visibility"].to_numpy(dtype=float), blind)
+    reach = (s["av_dist"].to_numpy(float) <= 0) | (s["hv_dist"].to_numpy(float) <= 0)
+    t_end = float(t[np.argmax(reach)]) if reach.any() else math.nan
+    alg = str(ep.get("algorithm", ""))
+    for ax in axes:
+        for mask, colour in ((blind, BLIND_ZONE_COLOR), (unseen, OUT_OF_VIEW_COLOR)):
+            for a0, a1 in _intervals(t, mask):
+                ax.axvspan(a0, a1, color=colour, alpha=0.35, lw=0)
+        ax.axvline(0.0, color="black", lw=0.7, ls=":")
+        if np.isfinite(t_end):
+            ax.axvline(t_end, color="red", lw=0.7, ls="--")
+    ax = axes[0]
+    ax.plot(t, s["av_dist"], color=style.color(alg))
+    ax.plot(t, s["hv_dist"], color="black", lw=1.4)
+    ax.axhline(0.0, color="grey", lw=0.6)
+    ax.set_ylabel("distance L to conflict (m)")
+    ax.set_title(_title(ep, alg))
+    ax = axes[1]
+    ax.plot(t, s["av_speed"] * 3.6, color=style.color(alg))
+    ax.plot(t, s["hv_speed"] * 3.6, color="black", lw=1.4)
+    ax.set_ylabel("speed (km/h)")
+    ax = axes[2]
+    ax.plot(t, s["av_accel"], color=style.color(alg))
+    if len(d) and "accel_cmd" in d.columns:
+        dd = d.sort_values("t_s")
+        ax.step(dd["t_s"], dd["accel_cmd"], where="post", color="black", lw=0.8)
+    ax.set_ylabel("AV accel (m/s²)")
+    ax = axes[3]
+    ax.plot(t, s["visibility"], color=style.color(alg))
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_ylabel("visibility F (0-1)")
+    ax.set_xlabel("t since switch-on (s)")
 
 
 def trace_of(
@@ -196,5 +239,5 @@ def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
         for tr in traces
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(fig11(cases))
+    path.write_bytes(fig11(cases).png)
     return path

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 from collections.abc import Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any, Final, cast
@@ -23,7 +24,19 @@ from matplotlib.figure import Figure
 
 from scpipeline.contract import vocabulary
 
-__all__ = ["COLORS", "DPI", "RC", "color", "figure", "label", "pyplot", "save_png", "to_png"]
+__all__ = [
+    "COLORS",
+    "DPI",
+    "RC",
+    "Drawing",
+    "color",
+    "figure",
+    "label",
+    "pyplot",
+    "render",
+    "save_png",
+    "to_png",
+]
 
 DPI: Final = 100
 RC: Final[dict[str, Any]] = {
@@ -77,6 +90,23 @@ def to_png(fig: Figure) -> bytes:
     with mpl.rc_context(cast(Any, RC)):
         fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
     return buf.getvalue()
+
+
+@dataclass(frozen=True)
+class Drawing:
+    """One figure as a raster for the page (``png``, at ``DPI``) and as vectors for papers
+    (``svg``: text as paths, no date, ids salted by ``RC``: the same data, the same bytes)."""
+
+    png: bytes
+    svg: bytes
+
+
+def render(fig: Figure) -> Drawing:
+    """``fig`` as PNG and SVG (:class:`Drawing`)."""
+    buf = io.BytesIO()
+    with mpl.rc_context(cast(Any, RC)):
+        fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
+    return Drawing(png=to_png(fig), svg=buf.getvalue())
 
 
 def pyplot() -> ModuleType:

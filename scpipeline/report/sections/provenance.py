@@ -24,7 +24,8 @@ def render(ctx: Context) -> str:
         "note",
     )
     mdf = _manifest_table(man)
-    out += "<h3>Manifest</h3>" + html.table(mdf) + ctx.table("manifest", mdf)
+    out += "<h3>Manifest</h3>" + html.details(f"Sources of the store ({len(mdf)})", html.table(mdf))
+    out += ctx.table("manifest", mdf)
     errata = _errata_table(ctx.params)
     ph = paramfile.params_hash(ctx.params)
     out += "<h3>Parameters</h3>" + html.p("Errata choices:", "note") + html.table(errata)

@@ -226,7 +226,8 @@ def render(ctx: Context) -> str:
     out += html.table(summary, digits=4) + ctx.table("questionnaire_summary", summary)
     out += _by_bin_html(ctx, fits)
     out += "<h3>Primary analysis: all contrasts</h3>"
-    out += html.table(lmm.drop(columns=["warnings", "notes"]), digits=4) + ctx.table("lmm", lmm)
+    contrasts = html.table(lmm.drop(columns=["warnings", "notes"]), digits=4)
+    out += html.details(f"All contrasts ({len(lmm)} rows)", contrasts) + ctx.table("lmm", lmm)
     out += _ranks_html(ctx, fits.ranks)
     out += _groups_html(ctx, fits)
     conv = pd.DataFrame(log.rows)
@@ -237,7 +238,8 @@ def render(ctx: Context) -> str:
         + (" (see the warnings)." if n_bad else ": all converged."),
         "note" if not n_bad else "missing",
     )
-    out += html.table(conv) + ctx.table("convergence", conv)
+    out += html.details(f"Every model ({len(conv)} rows)", html.table(conv))
+    out += ctx.table("convergence", conv)
     ctx.md.append(
         "## Questionnaires (primary LMM per item)\n\n"
         + html.md_table(summary, digits=4)
@@ -319,7 +321,8 @@ def _ranks_html(ctx: Context, ranks: Mapping[str, stats.RankTests]) -> str:
     if not rows:
         return out + html.p("No rank test could be computed.", "missing")
     rk_df = pd.concat(rows, ignore_index=True)
-    return out + html.table(rk_df, digits=4) + ctx.table("rank_tests", rk_df)
+    table = html.details(f"Rank tests ({len(rk_df)} rows)", html.table(rk_df, digits=4))
+    return out + table + ctx.table("rank_tests", rk_df)
 
 
 def _groups_html(ctx: Context, fits: _Fits) -> str:
@@ -337,7 +340,10 @@ def _groups_html(ctx: Context, fits: _Fits) -> str:
     )
     out += ctx.figure("fig13", figures.fig13(fits.groups), "Fig. 13")
     g_df = _group_table(fits.groups)
-    out += html.table(g_df.drop(columns=["a", "b"], errors="ignore"), digits=4)
+    out += html.details(
+        f"Group A / B contrasts ({len(g_df)} rows)",
+        html.table(g_df.drop(columns=["a", "b"], errors="ignore"), digits=4),
+    )
     out += ctx.table("group_lmm", g_df)
     emm = _item_first({it: g.emm for it, g in fits.groups.items()})
     return out + ctx.table("group_emm", emm)

@@ -20,7 +20,12 @@ def render(ctx: Context) -> str:
     """The PET figure and the table of the real-data pairs (``tables3.realdata_table``)."""
     ep, rp = ctx.df("episodes"), ctx.df("replays")
     if ep.empty or "algorithm" not in ep.columns or not (ep["algorithm"] == "human").any():
-        return html.p("No real-data (human) episodes in the store.", "missing")
+        # not an error: a study without recorded traffic (the demo) has none
+        return html.p(
+            "No real-data (human) episodes in the store: ingest CommonRoad or INTERACTION "
+            "recordings (scpipe ingest) to compare the algorithms with human drivers.",
+            "note",
+        )
     table = tables3.realdata_table(ep, rp)
     out = html.p(METHOD, "method")
     out += ctx.figure("realdata_pet", figures.fig_realdata(table), "Real-data PET")

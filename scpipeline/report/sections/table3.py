@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import pandas as pd
 
+from scpipeline.contract import vocabulary
+from scpipeline.core.params import MetricsParams
 from scpipeline.report import html, tables3
 from scpipeline.report.context import Context
 
@@ -17,6 +19,7 @@ PAPER_COLUMNS = (
     "danger_low_lowmid",
     "danger_mid_high",
     "full_stop",
+    "collision",
     "failed",
     "n_effective",
 )
@@ -69,6 +72,23 @@ TESTS_METHOD = (
 )
 
 
+def paper_headings(metrics: MetricsParams) -> dict[str, str]:
+    """The headings of Table 3 in the paper's words, with each bin's range in km/h."""
+    ranges = tables3.bin_ranges(metrics)
+    out = {"algorithm": "algorithm"}
+    for b in vocabulary.SPEED_BINS:
+        out[f"total_{vocabulary.SPEED_BIN_KEYS[b]}"] = f"{b} ({ranges[b]})"
+    out.update(
+        danger_low_lowmid="danger, Low + LowMid",
+        danger_mid_high="danger, Mid + High",
+        full_stop="full stops",
+        collision="collisions",
+        failed="failed (left out)",
+        n_effective="effective",
+    )
+    return out
+
+
 def render(ctx: Context) -> str:
     """Table 3 in the paper's layout, its rates, and the exact tests of SC against the others."""
     miss = ctx.need("episodes", "algorithm", "danger", "full_stop")
@@ -76,9 +96,14 @@ def render(ctx: Context) -> str:
         return miss
     t3 = tables3.table3(ctx.df("episodes"))
     tests = tables3.table3_tests(t3)
-    show = t3[list(PAPER_COLUMNS)]
-    out = html.p(tables3.TABLE3_METHOD, "method")
-    out += "<h3>Table 3 (paper layout)</h3>" + html.table(show, digits=0)
+    show = t3[list(PAPER_COLUMNS)].rename(columns=paper_headings(ctx.params.metrics))
+    out = html.p(tables3.table3_method(ctx.params.metrics), "method")
+    out += "<h3>Table 3 (paper layout)</h3>" + html.p(
+        "Interactions per speed bin of the initial speed, then the counts of each outcome "
+        "(effective interactions).",
+        "note",
+    )
+    out += html.table(show, digits=0)
     out += "<h3>Rates (Wilson 95 % CI) and danger per bin</h3>"
     out += html.table(t3[list(RATE_COLUMNS)]) + ctx.table("table3", t3)
     out += "<h3>SC against each other algorithm (exact tests)</h3>"
