@@ -6,7 +6,7 @@ scenarios of :func:`scpipeline.explore.calibrate.sample_scenarios` (common rando
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -179,9 +179,6 @@ def sensitivity(
     )
 
 
-_ALG_COLOURS: Mapping[str, str] = {"sc": "tab:blue", "nosc": "tab:orange", "rss": "tab:green"}
-
-
 def plot_sensitivity(df: pd.DataFrame, path: Path) -> Path:
     """One panel per parameter: danger rate (solid) and full-stop rate (dashed) against the
     value, one colour per algorithm."""
@@ -194,7 +191,7 @@ def plot_sensitivity(df: pd.DataFrame, path: Path) -> Path:
         sub = df[df["param"] == name]
         for alg in dict.fromkeys(sub["algorithm"]):
             a = sub[sub["algorithm"] == alg].sort_values("value")
-            colour = _ALG_COLOURS.get(str(alg), "k")
+            colour = style.color(str(alg))  # the report's colours
             ax.plot(a["value"], a["danger_rate"], "-o", ms=3, color=colour, label=f"{alg} danger")
             ax.plot(
                 a["value"], a["full_stop_rate"], "--s", ms=3, color=colour, label=f"{alg} full stop"

@@ -18,6 +18,7 @@ matplotlib.use("Agg")
 
 import numpy as np
 import pandas as pd
+from matplotlib import ticker
 from matplotlib.axes import Axes
 
 from scpipeline.common import outcome_frames
@@ -167,11 +168,14 @@ def _bars(
 
 
 def fig12(
-    by_bin: Mapping[str, stats.BinAnalysis], omnibus: Mapping[str, tuple[float, float]]
+    by_bin: Mapping[str, stats.BinAnalysis],
+    omnibus: Mapping[str, tuple[float, float]],
+    bin_ranges: Mapping[str, str] | None = None,
 ) -> style.Drawing:
     """Per item: mean score (95 % CI) per algorithm within each speed bin; brackets mark
     pairs with Holm-adjusted simple-effect p < 0.05; the title gives the LMM omnibus test
-    (``omnibus``: item -> (p, p_BH))."""
+    (``omnibus``: item -> (p, p_BH)); ``bin_ranges``: each bin's km/h range, shown under
+    its name."""
     items = list(by_bin)
     with style.figure(12.0, 6.4) as fig:
         axes = np.asarray(fig.subplots(2, 4, squeeze=False)).ravel()
@@ -195,6 +199,11 @@ def fig12(
                 if np.isfinite(r.p_holm) and r.p_holm < 0.05:
                     sig.setdefault(str(r.speed_bin), []).append((str(r.a), str(r.b), r.p_holm))
             _bars(ax, bins, algs, get, sig)
+            ranges = bin_ranges or {}
+            ax.set_xticklabels(
+                [f"{b}\n{ranges[b].replace(' km/h', '')}" if b in ranges else b for b in bins]
+            )
+            ax.set_ylabel(f"{it} (0-10)")
             p, pbh = omnibus.get(it, (math.nan, math.nan))
             ax.set_title(f"{it}: LMM {_p_text(p)}, BH {_p_text(pbh)[2:]}")
         for ax in axes[len(items) :]:
@@ -202,8 +211,8 @@ def fig12(
         if items:
             axes[0].legend(loc="upper left", ncol=3, frameon=False)
         fig.suptitle(
-            "Fig. 12  Mean score (0-10, 95 % CI) per speed bin; * ** ***: Holm-adjusted "
-            "simple effects p < .05 / .01 / .001"
+            "Fig. 12  Mean score (0-10, 95 % CI) per speed bin (initial speed, km/h); "
+            "* ** ***: Holm-adjusted simple effects p < .05 / .01 / .001"
         )
         fig.tight_layout()
         return style.render(fig)
@@ -234,6 +243,7 @@ def fig13(groups: Mapping[str, stats.GroupModel]) -> style.Drawing:
                     sig.setdefault(str(r.group), []).append((str(r.a), str(r.b), r.p_holm))
             _bars(ax, [f"{g}" for g in glev], algs, get, sig)
             ax.set_xticklabels([f"Group {g}" for g in glev])
+            ax.set_ylabel(f"{it}, EMM (0-10)")
             ax.set_title(f"{it}: alg x group {_p_text(gm.interaction_p)}")
         for ax in axes[len(items) :]:
             ax.set_visible(False)
@@ -294,12 +304,13 @@ def fig14(ratios: pd.DataFrame, tests: pd.DataFrame) -> style.Drawing:
 
 
 def fig_counterfactual(summary: pd.DataFrame) -> style.Drawing:
-    """Danger / full-stop / collision rates: logged vs replayed per algorithm x HV mode."""
+    """Danger / full-stop / collision rates (Wilson 95 % intervals over ``n``): logged vs
+    replayed per algorithm x HV mode; each panel's scale fits its rates."""
     modes = summary.loc[summary["source"] == "replay", "hv_mode"].astype(str)
     sources = [("logged", ""), *sorted({("replay", str(m)) for m in modes})]
     algs = outcome_frames.algorithm_levels(summary["algorithm"]) if len(summary) else []
     hatches = ["", "//", "..", "xx"]
-    with style.figure(11.0, 3.6) as fig:
+    with style.figure(11.0, 4.0) as fig:
         axes = fig.subplots(1, 3)
         for ax, (col, title) in zip(
             axes,
@@ -311,6 +322,7 @@ def fig_counterfactual(summary: pd.DataFrame) -> style.Drawing:
             strict=True,
         ):
             width = 0.8 / max(len(sources), 1)
+            top = 0.0
             for ai, a in enumerate(algs):
                 for si, (src, mode) in enumerate(sources):
                     r = summary[
@@ -322,39 +334,57 @@ def fig_counterfactual(summary: pd.DataFrame) -> style.Drawing:
                         continue
                     x = ai - 0.4 + width * (si + 0.5)
                     name = "logged" if src == "logged" else f"replay, HV {mode}"
+                    rate, n = float(r[col].iloc[0]), int(r["n"].iloc[0])
+                    lo, hi = stats.wilson_interval(round(rate * n), n)
+                    top = max(top, hi if np.isfinite(hi) else rate)
                     ax.bar(
                         x,
-                        float(r[col].iloc[0]),
+                        rate,
                         width * 0.95,
                         color=style.color(a),
                         hatch=hatches[si % len(hatches)],
                         edgecolor="black",
                         lw=0.4,
+                        yerr=[[max(rate - lo, 0.0)], [max(hi - rate, 0.0)]],
+                        capsize=2,
+                        error_kw={"lw": 0.7},
                         label=name if ai == 0 else None,
                     )
             ax.set_xticks(range(len(algs)))
             ax.set_xticklabels([style.label(a) for a in algs])
             ax.set_title(title)
-            ax.set_ylim(0, 1)
-        axes[0].legend(loc="upper right", frameon=False)
-        fig.suptitle("Counterfactuals: logged vs replayed outcomes (effective interactions)")
-        fig.tight_layout()
+            ax.set_ylabel(f"{title} (share of interactions)")
+            ax.set_ylim(0, min(1.0, max(top * 1.15, 0.02)))
+        handles, labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=len(sources), frameon=False)
+        fig.suptitle(
+            "Counterfactuals: logged vs replayed outcome rates (effective interactions, "
+            "Wilson 95 % CI)"
+        )
+        fig.tight_layout(rect=(0.0, 0.08, 1.0, 1.0))
         return style.render(fig)
 
 
 def fig_fidelity(values: np.ndarray) -> style.Drawing:
     """Histogram of ``fidelity_m`` of the self-replays (log-spaced bins)."""
     v = values[np.isfinite(values)]
+    pos = v[v > 0]
+    n_zero = int((v == 0).sum())
     with style.figure(5.0, 3.0) as fig:
         ax = fig.subplots()
-        if v.size:
-            pos = np.maximum(v, 1e-6)
-            lo, hi = math.log10(pos.min()), math.log10(max(pos.max(), pos.min() * 10))
-            ax.hist(pos, bins=[float(b) for b in np.logspace(lo, hi, 30)], color="#555555")
+        if pos.size:
+            # log bins over the values themselves (no floor: deviations of 1e-13 m are real)
+            lo = math.floor(math.log10(pos.min()) * 4) / 4
+            hi = math.ceil(math.log10(pos.max()) * 4) / 4
+            hi = max(hi, lo + 0.25)
+            edges = np.logspace(lo, hi, round((hi - lo) * 8) + 1)
+            ax.hist(pos, bins=[float(b) for b in edges], color="#555555")
             ax.set_xscale("log")
-        ax.set_xlabel("fidelity_m (m, as recorded by replay)")
-        ax.set_ylabel("replays")
-        ax.set_title("Self-replay fidelity (algorithm = logged, HV log)")
+            ax.xaxis.set_minor_formatter(ticker.NullFormatter())  # labels of decades only
+        zeros = f"; {n_zero} exactly 0 m (not drawn)" if n_zero else ""
+        ax.set_xlabel("largest deviation from the log, m (log scale)")
+        ax.set_ylabel("self-replays")
+        ax.set_title(f"Self-replay fidelity: {v.size} replays{zeros}")
         fig.tight_layout()
         return style.render(fig)
 

@@ -35,8 +35,9 @@ pre{background:#f6f8fa;padding:.6em;overflow-x:auto;font-size:.8em}
 nav ul{columns:2;font-size:.9em}
 details{margin:.6em 0}summary{cursor:pointer;color:#1a4f8b}
 @media print{body{background:#fff;font-size:9pt}main{max-width:none;padding:0}
-.scroll{overflow:visible}table{font-size:7pt;page-break-inside:auto}tr{page-break-inside:avoid}
-th,td{padding:.1em .25em}figure{page-break-inside:avoid}nav{display:none}
+.scroll{overflow:visible}table{font-size:7pt;page-break-inside:auto;table-layout:fixed;
+width:100%}tr{page-break-inside:avoid}th,td{padding:.1em .25em;overflow-wrap:anywhere}
+figure{page-break-inside:avoid}nav{display:none}
 details::details-content{content-visibility:visible;display:block}
 pre{white-space:pre-wrap}}
 """

@@ -64,9 +64,25 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
     cases, info = _cases(ctx, samples, chosen)
     if ctx.df("decisions").empty:
         out += html.p("Table 'decisions' missing: the AV command is not drawn.", "missing")
-    out += ctx.figure("fig11", interaction.fig11(cases), "Fig. 11")
+    out += ctx.figure("fig11", interaction.fig11(cases), "Fig. 11", _caption(cases))
     out += html.table(info) + ctx.table("fig11_cases", info)
     return out
+
+
+def _caption(cases: list[dict[str, Any]]) -> str:
+    """The figure's caption, saying which of the shaded states the shown cases reach."""
+    blind = unseen = 0
+    for c in cases:
+        s = c["samples"]
+        hidden = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
+        blind += int(hidden.any())
+        unseen += int(interaction.out_of_view(s["visibility"].to_numpy(float), hidden).any())
+    n = len(cases)
+    return (
+        f"{interaction.CAPTION} Of the {n} cases shown, {blind} enter the blind zone and "
+        f"{unseen} leave the field of view; where F falls to 0 without grey shading, the AV "
+        "has left the driver's field of view, not entered the blind zone."
+    )
 
 
 def _requested_cases(

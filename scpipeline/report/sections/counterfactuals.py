@@ -37,6 +37,7 @@ def render(ctx: Context) -> str:
     out += html.table(summ) + ctx.table("counterfactuals", summ)
     out += "<h3>Transitions (logged class -> replayed class)</h3>"
     out += _transitions(ctx, outcome_frames.transition_table(ep, rp))
+    out += "<h3>The Fig. 11 cases, logged and replayed</h3>" + _cases(ctx, ep, rp)
     out += "<h3>Fidelity of the self-replays</h3>" + _fidelity(ctx, rp)
     out += "<h3>Invalid replays by reason</h3>"
     inv = tables3.invalid_replay_counts(rp)
@@ -77,6 +78,51 @@ def _transitions(ctx: Context, tr: pd.DataFrame) -> str:
             "Logged RSS danger cases replayed under SC:\n\n"
             + html.md_table(rss_d[["hv_mode", "replayed_class", "n", "share"]])
             + "\n"
+        )
+    return out
+
+
+def _cases(ctx: Context, ep: pd.DataFrame, rp: pd.DataFrame) -> str:
+    """One row per case of Fig. 11: its logged outcome class and each replay's (invalid
+    replays say so), and with ``ctx.case_files`` a link to the case's file (MCAP)."""
+    if not ctx.cases:
+        return html.p("No case is shown in Fig. 11.", "note")
+    ids = [str(c) for c in ctx.cases]
+    ep = ep[ep["episode_id"].astype(str).isin(ids)]
+    rp = rp[rp["episode_id"].astype(str).isin(ids)]
+    logged = dict(zip(ep["episode_id"].astype(str), outcome_frames.outcome_class(ep), strict=True))
+    replayed = rp.assign(
+        run=rp["algorithm"].astype(str) + "/" + rp["hv_mode"].astype(str),
+        cls=outcome_frames.outcome_class(rp),
+    )
+    if "invalid_reason" in replayed.columns:
+        bad = replayed["invalid_reason"].fillna("").astype(str) != ""
+        replayed.loc[bad, "cls"] = "invalid"
+    runs = sorted(set(replayed["run"]))
+    rows = []
+    links = []
+    for eid in ids:
+        row: dict[str, str] = {"episode_id": eid, "logged": str(logged.get(eid, ""))}
+        mine = replayed[replayed["episode_id"].astype(str) == eid]
+        row.update(dict(zip(mine["run"], mine["cls"].astype(str), strict=True)))
+        rows.append({k: row.get(k, "–") for k in ["episode_id", "logged", *runs]})
+        if ctx.case_files is not None:
+            path = ctx.case_files(eid, ctx.out_dir / "mcap")
+            links.append(html.link(f"mcap/{path.name}", f"{eid}: mcap/{path.name}"))
+    table = pd.DataFrame(rows)
+    out = html.p("Outcome class of each Fig. 11 case as logged and as replayed.", "note")
+    out += html.table(table) + ctx.table("cases", table)
+    if links:
+        out += html.p(
+            "Each case as a Foxglove / Lichtblick file (the logged run and every replay; "
+            "open with the layout data_schema/foxglove/whatif-layout.json):",
+            "method",
+        )
+        out += "<ul>" + "".join(f"<li>{a}</li>" for a in links) + "</ul>"
+    else:
+        out += html.p(
+            "scpipe report --mcap-cases writes each case as a Foxglove file beside the report.",
+            "method",
         )
     return out
 

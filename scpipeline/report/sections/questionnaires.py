@@ -17,7 +17,7 @@ import pandas as pd
 
 from scpipeline.common import outcome_frames
 from scpipeline.contract import questionnaire
-from scpipeline.report import figures, html, stats
+from scpipeline.report import figures, html, stats, tables3
 from scpipeline.report.context import Context
 
 SCOPE = (
@@ -297,7 +297,8 @@ def _by_bin_html(ctx: Context, fits: _Fits) -> str:
         for it in fits.items
     }
     out += html.p(stats.BY_BIN_METHOD, "method")
-    out += ctx.figure("fig12", figures.fig12(fits.by_bin, omni), "Fig. 12")
+    ranges = tables3.bin_ranges(ctx.params.metrics)
+    out += ctx.figure("fig12", figures.fig12(fits.by_bin, omni, ranges), "Fig. 12")
     out += ctx.table("means_by_bin", desc) + ctx.table("simple_effects_by_bin", simple)
     out += "<details><summary>Means by bin (all items)</summary>" + html.table(desc) + "</details>"
     out += "<details><summary>Simple effects by bin (all items)</summary>"
