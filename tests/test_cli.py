@@ -150,3 +150,125 @@ def test_calibrate_and_sensitivity_small(tmp_path: Path) -> None:
     assert res.output.count("visibility.p_min") == 6  # 2 values x 3 algorithms
     res = runner.invoke(app, ["sensitivity", "visibility.p_min=0.9"])
     assert res.exit_code == 2 and "visibility.p_min=0.9" in res.output
+
+
+def test_version_and_flags_in_help() -> None:
+    import scpipeline
+
+    res = runner.invoke(app, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"scpipeline {scpipeline.__version__}"
+    res = runner.invoke(app, ["sim", "--help"])
+    assert res.exit_code == 0
+    assert "--compare" in res.output and "<bool>" not in res.output
+    assert "bool" not in res.output.split("--compare", 1)[1].split("\n", 1)[0]
+
+
+def test_sim_failed_run_and_bad_numbers() -> None:
+    res = runner.invoke(app, ["sim", "--speed-kmh", "50", "--limit-kmh", "30"])
+    assert res.exit_code == 1
+    assert "failed interaction (sc)" in res.output and "30 km/h limit" in res.output
+    assert "failed" in res.output.splitlines()[0] or "leader" in res.output  # the table too
+    res = runner.invoke(app, ["sim", "--limit-kmh", "-5"])
+    assert res.exit_code == 2 and "--limit-kmh must be in (0, 200]" in res.output
+    for cmd in (["replay", "--store", "x"], ["demo"], ["calibrate"]):
+        res = runner.invoke(app, [*cmd, "--workers", "0"])
+        assert res.exit_code == 2 and "--workers" in res.output, cmd
+
+
+def test_store_commands_without_a_store(tmp_path: Path) -> None:
+    for cmd in (["replay"], ["whatif", "x"], ["episodes"], ["report", "--out", str(tmp_path)]):
+        res = runner.invoke(app, [*cmd, "--store", str(tmp_path / "none")])
+        assert res.exit_code == 2, cmd
+        assert "no store at" in res.output and "Store.create" not in res.output
+
+
+def test_report_into_a_file_a_foreign_folder_or_with_an_unknown_case(
+    demo_dir: Path, tmp_path: Path
+) -> None:
+    store = str(demo_dir / "store")
+    readme = tmp_path / "README.md"
+    readme.write_text("mine")
+    res = runner.invoke(app, ["report", "--store", store, "--out", str(readme)])
+    assert res.exit_code == 2 and "is a file" in res.output and "Traceback" not in res.output
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    res = runner.invoke(app, ["report", "--store", store, "--out", str(tmp_path / "mine")])
+    assert res.exit_code == 2 and "no previous report" in res.output
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+    res = runner.invoke(
+        app, ["report", "--store", store, "--out", str(tmp_path / "r"), "--case", "session-S99/01"]
+    )
+    assert res.exit_code == 2 and "--case session-S99/01: no such episode" in res.output
+    assert not (tmp_path / "r" / "index.html").exists()
+
+
+def test_report_mcap_cases(demo_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "rep"
+    res = runner.invoke(
+        app, ["report", "--store", str(demo_dir / "store"), "--out", str(out), "--mcap-cases"]
+    )
+    assert res.exit_code == 0, res.output
+    files = sorted((out / "mcap").glob("*.mcap"))
+    assert len(files) == 3
+    text = (out / "index.html").read_text()
+    for f in files:
+        assert f'<a href="mcap/{f.name}">' in text
+        assert f.read_bytes()[:8] == b"\x89MCAP0\r\n"
+    assert "report: written" in res.output  # the report's progress (stderr is not a tty)
+
+
+def test_whatif_set_plot_and_short_errors(demo_dir: Path, tmp_path: Path) -> None:
+    store = str(demo_dir / "store")
+    n_rss = Store(demo_dir / "store").read("episodes").filter(pl.col("algorithm") == "rss").height
+    res = runner.invoke(
+        app, ["whatif", "--store", store, "--where", "algorithm = 'rss'", "--plot", str(tmp_path)]
+    )
+    assert res.exit_code == 0, res.output
+    pngs = sorted(tmp_path.glob("*.png"))
+    assert len(pngs) == n_rss and all(p.stat().st_size > 0 for p in pngs)
+    assert sum(line.startswith("figure: ") for line in res.output.splitlines()) == n_rss
+    # the transition table: every column as wide as its widest cell
+    lines = res.output.splitlines()
+    head = lines[1]
+    assert head.split() == [
+        "algorithm", "hv_mode", "logged_algorithm", "logged_class", "replayed_class", "n", "share",
+    ]  # fmt: skip
+    assert lines[2].index("rss") == head.index("logged_algorithm")
+    res = runner.invoke(app, ["whatif", "--store", store, "--where", "nonexistent_col = 1"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines() == [
+        "error: cannot evaluate --where 'nonexistent_col = 1': the episodes table has no "
+        "column 'nonexistent_col'"
+    ]
+    res = runner.invoke(app, ["whatif", "--store", store, "--where", "algorith = 'sc'"])
+    assert res.exit_code == 2 and "did you mean algorithm?" in res.output
+
+
+def test_whatif_invalid_replays_are_footnotes(capsys: pytest.CaptureFixture[str]) -> None:
+    from scpipeline.app import cli
+
+    logged = {"algorithm": "sc", "tta_s": 3.0, "danger": False}
+    bad = {"algorithm": "sc", "hv_mode": "log", "tta_s": 9.99, "invalid_reason": "ends early"}
+    good = {"algorithm": "rss", "hv_mode": "log", "tta_s": 2.5, "invalid_reason": ""}
+    cli._print_whatif({"episode_id": "e1", "logged": logged, "replays": [bad, good]})
+    out = capsys.readouterr().out
+    assert "9.99" not in out and "2.50" in out and "3.00" in out
+    assert "yes [1]" in out and "[1] sc/log: ends early" in out
+    assert max(len(line) for line in out.splitlines()[:-1]) < 60  # the reason is not a cell
+
+
+def test_episodes_command(demo_dir: Path) -> None:
+    store = str(demo_dir / "store")
+    res = runner.invoke(app, ["episodes", "--store", store])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert lines[0].split()[:4] == ["episode", "subject", "algorithm", "bin"]
+    assert lines[-1] == "18 episodes"
+    res = runner.invoke(
+        app, ["episodes", "--store", store, "--where", "algorithm = 'rss'", "--json"]
+    )
+    rows = json.loads(res.output)
+    assert rows and all(r["algorithm"] == "rss" for r in rows)
+    assert {"episode_id", "speed_bin", "outcome", "replays"} <= set(rows[0])
+    assert all(r["replays"] == 6 for r in rows)
+    assert [r["episode_id"] for r in rows] == sorted(r["episode_id"] for r in rows)

@@ -22,3 +22,25 @@ def test_license_is_an_spdx_expression_that_the_build_backend_reads() -> None:
     (backend,) = [Requirement(r) for r in meta["build-system"]["requires"]]
     assert backend.name == "setuptools"
     assert not backend.specifier.contains(Version("76.9")) and backend.specifier.contains("77")
+
+
+ROOT = PYPROJECT.parent
+
+
+def test_readme_documents_the_demo_options_the_airflow_switch_and_every_package() -> None:
+    import typer.main
+
+    from scpipeline.app.cli import app
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    demo = typer.main.get_command(app).commands["demo"]  # type: ignore[attr-defined]
+    for opt in demo.params:
+        assert any(f"{name} " in readme for name in opt.opts), opt.opts
+    assert "SCPIPE_SKIP_AIRFLOW" in readme
+    assert "SCPIPE_SKIP_AIRFLOW" in (ROOT / "Makefile").read_text(encoding="utf-8")
+    layout = readme.split("## Layout", 1)[1]
+    for pkg in sorted((ROOT / "scpipeline").iterdir()):
+        if pkg.is_dir() and (pkg / "__init__.py").exists():
+            assert f"scpipeline/{pkg.name}" in layout, pkg.name
+    assert (ROOT / "docs" / "performance.md").is_file()
+    assert "rollouts/s" not in readme  # the figures live in docs/performance.md

@@ -240,10 +240,10 @@ def test_parameter_block_reads_back_as_the_parameter_set(report: build.ReportRes
 
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     ep = Store(fake_store).read("episodes").to_pandas()
-    ids = [*ep["episode_id"][:2], "no/such"]
+    ids = [*ep["episode_id"][:2]]
     r = build.build_report(fake_store, tmp_path / "r", cases=ids)
-    assert r.cases == tuple(ids[:2])
-    assert "requested case no/such is not in the episodes table" in r.index_html.read_text()
+    assert r.cases == tuple(ids)
+    assert "cases requested on the command line" in r.index_html.read_text()
 
 
 def test_byte_identical_builds(
@@ -332,4 +332,147 @@ def test_images_load_in_headless_chromium(report: build.ReportResult, tmp_path: 
     states = m.group(1).split(",")
     assert len(states) == len(report.figures)
     assert all(s == "ok" for s in states), states
+    shutil.rmtree(profile, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------ as a reader
+
+
+def test_every_figure_has_an_svg_beside_its_png(report: build.ReportResult) -> None:
+    for png in report.figures:
+        svg = png.with_suffix(".svg")
+        assert svg.is_file(), svg
+        head = svg.read_bytes()[:400]
+        assert b"<svg" in head or b"<?xml" in head
+        assert f"SVG: figures/{svg.name}" in report.index_html.read_text()
+
+
+def test_captions_units_and_collapsed_sections(report: build.ReportResult) -> None:
+    text = report.index_html.read_text()
+    # Fig. 11's caption names both reasons for F = 0 and says which the shown cases reach
+    assert "blind zone (F = 0)" in text and "outside the driver&#x27;s field of view" in text
+    assert re.search(r"Of the 3 cases shown, \d enter the blind zone and \d leave", text)
+    # Table 3 in the paper's words, with the bins' km/h ranges and the collisions
+    for heading in ("Low (&lt; 30 km/h)", "Mid ([40, 50) km/h)", "High (&gt;= 50 km/h)"):
+        assert heading in text
+    assert "<th>collisions</th>" in text.replace(' class=""', "")
+    assert "total_lowmid</th>" not in text
+    assert "High [50, 70]" not in text
+    # long tables and the manifest are collapsed
+    for summary in ("Group A / B contrasts (", "Sources of the store (", "Every model ("):
+        assert f"<details><summary>{summary}" in text
+    assert "@media print" in text
+    t3 = pd.read_csv(report.out_dir / "tables" / "table3.csv")
+    assert "collision" in t3.columns
+
+
+def test_fidelity_histogram_is_not_floored(tmp_path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    from scpipeline.report import figures
+
+    captured: list[Figure] = []
+    real = figures.style.render
+
+    def keep(fig: Figure) -> figures.style.Drawing:
+        captured.append(fig)
+        return real(fig)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(figures.style, "render", keep)
+        figures.fig_fidelity(np.array([2.3e-13, 4.1e-12, 1e-12, 0.0]))
+    ax = captured[0].axes[0]
+    lo, hi = ax.get_xlim()
+    assert lo <= 2.3e-13 and hi >= 4.1e-12 and hi < 1e-10
+    assert "1 exactly 0 m" in ax.get_title() and "4 replays" in ax.get_title()
+
+
+def test_report_refuses_a_file_and_a_foreign_folder(fake_store: Path, tmp_path: Path) -> None:
+    f = tmp_path / "README.md"
+    f.write_text("mine")
+    with pytest.raises(build.ReportPathError, match="is a file"):
+        build.build_report(fake_store, f)
+    foreign = tmp_path / "foreign"
+    (foreign / "figures").mkdir(parents=True)
+    (foreign / "figures" / "mine.png").write_bytes(b"keep")
+    with pytest.raises(build.ReportPathError, match="no previous report"):
+        build.build_report(fake_store, foreign)
+    assert (foreign / "figures" / "mine.png").read_bytes() == b"keep"
+    assert f.read_text() == "mine"
+
+
+def test_unknown_case_is_an_error_before_writing(fake_store: Path, tmp_path: Path) -> None:
+    with pytest.raises(build.ReportCaseError, match="session-S99/01"):
+        build.build_report(fake_store, tmp_path / "r", cases=["session-S99/01"])
+    assert not (tmp_path / "r" / "index.html").exists()
+
+
+def test_case_files_are_linked_from_the_counterfactuals(fake_store: Path, tmp_path: Path) -> None:
+    def case_file(eid: str, folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / (eid.replace("/", "_") + ".mcap")
+        path.write_text(eid)
+        return path
+
+    r = build.build_report(fake_store, tmp_path / "r", case_files=case_file)
+    text = r.index_html.read_text()
+    assert len(r.cases) == 3
+    for eid in r.cases:
+        name = eid.replace("/", "_") + ".mcap"
+        assert (r.out_dir / "mcap" / name).read_text() == eid
+        assert f'<a href="mcap/{name}">' in text
+    # a rebuild without them replaces the set
+    r2 = build.build_report(fake_store, tmp_path / "r")
+    assert not list((r2.out_dir / "mcap").glob("*.mcap"))
+
+
+def test_report_progress_counts_every_step(fake_store: Path, tmp_path: Path) -> None:
+    calls: list[tuple[str, int, int]] = []
+    build.build_report(fake_store, tmp_path / "r", progress=lambda *a: calls.append(a))
+    totals = {t for _, _, t in calls}
+    assert len(totals) == 1
+    (total,) = totals
+    assert [d for _, d, _ in calls] == list(range(total + 1))
+    assert "Counterfactuals" in [s for s, _, _ in calls]
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="/usr/bin/chromium is not installed")
+@pytest.mark.parametrize("layout", ["screen", "print"])
+def test_page_in_headless_chromium_at_1400_px_and_in_print(
+    report: build.ReportResult, tmp_path: Path, layout: str
+) -> None:
+    # The print rules applied on screen (headless screenshots have no print emulation):
+    # the page must then be no wider than an A4 page (794 px) and show the collapsed tables.
+    page = report.index_html.read_text()
+    width = 1400
+    if layout == "print":
+        page, width = page.replace("@media print{", "@media all{"), 794
+    script = (
+        "<script>window.addEventListener('load',function(){"
+        "document.body.setAttribute('data-w',document.documentElement.scrollWidth);"
+        "var o=0;document.querySelectorAll('details table').forEach(function(t){"
+        "if(t.getBoundingClientRect().height>0){o++}});"
+        "document.body.setAttribute('data-open',o);});</script>"
+    )
+    probe = tmp_path / "probe.html"
+    probe.write_text(page.replace("</body>", script + "</body>"))
+    profile = tmp_path / "profile"
+    cmd = [
+        str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        "--no-first-run", f"--user-data-dir={profile}", f"--window-size={width},2000",
+        "--virtual-time-budget=10000", "--dump-dom", probe.as_uri(),
+    ]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+    m = re.search(r'data-w="(\d+)" data-open="(\d+)"', out.stdout)
+    assert m is not None, out.stderr[-2000:]
+    assert int(m.group(1)) <= width  # nothing sticks out of the page
+    n_details = page.count("<details>")
+    assert n_details >= 4
+    if layout == "print":
+        assert int(m.group(2)) == page.count("<details><summary>") - page.count(
+            "<details><summary>Full parameter set"
+        )
+    else:
+        assert int(m.group(2)) == 0  # collapsed on screen
     shutil.rmtree(profile, ignore_errors=True)
