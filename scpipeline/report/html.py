@@ -24,7 +24,7 @@ h1{font-size:1.6em;margin-bottom:.2em}h2{border-bottom:2px solid #ddd;padding-bo
 margin-top:2em}h3{margin-top:1.4em}
 table{border-collapse:collapse;margin:.6em 0 1em;font-size:.85em}
 th,td{border:1px solid #ccc;padding:.2em .5em;text-align:right;vertical-align:top}
-th{background:#f0f0f0}td.s,th.s{text-align:left}
+th{background:#f0f0f0}td{white-space:nowrap}td.s,th.s{text-align:left}
 .scroll{overflow-x:auto;max-width:100%}
 figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
 figcaption{font-size:.85em;color:#555}
@@ -36,7 +36,8 @@ nav ul{columns:2;font-size:.9em}
 details{margin:.6em 0}summary{cursor:pointer;color:#1a4f8b}
 @media print{body{background:#fff;font-size:9pt}main{max-width:none;padding:0}
 .scroll{overflow:visible}table{font-size:7pt;page-break-inside:auto;table-layout:fixed;
-width:100%}tr{page-break-inside:avoid}th,td{padding:.1em .25em;overflow-wrap:anywhere}
+width:100%}tr{page-break-inside:avoid}
+th,td{padding:.1em .25em;overflow-wrap:anywhere;white-space:normal}
 figure{page-break-inside:avoid}nav{display:none}
 details::details-content{content-visibility:visible;display:block}
 pre{white-space:pre-wrap}}
