@@ -451,7 +451,7 @@ def test_page_in_headless_chromium_at_1400_px_and_in_print(
         "<script>window.addEventListener('load',function(){"
         "document.body.setAttribute('data-w',document.documentElement.scrollWidth);"
         "var o=0;document.querySelectorAll('details table').forEach(function(t){"
-        "if(t.getBoundingClientRect().height>0){o++}});"
+        "if(t.checkVisibility()){o++}});"
         "document.body.setAttribute('data-open',o);});</script>"
     )
     probe = tmp_path / "probe.html"

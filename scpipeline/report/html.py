@@ -26,7 +26,8 @@ table{border-collapse:collapse;margin:.6em 0 1em;font-size:.85em}
 th,td{border:1px solid #ccc;padding:.2em .5em;text-align:right;vertical-align:top}
 th{background:#f0f0f0}td{white-space:nowrap}td.s,th.s{text-align:left}
 .scroll{overflow-x:auto;max-width:100%}
-figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
+figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee;
+box-sizing:border-box}
 figcaption{font-size:.85em;color:#555}
 .note{background:#fff8e1;border-left:4px solid #f0b400;padding:.4em .8em;margin:.6em 0}
 .missing{background:#fdecea;border-left:4px solid #d93025;padding:.4em .8em;margin:.6em 0}
