@@ -30,6 +30,7 @@ from scpipeline import store as store_pkg
 from scpipeline.core.params import Params
 from scpipeline.report import html
 from scpipeline.store import Snapshot, Store
+from scpipeline.viz import style
 
 __all__ = ["STUDY_RECORD", "Context", "StudyParameters", "study_parameters"]
 
@@ -119,11 +120,13 @@ class Context:
     errors: list[str] = field(default_factory=list)  # sections that failed
     tables: dict[str, pd.DataFrame] = field(default_factory=dict)  # written as tables/*.csv
     figures: dict[str, bytes] = field(default_factory=dict)  # written as figures/*.png
+    vectors: dict[str, bytes] = field(default_factory=dict)  # written as figures/*.svg
     sections: list[tuple[str, str, str]] = field(default_factory=list)  # anchor, title, HTML
     md: list[str] = field(default_factory=list)  # summary.md, after its header
     cases: list[str] = field(default_factory=list)  # the Fig. 11 episodes
     snapshot: Snapshot | None = None  # the store state read; its versions are recorded
     stepwise: dict[str, int] = field(default_factory=dict)  # per-step tables: rows, not loaded
+    case_files: Callable[[str, Path], Path] | None = None  # (episode id, folder) -> file
 
     def step_episodes(self, name: str) -> set[str]:
         """The episode ids that per-step table ``name`` has rows of (read one column, a
@@ -173,9 +176,13 @@ class Context:
         self.tables[name] = df
         return f'<p class="method">CSV: tables/{html.esc(name)}.csv</p>'
 
-    def figure(self, name: str, png: bytes, alt: str, caption: str = "") -> str:
-        """Register ``png`` as ``figures/<name>.png``; the embedded figure and its file name."""
+    def figure(self, name: str, drawing: style.Drawing | bytes, alt: str, caption: str = "") -> str:
+        """Register ``drawing`` as ``figures/<name>.png`` (and ``.svg`` when it has one); the
+        embedded figure, its caption and its file names."""
+        png = drawing.png if isinstance(drawing, style.Drawing) else drawing
         self.figures[name] = png
-        return (
-            html.img(png, alt, caption) + f'<p class="method">PNG: figures/{html.esc(name)}.png</p>'
-        )
+        files = f"PNG: figures/{html.esc(name)}.png"
+        if isinstance(drawing, style.Drawing):
+            self.vectors[name] = drawing.svg
+            files += f", SVG: figures/{html.esc(name)}.svg"
+        return html.img(png, alt, caption) + f'<p class="method">{files}</p>'

@@ -24,15 +24,24 @@ h1{font-size:1.6em;margin-bottom:.2em}h2{border-bottom:2px solid #ddd;padding-bo
 margin-top:2em}h3{margin-top:1.4em}
 table{border-collapse:collapse;margin:.6em 0 1em;font-size:.85em}
 th,td{border:1px solid #ccc;padding:.2em .5em;text-align:right;vertical-align:top}
-th{background:#f0f0f0}td.s,th.s{text-align:left}
+th{background:#f0f0f0}td{white-space:nowrap}td.s,th.s{text-align:left}
 .scroll{overflow-x:auto;max-width:100%}
-figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee}
+figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee;
+box-sizing:border-box}
 figcaption{font-size:.85em;color:#555}
 .note{background:#fff8e1;border-left:4px solid #f0b400;padding:.4em .8em;margin:.6em 0}
 .missing{background:#fdecea;border-left:4px solid #d93025;padding:.4em .8em;margin:.6em 0}
 .method{font-size:.85em;color:#444;background:#f6f8fa;padding:.4em .8em;border-radius:4px}
 pre{background:#f6f8fa;padding:.6em;overflow-x:auto;font-size:.8em}
 nav ul{columns:2;font-size:.9em}
+details{margin:.6em 0}summary{cursor:pointer;color:#1a4f8b}
+@media print{body{background:#fff;font-size:9pt}main{max-width:none;padding:0}
+.scroll{overflow:visible}table{font-size:7pt;page-break-inside:auto;table-layout:fixed;
+width:100%}tr{page-break-inside:avoid}
+th,td{padding:.1em .25em;overflow-wrap:anywhere;white-space:normal}
+figure{page-break-inside:avoid}nav{display:none}
+details::details-content{content-visibility:visible;display:block}
+pre{white-space:pre-wrap}}
 """
 
 
@@ -110,6 +119,19 @@ def p(text: str, cls: str = "") -> str:
     """A paragraph of escaped ``text``; ``cls``: note, missing or method (see ``CSS``)."""
     c = f' class="{esc(cls)}"' if cls else ""
     return f"<p{c}>{esc(text)}</p>"
+
+
+def link(href: str, text: str) -> str:
+    """A link to a file of the report (``href`` relative, no scheme, escaped)."""
+    if ":" in href or href.startswith(("/", "\\")) or ".." in href.split("/"):
+        raise ValueError(f"not a relative link inside the report: {href!r}")
+    return f'<a href="{esc(href)}">{esc(text)}</a>'
+
+
+def details(summary: str, inner: str) -> str:
+    """``inner`` HTML collapsed under the escaped ``summary`` (opened by a click; printed
+    in full)."""
+    return f"<details><summary>{esc(summary)}</summary>{inner}</details>"
 
 
 def ul(items: Iterable[str]) -> str:
