@@ -12,7 +12,6 @@ from collections.abc import Sequence
 from typing import Final
 
 import pandas as pd
-import polars as pl
 
 from scpipeline.report import html, replication
 from scpipeline.report.context import Context, StudyParameters
@@ -139,10 +138,9 @@ def _cases(ctx: Context, ep: pd.DataFrame, requested: Sequence[str] | None) -> l
     if requested:
         known = set(ep["episode_id"].astype(str))
         return [c for c in requested if c in known]
-    if ctx.samples is None:
+    if not ctx.stepwise.get("samples"):
         return []
-    ids = set(ctx.samples.get_column("episode_id").cast(pl.Utf8).unique().to_list())
-    chosen, _how = case_study.select_cases(ep, ids)
+    chosen, _how = case_study.select_cases(ep, ctx.step_episodes("samples"))
     return chosen
 
 
