@@ -199,6 +199,17 @@ def test_store_commands_without_a_store(tmp_path: Path) -> None:
         assert "no store at" in res.output and "Store.create" not in res.output
 
 
+def test_store_commands_refuse_an_old_layout_store_with_the_migrate_hint(tmp_path: Path) -> None:
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "manifest.json").write_text('{"parts": {}}')
+    out = tmp_path / "report"
+    for cmd in (["replay"], ["whatif", "x"], ["episodes"], ["report", "--out", str(out)]):
+        res = runner.invoke(app, [*cmd, "--store", str(old)])
+        assert res.exit_code == 2, (cmd, res.output)
+        assert "scpipe store migrate" in res.output and "Traceback" not in res.output, cmd
+
+
 def test_report_into_a_file_a_foreign_folder_or_with_an_unknown_case(
     demo_dir: Path, tmp_path: Path
 ) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -36,7 +35,10 @@ def _text(v: object) -> str:
 
 
 def episodes(
-    store: Annotated[Path, typer.Option("--store", help="The store folder.")],
+    store: Annotated[
+        str,
+        typer.Option("--store", help="The store: a folder, or a URL such as s3://bucket/store."),
+    ],
     where: Annotated[
         str | None,
         typer.Option(help="SQL condition on episodes, e.g. \"algorithm = 'rss' AND danger\"."),
@@ -44,12 +46,19 @@ def episodes(
     json_out: Annotated[bool, typer.Option("--json", help="Print the list as JSON.")] = False,
 ) -> None:
     """List the store's episodes: id, subject, algorithm, speed bin, outcome, replays."""
-    if not store.is_dir():
+    from scpipeline.store import Store, StoreError, legacy
+
+    try:
+        found = Store.exists(store) or legacy.is_legacy(store)
+    except StoreError as err:
+        typer.echo(f"error: {err}", err=True)
+        raise typer.Exit(2) from None
+    if not found:
         typer.echo(f"error: no store at {store} (scpipe ingest creates one)", err=True)
         raise typer.Exit(2)
     try:
         rows = whatif.list_episodes(store, where)
-    except whatif.WhatIfError as err:
+    except (whatif.WhatIfError, StoreError) as err:
         typer.echo(f"error: {err}", err=True)
         raise typer.Exit(2) from None
     if json_out:
