@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import difflib
+import hashlib
 import math
 import re
 from collections.abc import Sequence
@@ -26,7 +28,11 @@ __all__ = [
     "WhatIfError",
     "episode_runs",
     "episode_whatif",
+    "list_episodes",
     "plot_episode",
+    "plot_name",
+    "plot_set",
+    "select_episodes",
     "set_whatif",
     "where_filter",
 ]
@@ -100,7 +106,8 @@ def where_filter(where: str, columns: Sequence[str]) -> pl.Expr:
         raise _refused(where, " ".join(str(err).split())) from None
     outside = set(expr.meta.root_names()) - known
     if outside:
-        raise _refused(where, f"unknown columns {sorted(outside)}")
+        name = sorted(outside)[0]
+        raise _refused(where, f"unknown column {name!r}{_close_columns(name, known)}")
     return expr
 
 
@@ -112,7 +119,7 @@ def _token_refusal(kind: str, text: str, called: bool, known: set[str]) -> str |
     if kind == "quoted":
         name = text[1:-1].replace('""', '"')
         if called or name not in known:
-            return f"unknown column {text} (not a column of the episodes table)"
+            return f"unknown column {text}{_close_columns(name, known)}"
     if kind != "word":
         return None
     upper = text.upper()
@@ -124,7 +131,15 @@ def _token_refusal(kind: str, text: str, called: bool, known: set[str]) -> str |
         return f"function {text}() is not allowed (only {', '.join(sorted(WHERE_FUNCTIONS))})"
     if text in known:
         return None
-    return f"unknown column {text!r} (not a column of the episodes table)"
+    return f"unknown column {text!r}{_close_columns(text, known)}"
+
+
+def _close_columns(name: str, known: set[str]) -> str:
+    """What follows "unknown column NAME": the close column names, if any."""
+    close = difflib.get_close_matches(name, sorted(known), n=3)
+    if close:
+        return f" (did you mean {', '.join(close)}?)"
+    return " (not a column of the episodes table)"
 
 
 def _where_tokens(where: str) -> list[re.Match[str]]:
@@ -174,22 +189,53 @@ def episode_whatif(store_dir: Path | str, episode_id: str) -> dict[str, Any]:
     return {"episode_id": episode_id, "logged": logged, "replays": replays}
 
 
-def set_whatif(store_dir: Path | str, where: str) -> dict[str, Any]:
-    """Transitions (logged class -> replayed class) for the episodes matching ``where``,
-    an SQL condition on the columns of the ``episodes`` table (e.g. ``algorithm = 'rss' AND
-    danger``; what it may hold: :func:`where_filter`)."""
-
-    store = Store(store_dir)
-    eps = store.read("episodes")
+def select_episodes(store_dir: Path | str, where: str | None) -> pl.DataFrame:
+    """The rows of the ``episodes`` table matching ``where``, an SQL condition on its
+    columns (e.g. ``algorithm = 'rss' AND danger``; None: every row), sorted by id."""
+    eps = Store(store_dir).read("episodes")
     if eps.height == 0:
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    if where is None:
+        return eps.sort("episode_id")
     expr = where_filter(where, eps.columns)
     try:
         chosen = eps.filter(expr)
     except Exception as err:  # polars raises several error types for bad SQL
-        raise WhatIfError(
-            f"cannot evaluate --where {where!r}: {' '.join(str(err).split())}"
-        ) from None
+        raise _refused(where, " ".join(str(err).split())) from None
+    return chosen.sort("episode_id")
+
+
+#: The columns ``scpipe episodes`` lists (``outcome`` is the outcome class).
+LISTED = ("episode_id", "subject_id", "algorithm", "speed_bin", "initial_speed_kmh", "failed")
+
+
+def list_episodes(store_dir: Path | str, where: str | None = None) -> list[dict[str, Any]]:
+    """One dict per episode matching ``where`` (see :func:`select_episodes`): the
+    ``LISTED`` columns the table has, the outcome class and the number of stored replays."""
+    chosen = select_episodes(store_dir, where)
+    classes = outcome_frames.outcome_class(chosen.to_pandas())
+    reps = Store(store_dir).read("replays")
+    counts: dict[str, int] = {}
+    if reps.height and "episode_id" in reps.columns:
+        per = reps.group_by("episode_id").len()
+        counts = dict(zip(per["episode_id"].to_list(), per["len"].to_list(), strict=True))
+    cols = [c for c in LISTED if c in chosen.columns]
+    rows = []
+    for r, cls in zip(chosen.select(cols).iter_rows(named=True), list(classes), strict=True):
+        row = {k: _clean(v) for k, v in r.items()}
+        row["outcome"] = str(cls)
+        row["replays"] = counts.get(str(r["episode_id"]), 0)
+        rows.append(row)
+    return rows
+
+
+def set_whatif(store_dir: Path | str, where: str) -> dict[str, Any]:
+    """Transitions (logged class -> replayed class) for the episodes matching ``where``,
+    a condition on the columns of the ``episodes`` table (e.g. ``algorithm = 'rss' AND
+    danger``; what it may hold: :func:`where_filter`)."""
+
+    store = Store(store_dir)
+    chosen = select_episodes(store_dir, where)
     reps = store.read("replays")
     if reps.height == 0:
         raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")
@@ -301,3 +347,29 @@ def plot_episode(store_dir: Path | str, episode_id: str, path: Path, params: Par
             )
         )
     return interaction.interaction_figure(traces, path)
+
+
+_UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def plot_name(episode_id: str) -> str:
+    """A PNG file name for an episode that stays in its folder whatever the id holds: the
+    id with other characters than ``A-Za-z0-9._-`` as ``_``, then 8 hex digits of its
+    SHA-256 (ids that sanitise alike still get their own files)."""
+    stem = _UNSAFE.sub("_", episode_id).lstrip(".")[:80] or "episode"
+    return f"{stem}.{hashlib.sha256(episode_id.encode('utf-8')).hexdigest()[:8]}.png"
+
+
+def plot_set(store_dir: Path | str, where: str, folder: Path, params: Params) -> list[Path]:
+    """:func:`plot_episode` for each episode matching ``where``, as ``folder/<plot_name>``
+    (the folder created); the paths written, in episode order."""
+    ids = [str(e) for e in select_episodes(store_dir, where)["episode_id"].to_list()]
+    folder.mkdir(parents=True, exist_ok=True)
+    root = folder.resolve()
+    out = []
+    for eid in ids:
+        path = root / plot_name(eid)
+        if path.parent != root:
+            raise WhatIfError(f"episode id {eid!r} gives no file name inside {folder}")
+        out.append(plot_episode(store_dir, eid, path, params))
+    return out

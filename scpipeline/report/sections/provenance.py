@@ -26,7 +26,8 @@ def render(ctx: Context) -> str:
         "note",
     )
     mdf = _manifest_table(man)
-    out += "<h3>Manifest</h3>" + html.table(mdf) + ctx.table("manifest", mdf)
+    out += "<h3>Manifest</h3>" + html.details(f"Sources of the store ({len(mdf)})", html.table(mdf))
+    out += ctx.table("manifest", mdf)
     vdf = _versions_table(ctx)
     out += "<h3>Table versions read</h3>" + html.p(VERSIONS_NOTE, "method")
     out += html.table(vdf) + ctx.table("store_versions", vdf)
