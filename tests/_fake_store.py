@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from scpipeline.contract import outcomes, questionnaire, vocabulary
+from scpipeline.contract import outcomes, questionnaire, tables, vocabulary
 from scpipeline.core import metrics, params
 from scpipeline.store import Store
 
@@ -174,7 +174,11 @@ def make_fake_store(
                 "group": grp,
             }
         )
-    store.write_part("subjects.csv", {"subjects": pl.DataFrame(subjects)}, {"sha256": "0" * 64})
+    store.write_part(
+        "subjects.csv",
+        {"subjects": _registry("subjects", pl.DataFrame(subjects))},
+        {"sha256": "0" * 64},
+    )
     subj_eff = {s["subject_id"]: rng.normal(0.0, 1.0) for s in subjects}
     group_of = {s["subject_id"]: s["group"] for s in subjects}
     all_ratings = []
@@ -202,6 +206,8 @@ def make_fake_store(
                     "t_end_s": 60.0 * idx + 5.0 + float(out["interaction_time_s"]),
                     "t_done_s": 60.0 * idx + 20.0,
                     "speed_bin": _bin(float(out["initial_speed_kmh"])),
+                    "hv_off_path": False,
+                    "av_off_path": False,
                     **out,
                 }
             )
@@ -241,19 +247,23 @@ def make_fake_store(
                                 "valid": True,
                             }
                         )
-        tables: dict[str, pl.DataFrame] = {
+        per_log: dict[str, pl.DataFrame] = {
             "episodes": pl.DataFrame(eps, infer_schema_length=None),
             "samples": pl.concat(samp),
             "decisions": pl.concat(decs),
         }
         if with_eeg:
-            tables["eeg_bandpower"] = pl.DataFrame(eeg)
+            per_log["eeg_bandpower"] = pl.DataFrame(eeg)
         store.write_part(
             f"{session}.mcap",
-            tables,
+            {name: _registry(name, df) for name, df in per_log.items()},
             {"sha256": f"{si:064x}", "kind": "mcap", "episodes": len(eps)},
         )
-    store.write_part("ratings.csv", {"ratings": pl.DataFrame(all_ratings)}, {"sha256": "1" * 64})
+    store.write_part(
+        "ratings.csv",
+        {"ratings": _registry("ratings", pl.DataFrame(all_ratings))},
+        {"sha256": "1" * 64},
+    )
     if with_replays:
         _write_replays(store, rng)
     if with_quarantine:
@@ -264,8 +274,17 @@ def make_fake_store(
                 "reason": ["non-monotonic stamp <b>", "non-monotonic stamp", "score 11 > 10"],
             }
         )
-        store.write_part("quarantine", {"quarantine": q}, {"sha256": "2" * 64})
+        store.write_part(
+            "quarantine", {"quarantine": _registry("quarantine", q)}, {"sha256": "2" * 64}
+        )
     return root
+
+
+def _registry(name: str, df: pl.DataFrame) -> pl.DataFrame:
+    """``df`` as the registry's table ``name``: its columns in order, cast to its dtypes
+    (the store refuses other dtypes; every registry column must be in ``df``)."""
+    spec = tables.table(name)
+    return df.select([pl.col(c).cast(t) for c, t in spec.columns.items()])
 
 
 def _write_replays(store: Store, rng: np.random.Generator) -> None:
@@ -302,8 +321,14 @@ def _write_replays(store: Store, rng: np.random.Generator) -> None:
                         "params_hash": "abcd1234abcd1234",
                         "version": "0.1.0",
                         **r,
+                        "speed_bin": e["speed_bin"],
+                        "av_replaces": "av",
+                        "av_switch_on_dist_m": None,
+                        "hv_switch_on_dist_m": None,
                     }
                 )
     store.write_part(
-        "replays", {"replays": pl.DataFrame(rows, infer_schema_length=None)}, {"kind": "replay"}
+        "replays",
+        {"replays": _registry("replays", pl.DataFrame(rows, infer_schema_length=None))},
+        {"kind": "replay"},
     )

@@ -165,10 +165,9 @@ def test_changed_file_replaces_exactly_its_rows(tmp_path: Path) -> None:
 def test_log_rows_stream_one_episode_at_a_time(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Each episode's rows are appended as it is cut (one row group each); a store failure
-    in the middle of a file leaves that file's old rows whole, and the next ingest works."""
-    import pyarrow.parquet as pq
-
+    """Each episode's rows are appended as it is cut (one chunk each); a store failure in
+    the middle of a file, after an episode's rows went to the tables, leaves that file's
+    old rows whole and no row of the failed write behind, and the next ingest works."""
     import scpipeline.store as st
 
     folder = tmp_path / "rec"
@@ -184,13 +183,18 @@ def test_log_rows_stream_one_episode_at_a_time(
 
     appends: list[tuple[str, int]] = []
     real_append = st.PartWriter.append
+    real_init = st.PartWriter.__init__
+
+    def eager_init(self: st.PartWriter, store: Store, key: str, **_: Any) -> None:
+        real_init(self, store, key, flush_rows=1)  # every append goes to its table at once
 
     def failing_append(self: st.PartWriter, table: str, data: Any) -> None:
         appends.append((table, len(data)))
-        if len(appends) == 4:  # the second episode's samples: the first is already staged
+        if len(appends) == 4:  # the second episode's samples: the first is already appended
             raise st.StoreError("disk full (simulated)")
         real_append(self, table, data)
 
+    monkeypatch.setattr(st.PartWriter, "__init__", eager_init)
     monkeypatch.setattr(st.PartWriter, "append", failing_append)
     failed = ingest([path], root)
     assert failed.files[0].status == "failed"
@@ -198,14 +202,15 @@ def test_log_rows_stream_one_episode_at_a_time(
     assert {t: store.read(t) for t in store.tables()}.keys() == before.keys()
     for table, df in before.items():
         assert store.read(table).equals(df), table
-    assert not any((root / ".staging").iterdir())
+        # The failed write's rows were appended, then deleted again.
+        assert pl.read_delta(str(root / table)).height == df.height, table
     monkeypatch.setattr(st.PartWriter, "append", real_append)
+    monkeypatch.setattr(st.PartWriter, "__init__", real_init)
 
     summary = ingest([path], root)
     assert summary.files[0].status == "ingested" and summary.episodes == 3
-    (samples_file,) = (root / "samples").glob("*.parquet")
-    assert pq.ParquetFile(samples_file).metadata.num_row_groups == 3  # one per episode
     samples = store.read("samples")
+    assert samples.n_chunks() == 3  # one per episode
     assert samples["episode_id"].unique(maintain_order=True).to_list() == sorted(
         store.read("episodes")["episode_id"].to_list()
     )

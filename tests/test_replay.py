@@ -241,9 +241,7 @@ def test_bucket_groups_give_the_rows_of_one_load(
     assert sorted(b for g in groups for b in g) == sorted(set(b for g in groups for b in g))
     replay(grouped, samples=True)
     for table in ("replays", "replay_samples"):
-        assert Store(grouped).read(table).drop("version").equals(ref.read(table).drop("version")), (
-            table
-        )
+        assert Store(grouped).read(table).equals(ref.read(table)), table
 
 
 def test_a_shard_reads_only_its_buckets(store_dir: Path) -> None:
