@@ -252,6 +252,35 @@ def test_a_shard_reads_only_its_buckets(store_dir: Path) -> None:
         assert set(loaded.meta.episode_id) == mine
 
 
+def test_every_episode_is_in_exactly_one_shard(store_dir: Path) -> None:
+    store = Store(store_dir)
+    eps = store.read("episodes").filter(~pl.col("failed"))["episode_id"].to_list()
+    for n in range(1, 6):
+        buckets = [b for i in range(n) for b in tables.shard_buckets(i, n)]
+        assert sorted(buckets) == list(range(tables.N_BUCKETS)), n
+        loaded = [list(inputs.load_episodes(store, P, (i, n)).meta.episode_id) for i in range(n)]
+        every = [e for shard in loaded for e in shard]
+        assert sorted(every) == sorted(eps), n  # each once: no episode lost or doubled
+
+
+@pytest.mark.parametrize("n", [3, 5])
+def test_the_shards_replays_are_the_one_shard_replay(
+    store_dir: Path, tmp_path: Path, n: int
+) -> None:
+    whole = _copy(store_dir, tmp_path / "a")
+    replay(whole)
+    key = [*KEY, "av_replaces"]
+    ref = Store(whole).read("replays").sort(key)
+    sharded = _copy(store_dir, tmp_path / "b")
+    per_shard = [replay(sharded, shard=(i, n)).episodes for i in range(n)]
+    got = Store(sharded)
+    assert sorted(k for k in got.parts() if k.startswith("replay:")) == [
+        f"replay:{i}/{n}" for i in range(n)
+    ]
+    assert sum(per_shard) == Store(whole).read("episodes").filter(~pl.col("failed")).height
+    assert got.read("replays").sort(key).equals(ref)
+
+
 def test_two_replay_shard_processes_at_once_lose_nothing(store_dir: Path, tmp_path: Path) -> None:
     whole = _copy(store_dir, tmp_path / "a")
     replay(whole)
