@@ -15,7 +15,9 @@ logs) and their ``episodes``/``samples`` rows are written straight into a store,
   paths);
 - ``samples``: the columns of the ``samples`` table that replay reads (episode_id,
   k, t_s relative to switch-on, av/hv distance, speed and acceleration), one row per valid
-  step from spawn, as ingest writes them.
+  step from spawn, as ingest writes them;
+- the registry's other columns of both tables (session times, positions, visibility, the
+  truck's controls) are null (:func:`conform`): the store takes only the registry's frames.
 
 Built once per (episodes, seed, chunk, core sources) under ``workdir`` and reused: a JSON
 file beside the store records how it was built; a changed core rebuilds it.
@@ -33,14 +35,14 @@ from typing import Any
 import numpy as np
 import polars as pl
 
-from scpipeline.contract import vocabulary
+from scpipeline.contract import tables, vocabulary
 from scpipeline.core import metrics, rollout, scenario
 from scpipeline.core.params import Params
 from scpipeline.store import Store
 
-__all__ = ["FIXTURE_VERSION", "build_store", "core_fingerprint", "episode_frames"]
+__all__ = ["FIXTURE_VERSION", "build_store", "conform", "core_fingerprint", "episode_frames"]
 
-FIXTURE_VERSION = 1
+FIXTURE_VERSION = 2
 EPISODES_PER_SESSION = 20
 
 
@@ -51,6 +53,18 @@ def core_fingerprint() -> str:
     for path in sorted(Path(metrics.__file__).parent.glob("*.py")):
         h.update(path.name.encode() + b"\0" + path.read_bytes())
     return h.hexdigest()[:16]
+
+
+def conform(name: str, df: pl.DataFrame) -> pl.DataFrame:
+    """``df`` as the registry's table ``name``: its columns in order, cast to their dtypes,
+    a column ``df`` lacks as nulls."""
+    spec = tables.table(name)
+    return df.select(
+        [
+            pl.col(c).cast(t) if c in df.columns else pl.lit(None, dtype=t).alias(c)
+            for c, t in spec.columns.items()
+        ]
+    )
 
 
 def _plan(n: int, seed: int) -> dict[str, np.ndarray]:
@@ -134,7 +148,7 @@ def episode_frames(
         )
     episodes = pl.concat(ep_parts, how="vertical_relaxed").sort("episode_id")
     samples = pl.concat(sm_parts).sort(["episode_id", "k"])
-    return episodes, samples
+    return conform("episodes", episodes), conform("samples", samples)
 
 
 def build_store(

@@ -1,25 +1,33 @@
-"""How the Delta Lake store scales: ingest-like writes and a streaming shard read on
+"""How the Delta Lake store scales: writes, a streaming shard read and a shard's replay on
 stores of 10^4 and 10^5 episodes.
 
     python benchmarks/bench_scale.py [--workdir /tmp/scpipe-bench-scale]
-        [--episodes 10000,100000] [--parts 40] [--shards 8] [--reuse]
+        [--episodes 10000,100000] [--parts 10] [--shards 8] [--replay-max 10000] [--reuse]
 
-For each size a store is built afresh under ``--workdir`` with synthetic episodes (every
-column of ``episodes``, ``samples`` and ``decisions`` of the registry; 600-1000 samples per
-episode, about 800, and 160 decisions), in parts of 2,000 episodes, then compacted
-(``Store.optimize``) and vacuumed (``--reuse``: a store built before is kept). Then, on it:
+For each size a store is built afresh under ``--workdir`` (``--reuse``: a store built
+before is kept). Simulating 10^5 episodes would take hours on a shared machine, so the
+builder simulates a template of 1,000 episodes once per core (kept under ``--workdir``)
+(``_store_fixture.episode_frames``: real trajectories, which replay with fidelity 0) and
+writes copies of its ``episodes`` and ``samples`` rows under new episode ids straight
+through the store's write path (``Store.part_writer``, the path ingest takes), in parts of
+5,000 episodes appended 1,000 at a time. Then, on the store, each in a fresh process:
 
-(a) ingest-like writes: ``--parts`` parts of 9 episodes each, streamed as ingest streams a
-    log (``part_writer``, one ``append`` per episode and table), by one process, and by two
-    processes at once (``--parts`` each); wall time per part, and a recount of the rows;
-(b) a streaming read of one shard of ``--shards`` (its buckets, ``tables.shard_buckets``)
-    of ``samples``, batch by batch (``Snapshot.batches``), in a fresh process: wall time,
-    the share of the sample rows it read, and its peak RSS (``VmHWM``) beside the RSS of
-    the same process once the libraries are imported.
+(a) the build itself: wall time, rows written per second, peak RSS of the writer;
+(b) ingest-like writes: ``--parts`` parts of 9 episodes each, streamed as ingest streams a
+    log (one ``append`` per episode and table), by one process, and by two processes at once
+    (``--parts`` each); wall time per part, and a recount of the parts;
+(c) a streaming read of one shard of ``--shards`` (its buckets, ``tables.shard_buckets``)
+    of ``samples``, batch by batch (``Snapshot.batches``): wall time, rows/s, the share of
+    the sample rows it read, and its peak RSS;
+(d) up to ``--replay-max`` episodes: ``scpipe replay --shard 0/N`` itself (the CLI, in
+    its own process): wall time and peak RSS.
 
-The shard read must not grow with the store: peak RSS at most 1 GB at 10^5 episodes and
-less than 20 % above the one at 10^4. Figures are printed with the load average (the
-machine may be shared).
+Peak RSS is the process's ``ru_maxrss`` (``resource.getrusage``; for the replay, the
+child's, from ``os.wait4``) beside ``VmHWM``. Every measured process is started from this
+small parent, which builds nothing: ``ru_maxrss`` carries the parent's size over
+``exec``. The shard read must not grow with the store: peak RSS at most 1 GB at the
+largest size and less than 20 % above the one at the smallest. Figures are printed with
+the load average (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -35,130 +43,143 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import polars as pl
-
-from scpipeline.contract import tables, vocabulary
-from scpipeline.store import Store
-
-BUILD_PART_EPISODES = 2_000
+REPO = Path(__file__).resolve().parents[1]
+TEMPLATE_EPISODES = 1_000
+BUILD_PART_EPISODES = 5_000
 INGEST_PART_EPISODES = 9
 RSS_LIMIT_MB = 1024.0
 RSS_GROWTH = 0.20
-REPO = Path(__file__).resolve().parents[1]
+EPISODES_PER_SESSION = 20
 
 
-def _fill(name: str, n: int, rng: np.random.Generator, fixed: dict[str, Any]) -> pl.DataFrame:
-    """``n`` rows of registry table ``name``: the ``fixed`` columns, random values in the
-    others (by dtype)."""
-    spec = tables.table(name)
-    cols: dict[str, Any] = {}
-    for c, t in spec.columns.items():
-        if c in fixed:
-            cols[c] = fixed[c]
-        elif t == pl.Float64:
-            cols[c] = rng.normal(size=n)
-        elif t in (pl.Int64, pl.Int32):
-            cols[c] = rng.integers(0, 9, n)
-        elif t == pl.Boolean:
-            cols[c] = rng.random(n) < 0.1
+class Template:
+    """The template's rows, and how to copy them under the ids of other episode numbers."""
+
+    def __init__(self, cache: Path) -> None:
+        """Simulated once per core (``cache``/template-<core>-*.parquet), then read back."""
+        import numpy as np
+        import polars as pl
+
+        sys.path.insert(0, str(Path(__file__).parent))
+        import _store_fixture
+
+        from scpipeline.contract import vocabulary
+        from scpipeline.core.params import Params
+
+        n = TEMPLATE_EPISODES
+        stem = f"template-{_store_fixture.FIXTURE_VERSION}-{_store_fixture.core_fingerprint()}"
+        files = cache / f"{stem}-episodes.parquet", cache / f"{stem}-samples.parquet"
+        if all(f.exists() for f in files):
+            self.episodes, self.samples = (pl.read_parquet(f) for f in files)
         else:
-            cols[c] = rng.choice(["yield", "go", "none"], n)
-    return pl.DataFrame(cols, schema=dict(spec.columns))
+            rng = np.random.default_rng(0)
+            self.episodes, self.samples = _store_fixture.episode_frames(
+                0,
+                rng.uniform(15.0, 75.0, n),
+                rng.choice(np.array(vocabulary.SPEED_LIMITS_KMH, dtype=float), n),
+                rng.choice(np.array(vocabulary.ALGORITHMS), n),
+                Params(),
+            )
+            for df, f in zip((self.episodes, self.samples), files, strict=True):
+                df.write_parquet(f.with_suffix(".tmp"))
+                f.with_suffix(".tmp").rename(f)
+        # Template episode t's samples are rows offset[t] .. offset[t] + count[t] - 1 (both
+        # frames are sorted by episode id).
+        ids = self.episodes["episode_id"]
+        rank = {e: i for i, e in enumerate(ids.to_list())}
+        owner = np.array([rank[e] for e in self.samples["episode_id"].to_list()])
+        self.count = np.bincount(owner, minlength=n)
+        self.offset = np.concatenate([[0], np.cumsum(self.count)[:-1]])
+
+    def copy(self, first: int, n: int) -> tuple[Any, Any]:
+        """``episodes`` and ``samples`` rows of episodes ``first .. first + n - 1`` (template
+        episode ``j % 1000`` under episode number ``first + j``), sorted by episode id."""
+        import numpy as np
+        import polars as pl
+
+        number = first + np.arange(n)
+        session = np.char.add(
+            "bench-", np.char.zfill((number // EPISODES_PER_SESSION).astype(str), 6)
+        )
+        index = number % EPISODES_PER_SESSION
+        sid = np.char.add("session-", session)
+        eid = np.char.add(np.char.add(sid, "/"), np.char.zfill(index.astype(str), 2))
+        take = np.arange(n) % TEMPLATE_EPISODES
+        eps = self.episodes[take].with_columns(
+            pl.Series("episode_id", eid.astype(object), dtype=pl.String),
+            pl.Series("session_id", sid.astype(object), dtype=pl.String),
+            pl.Series("subject_id", session.astype(object), dtype=pl.String),
+            pl.Series("episode_index", index, dtype=pl.Int32),
+        )
+        pick = np.concatenate(
+            [np.arange(self.offset[t], self.offset[t] + self.count[t]) for t in take]
+        )
+        owner = np.repeat(np.arange(n), self.count[take])
+        smp = self.samples[pick].with_columns(
+            pl.Series("episode_id", eid.astype(object)[owner], dtype=pl.String)
+        )
+        return eps, smp
 
 
-def synthetic(first: int, n: int, seed: int) -> tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]:
-    """``episodes``, ``samples`` (600-1000 per episode) and ``decisions`` (160 per episode)
-    rows of episodes ``first .. first + n - 1``."""
-    rng = np.random.default_rng(seed)
-    number = first + np.arange(n)
-    ids = np.array([f"bench-{k // 20:05d}/{k % 20:02d}" for k in number], dtype=object)
-    sessions = np.array([i.split("/")[0] for i in ids], dtype=object)
-    episodes = _fill(
-        "episodes",
-        n,
-        rng,
-        {
-            "episode_id": ids,
-            "session_id": sessions,
-            "subject_id": sessions,
-            "episode_index": (number % 20).astype(np.int32),
-            "algorithm": rng.choice(np.array(vocabulary.ALGORITHMS), n),
-        },
-    )
-    steps = rng.integers(600, 1001, n)
-    k = np.concatenate([np.arange(s) for s in steps]).astype(np.int32)
-    samples = _fill("samples", int(steps.sum()), rng, {"episode_id": np.repeat(ids, steps), "k": k})
-    per = 160
-    decisions = _fill("decisions", n * per, rng, {"episode_id": np.repeat(ids, per)})
-    return episodes, samples, decisions
+def build(root: Path, n_episodes: int) -> dict[str, Any]:
+    """A fresh store of ``n_episodes`` template copies; wall time and rows written."""
+    from scpipeline.store import Store
 
-
-def write_episodes(store: Store, key: str, first: int, n: int, per_append: int) -> None:
-    """One part of ``n`` episodes, appended ``per_append`` episodes at a time."""
-    frames = [
-        synthetic(lo, min(per_append, first + n - lo), lo)
-        for lo in range(first, first + n, per_append)
-    ]
-    write_frames(store, key, frames, {"kind": "bench", "first": first, "episodes": n})
-
-
-def write_frames(
-    store: Store,
-    key: str,
-    frames: list[tuple[pl.DataFrame, pl.DataFrame, pl.DataFrame]],
-    entry: dict[str, Any],
-) -> None:
-    """One part streamed as ingest streams a log: each episode's samples and decisions as
-    they come, its episodes row with them."""
-    with store.part_writer(key) as w:
-        for episodes, samples, decisions in frames:
-            w.append("samples", samples)
-            w.append("decisions", decisions)
-            w.append("episodes", episodes)
-        w.set_entry(entry)
-
-
-def build(root: Path, n_episodes: int) -> dict[str, float]:
-    """A fresh store of ``n_episodes``; build, optimize and vacuum times (s)."""
+    t_template = time.perf_counter()
+    template = Template(root.parent)
+    t0 = time.perf_counter()
     if root.exists():
         shutil.rmtree(root)
     store = Store.create(root)
-    t0 = time.perf_counter()
+    rows = 0
     for lo in range(0, n_episodes, BUILD_PART_EPISODES):
         n = min(BUILD_PART_EPISODES, n_episodes - lo)
-        write_episodes(store, f"bench:{lo:07d}", lo, n, per_append=250)
-        print(f"    built {lo + n}/{n_episodes} episodes", flush=True)
-    t1 = time.perf_counter()
-    store.optimize()
-    t2 = time.perf_counter()
-    store.vacuum(retention_hours=0, leftover_hours=0)
-    t3 = time.perf_counter()
-    return {"build_s": t1 - t0, "optimize_s": t2 - t1, "vacuum_s": t3 - t2}
+        with store.part_writer(f"bench:{lo:07d}") as w:
+            for first in range(lo, lo + n, TEMPLATE_EPISODES):
+                eps, smp = template.copy(first, min(TEMPLATE_EPISODES, lo + n - first))
+                w.append("samples", smp)
+                w.append("episodes", eps)
+                rows += smp.height + eps.height
+            w.set_entry({"kind": "bench", "first": lo, "episodes": n})
+        print(f"    built {lo + n}/{n_episodes} episodes", file=sys.stderr, flush=True)
+    elapsed = time.perf_counter() - t0
+    return {
+        "template_s": t0 - t_template,
+        "build_s": elapsed,
+        "rows": rows,
+        "rows_per_s": rows / elapsed,
+        **_rss(),
+    }
 
 
-def ingest_like(root: Path, who: str, first: int, parts: int) -> float:
+def ingest_like(root: Path, who: str, first: int, parts: int) -> dict[str, Any]:
     """``parts`` parts of 9 episodes, one append per episode and table; the wall time (s)
     of the writes alone (the rows are made before)."""
+    from scpipeline.store import Store
+
+    template = Template(root.parent)
     store = Store(root)
     work = []
     for i in range(parts):
         lo = first + i * INGEST_PART_EPISODES
-        frames = [synthetic(e, 1, e) for e in range(lo, lo + INGEST_PART_EPISODES)]
+        frames = [template.copy(e, 1) for e in range(lo, lo + INGEST_PART_EPISODES)]
         work.append((f"ingest:{who}:{i:04d}", frames, {"kind": "bench", "first": lo}))
     t0 = time.perf_counter()
     for key, frames, entry in work:
-        write_frames(store, key, frames, entry)
-    return time.perf_counter() - t0
+        with store.part_writer(key) as w:
+            for eps, smp in frames:
+                w.append("samples", smp)
+                w.append("episodes", eps)
+            w.set_entry(entry)
+    return {"seconds": time.perf_counter() - t0, **_rss()}
 
 
-def child(args: list[str], timeout: float = 3600) -> dict[str, Any]:
+def child(args: list[str], timeout: float = 7200) -> dict[str, Any]:
     """Run this script's ``--child`` mode in a fresh process; its JSON answer."""
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     out = subprocess.run(
         [sys.executable, __file__, "--child", *args],
-        env=env,
-        capture_output=True,
+        env=_env(),
+        stdout=subprocess.PIPE,
         text=True,
         timeout=timeout,
         check=True,
@@ -167,12 +188,18 @@ def child(args: list[str], timeout: float = 3600) -> dict[str, Any]:
     return answer
 
 
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
 def shard_read(root: Path, shard: int, shards: int) -> dict[str, Any]:
     """Stream the shard's sample rows batch by batch (in this process)."""
-    base_mb = _rss_mb()
-    store = Store(root)
+    from scpipeline.contract import tables
+    from scpipeline.store import Store
+
+    base = _rss()
     t0 = time.perf_counter()
-    snap = store.snapshot()
+    snap = Store(root).snapshot()
     mine = tables.shard_buckets(shard, shards)
     columns = ["episode_id", "k", "av_speed", "hv_dist"]
     rows, speed, episodes = 0, 0.0, set()
@@ -187,86 +214,131 @@ def shard_read(root: Path, shard: int, shards: int) -> dict[str, Any]:
         "share": rows / total,
         "episodes": len(episodes),
         "seconds": elapsed,
-        "rss_base_mb": base_mb,
-        "rss_peak_mb": _rss_mb(),
+        "rows_per_s": rows / elapsed,
+        "base_maxrss_mb": base["maxrss_mb"],
         "checksum": speed,
+        **_rss(),
     }
 
 
-def _rss_mb() -> float:
-    """This process's peak RSS in MB (``VmHWM``: unlike ``ru_maxrss``, it does not carry
-    the forking parent's size over ``exec``)."""
+def _rss() -> dict[str, float]:
+    """This process's peak RSS in MB: ``ru_maxrss`` and ``VmHWM``."""
+    out = {"maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
     for line in Path("/proc/self/status").read_text().splitlines():
         if line.startswith("VmHWM:"):
-            return int(line.split()[1]) / 1024.0
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+            out["hwm_mb"] = int(line.split()[1]) / 1024.0
+    return out
+
+
+def replay_shard(root: Path, shards: int) -> dict[str, Any]:
+    """``scpipe replay --shard 0/N`` in its own process: wall time, its ``ru_maxrss``."""
+    cmd = [sys.executable, "-m", "scpipeline.app.cli", "replay", "--store", str(root)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(
+        [*cmd, "--shard", f"0/{shards}"], env=_env(), stdout=subprocess.PIPE, text=True
+    )
+    assert proc.stdout is not None
+    output = proc.stdout.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    elapsed = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        raise RuntimeError(f"scpipe replay failed ({proc.returncode}): {output[-2000:]}")
+    from scpipeline.store import Store
+
+    entry = Store(root).parts().get(f"replay:0/{shards}", {})
+    return {
+        "seconds": elapsed,
+        "maxrss_mb": usage.ru_maxrss / 1024.0,
+        "replay_rows": entry.get("rows", {}).get("replays", 0),
+    }
 
 
 def run_size(
-    workdir: Path, n_episodes: int, parts: int, shards: int, reuse: bool
+    workdir: Path, n_episodes: int, parts: int, shards: int, replay_max: int, reuse: bool
 ) -> dict[str, Any]:
+    from scpipeline.store import Store
+
     root = workdir / f"store-{n_episodes}"
     print(f"store of {n_episodes} episodes at {root}", flush=True)
     out: dict[str, Any] = {"episodes": n_episodes}
     if reuse and Store.exists(root):
-        out.update(build_s=float("nan"), optimize_s=float("nan"), vacuum_s=float("nan"))
+        out["build"] = None
     else:
-        out.update(build(root, n_episodes))
+        out["build"] = child(["build", str(root), str(n_episodes)])
     store = Store(root)
     out["sample_rows"] = sum(
         e["rows"].get("samples", 0) for k, e in store.parts().items() if k.startswith("bench:")
     )
-    out["files"] = {t: len(list((root / t).rglob("*.parquet"))) for t in ("samples", "_parts")}
+    out["files"] = len(list((root / "samples").rglob("*.parquet")))
     # Episode numbers (and part keys) new to the store, so that every write commits.
     done = len([k for k in store.parts() if k.startswith("ingest:")])
     first = n_episodes + INGEST_PART_EPISODES * done
     run = f"{first}"
-    one = child(["write", str(root), f"one-{run}", str(first), str(parts)])["seconds"]
+    one = child(["write", str(root), f"one-{run}", str(first), str(parts)])
     first += parts * INGEST_PART_EPISODES
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     t0 = time.perf_counter()
     procs = [
         subprocess.Popen(
             [sys.executable, __file__, "--child", "write", str(root), who, str(lo), str(parts)],
-            env=env,
+            env=_env(),
             stdout=subprocess.PIPE,
             text=True,
         )
         for who, lo in ((f"a-{run}", first), (f"b-{run}", first + parts * INGEST_PART_EPISODES))
     ]
     for p in procs:
-        p.communicate(timeout=3600)
+        p.communicate(timeout=7200)
         if p.returncode != 0:
             raise RuntimeError("a writer process failed")
     two = time.perf_counter() - t0
     keys = [k for k in Store(root).parts() if k.startswith("ingest:") and run in k]
-    eps = Store(root).read("episodes", columns=["episode_id"]).height
     out.update(
-        one_writer_s_per_part=one / parts,
+        one_writer_s_per_part=one["seconds"] / parts,
         two_writers_s_per_part=two / (2 * parts),
         ingest_parts_committed=len(keys),
-        episodes_after=eps,
+        ingest_parts_expected=3 * parts,
+        episodes_after=Store(root).read("episodes", columns=["episode_id"]).height,
     )
     out["shard_read"] = child(["read", str(root), "0", str(shards)])
+    out["replay"] = replay_shard(root, shards) if n_episodes <= replay_max else None
     return out
 
 
-def report(results: list[dict[str, Any]]) -> int:
-    print(f"\nload average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+def report(results: list[dict[str, Any]], shards: int) -> int:
+    print(
+        f"\nload average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores"
+    )
     for r in results:
-        s = r["shard_read"]
+        b, s, rp = r["build"], r["shard_read"], r["replay"]
         print(
-            f"{r['episodes']:>7} episodes, {r['sample_rows']:,} sample rows: build "
-            f"{r['build_s']:.0f} s, optimize {r['optimize_s']:.0f} s ({r['files']['samples']} "
-            f"samples files after)\n"
+            f"{r['episodes']:>7} episodes, {r['sample_rows']:,} sample rows, "
+            f"{r['files']} samples files"
+        )
+        if b:
+            print(
+                f"    build (write path, parts of {BUILD_PART_EPISODES}): {b['build_s']:.1f} s, "
+                f"{b['rows_per_s']:,.0f} rows/s; peak RSS {b['maxrss_mb']:.0f} MB "
+                f"(VmHWM {b['hwm_mb']:.0f} MB); template {b['template_s']:.1f} s"
+            )
+        print(
             f"    ingest-like parts of 9 episodes: {r['one_writer_s_per_part']:.2f} s/part "
             f"(1 writer), {r['two_writers_s_per_part']:.2f} s/part (2 writers at once); "
-            f"{r['ingest_parts_committed']} parts committed, {r['episodes_after']} episodes\n"
-            f"    shard 0 of samples: {s['rows']:,} rows ({100 * s['share']:.1f} %) of "
-            f"{s['episodes']} episodes in {s['seconds']:.1f} s; peak RSS {s['rss_peak_mb']:.0f}"
-            f" MB (libraries imported: {s['rss_base_mb']:.0f} MB)"
+            f"{r['ingest_parts_committed']}/{r['ingest_parts_expected']} parts committed, "
+            f"{r['episodes_after']} episodes"
         )
-    peaks = [r["shard_read"]["rss_peak_mb"] for r in results]
+        print(
+            f"    shard 0/{shards} of samples: {s['rows']:,} rows ({100 * s['share']:.1f} %) of "
+            f"{s['episodes']} episodes in {s['seconds']:.1f} s ({s['rows_per_s']:,.0f} rows/s); "
+            f"peak RSS {s['maxrss_mb']:.0f} MB (VmHWM {s['hwm_mb']:.0f} MB; "
+            f"{s['base_maxrss_mb']:.0f} MB with the libraries imported)"
+        )
+        if rp:
+            print(
+                f"    scpipe replay --shard 0/{shards}: {rp['seconds']:.1f} s, "
+                f"{rp['replay_rows']:,} replay rows; peak RSS {rp['maxrss_mb']:.0f} MB"
+            )
+    peaks = [r["shard_read"]["maxrss_mb"] for r in results]
     ok = peaks[-1] <= RSS_LIMIT_MB and (len(peaks) < 2 or peaks[-1] < peaks[0] * (1 + RSS_GROWTH))
     print(
         f"shard read peak RSS: {' -> '.join(f'{p:.0f} MB' for p in peaks)} "
@@ -279,24 +351,32 @@ def report(results: list[dict[str, Any]]) -> int:
 def main(argv: list[str]) -> int:
     if argv[:1] == ["--child"]:
         mode, root = argv[1], Path(argv[2])
-        if mode == "write":
-            seconds = ingest_like(root, argv[3], int(argv[4]), int(argv[5]))
-            print(json.dumps({"seconds": seconds}))
+        if mode == "build":
+            answer = build(root, int(argv[3]))
+        elif mode == "write":
+            answer = ingest_like(root, argv[3], int(argv[4]), int(argv[5]))
         else:
-            print(json.dumps(shard_read(root, int(argv[3]), int(argv[4]))))
+            answer = shard_read(root, int(argv[3]), int(argv[4]))
+        print(json.dumps(answer))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/scpipe-bench-scale"))
     ap.add_argument("--episodes", default="10000,100000")
-    ap.add_argument("--parts", type=int, default=40)
+    ap.add_argument("--parts", type=int, default=10)
     ap.add_argument("--shards", type=int, default=8)
+    ap.add_argument(
+        "--replay-max", type=int, default=10_000, help="Replay a shard up to this many episodes."
+    )
     ap.add_argument("--reuse", action="store_true", help="Keep a store built before.")
     args = ap.parse_args(argv)
     args.workdir.mkdir(parents=True, exist_ok=True)
     sizes = [int(x) for x in args.episodes.split(",")]
-    results = [run_size(args.workdir, n, args.parts, args.shards, args.reuse) for n in sizes]
+    results = [
+        run_size(args.workdir, n, args.parts, args.shards, args.replay_max, args.reuse)
+        for n in sizes
+    ]
     (args.workdir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    return report(results)
+    return report(results, args.shards)
 
 
 if __name__ == "__main__":
