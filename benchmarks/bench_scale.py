@@ -295,6 +295,7 @@ def run_size(
     keys = [k for k in Store(root).parts() if k.startswith("ingest:") and run in k]
     out.update(
         one_writer_s_per_part=one["seconds"] / parts,
+        one_writer_rss=one,
         two_writers_s_per_part=two / (2 * parts),
         ingest_parts_committed=len(keys),
         ingest_parts_expected=3 * parts,
@@ -310,7 +311,7 @@ def report(results: list[dict[str, Any]], shards: int) -> int:
         f"\nload average {' '.join(f'{x:.1f}' for x in os.getloadavg())} on {os.cpu_count()} cores"
     )
     for r in results:
-        b, s, rp = r["build"], r["shard_read"], r["replay"]
+        b, s, rp, w = r["build"], r["shard_read"], r["replay"], r["one_writer_rss"]
         print(
             f"{r['episodes']:>7} episodes, {r['sample_rows']:,} sample rows, "
             f"{r['files']} samples files"
@@ -325,7 +326,8 @@ def report(results: list[dict[str, Any]], shards: int) -> int:
             f"    ingest-like parts of 9 episodes: {r['one_writer_s_per_part']:.2f} s/part "
             f"(1 writer), {r['two_writers_s_per_part']:.2f} s/part (2 writers at once); "
             f"{r['ingest_parts_committed']}/{r['ingest_parts_expected']} parts committed, "
-            f"{r['episodes_after']} episodes"
+            f"{r['episodes_after']} episodes; the writer's peak RSS "
+            f"{w['maxrss_mb']:.0f} MB (VmHWM {w['hwm_mb']:.0f} MB)"
         )
         print(
             f"    shard 0/{shards} of samples: {s['rows']:,} rows ({100 * s['share']:.1f} %) of "
