@@ -1,0 +1,145 @@
+"""Table 3 of simulated studies, fast: what the population fit's objective simulates.
+
+One study is the paper's design (docs/model.md section 7: subjects x 3 speed-limit blocks x
+3 algorithms) drawn exactly as ``scpipe simulate`` draws it, but only the interactions'
+outcomes are computed (``rollout(record=False)``): no logs, EEG or questionnaires.
+:meth:`Design.simulate` returns the Table 3 cells
+(:func:`scpipeline.common.table3.cells`) of one study per seed: the objective's replicates.
+
+Adapter: the truck's approach before spawn is the synthetic study's free drive from rest,
+run here for all episodes at once (numpy over the batch) with the same draws as
+:mod:`scpipeline.synth.study`, until the synthetic study offers a vectorised protocol of its
+own.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import numpy as np
+
+from scpipeline.common import table3
+from scpipeline.contract import vocabulary
+from scpipeline.core import batch, metrics, rollout, scenario
+from scpipeline.core import driver as drv
+from scpipeline.core.geometry import Crossing
+from scpipeline.core.params import Params
+from scpipeline.synth import study
+
+__all__ = ["Design"]
+
+
+def _approach(plan: study._Plan, params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """Speed (m/s) and acceleration (m/s^2) of every truck at spawn (B,), after the free
+    drive from rest, integrated for the whole batch at once (same draws as the study)."""
+    d = params.driver
+    dt = params.scenario.dt
+    n_steps = np.round(plan.free_s / dt).astype(int)
+    t_max = int(n_steps.max())
+    normals = np.zeros((plan.v_des.size, t_max))
+    for j, n in enumerate(n_steps):
+        normals[j, :n] = np.random.default_rng([int(plan.seeds[j]), 1]).standard_normal(n)
+    v = np.zeros(plan.v_des.size)
+    a = np.zeros(plan.v_des.size)
+    noise = np.zeros(plan.v_des.size)
+    for k in range(t_max):
+        live = k < n_steps
+        noise = np.where(live, drv.ou_update(noise, normals[:, k], dt, d), noise)
+        a = np.where(live, drv.speed_keeping(v, plan.v_des, noise, d), a)
+        v = np.where(live, np.maximum(v + a * dt, 0.0), v)
+    return v, a
+
+
+@dataclasses.dataclass(frozen=True)
+class _Inputs:
+    """The rollout inputs of a set of studies' interactions (B = studies x subjects x 9)."""
+
+    study: np.ndarray  # index of the study in the set (B,)
+    algorithm: np.ndarray
+    crossing: Crossing
+    start: rollout.Start
+    traits: drv.DriverTraits
+    seeds: np.ndarray
+
+
+def _inputs(params: Params, seed: int, n_subjects: int) -> _Inputs:
+    """One study's interactions at spawn, drawn as ``scpipe simulate`` draws them."""
+    plan = study._plan(n_subjects, seed, "compact", params)
+    v0, a0 = _approach(plan, params)
+    crossing, start = scenario.paper_start(v0 * 3.6, plan.limit_kmh, params)
+    start = dataclasses.replace(start, hv_a=a0, speed_limit_kmh=plan.limit_kmh)
+    s = plan.subjects
+    traits = drv.DriverTraits(
+        v_des=plan.v_des,
+        tau_detect=np.array([s[i].tau_detect_s for i in plan.subject_idx]),
+        rho=np.array([s[i].rho_s for i in plan.subject_idx]),
+        g_crit=np.array([s[i].g_crit_s for i in plan.subject_idx]),
+        g_0=np.array([s[i].g_0_s for i in plan.subject_idx]),
+    )
+    n = plan.v_des.size
+    return _Inputs(np.zeros(n, int), plan.algorithm, crossing, start, traits, plan.seeds)
+
+
+@dataclasses.dataclass(frozen=True)
+class Design:
+    """The design of the simulated studies: ``n_subjects`` x 3 blocks x ``algorithms``
+    (the paper's: 24 subjects, every algorithm). Picklable: the fit sends it to workers."""
+
+    n_subjects: int = 24
+    algorithms: tuple[str, ...] = vocabulary.ALGORITHMS
+
+    def simulate(
+        self, params: Params, seeds: Sequence[int], only: Sequence[str] | None = None
+    ) -> list[table3.Cells]:
+        """The Table 3 cells of one simulated study per seed (of the ``only`` algorithms,
+        default the design's): the fit's objective. The studies' interactions run as one
+        batch per algorithm (a rollout step costs mostly per step, not per episode)."""
+        return _simulate(params, seeds, tuple(only or self.algorithms), self.n_subjects)
+
+
+def _simulate(
+    params: Params, seeds: Sequence[int], algorithms: tuple[str, ...], n_subjects: int
+) -> list[table3.Cells]:
+    parts = []
+    for k, seed in enumerate(seeds):
+        one = _inputs(params, int(seed), n_subjects)
+        parts.append(dataclasses.replace(one, study=np.full(one.study.size, k)))
+    every = batch.concat(parts)
+    cols: dict[str, list[np.ndarray]] = {
+        c: [] for c in ("study", "alg", "bin", "dng", "stop", "fail")
+    }
+    for alg in algorithms:
+        sel = np.flatnonzero(every.algorithm == alg)
+        sub = batch.take(every, sel)
+        r = rollout.rollout(
+            sub.crossing,
+            sub.start,
+            algorithm=alg,
+            hv_mode="reactive",
+            params=params,
+            traits=sub.traits,
+            seeds=sub.seeds,
+            record=False,
+        )
+        o = metrics.compute(r, sub.crossing, params, sub.start.speed_limit_kmh)
+        cols["study"].append(sub.study)
+        cols["alg"].append(sub.algorithm)
+        cols["bin"].append(o.speed_bin)
+        for key, name in (("dng", "danger"), ("stop", "full_stop"), ("fail", "failed")):
+            cols[key].append(o.values[name].astype(bool) & o.valid[name])
+    flat = {c: np.concatenate(v) for c, v in cols.items()}
+    out = []
+    for k in range(len(seeds)):
+        m = flat["study"] == k
+        out.append(
+            table3.cells(
+                flat["alg"][m],
+                flat["bin"][m],
+                flat["dng"][m],
+                flat["stop"][m],
+                flat["fail"][m],
+                algorithms=algorithms,
+            )
+        )
+    return out
