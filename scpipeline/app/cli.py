@@ -11,6 +11,7 @@ from typing import Annotated, Any, NoReturn
 
 import typer
 
+from scpipeline.app import fit_cli
 from scpipeline.common import paramfile
 from scpipeline.contract import vocabulary
 from scpipeline.core.params import Params
@@ -538,6 +539,9 @@ def _print_outcomes(rows: list[tuple[str, dict[str, Any]]]) -> None:
     typer.echo("".ljust(width) + "".join(name.rjust(10) for name, _ in rows))
     for key, label in SHOWN:
         typer.echo(label.ljust(width) + "".join(_cell(o.get(key)).rjust(10) for _, o in rows))
+
+
+app.command("fit")(fit_cli.fit)
 
 
 def main() -> None:  # pragma: no cover - entry point

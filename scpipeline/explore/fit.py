@@ -44,6 +44,7 @@ from scpipeline.core.params import Params
 
 __all__ = [
     "RESPONSE_ALGORITHMS",
+    "RESPONSE_MODES",
     "Budget",
     "Design",
     "Dimension",
@@ -52,7 +53,6 @@ __all__ = [
     "fit",
     "fit_bounds",
     "overlay_toml",
-    "responses",
     "search_space",
     "validate",
 ]
@@ -61,16 +61,6 @@ __all__ = [
 RESPONSE_MODES: Final = ("blame_time", "per_step")
 #: The algorithms whose episodes depend on ``rss.response``.
 RESPONSE_ALGORITHMS: Final = ("rss",)
-
-#: Adapter: fit bounds of today's driver ranges, used while the parameter tree does not yet
-#: carry fit bounds (``params.fit_bounds``).
-_INTERIM_BOUNDS: Final = {
-    "driver.delta_mean": (-0.05, 0.15),
-    "driver.delta_sd": (0.0, 0.15),
-    "driver.tau_detect_s": (0.1, 2.0),
-    "driver.g_crit_s": (0.5, 4.0),
-    "driver.g_0_s": (-3.0, 3.0),
-}
 
 #: Decimals the fitted values are rounded to (the population file's values).
 DECIMALS: Final = 4
@@ -95,16 +85,7 @@ class Design(Protocol):
 
 def fit_bounds() -> dict[str, tuple[float, float]]:
     """``{dotted name: (lo, hi)}`` of the free parameters, from the parameter tree."""
-    fn = getattr(core_params, "fit_bounds", None)
-    if fn is None:
-        return dict(_INTERIM_BOUNDS)
-    return {k: (float(lo), float(hi)) for k, (lo, hi) in fn().items()}
-
-
-def responses() -> tuple[str, ...]:
-    """The ``rss.response`` modes to try; ``("",)`` where the tree has no such field."""
-    names = {f.name for f in dataclasses.fields(core_params.RSSParams)}
-    return RESPONSE_MODES if "response" in names else ("",)
+    return {k: (float(lo), float(hi)) for k, (lo, hi) in core_params.fit_bounds().items()}
 
 
 @dataclass(frozen=True)
@@ -165,10 +146,8 @@ def values_of(space: Sequence[Dimension], x: Sequence[float]) -> dict[str, Any]:
 
 
 def apply(base: Params, space: Sequence[Dimension], x: Sequence[float], response: str) -> Params:
-    """``base`` with the search point ``x`` and ``rss.response`` (unless ``""``)."""
-    changes = values_of(space, x)
-    if response:
-        changes["rss.response"] = response
+    """``base`` with the search point ``x`` and ``rss.response``."""
+    changes = {**values_of(space, x), "rss.response": response}
     return core_params.replace(base, changes)
 
 
@@ -260,11 +239,8 @@ class FitResult:
         return min(e.deviance for e in self.trace)
 
     def values(self) -> dict[str, Any]:
-        """The fitted values ``{dotted name: value}`` (with ``rss.response`` if fitted)."""
-        out = values_of(self.space, self.x)
-        if self.response:
-            out["rss.response"] = self.response
-        return out
+        """The fitted values ``{dotted name: value}``, ``rss.response`` last."""
+        return {**values_of(self.space, self.x), "rss.response": self.response}
 
     def cell_deviance(self) -> dict[tuple[str, str], tuple[float, float]]:
         """Per cell, its deviance term at the fit (held-out means) and the least it had
@@ -447,14 +423,14 @@ def fit(
     *,
     base: Params | None = None,
     free: Sequence[str] | None = None,
-    modes: Sequence[str] | None = None,
+    modes: Sequence[str] = RESPONSE_MODES,
     budget: Budget | None = None,
     seed: int = 0,
     workers: int = 1,
     progress: Progress | None = None,
 ) -> FitResult:
     """Fit the population to ``target`` (Table 3 cells) with ``design`` (module docstring).
-    ``modes``: the ``rss.response`` modes to try (default: :func:`responses`)."""
+    ``modes``: the ``rss.response`` modes to try (each a candidate of its own)."""
     base = base or Params()
     budget = budget or Budget()
     space = search_space(free)
@@ -463,7 +439,7 @@ def fit(
         design,
         base,
         space,
-        tuple(modes or responses()),
+        tuple(modes),
         _seeds(fit_seq, budget.replicates),
         dict(target),
     )
@@ -541,6 +517,6 @@ def validate(
         "residuals": table3.pearson_residuals(target, means),
         "validation_seeds": val,
         "bootstrap_seeds": boot,
-        "heldout_studies": tuple(studies[:shown]),
+        "heldout_studies": tuple(studies[: min(shown, len(val))]),
         "bootstrap_deviance": boot_d,
     }

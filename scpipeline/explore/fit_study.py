@@ -15,7 +15,7 @@ own.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -27,7 +27,7 @@ from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 from scpipeline.synth import study
 
-__all__ = ["Design"]
+__all__ = ["Design", "study_outcomes"]
 
 
 def _approach(plan: study._Plan, params: Params) -> tuple[np.ndarray, np.ndarray]:
@@ -98,20 +98,17 @@ class Design:
         return _simulate(params, seeds, tuple(only or self.algorithms), self.n_subjects)
 
 
-def _simulate(
-    params: Params, seeds: Sequence[int], algorithms: tuple[str, ...], n_subjects: int
-) -> list[table3.Cells]:
+def _outcomes(
+    params: Params, seeds: Sequence[int], algorithms: Sequence[str], n_subjects: int
+) -> Iterator[tuple[str, np.ndarray, metrics.Outcomes]]:
+    """Per algorithm: the study index of each episode (B,) and the episodes' outcomes."""
     parts = []
     for k, seed in enumerate(seeds):
         one = _inputs(params, int(seed), n_subjects)
         parts.append(dataclasses.replace(one, study=np.full(one.study.size, k)))
     every = batch.concat(parts)
-    cols: dict[str, list[np.ndarray]] = {
-        c: [] for c in ("study", "alg", "bin", "dng", "stop", "fail")
-    }
     for alg in algorithms:
-        sel = np.flatnonzero(every.algorithm == alg)
-        sub = batch.take(every, sel)
+        sub = batch.take(every, np.flatnonzero(every.algorithm == alg))
         r = rollout.rollout(
             sub.crossing,
             sub.start,
@@ -122,9 +119,28 @@ def _simulate(
             seeds=sub.seeds,
             record=False,
         )
-        o = metrics.compute(r, sub.crossing, params, sub.start.speed_limit_kmh)
-        cols["study"].append(sub.study)
-        cols["alg"].append(sub.algorithm)
+        yield alg, sub.study, metrics.compute(r, sub.crossing, params, sub.start.speed_limit_kmh)
+
+
+def study_outcomes(
+    params: Params,
+    seed: int,
+    n_subjects: int = 24,
+    algorithms: Sequence[str] = vocabulary.ALGORITHMS,
+) -> list[tuple[str, metrics.Outcomes]]:
+    """Per algorithm, the outcomes of one simulated study's interactions."""
+    return [(alg, o) for alg, _, o in _outcomes(params, [seed], algorithms, n_subjects)]
+
+
+def _simulate(
+    params: Params, seeds: Sequence[int], algorithms: tuple[str, ...], n_subjects: int
+) -> list[table3.Cells]:
+    cols: dict[str, list[np.ndarray]] = {
+        c: [] for c in ("study", "alg", "bin", "dng", "stop", "fail")
+    }
+    for alg, study_idx, o in _outcomes(params, seeds, algorithms, n_subjects):
+        cols["study"].append(study_idx)
+        cols["alg"].append(np.full(study_idx.size, alg))
         cols["bin"].append(o.speed_bin)
         for key, name in (("dng", "danger"), ("stop", "full_stop"), ("fail", "failed")):
             cols[key].append(o.values[name].astype(bool) & o.valid[name])

@@ -1,0 +1,239 @@
+"""``scpipe fit``: fit the driver population to a Table 3 (docs/model.md section 11).
+
+The command parses its options, builds the target (the paper's Table 3, or a store's
+episodes counted with :func:`scpipeline.common.table3.cells`), calls
+:func:`scpipeline.explore.fit.fit` and prints and writes what it returns: the population
+file (a TOML overlay of the parameter tree with its provenance), the deviance, the
+bootstrap p-value on held-out seeds, the per-cell Pearson residuals and deviance, and the
+Table 3 of three held-out studies beside the target's.
+"""
+
+from __future__ import annotations
+
+import csv
+import shlex
+import subprocess
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+import scpipeline
+from scpipeline.common import table3
+from scpipeline.contract import paper, vocabulary
+
+if TYPE_CHECKING:
+    from scpipeline.explore.fit import Budget, FitResult
+
+__all__ = ["fit", "store_target"]
+
+
+def store_target(root: Path) -> tuple[table3.Cells, int, tuple[str, ...]]:
+    """The Table 3 cells of a store's ``episodes`` table, its number of subjects and the
+    algorithms it holds (the design of the studies the fit simulates)."""
+    from scpipeline.common import outcome_frames
+    from scpipeline.store import Store, StoreError
+
+    try:
+        episodes = outcome_frames.as_pandas(Store(root).read("episodes"))
+    except StoreError as err:
+        raise ValueError(f"{root}: {err}") from None
+    need = ("algorithm", "speed_bin", "subject_id")
+    missing = [c for c in need if c not in episodes.columns]
+    if episodes.empty or missing:
+        raise ValueError(
+            f"{root}: the episodes table has no episodes"
+            + (f" (missing columns: {', '.join(missing)})" if missing else "")
+        )
+    present = set(episodes["algorithm"].astype(str))
+    algorithms = tuple(a for a in vocabulary.ALGORITHMS if a in present)
+    if not algorithms:
+        raise ValueError(
+            f"{root}: the episodes hold none of the algorithms {vocabulary.ALGORITHMS}"
+        )
+    cells = table3.cells(
+        episodes["algorithm"].astype(str).to_numpy(),
+        episodes["speed_bin"].fillna("").astype(str).to_numpy(),
+        outcome_frames.flag(episodes, "danger").to_numpy(),
+        outcome_frames.flag(episodes, "full_stop").to_numpy(),
+        outcome_frames.flag(episodes, "failed").to_numpy(),
+        algorithms=algorithms,
+    )
+    return cells, int(episodes["subject_id"].nunique()), algorithms
+
+
+def _code_version() -> str:
+    """The package version and, in a git checkout, the commit (``-dirty`` if modified)."""
+    here = Path(scpipeline.__file__).parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "describe", "--always", "--dirty", "--abbrev=12"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return scpipeline.__version__
+    return f"{scpipeline.__version__}+g{out.stdout.strip()}"
+
+
+def fit(
+    target: Annotated[str, typer.Option(help="The Table 3 to fit: paper (the paper's).")] = "paper",
+    target_store: Annotated[
+        Path | None,
+        typer.Option("--target-store", help="Fit a store's own episodes instead (its folder)."),
+    ] = None,
+    seed: Annotated[int, typer.Option(help="Base seed of the design and every study.")] = 0,
+    budget: Annotated[
+        str,
+        typer.Option(
+            help="KEY=N,... of design (Sobol points), refine (Nelder-Mead evaluations per "
+            "start), replicates (R), starts, validation, bootstrap."
+        ),
+    ] = "",
+    workers: Annotated[
+        int, typer.Option(help="Worker processes (the result does not depend on it).")
+    ] = 2,
+    out: Annotated[Path, typer.Option(help="Population file to write (TOML).")] = Path(
+        "population-fit.toml"
+    ),
+    free: Annotated[
+        list[str] | None,
+        typer.Option(help="A parameter to fit (dotted name); repeat; default: every free one."),
+    ] = None,
+    subjects: Annotated[
+        int | None, typer.Option(help="Subjects per simulated study (default: the target's).")
+    ] = None,
+    name: Annotated[
+        str | None, typer.Option(help="population.name (default: paper, or store).")
+    ] = None,
+    trace: Annotated[
+        Path | None, typer.Option(help="Write every evaluation of the search as CSV.")
+    ] = None,
+    params: Annotated[
+        Path | None, typer.Option("--params", help="Base parameters (TOML) to fit over.")
+    ] = None,
+) -> None:
+    """Fit the driver population and rss.response to a Table 3 (never the algorithms)."""
+    from scpipeline.app import cli
+    from scpipeline.explore import fit as fitting
+    from scpipeline.explore import fit_study
+
+    base = cli.load_params(params)
+    try:
+        plan = fitting.Budget.parse(budget)
+        if target_store is not None:
+            goal, n_subjects, algorithms = store_target(target_store)
+            target_name = f"store:{target_store}"
+        elif target == "paper":
+            goal, n_subjects = table3.target_of(paper.TABLE3), paper.SUBJECTS
+            algorithms = vocabulary.ALGORITHMS
+            target_name = "paper"
+        else:
+            raise ValueError(f"--target must be paper (or use --target-store DIR), not {target!r}")
+        n_subjects = subjects or n_subjects
+        if n_subjects < 1 or workers < 1:
+            raise ValueError("--subjects and --workers must be at least 1")
+        fitting.search_space(free)  # unknown names fail before any simulation
+    except ValueError as err:
+        cli.fail(str(err))
+    command = _command(target_name, target_store, seed, plan, free, subjects, params)
+    result = fitting.fit(
+        goal,
+        fit_study.Design(n_subjects=n_subjects, algorithms=tuple(algorithms)),
+        base=base,
+        free=free,
+        budget=plan,
+        seed=seed,
+        workers=workers,
+        progress=cli._Bar("fit"),
+    )
+    tree = result.overlay(name or target_name.split(":")[0], target_name, command, _code_version())
+    text = fitting.overlay_toml(tree)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(text, encoding="utf-8")
+    if trace is not None:
+        _write_trace(result, trace)
+    typer.echo(text)
+    typer.echo(_summary(result))
+    typer.echo(f"population file: {out}")
+
+
+def _command(
+    target_name: str,
+    store: Path | None,
+    seed: int,
+    plan: Budget,
+    free: list[str] | None,
+    subjects: int | None,
+    params: Path | None,
+) -> str:
+    """The command that reproduces the fit (the options that change its result only)."""
+    words = ["scpipe", "fit"]
+    words += ["--target-store", str(store)] if store is not None else ["--target", target_name]
+    words += ["--seed", str(seed), "--budget", plan.text()]
+    for f in free or []:
+        words += ["--free", f]
+    if subjects is not None:
+        words += ["--subjects", str(subjects)]
+    if params is not None:
+        words += ["--params", str(params)]
+    return shlex.join(words)
+
+
+def _row(label: str, values: list[str], width: int = 9) -> str:
+    return label.ljust(22) + "".join(v.rjust(width) for v in values)
+
+
+def _summary(r: FitResult) -> str:
+    """Deviance, p-value, per-cell table and three held-out studies beside the target."""
+    lines = [
+        f"deviance (held-out means): {r.deviance:.2f}; bootstrap p-value: {r.p_value:.3f} "
+        f"({len(r.bootstrap_deviance)} held-out studies); rss.response = {r.response}; "
+        f"{r.evaluations} evaluations, best in the search {r.search_deviance:.2f}",
+        "",
+    ]
+    per_cell = r.cell_deviance()
+    heads = ["target", "expected", "Pearson", "dev", "dev min"]
+    algorithms = list(dict.fromkeys(a for a, _ in r.target))
+    for alg in algorithms:
+        lines.append(_row(alg, heads))
+        for cell in paper.TABLE3_CELLS:
+            key = (alg, cell)
+            at_fit, least = per_cell[key]
+            lines.append(
+                _row(
+                    f"  {cell}",
+                    [
+                        f"{r.target[key]:g}",
+                        f"{r.expected[key]:.2f}",
+                        f"{r.residuals[key]:+.2f}",
+                        f"{at_fit:.2f}",
+                        f"{least:.2f}",
+                    ],
+                )
+            )
+    lines.append("")
+    seeds = r.validation_seeds[: len(r.heldout_studies)]
+    lines.append("Table 3, target | held-out studies (seeds " + ", ".join(map(str, seeds)) + ")")
+    for alg in algorithms:
+        for cell in paper.TABLE3_CELLS:
+            key = (alg, cell)
+            vals = [f"{r.target[key]:g}"] + [f"{s[key]:g}" for s in r.heldout_studies]
+            lines.append(_row(f"{alg} {cell}", vals))
+    return "\n".join(lines)
+
+
+def _write_trace(r: FitResult, path: Path) -> None:
+    """One row per evaluation: stage, mode, point, deviance, expected cells."""
+    dims = [d.name for d in r.space]
+    keys = list(r.target)
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh, lineterminator="\n")
+        w.writerow(["stage", "response", *dims, "deviance", *(f"{a}.{c}" for a, c in keys)])
+        for e in r.trace:
+            w.writerow(
+                [e.stage, e.response, *(f"{v:.6g}" for v in e.x), f"{e.deviance:.4f}"]
+                + [f"{e.expected[k]:.4f}" for k in keys]
+            )
