@@ -65,7 +65,7 @@ RESPONSE_ALGORITHMS: Final = ("rss",)
 #: Decimals the fitted values are rounded to (the population file's values).
 DECIMALS: Final = 4
 #: Held-out studies per validation task.
-_CHUNK: Final = 8
+_CHUNK: Final = 16
 
 Progress = Callable[[str, int, int], None]
 
