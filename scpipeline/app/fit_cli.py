@@ -25,7 +25,13 @@ from scpipeline.contract import paper, vocabulary
 if TYPE_CHECKING:
     from scpipeline.explore.fit import Budget, FitResult
 
-__all__ = ["fit", "store_target"]
+__all__ = ["HEADER", "fit", "store_target"]
+
+#: The first lines of a population file the command writes.
+HEADER = (
+    "# A driver population fitted by `scpipe fit` (docs/model.md section 11): an overlay of\n"
+    "# the parameter tree; [population] records how (fit_command reproduces it).\n\n"
+)
 
 
 def store_target(root: Path) -> tuple[table3.Cells, int, tuple[str, ...]]:
@@ -150,7 +156,7 @@ def fit(
         progress=cli._Bar("fit"),
     )
     tree = result.overlay(name or target_name.split(":")[0], target_name, command, _code_version())
-    text = fitting.overlay_toml(tree)
+    text = HEADER + fitting.overlay_toml(tree)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
     if trace is not None:

@@ -6,10 +6,10 @@ outcomes are computed (``rollout(record=False)``): no logs, EEG or questionnaire
 :meth:`Design.simulate` returns the Table 3 cells
 (:func:`scpipeline.common.table3.cells`) of one study per seed: the objective's replicates.
 
-Adapter: the truck's approach before spawn is the synthetic study's free drive from rest,
-run here for all episodes at once (numpy over the batch) with the same draws as
-:mod:`scpipeline.synth.study`, until the synthetic study offers a vectorised protocol of its
-own.
+The plan (schedule, subjects, per-episode draws), the truck's approach to its spawn point
+(the run-up of ``study.approach``) and the driver traits are the synthetic study's own
+(:mod:`scpipeline.synth.study`, :mod:`scpipeline.synth.approach`), so a fitted population
+produces in ``scpipe simulate`` the studies the fit simulated.
 """
 
 from __future__ import annotations
@@ -30,27 +30,6 @@ from scpipeline.synth import study
 __all__ = ["Design", "study_outcomes"]
 
 
-def _approach(plan: study._Plan, params: Params) -> tuple[np.ndarray, np.ndarray]:
-    """Speed (m/s) and acceleration (m/s^2) of every truck at spawn (B,), after the free
-    drive from rest, integrated for the whole batch at once (same draws as the study)."""
-    d = params.driver
-    dt = params.scenario.dt
-    n_steps = np.round(plan.free_s / dt).astype(int)
-    t_max = int(n_steps.max())
-    normals = np.zeros((plan.v_des.size, t_max))
-    for j, n in enumerate(n_steps):
-        normals[j, :n] = np.random.default_rng([int(plan.seeds[j]), 1]).standard_normal(n)
-    v = np.zeros(plan.v_des.size)
-    a = np.zeros(plan.v_des.size)
-    noise = np.zeros(plan.v_des.size)
-    for k in range(t_max):
-        live = k < n_steps
-        noise = np.where(live, drv.ou_update(noise, normals[:, k], dt, d), noise)
-        a = np.where(live, drv.speed_keeping(v, plan.v_des, noise, d), a)
-        v = np.where(live, np.maximum(v + a * dt, 0.0), v)
-    return v, a
-
-
 @dataclasses.dataclass(frozen=True)
 class _Inputs:
     """The rollout inputs of a set of studies' interactions (B = studies x subjects x 9)."""
@@ -66,17 +45,11 @@ class _Inputs:
 def _inputs(params: Params, seed: int, n_subjects: int) -> _Inputs:
     """One study's interactions at spawn, drawn as ``scpipe simulate`` draws them."""
     plan = study._plan(n_subjects, seed, "compact", params)
-    v0, a0 = _approach(plan, params)
-    crossing, start = scenario.paper_start(v0 * 3.6, plan.limit_kmh, params)
-    start = dataclasses.replace(start, hv_a=a0, speed_limit_kmh=plan.limit_kmh)
-    s = plan.subjects
-    traits = drv.DriverTraits(
-        v_des=plan.v_des,
-        tau_detect=np.array([s[i].tau_detect_s for i in plan.subject_idx]),
-        rho=np.array([s[i].rho_s for i in plan.subject_idx]),
-        g_crit=np.array([s[i].g_crit_s for i in plan.subject_idx]),
-        g_0=np.array([s[i].g_0_s for i in plan.subject_idx]),
-    )
+    way = study.spawn_approach(plan, params)
+    crossing, start = scenario.paper_start(way.v * 3.6, plan.limit_kmh, params)
+    # The AV starts at the truck's speed; its v_max is the block's limit.
+    start = dataclasses.replace(start, hv_a=way.a, speed_limit_kmh=plan.limit_kmh)
+    traits = study.driver_traits(plan)
     n = plan.v_des.size
     return _Inputs(np.zeros(n, int), plan.algorithm, crossing, start, traits, plan.seeds)
 
