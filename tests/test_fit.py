@@ -22,6 +22,14 @@ from scpipeline.core.params import Params
 from scpipeline.explore import fit, fit_study
 from scpipeline.store import Store
 
+#: The tests' model: a coarse integration step (five times fewer steps than the default),
+#: the same for the target and the fit, so that small fits run in seconds.
+COARSE = {"scenario.dt": 0.1}
+
+
+def _coarse() -> Params:
+    return core_params.replace(Params(), COARSE)
+
 
 def test_budget_parses_and_refuses_bad_items() -> None:
     b = fit.Budget.parse("design=16, replicates=3")
@@ -58,7 +66,7 @@ def test_search_space_follows_the_fit_bounds() -> None:
 
 def _store_of(root: Path, n_subjects: int, seed: int) -> Path:
     """A store whose episodes table holds one simulated nosc-only study's outcomes."""
-    params = Params()
+    params = _coarse()
     design = fit_study.Design(n_subjects=n_subjects, algorithms=("nosc",))
     rows = []
     for alg, o in fit_study.study_outcomes(params, seed, design.n_subjects, design.algorithms):
@@ -83,6 +91,8 @@ def _store_of(root: Path, n_subjects: int, seed: int) -> Path:
 
 def test_fit_command_is_deterministic_for_any_worker_count(tmp_path: Path) -> None:
     store = _store_of(tmp_path / "store", n_subjects=2, seed=11)
+    base = tmp_path / "coarse.toml"
+    base.write_text("[scenario]\ndt = 0.1\n", encoding="utf-8")
     runner = CliRunner()
     texts = []
     for workers in (1, 2):
@@ -101,6 +111,8 @@ def test_fit_command_is_deterministic_for_any_worker_count(tmp_path: Path) -> No
                 "design=2,refine=1,replicates=1,starts=1,validation=1,bootstrap=1",
                 "--workers",
                 str(workers),
+                "--params",
+                str(base),
                 "--out",
                 str(out),
             ],
@@ -135,23 +147,23 @@ def test_fit_command_refuses_bad_input(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
 
 
-def test_fit_recovers_known_overspeed_parameters() -> None:
-    """Tolerances: 0.03 on delta_mean, 0.04 on delta_sd (bounds span 0.3 and 0.2)."""
-    truth = {"driver.delta_mean": 0.12, "driver.delta_sd": 0.04}
+def test_fit_recovers_a_known_run_up_distance() -> None:
+    """The run-up D_run sets the speeds at switch-on, so the bin totals: a target simulated
+    at D_run = 90 m (bounds 50-300 m) is fitted back within 25 m."""
+    truth = {"study.run_up_m": 90.0}
     design = fit_study.Design(n_subjects=4, algorithms=("nosc",))
-    studies = design.simulate(core_params.replace(Params(), truth), list(range(1000, 1012)))
+    studies = design.simulate(core_params.replace(_coarse(), truth), list(range(1000, 1012)))
     target = {k: float(np.mean([s[k] for s in studies])) for k in studies[0]}
     result = fit.fit(
         target,
         design,
+        base=_coarse(),
         free=list(truth),
         modes=("blame_time",),
-        budget=fit.Budget(design=8, refine=10, replicates=4, starts=1, validation=1, bootstrap=1),
+        budget=fit.Budget(design=4, refine=6, replicates=4, starts=1, validation=1, bootstrap=1),
         seed=5,
     )
-    got = result.values()
-    assert abs(got["driver.delta_mean"] - truth["driver.delta_mean"]) < 0.03
-    assert abs(got["driver.delta_sd"] - truth["driver.delta_sd"]) < 0.04
+    assert abs(result.values()["study.run_up_m"] - truth["study.run_up_m"]) < 25.0
     assert result.search_deviance <= min(e.deviance for e in result.trace if e.stage == "design")
 
 
@@ -196,10 +208,10 @@ def test_bootstrap_p_value_is_uniform_for_targets_from_the_model() -> None:
 
 def test_bootstrap_p_value_is_sane_on_a_simulated_study() -> None:
     design = fit_study.Design(n_subjects=2, algorithms=("nosc",))
-    params = Params()
+    params = _coarse()
     (own,) = design.simulate(params, [424242])
     check = fit.validate(params, own, design, list(range(8)), list(range(8, 24)))
     assert check["p_value"] > 0.01
-    far_params = core_params.replace(params, {"driver.delta_mean": 0.2, "driver.delta_sd": 0.0})
+    far_params = core_params.replace(params, {"study.run_up_m": 50.0})
     (far,) = design.simulate(far_params, [424242])
     assert fit.validate(params, far, design, list(range(8)), list(range(8, 24)))["p_value"] < 0.05

@@ -145,6 +145,7 @@ def fit(
     except ValueError as err:
         cli.fail(str(err))
     command = _command(target_name, target_store, seed, plan, free, subjects, params)
+    version = _code_version()  # the code that runs, before any later change of the tree
     result = fitting.fit(
         goal,
         fit_study.Design(n_subjects=n_subjects, algorithms=tuple(algorithms)),
@@ -155,7 +156,7 @@ def fit(
         workers=workers,
         progress=cli._Bar("fit"),
     )
-    tree = result.overlay(name or target_name.split(":")[0], target_name, command, _code_version())
+    tree = result.overlay(name or target_name.split(":")[0], target_name, command, version)
     text = HEADER + fitting.overlay_toml(tree)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text, encoding="utf-8")
