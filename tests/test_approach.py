@@ -83,7 +83,8 @@ def test_the_plan_keeps_every_earlier_draw() -> None:
 
 
 def test_population_files_lay_over_the_defaults() -> None:
-    assert PAPER.population.name == "paper" and PAPER.rss.response == "per_step"
+    assert PAPER.population.name == "paper" and PAPER.population.fit_target == "paper"
+    assert PAPER.population.fit_command.startswith("scpipe fit --target paper")
     assert PAPER.scenario == P.Params().scenario  # only the file's keys change
     legacy = paramfile.load_population("legacy")
     assert legacy.study.approach == "timed" and legacy.metrics.full_stop_rule == "any"
