@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from scpipeline.app.cli import app
+from scpipeline.common import paramfile
 from scpipeline.store import Store
 
 runner = CliRunner()
@@ -31,7 +32,10 @@ def test_params_show_with_the_paper_population() -> None:
     res = runner.invoke(app, ["params", "show", "--population", "paper"])
     assert res.exit_code == 0
     data = tomllib.loads(res.output)
-    assert data["population"]["name"] == "paper" and data["rss"]["response"] == "per_step"
+    preset = paramfile.load_population("paper")
+    assert data["population"]["name"] == "paper"
+    assert data["rss"]["response"] == preset.rss.response  # the fitted mode, whichever it is
+    assert data["population"]["fit_command"] == preset.population.fit_command
     res = runner.invoke(app, ["params", "show", "--population", "/nonexistent/pop.toml"])
     assert res.exit_code == 2 and "pop.toml" in res.output
 
