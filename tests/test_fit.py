@@ -215,3 +215,19 @@ def test_bootstrap_p_value_is_sane_on_a_simulated_study() -> None:
     far_params = core_params.replace(params, {"study.run_up_m": 50.0})
     (far,) = design.simulate(far_params, [424242])
     assert fit.validate(params, far, design, list(range(8)), list(range(8, 24)))["p_value"] < 0.05
+
+
+def test_the_base_point_is_a_candidate_of_the_design() -> None:
+    """The search starts from the base population's own point: values_of inverts point_of,
+    so the first design candidate is the base population itself."""
+    space = fit.search_space()
+    base = Params()
+    x = fit.point_of(base, space)
+    tree = core_params.to_dict(base)
+    for name, value in fit.values_of(space, x).items():
+        sec, key = name.split(".", 1)
+        want = tree[sec][key]
+        if isinstance(want, list | tuple):
+            assert value == pytest.approx([float(w) for w in want], abs=1e-4), name
+        else:
+            assert value == pytest.approx(float(want), abs=1e-4), name

@@ -14,7 +14,8 @@ target from them (:func:`scpipeline.common.table3.poisson_deviance`). ``rss.resp
 categorical: every point is evaluated in each mode (only the RSS rows are simulated again)
 and each mode is a candidate of its own.
 
-Search: a scrambled Sobol design over the box (``scipy.stats.qmc``), then bounded
+Search: the base population's own point (so the fit never ends worse than where it
+started), a scrambled Sobol design over the box (``scipy.stats.qmc``), then bounded
 Nelder-Mead (``scipy.optimize.minimize``) from the best few (point, mode) pairs. Validation:
 the chosen parameters, rounded as the population file writes them, simulated again on
 held-out seeds (their means), the deviance of the target from those means, its
@@ -145,6 +146,24 @@ def values_of(space: Sequence[Dimension], x: Sequence[float]) -> dict[str, Any]:
     return out
 
 
+def point_of(base: Params, space: Sequence[Dimension]) -> tuple[float, ...]:
+    """The search point of ``base``'s own values (the inverse of :func:`values_of`), each
+    clipped to its dimension's bounds."""
+    tree = core_params.to_dict(base)
+    out: list[float] = []
+    for dim in space:
+        sec, key = dim.key.split(".", 1)
+        value = tree[sec][key]
+        if dim.part == "value":
+            v = float(value)
+        elif dim.part == "centre":
+            v = (float(value[0]) + float(value[1])) / 2
+        else:
+            v = (float(value[1]) - float(value[0])) / 2
+        out.append(min(max(v, dim.lo), dim.hi))
+    return tuple(out)
+
+
 def apply(base: Params, space: Sequence[Dimension], x: Sequence[float], response: str) -> Params:
     """``base`` with the search point ``x`` and ``rss.response``."""
     changes = {**values_of(space, x), "rss.response": response}
@@ -153,10 +172,10 @@ def apply(base: Params, space: Sequence[Dimension], x: Sequence[float], response
 
 @dataclass(frozen=True)
 class Budget:
-    """How much the fit simulates: ``design`` Sobol points (rounded up to a power of 2),
-    every evaluation on ``replicates`` studies; ``refine`` Nelder-Mead evaluations from each
-    of the best ``starts`` candidates; validation on ``validation`` held-out studies (the
-    means) and ``bootstrap`` more (the p-value)."""
+    """How much the fit simulates: the base point and ``design`` Sobol points (rounded up
+    to a power of 2), every evaluation on ``replicates`` studies; ``refine`` Nelder-Mead
+    evaluations from each of the best ``starts`` candidates; validation on ``validation``
+    held-out studies (the means) and ``bootstrap`` more (the p-value)."""
 
     design: int = 64
     refine: int = 40
@@ -447,7 +466,8 @@ def fit(
     sobol = qmc.Sobol(len(space), scramble=True, rng=np.random.default_rng(seed)) if space else None
     unit = sobol.random_base2(m) if sobol is not None else np.zeros((1, 0))
     lo, hi = np.array([d.lo for d in space]), np.array([d.hi for d in space])
-    points = [tuple(float(v) for v in (lo + u * (hi - lo))) for u in unit]
+    points = [point_of(base, space)]
+    points += [tuple(float(v) for v in (lo + u * (hi - lo))) for u in unit]
     with _pool(workers) as pool:
         trace = [
             e
