@@ -125,7 +125,8 @@ def test_fit_command_is_deterministic_for_any_worker_count(tmp_path: Path) -> No
     pop = tree["population"]
     assert pop["name"] == "store" and pop["fit_target"] == f"store:{store}"
     assert pop["fit_seed"] == 3 and pop["fit_replicates"] == 1
-    assert pop["fit_evaluations"] == 2 * 2 + 1  # two modes per design point, then refine
+    # the base point and two design points, two modes each, then one refinement step
+    assert pop["fit_evaluations"] == (1 + 2) * 2 + 1
     assert "--workers" not in pop["fit_command"] and "--seed 3" in pop["fit_command"]
     assert len(pop["fit_heldout_seeds"].split(",")) == 2
     assert set(tree) == {"driver", "rss", "population"}
