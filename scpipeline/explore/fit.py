@@ -471,9 +471,7 @@ def fit(
     with _pool(workers) as pool:
         trace = [
             e
-            for part in _run(
-                _design_task, [(problem, x) for x in points], pool, progress, "design"
-            )
+            for part in _run(_design_task, [(problem, x) for x in points], pool, progress, "design")
             for e in part
         ]
         order = sorted(range(len(trace)), key=lambda i: (trace[i].deviance, i))
@@ -523,9 +521,7 @@ def validate(
     val, boot = tuple(validation_seeds), tuple(bootstrap_seeds)
     seeds = (*val, *boot)
     tasks = [(design, params, seeds[i : i + _CHUNK]) for i in range(0, len(seeds), _CHUNK)]
-    studies = [
-        s for part in _run(_studies_task, tasks, pool, progress, "validation") for s in part
-    ]
+    studies = [s for part in _run(_studies_task, tasks, pool, progress, "validation") for s in part]
     means = _mean_cells(studies[: len(val)])
     boot_d = tuple(table3.poisson_deviance(s, means) for s in studies[len(val) :])
     d = table3.poisson_deviance(target, means)
