@@ -207,7 +207,8 @@ def gap_decision(
         t_av = np.where(
             av_dist <= 0, 0.0, np.where(av_speed > STOPPED_SPEED_MPS, av_dist / av_speed, np.inf)
         )
-    gap = np.where(np.isinf(t_av), np.inf, np.where(np.isinf(t_hv), -np.inf, t_av - t_hv))
+        # inf - inf where both are stopped: np.where takes the inf branch there
+        gap = np.where(np.isinf(t_av), np.inf, np.where(np.isinf(t_hv), -np.inf, t_av - t_hv))
     cannot_stop = hv_speed**2 / (2 * driver.comfortable_decel) > hv_dist
     sees_yield = av_accel_perceived <= driver.seen_yield_accel
     go = cannot_stop | sees_yield | (gap >= g_crit)
