@@ -68,7 +68,8 @@ def test_dag_folder_imports_without_errors() -> None:
         "publish",
     }
     assert dag.max_active_runs == 1
-    assert dag.get_task("ingest_file").max_active_tis_per_dagrun == 1
+    # the store takes concurrent writers: the mapped ingests are not serialised
+    assert dag.get_task("ingest_file").max_active_tis_per_dagrun is None
     assert all(t.retries == 2 for t in dag.tasks)
     assert type(dag.timetable).__name__ == "AssetOrTimeSchedule"
     assert set(dag.params.keys()) >= {"raw", "store", "reports", "shards", "force"}
