@@ -10,13 +10,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import polars as pl
 import pytest
 from typer.testing import CliRunner
 
 from scpipeline.app import cli
 from scpipeline.common import table3
-from scpipeline.contract import paper, vocabulary
+from scpipeline.contract import paper, tables, vocabulary
 from scpipeline.core import params as core_params
 from scpipeline.core.params import Params
 from scpipeline.explore import fit, fit_study
@@ -85,7 +84,8 @@ def _store_of(root: Path, n_subjects: int, seed: int) -> Path:
                 }
             )
     store = Store.create(root)
-    store.write_part("study", {"episodes": pl.DataFrame(rows)})
+    # the registry's episodes frame: the columns not set here are null
+    store.write_part("study", {"episodes": tables.table("episodes").frame(rows)})
     return root
 
 
