@@ -3,7 +3,6 @@ order of one instant's messages, damage inside an episode, a chunk that fails it
 
 from __future__ import annotations
 
-import json
 import math
 import random
 import struct
@@ -15,7 +14,7 @@ import numpy as np
 import polars as pl
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType
 
 from scpipeline.ingest import episodes
 from scpipeline.ingest.episodes import EpisodeCutter, Quarantined
@@ -24,6 +23,7 @@ from scpipeline.ingest.readers import Message, open_log
 from scpipeline.store import Store
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _jsonmcap
 import _recordings as rec
 
 Msg = tuple[str, int, dict[str, Any]]
@@ -45,33 +45,7 @@ def reference(session: rec.Session, tmp_path_factory: pytest.TempPathFactory) ->
     return Store(root)
 
 
-def write_mcap(
-    path: Path,
-    messages: list[Msg],
-    *,
-    indexed: bool = True,
-    compression: CompressionType = CompressionType.ZSTD,
-    chunk_size: int = 1 << 20,
-) -> Path:
-    """A JSON MCAP of ``messages`` in the order given (any order, NaN allowed)."""
-    with path.open("wb") as f:
-        w = Writer(
-            f,
-            chunk_size=chunk_size,
-            compression=compression,
-            index_types=IndexType.ALL if indexed else IndexType.NONE,
-            use_summary_offsets=indexed,
-            use_statistics=indexed,
-        )
-        w.start(profile="", library="test")
-        channels: dict[str, int] = {}
-        for topic, ns, data in messages:
-            if topic not in channels:
-                sid = w.register_schema(topic.strip("/"), "jsonschema", b"{}")
-                channels[topic] = w.register_channel(topic, "json", sid)
-            w.add_message(channels[topic], ns, json.dumps(data).encode(), ns)
-        w.finish()
-    return path
+write_mcap = _jsonmcap.write_mcap
 
 
 def ingest_into(tmp_path: Path, messages: list[Msg], **kw: Any) -> tuple[IngestSummary, Store]:

@@ -3,15 +3,15 @@ their index, files named as logs that are none."""
 
 from __future__ import annotations
 
-import json
 import random
 import struct
 from pathlib import Path
 from typing import Any
 
+import _jsonmcap
 import pytest
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, IndexType, Writer
+from mcap.writer import CompressionType
 
 from scpipeline.ingest.readers import Message, NotALog, Problem, base, open_log
 
@@ -32,33 +32,10 @@ def _messages(n: int) -> Written:
     return out
 
 
-def write_mcap(
-    path: Path,
-    messages: Written,
-    *,
-    compression: CompressionType = CompressionType.ZSTD,
-    indexed: bool = True,
-    chunk_size: int = 2000,
-) -> Path:
-    """A JSON MCAP of ``messages`` written in the order given (MCAP allows any order)."""
-    with path.open("wb") as f:
-        w = Writer(
-            f,
-            chunk_size=chunk_size,
-            compression=compression,
-            index_types=IndexType.ALL if indexed else IndexType.NONE,
-            use_summary_offsets=indexed,
-            use_statistics=indexed,
-        )
-        w.start(profile="", library="test")
-        channels: dict[str, int] = {}
-        for topic, t, data in messages:
-            if topic not in channels:
-                sid = w.register_schema(topic.strip("/"), "jsonschema", b"{}")
-                channels[topic] = w.register_channel(topic, "json", sid)
-            w.add_message(channels[topic], t, json.dumps(data).encode(), t)
-        w.finish()
-    return path
+def write_mcap(path: Path, messages: Written, **kw: Any) -> Path:
+    """:func:`_jsonmcap.write_mcap` with small chunks (2,000 bytes) unless told."""
+    kw.setdefault("chunk_size", 2000)
+    return _jsonmcap.write_mcap(path, messages, **kw)
 
 
 def chunks(data: bytes) -> list[tuple[int, int]]:
