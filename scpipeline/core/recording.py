@@ -16,7 +16,7 @@ episodes when finished ones are dropped.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import TYPE_CHECKING, Final, NamedTuple
+from typing import TYPE_CHECKING, Any, Final, NamedTuple
 
 import numpy as np
 
@@ -64,23 +64,30 @@ class Row(NamedTuple):
     dec_f: np.ndarray | None = None
 
 
+def _state_columns(state: State, command: Command) -> dict[str, Any]:
+    """The columns every row takes from the state and the command in force."""
+    return {
+        "av_s": state.av_s,
+        "av_v": state.av_v,
+        "av_a": state.av_a,
+        "av_cmd": command.applied,
+        "hv_s": state.hv_s,
+        "hv_v": state.hv_v,
+        "hv_a": state.hv_a,
+        "decision": command.shown,
+        "aeb": state.aeb_on,
+        "av_dist": state.av_dist,
+        "hv_dist": state.hv_dist,
+        "k_switch": state.k_switch,
+        "k_end": state.k_end,
+    }
+
+
 def step_row(state: State, command: Command, k: int, config: Config) -> Row:
     """Step ``k``: the state at ``k`` (after :func:`protocol.decide`) and its command."""
     return Row(
-        av_s=state.av_s,
-        av_v=state.av_v,
-        av_a=state.av_a,
-        av_cmd=command.applied,
-        hv_s=state.hv_s,
-        hv_v=state.hv_v,
-        hv_a=state.hv_a,
-        decision=command.shown,
-        aeb=state.aeb_on,
-        av_dist=state.av_dist,
-        hv_dist=state.hv_dist,
+        **_state_columns(state, command),
         valid=command.live | (state.k_done == k),
-        k_switch=state.k_switch,
-        k_end=state.k_end,
         arrival_gap=command.arrival_gap,
         visibility=command.visibility,
         **(_decision_columns(command, state.n) if config.record_decisions else {}),
@@ -90,22 +97,7 @@ def step_row(state: State, command: Command, k: int, config: Config) -> Row:
 def final_row(state: State, command: Command, j: int) -> Row:
     """The last step ``j`` once every episode is done: the final state, with the command
     of the step before (nothing is decided there)."""
-    return Row(
-        av_s=state.av_s,
-        av_v=state.av_v,
-        av_a=state.av_a,
-        av_cmd=command.applied,
-        hv_s=state.hv_s,
-        hv_v=state.hv_v,
-        hv_a=state.hv_a,
-        decision=command.shown,
-        aeb=state.aeb_on,
-        av_dist=state.av_dist,
-        hv_dist=state.hv_dist,
-        valid=state.k_done == j,
-        k_switch=state.k_switch,
-        k_end=state.k_end,
-    )
+    return Row(**_state_columns(state, command), valid=state.k_done == j)
 
 
 def _decision_columns(command: Command, n: int) -> dict[str, np.ndarray]:
