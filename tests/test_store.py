@@ -1009,6 +1009,62 @@ def test_part_writer_matches_write_part(tmp_path: Path) -> None:
     assert streamed.versions()["episodes"] > whole.versions()["episodes"]
 
 
+def test_part_writer_order_puts_rows_in_their_place_across_appends(store: Store) -> None:
+    # Rows that come in another order than they are to be read (replay's batches): each
+    # append gives every row's place, over several Delta appends (flush_rows=2).
+    with store.part_writer("a", flush_rows=2) as w:
+        w.append("episodes", frame("episodes", "a", [30, 10]), order=pl.Series([30, 10]))
+        w.append("episodes", frame("episodes", "a", [20]), order=pl.Series([20], dtype=pl.Int32))
+        w.append("episodes", frame("episodes", "a", [5, 40]), order=pl.Series([5, 40]))
+    got = store.read("episodes")
+    assert got["episode_index"].to_list() == [5, 10, 20, 30, 40]
+    assert got.n_chunks() == 1  # one chunk, not one per append
+    assert store.parts()["a"]["rows"] == {"episodes": 5}
+    # Unordered tables of the same write keep their append order.
+    with store.part_writer("b") as w:
+        w.append("episodes", frame("episodes", "b", [3, 1]), order=pl.Series([1, 0]))
+        w.append("quarantine", frame("quarantine", "b", [9, 8]))
+    assert store.read("episodes", where=pl.col("source") == "b")["episode_index"].to_list() == [
+        1,
+        3,
+    ]
+    assert store.read("quarantine")["location"].to_list() == ["9", "8"]
+
+
+@pytest.mark.parametrize(
+    ("first", "second", "problem"),
+    [
+        (pl.Series([0]), None, "every append of a table gives an order, or none does"),
+        (None, pl.Series([1]), "every append of a table gives an order, or none does"),
+        (pl.Series([0, 1]), pl.Series([2]), "2 order values for 1 rows"),
+        (pl.Series([0]), pl.Series([None], dtype=pl.Int64), "integers without nulls"),
+        (pl.Series([0]), pl.Series([1.5]), "integers without nulls"),
+    ],
+)
+def test_part_writer_bad_order_is_refused_and_commits_nothing(
+    store: Store, first: pl.Series | None, second: pl.Series | None, problem: str
+) -> None:
+    store.write_part("a", {"quarantine": frame("quarantine", "a", [1])}, {"sha256": "old"})
+    with pytest.raises(StoreError, match=problem), store.part_writer("a") as w:
+        w.append("quarantine", frame("quarantine", "a", [2]), order=first)
+        w.append("quarantine", frame("quarantine", "a", [3]), order=second)
+    assert store.parts()["a"]["sha256"] == "old"
+    assert rows("quarantine", store.read("quarantine")) == [("a", 1)]
+
+
+def test_part_writer_flushes_by_bytes(tmp_path: Path) -> None:
+    small, big = Store.create(tmp_path / "s"), Store.create(tmp_path / "b")
+    parts = [frame("episodes", "a", list(range(i * 50, (i + 1) * 50))) for i in range(4)]
+    one = int(parts[0].estimated_size())
+    for store, limit in ((small, one), (big, 100 * one)):
+        with store.part_writer("a", flush_bytes=limit) as w:
+            for p in parts:
+                w.append("episodes", p)
+    assert small.read("episodes").equals(big.read("episodes"))
+    # Over the byte bound, every append went to the table at once; under it, one append.
+    assert small.versions()["episodes"] == big.versions()["episodes"] + 3
+
+
 def test_part_writer_exception_commits_nothing_and_deletes_its_rows(store: Store) -> None:
     store.write_part("a", {"quarantine": frame("quarantine", "a", [1])}, {"sha256": "old"})
     with pytest.raises(RuntimeError, match="boom"), store.part_writer("a", flush_rows=1) as w:

@@ -6,7 +6,8 @@ Every data row carries three internal columns besides the registry's:
 - ``_part``: the part key as a JSON string literal (ASCII, :func:`encode_key`), so any key
   (quotes, ``..``, ``/``, NUL, lone surrogates) is a plain value, never a path;
 - ``_txn``: the id of the write that produced the row (:func:`new_txn`);
-- ``_row``: the row's position within its part and table (0, 1, ...), for a deterministic
+- ``_row``: the row's position within its part and table (0, 1, ... in append order, or
+  the order key the writer gave: ``PartWriter.append(order=...)``), for a deterministic
   read order;
 
 plus :data:`~scpipeline.contract.tables.BUCKET` for the tables partitioned by it.
@@ -221,11 +222,13 @@ def content_hash(df: pl.DataFrame) -> str:
 def with_internals(
     spec: tables.Table, df: pl.DataFrame, stored_key: str, txn: str, first_row: int
 ) -> pl.DataFrame:
-    """``df`` (already conformed) with the internal columns, in the storage order."""
+    """``df`` (already conformed) with the internal columns, in the storage order: rows
+    numbered in append order from ``first_row``, unless ``df`` has its own ``_row``."""
+    row = pl.int_range(first_row, first_row + df.height, dtype=pl.Int64)
     out = df.with_columns(
         pl.lit(stored_key, pl.String).alias(PART),
         pl.lit(txn, pl.String).alias(TXN),
-        pl.int_range(first_row, first_row + df.height, dtype=pl.Int64).alias(ROW),
+        pl.col(ROW) if ROW in df.columns else row.alias(ROW),
     )
     if partitioned(spec):
         out = out.with_columns(buckets(df["episode_id"]).alias(tables.BUCKET))

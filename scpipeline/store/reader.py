@@ -188,12 +188,15 @@ class Snapshot:
         table: str,
         columns: Sequence[str] | None = None,
         where: pl.Expr | None = None,
+        *,
+        ordered: bool = True,
     ) -> pl.DataFrame:
         """The committed rows of ``table`` (only ``columns``; only those matching ``where``)
         in the order they were written: parts in sorted-key order, each part's rows in its
         append order, one chunk per append (without ``where``). ``pl.DataFrame()`` (no
-        columns) if no part has rows there."""
-        lf = self.scan(table, columns, where, ordered=True)
+        columns) if no part has rows there. ``ordered=False``: in no particular order,
+        without the sort's copy of the rows (for a caller that sorts them by their key)."""
+        lf = self.scan(table, columns, where, ordered=ordered)
         if not parts.committed_txns(self._records, table):
             return pl.DataFrame()
         uri = delta.join(self._root, table)

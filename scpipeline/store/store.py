@@ -135,10 +135,13 @@ class Store:
         table: str,
         columns: Sequence[str] | None = None,
         where: pl.Expr | None = None,
+        *,
+        ordered: bool = True,
     ) -> pl.DataFrame:
         """The committed rows of ``table`` now (see :meth:`Snapshot.read`): parts in
-        sorted-key order, rows as written; ``pl.DataFrame()`` if no part has rows there."""
-        return self.snapshot().read(table, columns, where)
+        sorted-key order, rows as written (unless not ``ordered``); ``pl.DataFrame()`` if
+        no part has rows there."""
+        return self.snapshot().read(table, columns, where, ordered=ordered)
 
     def scan(
         self,
@@ -220,7 +223,11 @@ class Store:
 
     @contextlib.contextmanager
     def part_writer(
-        self, key: str, *, flush_rows: int = writer.FLUSH_ROWS
+        self,
+        key: str,
+        *,
+        flush_rows: int = writer.FLUSH_ROWS,
+        flush_bytes: int = writer.FLUSH_BYTES,
     ) -> Iterator[writer.PartWriter]:
         """Write (or replace) part ``key`` streaming, one frame at a time::
 
@@ -229,11 +236,12 @@ class Store:
                     w.append("samples", frame)   # any number of times, any tables
                 w.set_entry(manifest_entry)      # optional; as write_part's
 
-        Rows are buffered per table up to ``flush_rows`` and then appended (uncommitted), so
-        memory holds the buffers, not the part. On a clean exit the part is committed as by
-        :meth:`write_part`; on an exception nothing is, and appended rows are deleted.
+        Rows are buffered per table up to ``flush_rows`` rows or ``flush_bytes`` and then
+        appended (uncommitted), so memory holds the buffers, not the part. On a clean exit
+        the part is committed as by :meth:`write_part`; on an exception nothing is, and
+        appended rows are deleted.
         """
-        w = writer.PartWriter(self, key, flush_rows=flush_rows)
+        w = writer.PartWriter(self, key, flush_rows=flush_rows, flush_bytes=flush_bytes)
         try:
             yield w
         except BaseException:

@@ -3,8 +3,9 @@
 Writing part P (``Store.write_part``, ``Store.part_writer``):
 
 1. a new write id T (:func:`~scpipeline.store.frames.new_txn`); P's rows are appended to
-   each data table with ``_txn = T`` (buffered up to ``flush_rows`` rows per table, then one
-   Delta append; the rest in the registry's table order at the end). Nobody sees them yet;
+   each data table with ``_txn = T`` (buffered up to ``flush_rows`` rows or
+   ``flush_bytes`` per table, then one Delta append; the rest in the registry's table
+   order at the end). Nobody sees them yet;
 2. P's record is committed in ``_parts`` (the commit point): from now on readers see T's
    rows and no longer the rows of the write it replaced (O);
 3. cleanup: O's rows are deleted from each table O had rows in.
@@ -32,8 +33,10 @@ from scpipeline.store.errors import StoreError
 if TYPE_CHECKING:
     from scpipeline.store.store import Store
 
-#: Rows buffered per table before one Delta append (a samples row is ~150 bytes).
+#: Rows buffered per table before one Delta append (a samples row is ~150 bytes)...
 FLUSH_ROWS: Final = 1_000_000
+#: ... or this many bytes (polars' estimate), whichever comes first: a replays row is ~1 kB.
+FLUSH_BYTES: Final = 64 * 2**20
 #: A write older than this at its commit is refused: ``vacuum`` may already have taken its
 #: rows for a crash's leftovers (it waits twice as long, ``LEFTOVER_HOURS``).
 MAX_WRITE_HOURS: Final = 12.0
@@ -57,23 +60,34 @@ class _TableBuffer:
     spec: tables.Table
     pending: list[pl.DataFrame] = field(default_factory=list)
     buffered: int = 0
+    buffered_bytes: int = 0
     rows: int = 0
     flushed: int = 0
     hasher: Any = field(default_factory=hashlib.sha256)
     version: int | None = None
     buckets: set[int] = field(default_factory=set)
     chunks: list[int] = field(default_factory=list)  # rows of each append
+    #: Whether the appends give each row's place in the part (``order``); None: no append yet.
+    ordered: bool | None = None
 
 
 class PartWriter:
     """Appends frames of one part as they come; made by :meth:`Store.part_writer`."""
 
-    def __init__(self, store: Store, key: str, *, flush_rows: int = FLUSH_ROWS) -> None:
+    def __init__(
+        self,
+        store: Store,
+        key: str,
+        *,
+        flush_rows: int = FLUSH_ROWS,
+        flush_bytes: int = FLUSH_BYTES,
+    ) -> None:
         self._store = store
         self._key = frames.check_key(key)
         self._stored_key = frames.encode_key(key)
         self._txn = frames.new_txn()
         self._flush_rows = max(1, flush_rows)
+        self._flush_bytes = max(1, flush_bytes)
         self._buffers: dict[str, _TableBuffer] = {}
         self._tables: set[str] = set()  # the tables this write appended to
         self._entry: dict[str, Any] = {}
@@ -99,8 +113,13 @@ class PartWriter:
         """The part's entry (strict JSON; the last call wins)."""
         self._entry = frames.normalise_entry(manifest_entry)
 
-    def append(self, table: str, data: frames.TableData) -> None:
+    def append(self, table: str, data: frames.TableData, *, order: pl.Series | None = None) -> None:
         """Append ``data``'s rows to ``table``; an empty frame appends nothing.
+
+        ``order`` (one Int64 per row, unique in the table's rows of this part): each row's
+        place in the part, for a writer whose rows come in another order than they are to
+        be read (reads return the part's rows sorted by it, instead of in append order).
+        Either every append of a table in one write gives it, or none does.
 
         ``StoreError`` naming the table, column and problem if its columns or dtypes differ
         from the registry's (columns in another order are reordered).
@@ -113,12 +132,22 @@ class PartWriter:
             return
         df = frames.conform(spec, df, self._key)
         buf = self._buffers.setdefault(table, _TableBuffer(spec))
+        if buf.ordered is None:
+            buf.ordered = order is not None
+        if buf.ordered != (order is not None):
+            raise StoreError(
+                f"part {self._key!r}, table {table!r}: every append of a table gives an "
+                "order, or none does"
+            )
+        if order is not None:
+            df = df.with_columns(_ordered(order, df.height, f"part {self._key!r}, {table!r}"))
         frames.update_hash(buf.hasher, df)
         buf.pending.append(df)
         buf.chunks.append(df.height)
         buf.buffered += df.height
+        buf.buffered_bytes += int(df.estimated_size())
         buf.rows += df.height
-        if buf.buffered >= self._flush_rows:
+        if buf.buffered >= self._flush_rows or buf.buffered_bytes >= self._flush_bytes:
             self._flush(table)
 
     def append_all(self, frames_by_table: Mapping[str, frames.TableData]) -> None:
@@ -132,7 +161,7 @@ class PartWriter:
         if not buf.pending:
             return
         df = pl.concat(buf.pending, how="vertical") if len(buf.pending) > 1 else buf.pending[0]
-        buf.pending, buf.buffered = [], 0
+        buf.pending, buf.buffered, buf.buffered_bytes = [], 0, 0
         df = frames.with_internals(buf.spec, df, self._stored_key, self._txn, buf.flushed)
         uri = delta.join(self._store.uri, table)
         dt = self._store._appendable(table)
@@ -157,7 +186,8 @@ class PartWriter:
             hashes={t: b.hasher.hexdigest() for t, b in with_rows.items()},
             versions={t: b.version for t, b in with_rows.items() if b.version is not None},
             buckets={t: sorted(b.buckets) for t, b in with_rows.items() if b.buckets},
-            chunks={t: list(b.chunks) for t, b in with_rows.items()},
+            # Rows read back in their order come as one chunk, not one per append.
+            chunks={t: [b.rows] if b.ordered else list(b.chunks) for t, b in with_rows.items()},
         )
 
     def _finish(self, known: tuple[int, parts.PartRecord | None] | None = None) -> bool:
@@ -298,6 +328,15 @@ def _delete_txn(root: str, txn: str, names: list[str]) -> None:
             )
         except StoreError:
             pass
+
+
+def _ordered(order: pl.Series, height: int, where: str) -> pl.Series:
+    """``order`` as the ``_row`` column of a frame of ``height`` rows."""
+    if order.len() != height:
+        raise StoreError(f"{where}: {order.len()} order values for {height} rows")
+    if order.null_count() or not order.dtype.is_integer():
+        raise StoreError(f"{where}: the order must be integers without nulls, not {order.dtype}")
+    return order.cast(pl.Int64).alias(frames.ROW)
 
 
 def _registry_order(table: str) -> tuple[int, str]:
