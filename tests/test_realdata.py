@@ -8,6 +8,7 @@ absent.
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import _external
@@ -18,9 +19,10 @@ from scpipeline.core.params import Params
 from scpipeline.ingest.commonroad import derive_pairs, read_commonroad
 from scpipeline.ingest.pipeline import ingest
 from scpipeline.ingest.tracks_csv import read_tracks_csv
-from scpipeline.replay import replay
+from scpipeline.replay import inputs, replay, run
 from scpipeline.replay.whatif import episode_whatif
 from scpipeline.store import Store
+from scpipeline.synth import study
 
 EXTERNAL = _external.EXTERNAL
 BENDPLATZ = EXTERNAL / "commonroad-ind-bendplatz"
@@ -156,3 +158,25 @@ def test_bad_obstacle_is_named(tmp_path: Path) -> None:
     )
     _, tracks, problems = read_commonroad(bad)
     assert tracks == [] and problems[0].location == "dynamicObstacle 7"
+
+
+@needs_bendplatz
+def test_grouped_replay_of_study_and_real_episodes_is_one_load(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Groups across the boundary of the study's and the real-data episodes (two inputs
+    # each), read a piece at a time and streamed: the rows of one whole-shard load.
+    study.simulate_study(tmp_path / "study", n_subjects=1, seed=3, formats=("mcap",))
+    ingest([tmp_path / "study", BENDPLATZ], tmp_path / "a")
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    replay(tmp_path / "a")
+    groups = inputs.episode_groups(Store(tmp_path / "b"), (0, 1), 3)
+    real = set(Store(tmp_path / "b").read("crossings")["episode_id"].to_list())
+    flat = [e for g in groups for e in g]
+    assert [e in real for e in flat] == sorted(e in real for e in flat)  # study first
+    assert any(e in real for e in groups[0] + groups[-1]) and len(groups) > 4
+    monkeypatch.setattr(run, "GROUP_EPISODES", 3)
+    monkeypatch.setattr(run, "LOAD_EPISODES", 2)
+    monkeypatch.setattr(run, "FLUSH_BYTES", 1)
+    replay(tmp_path / "b")
+    assert Store(tmp_path / "b").read("replays").equals(Store(tmp_path / "a").read("replays"))

@@ -228,20 +228,49 @@ def test_batches_cover_every_episode_within_the_limits(
     assert len(sizes) == workers and max(sizes) - min(sizes) <= 1
 
 
-def test_bucket_groups_give_the_rows_of_one_load(
+def test_episode_groups_give_the_rows_of_one_load(
     store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     whole = _copy(store_dir, tmp_path / "a")
     replay(whole, samples=True)
     ref = Store(whole)
-    monkeypatch.setattr(run, "GROUP_EPISODES", 2)  # a group per bucket or two
+    # Groups of 5 inputs, each read 2 episodes at a time, their rows streamed into the
+    # part in small appends (several Delta appends before the commit).
+    monkeypatch.setattr(run, "GROUP_EPISODES", 5)
+    monkeypatch.setattr(run, "LOAD_EPISODES", 2)
+    monkeypatch.setattr(run, "FLUSH_BYTES", 1)  # every batch's rows at once
     grouped = _copy(store_dir, tmp_path / "b")
-    groups = inputs.bucket_groups(Store(grouped), (0, 1), 2)
-    assert len(groups) > 3
-    assert sorted(b for g in groups for b in g) == sorted(set(b for g in groups for b in g))
-    replay(grouped, samples=True)
+    before = Store(grouped).versions().get("replays", -1)
+    summary = replay(grouped, samples=True)
+    assert len(inputs.episode_groups(Store(grouped), (0, 1), 5)) == 4  # 18 episodes
+    assert Store(grouped).versions()["replays"] >= before + 4  # an append per group at least
     for table in ("replays", "replay_samples"):
         assert Store(grouped).read(table).equals(ref.read(table)), table
+    assert summary.to_dict() == replay(whole, samples=True).to_dict()
+
+
+def test_episode_groups_are_even_bounded_and_in_load_order(store_dir: Path) -> None:
+    store = Store(store_dir)
+    for shard in ((0, 1), (1, 3)):
+        loaded = load_episodes(store, P, shard).meta.episode_id
+        for most in (1, 4, 7, 100):
+            groups = inputs.episode_groups(store, shard, most)
+            sizes = [len(g) for g in groups]
+            assert [e for g in groups for e in g] == loaded  # each once, in load order
+            assert max(sizes) <= most and max(sizes) - min(sizes) <= 1
+            assert len(groups) == -(-len(loaded) // most)  # as few as the bound allows
+
+
+def test_load_group_is_one_load_of_its_episodes(store_dir: Path) -> None:
+    store = Store(store_dir)
+    group = inputs.episode_groups(store, (0, 1), 100)[0][3:14]
+    one = load_episodes(store, P, only=group)
+    for piece in (1, 4, 11):
+        pieces = inputs.load_group(store, P, (0, 1), group, piece)
+        assert pieces.meta.episode_id == one.meta.episode_id == group
+        a, b = one.take(np.arange(one.n)), pieces.take(np.arange(pieces.n))
+        for name in (*inputs.TRAJECTORY, "valid", "v_des", "speed_limit_kmh"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (piece, name)
 
 
 def test_a_shard_reads_only_its_buckets(store_dir: Path) -> None:

@@ -3,7 +3,8 @@
 A batch runs until its longest episode is done, so :func:`plan` cuts the episodes, sorted
 by logged length, into batches of similar length; within a batch, :func:`groups` separates
 the rows that need a rollout of their own (the study's and each kind of real-data row);
-:func:`input_order` puts the rows of every batch back in the order of the inputs.
+:func:`order_keys` gives every row of every batch its place in the stored order of the
+inputs.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import polars as pl
 
 from scpipeline.contract import vocabulary
 
-__all__ = ["groups", "input_order", "plan"]
+__all__ = ["groups", "order_keys", "plan"]
 
 
 def plan(length: np.ndarray, chunk: int, workers: int, max_cells: int) -> list[tuple[int, int]]:
@@ -50,17 +51,32 @@ def groups(keys: list[str]) -> list[np.ndarray]:
     return [np.array([j for j, k in enumerate(keys) if k == g]) for g in dict.fromkeys(keys)]
 
 
-def input_order(table: pl.DataFrame) -> pl.DataFrame:
-    """Rows sorted by algorithm, HV mode and the position ``_pos`` of their episode in the
-    inputs (stable: the steps of one replay keep their order), whatever the batches; the
-    ``_pos`` column is dropped."""
+#: Bits of a stored row's order key (:func:`order_keys`) under its algorithm x HV mode
+#: block: the position of its input, then the step of a per-step row.
+POS_BITS = 24
+STEP_BITS = 24
+
+
+def order_keys(table: pl.DataFrame, steps: bool) -> pl.Series:
+    """Each row's place in the stored part (``PartWriter.append(order=...)``): by
+    algorithm, HV mode and the position ``_pos`` of its episode in the inputs, then (per-step
+    rows, ``steps``: each replay's come in step order) by step, whatever the batches and
+    the order they finish in."""
     modes = {m: i for i, m in enumerate(vocabulary.REPLAY_HV_MODES)}
     algs = {a: i for i, a in enumerate(vocabulary.ALGORITHMS)}
-    return (
-        table.with_columns(
-            pl.col("algorithm").replace_strict(algs, return_dtype=pl.Int64).alias("_alg"),
-            pl.col("hv_mode").replace_strict(modes, return_dtype=pl.Int64).alias("_mode"),
-        )
-        .sort(["_alg", "_mode", "_pos"], maintain_order=True)
-        .drop(["_pos", "_alg", "_mode"])
+    block = pl.col("algorithm").replace_strict(algs, return_dtype=pl.Int64) * len(modes)
+    block = block + pl.col("hv_mode").replace_strict(modes, return_dtype=pl.Int64)
+    step = pl.int_range(pl.len(), dtype=pl.Int64).over(["algorithm", "hv_mode", "_pos"])
+    keys = table.select(
+        block=block, pos=pl.col("_pos").cast(pl.Int64), step=step if steps else pl.lit(0)
     )
+    for name, bits in (("pos", POS_BITS), ("step", STEP_BITS)):
+        top = int(keys[name].max() or 0)  # type: ignore[arg-type]
+        if top >= 1 << bits:
+            raise ValueError(f"replay: {name} {top} does not fit the stored order ({bits} bits)")
+    key = (
+        pl.col("block") * (1 << (POS_BITS + STEP_BITS))
+        + pl.col("pos") * (1 << STEP_BITS)
+        + pl.col("step")
+    )
+    return keys.select(key.alias("order")).to_series()

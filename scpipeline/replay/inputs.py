@@ -7,15 +7,14 @@ effective episodes: the study's (the paper's crossing, docs/model.md section 1) 
 real-data ones (each its own crossing, replayed once per vehicle of the pair).
 
 Only the store is read (the ``episodes``, ``samples``, ``crossings`` and ``paths`` tables),
-never ingest's code; a shard, or a group of buckets (:func:`bucket_groups`), reads only its
-own partitions.
+never ingest's code; a shard reads only its own partitions, and a group of its episodes
+(:func:`episode_groups`) only its episodes' rows there.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
-from collections.abc import Collection
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -25,15 +24,16 @@ import polars as pl
 from scpipeline.contract import tables
 from scpipeline.core import batch, geometry, realdata
 from scpipeline.core.params import Params
-from scpipeline.store import Store
+from scpipeline.store import Snapshot, Store
 from scpipeline.store import episode_filter as _of_episodes
 
 __all__ = [
     "LoggedEpisodes",
     "ReplayInputs",
-    "bucket_groups",
     "concat_inputs",
+    "episode_groups",
     "load_episodes",
+    "load_group",
     "load_inputs",
     "shard_buckets",
 ]
@@ -258,71 +258,119 @@ def load_inputs(
     return episodes.take(np.arange(episodes.n))
 
 
-def shard_buckets(shard: tuple[int, int], buckets: Collection[int] | None = None) -> list[int]:
+def shard_buckets(shard: tuple[int, int]) -> list[int]:
     """The store partitions (``tables.BUCKET``) shard ``(i, n)`` reads: those with
-    ``bucket % n == i``, and only ``buckets`` of them if given."""
-    chosen = tables.shard_buckets(*shard)
-    return [b for b in chosen if buckets is None or b in buckets]
+    ``bucket % n == i``."""
+    return list(tables.shard_buckets(*shard))
 
 
-def bucket_groups(store: Store, shard: tuple[int, int], max_episodes: int) -> list[list[int]]:
-    """The shard's buckets in groups of at most ``max_episodes`` effective episodes (a
-    bucket with more is a group of its own), in bucket order: a replay loads one group at
-    a time, so its memory follows the group, not the store. Reads two episode columns."""
+def _snapshot(store: Store | Snapshot) -> Snapshot:
+    """The state of the store to read: a snapshot given, or the store's latest."""
+    return store if isinstance(store, Snapshot) else store.snapshot()
+
+
+def episode_groups(
+    store: Store | Snapshot, shard: tuple[int, int], max_inputs: int
+) -> list[list[str]]:
+    """The shard's effective episodes in consecutive groups of at most ``max_inputs``
+    replay inputs, about as few as that allows and of about equal size (a real-data
+    episode is two inputs, :func:`load_episodes`, never split), in the order one load of
+    the whole shard gives them: the study's by id, then the real-data ones by id. A
+    replay loads one group at a time (:func:`load_group`), so its memory follows the
+    group, not the shard nor the store. Reads two columns of the shard's episodes and
+    the crossings' ids."""
+    snap = _snapshot(store)
     where = pl.col(tables.BUCKET).is_in(shard_buckets(shard))
-    eps = store.read("episodes", columns=["episode_id", "failed"], where=where)
+    eps = snap.read("episodes", columns=["episode_id", "failed"], where=where, ordered=False)
     if eps.height == 0:
         return []
-    ids = eps.filter(~pl.col("failed").fill_null(False))["episode_id"]
-    counts = Counter(tables.bucket_of(e) for e in ids.to_list())
-    groups: list[list[int]] = []
-    size = 0
-    for b in sorted(counts):
-        if not groups or size + counts[b] > max_episodes:
-            groups.append([])
-            size = 0
-        groups[-1].append(b)
-        size += counts[b]
-    return groups
+    ids = eps.filter(~pl.col("failed").fill_null(False))["episode_id"].drop_nulls()
+    cross = snap.read("crossings", columns=["episode_id"], ordered=False)
+    real = set(cross["episode_id"].to_list()) if cross.height else set()
+    every = sorted(set(ids.to_list()))
+    ordered = [e for e in every if e not in real] + [e for e in every if e in real]
+    if not ordered:
+        return []
+    weights = np.array([2 if e in real else 1 for e in ordered], dtype=np.int64)
+    total = int(weights.sum())
+    before = np.cumsum(weights) - weights
+    # As few groups as the bound allows, of about equal size: input j goes to the group
+    # its place in the inputs falls in (an episode of two inputs may push one over: then
+    # one group more).
+    n_groups = -(-total // max(max_inputs, 1))
+    while True:
+        which = before * n_groups // total
+        sizes = np.bincount(which, weights=weights, minlength=n_groups)
+        if sizes.max() <= max(max_inputs, 2) or n_groups >= len(ordered):
+            break
+        n_groups += 1
+    cuts = np.searchsorted(which, np.arange(1, n_groups))
+    return [g.tolist() for g in np.split(np.array(ordered, dtype=object), cuts) if g.size]
 
 
 def load_episodes(
-    store: Store,
+    store: Store | Snapshot,
     params: Params,
     shard: tuple[int, int] = (0, 1),
     only: Collection[str] | None = None,
-    buckets: Collection[int] | None = None,
 ) -> LoggedEpisodes:
     """:func:`load_inputs` in ragged form (no padding): the study's episodes, then the
     real-data ones, each part sorted by id. Shard ``(i, n)`` holds the effective episodes
-    of the buckets :func:`shard_buckets` names (``buckets``: only those of them): only
-    those partitions of ``episodes`` and ``samples`` are read."""
-    where = pl.col(tables.BUCKET).is_in(shard_buckets(shard, buckets))
-    eps = store.read("episodes", where=where)
+    of the buckets :func:`shard_buckets` names: only those partitions of ``episodes`` and
+    ``samples`` are read (with ``only``, only those episodes' rows in the partitions they
+    are in)."""
+    where = pl.col(tables.BUCKET).is_in(shard_buckets(shard))
+    if only is not None:
+        where = where & _of_episodes("episodes", only)
+    snap = _snapshot(store)  # one state of the store for every table read
+    eps = snap.read("episodes", where=where, ordered=False)
     if eps.height == 0:
         return LoggedEpisodes.empty()
     eps = eps.sort("episode_id")
-    if only is not None:
-        eps = eps.filter(pl.col("episode_id").is_in(list(only)))
     if "failed" in eps.columns:
         eps = eps.filter(~pl.col("failed").fill_null(False))
     if eps.height == 0:
         return LoggedEpisodes.empty()
     ids = eps["episode_id"].to_list()
-    samples = store.read("samples", columns=SAMPLE_INPUTS, where=_of_episodes("samples", ids))
+    # Unordered: the samples are sorted by (episode_id, k), their key, where needed
+    # (_episode_runs), which needs half the memory of the store-ordered read.
+    samples = snap.read("samples", SAMPLE_INPUTS, _of_episodes("samples", ids), ordered=False)
     if samples.height == 0:
         return LoggedEpisodes.empty()
     real_ids: set[str] = set()
-    cross = store.read("crossings", where=pl.col("episode_id").is_in(ids))
+    cross = snap.read("crossings", where=pl.col("episode_id").is_in(ids))
     if cross.height:
         real_ids = set(cross["episode_id"].to_list()) & set(eps["episode_id"].to_list())
     if real_ids:
         real = _real_inputs(
-            store, eps.filter(pl.col("episode_id").is_in(list(real_ids))), cross, samples, params
+            snap, eps.filter(pl.col("episode_id").is_in(list(real_ids))), cross, samples, params
         )
         eps = eps.filter(~pl.col("episode_id").is_in(list(real_ids)))
         return LoggedEpisodes.concat(_study_inputs(eps, samples, params), LoggedEpisodes.of(real))
     return _study_inputs(eps, samples, params)
+
+
+def load_group(
+    store: Store | Snapshot,
+    params: Params,
+    shard: tuple[int, int],
+    group: Sequence[str],
+    piece: int,
+) -> LoggedEpisodes:
+    """``load_episodes(only=group)`` (``group``: from :func:`episode_groups`), read
+    ``piece`` episodes at a time: each piece's frames are gone, its logs kept from
+    switch-on only, before the next is read, so memory holds the group's logs, not the
+    frames they are read from. The same episodes, steps and values as one load."""
+    snap = _snapshot(store)
+    step = max(piece, 1)
+    if len(group) <= step:
+        return load_episodes(snap, params, shard, only=group)
+    pieces = []
+    for a in range(0, len(group), step):
+        loaded = load_episodes(snap, params, shard, only=group[a : a + step])
+        pieces.append(loaded.subset(np.arange(loaded.n)))
+        del loaded
+    return LoggedEpisodes.concat(*pieces)
 
 
 # --------------------------------------------------------------------------------------------
@@ -345,17 +393,30 @@ def _runs_sorted(runs: pl.DataFrame, k: pl.Series) -> bool:
     return bool(up.all())
 
 
+#: The ``samples`` columns a replay takes values from (after ``episode_id`` and ``k``).
+_VALUES = ("t_s", *SAMPLE_COLUMNS.values())
+
+
 def _episode_runs(
     eps: pl.DataFrame, samples: pl.DataFrame
-) -> tuple[pl.DataFrame, np.ndarray, np.ndarray, np.ndarray]:
-    """``(samples sorted by (episode_id, k), run lengths, run starts, run of each episode)``:
-    each episode's samples are one run of rows, located by a join (vectorised over all
-    episodes; the runs of other episodes are not read); -1: an episode without samples."""
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """``(value columns sorted by (episode_id, k), run lengths, run starts, run of each
+    episode)``: each episode's samples are one run of rows, located by a join (vectorised
+    over all episodes; the runs of other episodes are not read); -1: an episode without
+    samples. The columns are gathered one at a time by one sort permutation, so memory
+    never holds a sorted copy of the whole frame."""
     # Stores are usually written sorted: the sort is skipped when it would be a no-op.
     runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
+    perm = None
     if not _runs_sorted(runs, samples["k"]):
-        samples = samples.sort(["episode_id", "k"])
-        runs = samples.select(pl.col("episode_id").rle()).unnest("episode_id")
+        perm = samples.select(pl.arg_sort_by(["episode_id", "k"])).to_series().to_numpy()
+        ids = samples["episode_id"].gather(perm)
+        runs = ids.rle().struct.unnest()
+        del ids
+    columns = {}
+    for name in _VALUES:
+        x = samples[name].to_numpy()
+        columns[name] = x if perm is None else x[perm]
     lens = runs["len"].to_numpy().astype(np.int64)
     starts = np.cumsum(lens) - lens
     where = (
@@ -369,11 +430,11 @@ def _episode_runs(
         .fill_null(-1)
         .to_numpy()
     )
-    return samples, lens, starts, where
+    return columns, lens, starts, where
 
 
 def _from_switch_on(
-    samples: pl.DataFrame,
+    values: dict[str, np.ndarray],
     on: np.ndarray,
     n_on: np.ndarray,
     lens: np.ndarray,
@@ -387,7 +448,7 @@ def _from_switch_on(
     on_rows = np.flatnonzero(on)
     on_start = (np.cumsum(n_on) - n_on)[run]
     first = on_rows[on_start]
-    columns = {key: samples[name].to_numpy() for key, name in SAMPLE_COLUMNS.items()}
+    columns = {key: values[name] for key, name in SAMPLE_COLUMNS.items()}
     if bool(np.all(on_rows[on_start + length - 1] - first + 1 == length)):
         return columns, first
     kept_run = np.zeros(lens.size, dtype=bool)
@@ -418,8 +479,8 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
     crossing = geometry.paper_crossing(1, params.scenario)
     av_entry = float(crossing.av_entry_s[0])
     hv_entry = float(crossing.hv_entry_s[0])
-    samples, lens, starts, where = _episode_runs(eps, samples)
-    t = samples["t_s"].to_numpy()
+    values, lens, starts, where = _episode_runs(eps, samples)
+    t = values["t_s"]
     on = t >= -1e-9
     before = t < -1e-9  # NaN times are neither
     n_on = np.add.reduceat(on.astype(np.int64), starts)
@@ -430,10 +491,10 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
         return LoggedEpisodes.empty()
     run = where[keep]  # increasing: episodes and runs are both sorted by episode_id
     length = n_on[run]
-    columns, start = _from_switch_on(samples, on, n_on, lens, run, length)
+    columns, start = _from_switch_on(values, on, n_on, lens, run, length)
 
     # v_des: the mean logged truck speed before switch-on (one sum per episode).
-    hv_speed = samples["hv_speed"].to_numpy().astype(float, copy=False)
+    hv_speed = values["hv_speed"].astype(float, copy=False)
     nb = n_before[run]
     sums = np.add.reduceat(np.where(before, hv_speed, 0.0), starts)[run]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -464,7 +525,7 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
 
 
 def _real_inputs(
-    store: Store, eps: pl.DataFrame, cross: pl.DataFrame, samples: pl.DataFrame, params: Params
+    store: Snapshot, eps: pl.DataFrame, cross: pl.DataFrame, samples: pl.DataFrame, params: Params
 ) -> ReplayInputs:
     """Real-data episodes, each twice: the AV replaces the yielder, then the leader.
 

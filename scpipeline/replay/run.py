@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,11 +19,11 @@ import polars as pl
 from scpipeline import __version__
 from scpipeline.common import paramfile
 from scpipeline.common.parallel import process_pool
-from scpipeline.contract import vocabulary
+from scpipeline.contract import tables, vocabulary
 from scpipeline.core import driver, geometry, metrics, realdata, rollout
 from scpipeline.core.params import Params
 from scpipeline.replay import batching, inputs, rows
-from scpipeline.store import Store
+from scpipeline.store import PartWriter, Store
 
 __all__ = [
     "POOL_MIN_EPISODES",
@@ -38,8 +38,16 @@ REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other trait
 
 #: Effective episodes (per shard) from which ``replay(workers=N > 1)`` uses worker processes.
 POOL_MIN_EPISODES = 1000
-#: Effective episodes loaded at a time (whole store buckets; ~1 M sample rows, ~100 MB).
+#: Replay inputs in memory at a time (~1,200 episodes: ~1 M sample rows, ~60 MB of logs
+#: from switch-on), read from the store :data:`LOAD_EPISODES` at a time.
 GROUP_EPISODES = 1200
+LOAD_EPISODES = 300
+
+#: With ``samples``, a batch takes this share of ``max_cells``: its per-step rows (about
+#: 150 B each, one per padded cell and algorithm x HV mode) then stay near 300 MB.
+SAMPLES_CELLS = 32
+#: The replay rows held before they go to the store (one Delta append per table each).
+FLUSH_BYTES = 16 * 2**20
 
 #: What a batch gives back: ``(replays rows, replay_samples rows or None, seconds per
 #: "algorithm/mode")``, the rows with their episode's position in the inputs (``_pos``).
@@ -200,23 +208,17 @@ def _check(algorithms: Sequence[str], hv_modes: Sequence[str], shard: tuple[int,
         raise ValueError(f"shard {i}/{n} is not valid (need 0 <= I < N)")
 
 
-def _effective_episodes(store: Store) -> int:
-    """The store's episodes that are not failed (all shards)."""
-    eps = store.read("episodes", columns=["failed"])
-    failed = int(eps["failed"].fill_null(False).sum()) if "failed" in eps.columns else 0
-    return eps.height - failed
-
-
 def _run_batches(
     episodes: inputs.LoggedEpisodes,
     job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
     ranges: list[tuple[int, int]],
     order: np.ndarray,
     pool: ProcessPoolExecutor | None,
-    progress: Callable[[str, int, int], None] | None,
-) -> list[ChunkResult]:
-    """The results of the batches ``ranges`` of the episodes in ``order``, here or in
-    ``pool``; ``job``: ``(algorithms, hv_modes, params, samples)``."""
+    done_inputs: Callable[[int], None],
+) -> Iterator[ChunkResult]:
+    """The results of the batches ``ranges`` of the episodes in ``order``, run here or in
+    ``pool``, as they come; ``job``: ``(algorithms, hv_modes, params, samples)``;
+    ``done_inputs(k)`` after each batch of ``k`` inputs."""
     # Each batch is padded when it runs; workers get their episodes' own steps.
     jobs = (
         (
@@ -227,107 +229,92 @@ def _run_batches(
         for a, b in ranges
     )
     done = pool.map(_replay_chunk, jobs) if pool is not None else map(_replay_chunk, jobs)
-    results: list[ChunkResult] = []
-    n_done, n_all = 0, sum(b - a for a, b in ranges)
     for (a, b), res in zip(ranges, done, strict=True):
-        results.append(res)
-        n_done += b - a
-        if progress:  # in episodes: a run of few batches would show only 1/1
-            progress("replay", n_done, n_all)
-    return results
+        yield res
+        done_inputs(b - a)
 
 
-def _tables(results: list[ChunkResult], samples: bool) -> dict[str, pl.DataFrame]:
-    """The ``replays`` (and with ``samples`` the ``replay_samples``) table of all batches,
-    in the order of the inputs."""
-    frames = [t for t, _, _ in results]
-    table = pl.concat(frames, how="vertical_relaxed") if frames else pl.DataFrame()
-    if table.height:
-        table = batching.input_order(table)
-    out = {"replays": table}
-    if samples:
-        parts = [s for _, s, _ in results if s is not None]
-        samples_table = pl.concat(parts, how="vertical_relaxed") if parts else pl.DataFrame()
-        if samples_table.height:
-            samples_table = batching.input_order(samples_table)
-        out["replay_samples"] = samples_table
-    return out
+@dataclass
+class _Tally:
+    """What the summary says, counted as the rows go to the store."""
+
+    inputs: int = 0
+    replays: int = 0
+    invalid: int = 0
+    fidelity_max_m: float = float("nan")
+    seconds: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def add(self, table: pl.DataFrame, seconds: dict[str, float]) -> None:
+        self.replays += table.height
+        self.invalid += int((table["invalid_reason"] != "").sum())
+        fid = table["fidelity_m"].drop_nans().drop_nulls()
+        if fid.len():
+            top = float(fid.max())  # type: ignore[arg-type]
+            self.fidelity_max_m = (
+                top if np.isnan(self.fidelity_max_m) else max(self.fidelity_max_m, top)
+            )
+        for key, x in seconds.items():
+            self.seconds[key] = self.seconds.get(key, 0.0) + x
 
 
-def _write(
-    store: Store, shard: tuple[int, int], out: dict[str, pl.DataFrame], phash: str, n_eps: int
-) -> None:
-    """Store the shard's tables as part ``replay:<i>/<n>``; other shardings' parts go.
-    Shards of one sharding write different parts, so they may run at once."""
-    i, n = shard
-    for key in list(store.parts()):
-        if key.startswith("replay:") and not key.endswith(f"/{n}"):
-            store.remove_part(key, missing_ok=True)
-    store.write_part(
-        f"replay:{i}/{n}",
-        out,
-        {"kind": "replay", "params_hash": phash, "version": __version__, "episodes": n_eps},
-    )
-
-
-def _global_order(keys: list[tuple[bool, str, int]]) -> np.ndarray:
-    """The rank of every input (of all bucket groups, in the order they ran) in the order
-    one load of the whole shard gives: study episodes by id, then real-data ones by id,
-    each yielder before leader."""
-    order = sorted(range(len(keys)), key=keys.__getitem__)
-    rank = np.empty(len(keys), dtype=np.int64)
-    rank[np.asarray(order, dtype=np.int64)] = np.arange(len(keys))
-    return rank
-
-
-def _input_keys(episodes: inputs.LoggedEpisodes) -> list[tuple[bool, str, int]]:
-    """(real-data, episode id, role) of every input, the key of :func:`_global_order`."""
-    roles = episodes.meta.av_replaces or ["av"] * episodes.n
-    return [
-        (role != "av", eid, int(role == "leader"))
-        for eid, role in zip(episodes.meta.episode_id, roles, strict=True)
-    ]
-
-
-def _renumbered(results: list[ChunkResult], rank: np.ndarray) -> list[ChunkResult]:
-    """``results`` with each row's ``_pos`` (an index into all groups' inputs) replaced by
-    its rank in the whole shard's order."""
-    ranks = pl.Series(rank)
-
-    def renumber(df: pl.DataFrame) -> pl.DataFrame:
-        return df.with_columns(_pos=ranks.gather(df["_pos"]))
-
-    return [(renumber(t), None if s is None else renumber(s), sec) for t, s, sec in results]
+def _store_rows(w: PartWriter, result: ChunkResult, offset: int, tally: _Tally) -> None:
+    """One batch's rows into the part being written, each with its place in the stored
+    order (its input's position: ``offset`` + its position in its group)."""
+    table, steps, seconds = result
+    tally.add(table, seconds)
+    for name, frame, per_step in (("replays", table, False), ("replay_samples", steps, True)):
+        if frame is None or frame.height == 0:
+            continue
+        frame = frame.with_columns(pl.col("_pos") + offset)
+        order = batching.order_keys(frame, per_step)
+        frame = frame.drop("_pos")
+        # In slices of about the writer's buffer, so that no Delta append is larger.
+        n = max(1, int(FLUSH_BYTES * frame.height / max(frame.estimated_size(), 1)))
+        for a in range(0, frame.height, n):
+            w.append(name, frame.slice(a, n), order=order.slice(a, n))
 
 
 def _replay_groups(
     store: Store,
-    params: Params,
     shard: tuple[int, int],
     job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
     plan: Callable[[np.ndarray], list[tuple[int, int]]],
     pool: ProcessPoolExecutor | None,
+    w: PartWriter,
     progress: Callable[[str, int, int], None] | None,
-) -> tuple[list[ChunkResult], int]:
-    """Every bucket group of the shard (:func:`inputs.bucket_groups`) loaded and replayed
-    in turn, so only one group's logs are in memory; the results (rows numbered in the
-    whole shard's input order) and the number of inputs."""
-    results: list[ChunkResult] = []
-    keys: list[tuple[bool, str, int]] = []
-    for group in inputs.bucket_groups(store, shard, GROUP_EPISODES):
-        episodes = inputs.load_episodes(store, params, shard, buckets=group)
+) -> _Tally:
+    """Every episode group of the shard (:func:`inputs.episode_groups`) loaded, replayed
+    and handed to the part writer ``w`` in turn, so that memory holds one group's logs and
+    rows (and the writer's buffers), whatever the size of the shard."""
+    params = job[2]
+    snap = store.snapshot()  # the replay reads one state of the store throughout
+    groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)
+    total = sum(len(g) for g in groups)
+    tally = _Tally()
+    n_done = 0
+
+    def done_inputs(k: int) -> None:
+        nonlocal n_done
+        n_done += k
+        if progress:  # in episodes: a run of few batches would show only 1/1
+            progress("replay", min(n_done, total), total)
+
+    for group in groups:
+        episodes = inputs.load_group(snap, params, shard, group, LOAD_EPISODES)
         # A batch runs until its longest episode is done, so batches hold episodes of
-        # similar logged length (a stable sort), each padded to its own longest; the rows
-        # are put back in episode order afterwards.
+        # similar logged length (a stable sort), each padded to its own longest; every
+        # row's position says where it goes in the stored order.
         order = np.argsort(episodes.length, kind="stable")
-        done = _run_batches(episodes, job, plan(episodes.length[order]), order, pool, progress)
-        shift = pl.col("_pos") + len(keys)
-        for t, smp, sec in done:
-            results.append(
-                (t.with_columns(shift), None if smp is None else smp.with_columns(shift), sec)
-            )
-        keys += _input_keys(episodes)
-    return _renumbered(results, _global_order(keys)), len(keys)
+        batches = _run_batches(
+            episodes, job, plan(episodes.length[order]), order, pool, done_inputs
+        )
+        for result in batches:
+            _store_rows(w, result, tally.inputs, tally)
+        tally.inputs += episodes.n
+        del episodes, batches  # before the next group is loaded, not after
+    if progress and n_done < total:  # episodes without samples replay nothing
+        progress("replay", total, total)
+    return tally
 
 
 def replay(
@@ -344,52 +331,63 @@ def replay(
     max_cells: int = 12_000_000,
 ) -> ReplaySummary:
     """Replay every effective episode of the store (this shard) and store the results in
-    the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed).
+    the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed
+    when it is committed; shards of one sharding write different parts, so they may run
+    at once).
 
     Rollouts are outcomes only (no per-step arrays) unless ``samples``: then the per-step
     arrays of every replay go into ``replay_samples`` too.
 
-    Episodes run in batches (:func:`batching.plan`) of at most ``chunk`` episodes and
-    ``max_cells`` padded episode-steps (12 M: about 600 MB of logged inputs; a quarter of
-    that with ``samples``, whose records hold more per step), at least one per worker.
-    The batching changes no result (tested)."""
+    The shard's episodes are loaded in groups (:data:`GROUP_EPISODES`) and run in batches
+    (:func:`batching.plan`) of at most ``chunk`` episodes and ``max_cells`` padded
+    episode-steps (12 M: about 600 MB of logged inputs; 1/:data:`SAMPLES_CELLS` of that
+    with ``samples``, whose rows are per step), at least one per worker; their rows
+    are streamed into the part as they come, each with its place in the stored order. The
+    grouping and batching change no result (tested)."""
     params = params or Params()
     _check(algorithms, hv_modes, shard)
     store = Store(store_dir)
-    # Worker processes pay off on large stores only (a spawned worker takes a second or
+    i, n = shard
+    # Worker processes pay off on large shards only (a spawned worker takes a second or
     # two to start); they start while this process reads the logs.
-    big = _effective_episodes(store) >= POOL_MIN_EPISODES * shard[1]
+    big = _shard_episodes(store, shard) >= POOL_MIN_EPISODES
     pool = process_pool(workers) if workers > 1 and big else None
+    phash = paramfile.params_hash(params)
     try:
         for _ in range(workers if pool is not None else 0):
             pool.submit(_warm)  # type: ignore[union-attr]
-        cells = max_cells // 4 if samples else max_cells
+        cells = max_cells // SAMPLES_CELLS if samples else max_cells
         n_batch = workers if pool is not None else 1
 
         def plan(lengths: np.ndarray) -> list[tuple[int, int]]:
             return batching.plan(lengths, chunk, n_batch, cells)
 
         job = (tuple(algorithms), tuple(hv_modes), params, samples)
-        results, n_inputs = _replay_groups(store, params, shard, job, plan, pool, progress)
+        with store.part_writer(f"replay:{i}/{n}", flush_bytes=FLUSH_BYTES) as w:
+            tally = _replay_groups(store, shard, job, plan, pool, w, progress)
+            for key in list(store.parts()):
+                if key.startswith("replay:") and not key.endswith(f"/{n}"):
+                    store.remove_part(key, missing_ok=True)
+            entry = {"kind": "replay", "params_hash": phash, "version": __version__}
+            w.set_entry({**entry, "episodes": tally.inputs})
     finally:
         if pool is not None:
             pool.shutdown()
-    phash = paramfile.params_hash(params)
-    seconds = {f"{a}/{m}": 0.0 for a in algorithms for m in hv_modes}
-    for _, _, sec in results:
-        for key, x in sec.items():
-            seconds[key] += x
-    out = _tables(results, samples)
-    _write(store, shard, out, phash, n_inputs)
-    table = out["replays"]
-    fid = table["fidelity_m"].drop_nans().drop_nulls() if table.height else pl.Series([])
-    invalid = int((table["invalid_reason"] != "").sum()) if table.height else 0
     return ReplaySummary(
-        episodes=n_inputs,
-        replays=table.height,
-        invalid=invalid,
-        fidelity_max_m=float(fid.max()) if fid.len() else float("nan"),  # type: ignore[arg-type]
+        episodes=tally.inputs,
+        replays=tally.replays,
+        invalid=tally.invalid,
+        fidelity_max_m=tally.fidelity_max_m,
         params_hash=phash,
         shard=shard,
-        seconds=seconds,
+        seconds={
+            f"{a}/{m}": tally.seconds.get(f"{a}/{m}", 0.0) for a in algorithms for m in hv_modes
+        },
     )
+
+
+def _shard_episodes(store: Store, shard: tuple[int, int]) -> int:
+    """The shard's episodes that are not failed."""
+    where = pl.col(tables.BUCKET).is_in(inputs.shard_buckets(shard))
+    eps = store.read("episodes", columns=["failed"], where=where, ordered=False)
+    return 0 if eps.height == 0 else eps.height - int(eps["failed"].fill_null(False).sum())
