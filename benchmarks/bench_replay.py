@@ -1,12 +1,15 @@
 """Throughput of `scpipe replay`: episode-replays per second, batched vs one at a time.
 
     python benchmarks/bench_replay.py [--workdir /tmp/scpipe-bench-replay] [--episodes 16000]
-        [--one 50] [--repeat 3] [--workers 1,2] [--per-call]
+        [--store DIR] [--shard I/N] [--one 50] [--repeat 3] [--workers 1,2] [--per-call]
         [--algorithms sc,nosc,rss] [--hv-modes log,reactive]
 
 The store (``--episodes`` simulated episodes, built once by ``_store_fixture.build_store`` and
 cached under ``--workdir``; the default gives over 10,000 effective episodes, since episodes
-whose truck overspeeds are ``failed`` and not replayed) is replayed:
+whose truck overspeeds are ``failed`` and not replayed; or ``--store``, any store, e.g. one
+of ``bench_scale.py``'s of 10^4 and 10^5 episodes) is replayed (``--shard``: one shard of
+it; then also the share of the sample rows the shard reads, and ``scpipe replay --shard``
+in its own process: wall time and peak RSS):
 
 (a) the command: one ``replay(store)`` over every algorithm and HV mode, as ``scpipe
     replay`` runs (the logs are read once for all six), for each ``--workers``; its wall
@@ -48,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _store_fixture
 
 from scpipeline.common import paramfile
-from scpipeline.contract import vocabulary
+from scpipeline.contract import tables, vocabulary
 from scpipeline.core import metrics, rollout
 from scpipeline.core.params import Params
 from scpipeline.replay import inputs, rows, run
@@ -102,7 +105,13 @@ def instrumented(timers: Timers, workers: int) -> Iterator[None]:
 
 
 def batched(
-    root: Path, alg: str, mode: str, params: Params, chunk: int, workers: int
+    root: Path,
+    alg: str,
+    mode: str,
+    params: Params,
+    chunk: int,
+    workers: int,
+    shard: tuple[int, int] = (0, 1),
 ) -> tuple[run.ReplaySummary, dict[str, float]]:
     """One end-to-end ``replay`` call and its time split (s; with workers, the stages run
     in the worker processes and only load, write and the total are timed here)."""
@@ -116,6 +125,7 @@ def batched(
             params=params,
             chunk=chunk,
             workers=workers,
+            shard=shard,
         )
     t = {k: timers.t.get(k, 0.0) for k in ("load", "chunk", "rollout", "metrics", "rows", "write")}
     t["total"] = time.perf_counter() - w0
@@ -153,13 +163,25 @@ def best_of(n: int, fn: Callable[[], Any]) -> tuple[float, Any]:
 
 
 def command(
-    root: Path, algorithms: list[str], modes: list[str], params: Params, chunk: int, workers: int
+    root: Path,
+    algorithms: list[str],
+    modes: list[str],
+    params: Params,
+    chunk: int,
+    workers: int,
+    shard: tuple[int, int] = (0, 1),
 ) -> tuple[run.ReplaySummary, float, float]:
     """One ``replay(store)`` over all pairs, as ``scpipe replay`` runs: (summary, wall s,
     CPU s of this process)."""
     c0, w0 = time.process_time(), time.perf_counter()
     summary = run.replay(
-        root, algorithms=algorithms, hv_modes=modes, params=params, chunk=chunk, workers=workers
+        root,
+        algorithms=algorithms,
+        hv_modes=modes,
+        params=params,
+        chunk=chunk,
+        workers=workers,
+        shard=shard,
     )
     return summary, time.perf_counter() - w0, time.process_time() - c0
 
@@ -168,6 +190,8 @@ def arguments() -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/scpipe-bench-replay"))
     ap.add_argument("--episodes", type=int, default=16_000, help="simulated episodes in store")
+    ap.add_argument("--store", type=Path, help="replay this store instead of the fixture")
+    ap.add_argument("--shard", default="0/1", help="replay this share I/N of the episodes")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--one", type=int, default=50, help="episodes replayed one at a time")
     ap.add_argument("--repeat", type=int, default=3, help="best of N for load_episodes")
@@ -184,7 +208,14 @@ def arguments() -> argparse.Namespace:
 
 
 def fixture(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
-    """The benchmark store (built or cached) and how it was built; prints a line on it."""
+    """The benchmark store (built or cached, or ``--store``) and how it was built; prints a
+    line on it."""
+    if args.store is not None:
+        if not Store.exists(args.store):
+            raise SystemExit(f"bench_replay: no store at {args.store}")
+        n = Store(args.store).read("episodes", columns=["episode_id"]).height
+        print(f"store: {args.store} ({n} episodes; given, not built here)")
+        return args.store, {"spec": {"core": _store_fixture.core_fingerprint()}}
     t0 = time.perf_counter()
     root = _store_fixture.build_store(args.workdir, args.episodes, args.seed)
     built = json.loads((root.parent / f"{root.name}.json").read_text())
@@ -207,11 +238,12 @@ def command_run(
     chunk: int,
     workers: int,
     one: dict[str, tuple[float, float]],
+    shard: tuple[int, int] = (0, 1),
 ) -> dict[str, Any]:
     """One ``replay(store)`` over all pairs with ``workers``: its figures, printed beside
     the one-at-a-time rates ``one``."""
     pairs = [f"{a}/{m}" for a in algorithms for m in modes]
-    summary, wall, cpu = command(root, algorithms, modes, params, chunk, workers)
+    summary, wall, cpu = command(root, algorithms, modes, params, chunk, workers, shard)
     rep = Store(root).read("replays")
     own = rep.filter(
         (pl.col("logged_algorithm") == pl.col("algorithm")) & (pl.col("hv_mode") == "log")
@@ -251,7 +283,12 @@ def command_run(
 
 
 def per_call_runs(
-    root: Path, algorithms: list[str], modes: list[str], params: Params, chunk: int
+    root: Path,
+    algorithms: list[str],
+    modes: list[str],
+    params: Params,
+    chunk: int,
+    shard: tuple[int, int] = (0, 1),
 ) -> list[dict[str, Any]]:
     """``replay(store, algorithms=(a,), hv_modes=(m,))`` alone per pair, with its time split."""
     calls: list[dict[str, Any]] = []
@@ -260,7 +297,7 @@ def per_call_runs(
     print(f"{head} {'rows':>5s} {'write':>5s} {'other':>5s}")
     for alg in algorithms:
         for mode in modes:
-            summary, t = batched(root, alg, mode, params, chunk, 1)
+            summary, t = batched(root, alg, mode, params, chunk, 1, shard)
             other = t["total"] - t["load"] - t["rollout"] - t["metrics"]
             other -= t["rows"] + t["write"]
             calls.append({"pair": f"{alg}/{mode}", "replays": summary.replays, **t})
@@ -311,6 +348,40 @@ def verdict(
         )
 
 
+def shard_share(store: Store, shard: tuple[int, int]) -> str:
+    """A line on the share of the store's sample rows that shard ``shard`` reads."""
+    total = sum(e["rows"].get("samples", 0) for e in store.parts().values())
+    mine = pl.col(tables.BUCKET).is_in(inputs.shard_buckets(shard))
+    rows = store.scan("samples", ["k"], mine).select(pl.len()).collect().item()
+    return (
+        f"shard {shard[0]}/{shard[1]} reads {rows:,} of {total:,} sample rows "
+        f"({100 * rows / max(total, 1):.1f} %)"
+    )
+
+
+def command_alone(
+    root: Path,
+    shard: tuple[int, int],
+    algorithms: list[str],
+    modes: list[str],
+    runs: list[dict[str, Any]],
+) -> dict[str, Any]:
+    """``scpipe replay --shard`` in its own process, with the fastest run's workers: wall
+    time and peak RSS (a process that did nothing else, unlike this one); printed."""
+    from bench_scale import replay_shard
+
+    workers = max(runs, key=lambda r: r["rate"])["workers"] if runs else 1
+    extra = ["--algorithms", ",".join(algorithms), "--hv", ",".join(modes)]
+    out = replay_shard(root, shard[1], shard[0], *extra, "--workers", str(workers))
+    print(
+        f"scpipe replay --shard {shard[0]}/{shard[1]} --workers {workers} in its own process: "
+        f"{out['seconds']:.1f} s, {out['replay_rows']:,} replay rows, peak RSS "
+        f"{out['maxrss_mb']:.0f} MB",
+        flush=True,
+    )
+    return {"workers": workers, **out}
+
+
 def main() -> None:
     args = arguments()
     algorithms = [a for a in args.algorithms.split(",") if a]
@@ -326,9 +397,13 @@ def main() -> None:
     print(f"load average at start: {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f}")
     root, built = fixture(args)
     store = Store(root)
-    n_failed = int(store.read("episodes")["failed"].fill_null(False).sum())
+    i, n = (int(x) for x in args.shard.split("/"))
+    shard = (i, n)
+    mine = pl.col(tables.BUCKET).is_in(inputs.shard_buckets(shard))
+    eps = store.read("episodes", columns=["failed"], where=mine, ordered=False)
+    n_failed = int(eps["failed"].fill_null(False).sum())
 
-    t_load, episodes = best_of(args.repeat, lambda: inputs.load_episodes(store, params))
+    t_load, episodes = best_of(args.repeat, lambda: inputs.load_episodes(store, params, shard))
     steps = int(episodes.length.sum())
     print(
         f"effective episodes (not failed): {episodes.n} ({n_failed} failed); load_episodes "
@@ -336,7 +411,9 @@ def main() -> None:
         f"logged steps from switch-on: {steps:,} ({steps / episodes.n:.0f} per episode, "
         f"longest {int(episodes.length.max())})"
     )
-    if episodes.n < 10_000:
+    if shard != (0, 1):
+        print(shard_share(store, shard))
+    elif episodes.n < 10_000:
         print(f"WARNING: fewer than 10,000 effective episodes ({episodes.n}); raise --episodes")
     picks = np.linspace(0, episodes.n - 1, min(args.one, episodes.n)).round().astype(np.int64)
 
@@ -348,11 +425,14 @@ def main() -> None:
             print(f"  {alg}/{mode}: {one[f'{alg}/{mode}'][0]:,.1f} replays/s", flush=True)
 
     runs = [
-        command_run(root, episodes.n, algorithms, modes, params, args.chunk, int(w), one)
+        command_run(root, episodes.n, algorithms, modes, params, args.chunk, int(w), one, shard)
         for w in args.workers.split(",")
         if w
     ]
-    calls = per_call_runs(root, algorithms, modes, params, args.chunk) if args.per_call else []
+    calls = (
+        per_call_runs(root, algorithms, modes, params, args.chunk, shard) if args.per_call else []
+    )
+    alone = command_alone(root, shard, algorithms, modes, runs)
     verdict(runs, one, pairs, built, picks.size)
     load1 = os.getloadavg()
     print(f"load average at end: {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
@@ -367,7 +447,13 @@ def main() -> None:
             "logged_steps": steps,
             "load_episodes_s": t_load,
         }
-        out = {"facts": facts, "one_at_a_time": one, "runs": runs, "per_call": calls}
+        out = {
+            "facts": facts,
+            "one_at_a_time": one,
+            "runs": runs,
+            "per_call": calls,
+            "command_alone": alone,
+        }
         args.json.write_text(json.dumps(out, indent=2) + "\n")
 
 

@@ -26,8 +26,8 @@ Peak RSS is the process's ``ru_maxrss`` (``resource.getrusage``; for the replay,
 child's, from ``os.wait4``) beside ``VmHWM``. Every measured process is started from this
 small parent, which builds nothing: ``ru_maxrss`` carries the parent's size over
 ``exec``. The shard read must not grow with the store: peak RSS at most 1 GB at the
-largest size and less than 20 % above the one at the smallest. Figures are printed with
-the load average (the machine may be shared).
+largest size and less than 20 % above the one at the smallest, and so must the shard's
+replay. Figures are printed with the load average (the machine may be shared).
 """
 
 from __future__ import annotations
@@ -230,12 +230,13 @@ def _rss() -> dict[str, float]:
     return out
 
 
-def replay_shard(root: Path, shards: int) -> dict[str, Any]:
-    """``scpipe replay --shard 0/N`` in its own process: wall time, its ``ru_maxrss``."""
-    cmd = [sys.executable, "-m", "scpipeline.app.cli", "replay", "--store", str(root)]
+def replay_shard(root: Path, shards: int, shard: int = 0, *args: str) -> dict[str, Any]:
+    """``scpipe replay --shard I/N [args]`` in its own process: wall time, its
+    ``ru_maxrss``."""
+    cmd = [sys.executable, "-m", "scpipeline.app.cli", "replay", "--store", str(root), *args]
     t0 = time.perf_counter()
     proc = subprocess.Popen(
-        [*cmd, "--shard", f"0/{shards}"], env=_env(), stdout=subprocess.PIPE, text=True
+        [*cmd, "--shard", f"{shard}/{shards}"], env=_env(), stdout=subprocess.PIPE, text=True
     )
     assert proc.stdout is not None
     output = proc.stdout.read()
@@ -246,7 +247,7 @@ def replay_shard(root: Path, shards: int) -> dict[str, Any]:
         raise RuntimeError(f"scpipe replay failed ({proc.returncode}): {output[-2000:]}")
     from scpipeline.store import Store
 
-    entry = Store(root).parts().get(f"replay:0/{shards}", {})
+    entry = Store(root).parts().get(f"replay:{shard}/{shards}", {})
     return {
         "seconds": elapsed,
         "maxrss_mb": usage.ru_maxrss / 1024.0,
@@ -340,14 +341,25 @@ def report(results: list[dict[str, Any]], shards: int) -> int:
                 f"    scpipe replay --shard 0/{shards}: {rp['seconds']:.1f} s, "
                 f"{rp['replay_rows']:,} replay rows; peak RSS {rp['maxrss_mb']:.0f} MB"
             )
-    peaks = [r["shard_read"]["maxrss_mb"] for r in results]
-    ok = peaks[-1] <= RSS_LIMIT_MB and (len(peaks) < 2 or peaks[-1] < peaks[0] * (1 + RSS_GROWTH))
+    ok = _verdict("shard read", [(r["episodes"], r["shard_read"]["maxrss_mb"]) for r in results])
+    replayed = [(r["episodes"], r["replay"]["maxrss_mb"]) for r in results if r["replay"]]
+    if replayed:
+        ok = _verdict(f"scpipe replay --shard 0/{shards}", replayed) and ok
+    return 0 if ok else 1
+
+
+def _verdict(what: str, peaks: list[tuple[int, float]]) -> bool:
+    """Print whether the peak RSS at the largest store is within the limit and grew less
+    than the allowed share over the smallest; whether it is."""
+    (n0, p0), (n1, p1) = peaks[0], peaks[-1]
+    ok = p1 <= RSS_LIMIT_MB and (len(peaks) < 2 or p1 < p0 * (1 + RSS_GROWTH))
+    growth = f" ({100 * (p1 / p0 - 1):+.0f} % from {n0:,} to {n1:,} episodes)" if n1 != n0 else ""
     print(
-        f"shard read peak RSS: {' -> '.join(f'{p:.0f} MB' for p in peaks)} "
+        f"{what} peak RSS: {' -> '.join(f'{p:.0f} MB' for _, p in peaks)}{growth} "
         f"(target: <= {RSS_LIMIT_MB:.0f} MB and < +{100 * RSS_GROWTH:.0f} %): "
         f"{'met' if ok else 'NOT met'}"
     )
-    return 0 if ok else 1
+    return ok
 
 
 def main(argv: list[str]) -> int:
