@@ -367,7 +367,8 @@ def command_alone(
     runs: list[dict[str, Any]],
 ) -> dict[str, Any]:
     """``scpipe replay --shard`` in its own process, with the fastest run's workers: wall
-    time and peak RSS (a process that did nothing else, unlike this one); printed."""
+    time and peak RSS (``VmHWM``: of a process that did nothing else, unlike this one, and
+    of its largest worker); printed."""
     from bench_scale import replay_shard
 
     workers = max(runs, key=lambda r: r["rate"])["workers"] if runs else 1
@@ -375,8 +376,8 @@ def command_alone(
     out = replay_shard(root, shard[1], shard[0], *extra, "--workers", str(workers))
     print(
         f"scpipe replay --shard {shard[0]}/{shard[1]} --workers {workers} in its own process: "
-        f"{out['seconds']:.1f} s, {out['replay_rows']:,} replay rows, peak RSS "
-        f"{out['maxrss_mb']:.0f} MB",
+        f"{out['seconds']:.1f} s, {out['replay_rows']:,} replay rows, peak RSS (VmHWM) "
+        f"{out['hwm_mb']:.0f} MB, its largest worker {out['workers_hwm_mb']:.0f} MB",
         flush=True,
     )
     return {"workers": workers, **out}

@@ -39,6 +39,7 @@ import resource
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -230,27 +231,69 @@ def _rss() -> dict[str, float]:
     return out
 
 
+def _tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (e.g. a replay's worker processes)."""
+    out = [pid]
+    try:
+        for task in os.listdir(f"/proc/{pid}/task"):
+            for child in Path(f"/proc/{pid}/task/{task}/children").read_text().split():
+                out += _tree(int(child))
+    except OSError:  # gone meanwhile
+        pass
+    return out
+
+
+def _hwm_mb(pid: int) -> float | None:
+    """A live process's ``VmHWM`` in MB (its own peak: unlike ``ru_maxrss`` it does not
+    carry the size of the process that started it over ``exec``)."""
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def replay_shard(root: Path, shards: int, shard: int = 0, *args: str) -> dict[str, Any]:
     """``scpipe replay --shard I/N [args]`` in its own process: wall time, its
-    ``ru_maxrss``."""
+    ``ru_maxrss`` (meaningful when this process is small: it carries over ``exec``), and
+    the ``VmHWM`` of it and of its largest worker process (read every 0.2 s)."""
     cmd = [sys.executable, "-m", "scpipeline.app.cli", "replay", "--store", str(root), *args]
+    hwm: dict[int, float] = {}
     t0 = time.perf_counter()
-    proc = subprocess.Popen(
-        [*cmd, "--shard", f"{shard}/{shards}"], env=_env(), stdout=subprocess.PIPE, text=True
-    )
-    assert proc.stdout is not None
-    output = proc.stdout.read()
-    _, status, usage = os.wait4(proc.pid, 0)
-    elapsed = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
+    with tempfile.TemporaryFile("w+") as out:
+        proc = subprocess.Popen(
+            [*cmd, "--shard", f"{shard}/{shards}"],
+            env=_env(),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            for q in _tree(proc.pid):
+                h = _hwm_mb(q)
+                if h is not None:
+                    hwm[q] = max(hwm.get(q, 0.0), h)
+            time.sleep(0.2)
+        elapsed = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        output = out.read()
     if proc.returncode != 0:
         raise RuntimeError(f"scpipe replay failed ({proc.returncode}): {output[-2000:]}")
     from scpipeline.store import Store
 
     entry = Store(root).parts().get(f"replay:{shard}/{shards}", {})
+    workers = [h for q, h in hwm.items() if q != proc.pid]
     return {
         "seconds": elapsed,
         "maxrss_mb": usage.ru_maxrss / 1024.0,
+        "hwm_mb": hwm.get(proc.pid, float("nan")),
+        "workers_hwm_mb": max(workers, default=0.0),
         "replay_rows": entry.get("rows", {}).get("replays", 0),
     }
 
@@ -339,7 +382,8 @@ def report(results: list[dict[str, Any]], shards: int) -> int:
         if rp:
             print(
                 f"    scpipe replay --shard 0/{shards}: {rp['seconds']:.1f} s, "
-                f"{rp['replay_rows']:,} replay rows; peak RSS {rp['maxrss_mb']:.0f} MB"
+                f"{rp['replay_rows']:,} replay rows; peak RSS {rp['maxrss_mb']:.0f} MB "
+                f"(VmHWM {rp['hwm_mb']:.0f} MB)"
             )
     ok = _verdict("shard read", [(r["episodes"], r["shard_read"]["maxrss_mb"]) for r in results])
     replayed = [(r["episodes"], r["replay"]["maxrss_mb"]) for r in results if r["replay"]]
