@@ -43,6 +43,8 @@ POOL_MIN_EPISODES = 1000
 GROUP_EPISODES = 1200
 LOAD_EPISODES = 300
 
+#: The fewest rows of one table a batch hands to the writer at a time.
+MIN_SLICE_ROWS = 4096
 #: With ``samples``, a batch takes this share of ``max_cells``: its per-step rows (about
 #: 150 B each, one per padded cell and algorithm x HV mode) then stay near 300 MB.
 SAMPLES_CELLS = 32
@@ -268,8 +270,9 @@ def _store_rows(w: PartWriter, result: ChunkResult, offset: int, tally: _Tally) 
         frame = frame.with_columns(pl.col("_pos") + offset)
         order = batching.order_keys(frame, per_step)
         frame = frame.drop("_pos")
-        # In slices of about the writer's buffer, so that no Delta append is larger.
-        n = max(1, int(FLUSH_BYTES * frame.height / max(frame.estimated_size(), 1)))
+        # In slices of about the writer's buffer, so that no Delta append is larger (but
+        # not of a few rows each: every append is a commit).
+        n = max(MIN_SLICE_ROWS, int(FLUSH_BYTES * frame.height / max(frame.estimated_size(), 1)))
         for a in range(0, frame.height, n):
             w.append(name, frame.slice(a, n), order=order.slice(a, n))
 
