@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import sys
 from pathlib import Path
 
@@ -12,9 +13,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 from _fake_store import make_fake_store
 
+from scpipeline.contract import tables
 from scpipeline.replay import whatif
 from scpipeline.replay.whatif import WhatIfError
-from scpipeline.store import Store
+from scpipeline.store import Store, StoreError
 
 SECRET = "TOPSECRET-7f3a"
 
@@ -91,3 +93,21 @@ def test_the_filter_alone_refuses_before_polars_parses(secret: Path) -> None:
         whatif.where_filter(f"episode_id IN (SELECT * FROM read_csv('{secret}'))", columns)
     expr = whatif.where_filter("upper(algorithm) = 'RSS'", columns)
     assert expr.meta.root_names() == ["algorithm"]
+
+
+def test_one_episode_reads_its_partitions_only(store: Path, tmp_path: Path) -> None:
+    # Every other bucket's files of episodes and replays gone: the answer for one
+    # episode is unchanged (a whole-table read would find the store damaged).
+    eid = Store(store).read("episodes")["episode_id"][0]
+    before = whatif.episode_whatif(store, eid)
+    assert before["replays"]
+    damaged = tmp_path / "s"
+    shutil.copytree(store, damaged)
+    mine = f"{tables.BUCKET}={tables.bucket_of(eid)}"
+    for table in ("episodes", "replays"):
+        for part in (damaged / table).glob(f"{tables.BUCKET}=*"):
+            if part.name != mine:
+                shutil.rmtree(part)
+    with pytest.raises(StoreError):
+        Store(damaged).read("episodes")
+    assert whatif.episode_whatif(damaged, eid) == before

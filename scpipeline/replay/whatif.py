@@ -173,18 +173,18 @@ def _clean(v: Any) -> Any:
 
 def episode_whatif(store_dir: Path | str, episode_id: str) -> dict[str, Any]:
     """Logged outcome and every replay of one episode, as plain values."""
-    store = Store(store_dir)
-    eps = store.read("episodes")
-    if eps.height == 0 or "episode_id" not in eps.columns:
+    # Only the episode's partition of each table is read.
+    snap = Store(store_dir).snapshot()
+    if "episodes" not in snap.tables():
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
-    row = eps.filter(pl.col("episode_id") == episode_id)
+    row = snap.read("episodes", where=episode_filter("episodes", [episode_id]))
     if row.height == 0:
         raise WhatIfError(f"no episode {episode_id!r} in {store_dir}")
     logged = {k: _clean(v) for k, v in row.row(0, named=True).items()}
-    reps = store.read("replays")
     replays: list[dict[str, Any]] = []
-    if reps.height:
-        sel = reps.filter(pl.col("episode_id") == episode_id).sort(["algorithm", "hv_mode"])
+    if "replays" in snap.tables():
+        sel = snap.read("replays", where=episode_filter("replays", [episode_id]))
+        sel = sel.sort(["algorithm", "hv_mode"])
         replays = [{k: _clean(v) for k, v in r.items()} for r in sel.iter_rows(named=True)]
     return {"episode_id": episode_id, "logged": logged, "replays": replays}
 
@@ -214,10 +214,10 @@ def list_episodes(store_dir: Path | str, where: str | None = None) -> list[dict[
     ``LISTED`` columns the table has, the outcome class and the number of stored replays."""
     chosen = select_episodes(store_dir, where)
     classes = outcome_frames.outcome_class(chosen.to_pandas())
-    reps = Store(store_dir).read("replays")
     counts: dict[str, int] = {}
-    if reps.height and "episode_id" in reps.columns:
-        per = reps.group_by("episode_id").len()
+    store = Store(store_dir)
+    if "replays" in store.tables():
+        per = store.scan("replays", ["episode_id"]).group_by("episode_id").len().collect()
         counts = dict(zip(per["episode_id"].to_list(), per["len"].to_list(), strict=True))
     cols = [c for c in LISTED if c in chosen.columns]
     rows = []
@@ -236,11 +236,10 @@ def set_whatif(store_dir: Path | str, where: str) -> dict[str, Any]:
 
     store = Store(store_dir)
     chosen = select_episodes(store_dir, where)
-    reps = store.read("replays")
-    if reps.height == 0:
+    if "replays" not in store.tables():
         raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")
     ids = chosen["episode_id"].to_list()
-    reps = reps.filter(pl.col("episode_id").is_in(ids))
+    reps = store.read("replays", where=episode_filter("replays", ids))
     table = outcome_frames.transition_table(chosen.to_pandas(), reps.to_pandas())
     classes = outcome_frames.outcome_class(chosen.to_pandas())
     episodes = [
@@ -294,7 +293,7 @@ def episode_runs(
     s = store.read("samples", where=episode_filter("samples", [episode_id])).sort("k")
     if s.height == 0:
         raise WhatIfError(f"no samples for episode {episode_id!r}")
-    eps = store.read("episodes").filter(pl.col("episode_id") == episode_id)
+    eps = store.read("episodes", where=episode_filter("episodes", [episode_id]))
     logged = eps.row(0, named=True) if eps.height else {}
     if runs is None:
         runs = [(a, m) for a in vocabulary.ALGORITHMS for m in vocabulary.REPLAY_HV_MODES]
