@@ -51,7 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _store_fixture
 
 from scpipeline.common import paramfile
-from scpipeline.contract import tables, vocabulary
+from scpipeline.contract import vocabulary
 from scpipeline.core import metrics, rollout
 from scpipeline.core.params import Params
 from scpipeline.replay import inputs, rows, run
@@ -351,7 +351,7 @@ def verdict(
 def shard_share(store: Store, shard: tuple[int, int]) -> str:
     """A line on the share of the store's sample rows that shard ``shard`` reads."""
     total = sum(e["rows"].get("samples", 0) for e in store.parts().values())
-    mine = pl.col(tables.BUCKET).is_in(inputs.shard_buckets(shard))
+    mine = inputs.shard_where(shard)
     rows = store.scan("samples", ["k"], mine).select(pl.len()).collect().item()
     return (
         f"shard {shard[0]}/{shard[1]} reads {rows:,} of {total:,} sample rows "
@@ -400,7 +400,7 @@ def main() -> None:
     store = Store(root)
     i, n = (int(x) for x in args.shard.split("/"))
     shard = (i, n)
-    mine = pl.col(tables.BUCKET).is_in(inputs.shard_buckets(shard))
+    mine = inputs.shard_where(shard)
     eps = store.read("episodes", columns=["failed"], where=mine, ordered=False)
     n_failed = int(eps["failed"].fill_null(False).sum())
 

@@ -35,7 +35,7 @@ __all__ = [
     "load_episodes",
     "load_group",
     "load_inputs",
-    "shard_buckets",
+    "shard_where",
 ]
 
 
@@ -258,10 +258,10 @@ def load_inputs(
     return episodes.take(np.arange(episodes.n))
 
 
-def shard_buckets(shard: tuple[int, int]) -> list[int]:
-    """The store partitions (``tables.BUCKET``) shard ``(i, n)`` reads: those with
-    ``bucket % n == i``."""
-    return list(tables.shard_buckets(*shard))
+def shard_where(shard: tuple[int, int]) -> pl.Expr:
+    """A ``where`` selecting the store partitions shard ``(i, n)`` reads: the buckets
+    (``tables.BUCKET``) with ``bucket % n == i`` (:func:`tables.shard_buckets`)."""
+    return pl.col(tables.BUCKET).is_in(list(tables.shard_buckets(*shard)))
 
 
 def _snapshot(store: Store | Snapshot) -> Snapshot:
@@ -280,7 +280,7 @@ def episode_groups(
     group, not the shard nor the store. Reads two columns of the shard's episodes and
     the crossings' ids."""
     snap = _snapshot(store)
-    where = pl.col(tables.BUCKET).is_in(shard_buckets(shard))
+    where = shard_where(shard)
     eps = snap.read("episodes", columns=["episode_id", "failed"], where=where, ordered=False)
     if eps.height == 0:
         return []
@@ -316,10 +316,10 @@ def load_episodes(
 ) -> LoggedEpisodes:
     """:func:`load_inputs` in ragged form (no padding): the study's episodes, then the
     real-data ones, each part sorted by id. Shard ``(i, n)`` holds the effective episodes
-    of the buckets :func:`shard_buckets` names: only those partitions of ``episodes`` and
+    of the buckets :func:`shard_where` selects: only those partitions of ``episodes`` and
     ``samples`` are read (with ``only``, only those episodes' rows in the partitions they
     are in)."""
-    where = pl.col(tables.BUCKET).is_in(shard_buckets(shard))
+    where = shard_where(shard)
     if only is not None:
         where = where & _of_episodes("episodes", only)
     snap = _snapshot(store)  # one state of the store for every table read

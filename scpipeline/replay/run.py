@@ -19,11 +19,11 @@ import polars as pl
 from scpipeline import __version__
 from scpipeline.common import paramfile
 from scpipeline.common.parallel import process_pool
-from scpipeline.contract import tables, vocabulary
+from scpipeline.contract import vocabulary
 from scpipeline.core import driver, geometry, metrics, realdata, rollout
 from scpipeline.core.params import Params
 from scpipeline.replay import batching, inputs, rows
-from scpipeline.store import PartWriter, Store
+from scpipeline.store import PartWriter, Snapshot, Store
 
 __all__ = [
     "POOL_MIN_EPISODES",
@@ -278,7 +278,8 @@ def _store_rows(w: PartWriter, result: ChunkResult, offset: int, tally: _Tally) 
 
 
 def _replay_groups(
-    store: Store,
+    snap: Snapshot,
+    groups: list[list[str]],
     shard: tuple[int, int],
     job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
     plan: Callable[[np.ndarray], list[tuple[int, int]]],
@@ -286,12 +287,11 @@ def _replay_groups(
     w: PartWriter,
     progress: Callable[[str, int, int], None] | None,
 ) -> _Tally:
-    """Every episode group of the shard (:func:`inputs.episode_groups`) loaded, replayed
-    and handed to the part writer ``w`` in turn, so that memory holds one group's logs and
-    rows (and the writer's buffers), whatever the size of the shard."""
+    """Every episode group of the shard (``groups``: :func:`inputs.episode_groups` of
+    ``snap``) loaded, replayed and handed to the part writer ``w`` in turn, so that memory
+    holds one group's logs and rows (and the writer's buffers), whatever the size of the
+    shard."""
     params = job[2]
-    snap = store.snapshot()  # the replay reads one state of the store throughout
-    groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)
     total = sum(len(g) for g in groups)
     tally = _Tally()
     n_done = 0
@@ -351,9 +351,11 @@ def replay(
     _check(algorithms, hv_modes, shard)
     store = Store(store_dir)
     i, n = shard
+    snap = store.snapshot()  # the replay reads one state of the store throughout
+    groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)
     # Worker processes pay off on large shards only (a spawned worker takes a second or
     # two to start); they start while this process reads the logs.
-    big = _shard_episodes(store, shard) >= POOL_MIN_EPISODES
+    big = sum(len(g) for g in groups) >= POOL_MIN_EPISODES
     pool = process_pool(workers) if workers > 1 and big else None
     phash = paramfile.params_hash(params)
     try:
@@ -367,7 +369,7 @@ def replay(
 
         job = (tuple(algorithms), tuple(hv_modes), params, samples)
         with store.part_writer(f"replay:{i}/{n}", flush_bytes=FLUSH_BYTES) as w:
-            tally = _replay_groups(store, shard, job, plan, pool, w, progress)
+            tally = _replay_groups(snap, groups, shard, job, plan, pool, w, progress)
             for key in list(store.parts()):
                 if key.startswith("replay:") and not key.endswith(f"/{n}"):
                     store.remove_part(key, missing_ok=True)
@@ -387,10 +389,3 @@ def replay(
             f"{a}/{m}": tally.seconds.get(f"{a}/{m}", 0.0) for a in algorithms for m in hv_modes
         },
     )
-
-
-def _shard_episodes(store: Store, shard: tuple[int, int]) -> int:
-    """The shard's episodes that are not failed."""
-    where = pl.col(tables.BUCKET).is_in(inputs.shard_buckets(shard))
-    eps = store.read("episodes", columns=["failed"], where=where, ordered=False)
-    return 0 if eps.height == 0 else eps.height - int(eps["failed"].fill_null(False).sum())
