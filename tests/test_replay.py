@@ -30,7 +30,7 @@ from scpipeline.replay import (
     replay_batch,
     run,
 )
-from scpipeline.store import Store
+from scpipeline.store import Store, delta
 from scpipeline.synth import study
 
 P = Params()
@@ -247,6 +247,22 @@ def test_episode_groups_give_the_rows_of_one_load(
     for table in ("replays", "replay_samples"):
         assert Store(grouped).read(table).equals(ref.read(table)), table
     assert summary.to_dict() == replay(whole, samples=True).to_dict()
+
+
+def test_each_group_goes_to_the_store_before_the_next_is_loaded(
+    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    whole = _copy(store_dir, tmp_path / "a")
+    replay(whole)
+    # No byte bound reached: the rows of a group wait for no other group's.
+    monkeypatch.setattr(run, "GROUP_EPISODES", 5)
+    monkeypatch.setattr(run, "FLUSH_BYTES", 2**40)
+    grouped = _copy(store_dir, tmp_path / "b")
+    replay(grouped)
+    history = delta.history(delta.join(str(grouped), "replays"))
+    writes = [h for h in history if h["operation"] == "WRITE"]
+    assert len(writes) == 4  # one append per group, none at the commit
+    assert Store(grouped).read("replays").equals(Store(whole).read("replays"))
 
 
 def test_episode_groups_are_even_bounded_and_in_load_order(store_dir: Path) -> None:

@@ -1065,6 +1065,26 @@ def test_part_writer_flushes_by_bytes(tmp_path: Path) -> None:
     assert small.versions()["episodes"] == big.versions()["episodes"] + 3
 
 
+def test_part_writer_flush_appends_now_and_commits_at_close(store: Store) -> None:
+    store.write_part("b", {"episodes": frame("episodes", "b", [9])}, {"sha256": "b"})
+    parts = [frame("episodes", "a", [i]) for i in range(3)]
+    before = store.versions()["episodes"]
+    with store.part_writer("a") as w:
+        w.append("episodes", parts[0])
+        w.append("episodes", parts[1])
+        w.flush()
+        # The rows are in the table, not yet in the store: the part is not committed.
+        assert store.versions()["episodes"] == before + 1
+        assert "a" not in store.parts()
+        w.flush()  # nothing buffered: no append
+        assert store.versions()["episodes"] == before + 1
+        w.append("episodes", parts[2])
+    assert store.versions()["episodes"] == before + 2
+    assert rows("episodes", store.read("episodes")) == [("a", 0), ("a", 1), ("a", 2), ("b", 9)]
+    with pytest.raises(StoreError, match="closed"):
+        w.flush()
+
+
 def test_part_writer_exception_commits_nothing_and_deletes_its_rows(store: Store) -> None:
     store.write_part("a", {"quarantine": frame("quarantine", "a", [1])}, {"sha256": "old"})
     with pytest.raises(RuntimeError, match="boom"), store.part_writer("a", flush_rows=1) as w:

@@ -315,6 +315,10 @@ def _replay_groups(
             _store_rows(w, result, tally.inputs, tally)
         tally.inputs += episodes.n
         del episodes, batches  # before the next group is loaded, not after
+        # The group's rows go to the store now, while its logs are freed: a Delta append
+        # takes a few times the memory of its rows, and the rows of every group together
+        # grow with the shard.
+        w.flush()
     if progress and n_done < total:  # episodes without samples replay nothing
         progress("replay", total, total)
     return tally
