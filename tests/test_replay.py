@@ -258,9 +258,10 @@ def test_each_group_goes_to_the_store_before_the_next_is_loaded(
     monkeypatch.setattr(run, "GROUP_EPISODES", 5)
     monkeypatch.setattr(run, "FLUSH_BYTES", 2**40)
     grouped = _copy(store_dir, tmp_path / "b")
+    before = Store(grouped).versions().get("replays", -1)
     replay(grouped)
     history = delta.history(delta.join(str(grouped), "replays"))
-    writes = [h for h in history if h["operation"] == "WRITE"]
+    writes = [h for h in history if h["operation"] == "WRITE" and h["version"] > before]
     assert len(writes) == 4  # one append per group, none at the commit
     assert Store(grouped).read("replays").equals(Store(whole).read("replays"))
 
