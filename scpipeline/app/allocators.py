@@ -1,0 +1,67 @@
+"""Allocator settings of the processes the app layer runs (the ``scpipe`` command, the DAG's
+tasks and the worker processes they start), chosen for bounded memory over raw speed.
+
+A replay or an ingest allocates and frees about the same large buffers group after group.
+With their default settings the allocators keep much of that freed memory: polars and
+delta-rs each bring a jemalloc, which polars sets to purge freed pages after 0.5 to 1 s
+(``_RJEM_MALLOC_CONF``, which polars reads too: ours is appended to its defaults and wins),
+and glibc (numpy's arrays) serves medium-sized blocks from a heap that fragments. Peak memory then
+creeps up with the number of groups, that is with the size of the shard. The settings here
+make the freed pages go back to the system at once, for some more time spent in page faults
+(the measured trade is in ``docs/store.md``).
+
+Each setting is a default: a variable already in the environment wins, and
+``SCPIPE_ALLOCATOR=default`` leaves every allocator as it is. jemalloc reads its variable when
+its library is loaded, so the setting applies to the current process only if polars and
+deltalake are not imported yet (the command line imports this first); processes started
+afterwards read it from the environment.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import os
+import platform
+from typing import Final
+
+#: Opt-out: ``SCPIPE_ALLOCATOR=default`` keeps the libraries' own allocator settings.
+OPT_OUT_ENV: Final = "SCPIPE_ALLOCATOR"
+#: The variable of the jemalloc that polars and deltalake each link (tikv-jemallocator).
+JEMALLOC_ENV: Final = "_RJEM_MALLOC_CONF"
+#: Freed pages returned at once.
+JEMALLOC_CONF: Final = "dirty_decay_ms:0,muzzy_decay_ms:0"
+#: glibc: blocks from 128 KiB up come from their own mappings, returned when freed (the
+#: default threshold grows with the blocks freed, up to 32 MiB, and those go to the heap).
+GLIBC_THRESHOLD_BYTES: Final = 128 * 1024
+_GLIBC_ENV: Final = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
+_M_TRIM_THRESHOLD: Final = -1  # mallopt parameters, <malloc.h>
+_M_MMAP_THRESHOLD: Final = -3
+
+
+def configure() -> dict[str, str]:
+    """Apply the settings (see the module docstring); the variables this call set."""
+    if os.environ.get(OPT_OUT_ENV, "").strip().lower() == "default":
+        return {}
+    applied: dict[str, str] = {}
+    if JEMALLOC_ENV not in os.environ:
+        os.environ[JEMALLOC_ENV] = applied[JEMALLOC_ENV] = JEMALLOC_CONF
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        if not any(name in os.environ for name in _GLIBC_ENV):
+            for name in _GLIBC_ENV:  # for the processes started from here
+                os.environ[name] = applied[name] = str(GLIBC_THRESHOLD_BYTES)
+            _mallopt_here()
+    return applied
+
+
+def _mallopt_here() -> None:
+    """The glibc thresholds in this process (glibc read the environment at its start)."""
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return
+    try:
+        libc = ctypes.CDLL(name)
+        libc.mallopt(_M_MMAP_THRESHOLD, GLIBC_THRESHOLD_BYTES)
+        libc.mallopt(_M_TRIM_THRESHOLD, GLIBC_THRESHOLD_BYTES)
+    except (OSError, AttributeError):  # not glibc after all: nothing to set
+        return
