@@ -56,12 +56,23 @@ def test_the_command_line_sets_the_glibc_thresholds_for_its_workers() -> None:
     assert seen["MALLOC_MMAP_THRESHOLD_"] == want and seen["MALLOC_TRIM_THRESHOLD_"] == want
 
 
-def test_a_setting_of_the_user_wins() -> None:
+def test_a_setting_of_the_user_stays() -> None:
     seen = _probe(**{allocators.JEMALLOC_ENV: "narenas:2", "MALLOC_MMAP_THRESHOLD_": "65536"})
     conf = seen[allocators.JEMALLOC_ENV]
-    assert conf is not None and conf.endswith(",narenas:2")
-    assert allocators.JEMALLOC_CONF not in conf
+    # The user's other jemalloc options stay, the decay is ours; glibc's is the user's.
+    assert conf is not None and conf.endswith(",narenas:2," + allocators.JEMALLOC_CONF)
     assert seen["MALLOC_MMAP_THRESHOLD_"] == "65536" and seen["MALLOC_TRIM_THRESHOLD_"] is None
+
+
+def test_a_parent_that_imported_polars_does_not_hide_the_setting() -> None:
+    # polars writes its defaults into the variable of the process that imports it, so a
+    # benchmark or a scheduler starting `scpipe` hands them down.
+    import polars  # noqa: F401  (it is, in this process)
+
+    inherited = os.environ[allocators.JEMALLOC_ENV]
+    conf = _probe(**{allocators.JEMALLOC_ENV: inherited})[allocators.JEMALLOC_ENV]
+    assert conf is not None and conf.endswith(allocators.JEMALLOC_CONF)
+    assert conf.count(allocators.JEMALLOC_CONF) == 1
 
 
 def test_the_opt_out_leaves_every_allocator_alone() -> None:
@@ -81,4 +92,6 @@ def test_configure_reports_what_it_set(monkeypatch: pytest.MonkeyPatch) -> None:
     assert applied[allocators.JEMALLOC_ENV] == allocators.JEMALLOC_CONF
     assert all(os.environ[k] == v for k, v in applied.items())
     assert allocators.configure() == {}  # already set: nothing more
+    monkeypatch.setenv(allocators.JEMALLOC_ENV, "x:1," + allocators.JEMALLOC_CONF)
+    assert allocators.configure() == {}  # ours already last
     assert len(calls) == (1 if "MALLOC_MMAP_THRESHOLD_" in applied else 0)

@@ -10,7 +10,8 @@ creeps up with the number of groups, that is with the size of the shard. The set
 make the freed pages go back to the system at once, for some more time spent in page faults
 (the measured trade is in ``docs/store.md``).
 
-Each setting is a default: a variable already in the environment wins, and
+The glibc thresholds are defaults (a ``MALLOC_*`` variable already in the environment
+wins); the jemalloc decay is appended to the variable (its other options stay), and
 ``SCPIPE_ALLOCATOR=default`` leaves every allocator as it is. jemalloc reads its variable when
 its library is loaded, so the setting applies to the current process only if polars and
 deltalake are not imported yet (the command line imports this first); processes started
@@ -44,8 +45,13 @@ def configure() -> dict[str, str]:
     if os.environ.get(OPT_OUT_ENV, "").strip().lower() == "default":
         return {}
     applied: dict[str, str] = {}
-    if JEMALLOC_ENV not in os.environ:
-        os.environ[JEMALLOC_ENV] = applied[JEMALLOC_ENV] = JEMALLOC_CONF
+    # Appended, not set: a Python parent that imported polars hands its children polars'
+    # defaults in this variable, indistinguishable from a user's; the last value of an
+    # option wins, so ours decides the decay and any other option there stays.
+    conf = os.environ.get(JEMALLOC_ENV, "")
+    if not conf.endswith(JEMALLOC_CONF):
+        conf = f"{conf},{JEMALLOC_CONF}" if conf else JEMALLOC_CONF
+        os.environ[JEMALLOC_ENV] = applied[JEMALLOC_ENV] = conf
     if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
         if not any(name in os.environ for name in _GLIBC_ENV):
             for name in _GLIBC_ENV:  # for the processes started from here
