@@ -5,10 +5,10 @@ A replay or an ingest allocates and frees about the same large buffers group aft
 With their default settings the allocators keep much of that freed memory: polars and
 delta-rs each bring a jemalloc, which polars sets to purge freed pages after 0.5 to 1 s
 (``_RJEM_MALLOC_CONF``, which polars reads too: ours is appended to its defaults and wins),
-and glibc (numpy's arrays) serves medium-sized blocks from a heap that fragments. Peak memory then
-creeps up with the number of groups, that is with the size of the shard. The settings here
-make the freed pages go back to the system at once, for some more time spent in page faults
-(the measured trade is in ``docs/store.md``).
+and glibc (numpy's arrays) serves blocks of up to 32 MiB from a heap that fragments. Peak
+memory then creeps up with the number of groups, that is with the size of the shard. The
+settings here make the freed pages go back to the system at once, for some more time spent
+in page faults (the measured trade is in ``docs/store.md``).
 
 The glibc thresholds are defaults (a ``MALLOC_*`` variable already in the environment
 wins); the jemalloc decay is appended to the variable (its other options stay), and
@@ -32,9 +32,12 @@ OPT_OUT_ENV: Final = "SCPIPE_ALLOCATOR"
 JEMALLOC_ENV: Final = "_RJEM_MALLOC_CONF"
 #: Freed pages returned at once.
 JEMALLOC_CONF: Final = "dirty_decay_ms:0,muzzy_decay_ms:0"
-#: glibc: blocks from 128 KiB up come from their own mappings, returned when freed (the
-#: default threshold grows with the blocks freed, up to 32 MiB, and those go to the heap).
-GLIBC_THRESHOLD_BYTES: Final = 128 * 1024
+#: glibc: blocks from 4 MiB up (a group's per-step arrays) get their own mappings, returned
+#: when freed; the default threshold grows with the blocks freed, up to 32 MiB, and sends
+#: those to the heap, which fragments. Smaller blocks (the per-step temporaries) stay in the
+#: heap, where reuse is cheap: a 128 KiB threshold saved little more memory and cost about
+#: 10 % more time (shard 0/8 of the 10^5 store, 2 cores).
+GLIBC_THRESHOLD_BYTES: Final = 4 * 2**20
 _GLIBC_ENV: Final = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")
 _M_TRIM_THRESHOLD: Final = -1  # mallopt parameters, <malloc.h>
 _M_MMAP_THRESHOLD: Final = -3
