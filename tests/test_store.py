@@ -1057,7 +1057,7 @@ def test_part_writer_flushes_by_bytes(tmp_path: Path) -> None:
     parts = [frame("episodes", "a", list(range(i * 50, (i + 1) * 50))) for i in range(4)]
     one = int(parts[0].estimated_size())
     for store, limit in ((small, one), (big, 100 * one)):
-        with store.part_writer("a", flush_bytes=limit) as w:
+        with store.part_writer("a", flush_bytes=limit, flush_partitions=64) as w:
             for p in parts:
                 w.append("episodes", p)
     assert small.read("episodes").equals(big.read("episodes"))
@@ -1083,6 +1083,23 @@ def test_part_writer_flush_appends_now_and_commits_at_close(store: Store) -> Non
     assert rows("episodes", store.read("episodes")) == [("a", 0), ("a", 1), ("a", 2), ("b", 9)]
     with pytest.raises(StoreError, match="closed"):
         w.flush()
+
+
+def test_part_writer_appends_a_few_partitions_at_a_time(tmp_path: Path) -> None:
+    ids = list(range(40))
+    spread = len({tables.bucket_of(e) for e in frame("episodes", "a", ids)["episode_id"]})
+    assert spread > 6  # the frame's episodes fall into several buckets
+    stores = {}
+    for most in (2, 64):
+        store = stores[most] = Store.create(tmp_path / str(most))
+        with store.part_writer("a", flush_partitions=most) as w:
+            w.append("episodes", frame("episodes", "a", ids[:25]))
+            w.append("episodes", frame("episodes", "a", ids[25:]))
+    # One buffer, one Delta append when the bound is not reached; else one per 2 buckets.
+    assert stores[64].versions()["episodes"] == 1
+    assert stores[2].versions()["episodes"] == -(-spread // 2)
+    assert stores[2].read("episodes").equals(stores[64].read("episodes"))  # order included
+    assert stores[2].parts()["a"]["rows"] == stores[64].parts()["a"]["rows"]
 
 
 def test_part_writer_exception_commits_nothing_and_deletes_its_rows(store: Store) -> None:

@@ -348,8 +348,9 @@ def replay(
     The shard's episodes are loaded in groups (:data:`GROUP_EPISODES`) and run in batches
     (:func:`batching.plan`) of at most ``chunk`` episodes and ``max_cells`` padded
     episode-steps (12 M: about 600 MB of logged inputs; 1/:data:`SAMPLES_CELLS` of that
-    with ``samples``, whose rows are per step), at least one per worker; their rows
-    are streamed into the part as they come, each with its place in the stored order. The
+    with ``samples``, whose rows are per step), at least one per worker; each group's rows
+    go into the part once the group is done (or sooner, at the writer's byte bound), each
+    with its place in the stored order. The
     grouping and batching change no result (tested)."""
     params = params or Params()
     _check(algorithms, hv_modes, shard)

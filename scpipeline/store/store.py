@@ -228,6 +228,7 @@ class Store:
         *,
         flush_rows: int = writer.FLUSH_ROWS,
         flush_bytes: int = writer.FLUSH_BYTES,
+        flush_partitions: int = writer.FLUSH_PARTITIONS,
     ) -> Iterator[writer.PartWriter]:
         """Write (or replace) part ``key`` streaming, one frame at a time::
 
@@ -237,11 +238,18 @@ class Store:
                 w.set_entry(manifest_entry)      # optional; as write_part's
 
         Rows are buffered per table up to ``flush_rows`` rows or ``flush_bytes`` and then
-        appended (uncommitted), so memory holds the buffers, not the part. On a clean exit
+        appended (uncommitted), at most ``flush_partitions`` partitions per Delta append, so
+        memory holds the buffers, not the part. On a clean exit
         the part is committed as by :meth:`write_part`; on an exception nothing is, and
         appended rows are deleted.
         """
-        w = writer.PartWriter(self, key, flush_rows=flush_rows, flush_bytes=flush_bytes)
+        w = writer.PartWriter(
+            self,
+            key,
+            flush_rows=flush_rows,
+            flush_bytes=flush_bytes,
+            flush_partitions=flush_partitions,
+        )
         try:
             yield w
         except BaseException:

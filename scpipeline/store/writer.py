@@ -4,8 +4,8 @@ Writing part P (``Store.write_part``, ``Store.part_writer``):
 
 1. a new write id T (:func:`~scpipeline.store.frames.new_txn`); P's rows are appended to
    each data table with ``_txn = T`` (buffered up to ``flush_rows`` rows or
-   ``flush_bytes`` per table, then one Delta append; the rest in the registry's table
-   order at the end). Nobody sees them yet;
+   ``flush_bytes`` per table, then one Delta append per ``flush_partitions`` partitions;
+   the rest in the registry's table order at the end). Nobody sees them yet;
 2. P's record is committed in ``_parts`` (the commit point): from now on readers see T's
    rows and no longer the rows of the write it replaced (O);
 3. cleanup: O's rows are deleted from each table O had rows in.
@@ -20,7 +20,7 @@ already appended, because the part was larger than the buffer, they are deleted 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Final
 
@@ -37,6 +37,11 @@ if TYPE_CHECKING:
 FLUSH_ROWS: Final = 1_000_000
 #: ... or this many bytes (polars' estimate), whichever comes first: a replays row is ~1 kB.
 FLUSH_BYTES: Final = 64 * 2**20
+#: Partitions one Delta append writes at most: delta-rs keeps a Parquet writer open per
+#: partition until the append ends, each a few MB for a wide table, whatever its rows (64
+#: partitions of replays rows: about 340 MB at the peak of an append; 16: about 200 MB;
+#: measured on 2 cores). A buffer spanning more is appended in pieces of this many.
+FLUSH_PARTITIONS: Final = 16
 #: A write older than this at its commit is refused: ``vacuum`` may already have taken its
 #: rows for a crash's leftovers (it waits twice as long, ``LEFTOVER_HOURS``).
 MAX_WRITE_HOURS: Final = 12.0
@@ -81,6 +86,7 @@ class PartWriter:
         *,
         flush_rows: int = FLUSH_ROWS,
         flush_bytes: int = FLUSH_BYTES,
+        flush_partitions: int = FLUSH_PARTITIONS,
     ) -> None:
         self._store = store
         self._key = frames.check_key(key)
@@ -88,6 +94,7 @@ class PartWriter:
         self._txn = frames.new_txn()
         self._flush_rows = max(1, flush_rows)
         self._flush_bytes = max(1, flush_bytes)
+        self._flush_partitions = max(1, flush_partitions)
         self._buffers: dict[str, _TableBuffer] = {}
         self._tables: set[str] = set()  # the tables this write appended to
         self._entry: dict[str, Any] = {}
@@ -175,7 +182,8 @@ class PartWriter:
         uri = delta.join(self._store.uri, table)
         dt = self._store._appendable(table)
         self._tables.add(table)
-        buf.version = delta.append(dt, df, f"cannot write table {table!r} at {uri}")
+        for piece in _by_partitions(buf.spec, df, self._flush_partitions):
+            buf.version = delta.append(dt, piece, f"cannot write table {table!r} at {uri}")
         buf.flushed += df.height
         if frames.partitioned(buf.spec):
             buf.buckets.update(df[tables.BUCKET].unique().to_list())
@@ -346,6 +354,21 @@ def _ordered(order: pl.Series, height: int, where: str) -> pl.Series:
     if order.null_count() or not order.dtype.is_integer():
         raise StoreError(f"{where}: the order must be integers without nulls, not {order.dtype}")
     return order.cast(pl.Int64).alias(frames.ROW)
+
+
+def _by_partitions(spec: tables.Table, df: pl.DataFrame, most: int) -> Iterator[pl.DataFrame]:
+    """``df`` in pieces of at most ``most`` partitions (buckets, in order), made one at a
+    time; ``df`` itself if it spans no more (or the table is not partitioned). Each row
+    keeps its ``_row``, so the read order does not depend on the pieces."""
+    if not frames.partitioned(spec):
+        yield df
+        return
+    chosen = sorted(df[tables.BUCKET].unique().to_list())
+    if len(chosen) <= most:
+        yield df
+        return
+    for k in range(0, len(chosen), most):
+        yield df.filter(pl.col(tables.BUCKET).is_in(chosen[k : k + most]))
 
 
 def _registry_order(table: str) -> tuple[int, str]:
