@@ -163,16 +163,17 @@ class PartWriter:
             self.append(table, frames_by_table[table])
 
     def flush(self) -> None:
-        """Append every table's buffered rows now (one Delta append per table with rows),
-        e.g. at a point where the caller's own memory is low; the part is committed only
-        when the writer closes, as always."""
+        """Append every table's buffered rows now (as :meth:`append` would once a bound is
+        reached), e.g. at a point where the caller's own memory is low; the part is
+        committed only when the writer closes, as always."""
         if self._closed:
             raise StoreError(f"part {self._key!r}: the part writer is closed")
         for table in sorted(self._buffers, key=_registry_order):
             self._flush(table)
 
     def _flush(self, table: str) -> None:
-        """One Delta append of ``table``'s buffered rows (with the internal columns)."""
+        """``table``'s buffered rows (with the internal columns) appended to its Delta table:
+        one append per ``flush_partitions`` partitions they span."""
         buf = self._buffers[table]
         if not buf.pending:
             return
