@@ -48,7 +48,7 @@ MIN_SLICE_ROWS = 4096
 #: With ``samples``, a batch takes this share of ``max_cells``: its per-step rows (about
 #: 150 B each, one per padded cell and algorithm x HV mode) then stay near 300 MB.
 SAMPLES_CELLS = 32
-#: The replay rows held before they go to the store (one Delta append per table each).
+#: The most replay rows held before they go to the store (a group's go at its end anyway).
 FLUSH_BYTES = 16 * 2**20
 
 #: What a batch gives back: ``(replays rows, replay_samples rows or None, seconds per
@@ -350,8 +350,8 @@ def replay(
     episode-steps (12 M: about 600 MB of logged inputs; 1/:data:`SAMPLES_CELLS` of that
     with ``samples``, whose rows are per step), at least one per worker; each group's rows
     go into the part once the group is done (or sooner, at the writer's byte bound), each
-    with its place in the stored order. The
-    grouping and batching change no result (tested)."""
+    with its place in the stored order. The grouping and batching change no result
+    (tested)."""
     params = params or Params()
     _check(algorithms, hv_modes, shard)
     store = Store(store_dir)

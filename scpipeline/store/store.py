@@ -239,9 +239,8 @@ class Store:
 
         Rows are buffered per table up to ``flush_rows`` rows or ``flush_bytes`` and then
         appended (uncommitted), at most ``flush_partitions`` partitions per Delta append, so
-        memory holds the buffers, not the part. On a clean exit
-        the part is committed as by :meth:`write_part`; on an exception nothing is, and
-        appended rows are deleted.
+        memory holds the buffers, not the part. On a clean exit the part is committed as by
+        :meth:`write_part`; on an exception nothing is, and appended rows are deleted.
         """
         w = writer.PartWriter(
             self,

@@ -183,11 +183,13 @@ class PartWriter:
         uri = delta.join(self._store.uri, table)
         dt = self._store._appendable(table)
         self._tables.add(table)
-        for piece in _by_partitions(buf.spec, df, self._flush_partitions):
+        spanned = (
+            sorted(df[tables.BUCKET].unique().to_list()) if frames.partitioned(buf.spec) else []
+        )
+        for piece in _by_partitions(df, spanned, self._flush_partitions):
             buf.version = delta.append(dt, piece, f"cannot write table {table!r} at {uri}")
         buf.flushed += df.height
-        if frames.partitioned(buf.spec):
-            buf.buckets.update(df[tables.BUCKET].unique().to_list())
+        buf.buckets.update(spanned)
         first = not self._appended
         self._appended = True
         if first:
@@ -357,19 +359,15 @@ def _ordered(order: pl.Series, height: int, where: str) -> pl.Series:
     return order.cast(pl.Int64).alias(frames.ROW)
 
 
-def _by_partitions(spec: tables.Table, df: pl.DataFrame, most: int) -> Iterator[pl.DataFrame]:
-    """``df`` in pieces of at most ``most`` partitions (buckets, in order), made one at a
-    time; ``df`` itself if it spans no more (or the table is not partitioned). Each row
-    keeps its ``_row``, so the read order does not depend on the pieces."""
-    if not frames.partitioned(spec):
+def _by_partitions(df: pl.DataFrame, spanned: list[int], most: int) -> Iterator[pl.DataFrame]:
+    """``df`` in pieces of at most ``most`` of the buckets it spans (``spanned``, sorted;
+    empty for a table without partitions), made one at a time; ``df`` itself if it spans
+    no more. Each row keeps its ``_row``, so the read order does not depend on the pieces."""
+    if len(spanned) <= most:
         yield df
         return
-    chosen = sorted(df[tables.BUCKET].unique().to_list())
-    if len(chosen) <= most:
-        yield df
-        return
-    for k in range(0, len(chosen), most):
-        yield df.filter(pl.col(tables.BUCKET).is_in(chosen[k : k + most]))
+    for k in range(0, len(spanned), most):
+        yield df.filter(pl.col(tables.BUCKET).is_in(spanned[k : k + most]))
 
 
 def _registry_order(table: str) -> tuple[int, str]:
