@@ -1,0 +1,62 @@
+"""The types of the shared fixtures of tests/conftest.py (for the tests' annotations)."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+from scpipeline.ingest.pipeline import IngestSummary
+from scpipeline.replay import ReplaySummary
+from scpipeline.synth.study import StudyFiles
+
+#: The shared study's size and seed: ``simulate_study(n_subjects=STUDY_SUBJECTS,
+#: seed=STUDY_SEED, formats=("mcap",))`` with the default parameters and one worker.
+STUDY_SUBJECTS = 2
+STUDY_SEED = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class StudyStore:
+    """The shared study of a test process, in ``root``: ``study/`` (the files of
+    ``simulate_study``), ``ingested/`` (their store, no replays) and ``store/`` (a copy of
+    it, replayed: 18 episodes x 3 algorithms x 2 HV modes). Read-only for the tests."""
+
+    root: Path
+    files: StudyFiles
+    ingest_summary: IngestSummary
+    replay_summary: ReplaySummary
+
+    @property
+    def study(self) -> Path:
+        return self.root / "study"
+
+    @property
+    def ingested(self) -> Path:
+        return self.root / "ingested"
+
+    @property
+    def replayed(self) -> Path:
+        return self.root / "store"
+
+
+@dataclasses.dataclass(frozen=True)
+class StoreCopy:
+    """``store_copy(src, name)``: a copy of the folder ``src`` as ``<tmp_path>/<name>``."""
+
+    tmp_path: Path
+
+    def __call__(self, src: Path, name: str = "store") -> Path:
+        dst = self.tmp_path / name
+        shutil.copytree(src, dst)
+        return dst
+
+
+def listing(root: Path) -> list[tuple[str, int, int]]:
+    """Every file under ``root``: relative path, size (bytes), modification time (ns)."""
+    out = []
+    for p in root.rglob("*"):
+        if p.is_file():
+            st = p.stat()
+            out.append((p.relative_to(root).as_posix(), st.st_size, st.st_mtime_ns))
+    return sorted(out)

@@ -1,0 +1,82 @@
+"""Fixtures shared by the test modules.
+
+Each test process (a pytest-xdist worker, or the one process without ``-n``) builds the
+shared data once, under its own ``tmp_path_factory`` folder:
+
+- ``study_store``: a small study (2 subjects, seed 5, MCAP, default parameters) simulated,
+  ingested with its questionnaires, and replayed under every algorithm and HV mode
+  (tests/_shared.py: ``StudyStore``);
+- ``fake_store``: the report tests' realistic fake store (tests/_fake_store.py, seed 0).
+
+They are read-only for the tests: a test that writes into a store takes a copy
+(``store_copy``). A test that changed a shared folder anyway fails at its teardown, so no
+test can depend on what another test, run before it, left behind.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from _fake_store import make_fake_store
+from _shared import STUDY_SEED, STUDY_SUBJECTS, StoreCopy, StudyStore, listing
+
+from scpipeline.ingest.pipeline import ingest
+from scpipeline.replay import replay
+from scpipeline.synth import study
+
+#: The shared folders built so far in this process (fixture name -> folder), and their
+#: listings when built.
+_SHARED: dict[str, Path] = {}
+_LISTINGS: dict[str, list[tuple[str, int, int]]] = {}
+
+
+def _share(name: str, root: Path) -> None:
+    _SHARED[name] = root
+    _LISTINGS[name] = listing(root)
+
+
+@pytest.fixture(scope="session")
+def study_store(tmp_path_factory: pytest.TempPathFactory) -> StudyStore:
+    root = tmp_path_factory.mktemp("shared-study")
+    files = study.simulate_study(
+        root / "study", n_subjects=STUDY_SUBJECTS, seed=STUDY_SEED, formats=("mcap",)
+    )
+    summary = ingest(
+        files.recordings["mcap"], root / "ingested", ratings=files.ratings, subjects=files.subjects
+    )
+    assert summary.exit_code == 0, summary.problems
+    shutil.copytree(root / "ingested", root / "store")
+    shared = StudyStore(root, files, summary, replay(root / "store"))
+    _share("study_store", root)
+    return shared
+
+
+@pytest.fixture(scope="session")
+def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The report tests' fake store (24 subjects, seed 0, replays, EEG and a quarantine)."""
+    root = make_fake_store(tmp_path_factory.mktemp("shared-fake") / "fake")
+    _share("fake_store", root)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def _shared_folders_stay_as_they_were(request: pytest.FixtureRequest) -> Iterator[None]:
+    """After a test that used a shared folder: the folder is as it was built."""
+    yield
+    for name, root in _SHARED.items():
+        if name in request.fixturenames and listing(root) != _LISTINGS[name]:
+            _LISTINGS[name] = listing(root)  # one failure per change, not one per test after
+            pytest.fail(
+                f"{request.node.nodeid} changed the shared {name} at {root}: "
+                "a test that writes takes a copy (store_copy)",
+                pytrace=False,
+            )
+
+
+@pytest.fixture
+def store_copy(tmp_path: Path) -> StoreCopy:
+    """Copies of shared folders in the test's own ``tmp_path`` (for a test that writes)."""
+    return StoreCopy(tmp_path)
