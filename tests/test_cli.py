@@ -8,6 +8,7 @@ from pathlib import Path
 
 import polars as pl
 import pytest
+from _shared import StoreCopy, StudyStore
 from typer.testing import CliRunner
 
 from scpipeline.app.cli import app
@@ -17,15 +18,20 @@ from scpipeline.store import Store
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A whole pipeline run on a 2-subject study (simulate -> ingest -> replay -> report)."""
-    out = tmp_path_factory.mktemp("cli") / "demo"
+@pytest.fixture
+def demo_dir(study_store: StudyStore) -> Path:
+    """The session's 2-subject study as a demo leaves it: study/ (the files) and store/
+    (ingested and replayed); read only (tests/conftest.py)."""
+    return study_store.root
+
+
+@pytest.mark.slow
+def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
     res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
     assert res.exit_code == 0, res.output
     assert "18 episodes, 108 replays" in res.output
     assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
-    return out
 
 
 def test_params_show_with_the_paper_population() -> None:
@@ -77,18 +83,18 @@ def test_sim_compare_json_and_plot(tmp_path: Path) -> None:
 
 
 def test_ingest_again_is_unchanged_and_json(demo_dir: Path, tmp_path: Path) -> None:
-    store = demo_dir / "store"
+    store = tmp_path / "store"
     files = sorted((demo_dir / "study").glob("*.mcap"))
-    before = Store(store).manifest()
-    # the demo ingested with its population's parameters (the paper preset): again so
+    # a population's parameters (the paper preset) for both ingests
     shown = runner.invoke(app, ["params", "show", "--population", "paper"])
     assert shown.exit_code == 0
     params = tmp_path / "paper.toml"
     params.write_text(shown.output, encoding="utf-8")
-    res = runner.invoke(
-        app,
-        ["ingest", *map(str, files), "--store", str(store), "--json", "--params", str(params)],
-    )
+    args = ["ingest", *map(str, files), "--store", str(store), "--params", str(params)]
+    first = runner.invoke(app, args)
+    assert first.exit_code == 0, first.output
+    before = Store(store).manifest()
+    res = runner.invoke(app, [*args, "--json"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
     assert summary["files"] and all(f["status"] == "unchanged" for f in summary["files"])
@@ -103,17 +109,14 @@ def test_ingest_of_a_non_log_reports_it(tmp_path: Path) -> None:
     assert "Traceback" not in res.output
 
 
-def test_replay_json_and_bad_shard(demo_dir: Path) -> None:
-    res = runner.invoke(
-        app, ["replay", "--store", str(demo_dir / "store"), "--json", "--algorithms", "sc"]
-    )
+def test_replay_json_and_bad_shard(demo_dir: Path, store_copy: StoreCopy) -> None:
+    store = store_copy(demo_dir / "store")
+    res = runner.invoke(app, ["replay", "--store", str(store), "--json", "--algorithms", "sc"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
     assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
-    res = runner.invoke(app, ["replay", "--store", str(demo_dir / "store"), "--shard", "3/2"])
+    res = runner.invoke(app, ["replay", "--store", str(store), "--shard", "3/2"])
     assert res.exit_code == 2 and "0 <= I < N" in res.output
-    # Restore the full replays for the other tests.
-    assert runner.invoke(app, ["replay", "--store", str(demo_dir / "store")]).exit_code == 0
 
 
 def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:

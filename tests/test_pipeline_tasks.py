@@ -8,18 +8,20 @@ import shutil
 from pathlib import Path
 
 import pytest
+from _shared import StudyStore
 
 from scpipeline.app import tasks as pt
 from scpipeline.ingest.pipeline import IngestError
 from scpipeline.store import Store
-from scpipeline.synth.study import StudyFiles, simulate_study
+from scpipeline.synth.study import StudyFiles
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def study(tmp_path_factory: pytest.TempPathFactory) -> StudyFiles:
-    return simulate_study(tmp_path_factory.mktemp("study") / "raw", n_subjects=2, seed=3)
+@pytest.fixture
+def study(study_store: StudyStore) -> StudyFiles:
+    """The session's 2-subject study's files (tests/conftest.py); read only."""
+    return study_store.files
 
 
 def make_cfg(tmp_path: Path, **kw: object) -> pt.Config:

@@ -14,6 +14,7 @@ from pathlib import Path
 import _external
 import numpy as np
 import pytest
+from _shared import StudyStore
 
 from scpipeline.core.params import Params
 from scpipeline.ingest.commonroad import derive_pairs, read_commonroad
@@ -22,7 +23,6 @@ from scpipeline.ingest.tracks_csv import read_tracks_csv
 from scpipeline.replay import inputs, replay, run
 from scpipeline.replay.whatif import episode_whatif
 from scpipeline.store import Store
-from scpipeline.synth import study
 
 EXTERNAL = _external.EXTERNAL
 BENDPLATZ = EXTERNAL / "commonroad-ind-bendplatz"
@@ -162,12 +162,12 @@ def test_bad_obstacle_is_named(tmp_path: Path) -> None:
 
 @needs_bendplatz
 def test_grouped_replay_of_study_and_real_episodes_is_one_load(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    study_store: StudyStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Groups across the boundary of the study's and the real-data episodes (two inputs
     # each), read a piece at a time and streamed: the rows of one whole-shard load.
-    study.simulate_study(tmp_path / "study", n_subjects=1, seed=3, formats=("mcap",))
-    ingest([tmp_path / "study", BENDPLATZ], tmp_path / "a")
+    session = study_store.files.recordings["mcap"][0]  # one subject's 9 episodes
+    ingest([session, BENDPLATZ], tmp_path / "a")
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     replay(tmp_path / "a")
     groups = inputs.episode_groups(Store(tmp_path / "b"), (0, 1), 3)

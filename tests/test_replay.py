@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+from _shared import StudyStore
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from scpipeline.contract import outcomes, tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
-from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import (
     LoggedEpisodes,
     batching,
@@ -31,18 +31,21 @@ from scpipeline.replay import (
     run,
 )
 from scpipeline.store import Store, delta
-from scpipeline.synth import study
 
 P = Params()
 KEY = ["episode_id", "algorithm", "hv_mode"]
 
 
-@pytest.fixture(scope="module")
-def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("replay")
-    study.simulate_study(root / "study", n_subjects=2, seed=5, formats=("mcap",))
-    ingest([root / "study"], root / "store")
-    return root / "store"
+@pytest.fixture
+def store_dir(study_store: StudyStore) -> Path:
+    """The session's 2-subject study (seed 5), ingested, not replayed; read only."""
+    return study_store.ingested
+
+
+@pytest.fixture
+def replayed(study_store: StudyStore) -> Path:
+    """The same store after ``replay`` with the defaults; read only."""
+    return study_store.replayed
 
 
 def _copy(store_dir: Path, tmp_path: Path) -> Path:
@@ -51,10 +54,12 @@ def _copy(store_dir: Path, tmp_path: Path) -> Path:
     return dst
 
 
-def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir: Path) -> None:
-    summary = replay(store_dir)
-    reps = Store(store_dir).read("replays")
-    eps = Store(store_dir).read("episodes")
+def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(
+    study_store: StudyStore,
+) -> None:
+    summary = study_store.replay_summary  # of replay(study_store.replayed)
+    reps = Store(study_store.replayed).read("replays")
+    eps = Store(study_store.replayed).read("episodes")
     assert summary.episodes == eps.height == 18
     assert reps.height == summary.replays == 18 * 3 * 2
     assert set(reps.columns) >= set(outcomes.COLUMNS) | {"fidelity_m", "params_hash"}
@@ -84,11 +89,10 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(store_dir
 
 
 def test_shards_and_workers_give_the_same_rows(
-    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    store_dir: Path, replayed: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr(run, "POOL_MIN_EPISODES", 0)  # workers even for 18
-    whole = _copy(store_dir, tmp_path / "a")
-    replay(whole, chunk=5)
+    whole = replayed  # one process, the default chunks
     ref = Store(whole).read("replays").drop("version").sort(KEY)
     sharded = _copy(store_dir, tmp_path / "b")
     replay(sharded, shard=(0, 2))
@@ -184,12 +188,11 @@ def test_ragged_episodes_pad_each_batch_to_its_own_longest_log(store_dir: Path) 
     assert again.episode_id == whole.episode_id
 
 
-def test_one_episode_replays_as_in_the_batch(store_dir: Path, tmp_path: Path) -> None:
+def test_one_episode_replays_as_in_the_batch(replayed: Path) -> None:
     """`whatif` replays one episode alone: the same outcomes and invalid flags as the
     episode's rows of a whole-store replay (a log that runs out is seen either way)."""
-    d = _copy(store_dir, tmp_path)
-    replay(d, algorithms=["nosc"], hv_modes=["log"])
-    rows = Store(d).read("replays")
+    d = replayed
+    rows = Store(d).read("replays").filter(algorithm="nosc", hv_mode="log")
     exhausted = rows.filter(pl.col("invalid_reason").str.starts_with("logged truck"))
     picks = exhausted["episode_id"].to_list()[:1] + rows["episode_id"].to_list()[:1]
     assert exhausted.height, "the study should have a replay that outlasts its log"
@@ -232,7 +235,7 @@ def test_episode_groups_give_the_rows_of_one_load(
     store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     whole = _copy(store_dir, tmp_path / "a")
-    replay(whole, samples=True)
+    whole_summary = replay(whole, samples=True)
     ref = Store(whole)
     # Groups of 5 inputs, each read 2 episodes at a time, their rows streamed into the
     # part in small appends (several Delta appends before the commit).
@@ -246,14 +249,13 @@ def test_episode_groups_give_the_rows_of_one_load(
     assert Store(grouped).versions()["replays"] >= before + 4  # an append per group at least
     for table in ("replays", "replay_samples"):
         assert Store(grouped).read(table).equals(ref.read(table)), table
-    assert summary.to_dict() == replay(whole, samples=True).to_dict()
+    assert summary.to_dict() == whole_summary.to_dict()
 
 
 def test_each_group_goes_to_the_store_before_the_next_is_loaded(
-    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    store_dir: Path, replayed: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    whole = _copy(store_dir, tmp_path / "a")
-    replay(whole)
+    whole = replayed
     # No byte bound reached: the rows of a group wait for no other group's.
     monkeypatch.setattr(run, "GROUP_EPISODES", 5)
     monkeypatch.setattr(run, "FLUSH_BYTES", 2**40)
@@ -311,10 +313,9 @@ def test_every_episode_is_in_exactly_one_shard(store_dir: Path) -> None:
 
 @pytest.mark.parametrize("n", [3, 5])
 def test_the_shards_replays_are_the_one_shard_replay(
-    store_dir: Path, tmp_path: Path, n: int
+    store_dir: Path, replayed: Path, tmp_path: Path, n: int
 ) -> None:
-    whole = _copy(store_dir, tmp_path / "a")
-    replay(whole)
+    whole = replayed
     key = [*KEY, "av_replaces"]
     ref = Store(whole).read("replays").sort(key)
     sharded = _copy(store_dir, tmp_path / "b")
@@ -327,9 +328,10 @@ def test_the_shards_replays_are_the_one_shard_replay(
     assert got.read("replays").sort(key).equals(ref)
 
 
-def test_two_replay_shard_processes_at_once_lose_nothing(store_dir: Path, tmp_path: Path) -> None:
-    whole = _copy(store_dir, tmp_path / "a")
-    replay(whole)
+def test_two_replay_shard_processes_at_once_lose_nothing(
+    store_dir: Path, replayed: Path, tmp_path: Path
+) -> None:
+    whole = replayed
     ref = Store(whole).read("replays").drop("version").sort(KEY)
     shared = _copy(store_dir, tmp_path / "b")
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}

@@ -31,14 +31,23 @@ XSS = "<script>alert(1)</script>"
 CHROMIUM = Path("/usr/bin/chromium")
 
 
-@pytest.fixture(scope="module")
-def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_fake_store(tmp_path_factory.mktemp("store") / "fake")
+# fake_store: the session's fake store (tests/conftest.py).
 
 
 @pytest.fixture(scope="module")
-def report(fake_store: Path, tmp_path_factory: pytest.TempPathFactory) -> build.ReportResult:
-    return build.build_report(fake_store, tmp_path_factory.mktemp("out") / "r1")
+def report_progress() -> list[tuple[str, int, int]]:
+    """The progress calls of the build of ``report``."""
+    return []
+
+
+@pytest.fixture(scope="module")
+def report(
+    fake_store: Path,
+    report_progress: list[tuple[str, int, int]],
+    tmp_path_factory: pytest.TempPathFactory,
+) -> build.ReportResult:
+    out = tmp_path_factory.mktemp("out") / "r1"
+    return build.build_report(fake_store, out, progress=lambda *a: report_progress.append(a))
 
 
 def _valid_png(path: Path) -> bool:
@@ -263,8 +272,8 @@ def test_byte_identical_builds(
 
 def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
     store = make_fake_store(
-        tmp_path / "s", seed=3, drop_rss_for=("S05",), with_eeg=False, with_replays=False,
-        with_quarantine=False,
+        tmp_path / "s", seed=3, n_subjects=12, drop_rss_for=("S05",), with_eeg=False,
+        with_replays=False, with_quarantine=False,
     )  # fmt: skip
     r = build.build_report(store, tmp_path / "out")
     assert r.errors == ()
@@ -493,9 +502,10 @@ def test_case_files_are_linked_from_the_counterfactuals(fake_store: Path, tmp_pa
     assert not list((r2.out_dir / "mcap").glob("*.mcap"))
 
 
-def test_report_progress_counts_every_step(fake_store: Path, tmp_path: Path) -> None:
-    calls: list[tuple[str, int, int]] = []
-    build.build_report(fake_store, tmp_path / "r", progress=lambda *a: calls.append(a))
+def test_report_progress_counts_every_step(
+    report: build.ReportResult, report_progress: list[tuple[str, int, int]]
+) -> None:
+    calls = report_progress  # those of the build of `report`
     totals = {t for _, _, t in calls}
     assert len(totals) == 1
     (total,) = totals

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from _shared import STUDY_SEED, STUDY_SUBJECTS, StudyStore
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
@@ -86,14 +87,15 @@ def test_ratings_and_subjects_validate(small_study: study.StudyFiles) -> None:
     assert len(rat) == len(truth)
 
 
-def test_deterministic_whatever_the_workers(tmp_path: Path) -> None:
-    a = study.simulate_study(tmp_path / "a", n_subjects=2, seed=5, formats=("mcap",), workers=1)
-    b = study.simulate_study(tmp_path / "b", n_subjects=2, seed=5, formats=("mcap",), workers=2)
+def test_deterministic_whatever_the_workers(study_store: StudyStore, tmp_path: Path) -> None:
+    a = study_store.files  # simulated with workers=1
+    n, seed = STUDY_SUBJECTS, STUDY_SEED
+    b = study.simulate_study(tmp_path / "b", n_subjects=n, seed=seed, formats=("mcap",), workers=2)
     for pa, pb in zip(a.recordings["mcap"], b.recordings["mcap"], strict=True):
         assert pa.read_bytes() == pb.read_bytes()
     assert a.ratings.read_bytes() == b.ratings.read_bytes()
     assert a.subjects.read_bytes() == b.subjects.read_bytes()
-    c = study.simulate_study(tmp_path / "c", n_subjects=2, seed=6, formats=("mcap",))
+    c = study.simulate_study(tmp_path / "c", n_subjects=n, seed=seed + 1, formats=("mcap",))
     assert c.recordings["mcap"][0].read_bytes() != a.recordings["mcap"][0].read_bytes()
 
 

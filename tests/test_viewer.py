@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pytest
+from _shared import StudyStore
 from matplotlib.path import Path as MplPath
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
@@ -22,10 +23,8 @@ from scpipeline.app.cli import app
 from scpipeline.contract import vocabulary
 from scpipeline.core import visibility
 from scpipeline.core.params import CabParams, Params
-from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import load_inputs, replay, replay_batch
 from scpipeline.store import Store
-from scpipeline.synth import study
 from scpipeline.viewer import layout, mcapfile, preview, runs, scene
 
 P = Params()
@@ -44,17 +43,14 @@ HOSTILE = [
 ]
 
 
-@pytest.fixture(scope="module")
-def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 1-subject study, ingested and replayed (every algorithm and HV mode, no samples)."""
-    root = tmp_path_factory.mktemp("viewer")
-    study.simulate_study(root / "study", n_subjects=1, seed=3, formats=("mcap",))
-    ingest([root / "study"], root / "store")
-    replay(root / "store")
-    return root / "store"
+@pytest.fixture
+def store_dir(study_store: StudyStore) -> Path:
+    """The session's 2-subject study, ingested and replayed (every algorithm and HV mode,
+    no samples); read only (tests/conftest.py)."""
+    return study_store.replayed
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def episode(store_dir: Path) -> str:
     return str(Store(store_dir).read("episodes").sort("episode_id")["episode_id"][0])
 
