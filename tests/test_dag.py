@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from _shared import StudyStore
 
 REPO = Path(__file__).resolve().parents[1]
 DAGS = REPO / "dags"
@@ -51,8 +52,16 @@ def _dagbag() -> DagBag:
     return bag
 
 
-def test_dag_folder_imports_without_errors() -> None:
+@pytest.fixture(scope="module")
+def first_parse() -> tuple[DagBag, bool]:
+    """The DAG folder parsed before any test of this process made the metadata DB (every
+    test here asks for it first, whatever their order), and whether the DB exists then."""
     bag = _dagbag()
+    return bag, (_HOME / "airflow" / "airflow.db").exists()
+
+
+def test_dag_folder_imports_without_errors(first_parse: tuple[DagBag, bool]) -> None:
+    bag, db_after_parsing = first_parse
     assert sorted(bag.dags) == [DAG_ID]
     dag = bag.dags[DAG_ID]  # (bag.get_dag queries the metadata DB)
     assert set(dag.task_ids) == {
@@ -73,7 +82,7 @@ def test_dag_folder_imports_without_errors() -> None:
     assert all(t.retries == 2 for t in dag.tasks)
     assert type(dag.timetable).__name__ == "AssetOrTimeSchedule"
     assert set(dag.params.keys()) >= {"raw", "store", "reports", "shards", "force"}
-    assert not (_HOME / "airflow" / "airflow.db").exists()  # parsing needs no DB
+    assert not db_after_parsing  # parsing needs no DB
 
 
 def _snapshot(root: Path) -> dict[str, Any]:
@@ -97,9 +106,10 @@ def _states(dr: Any) -> dict[str, set[str]]:
 
 
 @pytest.mark.slow
-def test_dag_runs_end_to_end_and_reruns_as_a_no_op() -> None:
+def test_dag_runs_end_to_end_and_reruns_as_a_no_op(
+    first_parse: tuple[DagBag, bool], study_store: StudyStore
+) -> None:
     from scpipeline.store import Store
-    from scpipeline.synth.study import simulate_study
 
     t0 = time.perf_counter()
     subprocess.run(
@@ -110,7 +120,8 @@ def test_dag_runs_end_to_end_and_reruns_as_a_no_op() -> None:
     )
     t_migrate = time.perf_counter() - t0
     base = _HOME / "scpipe"
-    study = simulate_study(base / "raw", n_subjects=2, seed=5)
+    shutil.copytree(study_store.study, base / "raw")  # simulate_study(n_subjects=2, seed=5)
+    study = study_store.files
     conf = {"raw": str(base / "raw"), "store": str(base / "store"), "reports": str(base / "rep")}
     dag = _dagbag().dags[DAG_ID]
 

@@ -168,6 +168,8 @@ def test_new_and_changed_files_then_idempotence(study: StudyFiles, tmp_path: Pat
 def test_young_files_are_deferred(study: StudyFiles, tmp_path: Path) -> None:
     cfg = make_cfg(tmp_path, min_age_s=3600)
     copy_study(study, cfg.raw, sessions=1)
+    for path in cfg.raw.iterdir():
+        os.utime(path)  # written now (copy2 keeps the study's times, however old they are)
     plan = pt.find_new_files(cfg)
     assert not plan.changed and plan.logs == [] and len(plan.deferred) == 4
     old = os.stat(cfg.raw / "ratings.csv").st_mtime - 7200

@@ -3,11 +3,13 @@ folder, tests/_external.py).
 
 Every file and bag directory under the external folder is opened with ``open_log`` and read
 to the end: only ``NotALog`` may escape, and only for non-logs. Files are read in place (the
-folder may be read-only in CI); the test checks that no side files appear.
+folder may be read-only in CI); a copy of the folder, every target in it read to the end,
+shows that reading leaves no side files.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import _external
@@ -106,16 +108,17 @@ NOT_LOGS = {
 BARE_STORAGE_DIRS = ("standalone", "foxglove-mcap")
 
 
-def _targets() -> list[Path]:
-    """Files and bag directories: a bag directory is one target, its files are not."""
-    if not EXTERNAL.is_dir():
+def _targets(root: Path = EXTERNAL) -> list[Path]:
+    """Files and bag directories under ``root`` (the external folder or a copy of it): a bag
+    directory is one target, its files are not."""
+    if not root.is_dir():
         return []
     out: list[Path] = []
-    bag_dirs = {d for d in EXTERNAL.rglob("*") if d.is_dir() and detect(d) == "ros2-dir"} - {
-        EXTERNAL / b for b in BARE_STORAGE_DIRS
+    bag_dirs = {d for d in root.rglob("*") if d.is_dir() and detect(d) == "ros2-dir"} - {
+        root / b for b in BARE_STORAGE_DIRS
     }
     out.extend(sorted(bag_dirs))
-    for p in sorted(EXTERNAL.rglob("*")):
+    for p in sorted(root.rglob("*")):
         if p.is_file() and not any(parent in bag_dirs for parent in p.parents):
             out.append(p)
     return out
@@ -128,22 +131,23 @@ def _rel(p: Path) -> str:
 TARGETS = _targets()
 
 
-def _listing() -> list[tuple[str, int]]:
-    return sorted((_rel(p), p.stat().st_size) for p in EXTERNAL.rglob("*"))
+def _listing(root: Path) -> list[tuple[str, int]]:
+    return sorted((p.relative_to(root).as_posix(), p.stat().st_size) for p in root.rglob("*"))
 
 
-@pytest.fixture(scope="module")
-def listing_before() -> list[tuple[str, int]]:
-    if not EXTERNAL.is_dir():
-        pytest.skip(SKIP_REASON)
-    return _listing()
+def _read_to_the_end(target: Path) -> None:
+    try:
+        log = open_log(target)
+    except NotALog:
+        return
+    with log:
+        log.topics()
+        list(log.messages())
 
 
 @pytest.mark.skipif(not TARGETS, reason=SKIP_REASON)
 @pytest.mark.parametrize("target", TARGETS, ids=[_rel(t) for t in TARGETS] or None)
-def test_external_reads_without_exceptions(
-    target: Path, listing_before: list[tuple[str, int]]
-) -> None:
+def test_external_reads_without_exceptions(target: Path) -> None:
     rel = _rel(target)
     try:
         log = open_log(target)
@@ -231,9 +235,15 @@ def test_specific_traps() -> None:
 
 
 @pytest.mark.skipif(not TARGETS, reason=SKIP_REASON)
-def test_zz_no_side_files_created(listing_before: list[tuple[str, int]]) -> None:
-    """Reading never writes into the (possibly read-only) external folder (SQLite WAL)."""
-    for rel in ("rosbag2-fixtures/sqlite3/talker", "plotjuggler-samples/rosbag2_test"):
-        with open_log(EXTERNAL / rel) as log:
-            list(log.messages())
-    assert _listing() == listing_before
+def test_reading_creates_no_side_files(tmp_path: Path) -> None:
+    """Reading never writes beside the files it reads (the external folder may be read-only;
+    SQLite would leave -wal and -shm files). A copy of the folder, so that no other test's
+    reads of the originals, in this process or another, can come in between."""
+    copy = tmp_path / "external"
+    shutil.copytree(EXTERNAL, copy)
+    before = _listing(copy)
+    targets = _targets(copy)
+    assert len(targets) == len(TARGETS)
+    for target in targets:
+        _read_to_the_end(target)
+    assert _listing(copy) == before
