@@ -11,6 +11,11 @@ shared data once, under its own ``tmp_path_factory`` folder:
 They are read-only for the tests: a test that writes into a store takes a copy
 (``store_copy``). A test that changed a shared folder anyway fails at its teardown, so no
 test can depend on what another test, run before it, left behind.
+
+Hypothesis runs derandomised (the same examples on every run, so a run is reproducible and
+never fails by chance), without deadlines, example database or the timing health check
+(they depend on the machine's load and on earlier runs): its "ci" profile.
+``--hypothesis-profile=default`` draws new examples on each run.
 """
 
 from __future__ import annotations
@@ -22,10 +27,15 @@ from pathlib import Path
 import pytest
 from _fake_store import make_fake_store
 from _shared import STUDY_SEED, STUDY_SUBJECTS, StoreCopy, StudyStore, listing
+from hypothesis import settings
 
 from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import replay
 from scpipeline.synth import study
+
+# Hypothesis' own "ci" profile: derandomize=True, deadline=None, database=None,
+# suppress_health_check=[HealthCheck.too_slow].
+settings.load_profile("ci")
 
 #: The shared folders built so far in this process (fixture name -> folder), and their
 #: listings when built.

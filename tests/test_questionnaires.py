@@ -330,7 +330,9 @@ def test_missing_file_is_a_problem_not_a_traceback(tmp_path: Path) -> None:
 
 
 @settings(
-    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=60,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
 @given(payload=st.binary(max_size=600))
 def test_any_bytes_never_raise(tmp_path: Path, payload: bytes) -> None:
