@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import warnings
 from typing import Any
@@ -107,14 +108,28 @@ def test_compare_proportions_matches_scipy(k1: int, n1: int, k2: int, n2: int) -
     assert b.p_value <= res.p_value + 1e-12
 
 
-def test_holm_and_bh_equal_statsmodels_multipletests() -> None:
+def test_holm_and_bh_equal_statsmodels_multipletests(monkeypatch: pytest.MonkeyPatch) -> None:
     from statsmodels.stats.multitest import multipletests
 
+    # statsmodels' Holm calls gc.collect() on every call: a full collection of this test
+    # process's heap (0.1 to 1 s once the suite has run for a while), which changes no result.
+    monkeypatch.setattr(gc, "collect", lambda generation=2: 0)
     rng = np.random.default_rng(4)
+    cases = [
+        np.array([0.03]),  # one test: unchanged
+        np.full(5, 0.2),  # all tied
+        np.array([0.0, 0.0, 1.0, 1.0]),  # the bounds
+        np.array([0.001, 0.01, 0.02, 0.04, 0.3]),  # sorted
+        np.array([0.9, 0.5, 0.2, 0.04, 0.001]),  # reversed
+        np.array([0.4, 0.45, 0.5, 0.6]),  # Holm capped at 1 for every test
+        np.array([0.01, 0.011, 0.012, 0.5, 0.013]),  # BH's running minimum decides
+    ]
     for _ in range(200):
         m = int(rng.integers(1, 30))
         p = rng.uniform(0, 1, m) ** 3
         p[rng.random(m) < 0.2] = p[0]  # ties
+        cases.append(p)
+    for p in cases:
         np.testing.assert_allclose(stats.holm(p), multipletests(p, method="holm")[1], rtol=1e-12)
         np.testing.assert_allclose(stats.bh(p), multipletests(p, method="fdr_bh")[1], rtol=1e-12)
 
