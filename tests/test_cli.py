@@ -254,9 +254,13 @@ def test_report_mcap_cases(demo_dir: Path, tmp_path: Path) -> None:
 
 def test_whatif_set_plot_and_short_errors(demo_dir: Path, tmp_path: Path) -> None:
     store = str(demo_dir / "store")
-    n_rss = Store(demo_dir / "store").read("episodes").filter(pl.col("algorithm") == "rss").height
+    # two episodes (one figure each, the figures are the slow part)
+    where = "algorithm = 'rss' AND speed_limit_kmh = 20"
+    eps = Store(demo_dir / "store").read("episodes")
+    n_rss = eps.filter(pl.col("algorithm") == "rss", pl.col("speed_limit_kmh") == 20).height
+    assert n_rss == 2
     res = runner.invoke(
-        app, ["whatif", "--store", store, "--where", "algorithm = 'rss'", "--plot", str(tmp_path)]
+        app, ["whatif", "--store", store, "--where", where, "--plot", str(tmp_path)]
     )
     assert res.exit_code == 0, res.output
     pngs = sorted(tmp_path.glob("*.png"))

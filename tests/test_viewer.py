@@ -228,12 +228,14 @@ def test_cli_writes_one_file_or_one_per_episode(
     assert res.exit_code == 0, res.output
     assert f"mcap: {out}" in res.output and out.stat().st_size > 0
     folder = tmp_path / "set"
-    where = "algorithm = 'sc'"
+    where = "algorithm = 'sc' AND speed_limit_kmh = 20"  # two episodes
     res = runner.invoke(
         app, ["whatif", "--store", str(store_dir), "--where", where, "--mcap", str(folder)]
     )
     assert res.exit_code == 0, res.output
-    eps = Store(store_dir).read("episodes").filter(pl.col("algorithm") == "sc")
+    eps = Store(store_dir).read("episodes")
+    eps = eps.filter(pl.col("algorithm") == "sc", pl.col("speed_limit_kmh") == 20)
+    assert eps.height == 2
     assert sorted(p.name for p in folder.iterdir()) == sorted(
         mcapfile.mcap_name(e) for e in eps["episode_id"]
     )
