@@ -48,6 +48,15 @@ def _share(name: str, root: Path) -> None:
     _LISTINGS[name] = listing(root)
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config: pytest.Config) -> None:
+    """``-n N`` without ``--dist``: work stealing, so that a worker out of tests takes half
+    of another's queue and a run does not end with one worker on the long end-to-end tests
+    while the other waits (xdist's default, ``load``, keeps what it sent to a worker)."""
+    if config.getoption("numprocesses", None) and config.getoption("dist", "no") == "no":
+        config.option.dist = "worksteal"
+
+
 @pytest.fixture(scope="session")
 def study_store(tmp_path_factory: pytest.TempPathFactory) -> StudyStore:
     root = tmp_path_factory.mktemp("shared-study")
