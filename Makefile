@@ -11,7 +11,7 @@ UNIT_DEPS := $(AIRFLOW_STAMP)
 endif
 DEMO_OUT ?= demo-out
 
-.PHONY: venv airflow demo test lint typecheck unit bench clean
+.PHONY: venv airflow demo test lint typecheck unit unit-fast bench clean
 
 $(STAMP): requirements.lock pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -40,6 +40,11 @@ typecheck: $(STAMP)
 
 unit: $(STAMP) $(UNIT_DEPS)
 	$(BIN)/python -m pytest -q -n 2
+
+# The tests without the long end-to-end runs marked `slow` (pytest -m "not slow"), for a
+# quick check while editing; `make test` and `make unit` run every test.
+unit-fast: $(STAMP) $(UNIT_DEPS)
+	$(BIN)/python -m pytest -q -n 2 -m "not slow"
 
 test: lint typecheck unit
 

@@ -25,6 +25,7 @@ def result() -> C.CalibrationResult:
     return C.calibrate(samples=SAMPLES, seed=SEED, candidates=CANDIDATES)
 
 
+@pytest.mark.slow
 def test_deterministic_and_independent_of_workers(
     result: C.CalibrationResult, tmp_path: Path
 ) -> None:

@@ -156,6 +156,7 @@ def test_demo_refuses_a_foreign_folder(tmp_path: Path) -> None:
     assert (tmp_path / "mine.txt").read_text() == "keep"
 
 
+@pytest.mark.slow
 def test_calibrate_and_sensitivity_small(tmp_path: Path) -> None:
     out = tmp_path / "p.toml"
     res = runner.invoke(
@@ -237,6 +238,7 @@ def test_report_into_a_file_a_foreign_folder_or_with_an_unknown_case(
     assert not (tmp_path / "r" / "index.html").exists()
 
 
+@pytest.mark.slow
 def test_report_mcap_cases(demo_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "rep"
     res = runner.invoke(
@@ -252,6 +254,7 @@ def test_report_mcap_cases(demo_dir: Path, tmp_path: Path) -> None:
     assert "report: written" in res.output  # the report's progress (stderr is not a tty)
 
 
+@pytest.mark.slow
 def test_whatif_set_plot_and_short_errors(demo_dir: Path, tmp_path: Path) -> None:
     store = str(demo_dir / "store")
     # two episodes (one figure each, the figures are the slow part)

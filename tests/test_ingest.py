@@ -254,6 +254,7 @@ def other_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return rec.write_session(other, tmp_path_factory.mktemp("other"), "mcap")
 
 
+@pytest.mark.slow
 def test_workers_give_the_store_and_summary_of_one_worker(
     recordings: dict[str, Path], other_recording: Path, tmp_path: Path
 ) -> None:

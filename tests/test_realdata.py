@@ -160,6 +160,7 @@ def test_bad_obstacle_is_named(tmp_path: Path) -> None:
     assert tracks == [] and problems[0].location == "dynamicObstacle 7"
 
 
+@pytest.mark.slow
 @needs_bendplatz
 def test_grouped_replay_of_study_and_real_episodes_is_one_load(
     study_store: StudyStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch

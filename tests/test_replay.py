@@ -88,6 +88,7 @@ def test_replays_fill_every_algorithm_and_mode_with_exact_self_replays(
     np.testing.assert_allclose(joined["tta_s"], joined["tta_s_log"], rtol=1e-9, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_shards_and_workers_give_the_same_rows(
     store_dir: Path, replayed: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -231,6 +232,7 @@ def test_batches_cover_every_episode_within_the_limits(
     assert len(sizes) == workers and max(sizes) - min(sizes) <= 1
 
 
+@pytest.mark.slow
 def test_episode_groups_give_the_rows_of_one_load(
     store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -252,6 +254,7 @@ def test_episode_groups_give_the_rows_of_one_load(
     assert summary.to_dict() == whole_summary.to_dict()
 
 
+@pytest.mark.slow
 def test_each_group_goes_to_the_store_before_the_next_is_loaded(
     store_dir: Path, replayed: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -311,6 +314,7 @@ def test_every_episode_is_in_exactly_one_shard(store_dir: Path) -> None:
         assert sorted(every) == sorted(eps), n  # each once: no episode lost or doubled
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n", [3, 5])
 def test_the_shards_replays_are_the_one_shard_replay(
     store_dir: Path, replayed: Path, tmp_path: Path, n: int
@@ -328,6 +332,7 @@ def test_the_shards_replays_are_the_one_shard_replay(
     assert got.read("replays").sort(key).equals(ref)
 
 
+@pytest.mark.slow
 def test_two_replay_shard_processes_at_once_lose_nothing(
     store_dir: Path, replayed: Path, tmp_path: Path
 ) -> None:

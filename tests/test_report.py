@@ -165,6 +165,7 @@ def test_report_builds_with_every_section(report: build.ReportResult) -> None:
     assert "non-monotonic stamp &lt;b&gt;" in text
 
 
+@pytest.mark.slow
 def test_a_failed_secondary_fit_leaves_out_that_item_only(
     fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -195,6 +196,7 @@ def test_a_failed_secondary_fit_leaves_out_that_item_only(
     assert "group_lmm.csv" in {p.name for p in r.tables}
 
 
+@pytest.mark.slow
 def test_a_failed_primary_fit_leaves_the_item_out_of_every_analysis(
     fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -248,6 +250,7 @@ def test_parameter_block_reads_back_as_the_parameter_set(report: build.ReportRes
     assert params.from_dict(tomllib.loads(block)) == Params()
 
 
+@pytest.mark.slow
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     ep = Store(fake_store).read("episodes").to_pandas()
     ids = [*ep["episode_id"][:2]]
@@ -256,6 +259,7 @@ def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     assert "cases requested on the command line" in r.index_html.read_text()
 
 
+@pytest.mark.slow
 def test_byte_identical_builds(
     fake_store: Path, report: build.ReportResult, tmp_path: Path
 ) -> None:
@@ -270,6 +274,7 @@ def test_byte_identical_builds(
         assert a[k] == b[k], k
 
 
+@pytest.mark.slow
 def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
     store = make_fake_store(
         tmp_path / "s", seed=3, n_subjects=12, drop_rss_for=("S05",), with_eeg=False,
@@ -304,6 +309,7 @@ def test_empty_store_builds(tmp_path: Path) -> None:
     assert r.index_html.read_text().count("Not available") >= 5
 
 
+@pytest.mark.slow
 def test_html_escaping(tmp_path: Path) -> None:
     ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
     store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
@@ -328,6 +334,7 @@ def test_summary_md_header_keeps_store_text_as_text(tmp_path: Path) -> None:
     assert "- episodes: missing" in md
 
 
+@pytest.mark.slow
 def test_csv_cells_that_start_like_formulas_are_neutralised(tmp_path: Path) -> None:
     formulas = ['=HYPERLINK("http://x","y")', "+SUM(1;2)", "-2+3", "@cmd", "\tx", "\ry"]
     ids = [*formulas, "-5", "S08", "S09", "S10", "S11", "S12"]
@@ -388,6 +395,7 @@ def test_images_load_in_headless_chromium(report: build.ReportResult, tmp_path: 
     shutil.rmtree(profile, ignore_errors=True)
 
 
+@pytest.mark.slow
 def test_as_of_rebuilds_the_earlier_report(
     fake_store: Path, report: build.ReportResult, tmp_path: Path
 ) -> None:
@@ -483,6 +491,7 @@ def test_unknown_case_is_an_error_before_writing(fake_store: Path, tmp_path: Pat
     assert not (tmp_path / "r" / "index.html").exists()
 
 
+@pytest.mark.slow
 def test_case_files_are_linked_from_the_counterfactuals(fake_store: Path, tmp_path: Path) -> None:
     def case_file(eid: str, folder: Path) -> Path:
         folder.mkdir(parents=True, exist_ok=True)

@@ -87,6 +87,7 @@ def test_ratings_and_subjects_validate(small_study: study.StudyFiles) -> None:
     assert len(rat) == len(truth)
 
 
+@pytest.mark.slow
 def test_deterministic_whatever_the_workers(study_store: StudyStore, tmp_path: Path) -> None:
     a = study_store.files  # simulated with workers=1
     n, seed = STUDY_SUBJECTS, STUDY_SEED
