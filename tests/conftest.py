@@ -15,7 +15,8 @@ test can depend on what another test, run before it, left behind.
 Hypothesis runs derandomised (the same examples on every run, so a run is reproducible and
 never fails by chance), without deadlines, example database or the timing health check
 (they depend on the machine's load and on earlier runs): its "ci" profile.
-``--hypothesis-profile=default`` draws new examples on each run.
+``--hypothesis-profile=default`` draws new examples on each run. ``-n N`` without
+``--dist`` distributes the tests by work stealing.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
 
 @pytest.fixture(scope="session")
 def study_store(tmp_path_factory: pytest.TempPathFactory) -> StudyStore:
+    """The shared study (about 10 s on an idle machine): 18 episodes, 108 replays."""
     root = tmp_path_factory.mktemp("shared-study")
     files = study.simulate_study(
         root / "study", n_subjects=STUDY_SUBJECTS, seed=STUDY_SEED, formats=("mcap",)
