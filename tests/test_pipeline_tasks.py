@@ -8,18 +8,20 @@ import shutil
 from pathlib import Path
 
 import pytest
+from _shared import StudyStore
 
 from scpipeline.app import tasks as pt
 from scpipeline.ingest.pipeline import IngestError
 from scpipeline.store import Store
-from scpipeline.synth.study import StudyFiles, simulate_study
+from scpipeline.synth.study import StudyFiles
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def study(tmp_path_factory: pytest.TempPathFactory) -> StudyFiles:
-    return simulate_study(tmp_path_factory.mktemp("study") / "raw", n_subjects=2, seed=3)
+@pytest.fixture
+def study(study_store: StudyStore) -> StudyFiles:
+    """The session's 2-subject study's files (tests/conftest.py); read only."""
+    return study_store.files
 
 
 def make_cfg(tmp_path: Path, **kw: object) -> pt.Config:
@@ -166,6 +168,8 @@ def test_new_and_changed_files_then_idempotence(study: StudyFiles, tmp_path: Pat
 def test_young_files_are_deferred(study: StudyFiles, tmp_path: Path) -> None:
     cfg = make_cfg(tmp_path, min_age_s=3600)
     copy_study(study, cfg.raw, sessions=1)
+    for path in cfg.raw.iterdir():
+        os.utime(path)  # written now (copy2 keeps the study's times, however old they are)
     plan = pt.find_new_files(cfg)
     assert not plan.changed and plan.logs == [] and len(plan.deferred) == 4
     old = os.stat(cfg.raw / "ratings.csv").st_mtime - 7200

@@ -32,14 +32,23 @@ XSS = "<script>alert(1)</script>"
 CHROMIUM = Path("/usr/bin/chromium")
 
 
-@pytest.fixture(scope="module")
-def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return make_fake_store(tmp_path_factory.mktemp("store") / "fake")
+# fake_store: the session's fake store (tests/conftest.py).
 
 
 @pytest.fixture(scope="module")
-def report(fake_store: Path, tmp_path_factory: pytest.TempPathFactory) -> build.ReportResult:
-    return build.build_report(fake_store, tmp_path_factory.mktemp("out") / "r1")
+def report_progress() -> list[tuple[str, int, int]]:
+    """The progress calls of the build of ``report``."""
+    return []
+
+
+@pytest.fixture(scope="module")
+def report(
+    fake_store: Path,
+    report_progress: list[tuple[str, int, int]],
+    tmp_path_factory: pytest.TempPathFactory,
+) -> build.ReportResult:
+    out = tmp_path_factory.mktemp("out") / "r1"
+    return build.build_report(fake_store, out, progress=lambda *a: report_progress.append(a))
 
 
 def _valid_png(path: Path) -> bool:
@@ -157,6 +166,7 @@ def test_report_builds_with_every_section(report: build.ReportResult) -> None:
     assert "non-monotonic stamp &lt;b&gt;" in text
 
 
+@pytest.mark.slow
 def test_a_failed_secondary_fit_leaves_out_that_item_only(
     fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -187,6 +197,7 @@ def test_a_failed_secondary_fit_leaves_out_that_item_only(
     assert "group_lmm.csv" in {p.name for p in r.tables}
 
 
+@pytest.mark.slow
 def test_a_failed_primary_fit_leaves_the_item_out_of_every_analysis(
     fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -240,6 +251,7 @@ def test_parameter_block_reads_back_as_the_parameter_set(report: build.ReportRes
     assert params.from_dict(tomllib.loads(block)) == Params()
 
 
+@pytest.mark.slow
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     ep = Store(fake_store).read("episodes").to_pandas()
     ids = [*ep["episode_id"][:2]]
@@ -248,6 +260,7 @@ def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     assert "cases requested on the command line" in r.index_html.read_text()
 
 
+@pytest.mark.slow
 def test_byte_identical_builds(
     fake_store: Path, report: build.ReportResult, tmp_path: Path
 ) -> None:
@@ -262,10 +275,11 @@ def test_byte_identical_builds(
         assert a[k] == b[k], k
 
 
+@pytest.mark.slow
 def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
     store = make_fake_store(
-        tmp_path / "s", seed=3, drop_rss_for=("S05",), with_eeg=False, with_replays=False,
-        with_quarantine=False,
+        tmp_path / "s", seed=3, n_subjects=12, drop_rss_for=("S05",), with_eeg=False,
+        with_replays=False, with_quarantine=False,
     )  # fmt: skip
     r = build.build_report(store, tmp_path / "out")
     assert r.errors == ()
@@ -296,6 +310,7 @@ def test_empty_store_builds(tmp_path: Path) -> None:
     assert r.index_html.read_text().count("Not available") >= 5
 
 
+@pytest.mark.slow
 def test_html_escaping(tmp_path: Path) -> None:
     ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
     store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
@@ -320,6 +335,7 @@ def test_summary_md_header_keeps_store_text_as_text(tmp_path: Path) -> None:
     assert "- episodes: missing" in md
 
 
+@pytest.mark.slow
 def test_csv_cells_that_start_like_formulas_are_neutralised(tmp_path: Path) -> None:
     formulas = ['=HYPERLINK("http://x","y")', "+SUM(1;2)", "-2+3", "@cmd", "\tx", "\ry"]
     ids = [*formulas, "-5", "S08", "S09", "S10", "S11", "S12"]
@@ -380,6 +396,7 @@ def test_images_load_in_headless_chromium(report: build.ReportResult, tmp_path: 
     shutil.rmtree(profile, ignore_errors=True)
 
 
+@pytest.mark.slow
 def test_as_of_rebuilds_the_earlier_report(
     fake_store: Path, report: build.ReportResult, tmp_path: Path
 ) -> None:
@@ -475,6 +492,7 @@ def test_unknown_case_is_an_error_before_writing(fake_store: Path, tmp_path: Pat
     assert not (tmp_path / "r" / "index.html").exists()
 
 
+@pytest.mark.slow
 def test_case_files_are_linked_from_the_counterfactuals(fake_store: Path, tmp_path: Path) -> None:
     def case_file(eid: str, folder: Path) -> Path:
         folder.mkdir(parents=True, exist_ok=True)
@@ -494,9 +512,10 @@ def test_case_files_are_linked_from_the_counterfactuals(fake_store: Path, tmp_pa
     assert not list((r2.out_dir / "mcap").glob("*.mcap"))
 
 
-def test_report_progress_counts_every_step(fake_store: Path, tmp_path: Path) -> None:
-    calls: list[tuple[str, int, int]] = []
-    build.build_report(fake_store, tmp_path / "r", progress=lambda *a: calls.append(a))
+def test_report_progress_counts_every_step(
+    report: build.ReportResult, report_progress: list[tuple[str, int, int]]
+) -> None:
+    calls = report_progress  # those of the build of `report`
     totals = {t for _, _, t in calls}
     assert len(totals) == 1
     (total,) = totals

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pytest
+from _shared import StudyStore
 from matplotlib.path import Path as MplPath
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
@@ -22,10 +23,8 @@ from scpipeline.app.cli import app
 from scpipeline.contract import vocabulary
 from scpipeline.core import visibility
 from scpipeline.core.params import CabParams, Params
-from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import load_episodes, replay, replay_batch
 from scpipeline.store import Store
-from scpipeline.synth import study
 from scpipeline.viewer import layout, mcapfile, preview, runs, scene
 
 P = Params()
@@ -44,17 +43,14 @@ HOSTILE = [
 ]
 
 
-@pytest.fixture(scope="module")
-def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 1-subject study, ingested and replayed (every algorithm and HV mode, no samples)."""
-    root = tmp_path_factory.mktemp("viewer")
-    study.simulate_study(root / "study", n_subjects=1, seed=3, formats=("mcap",))
-    ingest([root / "study"], root / "store")
-    replay(root / "store")
-    return root / "store"
+@pytest.fixture
+def store_dir(study_store: StudyStore) -> Path:
+    """The session's 2-subject study, ingested and replayed (every algorithm and HV mode,
+    no samples); read only (tests/conftest.py)."""
+    return study_store.replayed
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def episode(store_dir: Path) -> str:
     return str(Store(store_dir).read("episodes").sort("episode_id")["episode_id"][0])
 
@@ -232,12 +228,14 @@ def test_cli_writes_one_file_or_one_per_episode(
     assert res.exit_code == 0, res.output
     assert f"mcap: {out}" in res.output and out.stat().st_size > 0
     folder = tmp_path / "set"
-    where = "algorithm = 'sc'"
+    where = "algorithm = 'sc' AND speed_limit_kmh = 20"  # two episodes
     res = runner.invoke(
         app, ["whatif", "--store", str(store_dir), "--where", where, "--mcap", str(folder)]
     )
     assert res.exit_code == 0, res.output
-    eps = Store(store_dir).read("episodes").filter(pl.col("algorithm") == "sc")
+    eps = Store(store_dir).read("episodes")
+    eps = eps.filter(pl.col("algorithm") == "sc", pl.col("speed_limit_kmh") == 20)
+    assert eps.height == 2
     assert sorted(p.name for p in folder.iterdir()) == sorted(
         mcapfile.mcap_name(e) for e in eps["episode_id"]
     )
