@@ -30,9 +30,11 @@ class Bar:
 
     The stage is left out where it repeats the label. A phase (one bar, one clock) starts at
     the first call and whenever the total changes or the count goes back; within a phase the
-    stage may change (e.g. the report's section titles). ``stream`` (default stderr) and
-    ``clock`` (default ``time.monotonic``) are for tests; ``tty`` overrides whether the
-    stream is a terminal.
+    stage may change (e.g. the report's section titles). A phase whose first call already
+    counts work done (a step that reports only when it is over) is timed from the previous
+    call, or from the bar's creation: its work began then, not at the call. ``stream``
+    (default stderr) and ``clock`` (default ``time.monotonic``) are for tests; ``tty``
+    overrides whether the stream is a terminal.
     """
 
     def __init__(
@@ -49,6 +51,7 @@ class Bar:
         self.tty = self.stream.isatty() if tty is None else tty
         self._phase: tuple[int, int] | None = None  # (total, last done)
         self._start = 0.0
+        self._last = clock()  # the time of the latest call (at first: the bar's creation)
         self._open = False  # a redrawn line without its newline yet
 
     def _name(self, stage: str) -> str:
@@ -60,8 +63,9 @@ class Bar:
             if self._open:  # the previous phase stopped short of its total
                 self.stream.write("\n")
                 self._open = False
-            self._start = now
+            self._start = now if done <= 0 else self._last
         self._phase = (total, done)
+        self._last = now
         elapsed = now - self._start
         complete = done >= total
         if not self.tty:
