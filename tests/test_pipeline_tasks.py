@@ -281,3 +281,19 @@ def test_airflow_lock_keeps_the_project_pins() -> None:
     assert airflow.get("apache-airflow") == "3.3.2"
     differ = {k: (v, airflow.get(k)) for k, v in base.items() if airflow.get(k) != v}
     assert differ == {}, "regenerate requirements-airflow.lock (see dags/README.md)"
+
+
+def test_a_file_that_is_not_a_log_is_logged_as_skipped_not_quarantined(
+    study: StudyFiles, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    cfg = make_cfg(tmp_path)
+    copy_study(study, cfg.raw, sessions=0)
+    with caplog.at_level("INFO", logger=pt.log.name):
+        result = pt.ingest_file(cfg, str((cfg.raw / "truth.parquet").resolve()))
+    assert result["quarantined"] == 0
+    lines = [(r.levelname, r.getMessage()) for r in caplog.records if r.name == pt.log.name]
+    assert [level for level, _ in lines] == ["INFO"], lines
+    assert "truth.parquet: skipped, not a study log" in lines[0][1]
+    assert not any("quarantined" in msg for _, msg in lines)
+    state = json.loads((cfg.reports / pt.STATE_FILE).read_text(encoding="utf-8"))
+    assert str((cfg.raw / "truth.parquet").resolve()) in state["not_ingested"]  # not retried

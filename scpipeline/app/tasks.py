@@ -48,6 +48,7 @@ from typing import Any, TypeVar
 from scpipeline.common import paramfile
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import (
+    FileReport,
     IngestSummary,
     _sha256,
     expand_paths,
@@ -396,18 +397,36 @@ def ingest_file(cfg: Config, path: str) -> dict[str, Any]:
                 "status": rep.status,
                 "reason": rep.reason,
             }
+        if _not_a_log(rep.status, rep.reason):
+            # the raw folder's other files (truth.parquet, a README): skipped, as dags/README.md
+            # says, and nothing of them is quarantined
+            log.info(
+                "%s: skipped, not a study log (%s); not retried until it changes", src, rep.reason
+            )
+            return _file_result(path, rep, summary.exit_code)
         log.warning("%s: %s (%s); not retried until it changes", src, rep.status, rep.reason)
     else:
         with _state(cfg.reports) as state:
             state["not_ingested"].pop(str(src), None)
     _log_summary(str(src), rep.problems, rep.warnings + summary.warnings)
+    return _file_result(path, rep, summary.exit_code)
+
+
+def _not_a_log(status: str, reason: str) -> bool:
+    """A file the ingest did not take because it is no log at all (skipped in a folder,
+    refused when named), not one that is a damaged or refused log."""
+    return status == "skipped" or (status == "refused" and reason.startswith("not a log"))
+
+
+def _file_result(path: str, rep: FileReport, exit_code: int) -> dict[str, Any]:
+    """What :func:`ingest_file` returns for one file's report ``rep``."""
     return {
         "path": path,
         "status": rep.status,
         "episodes": rep.episodes,
         "quarantined": rep.quarantined,
         "reason": rep.reason,
-        "exit_code": summary.exit_code,
+        "exit_code": exit_code,
     }
 
 
