@@ -4,6 +4,7 @@ one library function; a store problem ends with a one-line message."""
 
 from __future__ import annotations
 
+import datetime
 import json
 from pathlib import Path
 from typing import Annotated, Any
@@ -82,24 +83,59 @@ def optimize(store: StoreOpt) -> None:
         typer.echo("nothing to compact")
 
 
+#: How many earlier generations ``store versions`` lists.
+EARLIER_GENERATIONS = 5
+
+
+def _commit_time(ms: Any) -> str:
+    """A Delta commit's timestamp (ms since the epoch) as UTC text; "?" if it has none."""
+    if not isinstance(ms, int | float):
+        return "?"
+    moment = datetime.datetime.fromtimestamp(ms / 1000.0, tz=datetime.UTC)
+    return moment.strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def _history(uri: str, name: str, limit: int) -> list[tuple[int, str]]:
+    """The latest ``limit`` commits of table ``name``: (version, UTC time), newest first."""
+    from scpipeline.store import delta
+
+    commits = delta.history(delta.join(uri, name), limit)
+    return [(int(c.get("version", -1)), _commit_time(c.get("timestamp"))) for c in commits]
+
+
 @app.command()
 def versions(
     store: StoreOpt,
-    json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    json_out: Annotated[
+        bool, typer.Option("--json", help="Print JSON: each table's version, _parts first.")
+    ] = False,
 ) -> None:
-    """Print each table's current Delta version."""
+    """Print the store's generation (the version of _parts, which `scpipe report --as-of`
+    takes) with its latest commits, and each table's current Delta version and commit time."""
     from scpipeline.store import StoreError
 
     s = options.open_store(store)
     try:
         result = s.versions()
+        generations = _history(s.uri, "_parts", EARLIER_GENERATIONS + 1)
+        times = {t: _history(s.uri, t, 1) for t in result if t != "_parts"}
     except StoreError as err:
         options.fail(str(err))
     if json_out:
         typer.echo(json.dumps(result, indent=2, sort_keys=True))
         return
+    generation = result.get("_parts")
+    latest = f" at {generations[0][1]}" if generations else ""
+    typer.echo(f"generation {generation}{latest} (the version of _parts)")
+    if len(generations) > 1:
+        typer.echo("earlier generations (scpipe report --as-of GENERATION reads one):")
+        for v, t in generations[1:]:
+            typer.echo(f"  {v} at {t}")
+    typer.echo("table versions:")
     for table, version in result.items():
-        typer.echo(f"{options.printable(table)}: {version}")
+        if table != "_parts":
+            when = f" at {times[table][0][1]}" if times.get(table) else ""
+            typer.echo(f"  {options.printable(table)}: {version}{when}")
 
 
 @app.command()
