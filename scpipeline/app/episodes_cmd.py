@@ -7,7 +7,6 @@ the listing can be forged; ``--json`` gives the values as they are.
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
 import typer
@@ -27,6 +26,7 @@ HEADINGS = {
     "failed": "failed",
     "outcome": "outcome",
     "replays": "replays",
+    "invalid_replays": "invalid",
 }
 
 
@@ -35,7 +35,8 @@ def episodes(
     where: WhereOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the list as JSON.")] = False,
 ) -> None:
-    """List the store's episodes: id, subject, algorithm, speed bin, outcome, replays."""
+    """List the store's episodes: id, subject, algorithm, speed bin, outcome, and the
+    valid and invalid replays stored of each."""
     from scpipeline.replay import whatif
     from scpipeline.store import StoreError
 
@@ -45,7 +46,7 @@ def episodes(
     except (whatif.WhatIfError, StoreError) as err:
         options.fail(str(err))
     if json_out:
-        typer.echo(json.dumps(rows, indent=2))
+        typer.echo(options.json_text(rows))
         return
     keys = [k for k in HEADINGS if not rows or k in rows[0]]
     cells = [[options.cell(r.get(k), digits=1) for k in keys] for r in rows]

@@ -249,6 +249,11 @@ def select_episodes(store_dir: Path | str, where: str | None) -> pl.DataFrame:
     eps = Store(store_dir).read("episodes")
     if eps.height == 0:
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    return _matching(eps, where)
+
+
+def _matching(eps: pl.DataFrame, where: str | None) -> pl.DataFrame:
+    """The rows of ``eps`` matching ``where`` (on its columns; None: all), sorted by id."""
     if where is None:
         return eps.sort("episode_id")
     expr = where_filter(where, eps.columns)
@@ -261,24 +266,44 @@ def select_episodes(store_dir: Path | str, where: str | None) -> pl.DataFrame:
 
 #: The columns ``scpipe episodes`` lists (``outcome`` is the outcome class).
 LISTED = ("episode_id", "subject_id", "algorithm", "speed_bin", "initial_speed_kmh", "failed")
+#: The columns ``list_episodes`` adds to the episodes' own, which a condition may use too:
+#: the episode's valid stored replays and its invalid ones.
+REPLAY_COUNTS = ("replays", "invalid_replays")
 
 
 def list_episodes(store_dir: Path | str, where: str | None = None) -> list[dict[str, Any]]:
-    """One dict per episode matching ``where`` (see :func:`select_episodes`): the
-    ``LISTED`` columns the table has, the outcome class and the number of stored replays."""
-    chosen = select_episodes(store_dir, where)
-    classes = outcome_frames.outcome_class(chosen.to_pandas())
-    counts: dict[str, int] = {}
+    """One dict per episode matching ``where`` (see :func:`select_episodes`; it may also
+    use :data:`REPLAY_COUNTS`): the ``LISTED`` columns the table has, the outcome class, the
+    number of valid stored replays (``replays``) and of invalid ones."""
     store = Store(store_dir)
+    eps = store.read("episodes")
+    if eps.height == 0:
+        raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    counts = pl.DataFrame(
+        schema={"episode_id": eps.schema["episode_id"], **dict.fromkeys(REPLAY_COUNTS, pl.Int64)}
+    )
     if "replays" in store.tables():
-        per = store.scan("replays", ["episode_id"]).group_by("episode_id").len().collect()
-        counts = dict(zip(per["episode_id"].to_list(), per["len"].to_list(), strict=True))
-    cols = [c for c in LISTED if c in chosen.columns]
+        bad = pl.col("invalid_reason").fill_null("") != ""
+        counts = (
+            store.scan("replays", ["episode_id", "invalid_reason"])
+            .group_by("episode_id")
+            .agg(
+                (~bad).sum().cast(pl.Int64).alias("replays"),
+                bad.sum().cast(pl.Int64).alias("invalid_replays"),
+            )
+            .collect()
+        )
+    eps = eps.join(counts, on="episode_id", how="left").with_columns(
+        pl.col(c).fill_null(0) for c in REPLAY_COUNTS
+    )
+    chosen = _matching(eps, where)
+    classes = outcome_frames.outcome_class(chosen.to_pandas())
+    cols = [c for c in (*LISTED, *REPLAY_COUNTS) if c in chosen.columns]
     rows = []
     for r, cls in zip(chosen.select(cols).iter_rows(named=True), list(classes), strict=True):
-        row = {k: _clean(v) for k, v in r.items()}
+        row = {k: _clean(v) for k, v in r.items() if k not in REPLAY_COUNTS}
         row["outcome"] = str(cls)
-        row["replays"] = counts.get(str(r["episode_id"]), 0)
+        row.update({k: int(r[k]) for k in REPLAY_COUNTS})
         rows.append(row)
     return rows
 
