@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 import pytest
 from typer.testing import CliRunner
@@ -301,6 +303,123 @@ def test_episodes_command(demo_dir: Path) -> None:
     )
     rows = json.loads(res.output)
     assert rows and all(r["algorithm"] == "rss" for r in rows)
-    assert {"episode_id", "speed_bin", "outcome", "replays"} <= set(rows[0])
-    assert all(r["replays"] == 6 for r in rows)
+    assert {"episode_id", "speed_bin", "outcome", "replays", "invalid_replays"} <= set(rows[0])
+    assert all(r["replays"] + r["invalid_replays"] == 6 for r in rows)
     assert [r["episode_id"] for r in rows] == sorted(r["episode_id"] for r in rows)
+
+
+def test_episodes_counts_the_valid_replays_and_filters_on_them(demo_dir: Path) -> None:
+    store = str(demo_dir / "store")
+    reps = Store(store).read("replays").to_pandas()
+    valid = reps[reps["invalid_reason"].fillna("") == ""].groupby("episode_id").size()
+    res = runner.invoke(app, ["episodes", "--store", store, "--json"])
+    rows = {r["episode_id"]: r for r in json.loads(res.output)}
+    assert {e: r["replays"] for e, r in rows.items()} == {e: int(valid.get(e, 0)) for e in rows}
+    res = runner.invoke(app, ["episodes", "--store", store, "--where", "replays > 5", "--json"])
+    assert res.exit_code == 0, res.output
+    assert sorted(r["episode_id"] for r in json.loads(res.output)) == sorted(
+        e for e, r in rows.items() if r["replays"] > 5
+    )
+    res = runner.invoke(app, ["episodes", "--help"])
+    assert res.exit_code == 0
+    columns = " ".join(res.output.split("Columns a --where condition may use:", 1)[1].split())
+    for col in ("speed_bin", "danger", "tta_s", "f_end", "replays", "invalid_replays"):
+        assert f" {col}," in f" {columns}".replace(".", ","), col
+
+
+def test_json_output_is_strict_json_without_nan(demo_dir: Path) -> None:
+    def strict(text: str) -> object:
+        def refuse(name: str) -> None:
+            raise AssertionError(f"{name} is not JSON")
+
+        return json.loads(text, parse_constant=refuse)
+
+    store = str(demo_dir / "store")
+    res = runner.invoke(app, ["whatif", "--store", store, "--where", "NOT failed", "--json"])
+    assert res.exit_code == 0, res.output
+    answer = strict(res.output)
+    assert isinstance(answer, dict) and answer["transitions"]
+    eid = answer["episodes"][0]["episode_id"]
+    for cmd in (["whatif", "--store", store, eid], ["episodes", "--store", store]):
+        res = runner.invoke(app, [*cmd, "--json"])
+        assert res.exit_code == 0, res.output
+        strict(res.output)
+    res = runner.invoke(app, ["sim", "--compare", "--json", "--speed-kmh", "30"])
+    strict(res.output)
+    # what the commands print goes through one encoder: no value JSON lacks gets out
+    from scpipeline.app import options
+
+    text = options.json_text(
+        {"share": float("nan"), "pet_s": [float("inf"), -float("inf")], "n": np.int64(3)}
+    )
+    assert strict(text) == {"share": None, "pet_s": ["inf", "-inf"], "n": 3}
+
+
+def test_a_mistyped_option_is_one_error_line_with_the_close_match(demo_dir: Path) -> None:
+    store = str(demo_dir / "store")
+    cases = {
+        ("episodes", "--stor", store): "error: scpipe episodes: no such option --stor "
+        "(did you mean --store?); see scpipe episodes --help",
+        ("report", "--store", store, "--out", "x", "--mcap-case"): "error: scpipe report: no "
+        "such option --mcap-case (did you mean --mcap-cases?); see scpipe report --help",
+        ("store", "versions", "--store", store, "--jsn"): "error: scpipe store versions: no "
+        "such option --jsn (did you mean --json?); see scpipe store versions --help",
+    }
+    for args, line in cases.items():
+        res = runner.invoke(app, list(args), prog_name="scpipe")
+        assert res.exit_code == 2, args
+        assert res.output.splitlines() == [line], res.output
+    for args in (["report", "--store", store], ["sim", "--speed-kmh", "fast"], ["nosuch"]):
+        res = runner.invoke(app, args, prog_name="scpipe")
+        assert res.exit_code == 2, args
+        lines = res.output.splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: scpipe"), res.output
+        assert "Usage:" not in res.output and "--help" in lines[0]
+    res = runner.invoke(app, ["store"], prog_name="scpipe")  # a bare group shows its help
+    assert "Usage: scpipe store" in res.output and "versions" in res.output
+
+
+def test_store_versions_names_the_generation_and_the_commit_times(demo_dir: Path) -> None:
+    store = Store(demo_dir / "store")
+    res = runner.invoke(app, ["store", "versions", "--store", str(demo_dir / "store")])
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    generation = store.snapshot().version
+    assert re.fullmatch(
+        rf"generation {generation} at \d{{4}}-\d\d-\d\d \d\d:\d\d:\d\d UTC "
+        r"\(the version of _parts\)",
+        lines[0],
+    ), lines[0]
+    assert f"  {generation - 1} at " in res.output  # the earlier ones, for --as-of
+    versions = store.versions()
+    for table in ("episodes", "replays"):
+        assert any(line.startswith(f"  {table}: {versions[table]} at ") for line in lines)
+    res = runner.invoke(app, ["store", "versions", "--store", str(demo_dir / "store"), "--json"])
+    assert json.loads(res.output) == versions
+
+
+def test_sim_says_what_it_ran() -> None:
+    res = runner.invoke(
+        app, ["sim", "--speed-kmh", "45", "--limit-kmh", "50", "--hv", "constant", "--seed", "7"]
+    )
+    assert res.exit_code == 0, res.output
+    lines = res.output.splitlines()
+    assert lines[0] == (
+        "initial speed 45 km/h, limit 50 km/h, truck constant, seed 7, population default"
+    )
+    assert any(line.startswith("AV peak decel (m/s^2) ") for line in lines)
+
+
+def test_whatif_explains_a_negative_pet_without_a_collision(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from scpipeline.app import cli
+
+    logged = {"algorithm": "rss", "pet_s": -0.11, "collision": True}
+    apart = {"algorithm": "sc", "hv_mode": "log", "pet_s": -0.08, "collision": False}
+    later = {"algorithm": "sc", "hv_mode": "reactive", "pet_s": 2.1, "collision": False}
+    cli._print_whatif({"episode_id": "e1", "logged": logged, "replays": [apart, later]})
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-1].startswith("pet_s < 0 without a collision (sc/log): both vehicles were in")
+    cli._print_whatif({"episode_id": "e1", "logged": logged, "replays": [later]})
+    assert "pet_s < 0" not in capsys.readouterr().out

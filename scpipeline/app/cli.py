@@ -7,8 +7,6 @@ not draw or build a report does not load matplotlib, statsmodels or the report.
 
 from __future__ import annotations
 
-import json
-import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -25,6 +23,7 @@ if TYPE_CHECKING:
 
 # rich_markup_mode=None: the plain help, which shows a flag as `--compare`, not `<bool>`
 app = typer.Typer(
+    cls=options.RootGroup,
     help="scpipeline: analysis and replay of AV-truck interaction studies.",
     no_args_is_help=True,
     add_completion=False,
@@ -36,7 +35,7 @@ params_app = typer.Typer(
 )
 app.add_typer(params_app, name="params")
 app.add_typer(store_cli.app, name="store")
-app.command("episodes")(episodes_cmd.episodes)
+app.command("episodes", cls=options.EpisodesCommand)(episodes_cmd.episodes)
 app.command("fit")(fit_cli.fit)
 
 
@@ -56,12 +55,6 @@ def _main(
     ] = False,
 ) -> None:
     """scpipeline: analysis and replay of AV-truck interaction studies."""
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float) and not math.isfinite(v):
-        return None if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    return v
 
 
 @params_app.command("show")
@@ -118,20 +111,20 @@ def sim(
         options.fail(f"--limit-kmh must be in (0, 200], not {limit_kmh}")
     limit = speed_kmh if limit_kmh is None else limit_kmh
     results = run_scenario(algorithms, speed_kmh, limit, hv, seed, p)
+    setting = _sim_setting(speed_kmh, limit, hv, seed, p)
     if plot is not None:
         from scpipeline.viz.interaction import interaction_figure
 
-        interaction_figure([r.trace() for r in results], plot)
+        interaction_figure([r.trace() for r in results], plot, title=f"scpipe sim: {setting}")
     if json_out:
         payload: Any
         if compare:
-            payload = {
-                r.algorithm: {k: _jsonable(v) for k, v in r.outcome.items()} for r in results
-            }
+            payload = {r.algorithm: r.outcome for r in results}
         else:
-            payload = {k: _jsonable(v) for k, v in results[0].outcome.items()}
-        typer.echo(json.dumps(payload, indent=2, sort_keys=True))
+            payload = results[0].outcome
+        typer.echo(options.json_text(payload, sort_keys=True))
     else:
+        typer.echo(setting)
         _print_outcomes([(r.algorithm, r.outcome) for r in results])
     if plot is not None and not json_out:
         typer.echo(f"figure: {plot}")
@@ -145,6 +138,14 @@ def sim(
             err=True,
         )
         raise typer.Exit(options.EXIT_PROBLEMS)
+
+
+def _sim_setting(speed_kmh: float, limit_kmh: float, hv: str, seed: int, p: Params) -> str:
+    """What ``sim`` ran, in one line: the speeds, the truck driver, its seed, the population."""
+    return (
+        f"initial speed {speed_kmh:g} km/h, limit {limit_kmh:g} km/h, truck {hv}, seed {seed}, "
+        f"population {p.population.name}"
+    )
 
 
 @app.command()
@@ -305,7 +306,7 @@ def replay(
     except (ValueError, StoreError) as err:
         options.fail(str(err))
     if json_out:
-        typer.echo(json.dumps(summary.to_dict(), indent=2))
+        typer.echo(options.json_text(summary.to_dict()))
         return
     typer.echo(
         f"{summary.replays} replays of {summary.episodes} episodes "
@@ -315,7 +316,7 @@ def replay(
     )
 
 
-@app.command()
+@app.command(cls=options.WhereCommand)
 def whatif(
     store: StoreOpt,
     episode_id: Annotated[str | None, typer.Argument(help="The episode to answer for.")] = None,
@@ -358,7 +359,7 @@ def whatif(
     except (W.WhatIfError, StoreError) as err:
         options.fail(str(err))
     if json_out:
-        typer.echo(json.dumps(answer, indent=2, default=str))
+        typer.echo(options.json_text(answer))
     elif episode_id is not None:
         _print_whatif(answer)
     else:
@@ -610,6 +611,23 @@ def _print_whatif(answer: dict[str, Any]) -> None:
         )
     for line in notes:
         typer.echo(line)
+    overlap = [n for n, c in shown if _negative_pet_apart(c)]
+    if overlap:
+        typer.echo(f"pet_s < 0 without a collision ({', '.join(overlap)}): {PET_APART}")
+
+
+#: Why a run can have a negative PET and no collision (docs/model.md section 9).
+PET_APART = (
+    "both vehicles were in the conflict area (the square where the lanes cross) at once, "
+    "but their footprints, narrower than the lanes, never overlapped (docs/model.md section 9)"
+)
+
+
+def _negative_pet_apart(run: dict[str, Any]) -> bool:
+    """The run's PET is negative (the lagging vehicle entered the conflict area before the
+    leading one had cleared it) while its footprints never touched."""
+    pet = run.get("pet_s")
+    return isinstance(pet, int | float) and pet < 0 and run.get("collision") is False
 
 
 def _print_transitions(answer: dict[str, Any]) -> None:
@@ -653,7 +671,7 @@ SHOWN = (
     ("f_min", "min F"),
     ("blind_zone_time_s", "blind zone (s)"),
     ("decision_switches", "switches"),
-    ("av_peak_decel_mps2", "AV peak decel"),
+    ("av_peak_decel_mps2", "AV peak decel (m/s^2)"),
     ("av_clear_time_s", "AV clear (s)"),
 )
 

@@ -13,12 +13,16 @@ command imports what it uses when it runs.
 
 from __future__ import annotations
 
+import json
 import math
+import sys
 import unicodedata
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Final, NoReturn
 
 import typer
+import typer.core
 
 if TYPE_CHECKING:
     from scpipeline.core.params import Params
@@ -27,17 +31,23 @@ if TYPE_CHECKING:
 __all__ = [
     "EXIT_PROBLEMS",
     "EXIT_REFUSED",
+    "EpisodesCommand",
     "ParamsOpt",
     "PopulationOpt",
+    "RootGroup",
     "StoreOpt",
+    "WhereCommand",
     "WhereOpt",
     "WorkersOpt",
     "cell",
     "fail",
+    "json_text",
+    "jsonable",
     "load_params",
     "need_store",
     "open_store",
     "printable",
+    "usage_line",
 ]
 
 #: The command ran, but something it names went wrong.
@@ -104,6 +114,36 @@ def cell(value: Any, digits: int = 2) -> str:
     return printable(str(value))
 
 
+def jsonable(value: Any) -> Any:
+    """``value`` with every float that JSON cannot hold replaced, in nested dicts, lists
+    and tuples too: NaN as None (``null``), an infinity as the string ``"inf"`` / ``"-inf"``
+    (as a store's outcome columns are read: ``pet_s`` is ``inf`` when the lagging vehicle
+    never enters); any other value that is not plain JSON as its ``str``."""
+    if isinstance(value, float):
+        if math.isnan(value):
+            return None
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return value
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if value is None or isinstance(value, str | int):
+        return value
+    try:  # numpy scalars and the like
+        item = value.item()
+    except AttributeError:
+        return str(value)
+    return jsonable(item) if isinstance(item, float | int | bool | str) else str(value)
+
+
+def json_text(value: Any, *, sort_keys: bool = False) -> str:
+    """``value`` as strict JSON (:func:`jsonable`: never a bare ``NaN`` or ``Infinity``),
+    indented by 2."""
+    return json.dumps(jsonable(value), indent=2, sort_keys=sort_keys, allow_nan=False)
+
+
 def fail(message: str) -> NoReturn:
     """Refuse the command: ``error: MESSAGE`` as one line on stderr, exit code 2."""
     line = " ".join(part.strip() for part in message.splitlines() if part.strip())
@@ -146,3 +186,87 @@ def load_params(path: Path | None, population: str | None = None) -> Params:
         return paramfile.load(path, base=base)
     except paramfile.ParamFileError as err:
         fail(str(err))
+
+
+def usage_line(err: typer.TyperException) -> str:
+    """The one line (without ``error:``) that refuses a command line the parser could not
+    take: the command, what is wrong, the closest option for an unknown one, and where
+    the options are listed (``--help``)."""
+    ctx = getattr(err, "ctx", None)
+    path = str(getattr(ctx, "command_path", "")) or "scpipe"
+    option = getattr(err, "option_name", None)
+    if option is not None:  # an unknown option; its close matches, best first
+        close = list(getattr(err, "possibilities", None) or ())
+        hint = f" (did you mean {close[0]}?)" if close else ""
+        what = f"no such option {option}{hint}"
+    else:
+        what = " ".join(err.format_message().split()).rstrip(".")
+    return f"{path}: {what}; see {path} --help"
+
+
+def _usage_error(err: typer.TyperException) -> bool:
+    """Whether ``err`` is the parser's refusal of a command line (click's ``UsageError``,
+    exit code 2, which typer does not export by name), not its help for a bare group."""
+    return err.exit_code == EXIT_REFUSED and type(err).__name__ != "NoArgsIsHelpError"
+
+
+class RootGroup(typer.core.TyperGroup):
+    """The ``scpipe`` command group: a command line it cannot parse (an unknown option, a
+    missing or bad value) ends with one ``error:`` line and exit code 2, like every other
+    refused input, instead of the parser's usage block; the help of a bare group, an abort
+    and the commands' own exits are as the parser has them."""
+
+    def main(  # type: ignore[override]
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        **extra: Any,
+    ) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except typer.TyperException as err:
+            if not _usage_error(err):
+                show = getattr(err, "show", None)
+                typer.echo(err.format_message(), err=True) if show is None else show()
+                sys.exit(err.exit_code)
+            typer.echo(f"error: {printable(usage_line(err), backslash=False)}", err=True)
+            sys.exit(EXIT_REFUSED)
+        except typer.Abort:
+            typer.echo("Aborted!", err=True)
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+def where_columns(extra: Sequence[str] = ()) -> str:
+    """The columns a ``--where`` condition may name (the ``episodes`` table's, then
+    ``extra``), as one line; the registry is imported here, when help is asked for."""
+    from scpipeline.contract import tables
+
+    return ", ".join((*tables.table("episodes").names, *extra))
+
+
+class WhereCommand(typer.core.TyperCommand):
+    """A command with ``--where``: its help ends with the columns a condition may use
+    (computed when the help is shown, so that loading the command line loads no table
+    registry)."""
+
+    #: Columns the command adds to the episodes' own for its condition.
+    extra_columns: tuple[str, ...] = ()
+
+    def format_epilog(self, ctx: Any, formatter: Any) -> None:
+        formatter.write_paragraph()
+        with formatter.indentation():
+            formatter.write_text(
+                "Columns a --where condition may use: " + where_columns(self.extra_columns) + "."
+            )
+        super().format_epilog(ctx, formatter)
+
+
+class EpisodesCommand(WhereCommand):
+    """``scpipe episodes``: its condition may also use the replay counts it lists."""
+
+    extra_columns = ("replays", "invalid_replays")
