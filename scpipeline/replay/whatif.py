@@ -427,7 +427,8 @@ def plot_episode(store_dir: Path | str, episode_id: str, path: Path, params: Par
                 rep.outcome,
             )
         )
-    return interaction.interaction_figure(traces, path)
+    title = f"Episode {episode_id}: the logged run and each replay"
+    return interaction.interaction_figure(traces, path, title=title)
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")

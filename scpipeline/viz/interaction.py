@@ -1,7 +1,8 @@
 """The paper's Fig. 11: one interaction per column (distances, speeds, AV command, F).
 
 One drawing for the report's case study (:func:`fig11`, from stored samples) and for
-``sim --plot`` and ``whatif --plot`` (:func:`interaction_figure`, from rollout arrays).
+``sim --plot`` and ``whatif --plot`` (:func:`interaction_figure`, from rollout arrays, under
+a title of their own; more than three runs are drawn one per row).
 F is the visibility probability (docs/model.md section 3); grey spans are the steps the AV
 spends in the truck driver's blind zone (section 2), orange spans those it spends outside the
 driver's field of view (F = 0 by Eq. 4 without the blind zone).
@@ -25,7 +26,16 @@ from scpipeline.core import geometry, rollout
 from scpipeline.core.params import Params
 from scpipeline.viz import style
 
-__all__ = ["CAPTION", "InteractionTrace", "fig11", "interaction_figure", "out_of_view", "trace_of"]
+__all__ = [
+    "CAPTION",
+    "CASE_STUDY_TITLE",
+    "RUNS_TITLE",
+    "InteractionTrace",
+    "fig11",
+    "interaction_figure",
+    "out_of_view",
+    "trace_of",
+]
 
 
 @dataclass(frozen=True)
@@ -70,12 +80,20 @@ BLIND_ZONE_COLOR = "#8c8c8c"
 OUT_OF_VIEW_COLOR = "#f0b45a"
 CAPTION = (
     "Fig. 11. One interaction per column, times from the AV's switch-on (dotted line) to the "
-    "first vehicle reaching the conflict area (dashed). Rows: distance L to the conflict area "
-    "(m), speed (km/h), the AV's acceleration and its decider's command (m/s²), and the "
-    "visibility probability F of the AV to the truck driver. Shaded: grey, the AV is in the "
-    "truck driver's blind zone (F = 0); orange, the AV is outside the driver's field of view "
-    "(more than A_max/2 from every attention direction, so F = 0 by Eq. 4)."
+    "first vehicle reaching the conflict area (dashed), the end of the interaction, and the "
+    "post-end window after it. Rows: distance L to the conflict area (m), speed (km/h), the "
+    "AV's acceleration and its decider's command (m/s²), and the visibility probability F of "
+    "the AV to the truck driver; the dot on the dashed line is F at the end (f_end, the F of "
+    "claim C7), whatever F does afterwards. Shaded: grey, the AV is in the truck driver's "
+    "blind zone (F = 0); orange, the AV is outside the driver's field of view (more than "
+    "A_max/2 from every attention direction, so F = 0 by Eq. 4)."
 )
+#: The report's title of Fig. 11; ``sim --plot`` and ``whatif --plot`` name their own runs.
+CASE_STUDY_TITLE = "Fig. 11  Case study: distances, speeds, AV acceleration and visibility F"
+RUNS_TITLE = "Distances, speeds, AV acceleration and visibility F of each run"
+#: Up to this many interactions are drawn one per column (as the paper's Fig. 11); more,
+#: one per row, so that each panel keeps its size.
+MAX_COLUMNS = 3
 
 
 def out_of_view(visibility: np.ndarray, hidden: np.ndarray) -> np.ndarray:
@@ -85,7 +103,7 @@ def out_of_view(visibility: np.ndarray, hidden: np.ndarray) -> np.ndarray:
     return (f <= 0.0) & ~np.asarray(hidden, dtype=bool)
 
 
-def _title(ep: Mapping[str, Any], alg: str) -> str:
+def _title(ep: Mapping[str, Any], alg: str, sep: str = "\n") -> str:
     """``SC: id`` / ``v0 = .., TTA = ..``; a full stop's TTA (the flag -1) is not a time."""
     tta = ep.get("tta_s")
     full_stop = bool(ep.get("full_stop")) or (tta is not None and np.isfinite(tta) and tta < 0)
@@ -98,42 +116,82 @@ def _title(ep: Mapping[str, Any], alg: str) -> str:
     v0 = ep.get("initial_speed_kmh")
     v0_s = "n/a" if v0 is None or not np.isfinite(v0) else f"{float(v0):.1f} km/h"
     danger = ", danger" if bool(ep.get("danger")) else ""
-    return f"{style.label(alg)}: {ep.get('episode_id', '')}\nv0 = {v0_s}, TTA = {tta_s}{danger}"
+    return f"{style.label(alg)}: {ep.get('episode_id', '')}{sep}v0 = {v0_s}, TTA = {tta_s}{danger}"
 
 
-def _legend(fig: Any, n: int, height: float) -> float:
-    """One legend under the panels (none over the data); the fraction of the height it takes."""
+@dataclass(frozen=True)
+class _Shown:
+    """What one drawn interaction shows, for the legend: shading of each kind, F's end."""
+
+    blind: bool
+    unseen: bool
+    f_end: bool
+
+
+def _legend(fig: Any, ncol: int, height: float, shown: Sequence[_Shown]) -> float:
+    """One legend under the panels (none over the data), naming only the shading and
+    markers some panel shows; the fraction of the height it takes."""
     handles = [
         Line2D([], [], color="#333333", label="AV (colour of its algorithm)"),
         Line2D([], [], color="black", lw=1.4, label="HV (truck)"),
         Line2D([], [], color="black", lw=0.8, drawstyle="steps-post", label="AV command"),
-        Patch(color=BLIND_ZONE_COLOR, alpha=0.35, label="AV in the blind zone"),
-        Patch(color=OUT_OF_VIEW_COLOR, alpha=0.35, label="AV out of the field of view"),
     ]
-    ncol = 2 if n == 1 else 3 if n == 2 else 5
+    if any(s.blind for s in shown):
+        handles.append(Patch(color=BLIND_ZONE_COLOR, alpha=0.35, label="AV in the blind zone"))
+    if any(s.unseen for s in shown):
+        handles.append(
+            Patch(color=OUT_OF_VIEW_COLOR, alpha=0.35, label="AV out of the field of view")
+        )
+    if any(s.f_end for s in shown):
+        handles.append(
+            Line2D(
+                [], [], color="black", marker="o", ls="", ms=5,
+                label="F at the end (first vehicle reaches the conflict area)",
+            )
+        )  # fmt: skip
     rows = math.ceil(len(handles) / ncol)
     fig.legend(handles=handles, loc="lower center", ncol=ncol, frameon=False)
     return (0.22 * rows + 0.1) / height
 
 
-def fig11(cases: Sequence[Mapping[str, Any]]) -> style.Drawing:
-    """Case study: one column per case (dict with ``episode``: the episodes row as a dict,
-    ``samples`` and ``decisions`` frames); rows: distances, speeds, AV command/accel, F."""
+def fig11(cases: Sequence[Mapping[str, Any]], *, title: str = CASE_STUDY_TITLE) -> style.Drawing:
+    """Interactions side by side: one column per case (dict with ``episode``: the episodes
+    row as a dict, ``samples`` and ``decisions`` frames), rows distances, speeds, AV
+    command/accel, F; more than :data:`MAX_COLUMNS` cases, one row per case instead."""
     n = max(len(cases), 1)
-    width, height = 3.4 * n + 0.6, 8.8
+    by_row = n > MAX_COLUMNS
+    if by_row:
+        width, height = 13.0, 2.2 * n + 1.4
+    else:
+        width, height = 3.4 * n + 0.6, 8.8
     with style.figure(width, height) as fig:
-        axes = np.asarray(fig.subplots(4, n, squeeze=False))
+        grid = np.asarray(
+            fig.subplots(n, 4, squeeze=False) if by_row else fig.subplots(4, n, squeeze=False)
+        )
+        shown = []
         for j, case in enumerate(cases):
-            _column(axes[:, j], case)
-        title = "Fig. 11  Case study: distances, speeds, AV acceleration and visibility F"
+            last = j == len(cases) - 1
+            shown.append(_column(grid[j, :] if by_row else grid[:, j], case, by_row, last))
         fig.suptitle(textwrap.fill(title, max(int(width * 13), 40)))
-        bottom = _legend(fig, n, height)
-        fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0))
+        ncol = 3 if n == 2 else 2 if n == 1 else 6 if by_row else 4
+        bottom = _legend(fig, ncol, height, shown)
+        # the top 0.4 in is the title's: tight_layout does not make room for a suptitle
+        fig.tight_layout(rect=(0.0, bottom, 1.0, 1.0 - (0.4 / height if by_row else 0.0)))
         return style.render(fig)
 
 
-def _column(axes: np.ndarray, case: Mapping[str, Any]) -> None:
-    """One case's four panels (``axes`` (4,))."""
+def _f_end(ep: Mapping[str, Any], f: np.ndarray, end: int | None) -> float:
+    """F at the end of the interaction: the episode's ``f_end`` where it has one, else the
+    sample at the end step ``end`` (NaN without an end)."""
+    value = ep.get("f_end")
+    if value is not None and np.isfinite(float(value)):
+        return float(value)
+    return float(f[end]) if end is not None else math.nan
+
+
+def _column(axes: np.ndarray, case: Mapping[str, Any], by_row: bool, last: bool) -> _Shown:
+    """One case's four panels (``axes`` (4,): a column, or a row with ``by_row``); ``last``:
+    the bottom row of panels, which names the time axis."""
     ep: Mapping[str, Any] = case["episode"]
     s: pd.DataFrame = case["samples"].sort_values("t_s")
     d: pd.DataFrame = case["decisions"]
@@ -141,7 +199,8 @@ def _column(axes: np.ndarray, case: Mapping[str, Any]) -> None:
     blind = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
     unseen = out_of_view(s["visibility"].to_numpy(dtype=float), blind)
     reach = (s["av_dist"].to_numpy(float) <= 0) | (s["hv_dist"].to_numpy(float) <= 0)
-    t_end = float(t[np.argmax(reach)]) if reach.any() else math.nan
+    end = int(np.argmax(reach)) if reach.any() else None
+    t_end = float(t[end]) if end is not None else math.nan
     alg = str(ep.get("algorithm", ""))
     for ax in axes:
         for mask, colour in ((blind, BLIND_ZONE_COLOR), (unseen, OUT_OF_VIEW_COLOR)):
@@ -155,7 +214,10 @@ def _column(axes: np.ndarray, case: Mapping[str, Any]) -> None:
     ax.plot(t, s["hv_dist"], color="black", lw=1.4)
     ax.axhline(0.0, color="grey", lw=0.6)
     ax.set_ylabel("distance L to conflict (m)")
-    ax.set_title(_title(ep, alg))
+    if by_row:
+        ax.set_title(_title(ep, alg, sep="; "), loc="left")
+    else:
+        ax.set_title(_title(ep, alg))
     ax = axes[1]
     ax.plot(t, s["av_speed"] * 3.6, color=style.color(alg))
     ax.plot(t, s["hv_speed"] * 3.6, color="black", lw=1.4)
@@ -167,10 +229,23 @@ def _column(axes: np.ndarray, case: Mapping[str, Any]) -> None:
         ax.step(dd["t_s"], dd["accel_cmd"], where="post", color="black", lw=0.8)
     ax.set_ylabel("AV accel (m/s²)")
     ax = axes[3]
-    ax.plot(t, s["visibility"], color=style.color(alg))
+    f = s["visibility"].to_numpy(dtype=float)
+    ax.plot(t, f, color=style.color(alg))
+    f_end = _f_end(ep, f, end)
+    if np.isfinite(t_end) and np.isfinite(f_end):
+        ax.plot([t_end], [f_end], marker="o", ms=5, color="black", zorder=5)
+        ax.annotate(
+            f"F at end {f_end:.2f}", (t_end, f_end), xytext=(-4, 6 if f_end < 0.8 else -12),
+            textcoords="offset points", ha="right", fontsize=7,
+        )  # fmt: skip
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("visibility F (0-1)")
-    ax.set_xlabel("t since switch-on (s)")
+    for a in axes if by_row else axes[3:]:
+        if last or not by_row:
+            a.set_xlabel("t since switch-on (s)")
+    return _Shown(
+        bool(blind.any()), bool(unseen.any()), bool(np.isfinite(f_end) and np.isfinite(t_end))
+    )
 
 
 def trace_of(
@@ -211,9 +286,13 @@ def trace_of(
     )
 
 
-def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
-    """Fig. 11 of ``traces``, one column per interaction (L, v, AV command and acceleration,
-    F), written as a PNG to ``path`` (its directory created); returns ``path``."""
+def interaction_figure(
+    traces: Sequence[InteractionTrace], path: Path, *, title: str = RUNS_TITLE
+) -> Path:
+    """The drawing of Fig. 11 for ``traces`` (L, v, AV command and acceleration, F), one
+    column per interaction or, beyond :data:`MAX_COLUMNS`, one row per interaction, under
+    ``title`` (it names the runs: it is not the report's case study), written as a PNG to
+    ``path`` (its directory created); returns ``path``."""
     cases = [
         {
             "episode": {
@@ -239,5 +318,5 @@ def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
         for tr in traces
     ]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(fig11(cases).png)
+    path.write_bytes(fig11(cases, title=title).png)
     return path
