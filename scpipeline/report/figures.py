@@ -74,19 +74,20 @@ def fig10(lag: pd.DataFrame) -> style.Drawing:
     by leader, per algorithm.
 
     ``lag`` is :func:`scpipeline.report.tables3.lagging_frame`. Full stops (TTA = -1) are
-    left out of the TTA boxes and counted under each box (``FS``).
+    left out of the TTA boxes and counted under each box (``FS``), beside the median TTA;
+    the TTA axis is logarithmic above 1 s (:func:`_tta_axis`), so that nothing is clipped.
     """
     algs = (
         outcome_frames.algorithm_levels(lag["algorithm"])
         if len(lag)
         else list(vocabulary.DISPLAY_ORDER)
     )
-    with style.figure(9.0, 5.6) as fig:
+    with style.figure(10.0, 5.8) as fig:
         axes = fig.subplots(2, 3)
         for r, (key, case, lagger) in enumerate(tables3.LAGGING_CASES):
             sub = lag[lag["leader"] == key]
             for c, (col, ylab) in enumerate(
-                (("L", "L (m)"), ("v", "v (m/s)"), ("tta", "TTA (s), full stops apart"))
+                (("L", "L (m)"), ("v", "v (m/s)"), ("tta", "TTA (s, log above 1 s)"))
             ):
                 ax = axes[r, c]
                 groups = [
@@ -98,16 +99,42 @@ def fig10(lag: pd.DataFrame) -> style.Drawing:
                     s = sub[sub["algorithm"] == a]
                     t = f"{style.label(a)}\nn={len(s)}"
                     if col == "tta":
-                        t += f", FS={int(s['full_stop'].sum())}"
+                        t += f", FS={int(s['full_stop'].sum())}\n{_median_text(s['tta'])}"
                     ticks.append(t)
                 ax.set_xticklabels(ticks)
                 ax.set_ylabel(ylab)
                 ax.set_title(f"{case}: {lagger} lagging, {col if col != 'tta' else 'TTA'}")
                 if col == "tta":
-                    ax.axhline(0.83, color="red", lw=0.8, ls="--")
-        fig.suptitle("Fig. 10  Lagging vehicle at the end of the interaction (diamond = mean)")
+                    _tta_axis(ax, sub[col].to_numpy(dtype=float))
+        fig.suptitle(
+            "Fig. 10  Lagging vehicle at the end of the interaction (diamond = mean, line = median)"
+        )
         fig.tight_layout()
         return style.render(fig)
+
+
+#: TTA below this many seconds is drawn on a linear scale, above it on a log scale: the
+#: boxes of a few seconds stay readable beside a truck that crawled for minutes.
+TTA_LINEAR_BELOW_S = 1.0
+
+
+def _tta_axis(ax: Axes, tta: np.ndarray) -> None:
+    """Fig. 10's TTA axis for the panel's TTAs ``tta`` (s, NaN for full stops): symmetric
+    log (linear below :data:`TTA_LINEAR_BELOW_S`) from 0 to above the largest, with the
+    0.83 s danger threshold."""
+    ax.set_yscale("symlog", linthresh=TTA_LINEAR_BELOW_S, linscale=0.6)
+    finite = tta[np.isfinite(tta)]
+    top = max(float(finite.max()) * 1.6, 2.0) if finite.size else 2.0
+    ax.set_ylim(0.0, top)
+    ax.yaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _pos: f"{v:g}"))
+    ax.axhline(0.83, color="red", lw=0.8, ls="--")
+
+
+def _median_text(values: pd.Series) -> str:
+    """``med X s``, the median of the finite TTAs in ``values`` (full stops are NaN), or ``no TTA``."""
+    v = values.to_numpy(dtype=float)
+    v = v[np.isfinite(v)]
+    return f"med {float(np.median(v)):.2g} s" if v.size else "no TTA"
 
 
 # --------------------------------------------------------------------------------------------

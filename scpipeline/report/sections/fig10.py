@@ -9,7 +9,11 @@ from scpipeline.report.context import Context
 METHOD = (
     "Effective interactions with a leader. AV first: the HV's L, v and TTA at the end; HV "
     "first: the AV's. TTA boxes leave out the full stops (TTA = -1 is a flag, not a time); "
-    "FS under each box counts them. Dashed red line: the 0.83 s danger threshold."
+    "FS under each box counts them, beside the median TTA. The TTA axis is linear up to 1 s "
+    "and logarithmic above, so that a truck that crawled to the conflict area (a TTA of "
+    "minutes) is shown without flattening the boxes. Dashed red line: the 0.83 s danger "
+    "threshold. Diamond: the mean, which such a value pulls far above the median (the table "
+    "gives both)."
 )
 
 
