@@ -104,3 +104,24 @@ CLAIMS: Final = (
         "Fig. 12",
     ),
 )
+
+
+@dataclass(frozen=True)
+class Fig11Case:
+    """One case of the paper's Fig. 11: the algorithm's interaction the paper shows, by its
+    outcome class (``danger`` or ``safe``) and its TTA at the end (s), among the Mid and
+    High speed interactions; and F at the end where the paper gives it."""
+
+    outcome: str
+    tta_s: float
+    f_end: float | None = None
+
+
+#: The cases of the paper's Fig. 11 (Sec. 4.2, "Interaction case studies"): noSC's danger
+#: case ends with TTA 0.79 s and RSS's with 0.02 s, both with F dropped to 0; SC's safe case
+#: ends with TTA 0.95 s and F 0.85.
+FIG11_CASES: Final = {
+    "nosc": Fig11Case("danger", 0.79, 0.0),
+    "rss": Fig11Case("danger", 0.02, 0.0),
+    "sc": Fig11Case("safe", 0.95, 0.85),
+}

@@ -31,9 +31,12 @@ __all__ = [
     "CASE_STUDY_TITLE",
     "RUNS_TITLE",
     "InteractionTrace",
+    "Shown",
     "fig11",
     "interaction_figure",
+    "legend_labels",
     "out_of_view",
+    "shown_of",
     "trace_of",
 ]
 
@@ -120,35 +123,64 @@ def _title(ep: Mapping[str, Any], alg: str, sep: str = "\n") -> str:
 
 
 @dataclass(frozen=True)
-class _Shown:
-    """What one drawn interaction shows, for the legend: shading of each kind, F's end."""
+class Shown:
+    """What one drawn interaction shows, for the legend: the AV in the blind zone, the AV
+    out of the field of view, and F at the end marked."""
 
     blind: bool
     unseen: bool
     f_end: bool
 
 
-def _legend(fig: Any, ncol: int, height: float, shown: Sequence[_Shown]) -> float:
-    """One legend under the panels (none over the data), naming only the shading and
-    markers some panel shows; the fraction of the height it takes."""
-    handles = [
-        Line2D([], [], color="#333333", label="AV (colour of its algorithm)"),
-        Line2D([], [], color="black", lw=1.4, label="HV (truck)"),
-        Line2D([], [], color="black", lw=0.8, drawstyle="steps-post", label="AV command"),
-    ]
-    if any(s.blind for s in shown):
-        handles.append(Patch(color=BLIND_ZONE_COLOR, alpha=0.35, label="AV in the blind zone"))
-    if any(s.unseen for s in shown):
-        handles.append(
-            Patch(color=OUT_OF_VIEW_COLOR, alpha=0.35, label="AV out of the field of view")
-        )
-    if any(s.f_end for s in shown):
-        handles.append(
-            Line2D(
-                [], [], color="black", marker="o", ls="", ms=5,
-                label="F at the end (first vehicle reaches the conflict area)",
-            )
-        )  # fmt: skip
+def shown_of(case: Mapping[str, Any]) -> Shown:
+    """What :func:`fig11` draws of one case (a dict as it takes): whether the AV enters the
+    blind zone, leaves the field of view, and whether F at the end can be marked."""
+    s: pd.DataFrame = case["samples"].sort_values("t_s")
+    blind = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
+    f = s["visibility"].to_numpy(dtype=float)
+    reach = (s["av_dist"].to_numpy(float) <= 0) | (s["hv_dist"].to_numpy(float) <= 0)
+    f_end = _f_end(case["episode"], f, int(np.argmax(reach)) if reach.any() else None)
+    return Shown(bool(blind.any()), bool(out_of_view(f, blind).any()), bool(np.isfinite(f_end)))
+
+
+BLIND_LABEL = "AV in the blind zone"
+UNSEEN_LABEL = "AV out of the field of view"
+F_END_LABEL = "F at the end (first vehicle reaches the conflict area)"
+
+
+def legend_labels(shown: Sequence[Shown]) -> list[str]:
+    """The legend's entries: the runs' lines, then only the shading and the marker that
+    some drawn interaction of ``shown`` has."""
+    labels = ["AV (colour of its algorithm)", "HV (truck)", "AV command"]
+    for on, label in (
+        (any(s.blind for s in shown), BLIND_LABEL),
+        (any(s.unseen for s in shown), UNSEEN_LABEL),
+        (any(s.f_end for s in shown), F_END_LABEL),
+    ):
+        if on:
+            labels.append(label)
+    return labels
+
+
+def _handle(label: str) -> Any:
+    """The legend handle of an entry of :func:`legend_labels`."""
+    if label == BLIND_LABEL:
+        return Patch(color=BLIND_ZONE_COLOR, alpha=0.35, label=label)
+    if label == UNSEEN_LABEL:
+        return Patch(color=OUT_OF_VIEW_COLOR, alpha=0.35, label=label)
+    if label == F_END_LABEL:
+        return Line2D([], [], color="black", marker="o", ls="", ms=5, label=label)
+    if label == "HV (truck)":
+        return Line2D([], [], color="black", lw=1.4, label=label)
+    if label == "AV command":
+        return Line2D([], [], color="black", lw=0.8, drawstyle="steps-post", label=label)
+    return Line2D([], [], color="#333333", label=label)
+
+
+def _legend(fig: Any, ncol: int, height: float, shown: Sequence[Shown]) -> float:
+    """One legend under the panels (none over the data); the fraction of the height it
+    takes."""
+    handles = [_handle(label) for label in legend_labels(shown)]
     rows = math.ceil(len(handles) / ncol)
     fig.legend(handles=handles, loc="lower center", ncol=ncol, frameon=False)
     return (0.22 * rows + 0.1) / height
@@ -189,7 +221,7 @@ def _f_end(ep: Mapping[str, Any], f: np.ndarray, end: int | None) -> float:
     return float(f[end]) if end is not None else math.nan
 
 
-def _column(axes: np.ndarray, case: Mapping[str, Any], by_row: bool, last: bool) -> _Shown:
+def _column(axes: np.ndarray, case: Mapping[str, Any], by_row: bool, last: bool) -> Shown:
     """One case's four panels (``axes`` (4,): a column, or a row with ``by_row``); ``last``:
     the bottom row of panels, which names the time axis."""
     ep: Mapping[str, Any] = case["episode"]
@@ -243,9 +275,7 @@ def _column(axes: np.ndarray, case: Mapping[str, Any], by_row: bool, last: bool)
     for a in axes if by_row else axes[3:]:
         if last or not by_row:
             a.set_xlabel("t since switch-on (s)")
-    return _Shown(
-        bool(blind.any()), bool(unseen.any()), bool(np.isfinite(f_end) and np.isfinite(t_end))
-    )
+    return shown_of(case)
 
 
 def trace_of(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -10,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from scpipeline.common import outcome_frames
+from scpipeline.contract import paper, vocabulary
 from scpipeline.report import html
 from scpipeline.report.context import Context
 from scpipeline.viz import interaction
@@ -17,10 +17,15 @@ from scpipeline.viz import interaction
 #: The speed bins the cases are chosen from.
 CASE_BINS: tuple[str, ...] = ("High", "Mid")
 CASE_RULE = (
-    "Automatic case selection: among the effective interactions in the High and Mid speed bins "
-    "that have samples, the set of one episode per algorithm whose initial speeds are closest "
-    "to each other (smallest max - min); ties broken by the episode ids (smallest first, in "
-    "algorithm order)."
+    "Automatic case selection, as the paper chose its cases: among the effective "
+    "interactions in the Mid and High speed bins that have samples and no invalid replay "
+    "(the what-if figure and MCAP file of a case show every replay), for each algorithm the "
+    "interaction of the paper's case's outcome whose TTA at the end is nearest the paper's: "
+    + "; ".join(
+        f"{vocabulary.ALGORITHM_LABELS[a]} the {c.outcome} case nearest {c.tta_s:g} s"
+        for a, c in paper.FIG11_CASES.items()
+    )
+    + "; ties broken by the episode id (smallest first)."
 )
 #: The episodes-table columns listed under the figure.
 CASE_COLUMNS = (
@@ -35,6 +40,7 @@ CASE_COLUMNS = (
     "full_stop",
     "aeb",
     "f_min",
+    "f_end",
     "blind_zone_time_s",
     "decision_switches",
 )
@@ -53,7 +59,7 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
         chosen, notes = _requested_cases(ctx.df("episodes"), requested, ids)
         how = "cases requested on the command line"
     else:
-        chosen, how = select_cases(ctx.df("episodes"), ids)
+        chosen, how = select_cases(ctx.df("episodes"), ids, ctx.df("replays"))
         how = CASE_RULE + f" Chosen: {how}."
     ctx.cases = chosen
     out = html.p(how, "method") + "".join(html.p(n, "missing") for n in notes)
@@ -69,17 +75,12 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
 
 def _caption(cases: list[dict[str, Any]]) -> str:
     """The figure's caption, saying which of the shaded states the shown cases reach."""
-    blind = unseen = 0
-    for c in cases:
-        s = c["samples"]
-        hidden = s["in_blind_zone"].fillna(False).to_numpy(dtype=bool)
-        blind += int(hidden.any())
-        unseen += int(interaction.out_of_view(s["visibility"].to_numpy(float), hidden).any())
-    n = len(cases)
+    shown = [interaction.shown_of(c) for c in cases]
+    blind, unseen = sum(s.blind for s in shown), sum(s.unseen for s in shown)
     return (
-        f"{interaction.CAPTION} Of the {n} cases shown, {blind} enter the blind zone and "
-        f"{unseen} leave the field of view; where F falls to 0 without grey shading, the AV "
-        "has left the driver's field of view, not entered the blind zone."
+        f"{interaction.CAPTION} Of the {len(cases)} cases shown, {blind} enter the blind zone "
+        f"and {unseen} leave the field of view; where F falls to 0 without grey shading, the "
+        "AV has left the driver's field of view, not entered the blind zone."
     )
 
 
@@ -98,33 +99,39 @@ def _requested_cases(
     return chosen, notes
 
 
-def select_cases(episodes: pd.DataFrame, ids_with_samples: set[str]) -> tuple[list[str], str]:
-    """The episodes ``CASE_RULE`` picks (one per algorithm) and how close their speeds are."""
+def select_cases(
+    episodes: pd.DataFrame, ids_with_samples: set[str], replays: pd.DataFrame | None = None
+) -> tuple[list[str], str]:
+    """The episodes ``CASE_RULE`` picks (one per algorithm of ``paper.FIG11_CASES`` that has
+    a candidate, in report order) and what they are; ``replays``: the ``replays`` table
+    (its invalid replays rule their episodes out; None: no replays to check)."""
     ep = outcome_frames.effective(episodes)
     ep = ep[ep["episode_id"].astype(str).isin(ids_with_samples)]
     ep = ep[ep["speed_bin"].fillna("").astype(str).isin(CASE_BINS)]
-    v = outcome_frames.value(ep, "initial_speed_kmh")
-    ep = ep[np.isfinite(v)].assign(_v=v[np.isfinite(v)])
-    algs = outcome_frames.algorithm_levels(ep["algorithm"].astype(str)) if len(ep) else []
-    cands = []
-    for a in algs:
-        s = ep[ep["algorithm"].astype(str) == a].sort_values("episode_id")
-        cands.append((s["episode_id"].astype(str).to_numpy(), s["_v"].to_numpy(float)))
-    if not cands:
-        return [], "no effective High/Mid interaction with samples"
-    sizes = [len(c[0]) for c in cands]
-    if math.prod(sizes) > 5_000_000:  # keep the exhaustive search bounded
-        cands = [(ids[:150], vs[:150]) for ids, vs in cands]
-    grids = np.ix_(*[c[1] for c in cands])
-    hi = lo = grids[0]
-    for g in grids[1:]:
-        hi, lo = np.maximum(hi, g), np.minimum(lo, g)
-    spread = np.round(np.asarray(hi - lo, dtype=float), 9)
-    # C-order flat index of the first minimum = smallest ids in algorithm order
-    flat = int(np.flatnonzero(spread.ravel() == spread.min())[0])
-    idx = np.unravel_index(flat, spread.shape)
-    chosen = [str(c[0][i]) for c, i in zip(cands, idx, strict=True)]
-    return chosen, f"initial-speed spread {float(spread.min()):.2f} km/h"
+    if replays is not None and len(replays) and "invalid_reason" in replays.columns:
+        bad = replays[replays["invalid_reason"].fillna("").astype(str) != ""]
+        ep = ep[~ep["episode_id"].astype(str).isin(set(bad["episode_id"].astype(str)))]
+    tta = outcome_frames.value(ep, "tta_s")
+    ep = ep.assign(_cls=outcome_frames.outcome_class(ep).to_numpy(), _tta=tta.to_numpy())
+    ep = ep[np.isfinite(ep["_tta"]) & (ep["_tta"] >= 0)]
+    chosen, said = [], []
+    for alg in vocabulary.DISPLAY_ORDER:
+        case = paper.FIG11_CASES.get(alg)
+        if case is None:
+            continue
+        cand = ep[(ep["algorithm"].astype(str) == alg) & (ep["_cls"] == case.outcome)]
+        label = vocabulary.ALGORITHM_LABELS[alg]
+        if cand.empty:
+            said.append(f"{label} none (no {case.outcome} case)")
+            continue
+        cand = cand.assign(_gap=(cand["_tta"] - case.tta_s).abs().round(9))
+        best = cand.sort_values(["_gap", "episode_id"]).iloc[0]
+        chosen.append(str(best["episode_id"]))
+        said.append(
+            f"{label} {best['episode_id']} ({case.outcome}, TTA {best['_tta']:.2f} s, of "
+            f"{len(cand)} candidates)"
+        )
+    return chosen, "; ".join(said)
 
 
 def _cases(ctx: Context, chosen: list[str]) -> tuple[list[dict[str, Any]], pd.DataFrame]:
