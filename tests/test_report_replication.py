@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import markdown_it
 import numpy as np
 import pandas as pd
 import polars as pl
@@ -87,7 +88,8 @@ def _episode(rng: np.random.Generator, sess: str, i: int, alg: str) -> dict[str,
 def _store(root: Path, metadata: tuple[str, ...]) -> Path:
     """Two sessions of 36 interactions each (12 per algorithm, seeded) and their sources
     rows. The first three episodes are the Fig. 11 cases: SC keeps F high, the others drop
-    it to 0; SC has a danger case in every effective interaction (claim 1 cannot hold)."""
+    it to 0, as every danger case of theirs does; SC has a danger case in every effective
+    interaction (claim 1 cannot hold, and SC has no safe case for claim 7's share)."""
     rng = np.random.default_rng(3)
     store = Store.create(root)
     for s, (sess, meta) in enumerate(zip(SESSIONS, metadata, strict=True)):
@@ -95,6 +97,8 @@ def _store(root: Path, metadata: tuple[str, ...]) -> Path:
         for r in rows:
             if r["algorithm"] == "sc":
                 r.update(danger=True, danger_valid=True, full_stop=False, failed=False)
+            elif r["danger"]:  # noSC's and RSS's danger cases drop F to 0 (claim 7's shares)
+                r.update(f_end=0.0)
         if s == 0:
             for r, f in zip(rows[:3], (0.9, 0.0, 0.0), strict=True):  # sc, nosc, rss
                 r.update(f_end=f, speed_bin="High", initial_speed_kmh=60.0)
@@ -184,9 +188,9 @@ def test_a_claim_that_does_not_hold_is_shown_as_not_holding(report: build.Report
     text = report.index_html.read_text()
     sect = text[text.index('<section id="replication">') :]
     sect = sect[: sect.index("</section>")]
-    c1 = sect[sect.index("C1: ") :]
+    c1 = sect[sect.rindex("<tr>", 0, sect.index("C1: ")) :]
     c1 = c1[: c1.index("</tr>")]
-    assert "does not hold" in c1
+    assert c1.startswith('<tr><td class="s">does not hold</td>')  # the verdict first
     k = claims.at["C1", "study"].split(",")[0]  # "danger SC <k>"
     assert html.escape(k) in c1
 
@@ -234,7 +238,8 @@ def test_a_hostile_population_name_is_escaped(report: build.ReportResult) -> Non
     md = report.summary_md.read_text()
     # summary.md prints it as text: the table's pipe escaped, no raw HTML
     assert "Population in force: " + build.md_text(HOSTILE.replace("|", "\\|")) in md
-    assert "<script" not in md.lower()
+    rendered = markdown_it.MarkdownIt("commonmark").enable("table").render(md)
+    assert "<script" not in rendered.lower() and html.escape(HOSTILE) in rendered
     assert "## Replication" in md and "| C1: " in md
 
 

@@ -149,7 +149,9 @@ def comparison_deviance(comparison: pd.DataFrame) -> float:
 
 @dataclass(frozen=True)
 class ClaimResult:
-    """A claim's verdict: the study's figures, whether it holds, and the deciding interval."""
+    """A claim's verdict: the study's figures, whether it holds, the deciding interval, and
+    ``why``: what the study's figures miss of it, from those figures (empty when it holds or
+    is undecided)."""
 
     id: str
     claim: str
@@ -158,20 +160,24 @@ class ClaimResult:
     holds: bool | None  # None: the study has no data to decide it
     interval: str
     note: str = ""
+    why: str = ""
 
 
 def _claim(
     index: int,
     paper_figures: str,
     study: str,
-    holds: bool | None,
+    misses: Sequence[str] | None,
     interval: str,
     note: str = "",
 ) -> ClaimResult:
     """The verdict on claim ``paper.CLAIMS[index]``: the paper's and the study's figures,
-    whether it holds (None: undecided), the deciding interval and a note."""
+    what of the claim the study's figures miss (None: undecided; empty: it holds), the
+    deciding interval and a note."""
     claim = paper.CLAIMS[index]
-    return ClaimResult(claim.id, claim.text, paper_figures, study, holds, interval, note)
+    holds = None if misses is None else not misses
+    why = "" if not misses else "; ".join(misses)
+    return ClaimResult(claim.id, claim.text, paper_figures, study, holds, interval, note, why)
 
 
 def _rate_text(k: int, n: int) -> str:
@@ -195,9 +201,13 @@ def _by_alg(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
     return {alg: df[a == alg] for alg in vocabulary.ALGORITHMS}
 
 
+def _label(alg: str) -> str:
+    return vocabulary.ALGORITHM_LABELS[alg]
+
+
 def _each(text: Callable[[str], str], sep: str = "; ") -> str:
     """``text(algorithm)`` for every algorithm, in report order, each led by its label."""
-    return sep.join(f"{vocabulary.ALGORITHM_LABELS[a]} {text(a)}" for a in vocabulary.DISPLAY_ORDER)
+    return sep.join(f"{_label(a)} {text(a)}" for a in vocabulary.DISPLAY_ORDER)
 
 
 def _per_alg(values: Mapping[str, float], digits: int = 2) -> str:
@@ -205,7 +215,8 @@ def _per_alg(values: Mapping[str, float], digits: int = 2) -> str:
 
 
 def _stat(frames: Mapping[str, pd.DataFrame], col: str, how: str) -> dict[str, float]:
-    """``how`` (mean / min) of column ``col`` per algorithm; NaN without data."""
+    """``how`` (mean / median / min / max) of column ``col`` per algorithm; NaN without
+    data."""
     out = {}
     for a, d in frames.items():
         x = d[col].dropna()
@@ -228,6 +239,32 @@ def _strictly(values: Mapping[str, float], best: str, pick: Callable[..., str | 
     if pick(values) != best:
         return False
     return bool(sum(np.isclose(v, values[best]) for v in values.values() if np.isfinite(v)) == 1)
+
+
+def _not_extreme(
+    values: Mapping[str, float],
+    best: str,
+    pick: Callable[..., str | None],
+    what: str,
+    show: Callable[[float], str],
+) -> list[str]:
+    """``[]`` when ``best``'s ``what`` is the strict extreme of ``values`` (``pick``); else
+    the sentence saying which algorithms reach or pass it, with the values (``show``)."""
+    if _strictly(values, best, pick):
+        return []
+    low = pick is _lowest
+    mine = values[best]
+    rivals = [
+        a
+        for a in vocabulary.DISPLAY_ORDER
+        if a != best
+        and np.isfinite(values[a])
+        and (values[a] <= mine or np.isclose(values[a], mine) if low else values[a] >= mine)
+    ]
+    return [
+        f"{_label(best)}'s {what} ({show(mine)}) is not the {'lowest' if low else 'highest'}: "
+        + ", ".join(f"{_label(a)} {show(values[a])}" for a in rivals)
+    ]
 
 
 def _stopper(ep: pd.DataFrame) -> pd.Series:
@@ -260,15 +297,21 @@ def _low_high(counts: table3.Counts, a: str) -> tuple[int, int, int, int]:
     )
 
 
+def _percent(rate: float) -> str:
+    return f"{100 * rate:.0f} %"
+
+
 def _c1(counts: table3.Counts) -> ClaimResult:
     k, n, rate = _rates(counts, "danger")
     low, n_low, _, _ = _low_high(counts, "sc")
-    holds = _strictly(rate, "sc", _lowest) and low == 0
+    misses = _not_extreme(rate, "sc", _lowest, "danger rate", _percent)
+    if low:
+        misses.append(f"SC has {low} danger cases below 40 km/h (of {n_low}) where the paper has 0")
     return _claim(
         0,
         "danger SC 6, RSS 11, noSC 15; SC below 40 km/h 0",
         f"danger SC {k['sc']}, RSS {k['rss']}, noSC {k['nosc']}; SC below 40 km/h {low}",
-        holds if all(n.values()) else None,
+        misses if all(n.values()) else None,
         "danger rate "
         + _each(lambda a: f"{_rate_text(k[a], n[a])}")
         + f"; SC below 40 km/h {_rate_text(low, n_low)}",
@@ -278,12 +321,20 @@ def _c1(counts: table3.Counts) -> ClaimResult:
 def _c2(counts: table3.Counts) -> ClaimResult:
     nosc_low, n_nosc_low, _, _ = _low_high(counts, "nosc")
     rss_low, n_rss_low, rss_high, n_rss_high = _low_high(counts, "rss")
-    holds = nosc_low > 0 and rss_low == 0 and rss_high > 0
+    misses = []
+    if nosc_low == 0:
+        misses.append(f"noSC has no danger case below 40 km/h (of {n_nosc_low}), the paper 6")
+    if rss_low > 0:
+        misses.append(
+            f"RSS has {rss_low} danger cases below 40 km/h (of {n_rss_low}) where the paper has 0"
+        )
+    if rss_high == 0:
+        misses.append(f"RSS has no danger case at 40-70 km/h (of {n_rss_high}), the paper 11")
     return _claim(
         1,
         "noSC below 40 km/h 6; RSS below 40 km/h 0, 40-70 km/h 11",
         f"noSC below 40 km/h {nosc_low}; RSS below 40 km/h {rss_low}, 40-70 km/h {rss_high}",
-        holds if n_rss_high and n_nosc_low and n_rss_low else None,
+        misses if n_rss_high and n_nosc_low and n_rss_low else None,
         f"noSC below 40 {_rate_text(nosc_low, n_nosc_low)}; RSS below 40 "
         f"{_rate_text(rss_low, n_rss_low)}; RSS 40-70 {_rate_text(rss_high, n_rss_high)}",
     )
@@ -291,14 +342,17 @@ def _c2(counts: table3.Counts) -> ClaimResult:
 
 def _c3(ep: pd.DataFrame, counts: table3.Counts) -> ClaimResult:
     k, n, rate = _rates(counts, "full_stop")
-    holds = _strictly(rate, "rss", _highest) and k["sc"] > 0 and k["nosc"] == 0
+    misses = _not_extreme(rate, "rss", _highest, "full-stop rate", _percent)
+    if k["sc"] == 0:
+        misses.append("SC has no full stop, the paper 3")
+    if k["nosc"] > 0:
+        misses.append(f"noSC has {k['nosc']} full stops where the paper has none")
     by = {a: _stopper(d) for a, d in _by_alg(outcome_frames.effective(ep)).items()}
     recorded = all((s != "").all() for s in by.values())
     who = (
         "; stopped by AV / truck: "
         + ", ".join(
-            f"{vocabulary.ALGORITHM_LABELS[a]} {int((by[a] == 'av').sum())} / "
-            f"{int((by[a] == 'hv').sum())}"
+            f"{_label(a)} {int((by[a] == 'av').sum())} / {int((by[a] == 'hv').sum())}"
             for a in vocabulary.DISPLAY_ORDER
         )
         if recorded
@@ -308,9 +362,25 @@ def _c3(ep: pd.DataFrame, counts: table3.Counts) -> ClaimResult:
         2,
         "full stops RSS 16, SC 3, noSC 0",
         f"full stops RSS {k['rss']}, SC {k['sc']}, noSC {k['nosc']}{who}",
-        holds if all(n.values()) else None,
+        misses if all(n.values()) else None,
         "full-stop rate " + _each(lambda a: f"{_rate_text(k[a], n[a])}"),
         "" if recorded else "the episodes table does not record which vehicle stopped",
+    )
+
+
+#: A mean TTA this many times its median or more is said to be pulled up by a few values.
+PULLED_MEAN: Final = 2.0
+
+
+def _pulled(values: pd.Series, unit: str = " s") -> str:
+    """`` (median M s; its largest value, X s, pulls the mean up)`` when the mean of
+    ``values`` is at least :data:`PULLED_MEAN` times its median; else ``""``."""
+    x = values.dropna()
+    if len(x) < 3 or not x.median() > 0 or x.mean() < PULLED_MEAN * x.median():
+        return ""
+    return (
+        f" (median {x.median():.2f}{unit}; its largest value, {x.max():.0f}{unit}, pulls the "
+        "mean up)"
     )
 
 
@@ -318,7 +388,7 @@ def _c4(ep: pd.DataFrame) -> ClaimResult:
     lag = tables3.lagging_frame(ep)
     first = _by_alg(lag[lag["leader"] == "av"])
     speed, tta = _stat(first, "v", "mean"), _stat(first, "tta", "mean")
-    low = _stat(first, "tta", "min")
+    median, low = _stat(first, "tta", "median"), _stat(first, "tta", "min")
     # the truck's courtesy stops for an AV keeping its right of way (no TTA: not averaged)
     eff = _by_alg(outcome_frames.effective(ep))
     stops = {
@@ -326,20 +396,20 @@ def _c4(ep: pd.DataFrame) -> ClaimResult:
         for a, d in eff.items()
     }
     decided = all(np.isfinite(v) for v in (*speed.values(), *tta.values()))
-    holds = (
-        _strictly(speed, "rss", _lowest)
-        and tta["rss"] > 10.0
-        and _strictly(tta, "sc", _lowest)
-        and _strictly(low, "sc", _highest)
-    )
+    misses = _not_extreme(speed, "rss", _lowest, "truck end speed", lambda v: f"{v:.2f} m/s")
+    if tta["rss"] <= 10.0:
+        misses.append(f"with RSS the truck's mean TTA is {tta['rss']:.2f} s, not above 10 s")
+    missed_mean = _not_extreme(tta, "sc", _lowest, "mean TTA", lambda v: f"{v:.2f} s")
+    misses += [m + _pulled(first["sc"]["tta"]) for m in missed_mean]
+    misses += _not_extreme(low, "sc", _highest, "minimum TTA", lambda v: f"{v:.2f} s")
     return _claim(
         3,
         "truck's end speed lowest with RSS; RSS mean TTA > 10 s; SC mean TTA lowest, its "
         "minimum highest",
         f"truck's end speed (m/s) {_per_alg(speed)}; mean TTA (s) {_per_alg(tta)}; "
-        f"min TTA (s) {_per_alg(low)}; truck full stops (full_stop_by hv) "
-        + _each(lambda a: str(stops[a]), ", "),
-        holds if decided else None,
+        f"median TTA (s) {_per_alg(median)}; min TTA (s) {_per_alg(low)}; truck full stops "
+        "(full_stop_by hv) " + _each(lambda a: str(stops[a]), ", "),
+        misses if decided else None,
         "AV first, truck's end speed: "
         + _each(lambda a: _mean_text(first[a]["v"], " m/s"))
         + "; mean TTA: "
@@ -353,16 +423,18 @@ def _rss_extreme(
     pick: Callable[..., str | None],
     paper_figures: str,
     label: str,
+    unit: str,
     interval: str,
 ) -> ClaimResult:
     """Claim ``paper.CLAIMS[index]``: RSS's value is the strict extreme (``pick``) of
     ``values``, undecided unless every algorithm has one."""
     decided = all(np.isfinite(v) for v in values.values())
+    misses = _not_extreme(values, "rss", pick, label, lambda v: f"{v:.2f}{unit}")
     return _claim(
         index,
         paper_figures,
-        f"{label} {_per_alg(values)}",
-        _strictly(values, "rss", pick) if decided else None,
+        f"{label}{' (' + unit.strip() + ')' if unit else ''} {_per_alg(values)}",
+        misses if decided else None,
         interval,
     )
 
@@ -375,7 +447,7 @@ def _c5(ep: pd.DataFrame) -> ClaimResult:
         lambda a: f"{_mean_text(first[a]['v'], ' m/s')}"
     )
     return _rss_extreme(
-        4, speed, _lowest, "AV's end speed lowest with RSS", "AV's end speed (m/s)", interval
+        4, speed, _lowest, "AV's end speed lowest with RSS", "AV's end speed", " m/s", interval
     )
 
 
@@ -385,34 +457,101 @@ def _c6(ep: pd.DataFrame) -> ClaimResult:
     mean = {a: float(s.mean()) if s.notna().any() else math.nan for a, s in sw.items()}
     interval = _each(lambda a: f"{_mean_text(sw[a])}")
     return _rss_extreme(
-        5, mean, _highest, "RSS switches most", "switches per interaction", interval
+        5, mean, _highest, "RSS switches most", "switches per interaction", "", interval
     )
 
 
+#: The case-study claim's shares (C7) are decided by "most": a share above this.
+MOST: Final = 0.5
+#: SC's close safe interactions of the C7 share: 0.83 s (the danger threshold) <= TTA < this.
+CLOSE_TTA_S: Final = 1.5
+#: When F is taken for C7 (docs/model.md section 9, ``f_end``).
+F_END_INSTANT: Final = "F at the end (f_end: F when the first vehicle reaches the conflict area)"
+
+
+def _c7_cases(ep: pd.DataFrame, cases: Sequence[str]) -> tuple[str, list[str] | None]:
+    """The Fig. 11 cases' part of C7: their F at the end, and what of the claim it misses
+    (None: not every algorithm has a case)."""
+    chosen = ep[ep["episode_id"].astype(str).isin(list(cases))]
+    f_end = {a: math.nan for a in vocabulary.ALGORITHMS}
+    for alg, v in zip(
+        chosen["algorithm"].astype(str), outcome_frames.value(chosen, "f_end"), strict=True
+    ):
+        f_end[alg] = float(v)
+    text = f"the Fig. 11 cases ({', '.join(cases) or 'none'}): {_per_alg(f_end)}"
+    if not all(np.isfinite(v) for v in f_end.values()):
+        return text, None
+    misses = []
+    if f_end["sc"] < F_HIGH:
+        misses.append(f"SC's case ends with F {f_end['sc']:.2f}, below {F_HIGH}")
+    for a in ("nosc", "rss"):
+        if f_end[a] > F_ZERO:
+            misses.append(f"{_label(a)}'s case ends with F {f_end[a]:.2f}, not 0")
+    return text, misses
+
+
+def _c7_shares(ep: pd.DataFrame) -> tuple[str, str, list[str] | None]:
+    """The shares' part of C7: the share of each algorithm's danger cases ending with F = 0
+    and of SC's close safe cases ending with F >= ``F_HIGH``; the study's text, the
+    intervals and what it misses (None: a share without cases)."""
+    eff = outcome_frames.effective(ep)
+    f = outcome_frames.value(eff, "f_end")
+    cls = outcome_frames.outcome_class(eff)
+    tta = outcome_frames.value(eff, "tta_s")
+    alg = eff["algorithm"].astype(str)
+    zero = {}
+    for a in vocabulary.ALGORITHMS:
+        d = (alg == a) & (cls == "danger") & f.notna()
+        zero[a] = (int((d & (f <= F_ZERO)).sum()), int(d.sum()))
+    close = (alg == "sc") & (cls == "safe") & (tta >= 0.83) & (tta < CLOSE_TTA_S) & f.notna()
+    high = (int((close & (f >= F_HIGH)).sum()), int(close.sum()))
+    text = (
+        "danger cases ending with F = 0: "
+        + _each(lambda a: f"{zero[a][0]}/{zero[a][1]}", ", ")
+        + f"; SC's safe close cases ({0.83:g} <= TTA < {CLOSE_TTA_S:g} s) ending with "
+        f"F >= {F_HIGH}: {high[0]}/{high[1]}"
+    )
+    interval = (
+        "danger cases ending with F = 0: "
+        + _each(lambda a: _rate_text(*zero[a]))
+        + f"; SC's safe close cases ending with F >= {F_HIGH}: {_rate_text(*high)}"
+    )
+    shares = [("nosc", zero["nosc"], "danger cases end with F = 0"),
+              ("rss", zero["rss"], "danger cases end with F = 0"),
+              ("sc", high, f"safe close cases end with F >= {F_HIGH}")]  # fmt: skip
+    misses = [
+        f"only {k} of {_label(a)}'s {n} {what} ({_percent(k / n)})"
+        for a, (k, n), what in shares
+        if n and k / n <= MOST
+    ]
+    decided = all(n for _a, (_k, n), _w in shares)
+    return text, interval, misses if (decided or misses) else None
+
+
 def _c7(ep: pd.DataFrame, cases: Sequence[str]) -> ClaimResult:
-    want = "F at the end: SC 0.85, noSC 0, RSS 0"
+    """C7 on the Fig. 11 cases and on shares that do not depend on one pick: the claim
+    holds when every part that can be decided holds."""
+    shown = [(a, paper.FIG11_CASES[a]) for a in vocabulary.DISPLAY_ORDER if a in paper.FIG11_CASES]
+    want = (
+        "F at the end: "
+        + ", ".join(f"{_label(a)} {c.f_end:g}" for a, c in shown if c.f_end is not None)
+        + "; the cases: "
+        + ", ".join(f"{_label(a)} {c.outcome} TTA {c.tta_s:g} s" for a, c in shown)
+    )
     if "f_end" not in ep.columns:
         note = "the episodes table has no f_end column"
         return _claim(6, want, "no data", None, "", note)
-    chosen = ep[ep["episode_id"].astype(str).isin(list(cases))]
-    f = outcome_frames.value(chosen, "f_end")
-    f_end = {a: math.nan for a in vocabulary.ALGORITHMS}
-    for alg, v in zip(chosen["algorithm"].astype(str), f, strict=True):
-        f_end[alg] = float(v)
-    eff = _by_alg(outcome_frames.effective(ep))
-    means = {
-        a: outcome_frames.value(d, "f_end")[d["speed_bin"].isin(["Mid", "High"])]
-        for a, d in eff.items()
-    }
-    decided = all(np.isfinite(v) for v in f_end.values())
-    holds = f_end["sc"] >= F_HIGH and f_end["nosc"] <= F_ZERO and f_end["rss"] <= F_ZERO
+    case_text, case_misses = _c7_cases(ep, cases)
+    share_text, interval, share_misses = _c7_shares(ep)
+    parts = [m for m in (case_misses, share_misses) if m is not None]
+    misses = None if not parts else [m for part in parts for m in part]
     return _claim(
         6,
         want,
-        f"F at the end of the Fig. 11 cases ({', '.join(cases) or 'none'}): {_per_alg(f_end)} "
-        f"(high: >= {F_HIGH}, dropped: <= {F_ZERO})",
-        holds if decided else None,
-        "mean F at the end, Mid+High: " + _each(lambda a: f"{_mean_text(means[a])}"),
+        f"{F_END_INSTANT} of {case_text}; {share_text} (high: >= {F_HIGH}, "
+        f"dropped: <= {F_ZERO}; most: above {MOST:.0%})",
+        misses,
+        interval,
     )
 
 
@@ -448,14 +587,20 @@ def _c8(rated: pd.DataFrame | None, synthetic: bool) -> ClaimResult:
         if _better(high.at["sc", it], high.at["nosc", it], it)
         and _better(high.at["sc", it], high.at["rss", it], it)
     ]
-    fails = [it for it in overall if it not in over_ok]
-    fails += [f"{it} (High)" for it in items if it not in high_ok]
+    over_fails = [it for it in overall if it not in over_ok]
+    high_fails = [it for it in items if it not in high_ok]
+    misses = []
+    if over_fails:
+        misses.append(f"SC does not score better than noSC on {', '.join(over_fails)}")
+    if high_fails:
+        misses.append(f"at High SC does not score better than both on {', '.join(high_fails)}")
+    fails = over_fails + [f"{it} (High)" for it in high_fails]
     return _claim(
         7,
         want,
         f"SC > noSC on {len(over_ok)} of the {len(overall)} items other than comfort and "
         f"calm; at High SC > both on {len(high_ok)} of {len(items)}",
-        len(over_ok) == len(overall) and len(high_ok) == len(items),
+        misses,
         "items where it fails: " + (", ".join(fails) or "none"),
         note,
     )
@@ -499,7 +644,8 @@ def verdict(holds: bool | None) -> str:
 
 def claims_frame(results: Sequence[ClaimResult]) -> pd.DataFrame:
     """The checklist as a table (``tables/replication.csv``): id, paper, study, holds
-    (yes / no / undecided), then the deciding interval, a note and the claim's text."""
+    (yes / no / undecided), then the deciding interval, a note, the claim's text and what
+    of it the study misses (``why``)."""
     return pd.DataFrame(
         {
             "id": [r.id for r in results],
@@ -511,5 +657,6 @@ def claims_frame(results: Sequence[ClaimResult]) -> pd.DataFrame:
             "interval": [r.interval for r in results],
             "note": [r.note for r in results],
             "claim": [r.claim for r in results],
+            "why": [r.why for r in results],
         }
     )
