@@ -25,6 +25,7 @@ margin-top:2em}h3{margin-top:1.4em}
 table{border-collapse:collapse;margin:.6em 0 1em;font-size:.85em}
 th,td{border:1px solid #ccc;padding:.2em .5em;text-align:right;vertical-align:top}
 th{background:#f0f0f0}td{white-space:nowrap}td.s,th.s{text-align:left}
+table.wrap td{white-space:normal}table.wrap td.s{min-width:7em;max-width:44em}
 .scroll{overflow-x:auto;max-width:100%}
 figure{margin:1em 0}figure img{max-width:100%;height:auto;border:1px solid #eee;
 box-sizing:border-box}
@@ -84,14 +85,21 @@ def table(
     digits: int = 3,
     max_rows: int | None = None,
     index: bool = False,
+    wrap: bool = False,
 ) -> str:
-    """An HTML table of ``df`` (escaped); text columns left-aligned."""
+    """An HTML table of ``df`` (escaped); text columns left-aligned; ``wrap``: long text
+    cells wrap (for tables of sentences), where other tables keep each cell on one line."""
     if df is None or (df.empty and len(df.columns) == 0):
         return '<p class="note">(empty)</p>'
     d = df.reset_index() if index else df
     shown = d if max_rows is None else d.head(max_rows)
     text_cols = {c for c in d.columns if d[c].dtype == object or str(d[c].dtype) == "str"}
-    head = "".join(f'<th class="{"s" if c in text_cols else ""}">{esc(c)}</th>' for c in d.columns)
+    # a heading may break after an underscore (danger_ci_low), so that numeric columns
+    # stay narrow and a wide table fits the page
+    head = "".join(
+        f'<th class="{"s" if c in text_cols else ""}">{esc(c).replace("_", "_<wbr>")}</th>'
+        for c in d.columns
+    )
     body = []
     for row in shown.itertuples(index=False):
         cells = "".join(
@@ -102,8 +110,9 @@ def table(
     more = ""
     if max_rows is not None and len(d) > max_rows:
         more = f'<p class="note">{len(d) - max_rows} more rows in the CSV.</p>'
+    cls = ' class="wrap"' if wrap else ""
     return (
-        f'<div class="scroll"><table><thead><tr>{head}</tr></thead>'
+        f'<div class="scroll"><table{cls}><thead><tr>{head}</tr></thead>'
         f"<tbody>{''.join(body)}</tbody></table></div>{more}"
     )
 
@@ -163,8 +172,9 @@ def page(title: str, sections: Sequence[tuple[str, str, str]], preamble: str = "
 
 
 def md_cell(v: Any, digits: int = 3) -> str:
-    """A Markdown table cell: :func:`fmt`, with pipes escaped and newlines as spaces."""
-    return fmt(v, digits).replace("|", "\\|").replace("\n", " ")
+    """A Markdown table cell (or a line of text): :func:`fmt`, with backslashes and pipes
+    escaped (a renderer shows them as they are) and newlines as spaces."""
+    return fmt(v, digits).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
 
 
 def md_table(df: pd.DataFrame, digits: int = 3) -> str:

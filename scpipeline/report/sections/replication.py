@@ -13,7 +13,7 @@ from typing import Final
 
 import pandas as pd
 
-from scpipeline.report import html, replication
+from scpipeline.report import explain, html, replication
 from scpipeline.report.context import Context, StudyParameters
 from scpipeline.report.sections import case_study, questionnaires
 
@@ -57,26 +57,96 @@ def render(ctx: Context, requested: Sequence[str] | None = None) -> str:
     ep = ctx.df("episodes")
     comp = replication.table3_comparison(ep)
     dev = replication.comparison_deviance(comp)
-    out += "<h3>Table 3: the paper beside the study</h3>" + html.p(COMPARISON_METHOD, "method")
-    out += html.table(comp) + ctx.table("replication_table3", comp)
-    out += html.p(f"Poisson deviance of the study from the paper's rates: {dev:.2f}.", "note")
     results = replication.check_claims(
         ep, _rated(ctx), _cases(ctx, ep, requested), synthetic=study.synthetic
     )
+    reading = explain.read(results, comp, dev, _fit_fields(study))
+    out += "<h3>What the study reproduces, and what it does not</h3>" + _reading(reading)
+    out += "<h3>Table 3: the paper beside the study</h3>" + html.p(COMPARISON_METHOD, "method")
+    out += html.table(_comparison_view(comp), wrap=True) + ctx.table("replication_table3", comp)
+    out += html.p(f"Poisson deviance of the study from the paper's rates: {dev:.2f}.", "note")
     checklist = pd.DataFrame(
         {
+            "verdict": [replication.verdict(r.holds) for r in results],
             "claim": [f"{r.id}: {r.claim}" for r in results],
             "paper": [r.paper for r in results],
             "study": [r.study for r in results],
-            "verdict": [replication.verdict(r.holds) for r in results],
+        }
+    )
+    intervals = pd.DataFrame(
+        {
+            "claim": [r.id for r in results],
             "deciding interval": [r.interval for r in results],
             "note": [r.note for r in results],
         }
     )
     out += "<h3>The paper's claims</h3>" + html.p(CLAIMS_METHOD, "method")
-    out += html.table(checklist) + ctx.table("replication", replication.claims_frame(results))
-    _summary(ctx, study, comp, dev, checklist)
+    out += html.table(checklist, wrap=True)
+    out += html.details(
+        "The intervals that decide each claim, and notes", html.table(intervals, wrap=True)
+    )
+    out += ctx.table("replication", replication.claims_frame(results))
+    _summary(ctx, study, comp, dev, checklist, reading)
     return out
+
+
+def _reading(reading: explain.Reading) -> str:
+    """The replication in words: Table 3, the fit, the claims, one line per failing claim."""
+    out = html.p(reading.cells, "note")
+    if reading.fit:
+        out += html.p(reading.fit, "note")
+    out += html.p(
+        reading.claims + (" Why each that does not hold fails:" if reading.failing else ""), "note"
+    )
+    if reading.failing:
+        out += html.ul(f"{cid} does not hold: {text}" for cid, text in reading.failing)
+    return out
+
+
+#: The columns of the comparison the page shows (the CSV has every one).
+VIEW_COLUMNS: Final = (
+    "algorithm",
+    "cell",
+    "paper",
+    "study",
+    "study rate [95 % CI]",
+    "expected",
+    "study count 95 % CI",
+    "expected inside",
+    "residual",
+)
+
+
+def _comparison_view(comp: pd.DataFrame) -> pd.DataFrame:
+    """The comparison as the page shows it: counts over their bases, the rate with its
+    interval and the Poisson interval as one cell each (the CSV keeps them apart)."""
+
+    def frac(k: pd.Series, n: pd.Series) -> list[str]:
+        return [f"{int(a)}/{int(b)}" for a, b in zip(k, n, strict=True)]
+
+    def interval(lo: pd.Series, hi: pd.Series, digits: int) -> list[str]:
+        return [f"[{a:.{digits}f}, {b:.{digits}f}]" for a, b in zip(lo, hi, strict=True)]
+
+    rate = [
+        f"{html.fmt(r)} {i}"
+        for r, i in zip(
+            comp["study_rate"], interval(comp["rate_ci_low"], comp["rate_ci_high"], 3), strict=True
+        )
+    ]
+    view = pd.DataFrame(
+        {
+            "algorithm": comp["algorithm"],
+            "cell": comp["cell"],
+            "paper": frac(comp["paper"], comp["paper_n"]),
+            "study": frac(comp["study"], comp["study_n"]),
+            "study rate [95 % CI]": rate,
+            "expected": comp["expected"],
+            "study count 95 % CI": interval(comp["count_ci_low"], comp["count_ci_high"], 1),
+            "expected inside": comp["expected_inside"],
+            "residual": comp["residual"],
+        }
+    )
+    return view[list(VIEW_COLUMNS)]
 
 
 def _rss_mode(study: StudyParameters) -> str:
@@ -86,14 +156,39 @@ def _rss_mode(study: StudyParameters) -> str:
     return str(rss.get("response", "not recorded in the study's parameters"))
 
 
-def _fit(study: StudyParameters) -> pd.DataFrame | None:
-    """The population's fit fields (field, value); None when it was not fitted."""
+def _fit_fields(study: StudyParameters) -> dict[str, str] | None:
+    """The population's fit fields as text, by name; None when it was not fitted."""
     pop = study.tree.get("population") if study.tree is not None else None
     if not isinstance(pop, dict) or not str(pop.get("fit_target", "")):
         return None
-    return pd.DataFrame(
-        {"field": list(FIT_FIELDS), "value": [str(pop.get(f, "")) for f in FIT_FIELDS]}
-    )
+    return {f: str(pop.get(f, "")) for f in FIT_FIELDS}
+
+
+def _fit(study: StudyParameters) -> pd.DataFrame | None:
+    """The population's fit fields (field, value) as ``tables/replication_fit.csv`` has
+    them; None when it was not fitted."""
+    fields = _fit_fields(study)
+    if fields is None:
+        return None
+    return pd.DataFrame({"field": list(fields), "value": list(fields.values())})
+
+
+#: Fit fields that are lists, shown counted: the CSV has them in full.
+LISTED_FIELDS: Final = ("fit_heldout_seeds",)
+
+
+def _fit_shown(fit: pd.DataFrame) -> pd.DataFrame:
+    """The fit's table as the page and summary.md show it: a list (the held-out seeds)
+    counted, with where it is in full."""
+
+    def shown(field: str, value: str) -> str:
+        if field not in LISTED_FIELDS or not value:
+            return value
+        n = len([v for v in value.split(",") if v.strip()])
+        return f"{n} seeds (in full in tables/replication_fit.csv)"
+
+    values = [shown(f, v) for f, v in zip(fit["field"], fit["value"], strict=True)]
+    return fit.assign(value=values)
 
 
 def _in_force(study: StudyParameters) -> str:
@@ -120,7 +215,7 @@ def _parameters(ctx: Context, study: StudyParameters) -> str:
         if study.tree is not None:
             out += html.p("The population was not fitted (its parameters name no fit).", "note")
     else:
-        out += "<h4>The population's fit</h4>" + html.table(fit)
+        out += "<h4>The population's fit</h4>" + html.table(_fit_shown(fit), wrap=True)
         out += ctx.table("replication_fit", fit)
     return out
 
@@ -140,7 +235,7 @@ def _cases(ctx: Context, ep: pd.DataFrame, requested: Sequence[str] | None) -> l
         return [c for c in requested if c in known]
     if not ctx.stepwise.get("samples"):
         return []
-    chosen, _how = case_study.select_cases(ep, ctx.step_episodes("samples"))
+    chosen, _how = case_study.select_cases(ep, ctx.step_episodes("samples"), ctx.df("replays"))
     return chosen
 
 
@@ -150,17 +245,27 @@ def _summary(
     comp: pd.DataFrame,
     dev: float,
     checklist: pd.DataFrame,
+    reading: explain.Reading,
 ) -> None:
-    """summary.md: what is in force, the Table 3 comparison and the checklist."""
+    """summary.md: what is in force, the replication in words, the Table 3 comparison and
+    the checklist (verdict first)."""
     md = ["## Replication\n\n", html.md_cell(_in_force(study)) + "\n\n"]
     if study.problem:
         md.append(html.md_cell(f"The report cannot name one parameter set: {study.problem}."))
         md.append("\n\n")
     fit = _fit(study)
     if fit is not None:
-        md.append("Population fit:\n\n" + html.md_table(fit) + "\n")
+        md.append("Population fit:\n\n" + html.md_table(_fit_shown(fit)) + "\n")
+    for text in (reading.cells, reading.fit, reading.claims):
+        if text:
+            md.append(html.md_cell(text) + "\n\n")
+    if reading.failing:
+        md.append(
+            "".join(f"- {cid} does not hold: {html.md_cell(t)}\n" for cid, t in reading.failing)
+        )
+        md.append("\n")
     md.append("Table 3, the paper beside the study:\n\n")
     md.append(html.md_table(comp[list(SUMMARY_COLUMNS)]) + "\n")
     md.append(f"Poisson deviance from the paper's rates: {html.md_cell(dev, 2)}.\n\n")
-    md.append("Claims:\n\n" + html.md_table(checklist[["claim", "study", "verdict"]]) + "\n")
+    md.append("Claims:\n\n" + html.md_table(checklist[["verdict", "claim", "study"]]) + "\n")
     ctx.md.append("".join(md))
