@@ -12,6 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import markdown_it
 import numpy as np
 import pandas as pd
 import pytest
@@ -299,15 +300,18 @@ def test_empty_store_builds(tmp_path: Path) -> None:
 def test_html_escaping(tmp_path: Path) -> None:
     ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
     store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
-    r = build.build_report(store, tmp_path / "out")
+    episodes = Store(store).read("episodes")["episode_id"].to_list()
+    hostile = sorted(e for e in episodes if XSS in e)[:1]  # a Fig. 11 case: in summary.md too
+    r = build.build_report(store, tmp_path / "out", cases=hostile)
     text = r.index_html.read_text()
-    assert XSS not in text
+    assert hostile and XSS not in text
     assert html.escape(XSS) in text
     assert "<script" not in text.lower()
     assert r.errors == ()
     md = r.summary_md.read_text()
-    assert "<" not in md and ">" not in md  # summary.md has no HTML of its own
-    assert html.escape(XSS) in md  # the id is there, as text
+    rendered = markdown_it.MarkdownIt("commonmark").enable("table").render(md)
+    assert "<script" not in rendered  # summary.md has no HTML of its own
+    assert html.escape(XSS) in rendered  # the id is there, as text
 
 
 def test_summary_md_header_keeps_store_text_as_text(tmp_path: Path) -> None:
@@ -315,8 +319,9 @@ def test_summary_md_header_keeps_store_text_as_text(tmp_path: Path) -> None:
     Store.create(root)
     r = build.build_report(root, tmp_path / "out")
     md = r.summary_md.read_text()
-    assert "Store ``<img src=x onerror=alert(1)>`x``, scpipeline" in md  # a code span
-    assert "<img" not in md.replace("``<img src=x onerror=alert(1)>`x``", "")
+    span = f"``{Store(root).uri}``"  # a code span of the store's whole location
+    assert f"Store {span}, generation " in md
+    assert "<img" not in md.replace(span, "")
     assert "- episodes: missing" in md
 
 
@@ -427,7 +432,7 @@ def test_captions_units_and_collapsed_sections(report: build.ReportResult) -> No
     assert "total_lowmid</th>" not in text
     assert "High [50, 70]" not in text
     # long tables and the manifest are collapsed
-    for summary in ("Group A / B contrasts (", "Sources of the store (", "Every model ("):
+    for summary in ("Group A / B contrasts (", "Parts of the store (", "Every model ("):
         assert f"<details><summary>{summary}" in text
     assert "@media print" in text
     t3 = pd.read_csv(report.out_dir / "tables" / "table3.csv")

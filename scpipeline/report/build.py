@@ -5,6 +5,7 @@ sections 9 and 10), the counterfactual replays, the real-data pairs and the prov
 
     out_dir/index.html        self-contained (figures as data URIs, inline CSS)
     out_dir/summary.md        the headline numbers in Markdown
+    out_dir/episodes.html     every episode and replay, a table to sort and filter (offline)
     out_dir/tables/*.csv      every table shown (and a few more)
     out_dir/figures/*.png     every figure shown, and the same figure as *.svg (for papers)
     out_dir/mcap/*.mcap       with ``case_files``: the counterfactual cases for Foxglove
@@ -34,7 +35,7 @@ import pandas as pd
 import scpipeline
 from scpipeline.contract import tables
 from scpipeline.core.params import Params
-from scpipeline.report import html
+from scpipeline.report import browser, html
 from scpipeline.report.context import Context
 from scpipeline.report.sections import (
     case_study,
@@ -56,7 +57,7 @@ MARKER = ".scpipe-report"
 #: The files a build replaces as a set, by sub-folder.
 _OWNED = {"tables": ("*.csv",), "figures": ("*.png", "*.svg"), "mcap": ("*.mcap",)}
 #: The files a build writes at the top of the report folder.
-_TOP_FILES = ("index.html", "summary.md", MARKER)
+_TOP_FILES = ("index.html", "summary.md", "episodes.html", MARKER)
 _CSV_FLOAT = "%.10g"
 #: The first characters that make a spreadsheet read a CSV cell as a formula (OWASP's CSV
 #: injection rule); such a cell that is not a number is written with a leading quote.
@@ -71,6 +72,7 @@ class ReportResult:
     out_dir: Path
     index_html: Path
     summary_md: Path
+    episodes_html: Path  # every episode and replay (browser.page)
     tables: tuple[Path, ...]
     figures: tuple[Path, ...]
     missing: tuple[str, ...]  # human-readable: which inputs were missing / empty
@@ -160,13 +162,22 @@ def build_report(
     """
     check_out_dir(Path(out_dir))
     store = Store(store_dir)
+    written: dict[str, str] = {}  # episode id -> its MCAP file, relative to the report
+
+    def recorded(episode_id: str, folder: Path) -> Path:
+        assert case_files is not None
+        path = case_files(episode_id, folder)
+        written[episode_id] = f"mcap/{path.name}"
+        return path
+
     ctx = Context(
         store=store,
         out_dir=Path(out_dir),
         params=params if params is not None else Params(),
         progress=lambda _s: None,
         snapshot=store.snapshot(as_of),
-        case_files=case_files,
+        case_files=None if case_files is None else recorded,
+        as_of=as_of,
     )
     sections: list[tuple[str, str, Callable[[Context], str]]] = [
         ("data", "Data", data.render),
@@ -195,12 +206,17 @@ def build_report(
     _write_file(index, _index_html(ctx).encode("utf-8"))
     summary = ctx.out_dir / "summary.md"
     _write_file(summary, _summary_md(ctx).encode("utf-8"))
+    runs = browser.runs_frame(ctx.df("episodes"), ctx.df("replays"))
+    links = browser.episode_links(ctx.cases, written, ctx.store.uri)
+    episodes = ctx.out_dir / "episodes.html"
+    _write_file(episodes, browser.page(runs, links).encode("utf-8"))
     _write_file(ctx.out_dir / MARKER, b"a report of scpipe report; safe to rebuild\n")
     step("written", n_steps, n_steps)
     return ReportResult(
         out_dir=ctx.out_dir,
         index_html=index,
         summary_md=summary,
+        episodes_html=episodes,
         tables=tuple(table_paths),
         figures=tuple(fig_paths),
         missing=tuple(ctx.missing),
@@ -341,11 +357,25 @@ def _clear_previous(out_dir: Path) -> None:
                 old.unlink()
 
 
+def built_from(ctx: Context) -> str:
+    """What the report was built from, in one sentence: the store's location (its absolute
+    path or URL), the generation read and, for an ``--as-of`` report, the store's latest."""
+    assert ctx.snapshot is not None
+    gen = ctx.snapshot.version
+    text = f"Study report of the store {ctx.store.uri} at generation {gen}"
+    if ctx.as_of is not None:
+        latest = ctx.store.snapshot().version
+        now = "the latest" if latest == gen else f"the store is now at generation {latest}"
+        text += f" (--as-of {ctx.as_of}: the store as it was then; {now})"
+    return text + f", built by scpipeline {scpipeline.__version__}."
+
+
 def _index_html(ctx: Context) -> str:
     """The page: what it was built from, what was missing or failed, then the sections."""
-    preamble = html.p(
-        f"Study report built from store '{ctx.store.name}' by scpipeline {scpipeline.__version__}.",
-        "note",
+    preamble = html.p(built_from(ctx), "note")
+    preamble += (
+        '<p class="note">Every episode and replay, sortable and filterable, with the outcome '
+        f"of each run: {html.link('episodes.html', 'episodes.html')}.</p>"
     )
     if ctx.missing:
         preamble += html.p("Missing inputs: " + "; ".join(ctx.missing) + ".", "missing")
@@ -357,13 +387,18 @@ def _index_html(ctx: Context) -> str:
 def _summary_md(ctx: Context) -> str:
     """summary.md: the same header as the page, then the sections' Markdown.
 
-    What comes from the store (the store's name, episode ids, table values, error texts)
-    reaches it as text, never as HTML: the Markdown of summary.md has no HTML of its own, so
-    every ``&``, ``<`` and ``>`` in it is written as an entity (:func:`md_text`); the
-    store's name is a code span, and a header line keeps to one line.
+    What comes from the store (the store's location, episode ids, table values, error
+    texts) reaches it as text, never as HTML: the Markdown of summary.md has no HTML of its
+    own, and :func:`md_text` backslash-escapes every ``<`` that could open a tag and every
+    ``&`` that could start an entity (so ``< 30 km/h`` stays as it is, readable as plain
+    text); the store's location is a code span, and a header line keeps to one line.
     """
     md = ["# scpipeline study report\n\n"]
-    md.append(f"Store {_md_code(ctx.store.name)}, scpipeline {scpipeline.__version__}.\n\n")
+    assert ctx.snapshot is not None
+    md.append(f"Store {_md_code(ctx.store.uri)}, generation {ctx.snapshot.version}")
+    if ctx.as_of is not None:
+        md.append(f" (--as-of {ctx.as_of})")
+    md.append(f", scpipeline {scpipeline.__version__}.\n\n")
     if ctx.missing:
         md.append("Missing inputs:\n\n" + "".join(f"- {_md_line(m)}\n" for m in ctx.missing) + "\n")
     if ctx.errors:
@@ -374,9 +409,24 @@ def _summary_md(ctx: Context) -> str:
     return "".join(md + [md_text(part) for part in ctx.md])
 
 
+#: A ``<`` that CommonMark could read as the start of raw HTML or an autolink (a tag name,
+#: ``/``, ``!`` or ``?`` follows it), and an ``&`` that could start an entity; each after an
+#: even run of backslashes (an odd run has escaped it already).
+_MD_TAG = re.compile(r"(?<!\\)((?:\\\\)*)<(?=[A-Za-z/!?])")
+_MD_ENTITY = re.compile(
+    r"(?<!\\)((?:\\\\)*)&(?=#[0-9]{1,7};|#[xX][0-9A-Fa-f]{1,6};|[A-Za-z][A-Za-z0-9]{0,31};)"
+)
+_MD_QUOTE = re.compile(r"(?m)^( {0,3})>")
+
+
 def md_text(text: str) -> str:
-    """Markdown text with ``&``, ``<`` and ``>`` as entities: no raw HTML gets through."""
-    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    """Markdown text in which no raw HTML, entity or block quote gets through: a ``<`` that
+    could open a tag or an autolink, an ``&`` that could start an entity and a ``>`` that
+    starts a line are backslash-escaped (a renderer shows them as they are); every other
+    character, such as the ``<`` of ``< 30 km/h``, stays as written."""
+    text = _MD_TAG.sub(lambda m: m.group(1) + "\\<", text)
+    text = _MD_ENTITY.sub(lambda m: m.group(1) + "\\&", text)
+    return _MD_QUOTE.sub(lambda m: m.group(1) + "\\>", text)
 
 
 def _md_line(text: str) -> str:

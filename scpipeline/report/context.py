@@ -127,6 +127,7 @@ class Context:
     snapshot: Snapshot | None = None  # the store state read; its versions are recorded
     stepwise: dict[str, int] = field(default_factory=dict)  # per-step tables: rows, not loaded
     case_files: Callable[[str, Path], Path] | None = None  # (episode id, folder) -> file
+    as_of: int | None = None  # the generation --as-of asked for (None: the latest)
 
     def step_episodes(self, name: str) -> set[str]:
         """The episode ids that per-step table ``name`` has rows of (read one column, a

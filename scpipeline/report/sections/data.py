@@ -13,6 +13,8 @@ from scpipeline.report.context import Context
 def render(ctx: Context) -> str:
     """The table of store tables, then one row per subject (interactions per algorithm)."""
     rows = [(t, ctx.status.get(t, "missing")) for t in tables.TABLE_NAMES]
+    if ctx.has("sources"):  # one row per ingested log: the provenance counts every part
+        rows = [(t, f"{st} (one per ingested log)" if t == "sources" else st) for t, st in rows]
     out = html.table(pd.DataFrame(rows, columns=["table", "status"]))
     if ctx.missing:
         out += html.p("Missing or empty inputs (the sections that need them say so):", "missing")

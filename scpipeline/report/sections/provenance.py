@@ -20,13 +20,16 @@ def render(ctx: Context) -> str:
     """The manifest, the parameters and the quarantine."""
     assert ctx.snapshot is not None
     man = ctx.snapshot.manifest()
+    kinds = part_kinds(man.get("parts", {}))
     out = html.p(
-        f"scpipeline version {scpipeline.__version__}; store '{ctx.store.name}', manifest "
-        f"generation {man.get('generation')}, {len(man.get('parts', {}))} parts.",
+        f"scpipeline version {scpipeline.__version__}; store {ctx.store.uri}, generation "
+        f"{man.get('generation')} (the version of _parts read), {_parts_text(kinds)}.",
         "note",
     )
     mdf = _manifest_table(man)
-    out += "<h3>Manifest</h3>" + html.details(f"Sources of the store ({len(mdf)})", html.table(mdf))
+    out += "<h3>Manifest</h3>" + html.details(
+        f"Parts of the store ({_parts_text(kinds)})", html.table(mdf)
+    )
     out += ctx.table("manifest", mdf)
     vdf = _versions_table(ctx)
     out += "<h3>Table versions read</h3>" + html.p(VERSIONS_NOTE, "method")
@@ -40,13 +43,34 @@ def render(ctx: Context) -> str:
     out += "<h3>Quarantine</h3>" + _quarantine(ctx)
     ctx.md.append(
         "## Provenance\n\n"
-        f"- scpipeline {scpipeline.__version__}\n- manifest generation {man.get('generation')}, "
-        f"{len(mdf)} sources\n- errata: "
+        f"- scpipeline {scpipeline.__version__}\n- generation {man.get('generation')}, "
+        f"{_parts_text(kinds)}\n- errata: "
         + ", ".join(f"{r.parameter} = {r.value}" for r in errata.itertuples())
         + f"\n- params hash {ph}"
         + "\n"
     )
     return out
+
+
+def part_kinds(parts: dict[str, Any]) -> dict[str, int]:
+    """How many parts of each kind the store holds: a part's kind is its key up to the first
+    ``:`` (``log`` for an ingested log, whose row is in table sources; ``ratings``,
+    ``subjects``, ``replay``...)."""
+    kinds: dict[str, int] = {}
+    for key in parts:
+        kind = str(key).split(":", 1)[0] if ":" in str(key) else "other"
+        kinds[kind] = kinds.get(kind, 0) + 1
+    return dict(sorted(kinds.items()))
+
+
+def _parts_text(kinds: dict[str, int]) -> str:
+    """``27 parts: 24 log, 1 ratings, 1 replay, 1 subjects``."""
+    total = sum(kinds.values())
+    return (
+        f"{total} parts: " + ", ".join(f"{n} {k}" for k, n in kinds.items())
+        if total
+        else "no parts"
+    )
 
 
 VERSIONS_NOTE = (
