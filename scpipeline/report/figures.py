@@ -131,7 +131,8 @@ def _tta_axis(ax: Axes, tta: np.ndarray) -> None:
 
 
 def _median_text(values: pd.Series) -> str:
-    """``med X s``, the median of the finite TTAs in ``values`` (full stops are NaN), or ``no TTA``."""
+    """``med X s``, the median of the finite TTAs in ``values`` (full stops are NaN), or
+    ``no TTA``."""
     v = values.to_numpy(dtype=float)
     v = v[np.isfinite(v)]
     return f"med {float(np.median(v)):.2g} s" if v.size else "no TTA"
