@@ -371,7 +371,7 @@ def test_images_load_in_headless_chromium(report: build.ReportResult, tmp_path: 
     probe.write_text(report.index_html.read_text().replace("</body>", script + "</body>"))
     profile = tmp_path / "profile"
     cmd = [
-        str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu",
+        str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
         "--disable-background-networking", "--disable-component-update", "--disable-sync",
         "--no-first-run", f"--user-data-dir={profile}", "--virtual-time-budget=10000",
         "--dump-dom", probe.as_uri(),
@@ -531,7 +531,8 @@ def test_page_in_headless_chromium_at_1400_px_and_in_print(
     probe.write_text(page.replace("</body>", script + "</body>"))
     profile = tmp_path / "profile"
     cmd = [
-        str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+        str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+        "--hide-scrollbars",
         "--disable-background-networking", "--disable-component-update", "--disable-sync",
         "--no-first-run", f"--user-data-dir={profile}", f"--window-size={width},2000",
         "--virtual-time-budget=10000", "--dump-dom", probe.as_uri(),
