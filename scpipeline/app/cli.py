@@ -459,6 +459,7 @@ def report(
     for section_error in result.errors:
         typer.echo(f"section failed: {options.printable(section_error)}", err=True)
     typer.echo(f"report: {result.index_html}")
+    typer.echo(f"episodes: {result.episodes_html}")
     if result.errors:
         raise typer.Exit(options.EXIT_PROBLEMS)
 
