@@ -424,7 +424,7 @@ def test_captions_units_and_collapsed_sections(report: build.ReportResult) -> No
     text = report.index_html.read_text()
     # Fig. 11's caption names both reasons for F = 0 and says which the shown cases reach
     assert "blind zone (F = 0)" in text and "outside the driver&#x27;s field of view" in text
-    assert re.search(r"Of the 3 cases shown, \d enter the blind zone and \d leave", text)
+    assert re.search(r"Of the 3 cases shown, \d enters? the blind zone and \d leaves? ", text)
     # Table 3 in the paper's words, with the bins' km/h ranges and the collisions
     for heading in ("Low (&lt; 30 km/h)", "Mid ([40, 50) km/h)", "High (&gt;= 50 km/h)"):
         assert heading in text

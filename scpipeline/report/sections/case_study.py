@@ -78,9 +78,10 @@ def _caption(cases: list[dict[str, Any]]) -> str:
     shown = [interaction.shown_of(c) for c in cases]
     blind, unseen = sum(s.blind for s in shown), sum(s.unseen for s in shown)
     return (
-        f"{interaction.CAPTION} Of the {len(cases)} cases shown, {blind} enter the blind zone "
-        f"and {unseen} leave the field of view; where F falls to 0 without grey shading, the "
-        "AV has left the driver's field of view, not entered the blind zone."
+        f"{interaction.CAPTION} Of the {len(cases)} cases shown, {blind} "
+        f"{'enters' if blind == 1 else 'enter'} the blind zone and {unseen} "
+        f"{'leaves' if unseen == 1 else 'leave'} the field of view; where F falls to 0 without "
+        "grey shading, the AV has left the driver's field of view, not entered the blind zone."
     )
 
 
