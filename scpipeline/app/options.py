@@ -229,9 +229,12 @@ class RootGroup(typer.core.TyperGroup):
         try:
             code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         except typer.TyperException as err:
-            if not _usage_error(err):
+            if not _usage_error(err):  # shown as the parser shows it
                 show = getattr(err, "show", None)
-                typer.echo(err.format_message(), err=True) if show is None else show()
+                if show is None:
+                    typer.echo(err.format_message(), err=True)
+                else:
+                    show()
                 sys.exit(err.exit_code)
             typer.echo(f"error: {printable(usage_line(err), backslash=False)}", err=True)
             sys.exit(EXIT_REFUSED)
