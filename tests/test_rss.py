@@ -378,3 +378,92 @@ def test_rss_rollout_yields_on_exactly_the_dangerous_decision_steps_per_step(
         assert np.array_equal(yields[decided], dangerous[decided])
     else:  # blame time: yielding only ever on dangerous steps
         assert not (yields & decided & ~dangerous).any()
+
+
+# --- the readings of docs/model.md section 6.5 ------------------------------------------------
+
+
+def test_first_arrival_gives_the_right_of_way_to_the_first_to_arrive() -> None:
+    prio = rss.first_arrival_priority
+    # AV 2 s away, truck 4 s away: the AV first; the other way round: the truck first.
+    assert [bool(x[0]) for x in prio([20.0], [10.0], [40.0], [10.0], "hv")] == [True, False]
+    assert [bool(x[0]) for x in prio([40.0], [10.0], [20.0], [10.0], "av")] == [False, True]
+    # Inside the area counts as arrived; a stopped vehicle never arrives.
+    assert [bool(x[0]) for x in prio([-1.0], [3.0], [5.0], [10.0], "hv")] == [True, False]
+    assert [bool(x[0]) for x in prio([5.0], [0.0], [50.0], [10.0], "av")] == [False, True]
+    # A tie (both stopped) keeps the fixed rule.
+    for fixed, want in (("av", [True, False]), ("hv", [False, True]), ("same", [False, False])):
+        assert [bool(x[0]) for x in prio([5.0], [0.0], [9.0], [0.0], fixed)] == want
+
+
+#: Dangerous whoever has the right of way, the truck arriving first (0.53 s against 1 s).
+TRUCK_FIRST = {"av_dist": 10.0, "av_speed": 10.0, "hv_dist": 8.0, "hv_speed": 15.0}
+
+
+def test_first_arrival_makes_the_av_brake_for_a_truck_arriving_first() -> None:
+    mem = _memory(rss.NON_PRIO_ABLE_TO_BREAK)
+    sit = [np.array([TRUCK_FIRST[k]]) for k in ("av_dist", "av_speed", "hv_dist", "hv_speed")]
+    _, res, fixed = rss.step(mem, *sit, P)
+    assert res.rule[0] == "Dangerous" and not fixed[0]  # the AV keeps its right of way
+    first = dataclasses.replace(P, priority_rule="first_arrival")
+    _, res, brake = rss.step(mem, *sit, first)
+    assert res.rule[0] == "Dangerous" and brake[0]  # the truck has it now: the AV brakes
+    # The same through the per-situation flag, and a situation where the AV is first
+    # keeps the AV going.
+    av_first = {"av_dist": 6.0, "av_speed": 15.0, "hv_dist": 12.0, "hv_speed": 10.0}
+    both = [
+        np.array([TRUCK_FIRST[k], av_first[k]])
+        for k in ("av_dist", "av_speed", "hv_dist", "hv_speed")
+    ]
+    two = rss.RSSMemory(np.full(2, rss.NON_PRIO_ABLE_TO_BREAK), np.zeros(2, dtype=bool))
+    _, res, brake = rss.step(two, *both, P, first_arrival=np.array([True, True]))
+    assert list(res.rule) == ["Dangerous", "Dangerous"] and list(brake) == [True, False]
+
+
+@pytest.mark.parametrize("name", ["per_step", "first_arrival", "stop_and_wait"])
+def test_per_situation_readings_equal_the_parameters_readings(name: str) -> None:
+    rng = np.random.default_rng(7)
+    n = 400
+    sit = (
+        rng.uniform(-5, 60, n),
+        rng.uniform(0, 20, n) * (rng.random(n) > 0.2),
+        rng.uniform(-5, 80, n),
+        rng.uniform(0, 20, n),
+    )
+    mem = rss.RSSMemory(
+        rng.integers(-1, 3, n).astype(np.int64), rng.random(n) < 0.5, rng.random(n) < 0.3
+    )
+    on = {
+        "per_step": {"response": "per_step"},
+        "first_arrival": {"priority_rule": "first_arrival"},
+        "stop_and_wait": {"not_to_go": "stop_and_wait"},
+    }[name]
+    flags = rng.random(n) < 0.5
+    mixed = rss.step(mem, *sit, P, **{name: flags})
+    for value, params in ((True, dataclasses.replace(P, **on)), (False, P)):
+        alone = rss.step(mem, *sit, params)
+        rows = flags == value
+        assert np.array_equal(mixed[2][rows], alone[2][rows])
+        assert np.array_equal(mixed[1].rule_code[rows], alone[1].rule_code[rows])
+        for field in ("last_safe_rule", "av_in_front_at_last_safe"):
+            assert np.array_equal(getattr(mixed[0], field)[rows], getattr(alone[0], field)[rows])
+
+
+def test_stop_and_wait_keeps_a_stopped_av_until_the_truck_has_entered() -> None:
+    wait = dataclasses.replace(P, not_to_go="stop_and_wait")
+    # At rest 5 m before the entry, a truck at rest 9.9 m away: Dangerous, brake (stay).
+    mem, _, brake = rss.step(rss.initial_memory(1), [5.0], [0.0], [9.9], [0.0], wait)
+    assert brake[0] and mem.waiting is not None and mem.waiting[0]
+    # The truck backs off to 10.2 m: safe, so the plain reading lets the AV go ...
+    _, res, free = rss.step(mem, [5.0], [0.0], [10.2], [0.0], P)
+    assert res.is_safe[0] and not free[0]
+    # ... but the waiting AV stays at rest while the truck has not entered.
+    mem, res, brake = rss.step(mem, [5.0], [0.0], [10.2], [0.0], wait)
+    assert res.is_safe[0] and brake[0] and mem.waiting[0]
+    # The truck enters the conflict area: the wait is over, the plain response applies.
+    mem, res, brake = rss.step(mem, [5.0], [0.0], [-0.5], [3.0], wait)
+    _, _, plain = rss.step(mem, [5.0], [0.0], [-0.5], [3.0], P)
+    assert not mem.waiting[0] and brake[0] == plain[0]
+    # An AV still moving when it must brake does not start waiting.
+    mem, _, brake = rss.step(rss.initial_memory(1), [15.0], [5.0], [9.9], [0.0], wait)
+    assert brake[0] and not mem.waiting[0]

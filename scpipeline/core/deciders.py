@@ -36,12 +36,14 @@ class Observation(game.GameInputs):
     situation of :class:`game.GameInputs` (distances to the conflict-area entry, m; speeds
     and speed limits, m/s; vehicle lengths and the conflict area's extent along each path,
     m; whether each vehicle has cleared the area), ``f_now``: F at the present positions
-    (None where the decider does not read it, :attr:`Decider.uses_f_now`), and
-    ``visibility_fn``: F at other distances.
+    (None where the decider does not read it, :attr:`Decider.uses_f_now`),
+    ``visibility_fn``: F at other distances, and ``readings``: the readings each episode
+    takes (None: the parameters').
     """
 
     f_now: np.ndarray | None
     visibility_fn: game.VisibilityFn
+    readings: types.Readings | None = None
 
 
 class Decision(NamedTuple):
@@ -123,6 +125,7 @@ class RSSDecider:
 
     def select(self, memory: object, obs: Observation) -> tuple[object, Decision]:
         assert isinstance(memory, rss.RSSMemory)
+        r = obs.readings
         memory, check, must_brake = rss.step(
             memory,
             obs.av_dist,
@@ -134,6 +137,9 @@ class RSSDecider:
             hv_length=obs.hv_length,
             av_conflict_length=obs.av_conflict,
             hv_conflict_length=obs.hv_conflict,
+            per_step=None if r is None else r.rss_per_step,
+            first_arrival=None if r is None else r.rss_first_arrival,
+            stop_and_wait=None if r is None else r.rss_stop_and_wait,
         )
         cmd = rss.decide(must_brake, obs.av_speed, obs.av_vmax, self.params)
         code = np.where(must_brake, DEC_YIELD, DEC_GO)

@@ -14,6 +14,7 @@ __all__ = [
     "av_step",
     "constant_speed_arrival",
     "integrate",
+    "tta_at_end",
 ]
 
 
@@ -74,6 +75,28 @@ def aeb_trigger_gap(
         gap = np.abs(t_av - t_hv)
         close = gap < aeb.tta_threshold_s
     return (np.minimum(t_av, t_hv) <= aeb.horizon_s) & close, gap
+
+
+def tta_at_end(
+    av_dist: np.ndarray,
+    av_v: np.ndarray,
+    hv_dist: np.ndarray,
+    hv_v: np.ndarray,
+    full_stop_speed: float,
+) -> np.ndarray:
+    """The TTA of an interaction at its end step (docs/model.md section 9), s: the lagging
+    vehicle's ``max(L, 0) / v``, 0 when both have reached the conflict area, -1 when the
+    lagging vehicle is below ``full_stop_speed`` (a full stop). The arithmetic of the
+    ``tta_s`` metric, so that ``aeb.trigger = "at_end"`` engages exactly on the cases that
+    metric counts as danger."""
+    av_reached = av_dist <= 0
+    lag_d = np.where(av_reached, hv_dist, av_dist)
+    lag_v = np.where(av_reached, hv_v, av_v)
+    both = av_reached & (hv_dist <= 0)
+    stopped = (lag_v < full_stop_speed) & ~both
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tta = np.where(both, 0.0, np.maximum(lag_d, 0.0) / lag_v)
+    return np.where(stopped, -1.0, tta)
 
 
 def aeb_command(av_speed: np.ndarray, aeb: AEBParams) -> np.ndarray:

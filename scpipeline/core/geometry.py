@@ -229,7 +229,10 @@ class Crossing:
 
     ``*_entry_s``: arc length at which the front bumper reaches the conflict area, m (B,).
     ``*_exit_s``: arc length at which the front bumper reaches its far edge, m (B,).
-    Vehicle dimensions are per episode (B,) in m.
+    Vehicle dimensions are per episode (B,) in m. ``hv_l_front``: the front extent of the
+    truck driver's blind zone per episode, m (None: ``L_front`` of Eq. 1 for the
+    parameters' cab, docs/model.md section 2), so that trucks of different cabs run in
+    one batch.
     """
 
     av_path: Paths
@@ -245,6 +248,7 @@ class Crossing:
     #: Every row is the same crossing (:func:`paper_crossing`): a sub-batch is then a slice
     #: of the first rows (views, no gathers), which the rollout takes at every decision step.
     uniform: bool = field(default=False, metadata=batch.SHARED)
+    hv_l_front: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -264,9 +268,21 @@ class Crossing:
         only, as every Crossing is), and the paths keep their segments (:meth:`Paths.take`).
         """
         if self.uniform and not isinstance(idx, slice):
-            idx = np.asarray(idx)
-            idx = slice(0, int(np.count_nonzero(idx)) if idx.dtype == bool else idx.size)
+            rows = np.asarray(idx)
+            first = slice(0, int(np.count_nonzero(rows)) if rows.dtype == bool else rows.size)
+            out = batch.take(self, first)
+            if self.hv_l_front is None:
+                return out
+            # The rows' own blind zones: the one per-episode field of a uniform crossing.
+            return dataclasses.replace(out, hv_l_front=self.hv_l_front[rows])
         return batch.take(self, idx)
+
+    def with_l_front(self, l_front: np.ndarray | float) -> Crossing:
+        """This crossing with the truck's blind zone reaching ``l_front`` (m, per episode or
+        one for all) ahead of its front bumper."""
+        return dataclasses.replace(
+            self, hv_l_front=np.asarray(l_front, dtype=float) * np.ones(self.n)
+        )
 
     @cached_property
     def axis_starts(self) -> tuple[float, float, float, float] | None:

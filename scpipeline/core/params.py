@@ -32,6 +32,7 @@ __all__ = [
     "StudyParams",
     "VisibilityParams",
     "fit_bounds",
+    "fit_choices",
     "from_dict",
     "replace",
     "to_dict",
@@ -61,6 +62,21 @@ def _p(
     """A field with a default, a validity check and the rule in words; ``fit``: the bounds
     of a population-fit parameter (of its value, or of both ends of a range)."""
     return field(default=default, metadata={"check": check, "rule": rule, "doc": doc, "fit": fit})
+
+
+def _reading(default: str, options: tuple[str, ...], doc: str) -> Any:
+    """A categorical field whose value is one reading of the paper among ``options``: the
+    population fit chooses among them (:func:`fit_choices`)."""
+    return field(
+        default=default,
+        metadata={
+            "check": _one_of(*options),
+            "rule": "one of " + ", ".join(options),
+            "doc": doc,
+            "fit": None,
+            "choices": options,
+        },
+    )
 
 
 def _finite(x: Any) -> bool:
@@ -193,7 +209,12 @@ class CabParams(_Section):
     l_e: float = _p(1.3, *POS, doc="eye point to the cab front, m")
     h_e: float = _p(2.45, *POS, doc="eye height above ground, m")
     h_sm: float = _p(1.75, *POS, doc="side-window sill height, m")
-    h_fm: float = _p(2.0, *POS, doc="windshield lower edge height, m")
+    h_fm: float = _p(
+        2.0,
+        *POS,
+        doc="windshield lower edge height, m (sets L_front: 5.8 m at 2.0, 13.9 m at 2.24)",
+        fit=(1.9, 2.3),
+    )
     cab_length: float = _p(2.3, *POS, doc="cab length (side bands of the blind zone), m")
     reference_point: str = _p(
         "front_center",
@@ -318,6 +339,12 @@ class AEBParams(_Section):
         0.83, *POS, doc="... and |t_AV - t_HV| < this; also the danger TTA threshold, s"
     )
     decel: float = _p(-5.0, *NEG, doc="AEB command, m/s^2")
+    trigger: str = _reading(
+        "predictive",
+        ("predictive", "at_end"),
+        doc="when AEB acts: predictive (constant-speed arrival times, from switch-on) or "
+        "at_end (the TTA at the end of the interaction, then through the post-end time)",
+    )
 
 
 @dataclass(frozen=True)
@@ -339,12 +366,23 @@ class RSSParams(_Section):
     tolerance_s: float = _p(1e-3, *NONNEG, doc="time tolerance at the rule bounds, s")
     go_accel: float = _p(1.5, *NONNEG, doc="AV command when free to go, m/s^2")
     brake_accel: float = _p(-3.0, *NEG, doc="AV command when it must brake, m/s^2")
-    response: str = _p(
+    response: str = _reading(
         "blame_time",
-        _one_of("blame_time", "per_step"),
-        "one of blame_time, per_step",
+        ("blame_time", "per_step"),
         doc="proper response: blame_time (ad-rss, the rule at the last safe step) or "
         "per_step (brake at every Dangerous step)",
+    )
+    priority_rule: str = _reading(
+        "fixed",
+        ("fixed", "first_arrival"),
+        doc="right of way: fixed (rss.priority) or first_arrival (the vehicle with the "
+        "smaller constant-speed arrival time at each check; a tie keeps rss.priority)",
+    )
+    not_to_go: str = _reading(
+        "brake",
+        ("brake", "stop_and_wait"),
+        doc="'Not to Go': brake (drive on once safe again) or stop_and_wait (an AV that came "
+        "to rest while it had to brake waits until the truck has entered the conflict area)",
     )
 
     def _cross_check(self) -> None:
@@ -405,6 +443,18 @@ class DriverParams(_Section):
     run_up_bound: bool = _p(
         True, *BOOL, doc="speed keeping accelerates at most min(accel_max, a_run)"
     )
+    speeding_p: float = _p(
+        0.0,
+        *UNIT,
+        doc="probability that one interaction of a slow block is driven over the limit",
+        fit=(0.0, 0.4),
+    )
+    speeding_kmh: tuple[float, float] = _p(
+        (10.0, 25.0), *PAIR, doc="range of the speeding interaction's excess over the limit, km/h"
+    )
+    speeding_limit_max_kmh: float = _p(
+        30.0, *NONNEG, doc="speeding happens in blocks whose limit is at most this, km/h"
+    )
     confirmations: int = _p(
         2,
         lambda x: isinstance(x, int) and not isinstance(x, bool) and x >= 1,
@@ -417,6 +467,8 @@ class DriverParams(_Section):
             raise ParamError("a_run_mps2", "a range of accelerations > 0", self.a_run_mps2)
         if self.b_yield_mps2[0] < 0:
             raise ParamError("b_yield_mps2", "a range of decelerations >= 0", self.b_yield_mps2)
+        if self.speeding_kmh[0] < 0:
+            raise ParamError("speeding_kmh", "a range of speeds >= 0 km/h", self.speeding_kmh)
 
 
 @dataclass(frozen=True)
@@ -553,6 +605,20 @@ def fit_bounds() -> dict[str, tuple[float, float]]:
             bounds = f.metadata.get("fit")
             if bounds is not None:
                 out[f"{sec.name}.{_REVERSE_ALIASES.get(f.name, f.name)}"] = bounds
+    return out
+
+
+def fit_choices() -> dict[str, tuple[str, ...]]:
+    """The readings the population fit chooses among (docs/model.md section 11): dotted
+    name -> the allowed values, the default first."""
+    out: dict[str, tuple[str, ...]] = {}
+    for sec in dataclasses.fields(Params):
+        for f in dataclasses.fields(sec.default_factory):  # type: ignore[arg-type]
+            choices = f.metadata.get("choices")
+            if choices is not None:
+                name = f"{sec.name}.{_REVERSE_ALIASES.get(f.name, f.name)}"
+                default = str(f.default)
+                out[name] = (default, *(c for c in choices if c != default))
     return out
 
 

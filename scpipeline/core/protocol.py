@@ -42,7 +42,9 @@ class Config:
     ``record_decisions``: the decider's utilities and F are wanted for the decision
     record (then every due episode is decided, and F is computed for it). ``settled``: the
     decider's command once a vehicle has cleared the area, known without deciding (None:
-    always decide).
+    always decide). ``groups``: for an AV of ``DecideEach``, the decider and settled
+    command of each of its algorithms (``State.group`` indexes them; ``decider`` is then
+    None), else None.
     """
 
     params: Params
@@ -51,13 +53,14 @@ class Config:
     decider: deciders.Decider | None
     record_decisions: bool
     av_reference: types.Trajectory | None
-    settled: Callable[[np.ndarray, np.ndarray], np.ndarray] | None
+    settled: Settled | None
     #: Steps between decisions, between the driver's perceptions; the lag of the driver's
     #: perceived AV acceleration; the steps after the end of the interaction.
     every: int
     perception_every: int
     lag_steps: int
     post_steps: int
+    groups: tuple[tuple[deciders.Decider, Settled | None], ...] | None = None
 
     @staticmethod
     def of(
@@ -67,12 +70,21 @@ class Config:
         options: types.Options | None = None,
     ) -> Config:
         options = options or types.Options()
-        if not isinstance(av, types.Decide | types.FollowLog):
+        if not isinstance(av, types.Decide | types.DecideEach | types.FollowLog):
             raise TypeError(f"not an AV policy: {av!r}")
         if not isinstance(hv, types.LogTruck | types.ReactiveTruck | types.ConstantTruck):
             raise TypeError(f"not a truck source: {hv!r}")
-        decider = deciders.make(av, params, options.record_decisions)
-        settled = None if options.record_decisions else getattr(decider, "settled_command", None)
+        groups = None
+        if isinstance(av, types.DecideEach):
+            if options.record_decisions:
+                raise ValueError("DecideEach keeps no decision records (use Decide)")
+            groups = tuple(_group(types.Decide(a), params) for a in av.present)
+            decider, settled = None, None
+        else:
+            decider = deciders.make(av, params, options.record_decisions)
+            settled = (
+                None if options.record_decisions else getattr(decider, "settled_command", None)
+            )
         sc, dt = params.scenario, params.scenario.dt
         return Config(
             params=params,
@@ -86,7 +98,36 @@ class Config:
             perception_every=max(1, round(params.driver.perception_period_s / dt)),
             lag_steps=round(params.driver.perceived_lag_s / dt),
             post_steps=round(sc.post_end_s / dt),
+            groups=groups,
         )
+
+    def initial_memory(self, n: int) -> object:
+        """The deciders' memory of ``n`` episodes before their first decision: the one
+        decider's, a tuple of each group's (``groups``), or None (no decider)."""
+        if self.groups is not None:
+            return tuple(d.init(n) for d, _ in self.groups)
+        return self.decider.init(n) if self.decider is not None else None
+
+    def group_of(self, n: int) -> np.ndarray | None:
+        """Each episode's index into ``groups`` (None: one decider or none)."""
+        if self.groups is None:
+            return None
+        assert isinstance(self.av, types.DecideEach)
+        out = np.zeros(n, dtype=np.int8)
+        for g, a in enumerate(self.av.present):
+            out[self.av.algorithms == a] = g
+        return out
+
+
+#: A decider's command once a vehicle has cleared the area: (AV speed, AV v_max) -> m/s^2.
+Settled = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _group(av: types.Decide, params: Params) -> tuple[deciders.Decider, Settled | None]:
+    """The decider of one algorithm of a ``DecideEach`` AV and its settled command."""
+    decider = deciders.make(av, params)
+    assert decider is not None
+    return decider, getattr(decider, "settled_command", None)
 
 
 @dataclass(frozen=True)
@@ -116,6 +157,10 @@ class State(types.Motion):
     cmd: np.ndarray
     code: np.ndarray
     memory: object
+    #: Each episode's decider among ``Config.groups`` (None: one decider or none); the
+    #: readings each episode takes (None: the parameters', for every episode).
+    group: np.ndarray | None
+    readings: types.Readings | None
     #: The reactive driver (None for the other HV sources): memory, traits, random
     #: streams, and the AV's accelerations at steps ``k - lag_steps`` to ``k``, oldest
     #: first (m/s^2; (B,) each, the start's before step 0), for its lagged perception.
@@ -201,7 +246,7 @@ def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
     av_cleared = state.av_s >= state.av_clear_s  # crossing.av_cleared, threshold computed once
     hv_cleared = state.hv_s >= state.hv_clear_s
     # 2. AEB.
-    aeb_on, arrival_gap = _aeb(state, live & switched & ~state.ended, p)
+    aeb_on, arrival_gap = _aeb(state, live & switched, k, p)
     # 3. The decision, every decision_period_s from switch-on.
     dec_now = live & switched & ((k - k_switch) % config.every == 0)
     deciding = _decision(state, dec_now, vis, av_cleared, hv_cleared, config)
@@ -253,16 +298,38 @@ def _applied(
     return applied, shown
 
 
-def _aeb(state: State, active: np.ndarray, params: Params) -> tuple[np.ndarray, np.ndarray]:
-    """The AEB latch (docs/model.md section 7.2): engaged where triggered while ``active``
-    (switched on, not ended), released once the interaction has ended; and the gap of the
-    arrival times it compares."""
+def _aeb(state: State, on: np.ndarray, k: int, params: Params) -> tuple[np.ndarray, np.ndarray]:
+    """The AEB latch (docs/model.md section 7.2) of the episodes switched on (``on``), and
+    the gap of the arrival times it compares. ``aeb.trigger = "predictive"``: engaged where
+    triggered before the end, released once the interaction has ended; ``"at_end"``: engaged
+    at the end step where the TTA there is in ``[0, tta_threshold_s)``, and kept through the
+    post-end time."""
     trigger, arrival_gap = dynamics.aeb_trigger_gap(
         state.av_dist, state.av_v, state.hv_dist, state.hv_v, params.aeb
     )
-    aeb_on = state.aeb_on | (active & trigger)
-    aeb_on &= ~state.ended  # AEB overrides the decider until the interaction ends
+    at_end = _at_end(state, params)
+    if at_end is False:
+        aeb_on = state.aeb_on | (on & ~state.ended & trigger)
+        aeb_on &= ~state.ended  # AEB overrides the decider until the interaction ends
+        return aeb_on, arrival_gap
+    predictive = np.logical_not(at_end)
+    aeb_on = state.aeb_on | (on & ~state.ended & trigger & predictive)
+    aeb_on &= ~(state.ended & predictive)
+    ending = on & at_end & (state.k_end == k)
+    if ending.any():
+        tta = dynamics.tta_at_end(
+            state.av_dist, state.av_v, state.hv_dist, state.hv_v, params.metrics.full_stop_speed
+        )
+        aeb_on = aeb_on | (ending & (tta >= 0) & (tta < params.aeb.tta_threshold_s))
     return aeb_on, arrival_gap
+
+
+def _at_end(state: State, params: Params) -> bool | np.ndarray:
+    """Where AEB acts at the end (``aeb.trigger = "at_end"``): one value for the batch or
+    one per episode."""
+    if state.readings is None:
+        return params.aeb.trigger == "at_end"
+    return state.readings.aeb_at_end
 
 
 def _visibility_now(state: State, params: Params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -304,20 +371,47 @@ def _decision(
     hv_cleared: np.ndarray,
     config: Config,
 ) -> _Decided:
-    """The decider runs for the episodes due (``dec_now``) and its commands and codes are
-    held. A stateless game with no conflict left has a known command (``Config.settled``):
-    those episodes are not decided. The others decide as one sub-batch (episodes switch on
-    at different steps)."""
+    """The deciders run for the episodes due (``dec_now``) and their commands and codes are
+    held: the one decider (:func:`_decide`), or each group's for its own episodes
+    (``Config.groups``, one sub-batch each)."""
+    if config.groups is None:
+        if config.decider is None:
+            return _Decided(state.cmd, state.code, state.memory, _NO_EPISODES, None, None)
+        decider, settled = config.decider, config.settled
+        return _decide(state, dec_now, vis, av_cleared, hv_cleared, decider, settled, config)
+    assert state.group is not None and isinstance(state.memory, tuple)
+    cmd, code, memories = state.cmd, state.code, list(state.memory)
+    for g, (decider, settled) in enumerate(config.groups):
+        due = dec_now & (state.group == g)
+        if not due.any():
+            continue
+        part = state.evolve(cmd=cmd, code=code, memory=memories[g])
+        out = _decide(part, due, vis, av_cleared, hv_cleared, decider, settled, config)
+        cmd, code, memories[g] = out.cmd, out.code, out.memory
+    return _Decided(cmd, code, tuple(memories), _NO_EPISODES, None, None)
+
+
+def _decide(
+    state: State,
+    dec_now: np.ndarray,
+    vis: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    av_cleared: np.ndarray,
+    hv_cleared: np.ndarray,
+    decider: deciders.Decider,
+    settled: Settled | None,
+    config: Config,
+) -> _Decided:
+    """``decider`` runs for the episodes due (``dec_now``) and its commands and codes are
+    held. A stateless game with no conflict left has a known command (``settled``): those
+    episodes are not decided. The others decide as one sub-batch (episodes switch on at
+    different steps)."""
     cmd, code, memory = state.cmd, state.code, state.memory
-    decider = config.decider
-    if decider is None:
-        return _Decided(cmd, code, memory, _NO_EPISODES, None, None)
     idx = np.flatnonzero(dec_now)
-    if idx.size and config.settled is not None:
+    if idx.size and settled is not None:
         clear = av_cleared[idx] | hv_cleared[idx]
         if clear.any():
             done_idx = idx[clear]
-            cmd = _put(cmd, done_idx, config.settled(state.av_v[done_idx], state.av_vmax[done_idx]))
+            cmd = _put(cmd, done_idx, settled(state.av_v[done_idx], state.av_vmax[done_idx]))
             code = _put(code, done_idx, DEC_GO)
             idx = idx[~clear]
     if not idx.size:
@@ -371,7 +465,8 @@ class _SubBatch:
         """F at these distances, (b,) or (K, b) for the b deciding episodes."""
         sub, p = self.crossing, self.params
         av_s, hv_s = sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist
-        fast = visibility.observe_paper(sub, av_s, hv_s, p.cab, p.visibility)
+        # The deciding episodes' blind zones along the last axis, as the arc lengths.
+        fast = visibility.observe_paper(sub, av_s, hv_s, p.cab, p.visibility, sub.hv_l_front)
         if fast is not None:  # element-wise: any shape, the batch as the last axis
             return fast[0]
         if av_dist.ndim == 2:  # on_paths takes (b, K)
@@ -398,7 +493,14 @@ class _SubBatch:
             av_cleared=pick(av_cleared),
             hv_cleared=pick(hv_cleared),
             visibility_fn=self.visibility,
+            readings=self.readings,
         )
+
+    @property
+    def readings(self) -> types.Readings | None:
+        """The readings of the deciding episodes (None: the parameters')."""
+        r = self.state.readings
+        return r if r is None or self.whole else r.take(self.idx)
 
 
 def advance(state: State, command: Command, k: int, config: Config) -> State:
@@ -537,7 +639,7 @@ def _av_update(
     match config.av:
         case types.FollowLog(trajectory=log):
             return _from_log(log, k + 1, state.rows)
-        case types.Decide():
+        case types.Decide() | types.DecideEach():
             p = config.params
             dt = p.scenario.dt
             av_a, av_v = dynamics.av_step(state.av_v, state.av_a, command.applied, dt, p.av)

@@ -116,13 +116,15 @@ def observe_rows(
     """``(F, in_blind_zone)`` at scattered points: arc lengths (N,) on episodes ``rows``.
 
     Element by element the arithmetic of :func:`visibility.on_paths` (the same bits)."""
-    fast = visibility.observe_paper(c, av_s, hv_s, p.cab, p.visibility)
+    l_front = None if c.hv_l_front is None else c.hv_l_front[rows]
+    fast = visibility.observe_paper(c, av_s, hv_s, p.cab, p.visibility, l_front)
     if fast is not None:
         return fast[0], fast[2]
     ax, ay, ac, as_ = c.av_path.frame_at(av_s, rows)
     hx, hy, hc, hs = c.hv_path.frame_at(hv_s, rows)
+    al, aw = c.av_length[rows], c.av_width[rows]
     f, _, hidden = visibility.observe(
-        ax, ay, ac, as_, c.av_length[rows], c.av_width[rows], hx, hy, hc, hs, p.cab, p.visibility
+        ax, ay, ac, as_, al, aw, hx, hy, hc, hs, p.cab, p.visibility, l_front
     )
     return f, hidden
 

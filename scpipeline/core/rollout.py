@@ -73,9 +73,13 @@ def rollout(
     hv: types.TruckSource,
     params: Params,
     options: types.Options = _DEFAULT,
+    readings: types.Readings | None = None,
 ) -> Rollout:
     """Run all episodes of the batch until each is done (or ``options.max_steps``): the AV
     driven by ``av``, the truck by ``hv`` (:mod:`scpipeline.core.types`).
+
+    ``readings``: the readings of the paper each episode takes, where they differ between
+    the episodes (None: the parameters' for every episode).
 
     ``options.record=False``: outcomes only. No per-step arrays are kept; the reductions
     the metrics need are accumulated step by step (``Rollout.facts``), and
@@ -105,12 +109,18 @@ def rollout(
     if isinstance(hv, types.ReactiveTruck):
         # Before any reordering: the default seeds are the episodes' given positions.
         hv = hv.filled(start, params.driver)
+    if readings is not None and readings.aeb_at_end.shape != (start.n,):
+        raise ValueError(f"readings for {readings.aeb_at_end.shape} episodes, not {start.n}")
     compacting = options.compact and not options.record
     rows = None
     if compacting and options.timeline:
         crossing, start, hv, rows = _in_timeline_order(crossing, start, hv)
+        if rows is not None and readings is not None:
+            readings = readings.take(rows)
+        if rows is not None and isinstance(av, types.DecideEach):
+            av = av.take(rows)
     config = protocol.Config.of(params, av, hv, options)
-    state = initial_state(crossing, start, config, rows, options.record)
+    state = initial_state(crossing, start, config, rows, options.record, readings)
     recorder = None
     if options.record:
         recorder = recording.Recorder(start.n, max_steps, options.record_decisions)
@@ -148,11 +158,13 @@ def initial_state(
     config: protocol.Config,
     rows: np.ndarray | None = None,
     record: bool = True,
+    readings: types.Readings | None = None,
 ) -> protocol.State:
     """The state at step 0: the start, nothing switched on or ended (but for the
     episodes that start switched on), the decider's and the driver's initial memories.
     ``rows``: each episode's row in the logs (None: the i-th); ``record``: the rollout
-    keeps its steps (else the state accumulates the reductions)."""
+    keeps its steps (else the state accumulates the reductions); ``readings``: each
+    episode's readings (None: the parameters')."""
     n, p = start.n, config.params
     traits = driver = noise = av_hist = None
     if isinstance(config.hv, types.ReactiveTruck):
@@ -183,7 +195,9 @@ def initial_state(
         aeb_on=np.zeros(n, dtype=bool),
         cmd=np.zeros(n),
         code=np.full(n, DEC_NONE, dtype=np.int8),
-        memory=config.decider.init(n) if config.decider is not None else None,
+        memory=config.initial_memory(n),
+        group=config.group_of(n),
+        readings=readings,
         driver=driver,
         traits=traits,
         noise=noise,

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
+from scpipeline.core import dynamics
 from scpipeline.core.params import RSSParams
 
 FloatArray = NDArray[np.float64]
@@ -189,8 +190,37 @@ def check(
     NotChecked and safe. ``priority`` ("av", "hv", "same") is the right of way and takes
     precedence over ``params.priority``. Distances in m, speeds in m/s.
     """
-    p = params or RSSParams()
     av_prio, hv_prio = _priorities(priority)
+    return _check(
+        av_dist,
+        av_speed,
+        hv_dist,
+        hv_speed,
+        av_prio,
+        hv_prio,
+        params or RSSParams(),
+        (av_length, hv_length, av_conflict_length, hv_conflict_length),
+    )
+
+
+#: Who has the right of way: one value for the batch, or one per situation.
+Priority = bool | BoolArray
+
+
+def _check(
+    av_dist: ArrayLike,
+    av_speed: ArrayLike,
+    hv_dist: ArrayLike,
+    hv_speed: ArrayLike,
+    av_prio: Priority,
+    hv_prio: Priority,
+    p: RSSParams,
+    dims: tuple[ArrayLike, ArrayLike, ArrayLike, ArrayLike],
+) -> RSSCheck:
+    """:func:`check` with the right of way as ``(av_prio, hv_prio)`` (neither: the same
+    priority), each for the batch or per situation; ``dims``: the vehicles' lengths and
+    the conflict area's extents along their paths (AV, HV, AV, HV), m."""
+    av_length, hv_length, av_conflict_length, hv_conflict_length = dims
     av = [_f(x) for x in (av_dist, av_speed, av_length, av_conflict_length)]
     hv = [_f(x) for x in (hv_dist, hv_speed, hv_length, hv_conflict_length)]
     x_av, v_av, l_av, c_av, x_hv, v_hv, l_hv, c_hv = np.broadcast_arrays(*av, *hv)
@@ -247,14 +277,17 @@ def _able_to_brake(
     d_enter_hv: FloatArray,
     s_av: FloatArray,
     s_hv: FloatArray,
-    av_prio: bool,
-    hv_prio: bool,
+    av_prio: Priority,
+    hv_prio: Priority,
     p: RSSParams,
 ) -> BoolArray:
     """Rule 1 (NonPrioAbleToBreak): the non-priority vehicle(s) can stop in front of the
     conflict area, their stated braking distance ``s`` short of ``d_enter``."""
     av_can_stop = d_enter_av - s_av >= p.tolerance_m
     hv_can_stop = d_enter_hv - s_hv >= p.tolerance_m
+    if isinstance(av_prio, np.ndarray) or isinstance(hv_prio, np.ndarray):
+        either = av_can_stop | hv_can_stop
+        return np.where(av_prio, hv_can_stop, np.where(hv_prio, av_can_stop, either))
     if av_prio:
         return hv_can_stop
     if hv_prio:
@@ -339,11 +372,14 @@ class RSSMemory:
     ``last_safe_rule``: the rule code that held at the last *checked* safe step
     (``NO_SAFE_HISTORY`` = -1 before the first one). ``av_in_front_at_last_safe``: whether
     the AV was the projected leader then (kept for reports; the response uses the relative
-    position *now*, as ad-rss does).
+    position *now*, as ad-rss does). ``waiting``: the AV came to rest while it had to brake
+    and waits for the truck to enter the conflict area (``rss.not_to_go = "stop_and_wait"``,
+    docs/model.md section 6.5; None: no episode waits).
     """
 
     last_safe_rule: IntArray
     av_in_front_at_last_safe: BoolArray
+    waiting: BoolArray | None = None
 
 
 def initial_memory(n: int) -> RSSMemory:
@@ -351,7 +387,27 @@ def initial_memory(n: int) -> RSSMemory:
     return RSSMemory(
         last_safe_rule=np.full(n, NO_SAFE_HISTORY, dtype=np.int64),
         av_in_front_at_last_safe=np.zeros(n, dtype=np.bool_),
+        waiting=np.zeros(n, dtype=np.bool_),
     )
+
+
+#: A reading of docs/model.md section 6.5 for the whole batch, or per situation (bool arrays).
+Flag = bool | BoolArray
+
+
+def first_arrival_priority(
+    av_dist: ArrayLike, av_speed: ArrayLike, hv_dist: ArrayLike, hv_speed: ArrayLike, fixed: str
+) -> tuple[BoolArray, BoolArray]:
+    """``(av_prio, hv_prio)`` under ``rss.priority_rule = "first_arrival"`` (docs/model.md
+    section 6.5): the vehicle with the smaller constant-speed arrival time ``L / v`` (0 once
+    inside, ``inf`` when stopped) has the right of way; on a tie the ``fixed`` one keeps it."""
+    fixed_av, fixed_hv = _priorities(fixed)
+    t_av = dynamics.constant_speed_arrival(_f(av_dist), _f(av_speed))
+    t_hv = dynamics.constant_speed_arrival(_f(hv_dist), _f(hv_speed))
+    av_first, hv_first = t_av < t_hv, t_hv < t_av
+    av_prio = av_first | (fixed_av & ~hv_first)
+    hv_prio = hv_first | (fixed_hv & ~av_first)
+    return np.asarray(av_prio, dtype=np.bool_), np.asarray(hv_prio, dtype=np.bool_)
 
 
 def step(
@@ -367,6 +423,9 @@ def step(
     hv_length: ArrayLike = 12.0,
     av_conflict_length: ArrayLike = 3.5,
     hv_conflict_length: ArrayLike = 3.5,
+    per_step: Flag | None = None,
+    first_arrival: Flag | None = None,
+    stop_and_wait: Flag | None = None,
 ) -> tuple[RSSMemory, RSSCheck, BoolArray]:
     """One RSS step with the proper response for the AV (docs/model.md section 6.3, RSS def. 18).
 
@@ -383,38 +442,61 @@ def step(
     cleared; irreversible without reversing) leave it unchanged, as ad-rss stops tracking a
     constellation once it is gone; they are safe, so the AV is free.
     ``priority`` None means ``params.priority``.
+
+    The readings of docs/model.md section 6.5, each for the batch (None: the parameters')
+    or per situation: ``per_step`` (``rss.response``), ``first_arrival``
+    (``rss.priority_rule``: the right of way goes to the first to arrive at each check,
+    :func:`first_arrival_priority`) and ``stop_and_wait`` (``rss.not_to_go``: an AV that
+    came to rest while it had to brake keeps braking, so stays at rest, until the truck has
+    entered the conflict area).
     """
     p = params or RSSParams()
     prio = p.priority if priority is None else priority
-    res = check(
-        av_dist,
-        av_speed,
-        hv_dist,
-        hv_speed,
-        prio,
-        p,
-        av_length=av_length,
-        hv_length=hv_length,
-        av_conflict_length=av_conflict_length,
-        hv_conflict_length=hv_conflict_length,
-    )
+    per_step = p.response == "per_step" if per_step is None else per_step
+    first = p.priority_rule == "first_arrival" if first_arrival is None else first_arrival
+    wait = p.not_to_go == "stop_and_wait" if stop_and_wait is None else stop_and_wait
+    fixed_av, fixed_hv = _priorities(prio)
+    av_prio: Priority = fixed_av
+    hv_prio: Priority = fixed_hv
+    if np.any(first):
+        arrival_av, arrival_hv = first_arrival_priority(av_dist, av_speed, hv_dist, hv_speed, prio)
+        if first is True:
+            av_prio, hv_prio = arrival_av, arrival_hv
+        else:
+            av_prio = np.where(first, arrival_av, fixed_av)
+            hv_prio = np.where(first, arrival_hv, fixed_hv)
+    dims = (av_length, hv_length, av_conflict_length, hv_conflict_length)
+    res = _check(av_dist, av_speed, hv_dist, hv_speed, av_prio, hv_prio, p, dims)
     last, last_front = np.broadcast_arrays(
         memory.last_safe_rule, memory.av_in_front_at_last_safe, res.rule_code
     )[:2]
-    av_prio = prio == "av"
+    if isinstance(av_prio, np.ndarray):
+        others_go = ~np.broadcast_to(av_prio, last.shape)
+    else:
+        others_go = np.full(last.shape, not av_prio)
     brake_when_dangerous = np.select(
         [last == NON_PRIO_ABLE_TO_BREAK, last == SAFE_LONGITUDINAL_DISTANCE],
-        [np.full(last.shape, not av_prio), ~res.av_in_front],
+        [others_go, ~res.av_in_front],
         default=True,
     )
-    if p.response == "per_step":
+    if per_step is True:
         brake_when_dangerous = np.ones(last.shape, dtype=np.bool_)
+    elif per_step is not False:
+        brake_when_dangerous = brake_when_dangerous | per_step
     must_brake = ~res.is_safe & brake_when_dangerous
+    waiting = memory.waiting
+    if np.any(wait):
+        before = np.zeros(last.shape, dtype=np.bool_) if waiting is None else waiting
+        at_rest = _f(av_speed) <= STOPPED_SPEED_MPS
+        entered = res.d_enter_hv <= 0.0
+        waiting = np.asarray(wait & ~entered & (before | (must_brake & at_rest)), dtype=np.bool_)
+        must_brake = must_brake | waiting
 
     update = res.is_safe & res.checked
     new_memory = RSSMemory(
         last_safe_rule=np.where(update, res.rule_code, last).astype(np.int64),
         av_in_front_at_last_safe=np.where(update, res.av_in_front, last_front).astype(np.bool_),
+        waiting=waiting,
     )
     return new_memory, res, np.asarray(must_brake, dtype=np.bool_)
 

@@ -31,7 +31,7 @@ from scpipeline.contract import vocabulary
 from scpipeline.contract.vocabulary import DEC_NONE
 from scpipeline.core import batch
 from scpipeline.core import driver as drv
-from scpipeline.core.params import DriverParams
+from scpipeline.core.params import DriverParams, Params
 
 __all__ = [
     "DECISION_COLUMNS",
@@ -40,12 +40,14 @@ __all__ = [
     "Column",
     "ConstantTruck",
     "Decide",
+    "DecideEach",
     "Facts",
     "FollowLog",
     "LogTruck",
     "Motion",
     "Options",
     "ReactiveTruck",
+    "Readings",
     "Rollout",
     "Row",
     "Start",
@@ -118,6 +120,34 @@ class Decide:
 
 
 @dataclass(frozen=True)
+class DecideEach:
+    """The AV of each episode decides with its own algorithm (``algorithms`` (B,), each one
+    of ``vocabulary.ALGORITHMS``): the episodes of several algorithms in one rollout, which
+    then pay a step's fixed cost once (a study's algorithms together). Each episode's
+    results are those it has under ``Decide(its algorithm)``. A rollout of it keeps no
+    decision records."""
+
+    algorithms: np.ndarray
+
+    def __post_init__(self) -> None:
+        unknown = set(np.unique(self.algorithms).tolist()) - set(vocabulary.ALGORITHMS)
+        if unknown:
+            raise ValueError(
+                f"unknown algorithms {sorted(unknown)} (expected {vocabulary.ALGORITHMS})"
+            )
+
+    @property
+    def present(self) -> tuple[str, ...]:
+        """The algorithms of the episodes, in ``vocabulary.ALGORITHMS`` order."""
+        here = set(np.unique(self.algorithms).tolist())
+        return tuple(a for a in vocabulary.ALGORITHMS if a in here)
+
+    def take(self, idx: np.ndarray | slice) -> DecideEach:
+        """The AVs of the episodes ``idx``."""
+        return batch.take(self, idx)
+
+
+@dataclass(frozen=True)
 class FollowLog:
     """The AV follows a given trajectory, indexed from the rollout's step 0 (a logged
     episode replayed as it was): no decider runs."""
@@ -126,7 +156,7 @@ class FollowLog:
 
 
 #: What drives the AV.
-AVPolicy = Decide | FollowLog
+AVPolicy = Decide | DecideEach | FollowLog
 
 
 @dataclass(frozen=True)
@@ -162,6 +192,39 @@ class ConstantTruck:
 
 #: What drives the truck.
 TruckSource = LogTruck | ReactiveTruck | ConstantTruck
+
+
+@dataclass(frozen=True)
+class Readings:
+    """The readings of the paper each episode takes (B,), where the episodes of one rollout
+    take different ones (a population fit runs its design points in one batch): True where
+    the episode takes the non-default value of ``aeb.trigger`` (``at_end``, docs/model.md
+    section 7.2), ``rss.response`` (``per_step``, 6.4), ``rss.priority_rule``
+    (``first_arrival``) and ``rss.not_to_go`` (``stop_and_wait``, 6.5). Without it a
+    rollout takes the parameters' readings for every episode (:meth:`of`)."""
+
+    aeb_at_end: np.ndarray
+    rss_per_step: np.ndarray
+    rss_first_arrival: np.ndarray
+    rss_stop_and_wait: np.ndarray
+
+    @staticmethod
+    def of(params: Params, n: int) -> Readings:
+        """The readings of ``params`` for ``n`` episodes."""
+
+        def flag(on: bool) -> np.ndarray:
+            return np.full(n, on, dtype=bool)
+
+        return Readings(
+            aeb_at_end=flag(params.aeb.trigger == "at_end"),
+            rss_per_step=flag(params.rss.response == "per_step"),
+            rss_first_arrival=flag(params.rss.priority_rule == "first_arrival"),
+            rss_stop_and_wait=flag(params.rss.not_to_go == "stop_and_wait"),
+        )
+
+    def take(self, idx: np.ndarray | slice) -> Readings:
+        """The readings of the episodes ``idx``."""
+        return batch.take(self, idx)
 
 
 @dataclass(frozen=True)

@@ -45,21 +45,28 @@ def blind_zone(cab: CabParams | None = None) -> tuple[float, float, float]:
     return l_left, l_right, l_front
 
 
-def in_blind_zone(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> np.ndarray:
+def in_blind_zone(
+    u: np.ndarray,
+    v: np.ndarray,
+    cab: CabParams | None = None,
+    l_front: np.ndarray | None = None,
+) -> np.ndarray:
     """Whether truck-frame points ``(u, v)`` (m) lie in the blind zone (area 1, Fig. 3).
 
     The union of the front band ``0 <= u <= L_front`` across
     ``-(w/2 + L_right) <= v <= w/2 + L_left`` and the two side bands beside the cab
     (``-cab_length <= u < 0``) reaching ``L_left`` / ``L_right`` beyond the cab's sides.
+    ``l_front``: the front extent per point (broadcast against ``u``; None: the cab's).
     """
     cab = cab or CabParams()
-    l_left, l_right, l_front = blind_zone(cab)
+    l_left, l_right, cab_front = blind_zone(cab)
+    front: np.ndarray | float = cab_front if l_front is None else l_front
     half = cab.w / 2
     # front | left | right with the lateral range shared: both side bands lie inside the
     # front band's lateral range (L_left, L_right > 0), and beside the cab they are the
     # part outside the cab's width (same booleans, fewer array operations).
     across = (v >= -(half + l_right)) & (v <= half + l_left)
-    ahead = (u >= 0) & (u <= l_front)
+    ahead = (u >= 0) & (u <= front)
     beside = (u >= -cab.cab_length) & (u < 0) & ((v >= half) | (v <= -half))
     return across & (ahead | beside)
 
@@ -161,12 +168,14 @@ def observe_paper(
     hv_s: np.ndarray,
     cab: CabParams,
     vis: VisibilityParams,
+    l_front: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """:func:`observe` at AV/HV arc lengths of any (same) shape on the paper's layout
     (:func:`paper_truck_frame`), element by element; None where that layout does not
-    apply (the caller then takes the general path)."""
+    apply (the caller then takes the general path). ``l_front``: the blind zone's front
+    extent, broadcast against the arc lengths (None: the cab's)."""
     uv = paper_truck_frame(crossing, av_s, hv_s, cab)
-    return None if uv is None else observe_truck_frame(uv[0], uv[1], cab, vis)
+    return None if uv is None else observe_truck_frame(uv[0], uv[1], cab, vis, l_front)
 
 
 def av_reference_point(
@@ -228,24 +237,31 @@ def observe(
     hv_sin: np.ndarray,
     cab: CabParams,
     vis: VisibilityParams,
+    l_front: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Visibility of the AV to the truck driver: ``(F, theta_deg, in_blind_zone)``.
 
     Poses are front-bumper centres with unit heading vectors. F is 0 when the AV's
-    reference point is in the blind zone (paper, Sec. 2.3).
+    reference point is in the blind zone (paper, Sec. 2.3). ``l_front``: the blind zone's
+    front extent, broadcast against the poses (None: the cab's).
     """
     u, v = av_reference_point(
         av_x, av_y, av_cos, av_sin, av_length, av_width, hv_x, hv_y, hv_cos, hv_sin, cab
     )
-    return observe_truck_frame(u, v, cab, vis)
+    return observe_truck_frame(u, v, cab, vis, l_front)
 
 
 def observe_truck_frame(
-    u: np.ndarray, v: np.ndarray, cab: CabParams, vis: VisibilityParams
+    u: np.ndarray,
+    v: np.ndarray,
+    cab: CabParams,
+    vis: VisibilityParams,
+    l_front: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`observe` for the AV's reference point given in the truck frame ``(u, v)``."""
+    """:func:`observe` for the AV's reference point given in the truck frame ``(u, v)``
+    (``l_front``: the blind zone's front extent, broadcast against ``u``; None: the cab's)."""
     theta = bearing_deg(u, v, cab)
-    hidden = in_blind_zone(u, v, cab)
+    hidden = in_blind_zone(u, v, cab, l_front)
     f = probability(theta, vis)
     np.copyto(f, 0.0, where=hidden)  # F = 0 in the blind zone
     return f, theta, hidden
@@ -259,12 +275,16 @@ def on_paths(
     vis: VisibilityParams,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`observe` for AV/HV arc lengths (B,) or (B, T) on the paths of ``crossing``:
-    ``(F, theta_deg, in_blind_zone)`` (on the paper's layout by :func:`observe_paper`)."""
-    fast = observe_paper(crossing, av_s, hv_s, cab, vis)
+    ``(F, theta_deg, in_blind_zone)`` (on the paper's layout by :func:`observe_paper`),
+    with the crossing's own blind zones (``Crossing.hv_l_front``) if it has them."""
+    l_front = crossing.hv_l_front
+    if l_front is not None and av_s.ndim == 2:
+        l_front = l_front[:, None]
+    fast = observe_paper(crossing, av_s, hv_s, cab, vis, l_front)
     if fast is not None:
         return fast
     ax, ay, ac, as_ = crossing.av_path.frame(av_s, broadcast=False)
     hx, hy, hc, hs = crossing.hv_path.frame(hv_s, broadcast=False)
     al = crossing.av_length if av_s.ndim == 1 else crossing.av_length[:, None]
     aw = crossing.av_width if av_s.ndim == 1 else crossing.av_width[:, None]
-    return observe(ax, ay, ac, as_, al, aw, hx, hy, hc, hs, cab, vis)
+    return observe(ax, ay, ac, as_, al, aw, hx, hy, hc, hs, cab, vis, l_front)
