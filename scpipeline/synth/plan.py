@@ -6,7 +6,13 @@ The paper's study is the template: every subject drives one session of 9 interac
 subjects (the six permutations of sc, nosc, rss, shifted by subject and block).
 
 Per-episode desired speed: ``v_des = limit * (1 + delta_subject + N(0, 0.03))`` (a small
-block-to-block variation around the subject's overspeed tendency); the free-driving time
+block-to-block variation around the subject's overspeed tendency), except in the
+interactions driven too fast: in a block whose limit is at most
+``driver.speeding_limit_max_kmh``, each interaction is, with probability
+``driver.speeding_p``, driven at ``limit + U`` km/h, ``U`` uniform in
+``driver.speeding_kmh`` (docs/model.md section 8; both draws come from a stream of their own,
+made for every interaction whatever ``speeding_p``, so that the other draws keep their
+values and a larger ``speeding_p`` only adds speeding interactions); the free-driving time
 before spawn (``compact``: 20 s; ``full``: 180-300 s); the reactive driver's seed; the
 subject's run-up acceleration and yielding deceleration in the block and the seed of the
 run-up's throttle noise. :func:`draw` draws a plan; :func:`spawn_approach` and
@@ -64,6 +70,8 @@ class Plan:
     a_run: np.ndarray
     b_yield: np.ndarray
     run_up_seeds: np.ndarray
+    #: Per episode: the interaction is driven over the limit (``driver.speeding_p``).
+    speeding: np.ndarray
 
     @property
     def n(self) -> int:
@@ -88,9 +96,9 @@ def draw(n_subjects: int, seed: int, protocol: str, params: Params) -> Plan:
     :data:`PROTOCOLS`), the driver ranges and population of ``params``."""
     check_protocol(protocol)
     root = np.random.SeedSequence(seed)
-    # Streams 0-2 as before; 3 and 4 (block traits, run-up noise) were added later and
-    # leave the first three, and so every earlier draw, unchanged.
-    pop_seq, plan_seq, ep_seq, block_seq, run_up_seq = root.spawn(5)
+    # Streams 0-2 as before; 3 and 4 (block traits, run-up noise) and 5 (speeding) were
+    # added later and leave the first ones, and so every earlier draw, unchanged.
+    pop_seq, plan_seq, ep_seq, block_seq, run_up_seq, speed_seq = root.spawn(6)
     ranges = population.DriverRanges.from_params(params.driver)
     subjects = population.draw_population(
         np.random.default_rng(pop_seq),
@@ -122,19 +130,34 @@ def draw(n_subjects: int, seed: int, protocol: str, params: Params) -> Plan:
     seeds = np.array([int(s.generate_state(1)[0]) for s in ep_seq.spawn(n)], dtype=np.int64)
     run_up_seeds = run_up_seq.generate_state(n, np.uint64).view(np.int64)
     block = np.array(blk)
+    speeding, v_fast = _speeding(np.random.default_rng(speed_seq), limit_a, params)
     return Plan(
         subjects=subjects,
         subject_idx=subj_a,
         episode_index=np.array(idx),
         algorithm=np.array(alg),
         limit_kmh=limit_a,
-        v_des=limit_a / 3.6 * (1 + delta),
+        v_des=np.where(speeding, v_fast, limit_a / 3.6 * (1 + delta)),
         free_s=free,
         seeds=seeds,
         a_run=a_run[subj_a, block],
         b_yield=b_yield[subj_a, block],
         run_up_seeds=run_up_seeds,
+        speeding=speeding,
     )
+
+
+def _speeding(
+    rng: np.random.Generator, limit_kmh: np.ndarray, params: Params
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which interactions are driven over the limit and their desired speed (m/s), (B,):
+    both draws are made for every interaction (module docstring)."""
+    d = params.driver
+    n = limit_kmh.size
+    u = rng.random(n)
+    excess = rng.uniform(d.speeding_kmh[0], d.speeding_kmh[1], n)
+    speeding = (limit_kmh <= d.speeding_limit_max_kmh) & (u < d.speeding_p)
+    return speeding, (limit_kmh + excess) / 3.6
 
 
 def spawn_approach(plan: Plan, params: Params, *, record: bool = False) -> approach.Approach:
