@@ -160,4 +160,6 @@ def make(av: types.AVPolicy, params: Params, record: bool = False) -> Decider | 
     returns the utilities for the decision record."""
     if isinstance(av, types.FollowLog):
         return None
+    if isinstance(av, types.DecideEach):
+        raise TypeError("DecideEach has one decider per algorithm (protocol.Config.groups)")
     return DECIDERS[av.algorithm](params, record)
