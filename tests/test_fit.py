@@ -178,14 +178,18 @@ class _PoissonDesign:
     def simulate(
         self, params: Params, seeds: Sequence[int], only: Sequence[str] | None = None
     ) -> list[table3.Cells]:
-        lam = 6.0 * (1 + 4 * params.driver.delta_mean)
+        algs = tuple(only) if only else None
+        return self.simulate_studies([fit_study.Study(params, s, algs) for s in seeds])
+
+    def simulate_studies(self, studies: Sequence[fit_study.Study]) -> list[table3.Cells]:
         out = []
-        for s in seeds:
-            rng = np.random.default_rng(s)
+        for study in studies:
+            lam = 6.0 * (1 + 4 * study.params.driver.delta_mean)
+            rng = np.random.default_rng(study.seed)
             out.append(
                 {
                     (a, c): float(rng.poisson(lam))
-                    for a in (only or self.algorithms)
+                    for a in (study.algorithms or self.algorithms)
                     for c in paper.TABLE3_CELLS
                 }
             )

@@ -72,7 +72,10 @@ def fit(
     ),
     free: Annotated[
         list[str] | None,
-        typer.Option(help="A parameter to fit (dotted name); repeat; default: every free one."),
+        typer.Option(
+            help="A parameter or reading to fit (dotted name); repeat; default: every free "
+            "one. rss.response, unless named, is tried in both modes at every point."
+        ),
     ] = None,
     subjects: Annotated[
         int | None, typer.Option(help="Subjects per simulated study (default: the target's).")
@@ -87,7 +90,8 @@ def fit(
         Path | None, typer.Option("--params", help="Base parameters (TOML) to fit over.")
     ] = None,
 ) -> None:
-    """Fit the driver population and rss.response to a Table 3 (never the algorithms)."""
+    """Fit the driver population and the paper's unstated readings to a Table 3 (never the
+    algorithms)."""
     from scpipeline.explore import fit as fitting
     from scpipeline.explore import fit_study
     from scpipeline.explore import target as targets
@@ -107,6 +111,7 @@ def fit(
         if n_subjects < 1 or workers < 1:
             raise ValueError("--subjects and --workers must be at least 1")
         fitting.search_space(free)  # unknown names fail before any simulation
+        fitting.reading_space(free)
     except ValueError as err:
         options.fail(str(err))
     target_name = goal.name
@@ -161,12 +166,20 @@ def _row(label: str, values: list[str], width: int = 9) -> str:
 
 def _summary(r: FitResult) -> str:
     """Deviance, p-value, per-cell table and three held-out studies beside the target."""
+    chosen = ", ".join(f"{k} = {v}" for k, v in r.readings)
     lines = [
         f"deviance (held-out means): {r.deviance:.2f}; bootstrap p-value: {r.p_value:.3f} "
-        f"({len(r.bootstrap_deviance)} held-out studies); rss.response = {r.response}; "
+        f"({len(r.bootstrap_deviance)} held-out studies); {chosen}; "
         f"{r.evaluations} evaluations, best in the search {r.search_deviance:.2f}",
         "",
     ]
+    combos = r.combinations()
+    if len(combos) > 1:
+        lines.append("readings visited (evaluations, best deviance in the search)")
+        for readings, n, best in combos:
+            text = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in readings)
+            lines.append(f"  {text}: {n}, {best:.2f}")
+        lines.append("")
     per_cell = r.cell_deviance()
     heads = ["target", "expected", "Pearson", "dev", "dev min"]
     algorithms = list(dict.fromkeys(a for a, _ in r.target))
@@ -199,14 +212,17 @@ def _summary(r: FitResult) -> str:
 
 
 def _write_trace(r: FitResult, path: Path) -> None:
-    """One row per evaluation: stage, mode, point, deviance, expected cells."""
+    """One row per evaluation: stage, readings, point, deviance, expected cells."""
     dims = [d.name for d in r.space]
+    names = [k for k, _ in r.readings]
     keys = list(r.target)
     with path.open("w", newline="", encoding="utf-8") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow(["stage", "response", *dims, "deviance", *(f"{a}.{c}" for a, c in keys)])
+        w.writerow(["stage", *names, *dims, "deviance", *(f"{a}.{c}" for a, c in keys)])
         for e in r.trace:
+            readings = dict(e.readings)
             w.writerow(
-                [e.stage, e.response, *(f"{v:.6g}" for v in e.x), f"{e.deviance:.4f}"]
+                [e.stage, *(readings[n] for n in names), *(f"{v:.6g}" for v in e.x)]
+                + [f"{e.deviance:.4f}"]
                 + [f"{e.expected[k]:.4f}" for k in keys]
             )

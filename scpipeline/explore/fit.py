@@ -3,45 +3,57 @@ section 11).
 
 The algorithms are the paper's; the people are not known. The population's free parameters
 (those with fit bounds in the parameter tree: the run-up, the drivers' run-up acceleration
-and yielding deceleration, assertiveness, detection time, critical gap, overspeed) and the
-one unstated implementation choice, ``rss.response``, are estimated so that the expected
-Table 3 of a study of the target's design is as close as possible to the target's, in
-Poisson deviance. No algorithm parameter (Table 2, the SC weights) is ever fitted.
+and yielding deceleration, assertiveness, detection time, critical gap, overspeed, the
+speeding in slow blocks, the truck's windshield height) and the readings of the paper that
+the paper does not state (``rss.response``, ``rss.priority_rule``, ``rss.not_to_go``,
+``aeb.trigger``: categorical) are estimated so that the expected Table 3 of a study of the
+target's design is as close as possible to the target's, in Poisson deviance. No algorithm
+parameter (Table 2, the SC weights) is ever fitted.
 
-Objective: at a point, ``R`` replicate studies (seeds derived from the base seed, the same
-at every point: common random numbers), expected cells = their mean counts, deviance of the
-target from them (:func:`scpipeline.common.table3.poisson_deviance`). ``rss.response`` is
-categorical: every point is evaluated in each mode (only the RSS rows are simulated again)
-and each mode is a candidate of its own.
+Objective: at a candidate (a point of the box and its readings), ``R`` replicate studies
+(seeds derived from the base seed, the same at every candidate: common random numbers),
+expected cells = their mean counts, deviance of the target from them
+(:func:`scpipeline.common.table3.poisson_deviance`).
 
-Search: the base population's own point (so the fit never ends worse than where it
-started), a scrambled Sobol design over the box (``scipy.stats.qmc``), then bounded
-Nelder-Mead (``scipy.optimize.minimize``) from the best few (point, mode) pairs. Validation:
-the chosen parameters, rounded as the population file writes them, simulated again on
-held-out seeds (their means), the deviance of the target from those means, its
-parametric-bootstrap p-value (the share of further held-out studies whose deviance from the
-means is at least the target's) and every cell's Pearson residual. Every seed derives from
-one base seed; the result is the same for any number of worker processes.
+Search: the base population's own candidate (so the fit never ends worse than where it
+started), a scrambled Sobol design (``scipy.stats.qmc``) whose first coordinates choose
+the free readings (so that their combinations are covered evenly) and the others the
+continuous values, then bounded Nelder-Mead (:mod:`scpipeline.explore.simplex`, scipy's
+method step for step) from the best few candidates, their readings held. ``rss.response``,
+when it is not a free reading, is tried in each mode at every design point, as the first
+fits did. Validation: the chosen parameters, rounded as the population file writes them,
+simulated again on held-out seeds (their means), the deviance of the target from those
+means, its parametric-bootstrap p-value (the share of further held-out studies whose
+deviance from the means is at least the target's) and every cell's Pearson residual.
+
+Cost: every evaluation is one batch of studies (all replicates; in the design stage every
+design point; in the refinement every search's next points), simulated by
+:meth:`scpipeline.explore.fit_study.Design.simulate_studies` in ``workers`` processes, each
+a contiguous part of the batch; candidates that differ only in the RSS readings share their
+other algorithms' episodes. Every seed derives from one base seed and every study's cells
+are its own, so the result is the same for any number of workers and any batching.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Executor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any, Final, Protocol
 
 import numpy as np
-from scipy import optimize
 from scipy.stats import qmc
 
 from scpipeline.common import table3
 from scpipeline.common.parallel import process_pool
 from scpipeline.core import params as core_params
-from scpipeline.core.params import Params
+from scpipeline.core.params import Params, RSSParams
+from scpipeline.explore import simplex
+from scpipeline.explore.fit_study import Study
 
 __all__ = [
     "RESPONSE_ALGORITHMS",
@@ -50,25 +62,28 @@ __all__ = [
     "Design",
     "Dimension",
     "FitResult",
+    "Reading",
     "apply",
     "fit",
     "fit_bounds",
     "overlay_toml",
+    "reading_space",
     "search_space",
     "validate",
 ]
 
-#: The RSS response modes the fit chooses between (docs/model.md section 6).
+#: The RSS response modes the fit tries at every point when ``rss.response`` is not a
+#: free reading (docs/model.md section 6.4).
 RESPONSE_MODES: Final = ("blame_time", "per_step")
-#: The algorithms whose episodes depend on ``rss.response``.
+#: The algorithms whose episodes depend on the RSS readings.
 RESPONSE_ALGORITHMS: Final = ("rss",)
 
 #: Decimals the fitted values are rounded to (the population file's values).
 DECIMALS: Final = 4
-#: Held-out studies per validation task.
-_CHUNK: Final = 16
 
 Progress = Callable[[str, int, int], None]
+#: A candidate's readings: ``((dotted name, value), ...)``, in :func:`fit_choices` order.
+Readings = tuple[tuple[str, str], ...]
 
 
 class Design(Protocol):
@@ -77,10 +92,8 @@ class Design(Protocol):
     @property
     def algorithms(self) -> tuple[str, ...]: ...
 
-    def simulate(
-        self, params: Params, seeds: Sequence[int], only: Sequence[str] | None = None
-    ) -> list[table3.Cells]:
-        """One study's cells per seed (of the ``only`` algorithms, default all)."""
+    def simulate_studies(self, studies: Sequence[Study]) -> list[table3.Cells]:
+        """Each study's cells (of its algorithms, default the design's), in order."""
         ...
 
 
@@ -103,17 +116,36 @@ class Dimension:
         return self.key if self.part == "value" else f"{self.key}.{self.part}"
 
 
-def search_space(free: Sequence[str] | None = None) -> tuple[Dimension, ...]:
-    """The search box from the fit bounds: a scalar parameter is one dimension over its
-    bounds; a range ``[low, high]`` two, its centre over the bounds and its half-width up
-    to half their span. ``free``: the dotted names to fit (default: all with bounds)."""
-    bounds = fit_bounds()
-    names = list(bounds) if free is None else list(dict.fromkeys(free))
-    unknown = [n for n in names if n not in bounds]
+@dataclass(frozen=True)
+class Reading:
+    """One categorical dimension: a reading of the paper and its allowed values."""
+
+    key: str
+    choices: tuple[str, ...]
+
+    def of(self, u: float) -> str:
+        """The value a design coordinate ``u`` in [0, 1) draws (equal shares)."""
+        return self.choices[min(int(u * len(self.choices)), len(self.choices) - 1)]
+
+
+def _check_free(free: Sequence[str] | None) -> list[str]:
+    names = [] if free is None else list(dict.fromkeys(free))
+    known = {**fit_bounds(), **core_params.fit_choices()}
+    unknown = [n for n in names if n not in known]
     if unknown:
         raise ValueError(
-            f"cannot fit {', '.join(unknown)}: the free parameters are {', '.join(bounds)}"
+            f"cannot fit {', '.join(unknown)}: the free parameters are {', '.join(known)}"
         )
+    return names
+
+
+def search_space(free: Sequence[str] | None = None) -> tuple[Dimension, ...]:
+    """The continuous search box from the fit bounds: a scalar parameter is one dimension
+    over its bounds; a range ``[low, high]`` two, its centre over the bounds and its
+    half-width up to half their span. ``free``: the dotted names to fit (default: all with
+    bounds; the readings among them are :func:`reading_space`'s)."""
+    bounds = fit_bounds()
+    names = list(bounds) if free is None else [n for n in _check_free(free) if n in bounds]
     defaults = core_params.to_dict(Params())
     dims: list[Dimension] = []
     for name in names:
@@ -125,6 +157,14 @@ def search_space(free: Sequence[str] | None = None) -> tuple[Dimension, ...]:
         else:
             dims.append(Dimension(name, "value", lo, hi))
     return tuple(dims)
+
+
+def reading_space(free: Sequence[str] | None = None) -> tuple[Reading, ...]:
+    """The readings the design draws (``free``: default every reading), in
+    :func:`core_params.fit_choices` order."""
+    choices = core_params.fit_choices()
+    names = set(choices) if free is None else set(_check_free(free))
+    return tuple(Reading(k, v) for k, v in choices.items() if k in names)
 
 
 def values_of(space: Sequence[Dimension], x: Sequence[float]) -> dict[str, Any]:
@@ -164,10 +204,21 @@ def point_of(base: Params, space: Sequence[Dimension]) -> tuple[float, ...]:
     return tuple(out)
 
 
-def apply(base: Params, space: Sequence[Dimension], x: Sequence[float], response: str) -> Params:
-    """``base`` with the search point ``x`` and ``rss.response``."""
-    changes = {**values_of(space, x), "rss.response": response}
-    return core_params.replace(base, changes)
+def readings_of(base: Params, readings: Sequence[Reading]) -> Readings:
+    """``base``'s own values of ``readings``."""
+    tree = core_params.to_dict(base)
+    out = []
+    for r in readings:
+        sec, key = r.key.split(".", 1)
+        out.append((r.key, str(tree[sec][key])))
+    return tuple(out)
+
+
+def apply(
+    base: Params, space: Sequence[Dimension], x: Sequence[float], readings: Mapping[str, str]
+) -> Params:
+    """``base`` with the search point ``x`` and the ``readings`` (dotted name -> value)."""
+    return core_params.replace(base, {**values_of(space, x), **readings})
 
 
 @dataclass(frozen=True)
@@ -217,13 +268,18 @@ class Budget:
 
 @dataclass(frozen=True)
 class Evaluation:
-    """One evaluated candidate: the point, the mode, its deviance and expected cells."""
+    """One evaluated candidate: the point, its readings, its deviance and expected cells."""
 
     stage: str
     x: tuple[float, ...]
-    response: str
+    readings: Readings
     deviance: float
     expected: table3.Cells
+
+    @property
+    def response(self) -> str:
+        """Its ``rss.response``."""
+        return dict(self.readings)["rss.response"]
 
 
 @dataclass(frozen=True)
@@ -233,7 +289,7 @@ class FitResult:
     params: Params
     space: tuple[Dimension, ...]
     x: tuple[float, ...]
-    response: str
+    readings: Readings
     deviance: float  # target vs the held-out means
     p_value: float  # parametric bootstrap on held-out studies
     expected: table3.Cells  # held-out means
@@ -249,6 +305,10 @@ class FitResult:
     trace: tuple[Evaluation, ...] = field(default=())
 
     @property
+    def response(self) -> str:
+        return dict(self.readings)["rss.response"]
+
+    @property
     def evaluations(self) -> int:
         """Candidates evaluated in the search (a point in one RSS mode is one)."""
         return len(self.trace)
@@ -258,8 +318,17 @@ class FitResult:
         return min(e.deviance for e in self.trace)
 
     def values(self) -> dict[str, Any]:
-        """The fitted values ``{dotted name: value}``, ``rss.response`` last."""
-        return {**values_of(self.space, self.x), "rss.response": self.response}
+        """The fitted values ``{dotted name: value}``, the readings last."""
+        return {**values_of(self.space, self.x), **dict(self.readings)}
+
+    def combinations(self) -> list[tuple[Readings, int, float]]:
+        """Every combination of readings the search evaluated: how often, and its best
+        deviance, best first."""
+        seen: dict[Readings, list[float]] = {}
+        for e in self.trace:
+            seen.setdefault(e.readings, []).append(e.deviance)
+        rows = [(r, len(d), min(d)) for r, d in seen.items()]
+        return sorted(rows, key=lambda row: (row[2], row[0]))
 
     def cell_deviance(self) -> dict[tuple[str, str], tuple[float, float]]:
         """Per cell, its deviance term at the fit (held-out means) and the least it had
@@ -334,67 +403,105 @@ def _mean_cells(studies: Sequence[table3.Cells]) -> table3.Cells:
 
 @dataclass(frozen=True)
 class _Problem:
-    """What every evaluation needs (sent to the workers once per task)."""
+    """What every evaluation needs."""
 
     design: Design
     base: Params
     space: tuple[Dimension, ...]
-    responses: tuple[str, ...]
     seeds: tuple[int, ...]
     target: table3.Cells
 
 
+class _Runner:
+    """Simulates batches of studies: in this process, or split into ``workers`` contiguous
+    parts run in the pool (each study's cells are its own, so the split changes nothing)."""
+
+    def __init__(self, design: Design, pool: Executor | None, workers: int) -> None:
+        self.design, self.pool, self.workers = design, pool, workers
+
+    def studies(
+        self, studies: Sequence[Study], progress: Progress | None = None, label: str = ""
+    ) -> list[table3.Cells]:
+        if getattr(self.design, "batched", True):
+            parts = _parts(studies, self.workers if self.pool is not None else 1, self.design)
+        else:  # the earlier path: one task per candidate
+            parts = [list(g) for _, g in itertools.groupby(studies, key=lambda s: s.params)]
+        tasks = [(self.design, part) for part in parts]
+        return [c for part in _run(_studies_task, tasks, self.pool, progress, label) for c in part]
+
+
+def _parts(studies: Sequence[Study], n: int, design: Design) -> list[list[Study]]:
+    """``studies`` in at most ``n`` contiguous parts of about the same number of episodes
+    (a study of fewer algorithms is that much smaller)."""
+    full = len(design.algorithms)
+    weight = np.cumsum([len(s.algorithms or design.algorithms) / full for s in studies])
+    if not studies:
+        return []
+    total = float(weight[-1])
+    cuts = [int(np.searchsorted(weight, total * k / n, side="left")) + 1 for k in range(1, n)]
+    bounds = sorted({0, *[min(c, len(studies)) for c in cuts], len(studies)})
+    return [list(studies[a:b]) for a, b in itertools.pairwise(bounds) if b > a]
+
+
+def _studies_task(args: tuple[Design, Sequence[Study]]) -> list[table3.Cells]:
+    design, studies = args
+    return design.simulate_studies(studies)
+
+
+def _rss_free(params: Params) -> Params:
+    """``params`` without its RSS section: candidates equal in it share their episodes of
+    the algorithms the RSS readings do not change."""
+    return dataclasses.replace(params, rss=RSSParams())
+
+
 def _evaluate(
-    problem: _Problem, x: tuple[float, ...], modes: Sequence[str], stage: str
+    problem: _Problem,
+    candidates: Sequence[tuple[tuple[float, ...], Readings]],
+    stage: str,
+    runner: _Runner,
+    progress: Progress | None = None,
 ) -> list[Evaluation]:
-    """The point ``x`` in each of ``modes``: the first simulated whole, the others only in
-    the algorithms that the mode changes (the rest are the same episodes)."""
-    out: list[Evaluation] = []
-    first: list[table3.Cells] | None = None
-    for response in modes:
-        p = apply(problem.base, problem.space, x, response)
-        if first is None:
-            studies = first = problem.design.simulate(p, problem.seeds)
+    """Every candidate ``(x, readings)`` on the problem's replicate studies, as one batch
+    of studies. A candidate equal to an earlier one but for the RSS readings simulates
+    only the RSS rows (the others are the same episodes)."""
+    design = problem.design
+    only = tuple(a for a in design.algorithms if a in RESPONSE_ALGORITHMS)
+    same: dict[Params, int] = {}
+    owner: dict[Params, int] = {}
+    # Per candidate: whose studies it takes (itself, an equal one, or one equal but for
+    # the RSS readings, whose other algorithms it shares) and the algorithms it simulates.
+    plan: list[tuple[int, tuple[str, ...] | None]] = []
+    studies: list[Study] = []
+    for i, (x, readings) in enumerate(candidates):
+        p = apply(problem.base, problem.space, x, dict(readings))
+        if p in same:
+            plan.append((same[p], ()))
+            continue
+        same[p] = i
+        j = owner.setdefault(_rss_free(p), i)
+        own = None if j == i else only
+        plan.append((j, own))
+        if own != ():
+            studies += [Study(p, s, own) for s in problem.seeds]
+    cells = runner.studies(studies, progress, stage)
+    r = len(problem.seeds)
+    per: list[list[table3.Cells]] = []
+    lo = 0
+    for i, (j, own) in enumerate(plan):
+        if j == i:
+            mine, lo = cells[lo : lo + r], lo + r
+        elif own:
+            again, lo = cells[lo : lo + r], lo + r
+            mine = [{**a, **b} for a, b in zip(per[j], again, strict=True)]
         else:
-            only = [a for a in problem.design.algorithms if a in RESPONSE_ALGORITHMS]
-            again = problem.design.simulate(p, problem.seeds, only) if only else first
-            studies = [{**a, **b} for a, b in zip(first, again, strict=True)]
-        expected = _mean_cells(studies)
+            mine = per[j]
+        per.append(mine)
+    out = []
+    for (x, readings), studies_of in zip(candidates, per, strict=True):
+        expected = _mean_cells(studies_of)
         d = table3.poisson_deviance(problem.target, expected)
-        out.append(Evaluation(stage, x, response, d, expected))
+        out.append(Evaluation(stage, x, readings, d, expected))
     return out
-
-
-def _design_task(args: tuple[_Problem, tuple[float, ...]]) -> list[Evaluation]:
-    problem, x = args
-    return _evaluate(problem, x, problem.responses, "design")
-
-
-def _refine_task(args: tuple[_Problem, Evaluation, int]) -> list[Evaluation]:
-    """Bounded Nelder-Mead from a candidate, in the box scaled to [0, 1]^d, one mode."""
-    problem, start, evals = args
-    lo = np.array([d.lo for d in problem.space])
-    span = np.array([d.hi - d.lo for d in problem.space])
-    span = np.where(span > 0, span, 1.0)
-    seen: list[Evaluation] = []
-
-    def objective(u: np.ndarray) -> float:
-        x = tuple(float(v) for v in lo + np.clip(u, 0.0, 1.0) * span)
-        (e,) = _evaluate(problem, x, (start.response,), "refine")
-        seen.append(e)
-        return e.deviance
-
-    if evals < 1 or not problem.space:
-        return seen
-    u0 = (np.asarray(start.x) - lo) / span
-    optimize.minimize(
-        objective,
-        u0,
-        method="Nelder-Mead",
-        bounds=[(0.0, 1.0)] * len(problem.space),
-        options={"maxfev": evals, "xatol": 1e-3, "fatol": 0.1, "initial_simplex": _simplex(u0)},
-    )
-    return seen
 
 
 def _simplex(u0: np.ndarray, step: float = 0.15) -> np.ndarray:
@@ -405,9 +512,44 @@ def _simplex(u0: np.ndarray, step: float = 0.15) -> np.ndarray:
     return out
 
 
-def _studies_task(args: tuple[Design, Params, tuple[int, ...]]) -> list[table3.Cells]:
-    design, params, seeds = args
-    return design.simulate(params, seeds)
+def _refine(
+    problem: _Problem,
+    starts: Sequence[Evaluation],
+    evals: int,
+    runner: _Runner,
+    progress: Progress | None,
+) -> list[Evaluation]:
+    """Bounded Nelder-Mead from each start, in the box scaled to [0, 1]^d, its readings
+    held (:mod:`scpipeline.explore.simplex`, at most ``evals`` evaluations each); the
+    searches advance in lockstep, every round's points one batch. Returns each search's
+    evaluations, search by search."""
+    space = problem.space
+    if evals < 1 or not space or not starts:
+        return []
+    lo = np.array([d.lo for d in space])
+    span = np.array([d.hi - d.lo for d in space])
+    span = np.where(span > 0, span, 1.0)
+    seen: list[list[Evaluation]] = [[] for _ in starts]
+    searches = []
+    for start in starts:
+        u0 = (np.asarray(start.x) - lo) / span
+        zeros, ones = np.zeros(u0.size), np.ones(u0.size)
+        searches.append(simplex.search(_simplex(u0), zeros, ones, evals, 1e-3, 0.1))
+
+    def evaluate(points: list[np.ndarray], owners: list[int]) -> list[float]:
+        batch = [
+            (tuple(float(v) for v in lo + np.clip(u, 0.0, 1.0) * span), starts[k].readings)
+            for u, k in zip(points, owners, strict=True)
+        ]
+        out = _evaluate(problem, batch, "refine", runner)
+        for e, k in zip(out, owners, strict=True):
+            seen[k].append(e)
+        if progress:
+            progress("refine", sum(len(s) for s in seen), evals * len(starts))
+        return [e.deviance for e in out]
+
+    simplex.lockstep(searches, evaluate)
+    return [e for part in seen for e in part]
 
 
 @contextmanager
@@ -436,6 +578,44 @@ def _run(
     return out
 
 
+def _design_candidates(
+    base: Params,
+    space: tuple[Dimension, ...],
+    readings: tuple[Reading, ...],
+    modes: Sequence[str],
+    budget: Budget,
+    seed: int,
+) -> list[tuple[tuple[float, ...], Readings]]:
+    """The design stage's candidates: the base's own, then the Sobol points (their first
+    coordinates draw the free readings), each in every RSS mode unless ``rss.response``
+    is a free reading."""
+    n_dims = len(readings) + len(space)
+    m = math.ceil(math.log2(budget.design))
+    sobol = qmc.Sobol(n_dims, scramble=True, rng=np.random.default_rng(seed)) if n_dims else None
+    unit = sobol.random_base2(m) if sobol is not None else np.zeros((1, 0))
+    lo, hi = np.array([d.lo for d in space]), np.array([d.hi for d in space])
+    k = len(readings)
+    points = [(point_of(base, space), readings_of(base, readings))]
+    for u in unit:
+        x = tuple(float(v) for v in (lo + u[k:] * (hi - lo)))
+        points.append(
+            (x, tuple((r.key, r.of(float(v))) for r, v in zip(readings, u[:k], strict=True)))
+        )
+    drawn = any(r.key == "rss.response" for r in readings)
+    out = []
+    for x, chosen in points:
+        for mode in [None] if drawn else list(modes):
+            full = chosen if mode is None else (*chosen, ("rss.response", mode))
+            out.append((x, _ordered(full)))
+    return out
+
+
+def _ordered(readings: Readings) -> Readings:
+    """Readings in :func:`core_params.fit_choices` order."""
+    rank = {k: i for i, k in enumerate(core_params.fit_choices())}
+    return tuple(sorted(readings, key=lambda kv: rank[kv[0]]))
+
+
 def fit(
     target: table3.Cells,
     design: Design,
@@ -449,39 +629,24 @@ def fit(
     progress: Progress | None = None,
 ) -> FitResult:
     """Fit the population to ``target`` (Table 3 cells) with ``design`` (module docstring).
-    ``modes``: the ``rss.response`` modes to try (each a candidate of its own)."""
+    ``free``: the continuous parameters and readings to fit (default all); ``modes``: the
+    ``rss.response`` modes tried at every point when it is not among them."""
     base = base or Params()
     budget = budget or Budget()
     space = search_space(free)
+    readings = reading_space(free)
     fit_seq, val_seq, boot_seq = np.random.SeedSequence(seed).spawn(3)
-    problem = _Problem(
-        design,
-        base,
-        space,
-        tuple(modes),
-        _seeds(fit_seq, budget.replicates),
-        dict(target),
-    )
-    m = math.ceil(math.log2(budget.design))
-    sobol = qmc.Sobol(len(space), scramble=True, rng=np.random.default_rng(seed)) if space else None
-    unit = sobol.random_base2(m) if sobol is not None else np.zeros((1, 0))
-    lo, hi = np.array([d.lo for d in space]), np.array([d.hi for d in space])
-    points = [point_of(base, space)]
-    points += [tuple(float(v) for v in (lo + u * (hi - lo))) for u in unit]
+    problem = _Problem(design, base, space, _seeds(fit_seq, budget.replicates), dict(target))
+    candidates = _design_candidates(base, space, readings, modes, budget, seed)
     with _pool(workers) as pool:
-        trace = [
-            e
-            for part in _run(_design_task, [(problem, x) for x in points], pool, progress, "design")
-            for e in part
-        ]
+        runner = _Runner(design, pool, workers)
+        trace = _evaluate(problem, candidates, "design", runner, progress)
         order = sorted(range(len(trace)), key=lambda i: (trace[i].deviance, i))
         starts = [trace[i] for i in order[: budget.starts]]
-        jobs = [(problem, s, budget.refine) for s in starts] if budget.refine else []
-        for part in _run(_refine_task, jobs, pool, progress, "refine"):
-            trace.extend(part)
+        trace += _refine(problem, starts, budget.refine, runner, progress)
         best = min(range(len(trace)), key=lambda i: (trace[i].deviance, i))
         chosen = trace[best]
-        params = apply(base, space, chosen.x, chosen.response)
+        params = apply(base, space, chosen.x, dict(chosen.readings))
         check = validate(
             params,
             target,
@@ -490,12 +655,13 @@ def fit(
             _seeds(boot_seq, budget.bootstrap),
             pool,
             progress,
+            workers=workers,
         )
     return FitResult(
         params=params,
         space=space,
         x=chosen.x,
-        response=chosen.response,
+        readings=chosen.readings,
         target=dict(target),
         seed=seed,
         budget=budget,
@@ -514,14 +680,15 @@ def validate(
     pool: Executor | None = None,
     progress: Progress | None = None,
     shown: int = 3,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """The held-out check of ``params``: the means of the validation studies, the target's
     deviance from them, its parametric-bootstrap p-value over the bootstrap studies, the
-    Pearson residuals, and the first ``shown`` validation studies' own cells."""
+    Pearson residuals, and the first ``shown`` validation studies' own cells (all the
+    studies one batch, in ``workers`` parts in ``pool``)."""
     val, boot = tuple(validation_seeds), tuple(bootstrap_seeds)
-    seeds = (*val, *boot)
-    tasks = [(design, params, seeds[i : i + _CHUNK]) for i in range(0, len(seeds), _CHUNK)]
-    studies = [s for part in _run(_studies_task, tasks, pool, progress, "validation") for s in part]
+    runner = _Runner(design, pool, workers)
+    studies = runner.studies([Study(params, s) for s in (*val, *boot)], progress, "validation")
     means = _mean_cells(studies[: len(val)])
     boot_d = tuple(table3.poisson_deviance(s, means) for s in studies[len(val) :])
     d = table3.poisson_deviance(target, means)

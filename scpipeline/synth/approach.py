@@ -66,13 +66,16 @@ def run_up(
     params: Params,
     *,
     record: bool = False,
+    d_run: np.ndarray | None = None,
 ) -> Approach:
     """The run-up from rest over ``params.study.run_up_m`` of every episode (module
     docstring): ``v_des`` (m/s), ``a_run`` (m/s^2) and integer ``seeds`` (B,). Explicit
     steps of ``scenario.dt``: ``v += a dt`` (clamped at 0), ``s += v dt``, until
-    ``s >= D_run``."""
+    ``s >= D_run``. ``d_run``: the run-up distance per episode instead (m, (B,): run-ups of
+    several studies in one batch; each episode's arithmetic is its own)."""
     d, dt = params.driver, params.scenario.dt
-    d_run = params.study.run_up_m
+    if d_run is None:
+        d_run = np.full(np.shape(v_des), params.study.run_up_m)
     v_des, a_run = np.asarray(v_des, dtype=float), np.asarray(a_run, dtype=float)
     n = v_des.size
     noise_of = drv.EpisodeNoise.of(np.asarray(seeds))
