@@ -61,9 +61,11 @@ __all__ = [
     "Budget",
     "Design",
     "Dimension",
+    "Evaluation",
     "FitResult",
     "Reading",
     "apply",
+    "design_stage",
     "fit",
     "fit_bounds",
     "overlay_toml",
@@ -616,6 +618,41 @@ def _ordered(readings: Readings) -> Readings:
     return tuple(sorted(readings, key=lambda kv: rank[kv[0]]))
 
 
+def _design_stage(
+    problem: _Problem,
+    readings: tuple[Reading, ...],
+    modes: Sequence[str],
+    budget: Budget,
+    seed: int,
+    runner: _Runner,
+    progress: Progress | None,
+) -> list[Evaluation]:
+    candidates = _design_candidates(problem.base, problem.space, readings, modes, budget, seed)
+    return _evaluate(problem, candidates, "design", runner, progress)
+
+
+def design_stage(
+    target: table3.Cells,
+    design: Design,
+    *,
+    base: Params | None = None,
+    free: Sequence[str] | None = None,
+    modes: Sequence[str] = RESPONSE_MODES,
+    budget: Budget | None = None,
+    seed: int = 0,
+    workers: int = 1,
+) -> list[Evaluation]:
+    """The design stage of :func:`fit` alone (the same arguments): every design candidate
+    evaluated, in order (``benchmarks/bench_fit.py`` measures it)."""
+    base, budget = base or Params(), budget or Budget()
+    space = search_space(free)
+    fit_seq = np.random.SeedSequence(seed).spawn(3)[0]
+    problem = _Problem(design, base, space, _seeds(fit_seq, budget.replicates), dict(target))
+    with _pool(workers) as pool:
+        runner = _Runner(design, pool, workers)
+        return _design_stage(problem, reading_space(free), modes, budget, seed, runner, None)
+
+
 def fit(
     target: table3.Cells,
     design: Design,
@@ -634,13 +671,11 @@ def fit(
     base = base or Params()
     budget = budget or Budget()
     space = search_space(free)
-    readings = reading_space(free)
     fit_seq, val_seq, boot_seq = np.random.SeedSequence(seed).spawn(3)
     problem = _Problem(design, base, space, _seeds(fit_seq, budget.replicates), dict(target))
-    candidates = _design_candidates(base, space, readings, modes, budget, seed)
     with _pool(workers) as pool:
         runner = _Runner(design, pool, workers)
-        trace = _evaluate(problem, candidates, "design", runner, progress)
+        trace = _design_stage(problem, reading_space(free), modes, budget, seed, runner, progress)
         order = sorted(range(len(trace)), key=lambda i: (trace[i].deviance, i))
         starts = [trace[i] for i in order[: budget.starts]]
         trace += _refine(problem, starts, budget.refine, runner, progress)
