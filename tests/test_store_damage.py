@@ -224,6 +224,35 @@ def test_every_command_over_a_damaged_table_exits_2_with_one_line(
     assert not (tmp_path / "report" / "index.html").exists()
 
 
+def scramble_inside(path: Path) -> None:
+    """Damage a Parquet file's pages, keeping its size, its footer and its end marker (the
+    damage the store's checks cannot see): its read fails."""
+    data = bytearray(path.read_bytes())
+    footer = int.from_bytes(data[-8:-4], "little") + 8
+    data[4 : len(data) - footer] = b"\xff" * (len(data) - footer - 4)
+    path.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("table", ["episodes", "replays"])
+def test_a_file_damaged_inside_ends_report_and_episodes_with_one_error_line(
+    study: Path, tmp_path: Path, table: str
+) -> None:
+    root = tmp_path / "damaged"
+    shutil.copytree(study, root)
+    for name in files(root, table):
+        scramble_inside(root / table / name)
+    for args in (
+        ["report", "--store", str(root), "--out", str(tmp_path / "report")],
+        ["episodes", "--store", str(root)],
+    ):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 2, (args[0], res.output)
+        errors = [x for x in res.output.splitlines() if x.startswith("error: ")]
+        assert len(errors) == 1 and f"table '{table}'" in errors[0], (args[0], res.output)
+        assert "Traceback" not in res.output
+    assert not (tmp_path / "report" / "index.html").exists()
+
+
 def test_the_dag_tasks_fail_on_a_damaged_store(study: Path, tmp_path: Path) -> None:
     root = damaged_copy(study, tmp_path, "episodes")
     (tmp_path / "raw").mkdir()

@@ -271,7 +271,8 @@ def list_episodes(store_dir: Path | str, where: str | None = None) -> list[dict[
     counts: dict[str, int] = {}
     store = Store(store_dir)
     if "replays" in store.tables():
-        per = store.scan("replays", ["episode_id"]).group_by("episode_id").len().collect()
+        # Read through the store (checked, one error line if damaged), then counted.
+        per = store.read("replays", ["episode_id"], ordered=False).group_by("episode_id").len()
         counts = dict(zip(per["episode_id"].to_list(), per["len"].to_list(), strict=True))
     cols = [c for c in LISTED if c in chosen.columns]
     rows = []

@@ -48,7 +48,7 @@ from scpipeline.report.sections import (
     replication,
     table3,
 )
-from scpipeline.store import Snapshot, Store, StoreError
+from scpipeline.store import Snapshot, Store
 
 _NAME_RE = re.compile(r"[a-z0-9][a-z0-9_]*\.(csv|png|svg)")
 #: Written into every report folder: a folder without it is never built into.
@@ -215,20 +215,19 @@ STEPWISE = ("samples", "decisions", "replay_samples")
 
 def _load(ctx: Context) -> None:
     """Every table of the registry into ``ctx`` (the per-step ones only counted), with its
-    status (rows, missing, ...), all at the snapshot's version."""
+    status (rows, missing, ...), all at the snapshot's version; ``StoreError`` if one cannot
+    be read."""
     assert ctx.snapshot is not None
     recorded = {t: n for t, n in _recorded_rows(ctx.snapshot).items() if n}
     for t in tables.TABLE_NAMES:
-        try:
-            if t in STEPWISE:
-                rows, width = recorded.get(t, 0), int(t in recorded)
-            else:
-                df = ctx.snapshot.read(t)
-                rows, width = df.height, df.width
-        except StoreError as exc:
-            ctx.status[t] = f"unreadable ({exc})"
-            ctx.missing.append(f"{t}: unreadable ({exc})")
-            continue
+        # A table that cannot be read (a file damaged inside, with its size and end marker
+        # intact) is a damaged store: its StoreError ends the build, so that no report of a
+        # part of the store is ever published.
+        if t in STEPWISE:
+            rows, width = recorded.get(t, 0), int(t in recorded)
+        else:
+            df = ctx.snapshot.read(t)
+            rows, width = df.height, df.width
         if width == 0 or rows == 0:
             absent = tables.table(t).absent
             ctx.status[t] = absent or ("missing" if width == 0 else "empty")
