@@ -102,16 +102,30 @@ def _expected_runs(store_dir: Path, eid: str) -> list[str]:
 
 
 def _check_time_axis(store_dir: Path, eid: str, topics: dict[str, list[tuple[int, Any]]]) -> float:
-    """Logged messages at ns since spawn; returns the switch-on time (s from spawn)."""
+    """Logged messages at the recording's own log time (its session time of spawn plus the
+    time since spawn); returns that time of switch-on (s)."""
     s = Store(store_dir).read("samples").filter(pl.col("episode_id") == eid).sort("k")
+    ep = Store(store_dir).read("episodes").filter(pl.col("episode_id") == eid)
+    spawn = float(ep["t_spawn_s"][0])
+    assert spawn > 1.0  # a session time, not 0 (nor 1970)
     t_s = s["t_s"].to_numpy()
     t, x, y = _xy(topics["/logged/av/tf"])
-    assert t[0] == 0
-    np.testing.assert_array_equal(t, np.rint((t_s - t_s[0]) * 1e9).astype(np.int64))
+    np.testing.assert_array_equal(t, np.rint((spawn + t_s - t_s[0]) * 1e9).astype(np.int64))
     np.testing.assert_array_equal(x, s["av_x"].to_numpy())
     np.testing.assert_array_equal(y, s["av_y"].to_numpy())
-    assert min(m[0] for msgs in topics.values() for m in msgs) == 0
-    return float(t_s[np.flatnonzero(t_s >= -1e-9)[0]] - t_s[0])
+    assert {m[1].parent_frame_id for m in topics["/logged/av/tf"]} == {"logged/origin"}
+    assert min(m[0] for msgs in topics.values() for m in msgs) == t[0]
+    return spawn + float(t_s[np.flatnonzero(t_s >= -1e-9)[0]] - t_s[0])
+
+
+def _check_origins(topics: dict[str, list[tuple[int, Any]]], prefixes: list[str]) -> None:
+    """Each run's origin placed once in ``world``, each beside the last (none overlaid)."""
+    xs = []
+    for prefix in prefixes:
+        (msg,) = [m[1] for m in topics[f"{prefix}/origin/tf"]]
+        assert (msg.parent_frame_id, msg.child_frame_id) == ("world", f"{prefix[1:]}/origin")
+        xs.append(msg.translation.x)
+    assert len(set(xs)) == len(xs) and min(np.diff(sorted(xs))) >= 120.0
 
 
 def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Path) -> None:
@@ -127,6 +141,7 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
     assert "/crossing/scene" in topics
     assert meta["episode_id"] == episode and "/replay/sc/log=core" in meta["runs"]
     t_on = _check_time_axis(store_dir, episode, topics)
+    _check_origins(topics, ["/logged", *expected])
     inp = load_episodes(Store(store_dir), P, only=[episode])
     for prefix in expected:
         _, alg, mode = prefix.strip("/").split("/")
@@ -202,8 +217,8 @@ def test_hostile_ids_stay_in_the_folder(
     real = dataclasses.replace(full, runs=full.runs[:1])
     monkeypatch.setattr(
         mcapfile.whatif,
-        "set_whatif",
-        lambda store, where: {"episodes": [{"episode_id": e} for e in HOSTILE]},
+        "select_episodes",
+        lambda store, where: pl.DataFrame({"episode_id": HOSTILE}),
     )
     monkeypatch.setattr(
         mcapfile,

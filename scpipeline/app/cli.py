@@ -18,7 +18,15 @@ import typer
 
 import scpipeline
 from scpipeline.app import episodes_cmd, fit_cli, options, progress, store_cli
-from scpipeline.app.options import ParamsOpt, PopulationOpt, StoreOpt, WhereOpt, WorkersOpt
+from scpipeline.app.options import (
+    AllowMixedOpt,
+    ParamsOpt,
+    PopulationOpt,
+    StoreOpt,
+    StoreParamsOpt,
+    WhereOpt,
+    WorkersOpt,
+)
 
 if TYPE_CHECKING:
     from scpipeline.core.params import Params
@@ -73,12 +81,34 @@ def params_show(
             "--population", help="Show with this population (paper, legacy or a file) laid over."
         ),
     ] = None,
+    store: Annotated[
+        str | None,
+        typer.Option(
+            "--store",
+            help="Show the set a store records (the one replay, report and whatif use on it), "
+            "--params laid over it.",
+        ),
+    ] = None,
 ) -> None:
-    """Print the parameter set (defaults, or with --population, overridden by --params) as
-    TOML."""
+    """Print the parameter set as TOML: the defaults (with --population, that population
+    laid over them), or with --store the store's recorded set; --params overrides either.
+    The first line, a comment, says which."""
     from scpipeline.common import paramfile
 
-    typer.echo(paramfile.dumps(options.load_params(params, population)))
+    if store is not None:
+        if population is not None:
+            options.fail("give --store or --population, not both")
+        choice = options.store_params(store, params)
+        typer.echo(f"# {choice.said}")
+        typer.echo(paramfile.dumps(choice.params))
+        return
+    p = options.load_params(params, population)
+    what = "the defaults" if population is None else f"population {population!r} over the defaults"
+    if params is not None:
+        what = f"{params} laid over {what}"
+    note = "" if population is not None else " (scpipe demo and simulate use --population paper)"
+    typer.echo(f"# parameters: {what}{note}; hash {paramfile.params_hash(p)}")
+    typer.echo(paramfile.dumps(p))
 
 
 @app.command()
@@ -277,7 +307,7 @@ def replay(
     hv: Annotated[
         str, typer.Option(help="Comma-separated HV modes: log,reactive.")
     ] = "log,reactive",
-    params: ParamsOpt = None,
+    params: StoreParamsOpt = None,
     shard: Annotated[str, typer.Option(help="This process's share I/N of the episodes.")] = "0/1",
     workers: WorkersOpt = 1,
     samples: Annotated[
@@ -285,18 +315,18 @@ def replay(
     ] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Re-run the algorithms on every logged episode (counterfactuals) into `replays`."""
+    """Re-run the algorithms on every logged episode (counterfactuals) into `replays`, with
+    the store's recorded parameter set (--params laid over it)."""
     from scpipeline.replay import replay as run_replay
     from scpipeline.store import StoreError
 
-    p = options.load_params(params)
-    options.need_store(store)
+    choice = options.store_params(store, params)
     try:
         summary = run_replay(
             store,
             algorithms=[a.strip() for a in algorithms.split(",") if a.strip()],
             hv_modes=[m.strip() for m in hv.split(",") if m.strip()],
-            params=p,
+            params=choice.params,
             shard=_parse_shard(shard),
             workers=workers,
             samples=samples,
@@ -305,14 +335,15 @@ def replay(
     except (ValueError, StoreError) as err:
         options.fail(str(err))
     if json_out:
-        typer.echo(json.dumps(summary.to_dict(), indent=2))
+        typer.echo(json.dumps({**summary.to_dict(), "params": choice.said}, indent=2))
         return
     typer.echo(
         f"{summary.replays} replays of {summary.episodes} episodes "
-        f"(shard {summary.shard[0]}/{summary.shard[1]}), {summary.invalid} flagged invalid; "
-        f"largest self-replay deviation {summary.fidelity_max_m:.3g} m; "
-        f"parameters {summary.params_hash}"
+        f"(shard {summary.shard[0]}/{summary.shard[1]}), {summary.invalid} flagged invalid, "
+        f"{summary.extrapolated} ran on the logged truck's constant-speed extension; "
+        f"largest self-replay deviation {summary.fidelity_max_m:.3g} m"
     )
+    typer.echo(choice.said)
 
 
 @app.command()
@@ -334,17 +365,21 @@ def whatif(
             "(EPISODE_ID: this file; --where: one file per episode in this folder)."
         ),
     ] = None,
-    params: ParamsOpt = None,
+    params: StoreParamsOpt = None,
+    allow_mixed: AllowMixedOpt = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the answer as JSON.")] = False,
 ) -> None:
-    """What would each algorithm have done? For one episode, or a set (--where)."""
+    """What would each algorithm have done? For one episode, or a set (--where): the stored
+    replays, drawn (--plot) and written (--mcap) as the table shows them."""
     from scpipeline.replay import whatif as W
     from scpipeline.store import StoreError
 
     if (episode_id is None) == (where is None):
         options.fail("give either an EPISODE_ID or --where CONDITION")
     options.need_store(store)
-    p = options.load_params(params) if plot is not None or mcap is not None else None
+    # A --params file only helps to recognise the stored replays' own set (by its hash)
+    # when their part does not record it: the figures and files draw the stored replays.
+    p = options.load_params(params) if params is not None else None
     written: list[Path] = []
     figures: list[Path] = []
     try:
@@ -352,8 +387,8 @@ def whatif(
             answer = W.episode_whatif(store, episode_id)
         else:
             assert where is not None
-            answer = W.set_whatif(store, where)
-        if p is not None:
+            answer = W.set_whatif(store, where, allow_mixed=allow_mixed)
+        if plot is not None or mcap is not None:
             figures, written = _whatif_files(store, episode_id, where, plot, mcap, p)
     except (W.WhatIfError, StoreError) as err:
         options.fail(str(err))
@@ -376,7 +411,7 @@ def _whatif_files(
     where: str | None,
     plot: Path | None,
     mcap: Path | None,
-    params: Params,
+    params: Params | None,
 ) -> tuple[list[Path], list[Path]]:
     """The figures (``--plot``) and the MCAP files (``--mcap``) of one episode or of the
     episodes ``where`` selects; matplotlib and the viewer are loaded only for them."""
@@ -384,8 +419,8 @@ def _whatif_files(
     from scpipeline.replay import whatif as W
 
     def files(
-        one: Callable[[str, str, Path, Params], Path],
-        each: Callable[[str, str, Path, Params], list[Path]],
+        one: Callable[[str, str, Path, Params | None], Path],
+        each: Callable[[str, str, Path, Params | None], list[Path]],
         target: Path | None,
     ) -> list[Path]:
         """``one`` file for the episode, or ``each`` episode's file in the folder."""
@@ -417,7 +452,8 @@ def report(
             "from the counterfactual section.",
         ),
     ] = False,
-    params: ParamsOpt = None,
+    params: StoreParamsOpt = None,
+    allow_mixed: AllowMixedOpt = False,
     as_of: Annotated[
         int | None,
         typer.Option(
@@ -428,17 +464,18 @@ def report(
         ),
     ] = None,
 ) -> None:
-    """Build the paper's tables, figures and statistics from the store (index.html ...)."""
+    """Build the paper's tables, figures and statistics from the store (index.html ...),
+    with the store's recorded parameter set (--params laid over it)."""
     from scpipeline import viewer
+    from scpipeline.replay.whatif import WhatIfError
     from scpipeline.report import build
     from scpipeline.store import StoreError
 
-    p = options.load_params(params)
-    options.need_store(store)
+    choice = options.store_params(store, params)
 
     def case_file(episode_id: str, folder: Path) -> Path:
         folder.mkdir(parents=True, exist_ok=True)
-        return viewer.write_episode_mcap(store, episode_id, folder, p)
+        return viewer.write_episode_mcap(store, episode_id, folder, choice.params)
 
     try:
         build.check_out_dir(out)
@@ -446,13 +483,22 @@ def report(
             store,
             out,
             cases=case or None,
-            params=p,
+            params=choice.params,
+            params_said=choice.said,
             progress=progress.Bar("report"),
             case_files=case_file if mcap_cases else None,
             as_of=as_of,
+            allow_mixed=allow_mixed,
         )
-    except (StoreError, build.ReportPathError, build.ReportCaseError) as err:
+    except (
+        StoreError,
+        WhatIfError,
+        build.ReportPathError,
+        build.ReportCaseError,
+        build.ReportMixedError,
+    ) as err:
         options.fail(str(err))
+    typer.echo(choice.said)
     for what in result.missing:
         typer.echo(f"missing: {options.printable(what)}")
     for section_error in result.errors:
@@ -610,6 +656,13 @@ def _print_whatif(answer: dict[str, Any]) -> None:
         )
     for line in notes:
         typer.echo(line)
+    if answer.get("params"):
+        typer.echo(options.printable(str(answer["params"])))
+    for r in answer.get("stale", []):
+        typer.echo(
+            f"left out: {options.printable(str(r.get('algorithm')))}/"
+            f"{options.printable(str(r.get('hv_mode')))}: {options.printable(str(r.get('why')))}"
+        )
 
 
 def _print_transitions(answer: dict[str, Any]) -> None:
@@ -630,6 +683,21 @@ def _print_transitions(answer: dict[str, Any]) -> None:
         typer.echo(line(keys))
         for c in cells:
             typer.echo(line(c))
+    inv = answer.get("invalid", {})
+    if inv.get("n"):
+        runs = ", ".join(
+            f"{options.printable(str(r['algorithm']))}/{options.printable(str(r['hv_mode']))} "
+            f"{r['n']}"
+            for r in inv.get("by_run", [])
+        )
+        typer.echo(
+            f"left out: {inv['n']} of {inv['of']} replays invalid ({runs}; --json lists them)"
+        )
+    if answer.get("stale"):
+        typer.echo(
+            f"left out: {len(answer['stale'])} stale replays (their log was ingested again "
+            "since; scpipe replay brings them back)"
+        )
     typer.echo("episodes:")
     for e in answer["episodes"]:
         typer.echo(

@@ -21,15 +21,19 @@ from typing import TYPE_CHECKING, Annotated, Any, Final, NoReturn
 import typer
 
 if TYPE_CHECKING:
+    from scpipeline.common.studyparams import Choice
     from scpipeline.core.params import Params
     from scpipeline.store import Store
 
 __all__ = [
     "EXIT_PROBLEMS",
     "EXIT_REFUSED",
+    "AllowMixedOpt",
+    "MemoryGbOpt",
     "ParamsOpt",
     "PopulationOpt",
     "StoreOpt",
+    "StoreParamsOpt",
     "WhereOpt",
     "WorkersOpt",
     "cell",
@@ -38,6 +42,7 @@ __all__ = [
     "need_store",
     "open_store",
     "printable",
+    "store_params",
 ]
 
 #: The command ran, but something it names went wrong.
@@ -51,6 +56,30 @@ StoreOpt = Annotated[
 ParamsOpt = Annotated[
     Path | None,
     typer.Option("--params", help="TOML file overriding any subset of the parameters."),
+]
+StoreParamsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--params",
+        help="TOML file overriding any subset of the store's recorded parameter set (the "
+        "one its study was simulated with; the defaults if it records none).",
+    ),
+]
+AllowMixedOpt = Annotated[
+    bool,
+    typer.Option(
+        "--allow-mixed",
+        help="Show replays made under different parameter sets separately, one set at a "
+        "time, instead of refusing to pool them.",
+    ),
+]
+MemoryGbOpt = Annotated[
+    float,
+    typer.Option(
+        "--memory-gb",
+        min=0.05,
+        help="Memory budget of the replay, GB: the episodes held at a time follow it.",
+    ),
 ]
 PopulationOpt = Annotated[
     str,
@@ -145,4 +174,18 @@ def load_params(path: Path | None, population: str | None = None) -> Params:
         base = None if population is None else paramfile.load_population(population)
         return paramfile.load(path, base=base)
     except paramfile.ParamFileError as err:
+        fail(str(err))
+
+
+def store_params(store: str, path: Path | None) -> Choice:
+    """The parameter set a command uses on ``store`` (its recorded set, ``path`` laid over
+    it; the defaults when it records none) and where it comes from; the command is refused
+    when the store cannot be read, its sources disagree (without ``path``) or a file is bad."""
+    from scpipeline.common import paramfile, studyparams
+    from scpipeline.replay import paramset
+    from scpipeline.store import StoreError
+
+    try:
+        return paramset.choose(open_store(store), path)
+    except (StoreError, studyparams.ParamsError, paramfile.ParamFileError) as err:
         fail(str(err))

@@ -240,9 +240,15 @@ REGISTRY: Final = {
                 "av_replaces": pl.String,
                 "av_switch_on_dist_m": pl.Float64,
                 "hv_switch_on_dist_m": pl.Float64,
+                "extrapolated_s": pl.Float64,
+                "log_txn": pl.String,
             },
             partition_by=(BUCKET,),
-            doc="one row per logged episode, algorithm and truck mode: the counterfactuals",
+            doc="one row per logged episode, algorithm and truck mode: the counterfactuals; "
+            "``extrapolated_s``: how long the replay ran on the logged truck's constant-speed "
+            "extension beyond its last sample (s; 0 for the reactive truck); ``log_txn``: the "
+            "write of the episode's log part the replay read (a replay whose log part has "
+            "another write now is stale; null: written before replays recorded it)",
             key=("episode_id", "algorithm", "hv_mode", "av_replaces"),
         ),
         Table(

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from scpipeline.common import replay_status
 from scpipeline.contract import tables
 from scpipeline.core import batch, geometry, realdata, types
 from scpipeline.core.params import Params
@@ -52,7 +53,10 @@ class LoggedEpisodes:
     episode). Real-data episodes also have their own Crossing, which vehicle of the pair
     the AV replaces ("yielder"/"leader"; "av" for the study's episodes, whose Crossing is
     the paper's: ``None``) and the HV's cab preset ("" = the parameters' cab); ``None``:
-    a batch of study episodes only.
+    a batch of study episodes only. ``log_txn``: the write of the store part each episode's
+    log was read from ("" unknown; None: none known), which its replays record.
+    ``logged_length``: the steps actually logged (None: ``length``; a real-data log is
+    given already extended past its last sample).
 
     The logs are ragged: trajectory field ``name`` (:data:`TRAJECTORY`; arc length m, speed
     m/s, acceleration m/s^2) of episode ``i`` is ``flat[name][start[i] : start[i] +
@@ -75,6 +79,8 @@ class LoggedEpisodes:
     crossings: list[geometry.Crossing | None] | None = None
     av_replaces: list[str] | None = None
     hv_cab: list[str] | None = None
+    log_txn: list[str] | None = None
+    logged_length: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -109,6 +115,30 @@ class LoggedEpisodes:
         av_s, av_v, av_a, hv_s, hv_v, hv_a = (self._column(name, at) for name in TRAJECTORY)
         return types.Trajectory(av_s, av_v, av_a, valid), types.Trajectory(hv_s, hv_v, hv_a, valid)
 
+    def truck(self, extend: int, dt: float) -> types.Trajectory:
+        """The truck's log (B, T) as a replay against it follows: :attr:`logs`' truck,
+        continued past each episode's last logged sample at that sample's speed (arc length
+        growing by ``v dt`` a step, acceleration 0) for ``extend`` steps, valid, then one
+        invalid step (so a replay outlasting the extension too sees the log run out). Each
+        episode's extension is its own, whatever the batch; computed once per batch."""
+        cache: dict[tuple[int, float], types.Trajectory] = self.__dict__.setdefault("_trucks", {})
+        key = (int(extend), float(dt))
+        if key in cache:
+            return cache[key]
+        length = self.length
+        t_max = int(length.max()) + int(extend) + 1 if self.n else 1
+        steps = np.arange(t_max)
+        at = (self.start[None, :] + np.minimum(steps[:, None], length[None, :] - 1)).T
+        beyond = np.maximum(steps[None, :] - (length[:, None] - 1), 0)
+        s, v = self._column("hv_s", at), self._column("hv_v", at)
+        a = np.where(beyond > 0, 0.0, self._column("hv_a", at))
+        s = s + v * (beyond * dt)
+        valid = (steps[:, None] < (length + int(extend))[None, :]).T
+        cache[key] = types.Trajectory(
+            np.asfortranarray(s), np.asfortranarray(v), np.asfortranarray(a), valid
+        )
+        return cache[key]
+
     def _column(self, name: str, at: np.ndarray) -> np.ndarray:
         x = self.flat[name][at].astype(float, copy=False)
         return x if name not in self.entry else self.entry[name] - x
@@ -132,7 +162,9 @@ class LoggedEpisodes:
     def empty() -> LoggedEpisodes:
         none = np.zeros(0, dtype=np.int64)
         flat = {name: np.zeros(0) for name in TRAJECTORY}
-        return LoggedEpisodes([], [], np.zeros(0), np.zeros(0), [], flat, none, none)
+        return LoggedEpisodes(
+            [], [], np.zeros(0), np.zeros(0), [], flat, none, none, log_txn=[], logged_length=none
+        )
 
     @staticmethod
     def concat(*parts: LoggedEpisodes) -> LoggedEpisodes:
@@ -161,15 +193,19 @@ def _with_steps(
 
 
 def _with_real_fields(p: LoggedEpisodes) -> LoggedEpisodes:
-    """``p`` with the real-data fields filled for study rows: the paper's crossing
-    (``None``), the AV replacing the AV ("av") and the parameters' cab ("")."""
-    if p.crossings is not None and p.av_replaces is not None and p.hv_cab is not None:
+    """``p`` with its optional fields filled, so that parts concatenate: for study rows the
+    real-data fields (the paper's crossing ``None``, the AV replacing the AV "av", the
+    parameters' cab ""), an unknown log write (""), the logged length ``length``."""
+    optional = (p.crossings, p.av_replaces, p.hv_cab, p.log_txn, p.logged_length)
+    if all(x is not None for x in optional):
         return p
     return dataclasses.replace(
         p,
         crossings=list(p.crossings) if p.crossings is not None else [None] * p.n,
         av_replaces=list(p.av_replaces) if p.av_replaces is not None else ["av"] * p.n,
         hv_cab=list(p.hv_cab) if p.hv_cab is not None else [""] * p.n,
+        log_txn=list(p.log_txn) if p.log_txn is not None else [""] * p.n,
+        logged_length=p.length.copy() if p.logged_length is None else p.logged_length,
     )
 
 
@@ -261,6 +297,10 @@ def load_episodes(
     if eps.height == 0:
         return LoggedEpisodes.empty()
     ids = eps["episode_id"].to_list()
+    txns = log_txns(snap)
+    eps = eps.with_columns(
+        pl.col("source").cast(pl.String).replace_strict(txns, default="").alias("_log_txn")
+    )
     # Unordered: the samples are sorted by (episode_id, k), their key, where needed
     # (_episode_runs), which needs half the memory of the store-ordered read.
     samples = snap.read("samples", SAMPLE_INPUTS, _of_episodes("samples", ids), ordered=False)
@@ -277,6 +317,12 @@ def load_episodes(
         eps = eps.filter(~pl.col("episode_id").is_in(list(real_ids)))
         return LoggedEpisodes.concat(_study_inputs(eps, samples, params), real)
     return _study_inputs(eps, samples, params)
+
+
+def log_txns(store: Store | Snapshot) -> dict[str, str]:
+    """``{source: write}`` of every committed log part (key ``log:<source>``): the write
+    (``_txn``) whose rows of ``episodes`` and ``samples`` a replay of its episodes reads."""
+    return replay_status.log_txns(_snapshot(store).records)
 
 
 def load_group(
@@ -440,6 +486,8 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
         start=start,
         length=length,
         entry={"av_s": av_entry, "hv_s": hv_entry},
+        log_txn=[str(x) for x in kept["_log_txn"].to_list()],
+        logged_length=length.copy(),
     )
 
 
@@ -535,4 +583,6 @@ def _real_row(
         crossings=[c],
         av_replaces=[role],
         hv_cab=[str(row["av_cab"] if swap else row["hv_cab"])],
+        log_txn=[str(ep.get("_log_txn", ""))],
+        logged_length=np.array([hv_s.size], dtype=np.int64),
     )

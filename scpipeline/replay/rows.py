@@ -78,6 +78,16 @@ def _invalid_reasons(
     )
 
 
+def _extrapolated_s(inp: inputs.LoggedEpisodes, hv_mode: str, r: types.Rollout) -> np.ndarray:
+    """How long each replay ran past the logged truck's last sample (on its constant-speed
+    extension), s, (B,): the steps after it up to the step the replay was done; 0 against
+    the reactive truck, which follows no log."""
+    if hv_mode != "log":
+        return np.zeros(inp.n)
+    logged = inp.logged_length if inp.logged_length is not None else inp.length
+    return np.maximum(r.k_done - (logged - 1), 0).astype(float) * r.dt
+
+
 def replays(
     inp: inputs.LoggedEpisodes,
     algorithm: str,
@@ -117,6 +127,9 @@ def replays(
     av_s0, hv_s0 = logged_av.s[:, 0].astype(float), logged_hv.s[:, 0].astype(float)
     cols["av_switch_on_dist_m"] = pl.Series(crossing.av_entry_s - av_s0, dtype=pl.Float64)
     cols["hv_switch_on_dist_m"] = pl.Series(crossing.hv_entry_s - hv_s0, dtype=pl.Float64)
+    cols["extrapolated_s"] = pl.Series(_extrapolated_s(inp, hv_mode, r), dtype=pl.Float64)
+    txn = inp.log_txn if inp.log_txn is not None else [""] * n
+    cols["log_txn"] = pl.Series([t or None for t in txn], dtype=pl.String)
     assert tuple(cols) == tables.columns("replays")
     return cols
 

@@ -22,7 +22,7 @@ from scpipeline.common.parallel import process_pool
 from scpipeline.contract import vocabulary
 from scpipeline.core import driver, geometry, metrics, realdata, rollout, types
 from scpipeline.core.params import Params
-from scpipeline.replay import batching, inputs, rows
+from scpipeline.replay import batching, inputs, paramset, rows
 from scpipeline.store import PartWriter, Snapshot, Store
 
 __all__ = [
@@ -35,6 +35,11 @@ __all__ = [
 ]
 
 REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other traits mid-range"
+
+#: How far past its last logged sample a replay against the logged truck may run on, s: the
+#: truck continues at its last logged speed (``LoggedEpisodes.truck``), and the replay says
+#: how long it did (``extrapolated_s``). A replay that outlasts this too is invalid.
+EXTEND_S = 10.0
 
 #: Effective episodes (per shard) from which ``replay(workers=N > 1)`` uses worker processes.
 POOL_MIN_EPISODES = 1000
@@ -51,6 +56,8 @@ SAMPLES_CELLS = 32
 #: The most replay rows held before they go to the store (a group's go at its end anyway).
 FLUSH_BYTES = 16 * 2**20
 
+#: What every batch runs: ``(algorithms, hv_modes, params, samples, extend_s)``.
+Job = tuple[tuple[str, ...], tuple[str, ...], Params, bool, float]
 #: What a batch gives back: ``(replays rows, replay_samples rows or None, seconds per
 #: "algorithm/mode")``, the rows with their episode's position in the inputs (``_pos``).
 ChunkResult = tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]
@@ -58,12 +65,18 @@ ChunkResult = tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]
 
 @dataclass(frozen=True)
 class ReplaySummary:
+    """What a replay wrote: episodes and replays, the invalid ones, the largest self-replay
+    deviation (m), the parameter set (its hash and where it came from, ``params_said``)."""
+
     episodes: int
     replays: int
     invalid: int
     fidelity_max_m: float
     params_hash: str
     shard: tuple[int, int]
+    params_said: str = ""
+    #: Replays that ran on the logged truck's constant-speed extension (``extrapolated_s``).
+    extrapolated: int = 0
     #: Time spent in each "algorithm/mode" (rollouts, metrics and rows, summed over the
     #: chunks, in whichever process ran them), s; for benchmarks, not in :meth:`to_dict`
     #: (whose output is the same for the same inputs).
@@ -76,6 +89,8 @@ class ReplaySummary:
             "invalid": self.invalid,
             "fidelity_max_m": self.fidelity_max_m,
             "params_hash": self.params_hash,
+            "params": self.params_said,
+            "extrapolated": self.extrapolated,
             "shard": list(self.shard),
         }
 
@@ -107,6 +122,7 @@ def replay_batch(
     *,
     record: bool = True,
     setting: tuple[geometry.Crossing, Params] | None = None,
+    extend_s: float | None = None,
 ) -> tuple[types.Rollout, metrics.Outcomes, geometry.Crossing]:
     """One batched rollout of ``algorithm`` against the logged episodes ``inp``.
 
@@ -121,6 +137,8 @@ def replay_batch(
     Real-data rows (their own Crossing) must share one :meth:`LoggedEpisodes.group_keys` key
     (``replay`` groups them): their params get the HV's cab and the real-data post-end time.
     ``setting``: :func:`batch_setting` of ``inp``, if the caller has it already.
+    ``extend_s``: how far past its log the logged truck continues (default
+    :data:`EXTEND_S`; ``LoggedEpisodes.truck``).
     """
     crossing, params = setting if setting is not None else batch_setting(inp, params)
     logged_av, logged_hv = inp.logs
@@ -136,7 +154,7 @@ def replay_batch(
     )
     hv: types.TruckSource
     if hv_mode == "log":
-        hv = types.LogTruck(logged_hv)
+        hv = types.LogTruck(inp.truck(extend_steps(params, extend_s), params.scenario.dt))
         options = types.Options(record=record, av_reference=logged_av)
     elif hv_mode == "reactive":
         traits = driver.default_traits(inp.v_des, params.driver)
@@ -151,13 +169,20 @@ def replay_batch(
     return r, metrics.compute(r, crossing, params, inp.speed_limit_kmh), crossing
 
 
+def extend_steps(params: Params, extend_s: float | None = None) -> int:
+    """The steps of ``extend_s`` (default :data:`EXTEND_S`) on the parameters' step grid."""
+    return round((EXTEND_S if extend_s is None else extend_s) / params.scenario.dt)
+
+
 def _replay_chunk(
-    args: tuple[inputs.LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, np.ndarray],
+    args: tuple[
+        inputs.LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, float, np.ndarray
+    ],
 ) -> ChunkResult:
     """The :data:`ChunkResult` of one batch of episodes (each group's logs padded when it
     first runs), each row's ``_pos`` its episode's position in the whole inputs
     (``positions``)."""
-    episodes, algorithms, hv_modes, params, samples, positions = args
+    episodes, algorithms, hv_modes, params, samples, extend_s, positions = args
     phash = paramfile.params_hash(params)
     frames = []
     sample_frames = []
@@ -171,7 +196,7 @@ def _replay_chunk(
             t0 = time.perf_counter()
             for idx, sub, setting in zip(groups, subs, settings, strict=True):
                 r, out, crossing = replay_batch(
-                    sub, alg, mode, params, record=samples, setting=setting
+                    sub, alg, mode, params, record=samples, setting=setting, extend_s=extend_s
                 )
                 pos = positions[idx]
                 table = pl.DataFrame(rows.replays(sub, alg, mode, r, out, crossing, phash))
@@ -209,7 +234,7 @@ def _check(algorithms: Sequence[str], hv_modes: Sequence[str], shard: tuple[int,
 
 def _run_batches(
     episodes: inputs.LoggedEpisodes,
-    job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
+    job: Job,
     ranges: list[tuple[int, int]],
     order: np.ndarray,
     pool: ProcessPoolExecutor | None,
@@ -240,12 +265,14 @@ class _Tally:
     inputs: int = 0
     replays: int = 0
     invalid: int = 0
+    extrapolated: int = 0
     fidelity_max_m: float = float("nan")
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def add(self, table: pl.DataFrame, seconds: dict[str, float]) -> None:
         self.replays += table.height
         self.invalid += int((table["invalid_reason"] != "").sum())
+        self.extrapolated += int((table["extrapolated_s"] > 0).sum())
         fid = table["fidelity_m"].drop_nans().drop_nulls()
         if fid.len():
             top = float(fid.max())  # type: ignore[arg-type]
@@ -278,7 +305,7 @@ def _replay_groups(
     snap: Snapshot,
     groups: list[list[str]],
     shard: tuple[int, int],
-    job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
+    job: Job,
     plan: Callable[[np.ndarray], list[tuple[int, int]]],
     pool: ProcessPoolExecutor | None,
     w: PartWriter,
@@ -305,9 +332,10 @@ def _replay_groups(
         # similar logged length (a stable sort), each padded to its own longest; every
         # row's position says where it goes in the stored order.
         order = np.argsort(episodes.length, kind="stable")
-        batches = _run_batches(
-            episodes, job, plan(episodes.length[order]), order, pool, done_inputs
-        )
+        # Against the logged truck a replay may run on past the log (its extension): a
+        # batch's steps are its longest log's and the extension.
+        steps = episodes.length[order] + (extend_steps(params, job[4]) if "log" in job[1] else 0)
+        batches = _run_batches(episodes, job, plan(steps), order, pool, done_inputs)
         for result in batches:
             _store_rows(w, result, tally.inputs, tally)
         tally.inputs += episodes.n
@@ -348,12 +376,22 @@ def replay(
     with ``samples``, whose rows are per step), at least one per worker; each group's rows
     go into the part once the group is done (or sooner, at the writer's byte bound), each
     with its place in the stored order. The grouping and batching change no result
-    (tested)."""
-    params = params or Params()
+    (tested).
+
+    ``params``: the parameter set (default: the store's recorded set,
+    :func:`scpipeline.replay.paramset.choose`; the summary says which); the part's entry
+    records it whole (``params_toml``); each row the write of the log part it read
+    (``log_txn``).
+    """
     _check(algorithms, hv_modes, shard)
     store = Store(store_dir)
     i, n = shard
     snap = store.snapshot()  # the replay reads one state of the store throughout
+    if params is None:
+        chosen = paramset.choose(snap)
+        params, said = chosen.params, chosen.said
+    else:
+        said = f"parameters: as given; hash {paramfile.params_hash(params)}"
     groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)
     # Worker processes pay off on large shards only (a spawned worker takes a second or
     # two to start); they start while this process reads the logs.
@@ -369,13 +407,19 @@ def replay(
         def plan(lengths: np.ndarray) -> list[tuple[int, int]]:
             return batching.plan(lengths, chunk, n_batch, cells)
 
-        job = (tuple(algorithms), tuple(hv_modes), params, samples)
+        job: Job = (tuple(algorithms), tuple(hv_modes), params, samples, EXTEND_S)
         with store.part_writer(f"replay:{i}/{n}", flush_bytes=FLUSH_BYTES) as w:
             tally = _replay_groups(snap, groups, shard, job, plan, pool, w, progress)
             for key in list(store.parts()):
                 if key.startswith("replay:") and not key.endswith(f"/{n}"):
                     store.remove_part(key, missing_ok=True)
-            entry = {"kind": "replay", "params_hash": phash, "version": __version__}
+            entry = {
+                "kind": "replay",
+                "params_hash": phash,
+                "params_toml": paramfile.dumps(params, comments=False),
+                "extend_s": job[4],
+                "version": __version__,
+            }
             w.set_entry({**entry, "episodes": tally.inputs})
     finally:
         if pool is not None:
@@ -387,6 +431,8 @@ def replay(
         fidelity_max_m=tally.fidelity_max_m,
         params_hash=phash,
         shard=shard,
+        params_said=said,
+        extrapolated=tally.extrapolated,
         seconds={
             f"{a}/{m}": tally.seconds.get(f"{a}/{m}", 0.0) for a in algorithms for m in hv_modes
         },

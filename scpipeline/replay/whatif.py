@@ -7,26 +7,25 @@ import hashlib
 import math
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import pandas as pd
 import polars as pl
 
-from scpipeline.common import outcome_frames
-from scpipeline.contract import vocabulary
-from scpipeline.core.geometry import Crossing
+from scpipeline.common import outcome_frames, replay_status
 from scpipeline.core.params import Params
-from scpipeline.core.types import Rollout
-from scpipeline.replay import inputs, run
-from scpipeline.store import Store, episode_filter
+from scpipeline.replay import stored
+from scpipeline.store import Snapshot, Store, episode_filter
+
+if TYPE_CHECKING:
+    # Loaded for the figures only (matplotlib): not for every what-if question.
+    from scpipeline.viz import interaction
 
 __all__ = [
-    "EpisodeRuns",
-    "ReplayRun",
     "WhatIfError",
-    "episode_runs",
     "episode_whatif",
+    "figure_traces",
     "list_episodes",
     "plot_episode",
     "plot_name",
@@ -225,30 +224,63 @@ def _clean(v: Any) -> Any:
     return v
 
 
-def episode_whatif(store_dir: Path | str, episode_id: str) -> dict[str, Any]:
-    """Logged outcome and every replay of one episode, as plain values."""
-    # Only the episode's partition of each table is read.
-    snap = Store(store_dir).snapshot()
+def _snapshot(store_dir: Path | str) -> Snapshot:
+    """The store's state to answer from (one snapshot for every table read)."""
+    return Store(store_dir).snapshot()
+
+
+def _episode(
+    snap: Snapshot, store_dir: Path | str, episode_id: str, *, steps: bool, known: Sequence[Params]
+) -> stored.EpisodeReplays:
+    """:func:`stored.episode_replays`, its failures as :class:`WhatIfError`."""
     if "episodes" not in snap.tables():
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
-    row = snap.read("episodes", where=episode_filter("episodes", [episode_id]))
-    if row.height == 0:
-        raise WhatIfError(f"no episode {episode_id!r} in {store_dir}")
-    logged = {k: _clean(v) for k, v in row.row(0, named=True).items()}
-    replays: list[dict[str, Any]] = []
-    if "replays" in snap.tables():
-        sel = snap.read("replays", where=episode_filter("replays", [episode_id]))
-        sel = sel.sort(["algorithm", "hv_mode"])
-        replays = [{k: _clean(v) for k, v in r.items()} for r in sel.iter_rows(named=True)]
-    return {"episode_id": episode_id, "logged": logged, "replays": replays}
+    try:
+        return stored.episode_replays(snap, episode_id, steps=steps, known=known)
+    except KeyError:
+        raise WhatIfError(f"no episode {episode_id!r} in {store_dir}") from None
+    except stored.ReplayMismatch as exc:
+        raise WhatIfError(str(exc)) from None
+
+
+def episode_whatif(store_dir: Path | str, episode_id: str) -> dict[str, Any]:
+    """Logged outcome and every current stored replay of one episode, as plain values:
+    each replay's row with ``invalid`` (its reason in ``invalid_reason``) and
+    ``extrapolated_s``; ``invalid``: how many; ``stale``: the replays left out (made from a
+    log the store no longer holds) and why; ``params``: the replays' parameter set. Only
+    the episode's partition of each table is read."""
+    er = _episode(_snapshot(store_dir), store_dir, episode_id, steps=False, known=())
+    replays = [
+        {**{k: _clean(v) for k, v in r.row.items()}, "invalid": bool(r.invalid_reason)}
+        for r in er.runs
+    ]
+    return {
+        "episode_id": episode_id,
+        "logged": {k: _clean(v) for k, v in er.logged.items()},
+        "replays": replays,
+        "invalid": sum(r["invalid"] for r in replays),
+        "stale": er.stale,
+        "params": er.said,
+        "params_hashes": er.params_hashes,
+    }
 
 
 def select_episodes(store_dir: Path | str, where: str | None) -> pl.DataFrame:
     """The rows of the ``episodes`` table matching ``where``, an SQL condition on its
     columns (e.g. ``algorithm = 'rss' AND danger``; None: every row), sorted by id."""
-    eps = Store(store_dir).read("episodes")
+    return _matching(_episodes(_snapshot(store_dir), store_dir), where)
+
+
+def _episodes(snap: Snapshot, store_dir: Path | str) -> pl.DataFrame:
+    """The ``episodes`` table (refused when the store has none)."""
+    eps = snap.read("episodes") if "episodes" in snap.tables() else pl.DataFrame()
     if eps.height == 0:
         raise WhatIfError(f"store {store_dir} has no episodes (run scpipe ingest first)")
+    return eps
+
+
+def _matching(eps: pl.DataFrame, where: str | None) -> pl.DataFrame:
+    """The rows of ``eps`` matching ``where`` (on its columns; None: all), sorted by id."""
     if where is None:
         return eps.sort("episode_id")
     expr = where_filter(where, eps.columns)
@@ -284,19 +316,33 @@ def list_episodes(store_dir: Path | str, where: str | None = None) -> list[dict[
     return rows
 
 
-def set_whatif(store_dir: Path | str, where: str) -> dict[str, Any]:
+def set_whatif(store_dir: Path | str, where: str, *, allow_mixed: bool = False) -> dict[str, Any]:
     """Transitions (logged class -> replayed class) for the episodes matching ``where``,
     a condition on the columns of the ``episodes`` table (e.g. ``algorithm = 'rss' AND
-    danger``; what it may hold: :func:`where_filter`)."""
+    danger``; what it may hold: :func:`where_filter`), over their current valid replays.
 
-    store = Store(store_dir)
-    chosen = select_episodes(store_dir, where)
-    if "replays" not in store.tables():
+    Nothing is left out silently: ``invalid`` counts the invalid replays (by run, and each
+    with its reason), ``stale`` those made from a log the store no longer holds. Replays of
+    several parameter sets are refused (:class:`WhatIfError`) unless ``allow_mixed``: then
+    each transition row names its set (``params_hash``)."""
+    snap = _snapshot(store_dir)
+    chosen = _matching(_episodes(snap, store_dir), where)
+    if "replays" not in snap.tables():
         raise WhatIfError(f"store {store_dir} has no replays (run scpipe replay first)")
     ids = chosen["episode_id"].to_list()
-    reps = store.read("replays", where=episode_filter("replays", ids))
-    table = outcome_frames.transition_table(chosen.to_pandas(), reps.to_pandas())
-    classes = outcome_frames.outcome_class(chosen.to_pandas())
+    eps = chosen.to_pandas()
+    reps = snap.read("replays", where=episode_filter("replays", ids)).to_pandas()
+    current, stale = replay_status.split_stale(reps, eps, replay_status.log_txns(snap.records))
+    hashes = replay_status.params_hashes(current)
+    if len(hashes) > 1 and not allow_mixed:
+        counts = current["params_hash"].astype(str).value_counts().to_dict()
+        raise WhatIfError(replay_status.mixed_message("these replays", hashes, counts))
+    tables = []
+    for h in hashes or [""]:
+        mine = current[current["params_hash"].astype(str) == h] if h else current
+        t = outcome_frames.transition_table(eps, mine)
+        tables.append(t.assign(params_hash=h) if len(hashes) > 1 else t)
+    classes = outcome_frames.outcome_class(eps)
     episodes = [
         {"episode_id": e, "algorithm": a, "logged_class": c}
         for e, a, c in zip(ids, chosen["algorithm"].to_list(), list(classes), strict=True)
@@ -304,76 +350,71 @@ def set_whatif(store_dir: Path | str, where: str) -> dict[str, Any]:
     return {
         "where": where,
         "n_episodes": len(ids),
-        "transitions": table.to_dict(orient="records"),
+        "params_hashes": hashes,
+        "transitions": pd.concat(tables, ignore_index=True).to_dict(orient="records"),
+        "invalid": _invalid(current),
+        "stale": stale.to_dict(orient="records"),
         "episodes": episodes,
     }
 
 
-@dataclass(frozen=True)
-class ReplayRun:
-    """One replay of an episode in the core: row 0 of ``rollout`` (recorded), its outcome
-    (``Outcomes.row(0)``) and the crossing it ran on."""
-
-    algorithm: str
-    hv_mode: str
-    rollout: Rollout
-    outcome: dict[str, Any]
-    crossing: Crossing
-
-
-@dataclass(frozen=True)
-class EpisodeRuns:
-    """The logged run of an episode and the replays asked for: ``logged`` is its
-    ``episodes`` row (empty if none), ``samples`` every logged sample from spawn, sorted
-    by ``k`` (``t_s`` from switch-on)."""
-
-    episode_id: str
-    logged: dict[str, Any]
-    samples: pl.DataFrame
-    replays: list[ReplayRun]
+def _invalid(replays: pd.DataFrame) -> dict[str, Any]:
+    """The invalid replays among ``replays``: how many, per run, and each with its reason."""
+    if replays.empty or "invalid_reason" not in replays.columns:
+        return {"n": 0, "of": len(replays), "by_run": [], "replays": []}
+    bad = replays[replays["invalid_reason"].fillna("").astype(str) != ""]
+    by_run = bad.groupby(["algorithm", "hv_mode"]).size().rename("n").reset_index()
+    cols = [c for c in ("episode_id", "algorithm", "hv_mode", "invalid_reason") if c in bad]
+    return {
+        "n": len(bad),
+        "of": len(replays),
+        "by_run": by_run.to_dict(orient="records"),
+        "replays": bad[cols].sort_values(cols[:3]).to_dict(orient="records"),
+    }
 
 
-def episode_runs(
-    store_dir: Path | str,
-    episode_id: str,
-    params: Params,
-    runs: Sequence[tuple[str, str]] | None = None,
-) -> EpisodeRuns:
-    """The logged samples of one episode and a fresh replay of it in the core for each
-    ``(algorithm, hv_mode)`` of ``runs`` (default: every algorithm and HV mode)."""
-    store = Store(store_dir)
-    if "samples" not in store.tables():
-        raise WhatIfError(f"store {store_dir} has no samples")
-    # Only the episode's partition is read.
-    s = store.read("samples", where=episode_filter("samples", [episode_id])).sort("k")
-    if s.height == 0:
-        raise WhatIfError(f"no samples for episode {episode_id!r}")
-    eps = store.read("episodes", where=episode_filter("episodes", [episode_id]))
-    logged = eps.row(0, named=True) if eps.height else {}
-    if runs is None:
-        runs = [(a, m) for a in vocabulary.ALGORITHMS for m in vocabulary.REPLAY_HV_MODES]
-    replays: list[ReplayRun] = []
-    one = inputs.load_episodes(store, params, only=[episode_id]) if runs else None
-    if one is not None and one.n and eps.height:
-        if one.n > 1:
-            raise WhatIfError(
-                f"episode {episode_id!r} is a real-data pair (replayed in both roles), "
-                "which is not drawn"
-            )
-        for alg, mode in runs:
-            r, out, crossing = run.replay_batch(one, alg, mode, params)
-            replays.append(ReplayRun(alg, mode, r, out.row(0), crossing))
-    return EpisodeRuns(episode_id, logged, s, replays)
-
-
-def plot_episode(store_dir: Path | str, episode_id: str, path: Path, params: Params) -> Path:
-    """Fig. 11 for the logged run and the replays of each algorithm (both HV modes)."""
-    # Imported here: matplotlib is for the figures only, not for every what-if question.
+def _trace(run: stored.StoredRun) -> interaction.InteractionTrace:
+    """A stored replay as a Fig. 11 column: its steps, its stored outcome in the title."""
     from scpipeline.viz import interaction
 
-    runs = episode_runs(store_dir, episode_id, params)
-    s = runs.samples.filter(pl.col("t_s") >= -1e-9)
-    logged = runs.logged
+    st = run.steps
+    row = run.row
+    return interaction.InteractionTrace(
+        title=f"replay, HV {run.hv_mode}",
+        algorithm=run.algorithm,
+        tta_s=row.get("tta_s"),
+        initial_speed_kmh=row.get("initial_speed_kmh"),
+        t=st["t_s"].to_numpy(),
+        av_dist=st["av_dist"].to_numpy(),
+        hv_dist=st["hv_dist"].to_numpy(),
+        av_speed=st["av_speed"].to_numpy(),
+        hv_speed=st["hv_speed"].to_numpy(),
+        av_cmd=st["av_cmd"].to_numpy(),
+        av_accel=st["av_accel"].to_numpy(),
+        visibility=st["visibility"].to_numpy(),
+        hidden=st["in_blind_zone"].fill_null(False).to_numpy().astype(bool),
+        danger=row.get("danger"),
+        full_stop=row.get("full_stop"),
+        invalid_reason=run.invalid_reason,
+        extrapolated_s=float(row.get("extrapolated_s") or 0.0),
+    )
+
+
+def figure_traces(
+    store_dir: Path | str, episode_id: str, params: Params | None = None
+) -> list[interaction.InteractionTrace]:
+    """The columns of an episode's Fig. 11: the logged run, then every current stored
+    replay (:func:`stored.episode_replays` with steps; ``params``: a set to recognise the
+    replays' own by its hash when their part does not record it). Each column's numbers are
+    the stored outcome's; an invalid replay carries its reason."""
+    from scpipeline.viz import interaction
+
+    known = (params,) if params is not None else ()
+    er = _episode(_snapshot(store_dir), store_dir, episode_id, steps=True, known=known)
+    if er.samples.height == 0:
+        raise WhatIfError(f"no samples for episode {episode_id!r}")
+    s = er.samples.filter(pl.col("t_s") >= -1e-9)
+    logged = er.logged
     traces = [
         interaction.InteractionTrace(
             title=f"logged {episode_id}",
@@ -388,22 +429,21 @@ def plot_episode(store_dir: Path | str, episode_id: str, path: Path, params: Par
             av_cmd=s["av_accel"].to_numpy(),
             av_accel=s["av_accel"].to_numpy(),
             visibility=s["visibility"].to_numpy(),
-            hidden=s["in_blind_zone"].to_numpy().astype(bool),
+            hidden=s["in_blind_zone"].fill_null(False).to_numpy().astype(bool),
+            danger=logged.get("danger"),
+            full_stop=logged.get("full_stop"),
         )
     ]
-    for rep in runs.replays:
-        traces.append(
-            interaction.trace_of(
-                rep.rollout,
-                0,
-                rep.crossing,
-                params,
-                f"replay, HV {rep.hv_mode}",
-                rep.algorithm,
-                rep.outcome,
-            )
-        )
-    return interaction.interaction_figure(traces, path)
+    return traces + [_trace(r) for r in er.runs]
+
+
+def plot_episode(
+    store_dir: Path | str, episode_id: str, path: Path, params: Params | None = None
+) -> Path:
+    """Fig. 11 of the logged run and every stored replay (:func:`figure_traces`)."""
+    from scpipeline.viz import interaction
+
+    return interaction.interaction_figure(figure_traces(store_dir, episode_id, params), path)
 
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9._-]+")
@@ -417,7 +457,9 @@ def plot_name(episode_id: str) -> str:
     return f"{stem}.{hashlib.sha256(episode_id.encode('utf-8')).hexdigest()[:8]}.png"
 
 
-def plot_set(store_dir: Path | str, where: str, folder: Path, params: Params) -> list[Path]:
+def plot_set(
+    store_dir: Path | str, where: str, folder: Path, params: Params | None = None
+) -> list[Path]:
     """:func:`plot_episode` for each episode matching ``where``, as ``folder/<plot_name>``
     (the folder created); the paths written, in episode order."""
     ids = [str(e) for e in select_episodes(store_dir, where)["episode_id"].to_list()]

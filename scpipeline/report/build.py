@@ -32,6 +32,7 @@ from pathlib import Path
 import pandas as pd
 
 import scpipeline
+from scpipeline.common import paramfile, replay_status, studyparams
 from scpipeline.contract import tables
 from scpipeline.core.params import Params
 from scpipeline.report import html
@@ -85,6 +86,11 @@ class ReportPathError(ValueError):
 
 class ReportCaseError(ValueError):
     """A requested Fig. 11 case that is not an episode of the store."""
+
+
+class ReportMixedError(ValueError):
+    """Replays made under different parameter sets, which a report does not pool (unless
+    it is asked to show each set apart)."""
 
 
 def check_out_dir(out_dir: Path) -> None:
@@ -141,6 +147,8 @@ def build_report(
     progress: Callable[[str, int, int], None] | None = None,
     case_files: Callable[[str, Path], Path] | None = None,
     as_of: int | None = None,
+    allow_mixed: bool = False,
+    params_said: str = "",
 ) -> ReportResult:
     """Build the report of the store at ``store_dir`` (a folder or URL) into ``out_dir``
     (created), from the store as it is now or, with ``as_of``, as it was at that version
@@ -150,7 +158,12 @@ def build_report(
     ``cases``: episode ids for Fig. 11 (default: chosen automatically, see
     ``sections.case_study.CASE_RULE``); an id the store does not hold raises
     :class:`ReportCaseError` before anything is written.
-    ``params``: the parameter set to record in the provenance (default ``Params()``).
+    ``params``: the parameter set of the report (default: the store's recorded set, or the
+    defaults when it records none; ``params_said`` says where a given one comes from).
+    Replays made from a log the store no longer holds are left out and named
+    (:func:`scpipeline.common.replay_status.split_stale`); replays of several parameter
+    sets raise :class:`ReportMixedError` before anything is written, unless
+    ``allow_mixed`` (the counterfactuals then show each set apart).
     ``progress``: ``progress(stage, done, total)`` over the steps (load, each section, write).
     ``case_files``: ``case_files(episode_id, folder)`` writes a file of a shown case into
     ``folder`` (``out_dir/mcap``) and returns its path; the counterfactual section links it.
@@ -184,6 +197,13 @@ def build_report(
     n_steps = len(sections) + 2  # loading, the sections, writing: each called as it starts
     step("loading the store", 0, n_steps)
     _load(ctx)
+    if params is None:
+        ctx.params, ctx.params_said = _store_params(ctx)
+    else:
+        ctx.params_said = (
+            params_said or f"parameters: as given; hash {paramfile.params_hash(params)}"
+        )
+    _screen_replays(ctx, allow_mixed)
     _check_cases(ctx, cases)
     _clear_previous(ctx.out_dir)
     for k, (anchor, title, render) in enumerate(sections, start=1):
@@ -239,6 +259,34 @@ def _load(ctx: Context) -> None:
             ctx.stepwise[t] = rows
         else:
             ctx.data[t] = df.to_pandas()
+
+
+def _store_params(ctx: Context) -> tuple[Params, str]:
+    """The store's recorded parameter set and where it comes from (the defaults, saying why,
+    when the store records none or its sources disagree)."""
+    try:
+        choice = studyparams.choose(ctx.study, None)
+    except studyparams.ParamsError as exc:
+        return Params(), f"parameters: the defaults ({exc})"
+    return choice.params, choice.said
+
+
+def _screen_replays(ctx: Context, allow_mixed: bool) -> None:
+    """Leave the stale replays out of ``ctx`` (kept in ``ctx.stale_replays``, named by the
+    counterfactuals); refuse replays of several parameter sets unless ``allow_mixed``."""
+    rp = ctx.df("replays")
+    if rp.empty:
+        return
+    assert ctx.snapshot is not None
+    txns = replay_status.log_txns(ctx.snapshot.records)
+    current, stale = replay_status.split_stale(rp, ctx.df("episodes"), txns)
+    ctx.data["replays"], ctx.stale_replays = current, stale
+    hashes = replay_status.params_hashes(current)
+    if len(hashes) > 1 and not allow_mixed:
+        counts = current["params_hash"].astype(str).value_counts().to_dict()
+        raise ReportMixedError(
+            replay_status.mixed_message(f"the replays of store {ctx.store.uri}", hashes, counts)
+        )
 
 
 def _recorded_rows(snapshot: Snapshot) -> dict[str, int]:

@@ -14,19 +14,17 @@ the RSS mode it was simulated with) come from the logs' metadata, kept by ingest
 
 from __future__ import annotations
 
-import hashlib
-import json
-import tomllib
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path, PurePath
-from typing import Any, Final
+from pathlib import Path
+from typing import Final
 
 import pandas as pd
 import polars as pl
 
 from scpipeline import store as store_pkg
+from scpipeline.common import studyparams
 from scpipeline.core.params import Params
 from scpipeline.report import html
 from scpipeline.store import Snapshot, Store
@@ -34,76 +32,17 @@ from scpipeline.viz import style
 
 __all__ = ["STUDY_RECORD", "Context", "StudyParameters", "study_parameters"]
 
-#: The metadata record of a log that holds the study's parameters (``params_toml``: the
-#: parameter tree as TOML; ``population``: the population's name).
-STUDY_RECORD: Final = "scpipe"
-
-
-@dataclass(frozen=True)
-class StudyParameters:
-    """The study's parameters as its logs carry them.
-
-    ``tree``: the parameter tree (parsed ``params_toml``) when every source carries the same
-    one, else None; ``population``: its population name ("" when unknown); ``sources``: the
-    file names of the study's logs; ``synthetic``: some log carries the record, so the study
-    was simulated by scpipeline; ``problem``: "" when the sources agree, else what is wrong,
-    naming the sources.
-    """
-
-    tree: dict[str, Any] | None
-    population: str
-    sources: tuple[str, ...]
-    synthetic: bool
-    problem: str
-
-
-def _record(metadata: Any) -> tuple[str, str] | None:
-    """``(params_toml, population)`` of one source's metadata JSON; None without the record."""
-    try:
-        meta = json.loads(metadata) if isinstance(metadata, str) else None
-    except ValueError:
-        return None
-    rec = meta.get(STUDY_RECORD) if isinstance(meta, dict) else None
-    if not isinstance(rec, dict) or not isinstance(rec.get("params_toml"), str):
-        return None
-    return rec["params_toml"], str(rec.get("population", ""))
+#: The metadata record of a log that holds the study's parameters (``common.studyparams``).
+STUDY_RECORD: Final = studyparams.STUDY_RECORD
+StudyParameters = studyparams.StudyParameters
 
 
 def study_parameters(sources: pd.DataFrame) -> StudyParameters:
-    """The study's parameters from the ``sources`` table (columns ``source``, ``metadata``)."""
+    """The study's parameters from the ``sources`` table (columns ``source``, ``metadata``):
+    :func:`scpipeline.common.studyparams.study_parameters` of its rows."""
     if sources.empty or not {"source", "metadata"} <= set(sources.columns):
-        return StudyParameters(
-            None, "", (), False, "the store has no sources table (ingested before study logs "
-            "kept their metadata, or no study log): the study's parameters are not known"
-        )  # fmt: skip
-    groups: dict[tuple[str, str], list[str]] = {}
-    lacking: list[str] = []
-    for src, meta in zip(sources["source"], sources["metadata"], strict=True):
-        rec, name = _record(meta), PurePath(str(src)).name
-        (lacking if rec is None else groups.setdefault(rec, [])).append(name)
-    names = tuple(sorted([*lacking, *(n for g in groups.values() for n in g)]))
-    if not groups:
-        why = f"no source carries the study's parameters (metadata record '{STUDY_RECORD}')"
-        return StudyParameters(None, "", names, False, f"{why}: {', '.join(sorted(lacking))}")
-    if len(groups) > 1 or lacking:
-        parts = [
-            f"population '{pop}' (parameters {hashlib.sha256(toml.encode()).hexdigest()[:8]}): "
-            + ", ".join(sorted(g))
-            for (toml, pop), g in sorted(groups.items())
-        ]
-        if lacking:
-            parts.append("no parameters: " + ", ".join(sorted(lacking)))
-        why = "the sources disagree on the study's parameters: " + "; ".join(parts)
-        return StudyParameters(None, "", names, True, why)
-    toml, pop = next(iter(groups))
-    try:
-        tree = tomllib.loads(toml)
-    except tomllib.TOMLDecodeError as exc:
-        why = f"the study's parameters do not parse as TOML ({exc}): {', '.join(names)}"
-        return StudyParameters(None, pop, names, True, why)
-    section = tree.get("population")
-    population = pop or (str(section.get("name", "")) if isinstance(section, dict) else "")
-    return StudyParameters(tree, population, names, True, "")
+        return studyparams.study_parameters(None)
+    return studyparams.study_parameters(zip(sources["source"], sources["metadata"], strict=True))
 
 
 @dataclass
@@ -127,6 +66,10 @@ class Context:
     snapshot: Snapshot | None = None  # the store state read; its versions are recorded
     stepwise: dict[str, int] = field(default_factory=dict)  # per-step tables: rows, not loaded
     case_files: Callable[[str, Path], Path] | None = None  # (episode id, folder) -> file
+    #: Where ``params`` comes from, one sentence (``common.studyparams.Choice.said``).
+    params_said: str = ""
+    #: The stored replays left out as stale (``common.replay_status.split_stale``).
+    stale_replays: pd.DataFrame = field(default_factory=pd.DataFrame)
 
     def step_episodes(self, name: str) -> set[str]:
         """The episode ids that per-step table ``name`` has rows of (read one column, a

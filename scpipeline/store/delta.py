@@ -142,6 +142,9 @@ def append(dt: DeltaTable, df: pl.DataFrame, what: str) -> int:
                 dt,
                 df,
                 mode="append",
+                # A column the registry gained since the table was made is added to it (the
+                # rows written before read it as null); every frame has the registry's columns.
+                schema_mode="merge",
                 writer_properties=WRITER,
                 commit_properties=CommitProperties(max_commit_retries=COMMIT_ATTEMPTS),
             )

@@ -146,6 +146,7 @@ class Snapshot:
         if not txns:
             return pl.LazyFrame()
         lf = delta.read(self._table(table)).filter(pl.col(frames.TXN).is_in(txns))
+        lf = _with_new_columns(lf, spec)
         if where is not None:
             lf = lf.filter(where)
         if ordered:
@@ -196,7 +197,7 @@ class Snapshot:
                 if frames.partitioned(spec):
                     value = pl.lit(row[bucket], frames.BUCKET_DTYPE)
                     lf = lf.with_columns(value.alias(tables.BUCKET))
-                lf = lf.filter(pl.col(frames.TXN).is_in(txns))
+                lf = _with_new_columns(lf.filter(pl.col(frames.TXN).is_in(txns)), spec)
                 if where is not None:
                     lf = lf.filter(where)
                 with translated(f"cannot read table {table!r} file {row['uri']}"):
@@ -235,6 +236,16 @@ class Snapshot:
                 df, [n for r in self._records.values() for n in r.chunks.get(table, [])]
             )
         return df
+
+
+def _with_new_columns(lf: pl.LazyFrame, spec: tables.Table) -> pl.LazyFrame:
+    """``lf`` with the registry columns its table was written without (a column added to
+    the registry later; the next append adds it to the table) as nulls of their dtype."""
+    have = set(lf.collect_schema().names())
+    missing = [name for name in spec.names if name not in have]
+    if not missing:
+        return lf
+    return lf.with_columns(pl.lit(None, dtype=spec.columns[name]).alias(name) for name in missing)
 
 
 def _as_appended(df: pl.DataFrame, sizes: Sequence[int]) -> pl.DataFrame:

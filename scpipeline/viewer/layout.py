@@ -5,7 +5,8 @@ The layout is the JSON both apps import ("Import from file..."): ``configById`` 
 ``playbackConfig`` and ``layout``, the panel tree (splits with ``first``, ``second``,
 ``direction`` and ``splitPercentage``). Panels: the 3D scene seen from above, one Plot
 per quantity with one series per run (coloured as :func:`scpipeline.viewer.scene.run_color`),
-and the AV's decisions of every run in a State Transitions panel.
+the AV's decisions of every run in a State Transitions panel, and every run's events in a
+Log panel.
 ``data_schema/foxglove/whatif-layout.json`` is :func:`whatif_layout` (a test keeps them
 equal).
 """
@@ -18,10 +19,12 @@ from typing import Any, Final
 from scpipeline.contract import vocabulary
 from scpipeline.viewer import scene
 
-__all__ = ["LAYOUT_FILE", "QUANTITIES", "layout_json", "run_names", "whatif_layout"]
+__all__ = ["EVENTS_TOPIC", "LAYOUT_FILE", "QUANTITIES", "layout_json", "run_names", "whatif_layout"]
 
 #: Where the layout lives in the repository.
 LAYOUT_FILE: Final = "data_schema/foxglove/whatif-layout.json"
+#: The topic of every run's events (``foxglove.Log``), shown in the Log panel.
+EVENTS_TOPIC: Final = "/events"
 #: Plot panels: (panel name, field of ``<run>/series``, title).
 QUANTITIES: Final = (
     ("av_speed", "av_speed_kmh", "AV speed (km/h)"),
@@ -75,7 +78,8 @@ def _plot(field: str, title: str) -> dict[str, Any]:
 
 def _three_dee() -> dict[str, Any]:
     topics = {"/crossing/scene": {"visible": True}}
-    topics |= {f"{prefix}/scene": {"visible": True} for prefix, _, _, _ in run_names()}
+    for prefix, _, _, _ in run_names():
+        topics |= {f"{prefix}/scene": {"visible": True}, f"{prefix}/markers": {"visible": True}}
     return {
         "cameraState": {
             "perspective": False,
@@ -111,7 +115,8 @@ def _three_dee() -> dict[str, Any]:
                 "order": 1,
             }
         },
-        "foxglovePanelTitle": "scene (top view; boxes: AV and truck, zones: blind zones)",
+        "foxglovePanelTitle": "scene (top view, each run beside the last; boxes: AV and "
+        "truck, zones: blind zones, dots: events)",
     }
 
 
@@ -141,6 +146,12 @@ def whatif_layout() -> dict[str, Any]:
         "showPoints": False,
         "foxglovePanelTitle": "AV decision",
     }
+    config["RosOut!events"] = {
+        "topicToRender": EVENTS_TOPIC,
+        "searchTerms": [],
+        "minLogLevel": 1,
+        "foxglovePanelTitle": "events of every run (switch-on, decisions, AEB, end, collision)",
+    }
     left = [f"Plot!{q[0]}" for q in QUANTITIES[0::2]]
     right = [f"Plot!{q[0]}" for q in QUANTITIES[1::2]]
     plots = {"first": _column(left), "second": _column(right), "direction": "row"}
@@ -153,7 +164,12 @@ def whatif_layout() -> dict[str, Any]:
             "first": "3D!whatif",
             "second": {
                 "first": plots,
-                "second": "StateTransitions!decision",
+                "second": {
+                    "first": "StateTransitions!decision",
+                    "second": "RosOut!events",
+                    "direction": "row",
+                    "splitPercentage": 60,
+                },
                 "direction": "column",
                 "splitPercentage": 75,
             },

@@ -1,21 +1,31 @@
 """Writing an episode's runs to an MCAP file for Foxglove / Lichtblick (`whatif --mcap`).
 
 One file per episode, written with the Foxglove SDK (``foxglove-sdk``): its well-known
-schemas are protobuf messages the viewers render without configuration. Topics, for the
-logged run (``/logged``) and each replay (``/replay/<algorithm>/<hv_mode>``):
+schemas are protobuf messages the viewers render without configuration. The runs are those
+of ``whatif``'s table (:mod:`scpipeline.replay.stored`): the logged run (``/logged``) and
+each stored replay (``/replay/<algorithm>/<hv_mode>``). Topics:
 
 - ``<run>/scene`` (``foxglove.SceneUpdate``): the AV and truck boxes and the truck's
   blind zone, locked to the vehicles' frames; written at the first step and whenever the
   AV enters or leaves the blind zone (which changes how the zone is filled);
 - ``<run>/av/tf`` and ``<run>/hv/tf`` (``foxglove.FrameTransform``): each vehicle's frame
-  in ``world``, every step;
+  in its run's own origin ``<run>/origin``, every step; ``<run>/origin/tf`` places that
+  origin in ``world``, each run beside the last (:func:`run_spacing`), so the runs are
+  drawn side by side, not on top of each other;
+- ``<run>/markers`` (``foxglove.SceneUpdate``): a marker at the AV at each event of the run
+  (switch-on, each decision switch, AEB, the end of the interaction, a collision);
 - ``<run>/series`` (JSON, schema ``scpipeline.WhatIfSeries``): the numbers of every step
   for the Plot and State Transitions panels (:data:`SERIES_SCHEMA`).
 
-``/crossing/scene`` holds the conflict area and the paths. Log times are nanoseconds from
-spawn (the episode's first logged sample), one axis for every run; the file's metadata
-record ``scpipeline`` names the episode, the spawn and switch-on times and where each
-run's arrays come from. ``data_schema/foxglove/whatif-layout.json`` opens these files.
+``/crossing/scene`` holds the conflict area and the paths, once in each run's origin;
+``/events`` (``foxglove.Log``) every event of every run, to jump to from the Log panel (an
+invalid run's reason as a warning at its start). Log times are the recording's own: the
+episode's session time of spawn (``episodes.t_spawn_s``) plus the time since spawn, one axis
+for every run. The metadata record ``scpipeline`` names the episode, its times, where each
+run's arrays come from and which runs are invalid; a record ``run:<topic>`` per run holds
+its stored outcome (TTA, danger, full stop, collision, ``invalid``, ``invalid_reason``,
+``extrapolated_s``, its parameter set). ``data_schema/foxglove/whatif-layout.json`` opens
+these files.
 """
 
 from __future__ import annotations
@@ -28,13 +38,13 @@ from pathlib import Path
 from typing import Any, Final
 
 import foxglove
-from foxglove import channels
+import numpy as np
+from foxglove import channels, messages
 
 from scpipeline import __version__
-from scpipeline.common import paramfile
 from scpipeline.core.params import Params
 from scpipeline.replay import whatif
-from scpipeline.viewer import scene
+from scpipeline.viewer import layout, scene
 from scpipeline.viewer.runs import EpisodeScene, Run, episode_scene
 from scpipeline.viz import style
 
@@ -121,7 +131,22 @@ def _series(run: Run, k: int) -> dict[str, Any]:
 
 def _label(run: Run) -> str:
     name = style.label(run.algorithm)
-    return f"logged ({name})" if run.hv_mode == "" else f"{name} {run.hv_mode}"
+    text = f"logged ({name})" if run.hv_mode == "" else f"{name} {run.hv_mode}"
+    return f"{text} (INVALID)" if run.invalid_reason else text
+
+
+def run_spacing(ep: EpisodeScene) -> float:
+    """How far apart (m, along x) the runs' origins are: twice the farthest any vehicle of
+    any run gets from the crossing, and a margin, so that no two runs' drawings overlap."""
+    far = 60.0  # the paths are drawn 60 m either side of the conflict area
+    for run in ep.runs:
+        for p in (run.av, run.hv):
+            if p.x.size:
+                far = max(far, float(np.nanmax(np.abs(p.x))), float(np.nanmax(np.abs(p.y))))
+    return float(np.ceil((2 * far + 20.0) / 10.0) * 10.0)
+
+
+_LEVELS: Final = {"aeb": "Warning", "collision": "Error", "invalid": "Warning"}
 
 
 def _messages(ep: EpisodeScene) -> Iterator[tuple[int, int, str, Any]]:
@@ -130,24 +155,92 @@ def _messages(ep: EpisodeScene) -> Iterator[tuple[int, int, str, Any]]:
         "av": (float(ep.crossing.av_length[0]), float(ep.crossing.av_width[0])),
         "hv": (float(ep.crossing.hv_length[0]), float(ep.crossing.hv_width[0])),
     }
-    yield 0, 0, "/crossing/scene", scene.crossing_entities(ep.crossing, 0)
+    base = ep.log_spawn_s
+    spacing = run_spacing(ep)
+    t_first = _ns(base + float(min(float(r.t[0]) for r in ep.runs if r.t.size)))
+    origins = tuple(f"{run.name}/origin" for run in ep.runs)
+    yield t_first, 0, "/crossing/scene", scene.crossing_entities(ep.crossing, t_first, origins)
     for i, run in enumerate(ep.runs):
         top, color = run_topic(run), scene.run_color(run.algorithm, run.hv_mode)
         frame = run.name
+        order = 1 + 6 * i
+        origin = scene.frame_transform(origins[i], i * spacing, 0.0, 1.0, 0.0, t_first)
+        yield t_first, order, f"{top}/origin/tf", origin
         for k in range(run.t.size):
-            t = _ns(float(run.t[k]))
+            t = _ns(base + float(run.t[k]))
             if k == 0 or run.hidden[k] != run.hidden[k - 1]:
                 update = scene.run_entities(
                     frame, _label(run), color, dims, ep.cab, bool(run.hidden[k]), t
                 )
-                yield t, 1 + 4 * i, f"{top}/scene", update
+                yield t, order + 1, f"{top}/scene", update
             for j, (who, p) in enumerate((("av", run.av), ("hv", run.hv))):
-                tf = scene.frame_transform(f"{frame}/{who}", p.x[k], p.y[k], p.cos[k], p.sin[k], t)
-                yield t, 2 + 4 * i + j, f"{top}/{who}/tf", tf
-            yield t, 4 + 4 * i, f"{top}/series", _series(run, k)
+                tf = scene.frame_transform(
+                    f"{frame}/{who}", p.x[k], p.y[k], p.cos[k], p.sin[k], t, origins[i]
+                )
+                yield t, order + 2 + j, f"{top}/{who}/tf", tf
+            yield t, order + 4, f"{top}/series", _series(run, k)
+        for n, ev in enumerate(run.events):
+            t = _ns(base + ev.t)
+            x, y = float(run.av.x[ev.k]), float(run.av.y[ev.k])
+            marker = scene.event_marker(origins[i], f"{frame}/event/{n}", ev.text, x, y, color, t)
+            yield t, order + 5, f"{top}/markers", marker
+            yield t, order + 5, layout.EVENTS_TOPIC, _log(run, ev.kind, ev.text, t)
 
 
-def write_scene_mcap(ep: EpisodeScene, path: Path, params: Params) -> Path:
+def _log(run: Run, kind: str, text: str, t_ns: int) -> messages.Log:
+    """An event of ``run`` as a ``foxglove.Log`` (name: the run's topic)."""
+    level = getattr(messages.LogLevel, _LEVELS.get(kind, "Info"))
+    return messages.Log(
+        timestamp=messages.Timestamp(t_ns // 1_000_000_000, t_ns % 1_000_000_000),
+        level=level,
+        message=f"{_label(run)}: {text}",
+        name=run_topic(run),
+        file="",
+        line=0,
+    )
+
+
+def _number_text(v: Any) -> str:
+    """A stored value as metadata text: ``repr`` of a float (NaN as ``nan``), ``true`` /
+    ``false``, "" for none, else its text."""
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+#: The stored values of a run its metadata record ``run:<topic>`` holds.
+RUN_FIELDS: Final = (
+    "tta_s",
+    "danger",
+    "full_stop",
+    "collision",
+    "aeb",
+    "leader",
+    "pet_s",
+    "initial_speed_kmh",
+    "extrapolated_s",
+    "params_hash",
+)
+
+
+def _run_record(run: Run, offset_m: float) -> dict[str, str]:
+    """The metadata record of one run: where its arrays come from, its stored outcome,
+    whether it is a valid counterfactual, and where its origin is."""
+    out = {name: _number_text(run.outcome.get(name)) for name in RUN_FIELDS}
+    out |= {
+        "source": run.source,
+        "invalid": "true" if run.invalid_reason else "false",
+        "invalid_reason": run.invalid_reason,
+        "origin_x_m": repr(offset_m),
+    }
+    return out
+
+
+def write_scene_mcap(ep: EpisodeScene, path: Path) -> Path:
     """Write the runs of ``ep`` to the MCAP file ``path`` (replaced if it exists)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     ctx = foxglove.Context()
@@ -159,11 +252,15 @@ def write_scene_mcap(ep: EpisodeScene, path: Path, params: Params) -> Path:
                 chans[topic] = foxglove.Channel(topic, schema=SERIES_SCHEMA, context=ctx)
             elif topic.endswith("/tf"):
                 chans[topic] = channels.FrameTransformChannel(topic, context=ctx)
+            elif isinstance(message, messages.Log):
+                chans[topic] = channels.LogChannel(topic, context=ctx)
             else:
                 chans[topic] = channels.SceneUpdateChannel(topic, context=ctx)
         return chans[topic]
 
     events = sorted(_messages(ep), key=lambda e: (e[0], e[1]))
+    spacing = run_spacing(ep)
+    invalid = [run_topic(r) for r in ep.runs if r.invalid_reason]
     with foxglove.open_mcap(path, allow_overwrite=True, context=ctx) as writer:
         writer.write_metadata(
             "scpipeline",
@@ -172,30 +269,41 @@ def write_scene_mcap(ep: EpisodeScene, path: Path, params: Params) -> Path:
                 "logged_algorithm": str(ep.logged.get("algorithm", "")),
                 "t_spawn_s": repr(ep.t_spawn_s),
                 "t_switch_on_s": repr(ep.t_switch_on_s),
-                "time_axis": "log time = ns since spawn (the first logged sample)",
+                "log_spawn_s": repr(ep.log_spawn_s),
+                "time_axis": "log time = the recording's own: its session time of spawn "
+                "(episodes.t_spawn_s) + the time since spawn, ns",
                 "runs": ",".join(f"{run_topic(r)}={r.source}" for r in ep.runs),
-                "params_hash": paramfile.params_hash(params),
+                "invalid": ",".join(invalid),
+                "run_spacing_m": repr(spacing),
+                "params": ep.params_said,
                 "version": __version__,
             },
         )
+        for i, run in enumerate(ep.runs):
+            writer.write_metadata(f"run:{run_topic(run)}", _run_record(run, i * spacing))
         for t, _, topic, message in events:
             channel(topic, message).log(message, log_time=t)
     return path
 
 
-def write_episode_mcap(store_dir: Path | str, episode_id: str, path: Path, params: Params) -> Path:
-    """One episode's logged run and every replay of it in the store, as the MCAP file
-    ``path`` (an existing folder: a file named by :func:`mcap_name` in it)."""
+def write_episode_mcap(
+    store_dir: Path | str, episode_id: str, path: Path, params: Params | None = None
+) -> Path:
+    """One episode's logged run and every current stored replay of it, as the MCAP file
+    ``path`` (an existing folder: a file named by :func:`mcap_name` in it); ``params``: a
+    set to recognise the replays' own by its hash (see :func:`episode_scene`)."""
     if path.is_dir():
         path = path / mcap_name(episode_id)
-    return write_scene_mcap(episode_scene(store_dir, episode_id, params), path, params)
+    return write_scene_mcap(episode_scene(store_dir, episode_id, params), path)
 
 
-def write_set_mcaps(store_dir: Path | str, where: str, folder: Path, params: Params) -> list[Path]:
+def write_set_mcaps(
+    store_dir: Path | str, where: str, folder: Path, params: Params | None = None
+) -> list[Path]:
     """One MCAP file per episode matching ``where`` (see
     :func:`scpipeline.replay.whatif.set_whatif`), in ``folder``, named by
     :func:`mcap_name`; no file is written outside ``folder``."""
-    chosen = whatif.set_whatif(store_dir, where)["episodes"]
+    chosen = whatif.select_episodes(store_dir, where).select("episode_id").to_dicts()
     folder.mkdir(parents=True, exist_ok=True)
     root = folder.resolve()
     out = []
@@ -204,5 +312,5 @@ def write_set_mcaps(store_dir: Path | str, where: str, folder: Path, params: Par
         path = root / mcap_name(eid)
         if path.resolve().parent != root:
             raise whatif.WhatIfError(f"episode id {eid!r} gives no file name inside {folder}")
-        out.append(write_scene_mcap(episode_scene(store_dir, eid, params), path, params))
+        out.append(write_scene_mcap(episode_scene(store_dir, eid, params), path))
     return out

@@ -28,6 +28,7 @@ __all__ = [
     "blind_zone_outline",
     "conflict_area",
     "crossing_entities",
+    "event_marker",
     "frame_transform",
     "run_color",
     "run_entities",
@@ -129,14 +130,14 @@ def _point(x: float, y: float, z: float = 0.0) -> messages.Point3:
 
 
 def frame_transform(
-    child: str, x: float, y: float, cos: float, sin: float, t_ns: int
+    child: str, x: float, y: float, cos: float, sin: float, t_ns: int, parent: str = "world"
 ) -> messages.FrameTransform:
-    """The pose of frame ``child`` in ``world``: translation ``(x, y, 0)`` m and a
+    """The pose of frame ``child`` in ``parent``: translation ``(x, y, 0)`` m and a
     rotation about z by the heading ``atan2(sin, cos)``."""
     half = float(np.arctan2(sin, cos)) / 2
     return messages.FrameTransform(
         timestamp=_timestamp(t_ns),
-        parent_frame_id="world",
+        parent_frame_id=parent,
         child_frame_id=child,
         translation=messages.Vector3(x=float(x), y=float(y), z=0.0),
         rotation=messages.Quaternion(x=0.0, y=0.0, z=float(np.sin(half)), w=float(np.cos(half))),
@@ -229,8 +230,59 @@ def run_entities(
     return messages.SceneUpdate(entities=[av, hv, blind])
 
 
-def crossing_entities(crossing: geometry.Crossing, t_ns: int) -> messages.SceneUpdate:
-    """The conflict area and the two paths near it (60 m either side), in ``world``."""
+def crossing_entities(
+    crossing: geometry.Crossing, t_ns: int, frames: tuple[str, ...] = ("world",)
+) -> messages.SceneUpdate:
+    """The conflict area and the two paths near it (60 m either side), once in each of
+    ``frames`` (each run's own crossing: its origin frame; entity ``conflict_area`` in
+    ``world``, ``<frame>/conflict_area`` in another)."""
+    return messages.SceneUpdate(
+        entities=[
+            _crossing_entity(
+                crossing, t_ns, f, "conflict_area" if f == "world" else f"{f}/conflict_area"
+            )
+            for f in frames
+        ]
+    )
+
+
+def event_marker(
+    frame: str, entity_id: str, label: str, x: float, y: float, color: str, t_ns: int
+) -> messages.SceneUpdate:
+    """A marker of an event of a run at ``(x, y)`` (the AV's front bumper) in ``frame``: a
+    sphere and its label, shown from the event's time on."""
+    pose = messages.Pose(
+        position=messages.Vector3(x=float(x), y=float(y), z=2.5),
+        orientation=messages.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0),
+    )
+    entity = messages.SceneEntity(
+        timestamp=_timestamp(t_ns),
+        frame_id=frame,
+        id=entity_id,
+        spheres=[
+            messages.SpherePrimitive(
+                pose=pose, size=messages.Vector3(x=1.2, y=1.2, z=1.2), color=_color(color, 0.9)
+            )
+        ],
+        texts=[
+            messages.TextPrimitive(
+                pose=pose,
+                billboard=True,
+                font_size=12.0,
+                scale_invariant=True,
+                color=_color(color, 1.0),
+                text=label,
+            )
+        ],
+        metadata=[messages.KeyValuePair(key="event", value=label)],
+    )
+    return messages.SceneUpdate(entities=[entity])
+
+
+def _crossing_entity(
+    crossing: geometry.Crossing, t_ns: int, frame: str, entity_id: str
+) -> messages.SceneEntity:
+    """The conflict area and the two paths near it in ``frame``."""
     stamp = _timestamp(t_ns)
     area = conflict_area(crossing)
     lines = []
@@ -248,10 +300,10 @@ def crossing_entities(crossing: geometry.Crossing, t_ns: int) -> messages.SceneU
                 color=_color("#808080", 0.8),
             )
         )
-    entity = messages.SceneEntity(
+    return messages.SceneEntity(
         timestamp=stamp,
-        frame_id="world",
-        id="conflict_area",
+        frame_id=frame,
+        id=entity_id,
         triangles=[
             messages.TriangleListPrimitive(
                 points=[_point(area[i, 0], area[i, 1], 0.01) for i in (0, 1, 2, 0, 2, 3)],
@@ -260,4 +312,3 @@ def crossing_entities(crossing: geometry.Crossing, t_ns: int) -> messages.SceneU
         ],
         lines=[_loop(area, _color(_AREA_COLOR, 1.0), 0.015), *lines],
     )
-    return messages.SceneUpdate(entities=[entity])

@@ -19,13 +19,22 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from matplotlib.lines import Line2D
-from matplotlib.patches import Patch
+from matplotlib.patches import Patch, Rectangle
 
 from scpipeline.core import geometry, rollout, types
 from scpipeline.core.params import Params
 from scpipeline.viz import style
 
-__all__ = ["CAPTION", "InteractionTrace", "fig11", "interaction_figure", "out_of_view", "trace_of"]
+__all__ = [
+    "CAPTION",
+    "InteractionTrace",
+    "case_title",
+    "fig11",
+    "interaction_figure",
+    "out_of_view",
+    "trace_cases",
+    "trace_of",
+]
 
 
 @dataclass(frozen=True)
@@ -48,6 +57,12 @@ class InteractionTrace:
     hidden: np.ndarray  # bool: the AV is in the blind zone
     tta_s: float | None = None  # TTA at the end, s (-1: full stop)
     initial_speed_kmh: float | None = None
+    danger: bool | None = None
+    full_stop: bool | None = None
+    #: Why the run is not a valid counterfactual ("": it is): drawn greyed and hatched.
+    invalid_reason: str = ""
+    #: How long the run went on past the logged truck's last sample (its extension), s.
+    extrapolated_s: float = 0.0
 
 
 def _intervals(t: np.ndarray, mask: np.ndarray) -> list[tuple[float, float]]:
@@ -85,7 +100,32 @@ def out_of_view(visibility: np.ndarray, hidden: np.ndarray) -> np.ndarray:
     return (f <= 0.0) & ~np.asarray(hidden, dtype=bool)
 
 
+#: How an invalid run is drawn: its lines in this grey, each panel hatched.
+INVALID_COLOR = "#9a9a9a"
+
+
+def case_title(case: Mapping[str, Any]) -> str:
+    """The title of a case's column (``case["episode"]``: the outcome it shows): what a
+    figure's reader compares with the table beside it."""
+    ep = case["episode"]
+    return _title(ep, str(ep.get("algorithm", "")))
+
+
 def _title(ep: Mapping[str, Any], alg: str) -> str:
+    """``SC: id`` / ``v0 = .., TTA = ..``; a full stop's TTA (the flag -1) is not a time;
+    an invalid run says so and why, a run on the logged truck's extension for how long."""
+    reason = str(ep.get("invalid_reason") or "")
+    if reason:  # its outcome is not a counterfactual's: not shown, as in the tables
+        head = f"{style.label(alg)}: {ep.get('episode_id', '')}"
+        return f"{head}\n" + textwrap.fill(f"INVALID: {reason}", 44)
+    text = _outcome_title(ep, alg)
+    ext = ep.get("extrapolated_s")
+    if ext is not None and np.isfinite(ext) and float(ext) > 0:
+        text += f"\ntruck log extended {float(ext):.2f} s"
+    return text
+
+
+def _outcome_title(ep: Mapping[str, Any], alg: str) -> str:
     """``SC: id`` / ``v0 = .., TTA = ..``; a full stop's TTA (the flag -1) is not a time."""
     tta = ep.get("tta_s")
     full_stop = bool(ep.get("full_stop")) or (tta is not None and np.isfinite(tta) and tta < 0)
@@ -143,31 +183,39 @@ def _column(axes: np.ndarray, case: Mapping[str, Any]) -> None:
     reach = (s["av_dist"].to_numpy(float) <= 0) | (s["hv_dist"].to_numpy(float) <= 0)
     t_end = float(t[np.argmax(reach)]) if reach.any() else math.nan
     alg = str(ep.get("algorithm", ""))
+    invalid = bool(ep.get("invalid_reason"))
     for ax in axes:
+        if invalid:  # not a valid counterfactual: hatched across, its lines grey
+            ax.set_facecolor("#f2f2f2")
+            ax.add_patch(
+                Rectangle((0, 0), 1, 1, transform=ax.transAxes, fill=False, hatch="//",
+                          edgecolor="#c8c8c8", lw=0, zorder=0)
+            )  # fmt: skip
         for mask, colour in ((blind, BLIND_ZONE_COLOR), (unseen, OUT_OF_VIEW_COLOR)):
             for a0, a1 in _intervals(t, mask):
                 ax.axvspan(a0, a1, color=colour, alpha=0.35, lw=0)
         ax.axvline(0.0, color="black", lw=0.7, ls=":")
         if np.isfinite(t_end):
             ax.axvline(t_end, color="red", lw=0.7, ls="--")
+    colour = INVALID_COLOR if invalid else style.color(alg)
     ax = axes[0]
-    ax.plot(t, s["av_dist"], color=style.color(alg))
+    ax.plot(t, s["av_dist"], color=colour)
     ax.plot(t, s["hv_dist"], color="black", lw=1.4)
     ax.axhline(0.0, color="grey", lw=0.6)
     ax.set_ylabel("distance L to conflict (m)")
     ax.set_title(_title(ep, alg))
     ax = axes[1]
-    ax.plot(t, s["av_speed"] * 3.6, color=style.color(alg))
+    ax.plot(t, s["av_speed"] * 3.6, color=colour)
     ax.plot(t, s["hv_speed"] * 3.6, color="black", lw=1.4)
     ax.set_ylabel("speed (km/h)")
     ax = axes[2]
-    ax.plot(t, s["av_accel"], color=style.color(alg))
+    ax.plot(t, s["av_accel"], color=colour)
     if len(d) and "accel_cmd" in d.columns:
         dd = d.sort_values("t_s")
         ax.step(dd["t_s"], dd["accel_cmd"], where="post", color="black", lw=0.8)
     ax.set_ylabel("AV accel (m/s²)")
     ax = axes[3]
-    ax.plot(t, s["visibility"], color=style.color(alg))
+    ax.plot(t, s["visibility"], color=colour)
     ax.set_ylim(-0.05, 1.05)
     ax.set_ylabel("visibility F (0-1)")
     ax.set_xlabel("t since switch-on (s)")
@@ -214,13 +262,25 @@ def trace_of(
 def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
     """Fig. 11 of ``traces``, one column per interaction (L, v, AV command and acceleration,
     F), written as a PNG to ``path`` (its directory created); returns ``path``."""
-    cases = [
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(fig11(trace_cases(traces)).png)
+    return path
+
+
+def trace_cases(traces: Sequence[InteractionTrace]) -> list[dict[str, Any]]:
+    """The :func:`fig11` cases of ``traces`` (one column each; :func:`case_title` their
+    titles)."""
+    return [
         {
             "episode": {
                 "episode_id": tr.title,
                 "algorithm": tr.algorithm,
                 "tta_s": tr.tta_s,
                 "initial_speed_kmh": tr.initial_speed_kmh,
+                "danger": tr.danger,
+                "full_stop": tr.full_stop,
+                "invalid_reason": tr.invalid_reason,
+                "extrapolated_s": tr.extrapolated_s,
             },
             "samples": pd.DataFrame(
                 {
@@ -238,6 +298,3 @@ def interaction_figure(traces: Sequence[InteractionTrace], path: Path) -> Path:
         }
         for tr in traces
     ]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(fig11(cases).png)
-    return path
