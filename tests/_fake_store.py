@@ -330,6 +330,8 @@ def _write_replays(store: Store, rng: np.random.Generator) -> None:
                         "av_replaces": "av",
                         "av_switch_on_dist_m": None,
                         "hv_switch_on_dist_m": None,
+                        "extrapolated_s": 0.0,
+                        "log_txn": None,
                     }
                 )
     store.write_part(

@@ -201,24 +201,38 @@ def test_ragged_episodes_pad_each_batch_to_its_own_longest_log(store_dir: Path) 
         np.testing.assert_array_equal(a, whole[name], err_msg=name)
 
 
-def test_one_episode_replays_as_in_the_batch(store_dir: Path, tmp_path: Path) -> None:
-    """`whatif` replays one episode alone: the same outcomes and invalid flags as the
-    episode's rows of a whole-store replay (a log that runs out is seen either way)."""
+@pytest.mark.parametrize("extend_s", [0.0, run.EXTEND_S])
+def test_one_episode_replays_as_in_the_batch(
+    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, extend_s: float
+) -> None:
+    """`whatif` replays one episode alone: the same outcomes, invalid flags and time on the
+    truck's extension as the episode's rows of a whole-store replay (a log that runs out,
+    or a replay that runs on past the logged truck, is seen either way)."""
     d = _copy(store_dir, tmp_path)
+    monkeypatch.setattr(run, "EXTEND_S", extend_s)
     replay(d, algorithms=["nosc"], hv_modes=["log"])
     rows = Store(d).read("replays")
-    exhausted = rows.filter(pl.col("invalid_reason").str.starts_with("logged truck"))
-    picks = exhausted["episode_id"].to_list()[:1] + rows["episode_id"].to_list()[:1]
-    assert exhausted.height, "the study should have a replay that outlasts its log"
+    past = rows.filter(
+        pl.col("invalid_reason").str.starts_with("logged truck")
+        if extend_s == 0
+        else pl.col("extrapolated_s") > 0
+    )
+    assert past.height, "the study should have a replay that outlasts its log"
+    if extend_s > 0:  # extended, none runs out
+        assert not rows["invalid_reason"].str.starts_with("logged truck").any()
+    assert Store(d).parts()["replay:0/1"]["extend_s"] == extend_s
+    picks = past["episode_id"].to_list()[:1] + rows["episode_id"].to_list()[:1]
     for eid in picks:
         one = load_episodes(Store(d), P, only=[eid])
-        r, out, _ = replay_batch(one, "nosc", "log", P, record=False)
+        r, out, _ = replay_batch(one, "nosc", "log", P, record=False, extend_s=extend_s)
         row = rows.filter(pl.col("episode_id") == eid).row(0, named=True)
         assert bool(r.log_exhausted[0]) == row["invalid_reason"].startswith("logged truck")
         for name in ("tta_s", "danger", "full_stop", "collision"):
             want = row[name]
             got = out.values[name][0]
             assert (got == want) or (np.isnan(got) and want is not None and np.isnan(want)), name
+        steps = max(int(r.k_done[0]) - (int(one.length[0]) - 1), 0)
+        assert row["extrapolated_s"] == pytest.approx(steps * r.dt, abs=1e-12)
 
 
 @settings(max_examples=60, deadline=None)
