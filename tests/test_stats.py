@@ -15,7 +15,15 @@ from scipy import stats as sps
 from scipy.stats.contingency import odds_ratio
 from statsmodels.regression.mixed_linear_model import MixedLM
 
-from scpipeline.report.stats import bandpower, descriptive, mixed, multiplicity, proportions, ranks
+from scpipeline.report.stats import (
+    bandpower,
+    clustered,
+    descriptive,
+    mixed,
+    multiplicity,
+    proportions,
+    ranks,
+)
 
 # ------------------------------------------------------------------------------------------
 # fixtures: simulated ratings and band power
@@ -415,3 +423,64 @@ def test_agreement_known_answer() -> None:
     assert ag.rate == pytest.approx(0.6)
     assert ag.n_excluded == 10 + 3
     assert "exactly 0" in ag.rule
+
+
+# ------------------------------------------------------------------------------------------
+# clustered: the subject-clustered comparison of two rates (GEE)
+# ------------------------------------------------------------------------------------------
+
+
+def _clustered_study(seed: int, n_subjects: int = 24, per_arm: int = 3) -> tuple[Any, Any, Any]:
+    """Events of two arms, ``per_arm`` interactions each per subject, with a subject effect."""
+    rng = np.random.default_rng(seed)
+    subject = np.repeat(np.arange(n_subjects), 2 * per_arm)
+    in_a = np.tile(np.repeat([True, False], per_arm), n_subjects)
+    u = rng.normal(0.0, 1.0, n_subjects)[subject]
+    y = (rng.random(subject.size) < 1 / (1 + np.exp(-(-1.5 + 0.8 * in_a + u)))).astype(int)
+    return y, in_a, subject
+
+
+def test_clustered_odds_ratio_is_the_sample_one_in_a_balanced_design() -> None:
+    """With every subject in both arms alike, the GEE's estimate is the pooled odds ratio
+    (counted here by hand), whatever the order of the rows."""
+    y, in_a, subject = _clustered_study(0)
+    res = clustered.compare_clustered(y, in_a, subject)
+    k_a, k_b = int(y[in_a].sum()), int(y[~in_a].sum())
+    n_a, n_b = int(in_a.sum()), int((~in_a).sum())
+    assert (res.k_a, res.n_a, res.k_b, res.n_b, res.subjects) == (k_a, n_a, k_b, n_b, 24)
+    assert res.odds_ratio == pytest.approx(k_a * (n_b - k_b) / ((n_a - k_a) * k_b), rel=1e-8)
+    lo, hi = res.odds_ratio_ci
+    assert lo < res.odds_ratio < hi and 0 < res.p_value < 1 and res.note == ""
+    perm = np.random.default_rng(1).permutation(y.size)
+    again = clustered.compare_clustered(y[perm], in_a[perm], subject[perm].astype(str))
+    assert again == res
+
+
+def test_clustered_test_does_not_count_a_subject_twice() -> None:
+    """Each interaction repeated three times within its subject adds no information: the
+    clustered p-value stays, where Fisher's (independence) drops tenfold."""
+    y, in_a, subject = _clustered_study(0)
+    once = clustered.compare_clustered(y, in_a, subject)
+    thrice = clustered.compare_clustered(np.repeat(y, 3), np.repeat(in_a, 3), np.repeat(subject, 3))
+    assert thrice.p_value == pytest.approx(once.p_value, rel=1e-6)
+    assert thrice.odds_ratio_ci == pytest.approx(once.odds_ratio_ci, rel=1e-6)
+
+    def fisher(k: int) -> float:
+        ka, kb, na, nb = k * once.k_a, k * once.k_b, k * once.n_a, k * once.n_b
+        return float(sps.fisher_exact([[ka, na - ka], [kb, nb - kb]])[1])
+
+    assert fisher(3) < fisher(1) / 10
+
+
+@pytest.mark.parametrize("which", ["none in a", "all in b", "empty b"])
+def test_clustered_test_without_a_finite_estimate_says_so(which: str) -> None:
+    y, in_a, subject = _clustered_study(2)
+    if which == "none in a":
+        y = np.where(in_a, 0, y)
+    elif which == "all in b":
+        y = np.where(in_a, y, 1)
+    else:
+        in_a = np.ones_like(in_a)
+    res = clustered.compare_clustered(y, in_a, subject)
+    assert math.isnan(res.p_value) and math.isnan(res.odds_ratio)
+    assert res.note.startswith("empty group" if which == "empty b" else "not estimable")

@@ -8,6 +8,7 @@ from scpipeline.contract import paper, vocabulary
 from scpipeline.core.params import MetricsParams
 from scpipeline.report import html, tables3
 from scpipeline.report.context import Context
+from scpipeline.report.stats import clustered
 
 #: The paper's layout of Table 3: its columns (``paper.TABLE3_COLUMNS``), then the study's
 #: collisions, failed and effective interactions.
@@ -38,8 +39,21 @@ SUMMARY_RATE_COLUMNS = ("algorithm", "n_effective", *tables3.RATE_COLUMNS)
 SUMMARY_TEST_COLUMNS = (*tables3.TESTS_COLUMNS[:7], "p_value", "p_holm", "odds_ratio")
 TESTS_METHOD = (
     "Fisher's exact test, two-sided, on the effective interactions; odds ratio = "
-    "conditional MLE with exact 95 % CI; Holm over the comparisons of one outcome."
+    "conditional MLE with exact 95 % CI; Holm over the comparisons of one outcome. It "
+    "treats every interaction as independent; the clustered tests below do not."
 )
+CLUSTERED_METHOD = (
+    "The same comparisons accounting for the subject, who drives several interactions with "
+    "each algorithm: " + clustered.GEE_METHOD + "; odds ratio of SC against the other with "
+    "its 95 % Wald interval, rho = the estimated within-subject correlation; Holm over the "
+    "comparisons of one outcome. An algorithm with no event (or only events) has no finite "
+    "estimate: not estimable, read Fisher's test."
+)
+#: The clustered-test columns summary.md shows.
+SUMMARY_CLUSTERED_COLUMNS = (
+    "outcome", "a", "b", "k_a", "n_a", "k_b", "n_b", "subjects", "odds_ratio", "p_value",
+    "p_holm", "note",
+)  # fmt: skip
 
 
 def paper_headings(metrics: MetricsParams) -> dict[str, str]:
@@ -83,15 +97,33 @@ def render(ctx: Context) -> str:
         out += html.p(TESTS_METHOD, "method")
         out += html.table(tests.drop(columns=["method"]), digits=4)
         out += ctx.table("table3_tests", tests)
-    _summary(ctx, t3, show, tests)
+    gee = tables3.table3_clustered_tests(ctx.df("episodes"))
+    out += "<h3>SC against each other algorithm, clustered by subject (GEE)</h3>"
+    if gee.empty:
+        out += html.p(
+            "No clustered test: SC, a comparison algorithm or the episodes' subject_id is absent.",
+            "missing",
+        )
+    else:
+        out += html.p(CLUSTERED_METHOD, "method")
+        out += html.table(gee, digits=4) + ctx.table("table3_clustered_tests", gee)
+    _summary(ctx, t3, show, tests, gee)
     return out
 
 
-def _summary(ctx: Context, t3: pd.DataFrame, show: pd.DataFrame, tests: pd.DataFrame) -> None:
-    """summary.md: the paper's layout, the rates and (when there are any) the tests."""
+def _summary(
+    ctx: Context, t3: pd.DataFrame, show: pd.DataFrame, tests: pd.DataFrame, gee: pd.DataFrame
+) -> None:
+    """summary.md: the paper's layout, the rates and (when there are any) the tests, exact
+    and clustered."""
     ctx.md.append("## Table 3\n\n" + html.md_table(show) + "\n")
     rates = html.md_table(t3[list(SUMMARY_RATE_COLUMNS)])
     ctx.md.append("Rates (Wilson 95 % CI):\n\n" + rates + "\n")
     if not tests.empty:
         shown = html.md_table(tests[list(SUMMARY_TEST_COLUMNS)], digits=4)
         ctx.md.append("SC vs others (Fisher exact, Holm per outcome):\n\n" + shown + "\n")
+    if not gee.empty:
+        shown = html.md_table(gee[list(SUMMARY_CLUSTERED_COLUMNS)], digits=4)
+        ctx.md.append(
+            "SC vs others, clustered by subject (GEE, Holm per outcome):\n\n" + shown + "\n"
+        )

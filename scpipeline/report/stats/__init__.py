@@ -6,6 +6,7 @@ method so that the report can quote it.
 - :mod:`.multiplicity`: Holm and Benjamini-Hochberg adjustments
 - :mod:`.proportions`: Table 3 and the replication: Wilson, Clopper-Pearson and Poisson
   intervals, exact two-proportion tests
+- :mod:`.clustered`: Table 3's subject-clustered comparisons (GEE) beside the exact tests
 - :mod:`.ratings`: the ratings frames the questionnaire models read (wide or long), keying
 - :mod:`.mixed`: Figs. 12-13, the linear mixed models of the ratings
 - :mod:`.ranks`: the rank tests of the ratings (robustness)
