@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import polars as pl
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -23,7 +24,7 @@ from _fake_store import make_fake_store
 from scpipeline.common import outcome_frames, paramfile
 from scpipeline.core import params
 from scpipeline.core.params import Params
-from scpipeline.report import build
+from scpipeline.report import build, tables3
 from scpipeline.report.stats import mixed
 from scpipeline.store import Store
 
@@ -85,6 +86,26 @@ def test_table3_equals_independent_recount(fake_store: Path, report: build.Repor
     assert tests["p_value"].between(0, 1).all()
 
 
+def test_table3_clustered_tests_beside_fisher(fake_store: Path, report: build.ReportResult) -> None:
+    """The subject-clustered tests compare the same events as Fisher's, and the report and
+    summary.md show them."""
+    fisher = pd.read_csv(report.out_dir / "tables" / "table3_tests.csv")
+    gee = pd.read_csv(report.out_dir / "tables" / "table3_clustered_tests.csv")
+    key = ["outcome", "a", "b", "k_a", "n_a", "k_b", "n_b"]
+    assert sorted(map(tuple, gee[key].to_numpy().tolist())) == sorted(
+        map(tuple, fisher[key].to_numpy().tolist())
+    )
+    ep = Store(fake_store).read("episodes").to_pandas()
+    assert (gee["subjects"] == ep.loc[~ep["failed"].astype(bool), "subject_id"].nunique()).all()
+    ok = gee["note"].fillna("") == ""
+    assert ok.any()
+    assert gee.loc[ok, "p_value"].between(0, 1).all()
+    assert (gee.loc[~ok, "p_value"].isna()).all()
+    page = (report.out_dir / "index.html").read_text()
+    assert "clustered by subject (GEE)" in page
+    assert "clustered by subject (GEE" in (report.out_dir / "summary.md").read_text()
+
+
 def test_outcome_class_and_transitions() -> None:
     ep = pd.DataFrame(
         {
@@ -123,6 +144,81 @@ def test_outcome_class_and_transitions() -> None:
 
 
 # ------------------------------------------------------------------------------ full build
+
+
+def test_counterfactuals_count_what_they_leave_out() -> None:
+    """Each replayed cell says n valid of n_total; the paired comparison keeps only the
+    interactions valid for every algorithm; every replay left out is named with why."""
+    ep = pd.DataFrame(
+        {
+            "episode_id": ["a", "b", "c", "d"],
+            "algorithm": ["sc", "rss", "nosc", "sc"],
+            "danger": [False, True, False, False],
+            "full_stop": [False, False, True, False],
+            "failed": [False, False, False, True],
+        }
+    )
+    runs = [(e, alg) for e in "abcd" for alg in ("sc", "rss")]
+    bad = {("b", "sc"): "logged truck trajectory ends before the interaction does"}
+    rp = pd.DataFrame(
+        {
+            "episode_id": [e for e, _ in runs],
+            "algorithm": [alg for _, alg in runs],
+            "hv_mode": "log",
+            "invalid_reason": [bad.get(r, "") for r in runs],
+            "danger": [e == "a" and alg == "rss" for e, alg in runs],
+            "full_stop": False,
+        }
+    )
+    summ = tables3.counterfactual_summary(ep, rp).set_index(["source", "algorithm"])
+    assert summ.loc[("replay", "sc"), ["n", "n_total", "n_invalid"]].tolist() == [2, 3, 1]
+    assert summ.loc[("replay", "rss"), ["n", "n_total", "n_invalid"]].tolist() == [3, 3, 0]
+    assert summ.loc[("replay", "rss"), "danger_rate"] == pytest.approx(1 / 3)
+    paired = tables3.counterfactual_paired(ep, rp).set_index("algorithm")
+    assert (paired["n"] == 2).all() and (paired["n_episodes"] == 3).all()  # a and c
+    assert paired.loc["rss", "danger_rate"] == pytest.approx(1 / 2)
+    stale = pd.DataFrame(
+        {"episode_id": ["e"], "algorithm": ["sc"], "hv_mode": ["log"], "why": ["needs a replay"]}
+    )
+    gone = tables3.excluded_replays(ep, rp, stale)
+    assert list(zip(gone["episode_id"], gone["algorithm"], strict=True)) == [
+        ("b", "sc"), ("d", "rss"), ("d", "sc"), ("e", "sc"),
+    ]  # fmt: skip
+    assert gone["why"].iloc[0] == bad[("b", "sc")]
+    assert gone["why"].iloc[1].startswith("the logged interaction failed")
+
+
+def test_replays_of_two_parameter_sets_are_refused_or_shown_apart(tmp_path: Path) -> None:
+    """A report does not pool replays of two parameter sets: it refuses, naming both and
+    the ways out, before writing anything; with allow_mixed each set has its own tables."""
+    root = make_fake_store(tmp_path / "store", with_eeg=False, with_quarantine=False)
+    st = Store(root)
+    other = "ffff0000ffff0000"
+    rp = st.read("replays").with_columns(
+        pl.when(pl.col("hv_mode") == "reactive")
+        .then(pl.lit(other))
+        .otherwise(pl.col("params_hash"))
+        .alias("params_hash")
+    )
+    st.write_part("replays", {"replays": rp}, {"kind": "replay"})
+    with pytest.raises(build.ReportMixedError) as err:
+        build.build_report(root, tmp_path / "refused")
+    msg = str(err.value)
+    assert "abcd1234abcd1234" in msg and other in msg
+    assert "scpipe replay" in msg and "--allow-mixed" in msg
+    assert not (tmp_path / "refused" / "index.html").exists()
+    res = build.build_report(root, tmp_path / "apart", allow_mixed=True)
+    tables_dir = res.out_dir / "tables"
+    effective = st.read("episodes").filter(~pl.col("failed"))["episode_id"].to_list()
+    assert not (tables_dir / "counterfactuals.csv").exists()
+    for h, mode in (("abcd1234abcd1234", "log"), (other, "reactive")):
+        summ = pd.read_csv(tables_dir / f"counterfactuals_{h}.csv", keep_default_na=False)
+        replayed = summ[summ["source"] == "replay"]
+        assert set(replayed["hv_mode"]) == {mode}
+        mine = rp.filter((pl.col("params_hash") == h) & pl.col("episode_id").is_in(effective))
+        assert replayed["n_total"].sum() == mine.height
+    page = (res.out_dir / "index.html").read_text()
+    assert "2 parameter sets" in page and f"Parameter set {other}" in page
 
 
 def test_report_builds_with_every_section(report: build.ReportResult) -> None:

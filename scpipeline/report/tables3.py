@@ -30,7 +30,7 @@ from scpipeline.common import outcome_frames
 from scpipeline.common import table3 as table3_counts
 from scpipeline.contract import vocabulary
 from scpipeline.core.params import MetricsParams
-from scpipeline.report.stats import multiplicity, proportions
+from scpipeline.report.stats import clustered, multiplicity, proportions
 
 # --------------------------------------------------------------------------------------------
 # Table 3
@@ -158,6 +158,80 @@ def table3_tests(t3: pd.DataFrame, reference: str = "sc") -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)[cols]
 
 
+#: The columns of :func:`table3_clustered_tests`.
+CLUSTERED_COLUMNS = (
+    "outcome",
+    "a",
+    "b",
+    "k_a",
+    "n_a",
+    "k_b",
+    "n_b",
+    "subjects",
+    "odds_ratio",
+    "odds_ratio_ci_low",
+    "odds_ratio_ci_high",
+    "p_value",
+    "p_holm",
+    "rho",
+    "note",
+)
+
+
+def table3_clustered_tests(
+    episodes: pd.DataFrame | pl.DataFrame, reference: str = "sc"
+) -> pd.DataFrame:
+    """Subject-clustered tests (:func:`scpipeline.report.stats.clustered.compare_clustered`,
+    GEE) of ``reference`` vs every other algorithm, for danger and full stop, on the
+    effective interactions of Table 3 (the same events: ``k_a``, ``n_a``, ``k_b``, ``n_b``
+    equal :func:`table3_tests`'); Holm over the comparisons of one outcome. Empty without a
+    ``subject_id`` column or without ``reference``."""
+    cols = list(CLUSTERED_COLUMNS)
+    ep = outcome_frames.effective(episodes)
+    if ep.empty or "subject_id" not in ep.columns or "algorithm" not in ep.columns:
+        return pd.DataFrame(columns=cols)
+    alg = ep["algorithm"].astype(str)
+    if reference not in set(alg):
+        return pd.DataFrame(columns=cols)
+    subject = ep["subject_id"].fillna("").astype(str).to_numpy()
+    frames = []
+    for outcome in ("danger", "full_stop"):
+        y = outcome_frames.flag(ep, outcome).to_numpy().astype(int)
+        rows = []
+        for other in outcome_frames.algorithm_levels(alg):
+            if other == reference:
+                continue
+            sel = ((alg == reference) | (alg == other)).to_numpy()
+            res = clustered.compare_clustered(
+                y[sel], (alg == reference).to_numpy()[sel], subject[sel]
+            )
+            rows.append(
+                {
+                    "outcome": outcome,
+                    "a": reference,
+                    "b": other,
+                    "k_a": res.k_a,
+                    "n_a": res.n_a,
+                    "k_b": res.k_b,
+                    "n_b": res.n_b,
+                    "subjects": res.subjects,
+                    "odds_ratio": res.odds_ratio,
+                    "odds_ratio_ci_low": res.odds_ratio_ci[0],
+                    "odds_ratio_ci_high": res.odds_ratio_ci[1],
+                    "p_value": res.p_value,
+                    "rho": res.rho,
+                    "note": res.note,
+                }
+            )
+        f = pd.DataFrame(rows)
+        if not f.empty:
+            f["p_holm"] = multiplicity.holm(f["p_value"].to_numpy())
+            frames.append(f)
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(frames, ignore_index=True)[cols]
+
+
 # --------------------------------------------------------------------------------------------
 # Fig. 10: the lagging vehicle at the end
 # --------------------------------------------------------------------------------------------
@@ -245,46 +319,160 @@ def _rates(df: pd.DataFrame) -> dict[str, Any]:
     }
 
 
+#: The columns of :func:`counterfactual_summary`.
+COUNTERFACTUAL_COLUMNS = (
+    "source",
+    "algorithm",
+    "hv_mode",
+    "n",
+    "n_total",
+    "n_invalid",
+    "danger_rate",
+    "full_stop_rate",
+    "collision_rate",
+    "n_tta",
+    "mean_tta_s",
+)
+
+
+def _effective_replays(
+    episodes: pd.DataFrame | pl.DataFrame, replays: pd.DataFrame | pl.DataFrame
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.Series]:
+    """``(effective episodes, their replays, valid)``: the replays of the effective
+    interactions and a bool Series, True where a replay is valid (empty invalid_reason)."""
+    ep = outcome_frames.effective(episodes)
+    rp = outcome_frames.as_pandas(replays)
+    if ep.empty or rp.empty or "episode_id" not in rp.columns:
+        return ep, rp.iloc[0:0], pd.Series(dtype=bool)
+    rp = rp[rp["episode_id"].astype(str).isin(set(ep["episode_id"].astype(str)))]
+    reason = rp["invalid_reason"].fillna("").astype(str) if "invalid_reason" in rp else None
+    valid = pd.Series(True, index=rp.index) if reason is None else reason == ""
+    return ep, rp, valid
+
+
 def counterfactual_summary(
     episodes: pd.DataFrame | pl.DataFrame, replays: pd.DataFrame | pl.DataFrame
 ) -> pd.DataFrame:
     """Logged vs replayed outcome rates per algorithm (and HV mode for replays).
 
     Logged rows: the effective interactions per logged algorithm. Replayed rows: the valid
-    replays of effective interactions per replayed algorithm x hv_mode. Mean TTA skips full
-    stops. Columns: source, algorithm, hv_mode, n, danger_rate, full_stop_rate,
-    collision_rate, n_tta, mean_tta_s.
+    replays of effective interactions per replayed algorithm x hv_mode; ``n`` valid of
+    ``n_total`` replays, ``n_invalid`` left out. Mean TTA skips full stops. Columns:
+    :data:`COUNTERFACTUAL_COLUMNS`.
     """
-    ep = outcome_frames.effective(episodes)
-    rp = outcome_frames.valid_replays(replays)
+    ep, rp, valid = _effective_replays(episodes, replays)
     rows = []
     if not ep.empty:
         for alg in outcome_frames.algorithm_levels(ep["algorithm"].astype(str)):
             s = ep[ep["algorithm"].astype(str) == alg]
-            rows.append({"source": "logged", "algorithm": alg, "hv_mode": "", **_rates(s)})
-    if not rp.empty and not ep.empty:
-        rp = rp[rp["episode_id"].astype(str).isin(set(ep["episode_id"].astype(str)))]
+            rows.append(
+                {
+                    "source": "logged", "algorithm": alg, "hv_mode": "", **_rates(s),
+                    "n_total": len(s), "n_invalid": 0,
+                }
+            )  # fmt: skip
+    if not rp.empty:
         for alg in outcome_frames.algorithm_levels(rp["algorithm"].astype(str)):
             for mode in sorted(set(rp["hv_mode"].astype(str))):
-                s = rp[(rp["algorithm"].astype(str) == alg) & (rp["hv_mode"].astype(str) == mode)]
-                if len(s):
+                cell = (rp["algorithm"].astype(str) == alg) & (rp["hv_mode"].astype(str) == mode)
+                if cell.any():
+                    s = rp[cell & valid]
                     rows.append(
-                        {"source": "replay", "algorithm": alg, "hv_mode": mode, **_rates(s)}
-                    )
-    return pd.DataFrame(
-        rows,
-        columns=[
-            "source",
-            "algorithm",
-            "hv_mode",
-            "n",
-            "danger_rate",
-            "full_stop_rate",
-            "collision_rate",
-            "n_tta",
-            "mean_tta_s",
-        ],
-    )
+                        {
+                            "source": "replay", "algorithm": alg, "hv_mode": mode, **_rates(s),
+                            "n_total": int(cell.sum()), "n_invalid": int((cell & ~valid).sum()),
+                        }
+                    )  # fmt: skip
+    return pd.DataFrame(rows, columns=list(COUNTERFACTUAL_COLUMNS))
+
+
+#: The columns of :func:`counterfactual_paired`.
+PAIRED_COLUMNS = (
+    "hv_mode",
+    "algorithm",
+    "n",
+    "n_episodes",
+    "danger_rate",
+    "full_stop_rate",
+    "collision_rate",
+    "n_tta",
+    "mean_tta_s",
+)
+
+
+def counterfactual_paired(
+    episodes: pd.DataFrame | pl.DataFrame, replays: pd.DataFrame | pl.DataFrame
+) -> pd.DataFrame:
+    """The replayed algorithms compared on the same interactions: per hv_mode, the
+    effective interactions whose replay is valid for every algorithm replayed in that mode
+    (``n`` of the ``n_episodes`` replayed in it), and each algorithm's rates on them.
+    Columns: :data:`PAIRED_COLUMNS`."""
+    _, rp, valid = _effective_replays(episodes, replays)
+    rows = []
+    if rp.empty:
+        return pd.DataFrame(columns=list(PAIRED_COLUMNS))
+    ids, algs = rp["episode_id"].astype(str), rp["algorithm"].astype(str)
+    for mode in sorted(set(rp["hv_mode"].astype(str))):
+        in_mode = rp["hv_mode"].astype(str) == mode
+        levels = outcome_frames.algorithm_levels(algs[in_mode])
+        episodes_in = set(ids[in_mode])
+        common = set(episodes_in)
+        for alg in levels:
+            common &= set(ids[in_mode & valid & (algs == alg)])
+        for alg in levels:
+            s = rp[in_mode & valid & (algs == alg) & ids.isin(common)]
+            rows.append(
+                {"hv_mode": mode, "algorithm": alg, **_rates(s), "n_episodes": len(episodes_in)}
+            )
+    return pd.DataFrame(rows, columns=list(PAIRED_COLUMNS))
+
+
+#: The columns of :func:`excluded_replays`.
+EXCLUDED_COLUMNS = ("episode_id", "algorithm", "hv_mode", "why")
+
+
+def excluded_replays(
+    episodes: pd.DataFrame | pl.DataFrame,
+    replays: pd.DataFrame | pl.DataFrame,
+    stale: pd.DataFrame | None = None,
+) -> pd.DataFrame:
+    """Every stored replay the counterfactual tables leave out, and why: the invalid ones
+    (their ``invalid_reason``), those of failed interactions and, from ``stale``
+    (``common.replay_status.split_stale``), those made from a log the store no longer
+    holds. Columns: :data:`EXCLUDED_COLUMNS`, sorted by episode, algorithm, hv_mode."""
+    cols = list(EXCLUDED_COLUMNS)
+    frames = []
+    ep, rp = outcome_frames.as_pandas(episodes), outcome_frames.as_pandas(replays)
+    if not rp.empty and {"episode_id", "algorithm", "hv_mode"} <= set(rp.columns):
+        reason = (
+            rp["invalid_reason"].fillna("").astype(str)
+            if "invalid_reason" in rp
+            else pd.Series("", index=rp.index)
+        )
+        failed: set[str] = set()
+        if not ep.empty and "episode_id" in ep.columns:
+            eff = set(outcome_frames.effective(ep)["episode_id"].astype(str))
+            failed = set(ep["episode_id"].astype(str)) - eff
+        why = reason.where(reason != "", "")
+        in_failed = rp["episode_id"].astype(str).isin(failed)
+        why = why.where(~in_failed, "the logged interaction failed (left out of every table)")
+        bad = rp[why != ""]
+        frames.append(
+            pd.DataFrame(
+                {
+                    "episode_id": bad["episode_id"].astype(str),
+                    "algorithm": bad["algorithm"].astype(str),
+                    "hv_mode": bad["hv_mode"].astype(str),
+                    "why": why[why != ""],
+                }
+            )
+        )
+    if stale is not None and not stale.empty:
+        frames.append(stale.reindex(columns=cols).astype(str))
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    out = pd.concat(frames, ignore_index=True)[cols]
+    return out.sort_values(cols[:3], kind="stable").reset_index(drop=True)
 
 
 FIDELITY_QUANTILES: tuple[float, ...] = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
