@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -159,6 +161,97 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
         labels = vocabulary.decision_labels(r.decision[0, k])
         assert [m["decision"] for m in series] == list(labels)
         np.testing.assert_allclose([m["av_speed_kmh"] for m in series], r.av_v[0, k] * 3.6)
+
+
+def _metadata(path: Path) -> dict[str, dict[str, str]]:
+    """Every metadata record of an MCAP file, by name."""
+    with path.open("rb") as f:
+        return {r.name: dict(r.metadata) for r in make_reader(f).iter_metadata()}
+
+
+_TITLE = re.compile(r"v0 = (?P<v0>[\d.]+|n/a)(?: km/h)?, TTA = (?P<tta>.+?)(?P<danger>, danger)?$")
+
+
+def _printed_table(output: str) -> dict[str, dict[str, str]]:
+    """``{column: {row: cell}}`` of the table ``scpipe whatif ID`` prints."""
+    lines = output.splitlines()
+    head = lines[1].split()
+    rows = {}
+    for line in lines[2 : 2 + len(mcapfile.whatif.SHOWN)]:
+        name, *cells = line.split()
+        rows[name] = cells
+    return {col: {k: v[i] for k, v in rows.items() if i < len(v)} for i, col in enumerate(head)}
+
+
+def test_figure_titles_and_mcap_runs_are_the_table_beside_them(
+    store_dir: Path, episode: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One ``whatif`` prints the table, draws the figure and writes the MCAP file: every
+    number of every column title and every run of the file is the table's (the stored
+    replays'), and the file's events decode with their schema at the recording's time."""
+    from matplotlib.axes import Axes
+
+    titles: list[str] = []
+    real_set_title = Axes.set_title
+
+    def record(ax: Axes, label: str, *args: Any, **kw: Any) -> Any:
+        titles.append(label)
+        return real_set_title(ax, label, *args, **kw)
+
+    monkeypatch.setattr(Axes, "set_title", record)
+    png, mcap = tmp_path / "w.png", tmp_path / "w.mcap"
+    res = CliRunner().invoke(
+        app, ["whatif", "--store", str(store_dir), episode, "--plot", str(png), "--mcap", str(mcap)]
+    )
+    assert res.exit_code == 0, res.output
+    printed = _printed_table(res.output)
+    res = CliRunner().invoke(app, ["whatif", "--store", str(store_dir), episode, "--json"])
+    answer = json.loads(res.output)
+    columns = [("logged", answer["logged"])] + [
+        (f"{r['algorithm']}/{r['hv_mode']}", r) for r in answer["replays"]
+    ]
+    assert len(titles) == len(columns) == 7
+    for (name, row), title in zip(columns, titles, strict=True):
+        cell = printed[name]
+        if row.get("invalid_reason"):
+            assert f"INVALID: {row['invalid_reason']}"[:30] in " ".join(title.split())
+            assert cell["tta_s"] == "yes" or cell["invalid"].startswith("yes")
+            continue
+        m = _TITLE.search(title.splitlines()[1])
+        assert m is not None, title
+        assert m["v0"] == f"{row['initial_speed_kmh']:.1f}"
+        if cell["tta_s"] == "-1.00":
+            stop = "full stop" if cell["full_stop"] == "yes" else "stopped"
+            assert m["tta"] == f"none ({stop})"
+        elif cell["tta_s"] == "-":
+            assert m["tta"] == "n/a"
+        else:
+            assert m["tta"] == f"{cell['tta_s']} s" == f"{row['tta_s']:.2f} s"
+        assert bool(m["danger"]) == (cell["danger"] == "yes") == bool(row["danger"])
+    records = _metadata(mcap)
+    topics, _ = read_mcap(mcap)
+    events = [m for _, m in topics[layout.EVENTS_TOPIC]]
+    t_spawn = float(answer["logged"]["t_spawn_s"])
+    for name, row in columns[1:]:
+        rec = records[f"run:/replay/{name}"]
+        for field in mcapfile.RUN_FIELDS:
+            want = row.get(field)
+            if isinstance(want, float):
+                assert float(rec[field]) == want or (math.isnan(want) and rec[field] == "nan")
+            elif isinstance(want, bool):
+                assert rec[field] == ("true" if want else "false"), (name, field)
+            else:
+                assert rec[field] == ("" if want is None else str(want)), (name, field)
+        assert rec["invalid"] == ("true" if row["invalid"] else "false")
+        assert rec["invalid_reason"] == (row.get("invalid_reason") or "")
+        mine = [e for e in events if e.name == f"/replay/{name}"]
+        texts = [e.message.split(": ", 1)[1] for e in mine]
+        assert texts[0] == "switch-on" and texts.count("switch-on") == 1
+        assert ("AEB engaged" in texts) == bool(row["aeb"]), name
+        assert any(t.startswith("end: ") for t in texts) == (row["leader"] in ("av", "hv")), name
+        stamps = [e.timestamp.seconds + e.timestamp.nanos * 1e-9 for e in mine]
+        assert stamps == sorted(stamps) and min(stamps) >= t_spawn > 1.0  # not 1970's clock
+        assert len(topics[f"/replay/{name}/markers"]) == len(mine)
 
 
 def test_round_trip_of_stored_replay_samples(store_dir: Path, tmp_path: Path) -> None:

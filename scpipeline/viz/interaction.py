@@ -126,11 +126,13 @@ def _title(ep: Mapping[str, Any], alg: str) -> str:
 
 
 def _outcome_title(ep: Mapping[str, Any], alg: str) -> str:
-    """``SC: id`` / ``v0 = .., TTA = ..``; a full stop's TTA (the flag -1) is not a time."""
+    """``SC: id`` / ``v0 = .., TTA = ..``; a stop's TTA (the flag -1) is not a time, and a
+    stop is a full stop only where the run's ``full_stop`` says so (one forced by AEB, or
+    before the end, is not), as in the tables."""
     tta = ep.get("tta_s")
-    full_stop = bool(ep.get("full_stop")) or (tta is not None and np.isfinite(tta) and tta < 0)
-    if full_stop:
-        tta_s = "none (full stop)"
+    full_stop = bool(ep.get("full_stop"))
+    if full_stop or (tta is not None and np.isfinite(tta) and tta < 0):
+        tta_s = "none (full stop)" if full_stop else "none (stopped)"
     elif tta is None or not np.isfinite(tta):
         tta_s = "n/a"
     else:
