@@ -375,3 +375,36 @@ def test_two_replay_shard_processes_at_once_lose_nothing(store_dir: Path, tmp_pa
     got = Store(shared)
     assert sorted(k for k in got.parts() if k.startswith("replay:")) == ["replay:0/2", "replay:1/2"]
     assert got.read("replays").drop("version").sort(KEY).equals(ref)
+
+
+def test_a_log_ingested_again_leaves_its_replays_stale_until_replayed(tmp_path: Path) -> None:
+    """A recording ingested again in a new version: its episodes' replays are stale (made
+    from the old log): whatif leaves them out, the report names them as needing a replay,
+    and the next replay brings them back."""
+    from scpipeline.replay import whatif
+    from scpipeline.report import build
+
+    study.simulate_study(tmp_path / "study", n_subjects=1, seed=5, formats=("mcap",))
+    ingest([tmp_path / "study"], tmp_path / "store")
+    store = tmp_path / "store"
+    replay(store, algorithms=["sc"], hv_modes=["log"])
+    (log,) = sorted((tmp_path / "study").rglob("*.mcap"))
+    study.simulate_study(tmp_path / "other", n_subjects=1, seed=6, formats=("mcap",))
+    (other,) = sorted((tmp_path / "other").rglob("*.mcap"))
+    shutil.copyfile(other, log)
+    (report,) = ingest([log], store).files
+    assert report.status == "ingested", report
+    eid = str(Store(store).read("episodes").sort("episode_id")["episode_id"][0])
+    answer = whatif.episode_whatif(store, eid)
+    assert answer["replays"] == []
+    assert [r["algorithm"] for r in answer["stale"]] == ["sc"]
+    assert "needs a replay" in answer["stale"][0]["why"]
+    res = build.build_report(store, tmp_path / "report")
+    gone = pl.read_csv(res.out_dir / "tables" / "excluded_replays.csv")
+    n = Store(store).read("episodes").height
+    assert gone.height == n and gone["why"].str.contains("needs a replay").all()
+    assert "need a replay" in (res.out_dir / "summary.md").read_text()
+    assert "every stored replay is stale" in (res.out_dir / "index.html").read_text()
+    replay(store, algorithms=["sc"], hv_modes=["log"])
+    again = whatif.episode_whatif(store, eid)
+    assert again["stale"] == [] and len(again["replays"]) == 1

@@ -29,8 +29,16 @@ def render(ctx: Context) -> str:
     miss = ctx.need("replays", "episode_id", "algorithm", "hv_mode") or ctx.need(
         "episodes", "episode_id", "algorithm"
     )
-    if miss:
+    if miss and ctx.stale_replays.empty:
         return miss
+    if miss:  # every stored replay is stale: say which need a replay
+        ctx.md.append("## Counterfactuals\n\n")
+        stale = html.p(
+            "Not available: every stored replay is stale (made from a log ingested again "
+            "since); scpipe replay brings them back.",
+            "missing",
+        )
+        return stale + "<h3>Replays left out</h3>" + _excluded(ctx, ctx.df("episodes"), None)
     ep, rp = ctx.df("episodes"), ctx.df("replays")
     out = html.p(METHOD, "method")
     hashes = replay_status.params_hashes(rp)
@@ -93,9 +101,12 @@ def _results(ctx: Context, ep: pd.DataFrame, rp: pd.DataFrame, suffix: str, h: s
     return out
 
 
-def _excluded(ctx: Context, ep: pd.DataFrame, rp: pd.DataFrame) -> str:
+def _excluded(ctx: Context, ep: pd.DataFrame, rp: pd.DataFrame | None) -> str:
     """Every replay left out, named (invalid, of a failed interaction, or stale), the
-    invalid ones counted by reason, and the invalid share against the logged truck."""
+    invalid ones counted by reason, and the invalid share against the logged truck
+    (``rp`` None: no current replay)."""
+    if rp is None:
+        rp = pd.DataFrame(columns=["episode_id", "algorithm", "hv_mode", "invalid_reason"])
     inv = tables3.invalid_replay_counts(rp)
     n_inv = int(inv["n"].sum()) if len(inv) else 0
     reason = rp["invalid_reason"].fillna("").astype(str) if "invalid_reason" in rp else None
