@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import tomllib
 from pathlib import Path
 
@@ -46,6 +47,38 @@ def test_params_show_is_valid_toml_of_the_defaults() -> None:
     data = tomllib.loads(res.output)
     assert data["visibility"]["p_min"] == 0.3
     assert data["game"]["lambda"] == 0.2
+
+
+def test_a_store_knows_its_parameter_set(demo_dir: Path, tmp_path: Path) -> None:
+    """params show --store prints the set the study recorded (the one replay, report and
+    whatif use), saying so; params show alone says it prints the defaults; replay with no
+    option on the demo's store reproduces its replays exactly."""
+    store = demo_dir / "store"
+    res = runner.invoke(app, ["params", "show", "--store", str(store)])
+    assert res.exit_code == 0, res.output
+    first = res.output.splitlines()[0]
+    assert first.startswith("# parameters: the store's recorded set") and "'paper'" in first
+    (tmp_path / "shown.toml").write_text(res.output)
+    recorded = paramfile.load(tmp_path / "shown.toml")
+    data = tomllib.loads(res.output)
+    assert data["population"]["name"] == "paper"
+    stored = Store(store).read("replays")
+    (phash,) = set(stored["params_hash"].to_list())
+    assert phash in first and paramfile.params_hash(recorded) == phash
+    res = runner.invoke(app, ["params", "show"])
+    assert (
+        res.output.startswith("# parameters: the defaults") and "--population paper" in res.output
+    )
+    res = runner.invoke(app, ["params", "show", "--store", str(store), "--population", "paper"])
+    assert res.exit_code == 2 and res.output.startswith("error: give --store or --population")
+    copy = tmp_path / "store"
+    shutil.copytree(store, copy)
+    res = runner.invoke(app, ["replay", "--store", str(copy)])
+    assert res.exit_code == 0, res.output
+    assert "the store's recorded set (population 'paper'" in res.output and phash in res.output
+    key = ["episode_id", "algorithm", "hv_mode", "av_replaces"]
+    again = Store(copy).read("replays").sort(key)
+    assert again.equals(stored.sort(key), null_equal=True)
 
 
 def test_params_override_and_invalid_value(tmp_path: Path) -> None:

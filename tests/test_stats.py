@@ -472,15 +472,17 @@ def test_clustered_test_does_not_count_a_subject_twice() -> None:
     assert fisher(3) < fisher(1) / 10
 
 
-@pytest.mark.parametrize("which", ["none in a", "all in b", "empty b"])
+@pytest.mark.parametrize("which", ["none in a", "all in b", "empty b", "few subjects"])
 def test_clustered_test_without_a_finite_estimate_says_so(which: str) -> None:
     y, in_a, subject = _clustered_study(2)
     if which == "none in a":
         y = np.where(in_a, 0, y)
     elif which == "all in b":
         y = np.where(in_a, y, 1)
-    else:
+    elif which == "empty b":
         in_a = np.ones_like(in_a)
+    else:  # a pilot study: the sandwich would give p-values far too small
+        subject = subject % (clustered.MIN_SUBJECTS - 1)
     res = clustered.compare_clustered(y, in_a, subject)
     assert math.isnan(res.p_value) and math.isnan(res.odds_ratio)
     assert res.note.startswith("empty group" if which == "empty b" else "not estimable")

@@ -26,7 +26,12 @@ from scipy import stats as sps
 from statsmodels.genmod import cov_struct, families
 from statsmodels.genmod.generalized_estimating_equations import GEE
 
-__all__ = ["GEE_METHOD", "ClusteredTest", "compare_clustered"]
+__all__ = ["GEE_METHOD", "MIN_SUBJECTS", "ClusteredTest", "compare_clustered"]
+
+#: The fewest subjects the test is made with: the sandwich covariance estimates the
+#: variance from the subjects' own scores, and with a handful of them (a pilot study) it
+#: gives p-values far too small even bias-reduced.
+MIN_SUBJECTS: Final = 10
 
 GEE_METHOD: Final = (
     "GEE (binomial, logit link, exchangeable working correlation within a subject), "
@@ -57,10 +62,12 @@ class ClusteredTest:
     note: str
 
 
-def _unestimable(k_a: int, n_a: int, k_b: int, n_b: int) -> str:
-    """Why the GEE has no finite estimate for these counts ("" when it has)."""
+def _unestimable(k_a: int, n_a: int, k_b: int, n_b: int, subjects: int) -> str:
+    """Why the GEE has no estimate to trust for these counts ("" when it has)."""
     if n_a == 0 or n_b == 0:
         return "empty group: no test"
+    if subjects < MIN_SUBJECTS:
+        return f"not estimable: {subjects} subjects (at least {MIN_SUBJECTS}); read Fisher's test"
     for name, k, n in (("a", k_a, n_a), ("b", k_b, n_b)):
         if k in (0, n):
             what = "no event" if k == 0 else "only events"
@@ -86,7 +93,7 @@ def compare_clustered(
     k_a, n_a = int(y[in_a].sum()), int(in_a.sum())
     k_b, n_b = int(y[~in_a].sum()), int((~in_a).sum())
     n_subj = len(set(labels))
-    note = _unestimable(k_a, n_a, k_b, n_b)
+    note = _unestimable(k_a, n_a, k_b, n_b, n_subj)
     nan2 = (math.nan, math.nan)
     if note:
         return ClusteredTest(k_a, n_a, k_b, n_b, n_subj, math.nan, nan2, math.nan, math.nan, note)
@@ -103,15 +110,17 @@ def compare_clustered(
             cov_struct=cov_struct.Exchangeable(),
         )
         fit = model.fit(cov_type="bias_reduced", maxiter=100)
-    beta, se = float(fit.params[1]), float(np.sqrt(fit.cov_params()[1, 1]))
+    beta, var = float(fit.params[1]), float(fit.cov_params()[1, 1])
     trouble = [str(w.message) for w in caught if "converge" in str(w.message).lower()]
-    if trouble or not (math.isfinite(beta) and math.isfinite(se) and se > 0):
-        why = trouble[0] if trouble else "no finite estimate"
+    if trouble or not (math.isfinite(beta) and math.isfinite(var) and var > 0):
+        # a bias-reduced variance can come out negative with very few subjects
+        why = trouble[0] if trouble else "no positive variance (too few subjects)"
         return ClusteredTest(
             k_a, n_a, k_b, n_b, n_subj, math.nan, nan2, math.nan, math.nan,
             f"not estimable: {why}",
         )  # fmt: skip
-    z = float(np.abs(beta) / se)
+    se = math.sqrt(var)
+    z = abs(beta) / se
     q = float(sps.norm.ppf(0.5 + conf / 2.0))
     p = float(2.0 * sps.norm.sf(z))
     ci = (math.exp(beta - q * se), math.exp(beta + q * se))
