@@ -175,7 +175,7 @@ def test_grouped_replay_of_study_and_real_episodes_is_one_load(
     flat = [e for g in groups for e in g]
     assert [e in real for e in flat] == sorted(e in real for e in flat)  # study first
     assert any(e in real for e in groups[0] + groups[-1]) and len(groups) > 4
-    monkeypatch.setattr(run, "GROUP_EPISODES", 3)
+    monkeypatch.setattr(run, "group_episodes", lambda gb: 3)
     monkeypatch.setattr(run, "LOAD_EPISODES", 2)
     monkeypatch.setattr(run, "FLUSH_BYTES", 1)
     replay(tmp_path / "b")

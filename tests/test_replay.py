@@ -267,7 +267,7 @@ def test_episode_groups_give_the_rows_of_one_load(
     ref = Store(whole)
     # Groups of 5 inputs, each read 2 episodes at a time, their rows streamed into the
     # part in small appends (several Delta appends before the commit).
-    monkeypatch.setattr(run, "GROUP_EPISODES", 5)
+    monkeypatch.setattr(run, "group_episodes", lambda gb: 5)
     monkeypatch.setattr(run, "LOAD_EPISODES", 2)
     monkeypatch.setattr(run, "FLUSH_BYTES", 1)  # every batch's rows at once
     grouped = _copy(store_dir, tmp_path / "b")
@@ -286,7 +286,7 @@ def test_each_group_goes_to_the_store_before_the_next_is_loaded(
     whole = _copy(store_dir, tmp_path / "a")
     replay(whole)
     # No byte bound reached: the rows of a group wait for no other group's.
-    monkeypatch.setattr(run, "GROUP_EPISODES", 5)
+    monkeypatch.setattr(run, "group_episodes", lambda gb: 5)
     monkeypatch.setattr(run, "FLUSH_BYTES", 2**40)
     grouped = _copy(store_dir, tmp_path / "b")
     before = Store(grouped).versions().get("replays", -1)
@@ -408,3 +408,15 @@ def test_a_log_ingested_again_leaves_its_replays_stale_until_replayed(tmp_path: 
     replay(store, algorithms=["sc"], hv_modes=["log"])
     again = whatif.episode_whatif(store, eid)
     assert again["stale"] == [] and len(again["replays"]) == 1
+
+
+def test_the_group_follows_the_memory_budget(store_dir: Path) -> None:
+    """Twice the budget above the fixed part holds twice the episodes; a budget that holds
+    too few is refused in one line before anything is read."""
+    one = run.group_episodes(1.0)
+    assert one == run.group_episodes() >= run.MIN_GROUP_EPISODES
+    free = 1024.0 - run.BASE_MB
+    assert run.group_episodes((run.BASE_MB + 2 * free) / 1024.0) in (2 * one, 2 * one + 1)
+    assert run.group_episodes(0.5) < one < run.group_episodes(2.0)
+    with pytest.raises(ValueError, match=r"memory budget of 0.1 GB \(--memory-gb\)"):
+        replay(store_dir / "no-such-store", memory_gb=0.1)

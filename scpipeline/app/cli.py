@@ -20,6 +20,7 @@ import scpipeline
 from scpipeline.app import episodes_cmd, fit_cli, options, progress, store_cli
 from scpipeline.app.options import (
     AllowMixedOpt,
+    MemoryGbOpt,
     ParamsOpt,
     PopulationOpt,
     StoreOpt,
@@ -313,6 +314,7 @@ def replay(
     samples: Annotated[
         bool, typer.Option("--samples", help="Also store the per-step arrays (replay_samples).")
     ] = False,
+    memory_gb: MemoryGbOpt = 1.0,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Re-run the algorithms on every logged episode (counterfactuals) into `replays`, with
@@ -330,6 +332,7 @@ def replay(
             shard=_parse_shard(shard),
             workers=workers,
             samples=samples,
+            memory_gb=memory_gb,
             progress=None if json_out else progress.Bar("replay"),
         )
     except (ValueError, StoreError) as err:

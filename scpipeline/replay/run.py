@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -43,9 +44,18 @@ EXTEND_S = 10.0
 
 #: Effective episodes (per shard) from which ``replay(workers=N > 1)`` uses worker processes.
 POOL_MIN_EPISODES = 1000
-#: Replay inputs in memory at a time (~1,200 episodes: ~1 M sample rows, ~60 MB of logs
-#: from switch-on), read from the store :data:`LOAD_EPISODES` at a time.
-GROUP_EPISODES = 1200
+#: The memory budget of a replay, GB (``scpipe replay --memory-gb``): the episodes it
+#: holds at a time (a group, :func:`group_episodes`) follow it, read from the store
+#: :data:`LOAD_EPISODES` at a time.
+MEMORY_GB = 1.0
+#: What a replay's peak takes whatever its group (the libraries once imported, the part
+#: writer's buffers, one append), MB, and what each episode of a group adds (its logs from
+#: switch-on, its batch's arrays, its rows until they are appended), MB: measured on this
+#: machine (docs/store.md, "Replay groups and memory").
+BASE_MB = 350.0
+EPISODE_MB = 0.25
+#: The fewest episodes a group holds (below it the per-group reads and appends dominate).
+MIN_GROUP_EPISODES = 50
 LOAD_EPISODES = 300
 
 #: The fewest rows of one table a batch hands to the writer at a time.
@@ -349,6 +359,22 @@ def _replay_groups(
     return tally
 
 
+def group_episodes(memory_gb: float = MEMORY_GB) -> int:
+    """The episodes a replay holds at a time within ``memory_gb`` GB (see
+    :data:`BASE_MB`, :data:`EPISODE_MB`); ``ValueError`` when the budget does not hold
+    :data:`MIN_GROUP_EPISODES`."""
+    n = int((memory_gb * 1024.0 - BASE_MB) // EPISODE_MB)
+    if not math.isfinite(memory_gb) or n < MIN_GROUP_EPISODES:
+        least = (BASE_MB + MIN_GROUP_EPISODES * EPISODE_MB) / 1024.0
+        raise ValueError(
+            f"a memory budget of {memory_gb:g} GB (--memory-gb) is too small for a replay: "
+            "it needs at least "
+            f"{math.ceil(least * 100) / 100:g} GB ({BASE_MB:.0f} MB whatever the group, "
+            f"{EPISODE_MB:g} MB per episode of a group of {MIN_GROUP_EPISODES} or more)"
+        )
+    return n
+
+
 def replay(
     store_dir: Path | str,
     *,
@@ -361,6 +387,7 @@ def replay(
     samples: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
     max_cells: int = 12_000_000,
+    memory_gb: float = MEMORY_GB,
 ) -> ReplaySummary:
     """Replay every effective episode of the store (this shard) and store the results in
     the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed
@@ -370,7 +397,8 @@ def replay(
     Rollouts are outcomes only (no per-step arrays) unless ``samples``: then the per-step
     arrays of every replay go into ``replay_samples`` too.
 
-    The shard's episodes are loaded in groups (:data:`GROUP_EPISODES`) and run in batches
+    The shard's episodes are loaded in groups (as many as ``memory_gb`` GB hold:
+    :func:`group_episodes`; ``--samples`` adds its per-step rows) and run in batches
     (:func:`batching.plan`) of at most ``chunk`` episodes and ``max_cells`` padded
     episode-steps (12 M: about 600 MB of logged inputs; 1/:data:`SAMPLES_CELLS` of that
     with ``samples``, whose rows are per step), at least one per worker; each group's rows
@@ -384,6 +412,7 @@ def replay(
     (``log_txn``).
     """
     _check(algorithms, hv_modes, shard)
+    group = group_episodes(memory_gb)
     store = Store(store_dir)
     i, n = shard
     snap = store.snapshot()  # the replay reads one state of the store throughout
@@ -392,7 +421,7 @@ def replay(
         params, said = chosen.params, chosen.said
     else:
         said = f"parameters: as given; hash {paramfile.params_hash(params)}"
-    groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)
+    groups = inputs.episode_groups(snap, shard, group)
     # Worker processes pay off on large shards only (a spawned worker takes a second or
     # two to start); they start while this process reads the logs.
     big = sum(len(g) for g in groups) >= POOL_MIN_EPISODES
