@@ -111,3 +111,36 @@ def test_one_episode_reads_its_partitions_only(store: Path, tmp_path: Path) -> N
     with pytest.raises(StoreError):
         Store(damaged).read("episodes")
     assert whatif.episode_whatif(damaged, eid) == before
+
+
+def test_a_set_counts_its_invalid_replays_and_refuses_mixed_sets(
+    store: Path, tmp_path: Path
+) -> None:
+    """``--where`` says how many replays it left out as invalid (each with its reason), and
+    does not pool replays of two parameter sets unless asked to show them apart."""
+    answer = whatif.set_whatif(store, "algorithm = 'sc'")
+    reps = Store(store).read("replays")
+    sc_ids = Store(store).read("episodes").filter(pl.col("algorithm") == "sc")["episode_id"]
+    mine = reps.filter(pl.col("episode_id").is_in(sc_ids.to_list()))
+    bad = mine.filter(pl.col("invalid_reason") != "")
+    assert bad.height, "the fake store should hold invalid replays"
+    inv = answer["invalid"]
+    assert (inv["n"], inv["of"]) == (bad.height, mine.height)
+    assert sum(r["n"] for r in inv["by_run"]) == bad.height
+    assert {r["invalid_reason"] for r in inv["replays"]} == set(bad["invalid_reason"])
+    mixed = tmp_path / "mixed"
+    shutil.copytree(store, mixed)
+    other = "ffff0000ffff0000"
+    rp = reps.with_columns(
+        pl.when(pl.col("hv_mode") == "reactive")
+        .then(pl.lit(other))
+        .otherwise(pl.col("params_hash"))
+        .alias("params_hash")
+    )
+    Store(mixed).write_part("replays", {"replays": rp}, {"kind": "replay"})
+    with pytest.raises(WhatIfError, match=f"2 parameter sets.*{other}.*--allow-mixed"):
+        whatif.set_whatif(mixed, "algorithm = 'sc'")
+    apart = whatif.set_whatif(mixed, "algorithm = 'sc'", allow_mixed=True)
+    assert sorted(apart["params_hashes"]) == sorted(["abcd1234abcd1234", other])
+    by_set = {(t["params_hash"], t["hv_mode"]) for t in apart["transitions"]}
+    assert by_set == {("abcd1234abcd1234", "log"), (other, "reactive")}
