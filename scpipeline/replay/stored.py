@@ -126,8 +126,34 @@ def episode_replays(
     when their part does not record it (written by an earlier version).
 
     Raises ``KeyError`` for an episode the store does not hold, :class:`ReplayMismatch`
-    when a run cannot be re-simulated as it was stored."""
+    when a run cannot be re-simulated as it was stored. With ``steps``, the answer for one
+    state of the store is kept (:data:`_KEEP`): ``whatif --plot --mcap`` draws and writes
+    the same runs, re-simulated once."""
     snap = _snapshot(store)
+    if not steps:
+        return _episode_replays(snap, episode_id, steps=False, known=known)
+    key = (
+        episode_id,
+        tuple(paramfile.params_hash(p) for p in known),
+        tuple(sorted((k, str(r.txn)) for k, r in snap.records.items())),
+    )
+    if key not in _KEPT:
+        _KEPT[key] = _episode_replays(snap, episode_id, steps=True, known=known)
+        while len(_KEPT) > _KEEP:
+            _KEPT.pop(next(iter(_KEPT)))
+    return _KEPT[key]
+
+
+#: How many answers with steps :func:`episode_replays` keeps (each one episode's runs; a
+#: store's state is named by its parts' writes, which no other state shares).
+_KEEP: Final = 2
+_KEPT: dict[tuple[Any, ...], EpisodeReplays] = {}
+
+
+def _episode_replays(
+    snap: Snapshot, episode_id: str, *, steps: bool, known: Sequence[Params]
+) -> EpisodeReplays:
+    """:func:`episode_replays` of one snapshot, computed."""
     have = snap.tables()
     eps = snap.read("episodes", where=episode_filter("episodes", [episode_id]))
     if "episodes" not in have or eps.height == 0:
