@@ -334,6 +334,8 @@ def test_parameter_block_reads_back_as_the_parameter_set(report: build.ReportRes
     block = html.unescape(m.group(1))
     assert block == paramfile.dumps(Params())  # what `scpipe params show` prints
     assert params.from_dict(tomllib.loads(block)) == Params()
+    said = "Parameters: the defaults (the store records no parameter set)"
+    assert f"{said}; hash {paramfile.params_hash(Params())}." in text
 
 
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:

@@ -35,6 +35,8 @@ def render(ctx: Context) -> str:
     ph = paramfile.params_hash(ctx.params)
     out += "<h3>Parameters</h3>" + html.p("Errata choices:", "note") + html.table(errata)
     out += html.p(f"Parameter-set hash: {ph} (compare with the replays' params_hash).", "note")
+    if ctx.params_said:  # where the set comes from: the store's record, a file, the defaults
+        out += html.p(ctx.params_said[:1].upper() + ctx.params_said[1:] + ".", "note")
     out += "<details><summary>Full parameter set (TOML)</summary>"
     out += html.pre(paramfile.dumps(ctx.params)) + "</details>"
     out += "<h3>Quarantine</h3>" + _quarantine(ctx)
