@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from scpipeline.contract import outcomes, tables
 from scpipeline.core import metrics
 from scpipeline.core.params import Params
+from scpipeline.ingest.pipeline import ingest
 from scpipeline.replay import (
     LoggedEpisodes,
     batching,
@@ -30,6 +31,7 @@ from scpipeline.replay import (
     run,
 )
 from scpipeline.store import Store, delta
+from scpipeline.synth import study
 
 P = Params()
 KEY = ["episode_id", "algorithm", "hv_mode"]
@@ -206,23 +208,38 @@ def test_ragged_episodes_pad_each_batch_to_its_own_longest_log(store_dir: Path) 
         np.testing.assert_array_equal(a, whole[name], err_msg=name)
 
 
-def test_one_episode_replays_as_in_the_batch(replayed: Path) -> None:
-    """`whatif` replays one episode alone: the same outcomes and invalid flags as the
-    episode's rows of a whole-store replay (a log that runs out is seen either way)."""
-    d = replayed
-    rows = Store(d).read("replays").filter(algorithm="nosc", hv_mode="log")
-    exhausted = rows.filter(pl.col("invalid_reason").str.starts_with("logged truck"))
-    picks = exhausted["episode_id"].to_list()[:1] + rows["episode_id"].to_list()[:1]
-    assert exhausted.height, "the study should have a replay that outlasts its log"
+@pytest.mark.parametrize("extend_s", [0.0, run.EXTEND_S])
+def test_one_episode_replays_as_in_the_batch(
+    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, extend_s: float
+) -> None:
+    """`whatif` replays one episode alone: the same outcomes, invalid flags and time on the
+    truck's extension as the episode's rows of a whole-store replay (a log that runs out,
+    or a replay that runs on past the logged truck, is seen either way)."""
+    d = _copy(store_dir, tmp_path)
+    monkeypatch.setattr(run, "EXTEND_S", extend_s)
+    replay(d, algorithms=["nosc"], hv_modes=["log"])
+    rows = Store(d).read("replays")
+    past = rows.filter(
+        pl.col("invalid_reason").str.starts_with("logged truck")
+        if extend_s == 0
+        else pl.col("extrapolated_s") > 0
+    )
+    assert past.height, "the study should have a replay that outlasts its log"
+    if extend_s > 0:  # extended, none runs out
+        assert not rows["invalid_reason"].str.starts_with("logged truck").any()
+    assert Store(d).parts()["replay:0/1"]["extend_s"] == extend_s
+    picks = past["episode_id"].to_list()[:1] + rows["episode_id"].to_list()[:1]
     for eid in picks:
         one = load_episodes(Store(d), P, only=[eid])
-        r, out, _ = replay_batch(one, "nosc", "log", P, record=False)
+        r, out, _ = replay_batch(one, "nosc", "log", P, record=False, extend_s=extend_s)
         row = rows.filter(pl.col("episode_id") == eid).row(0, named=True)
         assert bool(r.log_exhausted[0]) == row["invalid_reason"].startswith("logged truck")
         for name in ("tta_s", "danger", "full_stop", "collision"):
             want = row[name]
             got = out.values[name][0]
             assert (got == want) or (np.isnan(got) and want is not None and np.isnan(want)), name
+        steps = max(int(r.k_done[0]) - (int(one.length[0]) - 1), 0)
+        assert row["extrapolated_s"] == pytest.approx(steps * r.dt, abs=1e-12)
 
 
 @settings(max_examples=60, deadline=None)
@@ -258,7 +275,7 @@ def test_episode_groups_give_the_rows_of_one_load(
     ref = Store(whole)
     # Groups of 5 inputs, each read 2 episodes at a time, their rows streamed into the
     # part in small appends (several Delta appends before the commit).
-    monkeypatch.setattr(run, "GROUP_EPISODES", 5)
+    monkeypatch.setattr(run, "group_episodes", lambda gb: 5)
     monkeypatch.setattr(run, "LOAD_EPISODES", 2)
     monkeypatch.setattr(run, "FLUSH_BYTES", 1)  # every batch's rows at once
     grouped = _copy(store_dir, tmp_path / "b")
@@ -277,7 +294,7 @@ def test_each_group_goes_to_the_store_before_the_next_is_loaded(
 ) -> None:
     whole = replayed
     # No byte bound reached: the rows of a group wait for no other group's.
-    monkeypatch.setattr(run, "GROUP_EPISODES", 5)
+    monkeypatch.setattr(run, "group_episodes", lambda gb: 5)
     monkeypatch.setattr(run, "FLUSH_BYTES", 2**40)
     grouped = _copy(store_dir, tmp_path / "b")
     before = Store(grouped).versions().get("replays", -1)
@@ -368,3 +385,48 @@ def test_two_replay_shard_processes_at_once_lose_nothing(
     got = Store(shared)
     assert sorted(k for k in got.parts() if k.startswith("replay:")) == ["replay:0/2", "replay:1/2"]
     assert got.read("replays").drop("version").sort(KEY).equals(ref)
+
+
+def test_a_log_ingested_again_leaves_its_replays_stale_until_replayed(tmp_path: Path) -> None:
+    """A recording ingested again in a new version: its episodes' replays are stale (made
+    from the old log): whatif leaves them out, the report names them as needing a replay,
+    and the next replay brings them back."""
+    from scpipeline.replay import whatif
+    from scpipeline.report import build
+
+    study.simulate_study(tmp_path / "study", n_subjects=1, seed=5, formats=("mcap",))
+    ingest([tmp_path / "study"], tmp_path / "store")
+    store = tmp_path / "store"
+    replay(store, algorithms=["sc"], hv_modes=["log"])
+    (log,) = sorted((tmp_path / "study").rglob("*.mcap"))
+    study.simulate_study(tmp_path / "other", n_subjects=1, seed=6, formats=("mcap",))
+    (other,) = sorted((tmp_path / "other").rglob("*.mcap"))
+    shutil.copyfile(other, log)
+    (report,) = ingest([log], store).files
+    assert report.status == "ingested", report
+    eid = str(Store(store).read("episodes").sort("episode_id")["episode_id"][0])
+    answer = whatif.episode_whatif(store, eid)
+    assert answer["replays"] == []
+    assert [r["algorithm"] for r in answer["stale"]] == ["sc"]
+    assert "needs a replay" in answer["stale"][0]["why"]
+    res = build.build_report(store, tmp_path / "report")
+    gone = pl.read_csv(res.out_dir / "tables" / "excluded_replays.csv")
+    n = Store(store).read("episodes").height
+    assert gone.height == n and gone["why"].str.contains("needs a replay").all()
+    assert "need a replay" in (res.out_dir / "summary.md").read_text()
+    assert "every stored replay is stale" in (res.out_dir / "index.html").read_text()
+    replay(store, algorithms=["sc"], hv_modes=["log"])
+    again = whatif.episode_whatif(store, eid)
+    assert again["stale"] == [] and len(again["replays"]) == 1
+
+
+def test_the_group_follows_the_memory_budget(store_dir: Path) -> None:
+    """Twice the budget above the fixed part holds twice the episodes; a budget that holds
+    too few is refused in one line before anything is read."""
+    one = run.group_episodes(1.0)
+    assert one == run.group_episodes() >= run.MIN_GROUP_EPISODES
+    free = 1024.0 - run.BASE_MB
+    assert run.group_episodes((run.BASE_MB + 2 * free) / 1024.0) in (2 * one, 2 * one + 1)
+    assert run.group_episodes(0.5) < one < run.group_episodes(2.0)
+    with pytest.raises(ValueError, match=r"memory budget of 0.1 GB \(--memory-gb\)"):
+        replay(store_dir / "no-such-store", memory_gb=0.1)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -98,16 +100,30 @@ def _expected_runs(store_dir: Path, eid: str) -> list[str]:
 
 
 def _check_time_axis(store_dir: Path, eid: str, topics: dict[str, list[tuple[int, Any]]]) -> float:
-    """Logged messages at ns since spawn; returns the switch-on time (s from spawn)."""
+    """Logged messages at the recording's own log time (its session time of spawn plus the
+    time since spawn); returns that time of switch-on (s)."""
     s = Store(store_dir).read("samples").filter(pl.col("episode_id") == eid).sort("k")
+    ep = Store(store_dir).read("episodes").filter(pl.col("episode_id") == eid)
+    spawn = float(ep["t_spawn_s"][0])
+    assert spawn > 1.0  # a session time, not 0 (nor 1970)
     t_s = s["t_s"].to_numpy()
     t, x, y = _xy(topics["/logged/av/tf"])
-    assert t[0] == 0
-    np.testing.assert_array_equal(t, np.rint((t_s - t_s[0]) * 1e9).astype(np.int64))
+    np.testing.assert_array_equal(t, np.rint((spawn + t_s - t_s[0]) * 1e9).astype(np.int64))
     np.testing.assert_array_equal(x, s["av_x"].to_numpy())
     np.testing.assert_array_equal(y, s["av_y"].to_numpy())
-    assert min(m[0] for msgs in topics.values() for m in msgs) == 0
-    return float(t_s[np.flatnonzero(t_s >= -1e-9)[0]] - t_s[0])
+    assert {m[1].parent_frame_id for m in topics["/logged/av/tf"]} == {"logged/origin"}
+    assert min(m[0] for msgs in topics.values() for m in msgs) == t[0]
+    return spawn + float(t_s[np.flatnonzero(t_s >= -1e-9)[0]] - t_s[0])
+
+
+def _check_origins(topics: dict[str, list[tuple[int, Any]]], prefixes: list[str]) -> None:
+    """Each run's origin placed once in ``world``, each beside the last (none overlaid)."""
+    xs = []
+    for prefix in prefixes:
+        (msg,) = [m[1] for m in topics[f"{prefix}/origin/tf"]]
+        assert (msg.parent_frame_id, msg.child_frame_id) == ("world", f"{prefix[1:]}/origin")
+        xs.append(msg.translation.x)
+    assert len(set(xs)) == len(xs) and min(np.diff(sorted(xs))) >= 120.0
 
 
 def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Path) -> None:
@@ -123,6 +139,7 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
     assert "/crossing/scene" in topics
     assert meta["episode_id"] == episode and "/replay/sc/log=core" in meta["runs"]
     t_on = _check_time_axis(store_dir, episode, topics)
+    _check_origins(topics, ["/logged", *expected])
     inp = load_episodes(Store(store_dir), P, only=[episode])
     for prefix in expected:
         _, alg, mode = prefix.strip("/").split("/")
@@ -140,6 +157,97 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
         labels = vocabulary.decision_labels(r.decision[0, k])
         assert [m["decision"] for m in series] == list(labels)
         np.testing.assert_allclose([m["av_speed_kmh"] for m in series], r.av_v[0, k] * 3.6)
+
+
+def _metadata(path: Path) -> dict[str, dict[str, str]]:
+    """Every metadata record of an MCAP file, by name."""
+    with path.open("rb") as f:
+        return {r.name: dict(r.metadata) for r in make_reader(f).iter_metadata()}
+
+
+_TITLE = re.compile(r"v0 = (?P<v0>[\d.]+|n/a)(?: km/h)?, TTA = (?P<tta>.+?)(?P<danger>, danger)?$")
+
+
+def _printed_table(output: str) -> dict[str, dict[str, str]]:
+    """``{column: {row: cell}}`` of the table ``scpipe whatif ID`` prints."""
+    lines = output.splitlines()
+    head = lines[1].split()
+    rows = {}
+    for line in lines[2 : 2 + len(mcapfile.whatif.SHOWN)]:
+        name, *cells = line.split()
+        rows[name] = cells
+    return {col: {k: v[i] for k, v in rows.items() if i < len(v)} for i, col in enumerate(head)}
+
+
+def test_figure_titles_and_mcap_runs_are_the_table_beside_them(
+    store_dir: Path, episode: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One ``whatif`` prints the table, draws the figure and writes the MCAP file: every
+    number of every column title and every run of the file is the table's (the stored
+    replays'), and the file's events decode with their schema at the recording's time."""
+    from matplotlib.axes import Axes
+
+    titles: list[str] = []
+    real_set_title = Axes.set_title
+
+    def record(ax: Axes, label: str, *args: Any, **kw: Any) -> Any:
+        titles.append(label)
+        return real_set_title(ax, label, *args, **kw)
+
+    monkeypatch.setattr(Axes, "set_title", record)
+    png, mcap = tmp_path / "w.png", tmp_path / "w.mcap"
+    res = CliRunner().invoke(
+        app, ["whatif", "--store", str(store_dir), episode, "--plot", str(png), "--mcap", str(mcap)]
+    )
+    assert res.exit_code == 0, res.output
+    printed = _printed_table(res.output)
+    res = CliRunner().invoke(app, ["whatif", "--store", str(store_dir), episode, "--json"])
+    answer = json.loads(res.output)
+    columns = [("logged", answer["logged"])] + [
+        (f"{r['algorithm']}/{r['hv_mode']}", r) for r in answer["replays"]
+    ]
+    assert len(titles) == len(columns) == 7
+    for (name, row), title in zip(columns, titles, strict=True):
+        cell = printed[name]
+        if row.get("invalid_reason"):
+            assert f"INVALID: {row['invalid_reason']}"[:30] in " ".join(title.split())
+            assert cell["tta_s"] == "yes" or cell["invalid"].startswith("yes")
+            continue
+        m = _TITLE.search(title.splitlines()[1])
+        assert m is not None, title
+        assert m["v0"] == f"{row['initial_speed_kmh']:.1f}"
+        if cell["tta_s"] == "-1.00":
+            stop = "full stop" if cell["full_stop"] == "yes" else "stopped"
+            assert m["tta"] == f"none ({stop})"
+        elif cell["tta_s"] == "-":
+            assert m["tta"] == "n/a"
+        else:
+            assert m["tta"] == f"{cell['tta_s']} s" == f"{row['tta_s']:.2f} s"
+        assert bool(m["danger"]) == (cell["danger"] == "yes") == bool(row["danger"])
+    records = _metadata(mcap)
+    topics, _ = read_mcap(mcap)
+    events = [m for _, m in topics[layout.EVENTS_TOPIC]]
+    t_spawn = float(answer["logged"]["t_spawn_s"])
+    for name, row in columns[1:]:
+        rec = records[f"run:/replay/{name}"]
+        for field in mcapfile.RUN_FIELDS:
+            want = row.get(field)
+            if isinstance(want, float):
+                assert float(rec[field]) == want or (math.isnan(want) and rec[field] == "nan")
+            elif isinstance(want, bool):
+                assert rec[field] == ("true" if want else "false"), (name, field)
+            else:
+                assert rec[field] == ("" if want is None else str(want)), (name, field)
+        assert rec["invalid"] == ("true" if row["invalid"] else "false")
+        assert rec["invalid_reason"] == (row.get("invalid_reason") or "")
+        mine = [e for e in events if e.name == f"/replay/{name}"]
+        texts = [e.message.split(": ", 1)[1] for e in mine]
+        assert texts[0] == "switch-on" and texts.count("switch-on") == 1
+        assert ("AEB engaged" in texts) == bool(row["aeb"]), name
+        assert any(t.startswith("end: ") for t in texts) == (row["leader"] in ("av", "hv")), name
+        stamps = [e.timestamp.seconds + e.timestamp.nanos * 1e-9 for e in mine]
+        assert stamps == sorted(stamps) and min(stamps) >= t_spawn > 1.0  # not 1970's clock
+        assert len(topics[f"/replay/{name}/markers"]) == len(mine)
 
 
 def test_round_trip_of_stored_replay_samples(store_dir: Path, tmp_path: Path) -> None:
@@ -198,8 +306,8 @@ def test_hostile_ids_stay_in_the_folder(
     real = dataclasses.replace(full, runs=full.runs[:1])
     monkeypatch.setattr(
         mcapfile.whatif,
-        "set_whatif",
-        lambda store, where: {"episodes": [{"episode_id": e} for e in HOSTILE]},
+        "select_episodes",
+        lambda store, where: pl.DataFrame({"episode_id": HOSTILE}),
     )
     monkeypatch.setattr(
         mcapfile,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import math
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -22,7 +23,7 @@ from scpipeline.common.parallel import process_pool
 from scpipeline.contract import vocabulary
 from scpipeline.core import driver, geometry, metrics, realdata, rollout, types
 from scpipeline.core.params import Params
-from scpipeline.replay import batching, inputs, rows
+from scpipeline.replay import batching, inputs, paramset, rows
 from scpipeline.store import PartWriter, Snapshot, Store
 
 __all__ = [
@@ -36,11 +37,25 @@ __all__ = [
 
 REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other traits mid-range"
 
+#: How far past its last logged sample a replay against the logged truck may run on, s: the
+#: truck continues at its last logged speed (``LoggedEpisodes.truck``), and the replay says
+#: how long it did (``extrapolated_s``). A replay that outlasts this too is invalid.
+EXTEND_S = 10.0
+
 #: Effective episodes (per shard) from which ``replay(workers=N > 1)`` uses worker processes.
 POOL_MIN_EPISODES = 1000
-#: Replay inputs in memory at a time (~1,200 episodes: ~1 M sample rows, ~60 MB of logs
-#: from switch-on), read from the store :data:`LOAD_EPISODES` at a time.
-GROUP_EPISODES = 1200
+#: The memory budget of a replay, GB (``scpipe replay --memory-gb``): the episodes it
+#: holds at a time (a group, :func:`group_episodes`) follow it, read from the store
+#: :data:`LOAD_EPISODES` at a time.
+MEMORY_GB = 1.0
+#: What a replay's peak takes whatever its group (the libraries once imported, the part
+#: writer's buffers, one append), MB, and what each episode of a group adds (its logs from
+#: switch-on, its batch's arrays, its rows until they are appended), MB: measured on this
+#: machine (docs/store.md, "Replay groups and memory").
+BASE_MB = 350.0
+EPISODE_MB = 0.25
+#: The fewest episodes a group holds (below it the per-group reads and appends dominate).
+MIN_GROUP_EPISODES = 50
 LOAD_EPISODES = 300
 
 #: The fewest rows of one table a batch hands to the writer at a time.
@@ -51,6 +66,8 @@ SAMPLES_CELLS = 32
 #: The most replay rows held before they go to the store (a group's go at its end anyway).
 FLUSH_BYTES = 16 * 2**20
 
+#: What every batch runs: ``(algorithms, hv_modes, params, samples, extend_s)``.
+Job = tuple[tuple[str, ...], tuple[str, ...], Params, bool, float]
 #: What a batch gives back: ``(replays rows, replay_samples rows or None, seconds per
 #: "algorithm/mode")``, the rows with their episode's position in the inputs (``_pos``).
 ChunkResult = tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]
@@ -58,12 +75,18 @@ ChunkResult = tuple[pl.DataFrame, pl.DataFrame | None, dict[str, float]]
 
 @dataclass(frozen=True)
 class ReplaySummary:
+    """What a replay wrote: episodes and replays, the invalid ones, the largest self-replay
+    deviation (m), the parameter set (its hash and where it came from, ``params_said``)."""
+
     episodes: int
     replays: int
     invalid: int
     fidelity_max_m: float
     params_hash: str
     shard: tuple[int, int]
+    params_said: str = ""
+    #: Replays that ran on the logged truck's constant-speed extension (``extrapolated_s``).
+    extrapolated: int = 0
     #: Time spent in each "algorithm/mode" (rollouts, metrics and rows, summed over the
     #: chunks, in whichever process ran them), s; for benchmarks, not in :meth:`to_dict`
     #: (whose output is the same for the same inputs).
@@ -76,6 +99,8 @@ class ReplaySummary:
             "invalid": self.invalid,
             "fidelity_max_m": self.fidelity_max_m,
             "params_hash": self.params_hash,
+            "params": self.params_said,
+            "extrapolated": self.extrapolated,
             "shard": list(self.shard),
         }
 
@@ -107,6 +132,7 @@ def replay_batch(
     *,
     record: bool = True,
     setting: tuple[geometry.Crossing, Params] | None = None,
+    extend_s: float | None = None,
 ) -> tuple[types.Rollout, metrics.Outcomes, geometry.Crossing]:
     """One batched rollout of ``algorithm`` against the logged episodes ``inp``.
 
@@ -121,6 +147,8 @@ def replay_batch(
     Real-data rows (their own Crossing) must share one :meth:`LoggedEpisodes.group_keys` key
     (``replay`` groups them): their params get the HV's cab and the real-data post-end time.
     ``setting``: :func:`batch_setting` of ``inp``, if the caller has it already.
+    ``extend_s``: how far past its log the logged truck continues (default
+    :data:`EXTEND_S`; ``LoggedEpisodes.truck``).
     """
     crossing, params = setting if setting is not None else batch_setting(inp, params)
     logged_av, logged_hv = inp.logs
@@ -136,7 +164,7 @@ def replay_batch(
     )
     hv: types.TruckSource
     if hv_mode == "log":
-        hv = types.LogTruck(logged_hv)
+        hv = types.LogTruck(inp.truck(extend_steps(params, extend_s), params.scenario.dt))
         options = types.Options(record=record, av_reference=logged_av)
     elif hv_mode == "reactive":
         traits = driver.default_traits(inp.v_des, params.driver)
@@ -151,13 +179,20 @@ def replay_batch(
     return r, metrics.compute(r, crossing, params, inp.speed_limit_kmh), crossing
 
 
+def extend_steps(params: Params, extend_s: float | None = None) -> int:
+    """The steps of ``extend_s`` (default :data:`EXTEND_S`) on the parameters' step grid."""
+    return round((EXTEND_S if extend_s is None else extend_s) / params.scenario.dt)
+
+
 def _replay_chunk(
-    args: tuple[inputs.LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, np.ndarray],
+    args: tuple[
+        inputs.LoggedEpisodes, Sequence[str], Sequence[str], Params, bool, float, np.ndarray
+    ],
 ) -> ChunkResult:
     """The :data:`ChunkResult` of one batch of episodes (each group's logs padded when it
     first runs), each row's ``_pos`` its episode's position in the whole inputs
     (``positions``)."""
-    episodes, algorithms, hv_modes, params, samples, positions = args
+    episodes, algorithms, hv_modes, params, samples, extend_s, positions = args
     phash = paramfile.params_hash(params)
     frames = []
     sample_frames = []
@@ -171,7 +206,7 @@ def _replay_chunk(
             t0 = time.perf_counter()
             for idx, sub, setting in zip(groups, subs, settings, strict=True):
                 r, out, crossing = replay_batch(
-                    sub, alg, mode, params, record=samples, setting=setting
+                    sub, alg, mode, params, record=samples, setting=setting, extend_s=extend_s
                 )
                 pos = positions[idx]
                 table = pl.DataFrame(rows.replays(sub, alg, mode, r, out, crossing, phash))
@@ -209,7 +244,7 @@ def _check(algorithms: Sequence[str], hv_modes: Sequence[str], shard: tuple[int,
 
 def _run_batches(
     episodes: inputs.LoggedEpisodes,
-    job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
+    job: Job,
     ranges: list[tuple[int, int]],
     order: np.ndarray,
     pool: ProcessPoolExecutor | None,
@@ -240,12 +275,14 @@ class _Tally:
     inputs: int = 0
     replays: int = 0
     invalid: int = 0
+    extrapolated: int = 0
     fidelity_max_m: float = float("nan")
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def add(self, table: pl.DataFrame, seconds: dict[str, float]) -> None:
         self.replays += table.height
         self.invalid += int((table["invalid_reason"] != "").sum())
+        self.extrapolated += int((table["extrapolated_s"] > 0).sum())
         fid = table["fidelity_m"].drop_nans().drop_nulls()
         if fid.len():
             top = float(fid.max())  # type: ignore[arg-type]
@@ -278,7 +315,7 @@ def _replay_groups(
     snap: Snapshot,
     groups: list[list[str]],
     shard: tuple[int, int],
-    job: tuple[tuple[str, ...], tuple[str, ...], Params, bool],
+    job: Job,
     plan: Callable[[np.ndarray], list[tuple[int, int]]],
     pool: ProcessPoolExecutor | None,
     w: PartWriter,
@@ -305,9 +342,10 @@ def _replay_groups(
         # similar logged length (a stable sort), each padded to its own longest; every
         # row's position says where it goes in the stored order.
         order = np.argsort(episodes.length, kind="stable")
-        batches = _run_batches(
-            episodes, job, plan(episodes.length[order]), order, pool, done_inputs
-        )
+        # Against the logged truck a replay may run on past the log (its extension): a
+        # batch's steps are its longest log's and the extension.
+        steps = episodes.length[order] + (extend_steps(params, job[4]) if "log" in job[1] else 0)
+        batches = _run_batches(episodes, job, plan(steps), order, pool, done_inputs)
         for result in batches:
             _store_rows(w, result, tally.inputs, tally)
         tally.inputs += episodes.n
@@ -319,6 +357,22 @@ def _replay_groups(
     if progress and n_done < total:  # episodes without samples replay nothing
         progress("replay", total, total)
     return tally
+
+
+def group_episodes(memory_gb: float = MEMORY_GB) -> int:
+    """The episodes a replay holds at a time within ``memory_gb`` GB (see
+    :data:`BASE_MB`, :data:`EPISODE_MB`); ``ValueError`` when the budget does not hold
+    :data:`MIN_GROUP_EPISODES`."""
+    n = int((memory_gb * 1024.0 - BASE_MB) // EPISODE_MB)
+    if not math.isfinite(memory_gb) or n < MIN_GROUP_EPISODES:
+        least = (BASE_MB + MIN_GROUP_EPISODES * EPISODE_MB) / 1024.0
+        raise ValueError(
+            f"a memory budget of {memory_gb:g} GB (--memory-gb) is too small for a replay: "
+            "it needs at least "
+            f"{math.ceil(least * 100) / 100:g} GB ({BASE_MB:.0f} MB whatever the group, "
+            f"{EPISODE_MB:g} MB per episode of a group of {MIN_GROUP_EPISODES} or more)"
+        )
+    return n
 
 
 def replay(
@@ -333,6 +387,7 @@ def replay(
     samples: bool = False,
     progress: Callable[[str, int, int], None] | None = None,
     max_cells: int = 12_000_000,
+    memory_gb: float = MEMORY_GB,
 ) -> ReplaySummary:
     """Replay every effective episode of the store (this shard) and store the results in
     the ``replays`` table (part ``replay:<i>/<n>``; other shardings' parts are removed
@@ -342,19 +397,31 @@ def replay(
     Rollouts are outcomes only (no per-step arrays) unless ``samples``: then the per-step
     arrays of every replay go into ``replay_samples`` too.
 
-    The shard's episodes are loaded in groups (:data:`GROUP_EPISODES`) and run in batches
+    The shard's episodes are loaded in groups (as many as ``memory_gb`` GB hold:
+    :func:`group_episodes`; ``--samples`` adds its per-step rows) and run in batches
     (:func:`batching.plan`) of at most ``chunk`` episodes and ``max_cells`` padded
     episode-steps (12 M: about 600 MB of logged inputs; 1/:data:`SAMPLES_CELLS` of that
     with ``samples``, whose rows are per step), at least one per worker; each group's rows
     go into the part once the group is done (or sooner, at the writer's byte bound), each
     with its place in the stored order. The grouping and batching change no result
-    (tested)."""
-    params = params or Params()
+    (tested).
+
+    ``params``: the parameter set (default: the store's recorded set,
+    :func:`scpipeline.replay.paramset.choose`; the summary says which); the part's entry
+    records it whole (``params_toml``); each row the write of the log part it read
+    (``log_txn``).
+    """
     _check(algorithms, hv_modes, shard)
+    group = group_episodes(memory_gb)
     store = Store(store_dir)
     i, n = shard
     snap = store.snapshot()  # the replay reads one state of the store throughout
-    groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)
+    if params is None:
+        chosen = paramset.choose(snap)
+        params, said = chosen.params, chosen.said
+    else:
+        said = f"parameters: as given; hash {paramfile.params_hash(params)}"
+    groups = inputs.episode_groups(snap, shard, group)
     # Worker processes pay off on large shards only (a spawned worker takes a second or
     # two to start); they start while this process reads the logs.
     big = sum(len(g) for g in groups) >= POOL_MIN_EPISODES
@@ -369,13 +436,19 @@ def replay(
         def plan(lengths: np.ndarray) -> list[tuple[int, int]]:
             return batching.plan(lengths, chunk, n_batch, cells)
 
-        job = (tuple(algorithms), tuple(hv_modes), params, samples)
+        job: Job = (tuple(algorithms), tuple(hv_modes), params, samples, EXTEND_S)
         with store.part_writer(f"replay:{i}/{n}", flush_bytes=FLUSH_BYTES) as w:
             tally = _replay_groups(snap, groups, shard, job, plan, pool, w, progress)
             for key in list(store.parts()):
                 if key.startswith("replay:") and not key.endswith(f"/{n}"):
                     store.remove_part(key, missing_ok=True)
-            entry = {"kind": "replay", "params_hash": phash, "version": __version__}
+            entry = {
+                "kind": "replay",
+                "params_hash": phash,
+                "params_toml": paramfile.dumps(params, comments=False),
+                "extend_s": job[4],
+                "version": __version__,
+            }
             w.set_entry({**entry, "episodes": tally.inputs})
     finally:
         if pool is not None:
@@ -387,6 +460,8 @@ def replay(
         fidelity_max_m=tally.fidelity_max_m,
         params_hash=phash,
         shard=shard,
+        params_said=said,
+        extrapolated=tally.extrapolated,
         seconds={
             f"{a}/{m}": tally.seconds.get(f"{a}/{m}", 0.0) for a in algorithms for m in hv_modes
         },
