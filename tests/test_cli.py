@@ -58,11 +58,19 @@ def test_params_show_is_valid_toml_of_the_defaults() -> None:
     assert data["game"]["lambda"] == 0.2
 
 
-def test_a_store_knows_its_parameter_set(demo_dir: Path, tmp_path: Path) -> None:
+def test_a_store_knows_its_parameter_set(tmp_path: Path) -> None:
     """params show --store prints the set the study recorded (the one replay, report and
     whatif use), saying so; params show alone says it prints the defaults; replay with no
-    option on the demo's store reproduces its replays exactly."""
-    store = demo_dir / "store"
+    option on a store of the paper population (as the demo's) reproduces its replays
+    exactly."""
+    study_dir, store = tmp_path / "study", tmp_path / "made"
+    for argv in (
+        ["simulate", "--out", str(study_dir), "--subjects", "1", "--seed", "3"],
+        ["ingest", str(study_dir), "--store", str(store)],
+        ["replay", "--store", str(store), "--hv", "log"],
+    ):
+        res = runner.invoke(app, argv)
+        assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["params", "show", "--store", str(store)])
     assert res.exit_code == 0, res.output
     first = res.output.splitlines()[0]
@@ -82,7 +90,7 @@ def test_a_store_knows_its_parameter_set(demo_dir: Path, tmp_path: Path) -> None
     assert res.exit_code == 2 and res.output.startswith("error: give --store or --population")
     copy = tmp_path / "store"
     shutil.copytree(store, copy)
-    res = runner.invoke(app, ["replay", "--store", str(copy)])
+    res = runner.invoke(app, ["replay", "--store", str(copy), "--hv", "log"])
     assert res.exit_code == 0, res.output
     assert "the store's recorded set (population 'paper'" in res.output and phash in res.output
     key = ["episode_id", "algorithm", "hv_mode", "av_replaces"]

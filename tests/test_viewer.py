@@ -213,7 +213,8 @@ def test_figure_titles_and_mcap_runs_are_the_table_beside_them(
             assert f"INVALID: {row['invalid_reason']}"[:30] in " ".join(title.split())
             assert cell["tta_s"] == "yes" or cell["invalid"].startswith("yes")
             continue
-        m = _TITLE.search(title.splitlines()[1])
+        # a column's title has its lines; a row's (one row per run) the same parts on one line
+        m = _TITLE.search(re.split(r"\n|; ", title)[1])
         assert m is not None, title
         assert m["v0"] == f"{row['initial_speed_kmh']:.1f}"
         if cell["tta_s"] == "-1.00":
