@@ -51,6 +51,7 @@ class Config:
     decider: deciders.Decider | None
     record_decisions: bool
     av_reference: types.Trajectory | None
+    hv_reference: types.Trajectory | None
     settled: Callable[[np.ndarray, np.ndarray], np.ndarray] | None
     #: Steps between decisions, between the driver's perceptions; the lag of the driver's
     #: perceived AV acceleration; the steps after the end of the interaction.
@@ -81,6 +82,7 @@ class Config:
             decider=decider,
             record_decisions=options.record_decisions,
             av_reference=options.av_reference,
+            hv_reference=options.hv_reference,
             settled=settled,
             every=round(sc.decision_period_s / dt),
             perception_every=max(1, round(params.driver.perception_period_s / dt)),
@@ -122,6 +124,9 @@ class State(types.Motion):
     driver: drv.DriverMemory | None
     traits: drv.DriverTraits | None
     noise: drv.EpisodeNoise | None
+    #: The last step at which the reactive truck is where its followed log puts it (None:
+    #: it follows none; ``types.ReactiveTruck.follow``).
+    follow_steps: np.ndarray | None
     av_hist: tuple[np.ndarray, ...] | None
     #: Per-episode constants: the crossing, the speed limits in the game (m/s), the arc
     #: lengths at which each vehicle has cleared the conflict area and its extent (m).
@@ -135,9 +140,11 @@ class State(types.Motion):
     #: Each working episode's row in the logs and in the results (None: the i-th).
     rows: np.ndarray | None
     #: What the recording accumulates (:mod:`scpipeline.core.recording`): the online
-    #: reductions (updated in place) and the largest deviation from a reference (m).
+    #: reductions (updated in place) and the largest deviation from a reference (m);
+    #: the HV's squared speed error from its reference and the steps compared (B, 2).
     online: Online | None
     deviation: np.ndarray | None
+    hv_error: np.ndarray | None
 
     @property
     def n(self) -> int:
@@ -484,10 +491,17 @@ def _hv_update(
         case types.LogTruck(trajectory=log):
             s, v, a, out = _from_log(log, k + 1, state.rows)
             return s, v, a, state.driver, out
-        case types.ReactiveTruck():
+        case types.ReactiveTruck(follow=follow):
             driver, a_new = _driver_step(state, command, k, config)
             hv_s, hv_v = dynamics.integrate(state.hv_s, state.hv_v, a_new, dt)
             hv_a = np.where(hv_v <= 0, np.maximum(a_new, 0.0), a_new)
+            if follow is not None and state.follow_steps is not None:
+                on_log = k + 1 <= state.follow_steps
+                if on_log.any():
+                    s, v, a, _ = _from_log(follow, k + 1, state.rows)
+                    hv_s, hv_v, hv_a = (
+                        np.where(on_log, x, y) for x, y in ((s, hv_s), (v, hv_v), (a, hv_a))
+                    )
             return hv_s, hv_v, hv_a, driver, None
         case types.ConstantTruck():
             return state.hv_s + state.hv_v * dt, state.hv_v, np.zeros(state.n), state.driver, None

@@ -9,7 +9,8 @@ what the rollout keeps:
   with the decision records (utilities, rule, F on decision steps) if asked for;
 - the online reductions of the outcome metrics (:class:`~scpipeline.core.reductions.Online`,
   ``Options(record=False)``);
-- the largest deviation of the AV from a reference trajectory (``av_reference``).
+- the largest deviation of the AV from a reference trajectory (``av_reference``), and the
+  squared speed error of the truck from one (``hv_reference``).
 
 The last two are per episode and live in the rollout's state, so that they follow the
 episodes when finished ones are dropped.
@@ -96,11 +97,33 @@ def record(
         recorder.add(row)
     if state.online is not None:
         state.online.update(row, state.crossing, config.params)
+    if state.hv_error is not None:
+        assert config.hv_reference is not None
+        _speed_error(state.hv_error, config.hv_reference, j, row.hv_v, row.valid, state.rows)
     if state.deviation is not None:
         assert config.av_reference is not None
         dev = _deviation(state.deviation, config.av_reference, j, row.av_s, row.valid, state.rows)
         return state.evolve(deviation=dev)
     return state
+
+
+def _speed_error(
+    err: np.ndarray,
+    ref: types.Trajectory,
+    k: int,
+    hv_v: np.ndarray,
+    valid: np.ndarray,
+    rows: np.ndarray | None,
+) -> None:
+    """``err`` (B, 2) updated in place with step ``k``: the squared difference of ``hv_v``
+    from ``ref.v`` and one more step where both are valid (``rows`` as for
+    :func:`_deviation`)."""
+    if k >= ref.v.shape[1]:
+        return
+    both = valid & protocol.column(ref.valid, k, rows)
+    diff = np.where(both, hv_v - protocol.column(ref.v, k, rows), 0.0)
+    err[:, 0] += diff * diff
+    err[:, 1] += both
 
 
 def _deviation(

@@ -83,7 +83,10 @@ def rollout(
 
     ``options.av_reference``: a trajectory to compare the AV with (a replay's log):
     ``Rollout.av_deviation_m`` is then the largest |AV arc length - reference| over the
-    steps valid in both (0 if none).
+    steps valid in both (0 if none). ``options.hv_reference``: a trajectory to compare the
+    truck's speed with (a logged truck, for a reactive one): ``Rollout.hv_speed_sse`` is
+    the sum of the squared speed differences over the steps valid in both,
+    ``Rollout.hv_speed_steps`` their number.
 
     ``options.compact`` (outcomes only): drop the episodes that are done from the working
     arrays once they are :data:`COMPACT_SHARE` of them, so that a batch of episodes of
@@ -138,7 +141,11 @@ def _in_timeline_order(
     if rows is None:
         return crossing, start, hv, None
     if isinstance(hv, types.ReactiveTruck):
-        hv = batch.take(hv, rows)
+        # The followed log is read at the original rows, like a logged truck's.
+        follow = hv.follow
+        hv = dataclasses.replace(
+            batch.take(dataclasses.replace(hv, follow=None), rows), follow=follow
+        )
     return crossing.take(rows), batch.take(start, rows), hv, rows
 
 
@@ -154,11 +161,13 @@ def initial_state(
     ``rows``: each episode's row in the logs (None: the i-th); ``record``: the rollout
     keeps its steps (else the state accumulates the reductions)."""
     n, p = start.n, config.params
-    traits = driver = noise = av_hist = None
+    traits = driver = noise = av_hist = follow_steps = None
     if isinstance(config.hv, types.ReactiveTruck):
         truck = config.hv.filled(start, p.driver)
         assert truck.traits is not None and truck.seeds is not None
         traits = truck.traits
+        if truck.follow is not None and truck.follow_steps is not None:
+            follow_steps = np.asarray(truck.follow_steps, dtype=np.int64)
         noise = drv.EpisodeNoise.of(truck.seeds)
         driver = drv.initial_memory(n)
         av_hist = (np.array(start.av_a),) * (config.lag_steps + 1)
@@ -187,6 +196,7 @@ def initial_state(
         driver=driver,
         traits=traits,
         noise=noise,
+        follow_steps=follow_steps,
         av_hist=av_hist,
         crossing=crossing,
         av_vmax=types.kmh(start.speed_limit_kmh) * np.ones(n),
@@ -199,6 +209,7 @@ def initial_state(
         rows=rows,
         online=None if record else Online.start(crossing, p.scenario.dt),
         deviation=np.zeros(n) if config.av_reference is not None else None,
+        hv_error=np.zeros((n, 2)) if config.hv_reference is not None else None,
     )
 
 
@@ -215,6 +226,7 @@ class _Results:
     exhausted: np.ndarray
     t_aware: np.ndarray
     deviation: np.ndarray | None
+    hv_error: np.ndarray | None
     facts: Facts | None
 
 
@@ -228,6 +240,7 @@ def _results(state: protocol.State) -> _Results:
         exhausted=state.exhausted,
         t_aware=state.driver.t_aware if state.driver is not None else np.full(state.n, np.nan),
         deviation=state.deviation,
+        hv_error=state.hv_error,
         facts=state.online.result() if state.online is not None else None,
     )
 
@@ -326,4 +339,6 @@ def _rollout_of(
         hv_t_aware=t_aware,
         facts=res.facts,
         av_deviation_m=res.deviation,
+        hv_speed_sse=None if res.hv_error is None else res.hv_error[:, 0],
+        hv_speed_steps=None if res.hv_error is None else res.hv_error[:, 1].astype(np.int64),
     )

@@ -141,10 +141,20 @@ class LogTruck:
 class ReactiveTruck:
     """The reactive truck-driver model (docs/model.md section 8) with per-episode traits and
     integer seeds (B,); defaults (None): mid-range traits with ``v_des`` the start speed,
-    seeds ``0..B-1`` (:meth:`filled`)."""
+    seeds ``0..B-1`` (:meth:`filled`).
+
+    ``follow``, ``follow_steps``: the truck of episode ``i`` is where ``follow`` (indexed
+    from the rollout's step 0, like a :class:`LogTruck`'s) puts it up to and including step
+    ``follow_steps[i]`` (B,), while the driver perceives and decides from step 0 (its
+    acceleration unused); from then on the driver drives. A replay from spawn so keeps the
+    logged truck until switch-on and hands over a driver whose awareness and decision were
+    simulated (docs/model.md section 8.2). ``follow`` None: the driver drives from step 0
+    (``follow_steps`` is read only with a ``follow``)."""
 
     traits: drv.DriverTraits | None = None
     seeds: np.ndarray | None = None
+    follow: Trajectory | None = None
+    follow_steps: np.ndarray | None = None
 
     def filled(self, start: Start, driver: DriverParams) -> ReactiveTruck:
         """This truck with its defaults filled in for the episodes of ``start``."""
@@ -152,7 +162,7 @@ class ReactiveTruck:
             return self
         traits = self.traits if self.traits is not None else drv.default_traits(start.hv_v, driver)
         seeds = np.arange(start.n) if self.seeds is None else np.asarray(self.seeds)
-        return ReactiveTruck(traits, seeds)
+        return dataclasses.replace(self, traits=traits, seeds=seeds)
 
 
 @dataclass(frozen=True)
@@ -172,6 +182,8 @@ class Options:
     online); ``record_decisions``: the decision records too (needs ``record``);
     ``max_steps``: a cap on the steps (default: ``scenario.max_duration_s``);
     ``av_reference``: a trajectory to compare the AV with (``Rollout.av_deviation_m``);
+    ``hv_reference``: a trajectory to compare the truck's speed with
+    (``Rollout.hv_speed_sse``, ``Rollout.hv_speed_steps``);
     ``compact`` and ``timeline``: the two speed-ups of outcomes-only rollouts, which
     change no result.
     """
@@ -182,6 +194,7 @@ class Options:
     compact: bool = True
     timeline: bool = True
     av_reference: Trajectory | None = None
+    hv_reference: Trajectory | None = None
 
     def __post_init__(self) -> None:
         if self.record_decisions and not self.record:
@@ -359,6 +372,10 @@ class Rollout(StepColumns):
     )
     facts: Facts | None = None
     av_deviation_m: np.ndarray | None = None
+    #: With ``Options.hv_reference``: the sum of (HV speed - reference speed)^2 over the
+    #: steps valid in both ((m/s)^2) and the number of those steps; None otherwise.
+    hv_speed_sse: np.ndarray | None = None
+    hv_speed_steps: np.ndarray | None = None
 
     @property
     def n_steps(self) -> int:
