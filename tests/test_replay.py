@@ -172,24 +172,27 @@ def test_ragged_episodes_pad_each_batch_to_its_own_longest_log(store_dir: Path) 
     s = Store(store_dir)
     episodes = load_episodes(s, P)
     whole = _padded(episodes)
-    assert whole["av_s"].shape[1] == int(episodes.length.max()) + 1
+    # The logs a replay from switch-on reads: each episode's steps from its switch-on.
+    on = episodes.length - episodes.lead
+    assert (episodes.lead > 0).all()
+    assert whole["av_s"].shape[1] == int(on.max()) + 1
     # Every row ends with an invalid step (the end of its log is seen in any batch).
     assert not whole["valid"][:, -1].any()
-    np.testing.assert_array_equal(whole["valid"].sum(axis=1), episodes.length)
-    short = np.argsort(episodes.length)[:3]
+    np.testing.assert_array_equal(whole["valid"].sum(axis=1), on)
+    short = np.argsort(on)[:3]
     part = episodes.take(short)
     assert isinstance(part, LoggedEpisodes) and part.episode_id == [
         episodes.episode_id[i] for i in short
     ]
     padded = _padded(part)
     valid = padded["valid"]
-    assert valid.shape[1] == int(episodes.length[short].max()) + 1
+    assert valid.shape[1] == int(on[short].max()) + 1
     t = valid.shape[1]
     for name in inputs.TRAJECTORY:
         got, full = padded[name], whole[name][short]
         # The same valid steps; padding repeats each row's last sample.
         np.testing.assert_array_equal(np.where(valid, got, 0), np.where(valid, full[:, :t], 0))
-        last = got[np.arange(3), episodes.length[short] - 1]
+        last = got[np.arange(3), on[short] - 1]
         np.testing.assert_array_equal(got[:, -1], last)
     # Episodes taken apart (with their own steps) and put together again are the same.
     half = episodes.n // 2

@@ -140,6 +140,17 @@ _KINEMATICS: Final = tuple(_SAMPLES)[
     tuple(_SAMPLES).index("av_x") : tuple(_SAMPLES).index("in_blind_zone") + 1
 ]
 
+#: The identified truck-driver traits (docs/model.md section 8.2), in ``driver_traits``'s order.
+_DRIVER_TRAITS: Final = (
+    "delta",
+    "tau_detect_s",
+    "rho_s",
+    "g_crit_s",
+    "g_0_s",
+    "a_run_mps2",
+    "b_yield_mps2",
+)
+
 REGISTRY: Final = {
     t.name: t
     for t in (
@@ -261,6 +272,52 @@ REGISTRY: Final = {
             doc="the per-step arrays of each replay (scpipe replay --samples), from switch-on",
             absent="written by scpipe replay --samples only",
             key=("episode_id", "algorithm", "hv_mode", "k"),
+        ),
+        Table(
+            "driver_traits",
+            {
+                "subject_id": pl.String,
+                "episode_id": pl.String,
+                "speed_limit_kmh": pl.Float64,
+                "v_des_mps": pl.Float64,
+                "v_des_mps_se": pl.Float64,
+                **{c: pl.Float64 for name in _DRIVER_TRAITS for c in (name, f"{name}_se")},
+                "identified": pl.String,
+                "speed_rmse_mps": pl.Float64,
+                "go_agreement": pl.Float64,
+                "objective": pl.Float64,
+                "episodes": pl.Int64,
+                "block_episodes": pl.Int64,
+                "method": pl.String,
+                "params_hash": pl.String,
+                "version": pl.String,
+            },
+            doc="the reactive truck driver identified from each subject's logged episodes "
+            "(scpipe identify; docs/model.md section 8.2), one row per usable episode of an "
+            "identified subject: the episode's desired speed v_des, the subject's traits "
+            "(delta: its v_des = limit (1 + delta) but for the episode's own deviation) and "
+            "the block's a_run and b_yield, each with its standard error (_se); identified: "
+            "the traits the data inform (the others stay near the prior's centre); the fit's "
+            "RMS truck-speed error and share of go/yield outcomes reproduced over the "
+            "subject's episodes",
+            absent="written by scpipe identify",
+            key=("episode_id",),
+        ),
+        Table(
+            "driver_truth",
+            {
+                "episode_id": pl.String,
+                "subject_id": pl.String,
+                "speed_limit_kmh": pl.Float64,
+                "v_des_mps": pl.Float64,
+                **{name: pl.Float64 for name in _DRIVER_TRAITS if name != "delta"},
+                "seed": pl.Int64,
+            },
+            doc="a synthetic study's own truck-driver traits and random seed of each episode "
+            "(the study's truth.parquet, ingested with --truth); never read by scpipe "
+            "identify, only by the report and the replays of the true traits",
+            absent="synthetic studies ingested with their truth only",
+            key=("episode_id",),
         ),
         Table(
             "sources",

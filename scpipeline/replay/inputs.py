@@ -1,6 +1,6 @@
 """The logged episodes a replay starts from, read from the store ingest wrote.
 
-:class:`LoggedEpisodes` holds a batch of episodes on the core's step grid from switch-on,
+:class:`LoggedEpisodes` holds a batch of episodes on the core's step grid from spawn,
 ragged (no padding); its selections and concatenations are batches of the same kind, and
 it pads the logs of a batch for the core when a replay runs it
 (:attr:`LoggedEpisodes.logs`). :func:`load_episodes` reads the store's effective episodes:
@@ -25,7 +25,9 @@ import polars as pl
 
 from scpipeline.contract import tables
 from scpipeline.core import batch, geometry, realdata, types
+from scpipeline.core import driver as drv
 from scpipeline.core.params import Params
+from scpipeline.replay import drivers
 from scpipeline.store import Snapshot, Store
 from scpipeline.store import episode_filter as _of_episodes
 
@@ -45,32 +47,40 @@ TRAJECTORY = ("av_s", "av_v", "av_a", "hv_s", "hv_v", "hv_a")
 
 @dataclass(frozen=True)
 class LoggedEpisodes:
-    """Logged episodes prepared for the core (B episodes, from switch-on).
+    """Logged episodes prepared for the core (B episodes, from spawn).
 
-    Per episode: its id, the logged algorithm, the speed limit (km/h), the reactive
-    driver's desired speed ``v_des`` (m/s) and ``invalid_reason`` ("" for a usable
-    episode). Real-data episodes also have their own Crossing, which vehicle of the pair
-    the AV replaces ("yielder"/"leader"; "av" for the study's episodes, whose Crossing is
-    the paper's: ``None``) and the HV's cab preset ("" = the parameters' cab); ``None``:
-    a batch of study episodes only.
+    Per episode: its id, its subject ("" for real-data rows), the logged algorithm, the speed
+    limit (km/h), the reactive driver's desired speed ``v_des`` (m/s), ``invalid_reason`` (""
+    for a usable episode), and the traits of the subject's identified driver (``identified``)
+    and, in a synthetic study, the simulator's own (``truth``), NaN where there are none
+    (:mod:`scpipeline.replay.drivers`; loaded on request). Real-data episodes also have their
+    own Crossing, which vehicle of the pair the AV replaces ("yielder"/"leader"; "av" for the
+    study's episodes, whose Crossing is the paper's: ``None``) and the HV's cab preset ("" = the
+    parameters' cab); ``None``: a batch of study episodes only.
 
-    The logs are ragged: trajectory field ``name`` (:data:`TRAJECTORY`; arc length m, speed
-    m/s, acceleration m/s^2) of episode ``i`` is ``flat[name][start[i] : start[i] +
-    length[i]]``, minus from ``entry[name]`` for the names in ``entry`` (arc length = entry
-    - distance). ``flat`` may be the store's whole sample columns (other episodes' rows are
-    never read). :attr:`logs` pads them for the core, to this batch's own longest episode,
-    so the memory a batch takes follows its episodes, not the store's longest log.
-    :meth:`take` and :meth:`concat` give episodes of the same kind.
+    The logs are ragged: trajectory field ``name`` (:data:`TRAJECTORY`; arc length m, speed m/s,
+    acceleration m/s^2) of episode ``i`` is ``flat[name][start[i] : start[i] + length[i]]``,
+    minus from ``entry[name]`` for the names in ``entry`` (arc length = entry - distance), from
+    spawn; its first ``lead[i]`` steps come before switch-on (0 for real-data rows, whose logs
+    start at switch-on). ``flat`` may be the store's whole sample columns (other episodes' rows
+    are never read). :attr:`logs` pads them for the core, to this batch's own longest episode,
+    so the memory a batch takes follows its episodes, not the store's longest log, from
+    switch-on (:attr:`logs`) or from spawn (:attr:`spawn_logs`). :meth:`take` and :meth:`concat`
+    give episodes of the same kind.
     """
 
     episode_id: list[str]
+    subject_id: list[str]
     logged_algorithm: list[str]
     speed_limit_kmh: np.ndarray
     v_des: np.ndarray
     invalid_reason: list[str]
+    identified: drv.DriverTraits
+    truth: drv.DriverTraits
     flat: dict[str, np.ndarray] = field(metadata=batch.SHARED)
     start: np.ndarray
     length: np.ndarray
+    lead: np.ndarray
     entry: dict[str, float] = field(default_factory=dict, metadata=batch.SHARED)
     crossings: list[geometry.Crossing | None] | None = None
     av_replaces: list[str] | None = None
@@ -96,15 +106,24 @@ class LoggedEpisodes:
 
     @functools.cached_property
     def logs(self) -> tuple[types.Trajectory, types.Trajectory]:
-        """The AV's and the truck's logs (B, T), padded with each episode's last sample (not
-        valid) to one step beyond the longest of them: every log then ends with an invalid
-        step, so a replay sees where each one runs out (``log_exhausted``) whatever the
-        episodes it is batched with. Column-major: the rollout reads one step of every
-        episode at a time. Computed once per batch."""
-        length = self.length
+        """The AV's and the truck's logs (B, T) from switch-on, padded with each episode's
+        last sample (not valid) to one step beyond the longest of them: every log then ends
+        with an invalid step, so a replay sees where each one runs out (``log_exhausted``)
+        whatever the episodes it is batched with. Column-major: the rollout reads one step of
+        every episode at a time. Computed once per batch."""
+        return self._padded(self.start + self.lead, self.length - self.lead)
+
+    @functools.cached_property
+    def spawn_logs(self) -> tuple[types.Trajectory, types.Trajectory]:
+        """The logs as :attr:`logs`, from spawn (step ``lead[i]`` is switch-on)."""
+        return self._padded(self.start, self.length)
+
+    def _padded(
+        self, start: np.ndarray, length: np.ndarray
+    ) -> tuple[types.Trajectory, types.Trajectory]:
         t_max = int(length.max()) + 1 if self.n else 1
         steps = np.arange(t_max)
-        at = (self.start[None, :] + np.minimum(steps[:, None], length[None, :] - 1)).T
+        at = (start[None, :] + np.minimum(steps[:, None], length[None, :] - 1)).T
         valid = (steps[:, None] < length[None, :]).T
         av_s, av_v, av_a, hv_s, hv_v, hv_a = (self._column(name, at) for name in TRAJECTORY)
         return types.Trajectory(av_s, av_v, av_a, valid), types.Trajectory(hv_s, hv_v, hv_a, valid)
@@ -132,7 +151,10 @@ class LoggedEpisodes:
     def empty() -> LoggedEpisodes:
         none = np.zeros(0, dtype=np.int64)
         flat = {name: np.zeros(0) for name in TRAJECTORY}
-        return LoggedEpisodes([], [], np.zeros(0), np.zeros(0), [], flat, none, none)
+        nan = drivers.nan_traits(0)
+        return LoggedEpisodes(
+            [], [], [], np.zeros(0), np.zeros(0), [], nan, nan, flat, none, none, none
+        )
 
     @staticmethod
     def concat(*parts: LoggedEpisodes) -> LoggedEpisodes:
@@ -241,13 +263,15 @@ def load_episodes(
     params: Params,
     shard: tuple[int, int] = (0, 1),
     only: Collection[str] | None = None,
+    drivers_of: Collection[str] = (),
 ) -> LoggedEpisodes:
     """Effective episodes of the store (this shard's share, or just ``only``) on the core's
-    step grid, from switch-on: the study's episodes, then the real-data ones, each part
+    step grid, from spawn: the study's episodes, then the real-data ones, each part
     sorted by id. Shard ``(i, n)`` holds the effective episodes
     of the buckets :func:`shard_where` selects: only those partitions of ``episodes`` and
     ``samples`` are read (with ``only``, only those episodes' rows in the partitions they
-    are in)."""
+    are in). ``drivers_of``: the drivers to fill in, ``"identified"`` (the store's
+    ``driver_traits``) and ``"true"`` (``driver_truth``); no other table is read."""
     where = shard_where(shard)
     if only is not None:
         where = where & _of_episodes("episodes", only)
@@ -275,8 +299,24 @@ def load_episodes(
             snap, eps.filter(pl.col("episode_id").is_in(list(real_ids))), cross, samples, params
         )
         eps = eps.filter(~pl.col("episode_id").is_in(list(real_ids)))
-        return LoggedEpisodes.concat(_study_inputs(eps, samples, params), real)
-    return _study_inputs(eps, samples, params)
+        loaded = LoggedEpisodes.concat(_study_inputs(eps, samples, params), real)
+    else:
+        loaded = _study_inputs(eps, samples, params)
+    return _with_drivers(snap, loaded, drivers_of)
+
+
+def _with_drivers(
+    snap: Snapshot, episodes: LoggedEpisodes, drivers_of: Collection[str]
+) -> LoggedEpisodes:
+    """``episodes`` with the drivers ``drivers_of`` filled in from the store."""
+    if not episodes.n or not drivers_of:
+        return episodes
+    identified, truth = episodes.identified, episodes.truth
+    if "identified" in drivers_of and "driver_traits" in snap.tables():
+        identified = drivers.episode_traits(snap.read("driver_traits"), episodes.episode_id)
+    if "true" in drivers_of and "driver_truth" in snap.tables():
+        truth = drivers.truth_traits(snap.read("driver_truth"), episodes.episode_id)
+    return dataclasses.replace(episodes, identified=identified, truth=truth)
 
 
 def load_group(
@@ -285,18 +325,20 @@ def load_group(
     shard: tuple[int, int],
     group: Sequence[str],
     piece: int,
+    drivers_of: Collection[str] = (),
 ) -> LoggedEpisodes:
     """``load_episodes(only=group)`` (``group``: from :func:`episode_groups`), read
     ``piece`` episodes at a time: each piece's frames are gone, its logs kept from
-    switch-on only, before the next is read, so memory holds the group's logs, not the
-    frames they are read from. The same episodes, steps and values as one load."""
+    spawn only, before the next is read, so memory holds the group's logs, not the
+    frames they are read from. The same episodes, steps and values as one load
+    (``drivers_of`` as there)."""
     snap = _snapshot(store)
     step = max(piece, 1)
     if len(group) <= step:
-        return load_episodes(snap, params, shard, only=group)
+        return load_episodes(snap, params, shard, only=group, drivers_of=drivers_of)
     pieces = []
     for a in range(0, len(group), step):
-        loaded = load_episodes(snap, params, shard, only=group[a : a + step])
+        loaded = load_episodes(snap, params, shard, only=group[a : a + step], drivers_of=drivers_of)
         pieces.append(loaded.subset(np.arange(loaded.n)))
         del loaded
     return LoggedEpisodes.concat(*pieces)
@@ -362,7 +404,7 @@ def _episode_runs(
     return columns, lens, starts, where
 
 
-def _from_switch_on(
+def _kept_rows(
     values: dict[str, np.ndarray],
     on: np.ndarray,
     n_on: np.ndarray,
@@ -371,7 +413,7 @@ def _from_switch_on(
     length: np.ndarray,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """``(flat columns, start)`` of :class:`LoggedEpisodes` for the runs ``run`` (of
-    ``lens`` rows, ``n_on`` of them ``on``: from switch-on): one block of rows of the sample
+    ``lens`` rows, ``n_on`` of them ``on``: those kept): one block of rows of the sample
     columns per episode when its times increase (a stored log's do); else (a NaN or
     unordered time) the kept rows are gathered into columns of their own."""
     on_rows = np.flatnonzero(on)
@@ -419,8 +461,11 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
     if keep.size == 0:
         return LoggedEpisodes.empty()
     run = where[keep]  # increasing: episodes and runs are both sorted by episode_id
-    length = n_on[run]
-    columns, start = _from_switch_on(values, on, n_on, lens, run, length)
+    # From spawn (the first sample): the steps before switch-on lead each log.
+    kept = on | before
+    n_kept = np.add.reduceat(kept.astype(np.int64), starts)
+    length = n_kept[run]
+    columns, start = _kept_rows(values, kept, n_kept, lens, run, length)
 
     # v_des: the mean logged truck speed before switch-on (one sum per episode).
     hv_speed = values["hv_speed"].astype(float, copy=False)
@@ -430,15 +475,22 @@ def _study_inputs(eps: pl.DataFrame, samples: pl.DataFrame, params: Params) -> L
         v_des = np.where(nb > 0, sums / nb, hv_speed[starts[run]])
     v_des = np.maximum(v_des, 1.0)
     kept = eps[keep]
+    subjects = kept["subject_id"] if "subject_id" in kept.columns else None
     return LoggedEpisodes(
         episode_id=kept["episode_id"].to_list(),
+        subject_id=["" if s is None else str(s) for s in subjects]
+        if subjects is not None
+        else [""] * kept.height,
         logged_algorithm=[str(a) for a in kept["algorithm"].to_list()],
         speed_limit_kmh=kept["speed_limit_kmh"].cast(pl.Float64).to_numpy().copy(),
         v_des=v_des,
         invalid_reason=[str(x) for x in _path_reasons(kept)],
+        identified=drivers.nan_traits(kept.height),
+        truth=drivers.nan_traits(kept.height),
         flat=columns,
         start=start,
         length=length,
+        lead=length - n_on[run],
         entry={"av_s": av_entry, "hv_s": hv_entry},
     )
 
@@ -525,13 +577,17 @@ def _real_row(
     }
     return LoggedEpisodes(
         episode_id=[ep["episode_id"]],
+        subject_id=[""],
         logged_algorithm=[str(ep["algorithm"])],
         speed_limit_kmh=np.array([float(ep["speed_limit_kmh"])]),
         v_des=np.array([max(v_des, 1.0)]),
         invalid_reason=[""],
+        identified=drivers.nan_traits(1),
+        truth=drivers.nan_traits(1),
         flat=flat,
         start=np.zeros(1, dtype=np.int64),
         length=np.array([hv_s.size + n_ext], dtype=np.int64),
+        lead=np.zeros(1, dtype=np.int64),
         crossings=[c],
         av_replaces=[role],
         hv_cab=[str(row["av_cab"] if swap else row["hv_cab"])],
