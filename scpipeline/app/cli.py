@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 import scpipeline
-from scpipeline.app import episodes_cmd, fit_cli, options, progress, store_cli
+from scpipeline.app import episodes_cmd, fit_cli, identify_cmd, options, progress, store_cli
 from scpipeline.app.options import ParamsOpt, PopulationOpt, StoreOpt, WhereOpt, WorkersOpt
 
 if TYPE_CHECKING:
@@ -38,6 +38,7 @@ app.add_typer(params_app, name="params")
 app.add_typer(store_cli.app, name="store")
 app.command("episodes")(episodes_cmd.episodes)
 app.command("fit")(fit_cli.fit)
+app.command("identify")(identify_cmd.identify)
 
 
 def _version(value: bool) -> None:
