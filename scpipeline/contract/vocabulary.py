@@ -23,8 +23,10 @@ DECIDERS: Final = (*ALGORITHMS, LOG_DECIDER)
 #: Sources of the truck in a rollout: its logged trajectory (open loop), the reactive
 #: truck-driver model (docs/model.md section 8), or constant speed.
 HV_MODES: Final = ("log", "reactive", "constant")
-#: The truck sources a replay of a logged episode uses.
-REPLAY_HV_MODES: Final = ("log", "reactive")
+#: The truck sources a replay of a logged episode uses: its log, or the reactive driver
+#: with mid-range traits, its subject's identified traits (``scpipe identify``) or a
+#: synthetic study's true traits (docs/model.md section 8.2).
+REPLAY_HV_MODES: Final = ("log", "reactive", "identified", "true")
 
 #: Decision codes of the per-step ``decision`` record.
 DEC_NONE: Final = -1

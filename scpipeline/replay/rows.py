@@ -12,7 +12,7 @@ from scpipeline import __version__
 from scpipeline.contract import tables, vocabulary
 from scpipeline.core import geometry, metrics, rollout, types
 from scpipeline.core.params import Params
-from scpipeline.replay import inputs
+from scpipeline.replay import closedloop, inputs
 
 __all__ = ["replay_samples", "replays"]
 
@@ -94,7 +94,7 @@ def replays(
     self_replay = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (hv_mode == "log")
     dev = r.av_deviation_m if r.av_deviation_m is not None else np.full(n, np.nan)
     fidelity = np.where(self_replay, dev, np.nan)
-    reasons = _invalid_reasons(inp, r, crossing)
+    reasons = closedloop.missing_reasons(inp, hv_mode, _invalid_reasons(inp, r, crossing))
     cols: dict[str, pl.Series | list[Any]] = {
         "episode_id": pl.Series(inp.episode_id, dtype=pl.String),
         "algorithm": _const(algorithm, n),

@@ -20,9 +20,9 @@ from scpipeline import __version__
 from scpipeline.common import paramfile
 from scpipeline.common.parallel import process_pool
 from scpipeline.contract import vocabulary
-from scpipeline.core import driver, geometry, metrics, realdata, rollout, types
+from scpipeline.core import geometry, metrics, realdata, rollout, types
 from scpipeline.core.params import Params
-from scpipeline.replay import batching, inputs, rows
+from scpipeline.replay import batching, closedloop, inputs, rows
 from scpipeline.store import PartWriter, Snapshot, Store
 
 __all__ = [
@@ -110,9 +110,12 @@ def replay_batch(
 ) -> tuple[types.Rollout, metrics.Outcomes, geometry.Crossing]:
     """One batched rollout of ``algorithm`` against the logged episodes ``inp``.
 
-    The AV starts from the logged AV state at switch-on; the truck follows its log
-    (``hv_mode="log"``) or is the reactive driver (docs/model.md section 8) with the traits
-    of :data:`REACTIVE_TRAITS`, seeded from the episode id.
+    The AV starts from the logged AV state at switch-on and the truck follows its log
+    (``hv_mode="log"``); or the truck is the reactive driver (docs/model.md section 8),
+    seeded from the episode id, with the traits of :data:`REACTIVE_TRAITS` (``reactive``),
+    of its subject's identified driver (``identified``) or a synthetic study's own
+    (``true``), from spawn (:mod:`scpipeline.replay.closedloop`; the rollout from
+    switch-on).
 
     ``record=False``: outcomes only (no per-step arrays; see ``types.Options``).
     With ``hv_mode="log"`` the rollout tracks its deviation from the logged AV
@@ -123,6 +126,9 @@ def replay_batch(
     ``setting``: :func:`batch_setting` of ``inp``, if the caller has it already.
     """
     crossing, params = setting if setting is not None else batch_setting(inp, params)
+    if hv_mode in closedloop.DRIVER_MODES:
+        seeds = np.array([_seed(e) for e in inp.episode_id], dtype=np.int64)
+        return closedloop.replay(inp, algorithm, hv_mode, seeds, (crossing, params), record)
     logged_av, logged_hv = inp.logs
     start = types.Start(
         av_s=logged_av.s[:, 0],
@@ -138,11 +144,6 @@ def replay_batch(
     if hv_mode == "log":
         hv = types.LogTruck(logged_hv)
         options = types.Options(record=record, av_reference=logged_av)
-    elif hv_mode == "reactive":
-        traits = driver.default_traits(inp.v_des, params.driver)
-        seeds = np.array([_seed(e) for e in inp.episode_id], dtype=np.int64)
-        hv = types.ReactiveTruck(traits, seeds)
-        options = types.Options(record=record)
     else:
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected log or reactive)")
     r = rollout.rollout(
@@ -300,7 +301,7 @@ def _replay_groups(
             progress("replay", min(n_done, total), total)
 
     for group in groups:
-        episodes = inputs.load_group(snap, params, shard, group, LOAD_EPISODES)
+        episodes = inputs.load_group(snap, params, shard, group, LOAD_EPISODES, job[1])
         # A batch runs until its longest episode is done, so batches hold episodes of
         # similar logged length (a stable sort), each padded to its own longest; every
         # row's position says where it goes in the stored order.
@@ -325,7 +326,7 @@ def replay(
     store_dir: Path | str,
     *,
     algorithms: Sequence[str] = vocabulary.ALGORITHMS,
-    hv_modes: Sequence[str] = vocabulary.REPLAY_HV_MODES,
+    hv_modes: Sequence[str] | None = None,
     params: Params | None = None,
     shard: tuple[int, int] = (0, 1),
     workers: int = 1,
@@ -345,13 +346,16 @@ def replay(
     The shard's episodes are loaded in groups (:data:`GROUP_EPISODES`) and run in batches
     (:func:`batching.plan`) of at most ``chunk`` episodes and ``max_cells`` padded
     episode-steps (12 M: about 600 MB of logged inputs; 1/:data:`SAMPLES_CELLS` of that
-    with ``samples``, whose rows are per step), at least one per worker; each group's rows
+    with ``samples``, whose rows are per step), at least one per worker; ``hv_modes``
+    (default: ``log``, ``reactive`` and the drivers the store holds, ``identified`` and
+    ``true``: :func:`closedloop.store_modes`); each group's rows
     go into the part once the group is done (or sooner, at the writer's byte bound), each
     with its place in the stored order. The grouping and batching change no result
     (tested)."""
     params = params or Params()
-    _check(algorithms, hv_modes, shard)
     store = Store(store_dir)
+    hv_modes = closedloop.store_modes(store.tables()) if hv_modes is None else hv_modes
+    _check(algorithms, hv_modes, shard)
     i, n = shard
     snap = store.snapshot()  # the replay reads one state of the store throughout
     groups = inputs.episode_groups(snap, shard, GROUP_EPISODES)

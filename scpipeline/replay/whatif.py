@@ -18,7 +18,7 @@ from scpipeline.contract import vocabulary
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 from scpipeline.core.types import Rollout
-from scpipeline.replay import inputs, run
+from scpipeline.replay import closedloop, inputs, run
 from scpipeline.store import Store, episode_filter
 
 __all__ = [
@@ -350,9 +350,15 @@ def episode_runs(
     eps = store.read("episodes", where=episode_filter("episodes", [episode_id]))
     logged = eps.row(0, named=True) if eps.height else {}
     if runs is None:
-        runs = [(a, m) for a in vocabulary.ALGORITHMS for m in vocabulary.REPLAY_HV_MODES]
+        modes = closedloop.store_modes(store.tables())
+        runs = [(a, m) for a in vocabulary.ALGORITHMS for m in modes]
     replays: list[ReplayRun] = []
-    one = inputs.load_episodes(store, params, only=[episode_id]) if runs else None
+    drivers_of = {m for _, m in runs}
+    one = (
+        inputs.load_episodes(store, params, only=[episode_id], drivers_of=drivers_of)
+        if runs
+        else None
+    )
     if one is not None and one.n and eps.height:
         if one.n > 1:
             raise WhatIfError(
