@@ -314,8 +314,9 @@ REGISTRY: Final = {
                 "seed": pl.Int64,
             },
             doc="a synthetic study's own truck-driver traits and random seed of each episode "
-            "(the study's truth.parquet, ingested with --truth); never read by scpipe "
-            "identify, only by the report and the replays of the true traits",
+            "(the driver columns of the study's truth.parquet: scpipe ingest --truth, scpipe "
+            "demo); never read by scpipe identify, only by the report and the replays of "
+            "the true traits (hv_mode true)",
             absent="synthetic studies ingested with their truth only",
             key=("episode_id",),
         ),

@@ -191,12 +191,30 @@ def _interactions(
     return runs
 
 
+#: The driver's traits in ``truth.parquet``: column -> field of ``DriverTraits``
+#: (the columns of the store's ``driver_truth``).
+TRUTH_DRIVER = {
+    "v_des_mps": "v_des",
+    "tau_detect_s": "tau_detect",
+    "rho_s": "rho",
+    "g_crit_s": "g_crit",
+    "g_0_s": "g_0",
+    "a_run_mps2": "a_run",
+    "b_yield_mps2": "b_yield",
+}
+
+
 def _write_truth(
     out_dir: Path, schedule: study_plan.Plan, ids: pd.DataFrame, runs: list[_Run]
 ) -> tuple[np.ndarray, Path]:
-    """``truth.parquet`` (the simulator's own outcomes) and each episode's EEG strain."""
+    """``truth.parquet`` (the simulator's own outcomes, and its truck driver's traits and
+    seed: :data:`TRUTH_DRIVER`) and each episode's EEG strain."""
     n = len(ids)
     truth = ids.copy()
+    traits = study_plan.driver_traits(schedule)
+    for column, name in TRUTH_DRIVER.items():
+        truth[column] = getattr(traits, name)
+    truth["seed"] = schedule.seeds
     sensitivity = np.array([schedule.subjects[i].sensitivity for i in schedule.subject_idx])
     strain = np.zeros(n)
     for run in runs:
