@@ -10,7 +10,9 @@ from pathlib import Path
 
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ProgressEvent, ingest
+from scpipeline.ingest.truth import ingest_truth
 from scpipeline.replay import replay
+from scpipeline.replay.identify import identify
 from scpipeline.report.build import build_report
 from scpipeline.synth.study import simulate_study
 
@@ -70,7 +72,7 @@ def run_demo(
     _prepare(out)
     seconds: dict[str, float] = {}
     t0 = time.perf_counter()
-    say(f"1/4 simulate: {subjects} subjects, compact protocol, seed {seed}")
+    say(f"1/5 simulate: {subjects} subjects, compact protocol, seed {seed}")
     files = simulate_study(
         out / "study",
         n_subjects=subjects,
@@ -83,7 +85,7 @@ def run_demo(
     )
     seconds["simulate"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    say("2/4 ingest: recordings and questionnaires into the store")
+    say("2/5 ingest: recordings, questionnaires and the study's true drivers into the store")
     summary = ingest(
         files.recordings["mcap"],
         out / "store",
@@ -93,13 +95,18 @@ def run_demo(
         progress=_files_done(progress),
         workers=workers,
     )
+    ingest_truth(files.truth, out / "store")
     seconds["ingest"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    say("3/4 replay: sc, nosc, rss x HV log, reactive on every episode")
+    say("3/5 identify: each subject's truck driver from its logged episodes")
+    identify(out / "store", params=params, workers=workers, progress=progress)
+    seconds["identify"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    say("4/5 replay: sc, nosc, rss x HV log, reactive, identified, true on every episode")
     rep = replay(out / "store", params=params, workers=workers, progress=progress)
     seconds["replay"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    say("4/4 report: tables, figures, statistics")
+    say("5/5 report: tables, figures, statistics")
     result = build_report(out / "store", out / "report", params=params, progress=progress)
     seconds["report"] = time.perf_counter() - t0
     return DemoResult(
