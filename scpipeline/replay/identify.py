@@ -24,9 +24,9 @@ that subject's logged episodes alone, in two stages:
    episode sees the same ``replicates`` streams, seeded from the episode id and the seed
    alone (never the replays' own streams), so the objective is a deterministic function of
    the traits and the validation of the replays is not fitted to their own draws. The
-   standard errors are the curvature of the objective at the optimum (a Laplace
-   approximation, capped at the prior's sd: a flat direction is a trait the data do not
-   inform).
+   standard errors come from each trait's profile of the objective on a grid (the
+   objective is piecewise constant in these traits, so its curvature says nothing; a trait
+   whose profile is flat over its range is one the data do not inform).
 
 Only the store's ``episodes`` and ``samples`` are read (never ``driver_truth``); the result
 is the ``driver_traits`` table, one part per subject (``identify:<subject>``), so that
@@ -81,6 +81,10 @@ DECISION_TRAITS: Final = ("tau_detect_s", "rho_s", "g_crit_s", "g_0_s")
 CHUNK_EPISODES: Final = 6000
 #: A standard error above this share of the prior's sd: the data do not inform the trait.
 INFORMED_SHARE: Final = 0.7
+#: The decision traits' profiles: grid points across the bounds, and the rise of the
+#: objective (a negative log-likelihood: 0.5 is one standard error) that bounds the interval.
+PROFILE_POINTS: Final = 9
+PROFILE_RISE: Final = 0.5
 
 
 @dataclass(frozen=True)
@@ -510,36 +514,37 @@ def _search(
 def _uncertainty(
     ev: _Evaluator, subs: Sequence[_Subject], best: Sequence[np.ndarray]
 ) -> list[dict[str, float]]:
-    """Per subject: each decision trait's standard error from the objective's curvature
-    (three points a quarter of the prior's sd apart, inside the bounds; capped at the
-    prior's sd), and the fit's RMS speed error and share of go/yield outcomes reproduced
-    at the optimum."""
+    """Per subject: each decision trait's standard error from its profile on a grid
+    (:data:`PROFILE_POINTS` across its bounds, the other traits at the optimum): half the
+    span of the grid points whose objective is within :data:`PROFILE_RISE` of the best,
+    at least half a grid step (a trait the data do not inform spans its whole range: the
+    prior's sd). The objective is piecewise constant in the decision traits (an outcome
+    flips or not), so its curvature at the optimum says nothing; its profile does. Also
+    the fit's RMS speed error and share of go/yield outcomes reproduced at the optimum."""
     d = ev.params.driver
     traits = {t.column: t for t in drivers.TRAITS}
-    lo = np.array([traits[c].bounds(d)[0] for c in DECISION_TRAITS])
-    hi = np.array([traits[c].bounds(d)[1] for c in DECISION_TRAITS])
-    h = 0.25 * ev.sd
+    grids = [np.linspace(*traits[c].bounds(d), PROFILE_POINTS) for c in DECISION_TRAITS]
     requests = {}
     for i, x in enumerate(best):
-        c = np.clip(x, lo + h, hi - h)
         pts = [x]
-        for j in range(len(DECISION_TRAITS)):
-            for off in (-1.0, 0.0, 1.0):
+        for j, grid in enumerate(grids):
+            for g in grid:
                 y = x.copy()
-                y[j] = c[j] + off * h[j]
+                y[j] = g
                 pts.append(y)
         requests[i] = np.array(pts)
     energies = ev.energies(requests)
     ep, cand, _ = ev.rows({i: requests[i][:1] for i in requests})
     mse, go = ev.run(ep, np.concatenate([requests[i][:1] for i in sorted(requests)])[cand])
     out = []
-    for i in range(len(best)):
-        e = energies[i][1:].reshape(len(DECISION_TRAITS), 3)
-        curv = (e[:, 0] + e[:, 2] - 2 * e[:, 1]) / h**2
-        se = np.where(curv > 0, 1 / np.sqrt(np.maximum(curv, 1e-12)), ev.sd)
-        se = np.minimum(se, ev.sd)
+    for i, x in enumerate(best):
+        e = energies[i][1:].reshape(len(DECISION_TRAITS), PROFILE_POINTS)
+        row = {}
+        for j, (c, grid) in enumerate(zip(DECISION_TRAITS, grids, strict=True)):
+            near = np.append(grid[e[j] <= energies[i][0] + PROFILE_RISE], x[j])
+            half_step = (grid[1] - grid[0]) / 2
+            row[f"{c}_se"] = float(max((near.max() - near.min()) / 2, half_step))
         mine = cand == i
-        row = {f"{c}_se": float(v) for c, v in zip(DECISION_TRAITS, se, strict=True)}
         row["speed_rmse_mps"] = float(np.sqrt(mse[mine].mean()))
         row["go_agreement"] = float((go[mine] == ev.go_log[ep[mine]][:, None]).mean())
         row["objective"] = float(energies[i][0])
@@ -717,9 +722,11 @@ def identify(
     t0 = time.perf_counter()
     episodes = inputs.load_episodes(snap, params)
     subs, skipped = _subjects(episodes, subjects)
-    for msg in skipped.values():
+    for name, msg in skipped.items():
         if say:
             say(msg)
+        # A subject that can no longer be identified keeps no earlier row.
+        store.remove_part(f"identify:{name}", missing_ok=True)
     if not subs:
         raise ValueError(
             f"store {store_dir}: no subject has {MIN_EPISODES} usable logged episodes "
@@ -740,7 +747,5 @@ def identify(
         frame = _rows(sub, params, phash)
         store.write_part(f"identify:{sub.subject_id}", {"driver_traits": frame}, entry)
         n_rows += frame.height
-    for name in skipped:
-        store.remove_part(f"identify:{name}", missing_ok=True)
     seconds["write"] = time.perf_counter() - t0
     return IdentifySummary(len(subs), n_rows, skipped, phash, seconds)

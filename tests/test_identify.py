@@ -1,0 +1,196 @@
+"""Identifying each subject's truck driver (scpipeline.replay.identify, ``scpipe
+identify``) and replaying it (the ``identified`` and ``true`` truck modes, closed-loop from
+spawn), on a small simulated and ingested study.
+
+What 9 episodes of one subject inform, and the tolerances tested here (measured on the demo
+study, docs/model.md section 8.2): ``v_des`` (per episode) within 0.6 m/s in the median,
+``a_run`` (per block, where the run-up bound holds the truck back) within 0.15 m/s^2,
+``b_yield`` (per block, where the truck yielded) within 0.05 m/s^2, and ``g_0`` within
+0.4 s on average. ``tau_detect``, ``rho`` and ``g_crit`` move the
+truck only through a few discrete events per episode (when the AV is noticed, when the
+driver decides, whether a gap is taken), and 9 episodes do not pin them down: they are not
+tested for recovery.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+from typer.testing import CliRunner
+
+from scpipeline.app.cli import app
+from scpipeline.core.params import Params
+from scpipeline.ingest.pipeline import ingest
+from scpipeline.ingest.truth import PART as TRUTH_PART
+from scpipeline.ingest.truth import ingest_truth
+from scpipeline.replay import closedloop, identify, inputs, replay, whatif
+from scpipeline.store import Store
+from scpipeline.synth import study
+
+P = Params()
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def study_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("identify")
+    study.simulate_study(root / "study", n_subjects=3, seed=11, formats=("mcap",))
+    ingest([root / "study"], root / "store")
+    ingest_truth(root / "study" / "truth.parquet", root / "store")
+    identify.identify(root / "store", params=P)
+    return root
+
+
+def _copy(study_dir: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "store"
+    shutil.copytree(study_dir / "store", dst)
+    return dst
+
+
+def _truth(study_dir: Path) -> pl.DataFrame:
+    return pl.read_parquet(study_dir / "study" / "truth.parquet")
+
+
+def test_informed_traits_are_recovered_within_their_tolerances(study_dir: Path) -> None:
+    got = Store(study_dir / "store").read("driver_traits")
+    assert got.height == 27 and got["subject_id"].n_unique() == 3
+    both = got.join(_truth(study_dir), on="episode_id", suffix="_true")
+    assert both.height == 27
+
+    def err(name: str) -> np.ndarray:
+        return np.abs((both[name] - both[f"{name}_true"]).to_numpy())
+
+    assert np.median(err("v_des_mps")) < 0.6
+    # A block's a_run shows only where the run-up bound holds the truck back, b_yield only
+    # where the truck yielded: those blocks are recovered (in the others the prior keeps
+    # the trait near its centre, with a standard error near the prior's sd).
+    d = P.driver
+    for name, tol in (("a_run_mps2", 0.15), ("b_yield_mps2", 0.05)):
+        trait = next(t for t in identify.drivers.TRAITS if t.column == name)
+        sd = trait.prior(d)[1]
+        informed = (both[f"{name}_se"] < identify.INFORMED_SHARE * sd).to_numpy()
+        assert informed.sum() >= 6, name
+        assert err(name)[informed].max() < tol, name
+    per_subject = both.group_by("subject_id").agg(
+        (pl.col("g_0_s") - pl.col("g_0_s_true")).abs().first()
+    )
+    assert per_subject["g_0_s"].mean() < 0.4
+    # Every trait within the population's bounds, with a standard error no larger than the
+    # prior's sd, and the fit's error and provenance in the row.
+    for tr in identify.drivers.TRAITS:
+        lo, hi = tr.bounds(d)
+        assert got[tr.column].is_between(lo - 1e-9, hi + 1e-9).all(), tr.column
+        assert (got[f"{tr.column}_se"] <= tr.prior(d)[1] + 1e-9).all(), tr.column
+    assert (got["episodes"] == 9).all() and (got["block_episodes"] == 3).all()
+    assert (got["method"] == identify.METHOD).all()
+    assert got["speed_rmse_mps"].is_between(0, 5).all()
+    assert got["go_agreement"].is_between(0, 1).all()
+
+
+def test_identification_never_reads_the_truth_and_a_subject_is_its_own(
+    study_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same subject identified alone, from a store whose truth is gone and with every
+    read of the truth refused, gets the same row as with the other subjects beside it."""
+    d = _copy(study_dir, tmp_path)
+    store = Store(d)
+    assert "driver_truth" in store.tables()
+    store.remove_part(TRUTH_PART)
+    store.remove_part("identify:S02")
+    real_read = pl.read_parquet
+
+    def no_truth(source: object, *args: object, **kwargs: object) -> pl.DataFrame:
+        assert "truth" not in str(source), f"identify read {source}"
+        return real_read(source, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(pl, "read_parquet", no_truth)
+    identify.identify(d, params=P, subjects=["S02"])
+    alone = Store(d).read("driver_traits").filter(pl.col("subject_id") == "S02")
+    beside = Store(study_dir / "store").read("driver_traits").filter(pl.col("subject_id") == "S02")
+    assert alone.height == 9
+    assert alone.sort("episode_id").equals(beside.sort("episode_id"))
+
+
+def test_a_subject_with_too_few_episodes_is_told_and_gets_no_row(
+    study_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    d = _copy(study_dir, tmp_path)
+    monkeypatch.setattr(identify, "MIN_EPISODES", 10)
+    said: list[str] = []
+    with pytest.raises(ValueError, match="no subject has 10 usable logged episodes"):
+        identify.identify(d, params=P, say=said.append)
+    assert said == [
+        f"subject {s}: 9 usable episode(s), at least 10 needed; not identified"
+        for s in ("S01", "S02", "S03")
+    ]
+    # The earlier rows of subjects that can no longer be identified are gone.
+    assert "driver_traits" not in Store(d).tables()
+
+
+def test_identify_command_refuses_an_unknown_subject_and_a_missing_store(
+    study_dir: Path, tmp_path: Path
+) -> None:
+    res = runner.invoke(app, ["identify", "--store", str(tmp_path / "none")])
+    assert res.exit_code == 2 and res.output.strip().splitlines()[-1].startswith("error:")
+    d = _copy(study_dir, tmp_path)
+    res = runner.invoke(app, ["identify", "--store", str(d), "--subject", "S99"])
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines()[-1] == (
+        "error: no logged episodes of subject(s) S99 in the store"
+    )
+
+
+def test_replays_drive_the_identified_and_true_drivers_from_spawn(
+    study_dir: Path, tmp_path: Path
+) -> None:
+    d = _copy(study_dir, tmp_path)
+    summary = replay(d, algorithms=["sc"], params=P)
+    rows = Store(d).read("replays")
+    # By default every mode the store can drive.
+    assert sorted(set(rows["hv_mode"])) == ["identified", "log", "reactive", "true"]
+    assert summary.replays == 27 * 4
+    for mode in closedloop.DRIVER_MODES:
+        mine = rows.filter(pl.col("hv_mode") == mode)
+        assert mine.height == 27 and not mine["invalid_reason"].str.starts_with("no ").any()
+    # The identified driver is the stored one: its traits reach the core.
+    one = inputs.load_episodes(Store(d), P, drivers_of=("identified", "true"))
+    traits = closedloop.driver_traits(one, "identified", P)
+    stored = Store(d).read("driver_traits").sort("episode_id")
+    assert one.episode_id == stored["episode_id"].to_list()
+    np.testing.assert_array_equal(traits.g_0, stored["g_0_s"].to_numpy())
+    np.testing.assert_array_equal(traits.v_des, stored["v_des_mps"].to_numpy())
+    truth = _truth(study_dir).sort("episode_id")
+    np.testing.assert_array_equal(
+        closedloop.driver_traits(one, "true", P).rho, truth["rho_s"].to_numpy()
+    )
+
+
+def test_a_closed_loop_replay_is_handed_on_from_switch_on(study_dir: Path) -> None:
+    """The rollout of a replay from spawn starts at the logged switch-on state, like a
+    replay from switch-on, with the driver already aware when it noticed the AV before."""
+    eid = Store(study_dir / "store").read("episodes")["episode_id"].sort()[0]
+    runs = whatif.episode_runs(
+        study_dir / "store", eid, P, runs=[("sc", "log"), ("sc", "identified")]
+    )
+    logged, closed = runs.replays
+    for rep in (logged, closed):
+        assert int(rep.rollout.k_switch[0]) == 0
+    np.testing.assert_allclose(closed.rollout.hv_s[0, 0], logged.rollout.hv_s[0, 0])
+    np.testing.assert_allclose(closed.rollout.hv_v[0, 0], logged.rollout.hv_v[0, 0])
+    assert closed.rollout.valid[0].sum() > 1
+
+
+def test_an_episode_without_its_driver_is_flagged_not_replayed_as_another(
+    study_dir: Path, tmp_path: Path
+) -> None:
+    d = _copy(study_dir, tmp_path)
+    Store(d).remove_part("identify:S01")
+    replay(d, algorithms=["rss"], hv_modes=["identified"], params=P)
+    rows = Store(d).read("replays")
+    flagged = rows.filter(pl.col("invalid_reason").str.starts_with("no identified driver"))
+    assert sorted(set(flagged["episode_id"].str.slice(0, 11))) == ["session-S01"]
+    assert flagged.height == 9
