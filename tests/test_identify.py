@@ -78,7 +78,7 @@ def test_informed_traits_are_recovered_within_their_tolerances(study_dir: Path) 
     per_subject = both.group_by("subject_id").agg(
         (pl.col("g_0_s") - pl.col("g_0_s_true")).abs().first()
     )
-    assert per_subject["g_0_s"].mean() < 0.4
+    assert float(per_subject["g_0_s"].to_numpy().mean()) < 0.4
     # Every trait within the population's bounds, with a standard error no larger than the
     # prior's sd, and the fit's error and provenance in the row.
     for tr in identify.drivers.TRAITS:
