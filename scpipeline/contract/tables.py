@@ -274,6 +274,21 @@ REGISTRY: Final = {
             key=("episode_id", "algorithm", "hv_mode", "k"),
         ),
         Table(
+            "replay_drivers",
+            {
+                "episode_id": pl.String,
+                "algorithm": pl.String,
+                "hv_mode": pl.String,
+                "hv_speed_rmse_mps": pl.Float64,
+            },
+            partition_by=(BUCKET,),
+            doc="the closed-loop replays of each episode's logged algorithm (hv_mode "
+            "reactive, identified, true; written with replays): the RMS difference of the "
+            "reactive truck's speed from the logged one from switch-on (m/s)",
+            absent="written by scpipe replay with a reactive truck mode",
+            key=("episode_id", "algorithm", "hv_mode"),
+        ),
+        Table(
             "driver_traits",
             {
                 "subject_id": pl.String,

@@ -30,6 +30,7 @@ __all__ = [
     "from_switch_on",
     "missing_reasons",
     "replay",
+    "speed_rmse",
     "store_modes",
 ]
 
@@ -102,16 +103,29 @@ def replay(
         follow=hv_log,
         follow_steps=np.asarray(inp.lead, dtype=np.int64),
     )
+    # The truck's speed error from the log, counted from switch-on (before it, the truck
+    # is on the log).
+    after = np.arange(hv_log.valid.shape[1])[None, :] >= inp.lead[:, None]
+    reference = dataclasses.replace(hv_log, valid=hv_log.valid & after)
     r = rollout.rollout(
         crossing,
         start,
         av=types.Decide(algorithm),
         hv=truck,
         params=params,
-        options=types.Options(record=record),
+        options=types.Options(record=record, hv_reference=reference),
     )
     out = metrics.compute(r, crossing, params, inp.speed_limit_kmh)
     return (from_switch_on(r, inp.lead) if record else r), out, crossing
+
+
+def speed_rmse(r: types.Rollout) -> np.ndarray:
+    """The RMS difference of the truck's speed from the logged one from switch-on (m/s,
+    (B,)), NaN for a rollout that did not compare them (:func:`replay` does)."""
+    if r.hv_speed_sse is None or r.hv_speed_steps is None:
+        return np.full(r.k_switch.shape[0], np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(r.hv_speed_steps > 0, np.sqrt(r.hv_speed_sse / r.hv_speed_steps), np.nan)
 
 
 def from_switch_on(r: types.Rollout, lead: np.ndarray) -> types.Rollout:

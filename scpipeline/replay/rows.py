@@ -89,7 +89,10 @@ def replays(
 ) -> dict[str, pl.Series | list[Any]]:
     """The ``replays`` columns of one batch replayed by ``algorithm`` against the truck
     ``hv_mode``: outcomes, validity, and the fidelity (m) of a self-replay with the logged
-    truck (the logged algorithm against ``"log"``; NaN for every other replay)."""
+    truck (the logged algorithm against ``"log"``; NaN for every other replay); then
+    :data:`SPEED_ERROR`, the reactive truck's RMS speed error from the log in a closed-loop
+    replay of the logged algorithm (NaN otherwise), which :func:`split_drivers` moves to
+    ``replay_drivers``."""
     n = inp.n
     self_replay = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (hv_mode == "log")
     dev = r.av_deviation_m if r.av_deviation_m is not None else np.full(n, np.nan)
@@ -117,8 +120,27 @@ def replays(
     av_s0, hv_s0 = logged_av.s[:, 0].astype(float), logged_hv.s[:, 0].astype(float)
     cols["av_switch_on_dist_m"] = pl.Series(crossing.av_entry_s - av_s0, dtype=pl.Float64)
     cols["hv_switch_on_dist_m"] = pl.Series(crossing.hv_entry_s - hv_s0, dtype=pl.Float64)
-    assert tuple(cols) == tables.columns("replays")
+    own = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (
+        hv_mode in closedloop.DRIVER_MODES
+    )
+    speed_err = np.where(own, closedloop.speed_rmse(r), np.nan)
+    cols["hv_speed_rmse_mps"] = pl.Series(speed_err.astype(np.float64), dtype=pl.Float64)
+    assert tuple(cols) == (*tables.columns("replays"), SPEED_ERROR)
     return cols
+
+
+def split_drivers(table: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """A batch's :func:`replays` frame (and its other columns, e.g. ``_pos``) as its
+    ``replays`` rows and its ``replay_drivers`` rows (the closed-loop replays of the logged
+    algorithm: those whose truck speed error is set)."""
+    keep = [c for c in table.columns if c not in tables.columns("replays") or c in _DRIVER_KEY]
+    own = table.select(keep).filter(pl.col(SPEED_ERROR).is_not_nan())
+    return table.drop(SPEED_ERROR), own
+
+
+#: The truck's speed error of a closed-loop replay (``replay_drivers``), and its key.
+SPEED_ERROR = "hv_speed_rmse_mps"
+_DRIVER_KEY = ("episode_id", "algorithm", "hv_mode")
 
 
 def replay_samples(

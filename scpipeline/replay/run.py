@@ -261,8 +261,13 @@ def _store_rows(w: PartWriter, result: ChunkResult, offset: int, tally: _Tally) 
     """One batch's rows into the part being written, each with its place in the stored
     order (its input's position: ``offset`` + its position in its group)."""
     table, steps, seconds = result
+    table, own = rows.split_drivers(table)
     tally.add(table, seconds)
-    for name, frame, per_step in (("replays", table, False), ("replay_samples", steps, True)):
+    for name, frame, per_step in (
+        ("replays", table, False),
+        ("replay_samples", steps, True),
+        ("replay_drivers", own, False),
+    ):
         if frame is None or frame.height == 0:
             continue
         frame = frame.with_columns(pl.col("_pos") + offset)
