@@ -28,6 +28,7 @@ from scpipeline.ingest.pipeline import ingest
 from scpipeline.ingest.truth import PART as TRUTH_PART
 from scpipeline.ingest.truth import ingest_truth
 from scpipeline.replay import closedloop, identify, inputs, replay, whatif
+from scpipeline.report.sections import drivers
 from scpipeline.store import Store
 from scpipeline.synth import study
 
@@ -167,6 +168,35 @@ def test_replays_drive_the_identified_and_true_drivers_from_spawn(
     np.testing.assert_array_equal(
         closedloop.driver_traits(one, "true", P).rho, truth["rho_s"].to_numpy()
     )
+    # The closed-loop replays of the logged algorithm keep the truck's speed error.
+    errors = Store(d).read("replay_drivers")
+    assert sorted(errors.group_by("hv_mode").len().rows()) == [
+        (m, 9) for m in sorted(closedloop.DRIVER_MODES)
+    ]
+    assert (errors["algorithm"] == "sc").all()
+    assert errors["hv_speed_rmse_mps"].is_between(0, 10).all()
+    # The report's self-consistency table counts them, mode by mode.
+    table = drivers.self_consistency(
+        Store(d).read("episodes").to_pandas(), rows.to_pandas(), errors.to_pandas()
+    )
+    assert list(table["hv_mode"]) == [m for m in closedloop.DRIVER_MODES for _ in range(2)]
+    assert list(table["algorithm"]) == ["SC", "all"] * 3
+    assert (table["n"] == 9).all() and (table["reproduced"] <= table["n"]).all()
+    np.testing.assert_allclose(table["share"], table["reproduced"] / table["n"])
+    assert table["median_speed_rmse_mps"].notna().all()
+    rec = drivers.recovery(
+        Store(d).read("driver_traits").to_pandas(), Store(d).read("driver_truth").to_pandas()
+    )
+    assert list(rec["trait"]) == [
+        "v_des_mps",
+        "tau_detect_s",
+        "rho_s",
+        "g_crit_s",
+        "g_0_s",
+        "a_run_mps2",
+        "b_yield_mps2",
+    ]
+    assert list(rec["n"]) == [27, 3, 3, 3, 3, 9, 9]
 
 
 def test_a_closed_loop_replay_is_handed_on_from_switch_on(study_dir: Path) -> None:

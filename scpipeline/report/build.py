@@ -40,6 +40,7 @@ from scpipeline.report.sections import (
     case_study,
     counterfactuals,
     data,
+    drivers,
     eeg,
     fig10,
     provenance,
@@ -177,6 +178,7 @@ def build_report(
         ("questionnaires", "Figs. 12-13: questionnaires", questionnaires.render),
         ("eeg", "Fig. 14: EEG", eeg.render),
         ("counterfactuals", "Counterfactuals", counterfactuals.render),
+        ("drivers", "The drivers", drivers.render),
         ("realdata", "Real-data episodes", realdata.render),
         ("provenance", "Provenance", provenance.render),
     ]
