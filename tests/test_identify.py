@@ -224,3 +224,26 @@ def test_an_episode_without_its_driver_is_flagged_not_replayed_as_another(
     flagged = rows.filter(pl.col("invalid_reason").str.starts_with("no identified driver"))
     assert sorted(set(flagged["episode_id"].str.slice(0, 11))) == ["session-S01"]
     assert flagged.height == 9
+
+
+def test_a_truth_without_the_drivers_is_refused_naming_the_file_and_column(
+    study_dir: Path, tmp_path: Path
+) -> None:
+    old = tmp_path / "truth.parquet"
+    _truth(study_dir).drop("g_crit_s").write_parquet(old)
+    d = _copy(study_dir, tmp_path)
+    with pytest.raises(ValueError, match=r"truth.parquet: no column 'g_crit_s'"):
+        ingest_truth(old, d)
+    res = runner.invoke(
+        app,
+        [
+            "ingest",
+            str(study_dir / "study" / "ratings.csv"),
+            "--store",
+            str(d),
+            "--truth",
+            str(old),
+        ],
+    )
+    assert res.exit_code == 2
+    assert res.output.strip().splitlines()[-1].startswith(f"error: {old}: no column 'g_crit_s'")

@@ -204,6 +204,10 @@ def ingest(
     store: StoreOpt,
     ratings: Annotated[Path | None, typer.Option(help="Questionnaire ratings CSV.")] = None,
     subjects: Annotated[Path | None, typer.Option(help="Subjects (self-assessment) CSV.")] = None,
+    truth: Annotated[
+        Path | None,
+        typer.Option(help="A synthetic study's truth.parquet: its true drivers (driver_truth)."),
+    ] = None,
     mapping: Annotated[
         Path | None, typer.Option(help="TOML mapping of a lab's own topic/field names.")
     ] = None,
@@ -264,6 +268,13 @@ def ingest(
         )
     except IngestError as err:
         options.fail(str(err))
+    if truth is not None and not dry_run:
+        from scpipeline.ingest.truth import ingest_truth
+
+        try:
+            ingest_truth(truth, store)
+        except ValueError as err:
+            options.fail(str(err))
     if json_out:
         typer.echo(summary.to_json())
     else:
@@ -276,8 +287,12 @@ def replay(
     store: StoreOpt,
     algorithms: Annotated[str, typer.Option(help="Comma-separated: sc,nosc,rss.")] = "sc,nosc,rss",
     hv: Annotated[
-        str, typer.Option(help="Comma-separated HV modes: log,reactive.")
-    ] = "log,reactive",
+        str | None,
+        typer.Option(
+            help="Comma-separated HV modes: log,reactive,identified,true "
+            "(default: log, reactive and the drivers the store holds)."
+        ),
+    ] = None,
     params: ParamsOpt = None,
     shard: Annotated[str, typer.Option(help="This process's share I/N of the episodes.")] = "0/1",
     workers: WorkersOpt = 1,
@@ -296,7 +311,7 @@ def replay(
         summary = run_replay(
             store,
             algorithms=[a.strip() for a in algorithms.split(",") if a.strip()],
-            hv_modes=[m.strip() for m in hv.split(",") if m.strip()],
+            hv_modes=None if hv is None else [m.strip() for m in hv.split(",") if m.strip()],
             params=p,
             shard=_parse_shard(shard),
             workers=workers,
