@@ -19,11 +19,12 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A whole pipeline run on a 2-subject study (simulate -> ingest -> replay -> report)."""
+    """A whole pipeline run on a 2-subject study (simulate -> ingest -> identify -> replay ->
+    report)."""
     out = tmp_path_factory.mktemp("cli") / "demo"
     res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
     assert res.exit_code == 0, res.output
-    assert "18 episodes, 108 replays" in res.output
+    assert "18 episodes, 216 replays" in res.output
     assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
     return out
 
@@ -109,7 +110,8 @@ def test_replay_json_and_bad_shard(demo_dir: Path) -> None:
     )
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
-    assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
+    # HV log, reactive and the demo store's identified and true drivers.
+    assert summary["episodes"] == 18 and summary["replays"] == 18 * 4
     res = runner.invoke(app, ["replay", "--store", str(demo_dir / "store"), "--shard", "3/2"])
     assert res.exit_code == 2 and "0 <= I < N" in res.output
     # Restore the full replays for the other tests.
@@ -126,7 +128,7 @@ def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:
     assert png.stat().st_size > 0
     res = runner.invoke(app, ["whatif", "--store", str(store), eid, "--json"])
     answer = json.loads(res.output)
-    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 6
+    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 3 * 4
     res = runner.invoke(app, ["whatif", "--store", str(store), "--where", "algorithm = 'rss'"])
     assert res.exit_code == 0, res.output
     n_rss = Store(store).read("episodes").filter(pl.col("algorithm") == "rss").height
@@ -302,5 +304,5 @@ def test_episodes_command(demo_dir: Path) -> None:
     rows = json.loads(res.output)
     assert rows and all(r["algorithm"] == "rss" for r in rows)
     assert {"episode_id", "speed_bin", "outcome", "replays"} <= set(rows[0])
-    assert all(r["replays"] == 6 for r in rows)
+    assert all(r["replays"] == 3 * 4 for r in rows)
     assert [r["episode_id"] for r in rows] == sorted(r["episode_id"] for r in rows)
