@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -247,3 +248,24 @@ def test_a_truth_without_the_drivers_is_refused_naming_the_file_and_column(
     )
     assert res.exit_code == 2
     assert res.output.strip().splitlines()[-1].startswith(f"error: {old}: no column 'g_crit_s'")
+
+
+def test_identify_command_exits_1_when_a_subject_is_skipped(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The command's exit status and lines follow the library's summary (here a stand-in:
+    a study where one subject has too few episodes is slow to make)."""
+    Store.create(tmp_path / "store")
+    msg = "subject S03: 2 usable episode(s), at least 3 needed; not identified"
+
+    def fake(store: object, **kw: Any) -> identify.IdentifySummary:
+        kw["say"](msg)
+        return identify.IdentifySummary(2, 18, {"S03": msg}, "abcd")
+
+    monkeypatch.setattr(identify, "identify", fake)
+    res = runner.invoke(app, ["identify", "--store", str(tmp_path / "store")])
+    assert res.exit_code == 1
+    assert res.output.splitlines() == [
+        msg,
+        "2 subjects identified (18 episode rows), 1 skipped; parameters abcd",
+    ]

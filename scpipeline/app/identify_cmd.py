@@ -24,7 +24,12 @@ def identify(
     params: ParamsOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Identify every subject's truck driver from its logged episodes into `driver_traits`."""
+    """Identify every subject's truck driver from its logged episodes into `driver_traits`.
+
+    Exit status: 0 every subject identified; 1 some subjects skipped (too few usable
+    episodes, each named on stderr); 2 refused (no store, an unknown subject, no subject
+    that can be identified).
+    """
     from scpipeline.replay import identify as ident
     from scpipeline.store import StoreError
 
@@ -44,8 +49,10 @@ def identify(
         options.fail(str(err))
     if json_out:
         typer.echo(json.dumps(summary.to_dict(), indent=2))
-        return
-    typer.echo(
-        f"{summary.subjects} subjects identified ({summary.rows} episode rows), "
-        f"{len(summary.skipped)} skipped; parameters {summary.params_hash}"
-    )
+    else:
+        typer.echo(
+            f"{summary.subjects} subjects identified ({summary.rows} episode rows), "
+            f"{len(summary.skipped)} skipped; parameters {summary.params_hash}"
+        )
+    if summary.skipped:  # done, but some subjects (named on stderr) have no driver
+        raise typer.Exit(options.EXIT_PROBLEMS)
