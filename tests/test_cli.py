@@ -34,7 +34,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
     assert res.exit_code == 0, res.output
-    assert "18 episodes, 108 replays" in res.output
+    assert "18 episodes, 216 replays" in res.output
     assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
 
 
@@ -173,7 +173,7 @@ def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:
     assert png.stat().st_size > 0
     res = runner.invoke(app, ["whatif", "--store", str(store), eid, "--json"])
     answer = json.loads(res.output)
-    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 6
+    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 3 * 4
     res = runner.invoke(app, ["whatif", "--store", str(store), "--where", "algorithm = 'rss'"])
     assert res.exit_code == 0, res.output
     n_rss = Store(store).read("episodes").filter(pl.col("algorithm") == "rss").height

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 import scpipeline
-from scpipeline.app import episodes_cmd, fit_cli, options, progress, store_cli
+from scpipeline.app import episodes_cmd, fit_cli, identify_cmd, options, progress, store_cli
 from scpipeline.app.options import (
     AllowMixedOpt,
     MemoryGbOpt,
@@ -46,6 +46,7 @@ app.add_typer(params_app, name="params")
 app.add_typer(store_cli.app, name="store")
 app.command("episodes", cls=options.EpisodesCommand)(episodes_cmd.episodes)
 app.command("fit")(fit_cli.fit)
+app.command("identify")(identify_cmd.identify)
 
 
 def _version(value: bool) -> None:
@@ -235,6 +236,10 @@ def ingest(
     store: StoreOpt,
     ratings: Annotated[Path | None, typer.Option(help="Questionnaire ratings CSV.")] = None,
     subjects: Annotated[Path | None, typer.Option(help="Subjects (self-assessment) CSV.")] = None,
+    truth: Annotated[
+        Path | None,
+        typer.Option(help="A synthetic study's truth.parquet: its true drivers (driver_truth)."),
+    ] = None,
     mapping: Annotated[
         Path | None, typer.Option(help="TOML mapping of a lab's own topic/field names.")
     ] = None,
@@ -295,6 +300,13 @@ def ingest(
         )
     except IngestError as err:
         options.fail(str(err))
+    if truth is not None and not dry_run:
+        from scpipeline.ingest.truth import ingest_truth
+
+        try:
+            ingest_truth(truth, store)
+        except ValueError as err:
+            options.fail(str(err))
     if json_out:
         typer.echo(summary.to_json())
     else:
@@ -307,8 +319,12 @@ def replay(
     store: StoreOpt,
     algorithms: Annotated[str, typer.Option(help="Comma-separated: sc,nosc,rss.")] = "sc,nosc,rss",
     hv: Annotated[
-        str, typer.Option(help="Comma-separated HV modes: log,reactive.")
-    ] = "log,reactive",
+        str | None,
+        typer.Option(
+            help="Comma-separated HV modes: log,reactive,identified,true "
+            "(default: log, reactive and the drivers the store holds)."
+        ),
+    ] = None,
     params: StoreParamsOpt = None,
     shard: Annotated[str, typer.Option(help="This process's share I/N of the episodes.")] = "0/1",
     workers: WorkersOpt = 1,
@@ -328,7 +344,7 @@ def replay(
         summary = run_replay(
             store,
             algorithms=[a.strip() for a in algorithms.split(",") if a.strip()],
-            hv_modes=[m.strip() for m in hv.split(",") if m.strip()],
+            hv_modes=None if hv is None else [m.strip() for m in hv.split(",") if m.strip()],
             params=choice.params,
             shard=_parse_shard(shard),
             workers=workers,

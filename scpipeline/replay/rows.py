@@ -12,7 +12,7 @@ from scpipeline import __version__
 from scpipeline.contract import tables, vocabulary
 from scpipeline.core import geometry, metrics, rollout, types
 from scpipeline.core.params import Params
-from scpipeline.replay import inputs
+from scpipeline.replay import closedloop, inputs
 
 __all__ = ["replay_samples", "replays"]
 
@@ -85,6 +85,7 @@ def _extrapolated_s(inp: inputs.LoggedEpisodes, hv_mode: str, r: types.Rollout) 
     if hv_mode != "log":
         return np.zeros(inp.n)
     logged = inp.logged_length if inp.logged_length is not None else inp.length
+    logged = logged - inp.lead  # the replay against the log runs from switch-on
     return np.maximum(r.k_done - (logged - 1), 0).astype(float) * r.dt
 
 
@@ -99,12 +100,15 @@ def replays(
 ) -> dict[str, pl.Series | list[Any]]:
     """The ``replays`` columns of one batch replayed by ``algorithm`` against the truck
     ``hv_mode``: outcomes, validity, and the fidelity (m) of a self-replay with the logged
-    truck (the logged algorithm against ``"log"``; NaN for every other replay)."""
+    truck (the logged algorithm against ``"log"``; NaN for every other replay); then
+    :data:`SPEED_ERROR`, the reactive truck's RMS speed error from the log in a closed-loop
+    replay of the logged algorithm (NaN otherwise), which :func:`split_drivers` moves to
+    ``replay_drivers``."""
     n = inp.n
     self_replay = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (hv_mode == "log")
     dev = r.av_deviation_m if r.av_deviation_m is not None else np.full(n, np.nan)
     fidelity = np.where(self_replay, dev, np.nan)
-    reasons = _invalid_reasons(inp, r, crossing)
+    reasons = closedloop.missing_reasons(inp, hv_mode, _invalid_reasons(inp, r, crossing))
     cols: dict[str, pl.Series | list[Any]] = {
         "episode_id": pl.Series(inp.episode_id, dtype=pl.String),
         "algorithm": _const(algorithm, n),
@@ -130,8 +134,27 @@ def replays(
     cols["extrapolated_s"] = pl.Series(_extrapolated_s(inp, hv_mode, r), dtype=pl.Float64)
     txn = inp.log_txn if inp.log_txn is not None else [""] * n
     cols["log_txn"] = pl.Series([t or None for t in txn], dtype=pl.String)
-    assert tuple(cols) == tables.columns("replays")
+    own = (np.asarray(inp.logged_algorithm, dtype=object) == algorithm) & (
+        hv_mode in closedloop.DRIVER_MODES
+    )
+    speed_err = np.where(own, closedloop.speed_rmse(r), np.nan)
+    cols["hv_speed_rmse_mps"] = pl.Series(speed_err.astype(np.float64), dtype=pl.Float64)
+    assert tuple(cols) == (*tables.columns("replays"), SPEED_ERROR)
     return cols
+
+
+def split_drivers(table: pl.DataFrame) -> tuple[pl.DataFrame, pl.DataFrame]:
+    """A batch's :func:`replays` frame (and its other columns, e.g. ``_pos``) as its
+    ``replays`` rows and its ``replay_drivers`` rows (the closed-loop replays of the logged
+    algorithm: those whose truck speed error is set)."""
+    keep = [c for c in table.columns if c not in tables.columns("replays") or c in _DRIVER_KEY]
+    own = table.select(keep).filter(pl.col(SPEED_ERROR).is_not_nan())
+    return table.drop(SPEED_ERROR), own
+
+
+#: The truck's speed error of a closed-loop replay (``replay_drivers``), and its key.
+SPEED_ERROR = "hv_speed_rmse_mps"
+_DRIVER_KEY = ("episode_id", "algorithm", "hv_mode")
 
 
 def replay_samples(

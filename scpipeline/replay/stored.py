@@ -101,7 +101,7 @@ def run_order(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     """``(algorithm, hv_mode)`` pairs in the order views show them: the vocabulary's
     algorithms, then its truck modes, then any other mode the store holds (sorted)."""
     algs = {a: i for i, a in enumerate(vocabulary.ALGORITHMS)}
-    modes = {m: i for i, m in enumerate(vocabulary.HV_MODES)}
+    modes = {m: i for i, m in enumerate(vocabulary.REPLAY_HV_MODES)}
     return sorted(
         set(pairs),
         key=lambda p: (algs.get(p[0], len(algs)), p[0], modes.get(p[1], len(modes)), p[1]),
@@ -257,7 +257,8 @@ def _with_steps(
             out.append(StoredRun(r.algorithm, r.hv_mode, r.row, mine.sort("k"), "replay_samples"))
             continue
         if one is None:
-            one = inputs.load_episodes(snap, params, only=[episode_id])
+            drivers_of = {x.hv_mode for x in runs}  # the subject's drivers, where replayed
+            one = inputs.load_episodes(snap, params, only=[episode_id], drivers_of=drivers_of)
             if one.n != 1:
                 raise ReplayMismatch(
                     f"episode {episode_id!r} is a real-data pair (replayed in both roles): its "
