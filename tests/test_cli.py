@@ -173,7 +173,7 @@ def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:
     assert png.stat().st_size > 0
     res = runner.invoke(app, ["whatif", "--store", str(store), eid, "--json"])
     answer = json.loads(res.output)
-    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 3 * 4
+    assert answer["logged"]["episode_id"] == eid and len(answer["replays"]) == 3 * 2
     res = runner.invoke(app, ["whatif", "--store", str(store), "--where", "algorithm = 'rss'"])
     assert res.exit_code == 0, res.output
     n_rss = Store(store).read("episodes").filter(pl.col("algorithm") == "rss").height

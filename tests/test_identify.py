@@ -28,7 +28,7 @@ from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
 from scpipeline.ingest.truth import PART as TRUTH_PART
 from scpipeline.ingest.truth import ingest_truth
-from scpipeline.replay import closedloop, identify, inputs, replay, whatif
+from scpipeline.replay import closedloop, identify, inputs, replay, run
 from scpipeline.report.sections import drivers
 from scpipeline.store import Store
 from scpipeline.synth import study
@@ -204,15 +204,14 @@ def test_a_closed_loop_replay_is_handed_on_from_switch_on(study_dir: Path) -> No
     """The rollout of a replay from spawn starts at the logged switch-on state, like a
     replay from switch-on, with the driver already aware when it noticed the AV before."""
     eid = Store(study_dir / "store").read("episodes")["episode_id"].sort()[0]
-    runs = whatif.episode_runs(
-        study_dir / "store", eid, P, runs=[("sc", "log"), ("sc", "identified")]
-    )
-    logged, closed = runs.replays
-    for rep in (logged, closed):
-        assert int(rep.rollout.k_switch[0]) == 0
-    np.testing.assert_allclose(closed.rollout.hv_s[0, 0], logged.rollout.hv_s[0, 0])
-    np.testing.assert_allclose(closed.rollout.hv_v[0, 0], logged.rollout.hv_v[0, 0])
-    assert closed.rollout.valid[0].sum() > 1
+    one = inputs.load_episodes(Store(study_dir / "store"), P, only=[eid], drivers_of={"identified"})
+    logged, _, _ = run.replay_batch(one, "sc", "log", P)
+    closed, _, _ = run.replay_batch(one, "sc", "identified", P)
+    for r in (logged, closed):
+        assert int(r.k_switch[0]) == 0
+    np.testing.assert_allclose(closed.hv_s[0, 0], logged.hv_s[0, 0])
+    np.testing.assert_allclose(closed.hv_v[0, 0], logged.hv_v[0, 0])
+    assert closed.valid[0].sum() > 1
 
 
 def test_an_episode_without_its_driver_is_flagged_not_replayed_as_another(

@@ -241,7 +241,8 @@ def test_one_episode_replays_as_in_the_batch(
             want = row[name]
             got = out.values[name][0]
             assert (got == want) or (np.isnan(got) and want is not None and np.isnan(want)), name
-        steps = max(int(r.k_done[0]) - (int(one.length[0]) - 1), 0)
+        logged_steps = int(one.length[0] - one.lead[0])  # from switch-on, as the replay
+        steps = max(int(r.k_done[0]) - (logged_steps - 1), 0)
         assert row["extrapolated_s"] == pytest.approx(steps * r.dt, abs=1e-12)
 
 

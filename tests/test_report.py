@@ -221,10 +221,11 @@ def test_replays_of_two_parameter_sets_are_refused_or_shown_apart(tmp_path: Path
     tables_dir = res.out_dir / "tables"
     effective = st.read("episodes").filter(~pl.col("failed"))["episode_id"].to_list()
     assert not (tables_dir / "counterfactuals.csv").exists()
-    for h, mode in (("abcd1234abcd1234", "log"), (other, "reactive")):
+    for h in ("abcd1234abcd1234", other):
         summ = pd.read_csv(tables_dir / f"counterfactuals_{h}.csv", keep_default_na=False)
         replayed = summ[summ["source"] == "replay"]
-        assert set(replayed["hv_mode"]) == {mode}
+        modes = set(rp.filter(pl.col("params_hash") == h)["hv_mode"])
+        assert set(replayed["hv_mode"]) == modes and (h == other) == (modes == {"reactive"})
         mine = rp.filter((pl.col("params_hash") == h) & pl.col("episode_id").is_in(effective))
         assert replayed["n_total"].sum() == mine.height
     page = (res.out_dir / "index.html").read_text()

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pytest
+import zstandard
 from _shared import StudyStore
 from matplotlib.path import Path as MplPath
 from mcap.exceptions import McapError
@@ -290,7 +291,8 @@ def test_a_damaged_file_fails_its_crc_check(store_dir: Path, episode: str, tmp_p
     data[len(data) // 3] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
-    with pytest.raises((McapError, ValueError)):
+    # a flipped byte inside a compressed chunk fails zstd's own check before the CRC's
+    with pytest.raises((McapError, ValueError, zstandard.ZstdError)):
         read_mcap(bad)
 
 
@@ -396,14 +398,22 @@ def test_layout_file_is_the_generated_layout_and_names_written_topics(
     assert sorted(leaves(data["layout"])) == sorted(data["configById"])
     topics, _ = read_mcap(mcapfile.write_episode_mcap(store_dir, episode, tmp_path / "e.mcap", P))
     series = topics["/logged/series"][0][1]
+    # The layout names every run a file can hold; this store's replays are of these modes.
+    held = set(Store(store_dir).read("replays")["hv_mode"].unique().to_list())
+    absent = [p for p, _, _, mode in layout.run_names() if mode and mode not in held]
+
+    def written(topic: str) -> bool:
+        return topic in topics or any(topic.startswith(f"{p}/") for p in absent)
+
     for panel, config in data["configById"].items():
         for p in config.get("paths", []):
             topic, field = p["value"].split(".")
-            assert topic in topics and field in series, (panel, p["value"])
+            assert written(topic) and field in series, (panel, p["value"])
         for topic in config.get("topics", {}):
-            assert topic in topics, (panel, topic)
+            assert written(topic), (panel, topic)
+    assert any(t.startswith("/replay/") for t in topics) and len(absent) < len(layout.run_names())
     colors = [p["color"] for p in data["configById"]["Plot!av_speed"]["paths"]]
-    assert len(set(colors)) == 7
+    assert len(set(colors)) == len(layout.run_names())
 
 
 def test_preview_draws_the_scene(store_dir: Path, episode: str, tmp_path: Path) -> None:
