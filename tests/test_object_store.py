@@ -192,7 +192,10 @@ def test_every_command_runs_against_s3_as_on_a_folder(
     key = ["episode_id", "algorithm", "hv_mode"]
     replays = content(local, "replays", key)
     assert replays.height == 36
-    assert_frame_equal(content(two_workers, "replays", key), replays)
+    shared = content(two_workers, "replays", key)
+    # log_txn names the write of the store's own log part a replay read: all else is equal
+    assert_frame_equal(shared.drop("log_txn"), replays.drop("log_txn"))
+    assert shared["log_txn"].null_count() == 0
     # the report, now and as of the generation before the replays
     for out_dir, extra in (("now", []), ("then", ["--as-of", str(before_replays)])):
         code, out, err = done(
@@ -207,7 +210,7 @@ def test_every_command_runs_against_s3_as_on_a_folder(
     # vacuum keeps every committed row
     code, out, err = done(scpipe(endpoint, "store", "vacuum", "--store", two_workers))
     assert code == 0, out + err
-    assert_frame_equal(content(two_workers, "replays", key), replays)
+    assert_frame_equal(content(two_workers, "replays", key), shared)
 
 
 STOP_AT_COMMIT = """

@@ -97,7 +97,7 @@ def test_table3_clustered_tests_beside_fisher(fake_store: Path, report: build.Re
     )
     ep = Store(fake_store).read("episodes").to_pandas()
     assert (gee["subjects"] == ep.loc[~ep["failed"].astype(bool), "subject_id"].nunique()).all()
-    ok = gee["note"].fillna("") == ""
+    ok = gee["note"].isna() | (gee["note"].astype(str) == "")
     assert ok.any()
     assert gee.loc[ok, "p_value"].between(0, 1).all()
     assert (gee.loc[~ok, "p_value"].isna()).all()
