@@ -145,6 +145,9 @@ def test_replay_json_and_bad_shard(demo_dir: Path) -> None:
     assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
     res = runner.invoke(app, ["replay", "--store", str(demo_dir / "store"), "--shard", "3/2"])
     assert res.exit_code == 2 and "0 <= I < N" in res.output
+    res = runner.invoke(app, ["replay", "--store", str(demo_dir / "store"), "--memory-gb", "0.2"])
+    assert res.exit_code == 2
+    assert res.output.startswith("error: a memory budget of 0.2 GB (--memory-gb) is too small")
     # Restore the full replays for the other tests.
     assert runner.invoke(app, ["replay", "--store", str(demo_dir / "store")]).exit_code == 0
 
