@@ -161,6 +161,9 @@ def test_replay_json_and_bad_shard(demo_dir: Path, store_copy: StoreCopy) -> Non
     assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
     res = runner.invoke(app, ["replay", "--store", str(store), "--shard", "3/2"])
     assert res.exit_code == 2 and "0 <= I < N" in res.output
+    res = runner.invoke(app, ["replay", "--store", str(store), "--memory-gb", "0.2"])
+    assert res.exit_code == 2
+    assert res.output.startswith("error: a memory budget of 0.2 GB (--memory-gb) is too small")
 
 
 def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:
