@@ -413,7 +413,9 @@ def test_layout_file_is_the_generated_layout_and_names_written_topics(
             assert written(topic), (panel, topic)
     assert any(t.startswith("/replay/") for t in topics) and len(absent) < len(layout.run_names())
     colors = [p["color"] for p in data["configById"]["Plot!av_speed"]["paths"]]
-    assert len(set(colors)) == len(layout.run_names())
+    # the logged run and each algorithm against the log and the reactive truck (the
+    # identified and true drivers share the log run's colour)
+    assert len(set(colors)) == 1 + 2 * len(vocabulary.ALGORITHMS)
 
 
 def test_preview_draws_the_scene(store_dir: Path, episode: str, tmp_path: Path) -> None:
