@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pytest
+import zstandard
 from matplotlib.path import Path as MplPath
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
@@ -23,7 +24,8 @@ from scpipeline.contract import vocabulary
 from scpipeline.core import visibility
 from scpipeline.core.params import CabParams, Params
 from scpipeline.ingest.pipeline import ingest
-from scpipeline.replay import load_episodes, replay, replay_batch
+from scpipeline.ingest.truth import ingest_truth
+from scpipeline.replay import identify, load_episodes, replay, replay_batch
 from scpipeline.store import Store
 from scpipeline.synth import study
 from scpipeline.viewer import layout, mcapfile, preview, runs, scene
@@ -46,10 +48,13 @@ HOSTILE = [
 
 @pytest.fixture(scope="module")
 def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A 1-subject study, ingested and replayed (every algorithm and HV mode, no samples)."""
+    """A 1-subject study, ingested with its true drivers, its driver identified, and
+    replayed (every algorithm and HV mode, no samples)."""
     root = tmp_path_factory.mktemp("viewer")
     study.simulate_study(root / "study", n_subjects=1, seed=3, formats=("mcap",))
     ingest([root / "study"], root / "store")
+    ingest_truth(root / "study" / "truth.parquet", root / "store")
+    identify.identify(root / "store")
     replay(root / "store")
     return root / "store"
 
@@ -118,7 +123,7 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
     path = mcapfile.write_episode_mcap(store_dir, episode, tmp_path / "ep.mcap", P)
     topics, meta = read_mcap(path)
     expected = _expected_runs(store_dir, episode)
-    assert len(expected) == 6
+    assert len(expected) == len(vocabulary.ALGORITHMS) * len(vocabulary.REPLAY_HV_MODES)
     runs_in_file = sorted({"/".join(t.split("/")[:4]) for t in topics if t.startswith("/replay/")})
     assert runs_in_file == expected
     for prefix in ["/logged", *expected]:
@@ -127,7 +132,7 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
     assert "/crossing/scene" in topics
     assert meta["episode_id"] == episode and "/replay/sc/log=core" in meta["runs"]
     t_on = _check_time_axis(store_dir, episode, topics)
-    inp = load_episodes(Store(store_dir), P, only=[episode])
+    inp = load_episodes(Store(store_dir), P, only=[episode], drivers_of=("identified", "true"))
     for prefix in expected:
         _, alg, mode = prefix.strip("/").split("/")
         r, _, crossing = replay_batch(inp, alg, mode, P, record=True)
@@ -153,12 +158,9 @@ def test_round_trip_of_stored_replay_samples(store_dir: Path, tmp_path: Path) ->
     eid = str(Store(d).read("episodes").sort("episode_id")["episode_id"][1])
     topics, meta = read_mcap(mcapfile.write_episode_mcap(d, eid, tmp_path / "x.mcap", P))
     expected = _expected_runs(d, eid)
-    assert expected == [
-        "/replay/rss/log",
-        "/replay/rss/reactive",
-        "/replay/sc/log",
-        "/replay/sc/reactive",
-    ]
+    assert expected == sorted(
+        f"/replay/{a}/{m}" for a in ("rss", "sc") for m in vocabulary.REPLAY_HV_MODES
+    )
     assert (
         sorted({"/".join(t.split("/")[:4]) for t in topics if t.startswith("/replay/")}) == expected
     )
@@ -185,7 +187,8 @@ def test_a_damaged_file_fails_its_crc_check(store_dir: Path, episode: str, tmp_p
     data[len(data) // 3] ^= 0xFF
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
-    with pytest.raises((McapError, ValueError)):
+    # A byte of a compressed chunk may already fail its decompression, before the CRC.
+    with pytest.raises((McapError, ValueError, zstandard.ZstdError)):
         read_mcap(bad)
 
 
