@@ -131,7 +131,7 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
     path = mcapfile.write_episode_mcap(store_dir, episode, tmp_path / "ep.mcap", P)
     topics, meta = read_mcap(path)
     expected = _expected_runs(store_dir, episode)
-    assert len(expected) == 6
+    assert len(expected) == len(vocabulary.ALGORITHMS) * len(vocabulary.REPLAY_HV_MODES)
     runs_in_file = sorted({"/".join(t.split("/")[:4]) for t in topics if t.startswith("/replay/")})
     assert runs_in_file == expected
     for prefix in ["/logged", *expected]:
@@ -141,7 +141,7 @@ def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Pa
     assert meta["episode_id"] == episode and "/replay/sc/log=core" in meta["runs"]
     t_on = _check_time_axis(store_dir, episode, topics)
     _check_origins(topics, ["/logged", *expected])
-    inp = load_episodes(Store(store_dir), P, only=[episode])
+    inp = load_episodes(Store(store_dir), P, only=[episode], drivers_of=("identified", "true"))
     for prefix in expected:
         _, alg, mode = prefix.strip("/").split("/")
         r, _, crossing = replay_batch(inp, alg, mode, P, record=True)
@@ -259,12 +259,9 @@ def test_round_trip_of_stored_replay_samples(store_dir: Path, tmp_path: Path) ->
     eid = str(Store(d).read("episodes").sort("episode_id")["episode_id"][1])
     topics, meta = read_mcap(mcapfile.write_episode_mcap(d, eid, tmp_path / "x.mcap", P))
     expected = _expected_runs(d, eid)
-    assert expected == [
-        "/replay/rss/log",
-        "/replay/rss/reactive",
-        "/replay/sc/log",
-        "/replay/sc/reactive",
-    ]
+    assert expected == sorted(
+        f"/replay/{a}/{m}" for a in ("rss", "sc") for m in vocabulary.REPLAY_HV_MODES
+    )
     assert (
         sorted({"/".join(t.split("/")[:4]) for t in topics if t.startswith("/replay/")}) == expected
     )
