@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -23,7 +24,13 @@ def demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "demo"
     res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
     assert res.exit_code == 0, res.output
-    assert "18 episodes, 108 replays" in res.output
+    # 3 algorithms x 2 truck modes per episode; failed interactions (the preset's speeding
+    # in the slow block) are not replayed.
+    found = re.search(r"(\d+) episodes, (\d+) replays", res.output)
+    assert found is not None, res.output
+    episodes, replays = int(found.group(1)), int(found.group(2))
+    failed = pl.read_delta(str(out / "store" / "episodes"))["failed"].fill_null(False).sum()
+    assert episodes == 18 and replays == 6 * (episodes - failed)
     assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
     return out
 
@@ -109,7 +116,9 @@ def test_replay_json_and_bad_shard(demo_dir: Path) -> None:
     )
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
-    assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
+    # Failed interactions (the preset's speeding in the slow block) are not replayed.
+    failed = pl.read_delta(str(demo_dir / "store" / "episodes"))["failed"].fill_null(False).sum()
+    assert summary["episodes"] == 18 - failed and summary["replays"] == (18 - failed) * 2
     res = runner.invoke(app, ["replay", "--store", str(demo_dir / "store"), "--shard", "3/2"])
     assert res.exit_code == 2 and "0 <= I < N" in res.output
     # Restore the full replays for the other tests.
