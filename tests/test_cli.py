@@ -34,7 +34,13 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
     assert res.exit_code == 0, res.output
-    assert "18 episodes, 216 replays" in res.output
+    # 3 algorithms x 4 truck modes (log, reactive, identified, true) per episode; failed interactions (the preset's speeding
+    # in the slow block) are not replayed.
+    found = re.search(r"(\d+) episodes, (\d+) replays", res.output)
+    assert found is not None, res.output
+    episodes, replays = int(found.group(1)), int(found.group(2))
+    failed = pl.read_delta(str(out / "store" / "episodes"))["failed"].fill_null(False).sum()
+    assert episodes == 18 and replays == 12 * (episodes - failed)
     assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
 
 
@@ -158,7 +164,9 @@ def test_replay_json_and_bad_shard(demo_dir: Path, store_copy: StoreCopy) -> Non
     res = runner.invoke(app, ["replay", "--store", str(store), "--json", "--algorithms", "sc"])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
-    assert summary["episodes"] == 18 and summary["replays"] == 18 * 2
+    # Failed interactions (the preset's speeding in the slow block) are not replayed.
+    failed = pl.read_delta(str(demo_dir / "store" / "episodes"))["failed"].fill_null(False).sum()
+    assert summary["episodes"] == 18 - failed and summary["replays"] == (18 - failed) * 2
     res = runner.invoke(app, ["replay", "--store", str(store), "--shard", "3/2"])
     assert res.exit_code == 2 and "0 <= I < N" in res.output
     res = runner.invoke(app, ["replay", "--store", str(store), "--memory-gb", "0.2"])

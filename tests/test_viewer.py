@@ -127,11 +127,18 @@ def _check_origins(topics: dict[str, list[tuple[int, Any]]], prefixes: list[str]
     assert len(set(xs)) == len(xs) and min(np.diff(sorted(xs))) >= 120.0
 
 
+def _modes(store: Path) -> set[str]:
+    """The truck modes of a store's replays."""
+    return set(Store(store).read("replays")["hv_mode"].unique().to_list())
+
+
 def test_round_trip_of_fresh_replays(store_dir: Path, episode: str, tmp_path: Path) -> None:
     path = mcapfile.write_episode_mcap(store_dir, episode, tmp_path / "ep.mcap", P)
     topics, meta = read_mcap(path)
     expected = _expected_runs(store_dir, episode)
-    assert len(expected) == len(vocabulary.ALGORITHMS) * len(vocabulary.REPLAY_HV_MODES)
+    modes = _modes(store_dir)  # log and reactive, and the drivers the store holds
+    assert {"log", "reactive"} <= modes <= set(vocabulary.REPLAY_HV_MODES)
+    assert len(expected) == len(vocabulary.ALGORITHMS) * len(modes)
     runs_in_file = sorted({"/".join(t.split("/")[:4]) for t in topics if t.startswith("/replay/")})
     assert runs_in_file == expected
     for prefix in ["/logged", *expected]:
@@ -259,9 +266,7 @@ def test_round_trip_of_stored_replay_samples(store_dir: Path, tmp_path: Path) ->
     eid = str(Store(d).read("episodes").sort("episode_id")["episode_id"][1])
     topics, meta = read_mcap(mcapfile.write_episode_mcap(d, eid, tmp_path / "x.mcap", P))
     expected = _expected_runs(d, eid)
-    assert expected == sorted(
-        f"/replay/{a}/{m}" for a in ("rss", "sc") for m in vocabulary.REPLAY_HV_MODES
-    )
+    assert expected == sorted(f"/replay/{a}/{m}" for a in ("rss", "sc") for m in _modes(d))
     assert (
         sorted({"/".join(t.split("/")[:4]) for t in topics if t.startswith("/replay/")}) == expected
     )
