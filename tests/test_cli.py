@@ -34,8 +34,8 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
     assert res.exit_code == 0, res.output
-    # 3 algorithms x 4 truck modes (log, reactive, identified, true) per episode; failed interactions (the preset's speeding
-    # in the slow block) are not replayed.
+    # 3 algorithms x 4 truck modes (log, reactive, identified, true) per episode; failed
+    # interactions (the preset's speeding in the slow block) are not replayed.
     found = re.search(r"(\d+) episodes, (\d+) replays", res.output)
     assert found is not None, res.output
     episodes, replays = int(found.group(1)), int(found.group(2))
