@@ -1,4 +1,4 @@
-"""The RSS baseline (scpipeline.core.rss) against MODEL.md section 6 and hand-built cases."""
+"""The RSS baseline (scpipeline.core.rss) against docs/model.md section 6 and hand-built cases."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def _one(**kw: float | str) -> rss.RSSCheck:
     )
 
 
-# --- MODEL.md check values -------------------------------------------------------------------
+# --- docs/model.md check values ----------------------------------------------------------------
 
 
 def test_stated_braking_distances_at_25_mps() -> None:
