@@ -410,6 +410,36 @@ def first_arrival_priority(
     return np.asarray(av_prio, dtype=np.bool_), np.asarray(hv_prio, dtype=np.bool_)
 
 
+def _step_priorities(
+    prio: str,
+    first: Flag,
+    av_dist: ArrayLike,
+    av_speed: ArrayLike,
+    hv_dist: ArrayLike,
+    hv_speed: ArrayLike,
+) -> tuple[Priority, Priority]:
+    """Who has the right of way at this check: the fixed ``prio``, or where ``first`` (the
+    ``first_arrival`` reading) the first to arrive (:func:`first_arrival_priority`)."""
+    fixed_av, fixed_hv = _priorities(prio)
+    if not np.any(first):
+        return fixed_av, fixed_hv
+    arrival_av, arrival_hv = first_arrival_priority(av_dist, av_speed, hv_dist, hv_speed, prio)
+    if first is True:
+        return arrival_av, arrival_hv
+    return np.where(first, arrival_av, fixed_av), np.where(first, arrival_hv, fixed_hv)
+
+
+def _waiting(
+    wait: Flag, before: BoolArray | None, must_brake: BoolArray, av_speed: ArrayLike, res: RSSCheck
+) -> BoolArray:
+    """Where the ``stop_and_wait`` reading holds the AV at rest: it came to rest (or was
+    already waiting) while it had to brake, and the truck has not entered the conflict area."""
+    held = np.zeros(must_brake.shape, dtype=np.bool_) if before is None else before
+    at_rest = _f(av_speed) <= STOPPED_SPEED_MPS
+    entered = res.d_enter_hv <= 0.0
+    return np.asarray(wait & ~entered & (held | (must_brake & at_rest)), dtype=np.bool_)
+
+
 def step(
     memory: RSSMemory,
     av_dist: ArrayLike,
@@ -455,16 +485,7 @@ def step(
     per_step = p.response == "per_step" if per_step is None else per_step
     first = p.priority_rule == "first_arrival" if first_arrival is None else first_arrival
     wait = p.not_to_go == "stop_and_wait" if stop_and_wait is None else stop_and_wait
-    fixed_av, fixed_hv = _priorities(prio)
-    av_prio: Priority = fixed_av
-    hv_prio: Priority = fixed_hv
-    if np.any(first):
-        arrival_av, arrival_hv = first_arrival_priority(av_dist, av_speed, hv_dist, hv_speed, prio)
-        if first is True:
-            av_prio, hv_prio = arrival_av, arrival_hv
-        else:
-            av_prio = np.where(first, arrival_av, fixed_av)
-            hv_prio = np.where(first, arrival_hv, fixed_hv)
+    av_prio, hv_prio = _step_priorities(prio, first, av_dist, av_speed, hv_dist, hv_speed)
     dims = (av_length, hv_length, av_conflict_length, hv_conflict_length)
     res = _check(av_dist, av_speed, hv_dist, hv_speed, av_prio, hv_prio, p, dims)
     last, last_front = np.broadcast_arrays(
@@ -486,10 +507,7 @@ def step(
     must_brake = ~res.is_safe & brake_when_dangerous
     waiting = memory.waiting
     if np.any(wait):
-        before = np.zeros(last.shape, dtype=np.bool_) if waiting is None else waiting
-        at_rest = _f(av_speed) <= STOPPED_SPEED_MPS
-        entered = res.d_enter_hv <= 0.0
-        waiting = np.asarray(wait & ~entered & (before | (must_brake & at_rest)), dtype=np.bool_)
+        waiting = _waiting(wait, waiting, must_brake, av_speed, res)
         must_brake = must_brake | waiting
 
     update = res.is_safe & res.checked
