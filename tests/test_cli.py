@@ -493,3 +493,18 @@ def test_whatif_explains_a_negative_pet_without_a_collision(
     assert lines[-1].startswith("pet_s < 0 without a collision (sc/log): both vehicles were in")
     cli._print_whatif({"episode_id": "e1", "logged": logged, "replays": [later]})
     assert "pet_s < 0" not in capsys.readouterr().out
+
+
+def test_whatif_says_why_an_episode_has_no_replays(capsys: pytest.CaptureFixture[str]) -> None:
+    from scpipeline.app import cli
+
+    failed = {"algorithm": "sc", "failed": True, "tta_s": 2.5}
+    cli._print_whatif({"episode_id": "e1", "logged": failed, "replays": []})
+    out = capsys.readouterr().out.splitlines()
+    assert any(line.startswith("no replays: the interaction failed") for line in out), out
+    cli._print_whatif({"episode_id": "e1", "logged": {**failed, "failed": False}, "replays": []})
+    out = capsys.readouterr().out.splitlines()
+    assert "no replays: none stored (scpipe replay adds them)" in out
+    later = {"algorithm": "sc", "hv_mode": "log", "pet_s": 2.1, "collision": False}
+    cli._print_whatif({"episode_id": "e1", "logged": failed, "replays": [later]})
+    assert "no replays" not in capsys.readouterr().out

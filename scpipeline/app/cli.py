@@ -677,6 +677,14 @@ def _print_whatif(answer: dict[str, Any]) -> None:
         )
     for line in notes:
         typer.echo(line)
+    if not answer["replays"]:  # say why the table has the logged run only
+        why = (
+            "the interaction failed (the truck drove more than the failed-overspeed margin "
+            "over the limit: docs/model.md section 9), and failed interactions are not replayed"
+            if answer["logged"].get("failed")
+            else "none stored (scpipe replay adds them)"
+        )
+        typer.echo(f"no replays: {why}")
     overlap = [n for n, c in shown if _negative_pet_apart(c)]
     if overlap:
         typer.echo(f"pet_s < 0 without a collision ({', '.join(overlap)}): {PET_APART}")
