@@ -92,6 +92,21 @@ def table3(episodes: pd.DataFrame | pl.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=list(TABLE3_COLUMNS))
 
 
+def _holm_adjusted(rows: list[dict[str, Any]]) -> pd.DataFrame:
+    """One outcome's comparisons with their Holm-adjusted p-values (``p_holm``), the family
+    being that outcome's comparisons."""
+    f = pd.DataFrame(rows)
+    f["p_holm"] = multiplicity.holm(f["p_value"].to_numpy())
+    return f
+
+
+def _stacked(frames: list[pd.DataFrame], cols: list[str]) -> pd.DataFrame:
+    """The outcomes' comparison frames one under the other, in ``cols`` (empty: no rows)."""
+    if not frames:
+        return pd.DataFrame(columns=cols)
+    return pd.concat(frames, ignore_index=True)[cols]
+
+
 #: The columns of :func:`table3_tests`.
 TESTS_COLUMNS = (
     "outcome",
@@ -149,13 +164,9 @@ def table3_tests(t3: pd.DataFrame, reference: str = "sc") -> pd.DataFrame:
                     "method": res.description,
                 }
             )
-        f = pd.DataFrame(rows)
-        if not f.empty:
-            f["p_holm"] = multiplicity.holm(f["p_value"].to_numpy())
-            frames.append(f)
-    if not frames:
-        return pd.DataFrame(columns=cols)
-    return pd.concat(frames, ignore_index=True)[cols]
+        if rows:
+            frames.append(_holm_adjusted(rows))
+    return _stacked(frames, cols)
 
 
 #: The columns of :func:`table3_clustered_tests`.
@@ -223,13 +234,9 @@ def table3_clustered_tests(
                     "note": res.note,
                 }
             )
-        f = pd.DataFrame(rows)
-        if not f.empty:
-            f["p_holm"] = multiplicity.holm(f["p_value"].to_numpy())
-            frames.append(f)
-    if not frames:
-        return pd.DataFrame(columns=cols)
-    return pd.concat(frames, ignore_index=True)[cols]
+        if rows:
+            frames.append(_holm_adjusted(rows))
+    return _stacked(frames, cols)
 
 
 # --------------------------------------------------------------------------------------------
