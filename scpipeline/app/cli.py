@@ -483,6 +483,14 @@ def report(
             "report's provenance or `scpipe store versions` names it).",
         ),
     ] = None,
+    section: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="Build only this section, named by its anchor on the page (table3 for "
+            "index.html#table3; repeat; default: every section; a name that is none lists "
+            "them).",
+        ),
+    ] = None,
 ) -> None:
     """Build the paper's tables, figures and statistics from the store (index.html ...),
     with the store's recorded parameter set (--params laid over it)."""
@@ -498,6 +506,7 @@ def report(
         return viewer.write_episode_mcap(store, episode_id, folder, choice.params)
 
     try:
+        build.check_sections(section)
         build.check_out_dir(out)
         result = build.build_report(
             store,
@@ -509,6 +518,7 @@ def report(
             case_files=case_file if mcap_cases else None,
             as_of=as_of,
             allow_mixed=allow_mixed,
+            sections=section or None,
         )
     except (
         StoreError,
@@ -516,6 +526,7 @@ def report(
         build.ReportPathError,
         build.ReportCaseError,
         build.ReportMixedError,
+        build.ReportSectionError,
     ) as err:
         options.fail(str(err))
     typer.echo(choice.said)

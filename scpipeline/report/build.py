@@ -91,9 +91,68 @@ class ReportCaseError(ValueError):
     """A requested Fig. 11 case that is not an episode of the store."""
 
 
+class ReportSectionError(ValueError):
+    """A section name that is not one of the report's (:data:`SECTIONS`)."""
+
+
 class ReportMixedError(ValueError):
     """Replays made under different parameter sets, which a report does not pool (unless
     it is asked to show each set apart)."""
+
+
+#: The report's sections in page order: the anchor (the name ``sections`` and ``scpipe
+#: report --section`` take) and the heading.
+SECTIONS: tuple[tuple[str, str], ...] = (
+    ("data", "Data"),
+    ("replication", "Replication"),
+    ("table3", "Table 3: safety and efficiency"),
+    ("fig10", "Fig. 10: lagging vehicle at the end"),
+    ("fig11", "Fig. 11: case study"),
+    ("questionnaires", "Figs. 12-13: questionnaires"),
+    ("eeg", "Fig. 14: EEG"),
+    ("counterfactuals", "Counterfactuals"),
+    ("drivers", "The drivers"),
+    ("realdata", "Real-data episodes"),
+    ("provenance", "Provenance"),
+)
+SECTION_NAMES: tuple[str, ...] = tuple(anchor for anchor, _ in SECTIONS)
+
+
+def check_sections(sections: Sequence[str] | None) -> tuple[str, ...]:
+    """The anchors of the sections to build, in page order (``None``: every section);
+    :class:`ReportSectionError` naming the report's sections for a name that is none."""
+    if sections is None:
+        return SECTION_NAMES
+    if isinstance(sections, str):  # a bare name would be read letter by letter
+        sections = (sections,)
+    unknown = [s for s in sections if s not in SECTION_NAMES]
+    if unknown:
+        raise ReportSectionError(
+            f"--section {', '.join(unknown)}: no such section of the report; "
+            f"the sections are {', '.join(SECTION_NAMES)}"
+        )
+    return tuple(s for s in SECTION_NAMES if s in set(sections))
+
+
+def _renderer(anchor: str, cases: Sequence[str] | None) -> Callable[[Context], str]:
+    """The function that renders section ``anchor`` (``cases``: the requested Fig. 11
+    cases, for the sections that show them)."""
+    if anchor == "replication":
+        return lambda c: replication.render(c, cases)
+    if anchor == "fig11":
+        return lambda c: case_study.render(c, cases)
+    plain: dict[str, Callable[[Context], str]] = {
+        "data": data.render,
+        "table3": table3.render,
+        "fig10": fig10.render,
+        "questionnaires": questionnaires.render,
+        "eeg": eeg.render,
+        "counterfactuals": counterfactuals.render,
+        "drivers": drivers.render,
+        "realdata": realdata.render,
+        "provenance": provenance.render,
+    }
+    return plain[anchor]
 
 
 def check_out_dir(out_dir: Path) -> None:
@@ -152,6 +211,7 @@ def build_report(
     as_of: int | None = None,
     allow_mixed: bool = False,
     params_said: str = "",
+    sections: Sequence[str] | None = None,
 ) -> ReportResult:
     """Build the report of the store at ``store_dir`` (a folder or URL) into ``out_dir``
     (created), from the store as it is now or, with ``as_of``, as it was at that version
@@ -173,7 +233,13 @@ def build_report(
     ``out_dir`` must be new, empty or a previous report (:func:`check_out_dir`); of a previous
     build, the ``tables/*.csv``, ``figures/*.png|svg`` and ``mcap/*.mcap`` files are replaced
     as a set and other files are left in place.
+    ``sections``: the anchors of the sections to build (:data:`SECTION_NAMES`; default:
+    every one), shown in page order. The store is loaded, the replays screened and the
+    Fig. 11 cases chosen as for a full build, so a section built alone is as in a full
+    build; the page and summary.md name the sections left out. A name that is not a
+    section raises :class:`ReportSectionError` before anything is written.
     """
+    chosen = check_sections(sections)
     check_out_dir(Path(out_dir))
     store = Store(store_dir)
     written: dict[str, str] = {}  # episode id -> its MCAP file, relative to the report
@@ -193,21 +259,10 @@ def build_report(
         case_files=None if case_files is None else recorded,
         as_of=as_of,
     )
-    sections: list[tuple[str, str, Callable[[Context], str]]] = [
-        ("data", "Data", data.render),
-        ("replication", "Replication", lambda c: replication.render(c, cases)),
-        ("table3", "Table 3: safety and efficiency", table3.render),
-        ("fig10", "Fig. 10: lagging vehicle at the end", fig10.render),
-        ("fig11", "Fig. 11: case study", lambda c: case_study.render(c, cases)),
-        ("questionnaires", "Figs. 12-13: questionnaires", questionnaires.render),
-        ("eeg", "Fig. 14: EEG", eeg.render),
-        ("counterfactuals", "Counterfactuals", counterfactuals.render),
-        ("drivers", "The drivers", drivers.render),
-        ("realdata", "Real-data episodes", realdata.render),
-        ("provenance", "Provenance", provenance.render),
-    ]
+    left_out = [(a, t) for a, t in SECTIONS if a not in chosen]
+    built = [(a, t, _renderer(a, cases)) for a, t in SECTIONS if a in chosen]
     step = progress or (lambda _stage, _done, _total: None)
-    n_steps = len(sections) + 2  # loading, the sections, writing: each called as it starts
+    n_steps = len(built) + 2  # loading, the sections, writing: each called as it starts
     step("loading the store", 0, n_steps)
     _load(ctx)
     if params is None:
@@ -219,15 +274,20 @@ def build_report(
     _screen_replays(ctx, allow_mixed)
     _check_cases(ctx, cases)
     _clear_previous(ctx.out_dir)
-    for k, (anchor, title, render) in enumerate(sections, start=1):
+    if "fig11" not in chosen:  # the other sections and the browser show its cases
+        try:
+            ctx.cases = case_study.chosen_cases(ctx, cases)
+        except Exception as exc:  # reported as the section itself would report it
+            ctx.errors.append(f"Fig. 11 cases: {type(exc).__name__}: {exc}")
+    for k, (anchor, title, render) in enumerate(built, start=1):
         step(title, k, n_steps)
         _section(ctx, anchor, title, render)
     step("writing the files", n_steps - 1, n_steps)
     table_paths, fig_paths = _write_files(ctx)
     index = ctx.out_dir / "index.html"
-    _write_file(index, _index_html(ctx).encode("utf-8"))
+    _write_file(index, _index_html(ctx, left_out).encode("utf-8"))
     summary = ctx.out_dir / "summary.md"
-    _write_file(summary, _summary_md(ctx).encode("utf-8"))
+    _write_file(summary, _summary_md(ctx, left_out).encode("utf-8"))
     runs = browser.runs_frame(ctx.df("episodes"), ctx.df("replays"))
     links = browser.episode_links(ctx.cases, written, ctx.store.uri)
     episodes = ctx.out_dir / "episodes.html"
@@ -419,8 +479,23 @@ def built_from(ctx: Context) -> str:
     return text + f", built by scpipeline {scpipeline.__version__}."
 
 
-def _index_html(ctx: Context) -> str:
-    """The page: what it was built from, what was missing or failed, then the sections."""
+def left_out_text(left_out: Sequence[tuple[str, str]]) -> str:
+    """The sentence that names the sections a build left out (``(anchor, heading)``, page
+    order) and how to build them; '' for a full build."""
+    if not left_out:
+        return ""
+    built = [a for a in SECTION_NAMES if a not in {anchor for anchor, _ in left_out}]
+    asked = " ".join(f"--section {a}" for a in built) or "no section"
+    names = "; ".join(f"{title} ({anchor})" for anchor, title in left_out)
+    return (
+        f"Sections left out of this build ({asked}): {names}. scpipe report without "
+        "--section builds every section; --section NAME (repeatable) builds the ones named."
+    )
+
+
+def _index_html(ctx: Context, left_out: Sequence[tuple[str, str]]) -> str:
+    """The page: what it was built from, what was missing or failed, the sections left out,
+    then the sections."""
     preamble = html.p(built_from(ctx), "note")
     preamble += (
         '<p class="note">Every episode and replay, sortable and filterable, with the outcome '
@@ -430,11 +505,14 @@ def _index_html(ctx: Context) -> str:
         preamble += html.p("Missing inputs: " + "; ".join(ctx.missing) + ".", "missing")
     if ctx.errors:
         preamble += html.p("Sections that failed: " + "; ".join(ctx.errors), "missing")
+    if left_out:
+        preamble += html.p(left_out_text(left_out), "missing")
     return html.page("scpipeline study report", ctx.sections, preamble)
 
 
-def _summary_md(ctx: Context) -> str:
-    """summary.md: the same header as the page, then the sections' Markdown.
+def _summary_md(ctx: Context, left_out: Sequence[tuple[str, str]]) -> str:
+    """summary.md: the same header as the page (with the sections left out), then the
+    sections' Markdown.
 
     What comes from the store (the store's location, episode ids, table values, error
     texts) reaches it as text, never as HTML: the Markdown of summary.md has no HTML of its
@@ -453,6 +531,8 @@ def _summary_md(ctx: Context) -> str:
     if ctx.errors:
         items = "".join(f"- {_md_line(e)}\n" for e in ctx.errors)
         md.append("Sections that failed:\n\n" + items + "\n")
+    if left_out:
+        md.append(md_text(left_out_text(left_out)) + "\n\n")
     if ctx.cases:
         md.append("Fig. 11 cases: " + ", ".join(_md_line(c) for c in ctx.cases) + "\n\n")
     return "".join(md + [md_text(part) for part in ctx.md])

@@ -53,14 +53,7 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
         return miss
     if not ctx.stepwise.get("samples"):
         return html.p(f"Not available: table 'samples' is {ctx.status.get('samples')}.", "missing")
-    ids = ctx.step_episodes("samples")
-    notes: list[str] = []
-    if requested:
-        chosen, notes = _requested_cases(ctx.df("episodes"), requested, ids)
-        how = "cases requested on the command line"
-    else:
-        chosen, how = select_cases(ctx.df("episodes"), ids, ctx.df("replays"))
-        how = CASE_RULE + f" Chosen: {how}."
+    chosen, how, notes = _choose(ctx, requested)
     ctx.cases = chosen
     out = html.p(how, "method") + "".join(html.p(n, "missing") for n in notes)
     if not chosen:
@@ -71,6 +64,24 @@ def render(ctx: Context, requested: Sequence[str] | None) -> str:
     out += ctx.figure("fig11", interaction.fig11(cases), "Fig. 11", _caption(cases))
     out += html.table(info) + ctx.table("fig11_cases", info)
     return out
+
+
+def chosen_cases(ctx: Context, requested: Sequence[str] | None) -> list[str]:
+    """The episodes :func:`render` shows (none when it has nothing to draw them from),
+    chosen without drawing them: for a report that leaves this section out."""
+    if not ctx.has("episodes", "episode_id", "algorithm") or not ctx.stepwise.get("samples"):
+        return []
+    return _choose(ctx, requested)[0]
+
+
+def _choose(ctx: Context, requested: Sequence[str] | None) -> tuple[list[str], str, list[str]]:
+    """The cases, how they were chosen and a note for each requested one left out."""
+    ids = ctx.step_episodes("samples")
+    if requested:
+        chosen, notes = _requested_cases(ctx.df("episodes"), requested, ids)
+        return chosen, "cases requested on the command line", notes
+    chosen, how = select_cases(ctx.df("episodes"), ids, ctx.df("replays"))
+    return chosen, CASE_RULE + f" Chosen: {how}.", []
 
 
 def _caption(cases: list[dict[str, Any]]) -> str:
