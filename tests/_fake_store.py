@@ -9,9 +9,11 @@ algorithm x HV mode (a few invalid), and a quarantine table. Deterministic for a
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import polars as pl
@@ -20,9 +22,43 @@ from scpipeline.contract import outcomes, questionnaire, tables, vocabulary
 from scpipeline.core import metrics, params
 from scpipeline.store import Store
 
+if TYPE_CHECKING:
+    from scpipeline.report import build
+
 #: Known effect on the positive items (points on 0-10) relative to nosc.
 RATING_EFFECT = {"sc": 1.5, "rss": 0.8, "nosc": 0.0}
 DT = 0.1
+#: What :func:`case_file` writes before the episode id: an MCAP file's magic.
+CASE_FILE_BYTES = b"\x89MCAP0\r\n"
+
+
+@dataclass(frozen=True)
+class FakeReport:
+    """A built report of a fake store and the progress calls of its build."""
+
+    result: build.ReportResult
+    progress: tuple[tuple[str, int, int], ...]  # (stage, done, total) as called
+
+
+def case_file(episode_id: str, folder: Path) -> Path:
+    """Stands in for the MCAP writer of ``scpipe report --mcap-cases`` (a report's
+    ``case_files``): a file named after the episode in ``folder`` (created), holding
+    :data:`CASE_FILE_BYTES` and the episode id."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{re.sub(r'[^A-Za-z0-9._-]', '_', episode_id)}.mcap"
+    path.write_bytes(CASE_FILE_BYTES + episode_id.encode())
+    return path
+
+
+def build_fake_report(store: Path, out: Path) -> FakeReport:
+    """The full report of ``store`` in ``out``, with :func:`case_file` for its cases."""
+    from scpipeline.report import build  # the report's imports only where it is built
+
+    calls: list[tuple[str, int, int]] = []
+    result = build.build_report(
+        store, out, case_files=case_file, progress=lambda *a: calls.append(a)
+    )
+    return FakeReport(result, tuple(calls))
 
 
 def _bin(v_kmh: float) -> str:

@@ -101,3 +101,20 @@ def _shared_folders_stay_as_they_were(request: pytest.FixtureRequest) -> Iterato
 def store_copy(tmp_path: Path) -> StoreCopy:
     """Copies of shared folders in the test's own ``tmp_path`` (for a test that writes)."""
     return StoreCopy(tmp_path)
+
+
+# The report tests' shared full report (its helpers live in tests/_fake_store.py).
+import _fake_store  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def fake_report(
+    fake_store: Path, tmp_path_factory: pytest.TempPathFactory
+) -> _fake_store.FakeReport:
+    """The full report of ``fake_store`` (every section; stand-in MCAP files of its Fig. 11
+    cases, ``_fake_store.case_file``) and its build's progress calls: read-only, as the
+    stores are (a test that rebuilds it builds into a folder of its own)."""
+    out = tmp_path_factory.mktemp("shared-report") / "report"
+    shared = _fake_store.build_fake_report(fake_store, out)
+    _share("fake_report", shared.result.out_dir)
+    return shared

@@ -19,7 +19,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from _fake_store import make_fake_store
+import _fake_store
+from _shared import StoreCopy
 
 from scpipeline.contract import paper, tables, vocabulary
 from scpipeline.report import build, explain, replication
@@ -31,24 +32,15 @@ from scpipeline.viz import interaction
 CHROMIUM = Path("/usr/bin/chromium")
 XSS = "<script>alert(1)</script>"
 
-
-@pytest.fixture(scope="module")
-def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
-    return make_fake_store(tmp_path_factory.mktemp("store") / "fake", subject_ids=ids)
+# fake_store, fake_report: the session's fake store and its full report, whose Fig. 11 cases
+# have stand-in MCAP files (tests/conftest.py). A store's hostile strings on the page, in
+# episodes.html and summary.md: test_report.py's test_html_escaping.
 
 
-@pytest.fixture(scope="module")
-def report(fake_store: Path, tmp_path_factory: pytest.TempPathFactory) -> build.ReportResult:
-    def case_file(episode_id: str, folder: Path) -> Path:  # stands in for the MCAP writer
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"{re.sub(r'[^A-Za-z0-9._-]', '_', episode_id)}.mcap"
-        path.write_bytes(b"\x89MCAP0\r\n")
-        return path
-
-    return build.build_report(
-        fake_store, tmp_path_factory.mktemp("out") / "r", case_files=case_file
-    )
+@pytest.fixture
+def report(fake_report: _fake_store.FakeReport) -> build.ReportResult:
+    """The session's full report of the fake store (read-only)."""
+    return fake_report.result
 
 
 def _chromium(page: Path, tmp_path: Path, width: int = 1400) -> str:
@@ -90,7 +82,6 @@ def test_the_browser_has_a_row_per_run_and_its_links_resolve(
     assert sorted(r[0] for r in logged) == sorted(ep["episode_id"])
     invalid = rp[rp["invalid_reason"].fillna("") != ""]
     assert sum(r[7] == "invalid" for r in rows) == len(invalid) > 0
-    assert XSS not in text and html.escape(XSS) in text  # a subject id, escaped
     hrefs = set(re.findall(r'href="([^"]+)"', text))
     assert "index.html#fig11" in hrefs and 'id="fig11"' in report.index_html.read_text()
     for href in hrefs:
@@ -200,7 +191,8 @@ def test_the_claims_table_leads_with_the_verdict_and_the_fit_seeds_are_counted(
     from test_report_replication import HOSTILE, _metadata, _store
 
     meta = _metadata(HOSTILE)
-    r = build.build_report(_store(tmp_path / "s", (meta, meta)), tmp_path / "r")
+    shown = ("data", "replication", "provenance")
+    r = build.build_report(_store(tmp_path / "s", (meta, meta)), tmp_path / "r", sections=shown)
     text = r.index_html.read_text()
     sect = text[text.index('<section id="replication">') :].split("</section>", 1)[0]
     claims = sect.split("<h3>The paper's claims</h3>")[1]
@@ -354,15 +346,15 @@ def test_claim_4_reports_medians_and_a_mean_pulled_up() -> None:
 
 
 def test_the_header_names_the_store_and_the_generation_of_an_as_of_report(
-    fake_store: Path, tmp_path: Path
+    fake_store: Path, store_copy: StoreCopy, tmp_path: Path
 ) -> None:
-    store_dir = tmp_path / "store"
-    shutil.copytree(fake_store, store_dir)
+    store_dir = store_copy(fake_store)
     store = Store(store_dir)
     then = store.snapshot().version
     store.remove_part("ratings.csv")
     now = store.snapshot().version
-    r = build.build_report(store_dir, tmp_path / "r", as_of=then)
+    # the header is the same for every choice of sections: the quickest one
+    r = build.build_report(store_dir, tmp_path / "r", as_of=then, sections=("data",))
     text = r.index_html.read_text()
     assert (
         f"Study report of the store {store.uri} at generation {then} (--as-of {then}: the "

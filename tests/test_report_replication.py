@@ -266,7 +266,7 @@ def test_sources_that_disagree_or_lack_the_record_are_named() -> None:
 
 def test_a_report_of_disagreeing_sources_says_so(tmp_path: Path) -> None:
     root = _store(tmp_path / "s", (_metadata("paper"), _metadata("other")))
-    r = build.build_report(root, tmp_path / "out", cases=list(CASES))
+    r = build.build_report(root, tmp_path / "out", cases=list(CASES), sections=("replication",))
     text = r.index_html.read_text()
     assert "Population in force: not known." in text
     assert "the sources disagree" in text and "S01-1.mcap" in text and "S02-1.mcap" in text
