@@ -20,8 +20,12 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+import _fake_store
 from _fake_store import make_fake_store
+from _shared import StoreCopy
+from typer.testing import CliRunner
 
+from scpipeline.app.cli import app
 from scpipeline.common import outcome_frames, paramfile
 from scpipeline.core import params
 from scpipeline.core.params import Params
@@ -34,23 +38,30 @@ XSS = "<script>alert(1)</script>"
 CHROMIUM = Path("/usr/bin/chromium")
 
 
-# fake_store: the session's fake store (tests/conftest.py).
+# fake_store, fake_report: the session's fake store and its full report (tests/conftest.py).
+
+
+@pytest.fixture
+def report(fake_report: _fake_store.FakeReport) -> build.ReportResult:
+    """The session's full report of the fake store (read-only)."""
+    return fake_report.result
+
+
+#: Hostile subject ids: one that is HTML, and ones a spreadsheet would read as formulas.
+FORMULAS = ('=HYPERLINK("http://x","y")', "+SUM(1;2)", "-2+3", "@cmd", "\tx", "\ry")
 
 
 @pytest.fixture(scope="module")
-def report_progress() -> list[tuple[str, int, int]]:
-    """The progress calls of the build of ``report``."""
-    return []
-
-
-@pytest.fixture(scope="module")
-def report(
-    fake_store: Path,
-    report_progress: list[tuple[str, int, int]],
-    tmp_path_factory: pytest.TempPathFactory,
-) -> build.ReportResult:
-    out = tmp_path_factory.mktemp("out") / "r1"
-    return build.build_report(fake_store, out, progress=lambda *a: report_progress.append(a))
+def hostile(tmp_path_factory: pytest.TempPathFactory) -> build.ReportResult:
+    """The full report of a small fake store whose subject ids are :data:`XSS`, the
+    :data:`FORMULAS` and a negative number; its Fig. 11 cases are an episode of the HTML
+    subject and one of the first formula subject (so summary.md shows them too)."""
+    root = tmp_path_factory.mktemp("hostile")
+    ids = [XSS, *FORMULAS, "-5"]
+    store = make_fake_store(root / "s", seed=5, subject_ids=ids, with_replays=False)
+    episodes = Store(store).read("episodes")["episode_id"].to_list()
+    cases = [sorted(e for e in episodes if e.startswith(sid))[0] for sid in (XSS, FORMULAS[0])]
+    return build.build_report(store, root / "out", cases=cases)
 
 
 def _valid_png(path: Path) -> bool:
@@ -198,10 +209,12 @@ def test_counterfactuals_count_what_they_leave_out() -> None:
     assert gone["why"].iloc[1].startswith("the logged interaction failed")
 
 
-def test_replays_of_two_parameter_sets_are_refused_or_shown_apart(tmp_path: Path) -> None:
+def test_replays_of_two_parameter_sets_are_refused_or_shown_apart(
+    fake_store: Path, store_copy: StoreCopy, tmp_path: Path
+) -> None:
     """A report does not pool replays of two parameter sets: it refuses, naming both and
     the ways out, before writing anything; with allow_mixed each set has its own tables."""
-    root = make_fake_store(tmp_path / "store", with_eeg=False, with_quarantine=False)
+    root = store_copy(fake_store)
     st = Store(root)
     other = "ffff0000ffff0000"
     rp = st.read("replays").with_columns(
@@ -217,7 +230,9 @@ def test_replays_of_two_parameter_sets_are_refused_or_shown_apart(tmp_path: Path
     assert "abcd1234abcd1234" in msg and other in msg
     assert "scpipe replay" in msg and "--allow-mixed" in msg
     assert not (tmp_path / "refused" / "index.html").exists()
-    res = build.build_report(root, tmp_path / "apart", allow_mixed=True)
+    res = build.build_report(
+        root, tmp_path / "apart", allow_mixed=True, sections=("counterfactuals",)
+    )
     tables_dir = res.out_dir / "tables"
     effective = st.read("episodes").filter(~pl.col("failed"))["episode_id"].to_list()
     assert not (tables_dir / "counterfactuals.csv").exists()
@@ -264,6 +279,105 @@ def test_report_builds_with_every_section(report: build.ReportResult) -> None:
     assert "non-monotonic stamp &lt;b&gt;" in text
 
 
+# ------------------------------------------------------------------------------ sections
+
+
+def _section_html(page: str, anchor: str) -> str:
+    """The ``<section>`` of ``anchor`` on ``page``."""
+    m = re.search(rf'<section id="{anchor}">.*?</section>', page, re.S)
+    assert m is not None, anchor
+    return m.group(0)
+
+
+def _md_part(md: str, heading: str) -> str:
+    """The part of summary.md under ``## heading`` (to the next such heading)."""
+    start = md.index(f"\n## {heading}\n")
+    end = md.find("\n## ", start + 1)
+    return md[start : end + 1 if end >= 0 else len(md)]
+
+
+def test_a_section_built_alone_is_as_in_the_full_build(
+    fake_store: Path, report: build.ReportResult, tmp_path: Path
+) -> None:
+    """Counterfactuals show the cases Fig. 11 chooses: built without Fig. 11, they are the
+    same; the page and summary.md say which sections were left out, and how to build them."""
+    shown = ("counterfactuals", "table3")  # not in page order: shown in page order
+    r = build.build_report(
+        fake_store, tmp_path / "r", sections=shown, case_files=_fake_store.case_file
+    )
+    assert r.errors == () and r.cases == report.cases
+    page, full = r.index_html.read_text(), report.index_html.read_text()
+    assert re.findall(r'<section id="([^"]+)"', page) == ["table3", "counterfactuals"]
+    for anchor in shown:
+        assert _section_html(page, anchor) == _section_html(full, anchor)
+    tables = {p.name: p.read_bytes() for p in r.tables}
+    full_tables = {p.name: p.read_bytes() for p in report.tables}
+    assert {"table3.csv", "cases.csv", "counterfactuals.csv"} <= set(tables)
+    assert set(tables) < set(full_tables) and "lmm.csv" not in tables
+    for name, data in tables.items():
+        assert data == full_tables[name], name
+    figures = {p.name: p.read_bytes() for p in r.figures}
+    assert {"counterfactuals.png", "fidelity.png"} <= set(figures)
+    assert all(data == (report.out_dir / "figures" / n).read_bytes() for n, data in figures.items())
+    assert sorted(p.name for p in (r.out_dir / "mcap").iterdir()) == sorted(
+        p.name for p in (report.out_dir / "mcap").iterdir()
+    )
+    assert r.episodes_html.read_bytes() == report.episodes_html.read_bytes()
+    md, full_md = r.summary_md.read_text(), report.summary_md.read_text()
+    for heading in ("Table 3", "Counterfactuals"):
+        assert _md_part(md, heading) == _md_part(full_md, heading)
+    assert "## Figs. 12-13" not in md and "## Provenance" not in md
+    said = (
+        "Sections left out of this build (--section table3 --section counterfactuals): "
+        + "; ".join(f"{t} ({a})" for a, t in build.SECTIONS if a not in shown)
+        + ". scpipe report without --section builds every section; --section NAME "
+        "(repeatable) builds the ones named."
+    )
+
+    def header(text: str) -> str:  # what it was built from, the missing inputs ...
+        return text[text.index("<h1>") : text.index("<nav>")]
+
+    assert header(page) == header(full) + f'<p class="missing">{html.escape(said)}</p>'
+    assert said in md
+    assert "Sections left out" not in full and "Sections left out" not in full_md
+
+
+def test_an_unknown_section_is_an_error_before_writing(fake_store: Path, tmp_path: Path) -> None:
+    earlier = tmp_path / "earlier"  # a previous report, whose tables a build replaces
+    (earlier / "tables").mkdir(parents=True)
+    (earlier / build.MARKER).write_text("")
+    (earlier / "tables" / "table3.csv").write_text("earlier")
+    with pytest.raises(build.ReportSectionError) as err:
+        build.build_report(fake_store, earlier, sections=["table3", "fig99", "Data"])
+    msg = str(err.value)
+    assert msg.startswith("--section fig99, Data: no such section of the report; ")
+    assert msg.endswith("the sections are " + ", ".join(build.SECTION_NAMES))
+    assert sorted(p.name for p in earlier.rglob("*")) == [build.MARKER, "table3.csv", "tables"]
+    assert (earlier / "tables" / "table3.csv").read_text() == "earlier"
+
+
+def test_scpipe_report_section_builds_the_sections_named(fake_store: Path, tmp_path: Path) -> None:
+    runner = CliRunner()
+    out = tmp_path / "r"
+    cmd = ["report", "--store", str(fake_store), "--out", str(out)]
+    res = runner.invoke(app, [*cmd, "--section", "table3", "--section", "data"])
+    assert res.exit_code == 0, res.output
+    page = (out / "index.html").read_text()
+    assert re.findall(r'<section id="([^"]+)"', page) == ["data", "table3"]
+    assert (
+        "Sections left out of this build (--section data --section table3): Replication "
+        "(replication);" in (out / "summary.md").read_text()
+    )
+    tables = {p.name for p in (out / "tables").iterdir()}
+    assert "table3.csv" in tables and not tables & {"lmm.csv", "manifest.csv", "eeg.csv"}
+    bad = runner.invoke(app, ["report", "--store", str(fake_store), "--out", str(tmp_path / "b"),
+                              "--section", "nope"])  # fmt: skip
+    assert bad.exit_code == 2
+    lines = bad.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: --section nope: no such section")
+    assert not (tmp_path / "b").exists()
+
+
 @pytest.mark.slow
 def test_a_failed_secondary_fit_leaves_out_that_item_only(
     fake_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
@@ -276,7 +390,7 @@ def test_a_failed_secondary_fit_leaves_out_that_item_only(
         return real(d, item, **kw)
 
     monkeypatch.setattr(mixed, "item_by_bin", singular_for_safe)
-    r = build.build_report(fake_store, tmp_path / "r")
+    r = build.build_report(fake_store, tmp_path / "r", sections=("questionnaires",))
     assert r.errors == ()
     text = r.index_html.read_text()
     assert "item_by_bin (simple effects)/safe: LinAlgError: Singular matrix" in text
@@ -313,7 +427,7 @@ def test_a_failed_primary_fit_leaves_the_item_out_of_every_analysis(
 
     monkeypatch.setattr(mixed, "items_lmm", items_lmm)
     monkeypatch.setattr(mixed, "item_lmm", item_lmm)
-    r = build.build_report(fake_store, tmp_path / "r")
+    r = build.build_report(fake_store, tmp_path / "r", sections=("questionnaires",))
     assert r.errors == ()
     text = r.index_html.read_text()
     assert "Left out of the primary analysis (fit failed): worried;" in text
@@ -334,7 +448,7 @@ def test_no_item_fitted_is_said_in_place(
 
     monkeypatch.setattr(mixed, "items_lmm", never)
     monkeypatch.setattr(mixed, "item_lmm", never)
-    r = build.build_report(fake_store, tmp_path / "r")
+    r = build.build_report(fake_store, tmp_path / "r", sections=("questionnaires",))
     assert r.errors == ()
     assert "No item could be fitted: ValueError: no fit;" in r.index_html.read_text()
     assert "lmm.csv" not in {p.name for p in r.tables}
@@ -355,7 +469,7 @@ def test_parameter_block_reads_back_as_the_parameter_set(report: build.ReportRes
 def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
     ep = Store(fake_store).read("episodes").to_pandas()
     ids = [*ep["episode_id"][:2]]
-    r = build.build_report(fake_store, tmp_path / "r", cases=ids)
+    r = build.build_report(fake_store, tmp_path / "r", cases=ids, sections=("fig11",))
     assert r.cases == tuple(ids)
     assert "cases requested on the command line" in r.index_html.read_text()
 
@@ -364,7 +478,7 @@ def test_fig11_explicit_cases(fake_store: Path, tmp_path: Path) -> None:
 def test_byte_identical_builds(
     fake_store: Path, report: build.ReportResult, tmp_path: Path
 ) -> None:
-    r2 = build.build_report(fake_store, tmp_path / "again")
+    r2 = _fake_store.build_fake_report(fake_store, tmp_path / "again").result  # as report
 
     def files(root: Path) -> dict[str, bytes]:
         return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
@@ -378,7 +492,7 @@ def test_byte_identical_builds(
 @pytest.mark.slow
 def test_missing_cells_build_and_say_so(tmp_path: Path) -> None:
     store = make_fake_store(
-        tmp_path / "s", seed=3, n_subjects=12, drop_rss_for=("S05",), with_eeg=False,
+        tmp_path / "s", seed=3, n_subjects=6, drop_rss_for=("S05",), with_eeg=False,
         with_replays=False, with_quarantine=False,
     )  # fmt: skip
     r = build.build_report(store, tmp_path / "out")
@@ -411,18 +525,19 @@ def test_empty_store_builds(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_html_escaping(tmp_path: Path) -> None:
-    ids = [XSS] + [f"S{i:02d}" for i in range(2, 13)]
-    store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
-    episodes = Store(store).read("episodes")["episode_id"].to_list()
-    hostile = sorted(e for e in episodes if XSS in e)[:1]  # a Fig. 11 case: in summary.md too
-    r = build.build_report(store, tmp_path / "out", cases=hostile)
+def test_html_escaping(hostile: build.ReportResult) -> None:
+    r = hostile
+    assert r.errors == ()
+    assert any(c.startswith(XSS) for c in r.cases)  # a Fig. 11 case: in summary.md too
     text = r.index_html.read_text()
-    assert hostile and XSS not in text
+    assert XSS not in text
     assert html.escape(XSS) in text
     assert "<script" not in text.lower()
-    assert r.errors == ()
+    runs = r.episodes_html.read_text()  # the browser: a row per episode, its subject id
+    assert XSS not in runs and html.escape(XSS) in runs
     md = r.summary_md.read_text()
+    for entity in ("&lt;", "&gt;", "&amp;"):  # text, never entities
+        assert entity not in md
     rendered = markdown_it.MarkdownIt("commonmark").enable("table").render(md)
     assert "<script" not in rendered  # summary.md has no HTML of its own
     assert html.escape(XSS) in rendered  # the id is there, as text
@@ -440,14 +555,11 @@ def test_summary_md_header_keeps_store_text_as_text(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_csv_cells_that_start_like_formulas_are_neutralised(tmp_path: Path) -> None:
-    formulas = ['=HYPERLINK("http://x","y")', "+SUM(1;2)", "-2+3", "@cmd", "\tx", "\ry"]
-    ids = [*formulas, "-5", "S08", "S09", "S10", "S11", "S12"]
-    store = make_fake_store(tmp_path / "s", seed=5, subject_ids=ids, with_replays=False)
-    r = build.build_report(store, tmp_path / "out")
+def test_csv_cells_that_start_like_formulas_are_neutralised(hostile: build.ReportResult) -> None:
+    r = hostile
     with (r.out_dir / "tables" / "subjects_summary.csv").open(newline="") as f:
         cells = {c for row in csv.reader(f) for c in row}
-    for cell in formulas:
+    for cell in FORMULAS:
         shown = "'" + cell.replace("\r", "\n")  # a carriage return would split the row
         assert cell not in cells and shown in cells, cell
     assert "-5" in cells  # a number stays a number
@@ -512,8 +624,11 @@ def test_as_of_rebuilds_the_earlier_report(
     assert versions.iloc[0].to_dict() == {"table": "_parts", "version": generation}
     assert set(versions["table"]) >= {"episodes", "samples", "decisions"}
     store.remove_part("ratings.csv")  # a later change the earlier report must not see
-    then = build.build_report(store_dir, tmp_path / "then", as_of=generation)
-    now = build.build_report(store_dir, tmp_path / "now")
+    # the sections that write the tables compared (a section built alone is as in a full
+    # build: test_a_section_built_alone_is_as_in_the_full_build)
+    shown = ("table3", "questionnaires", "provenance")
+    then = build.build_report(store_dir, tmp_path / "then", as_of=generation, sections=shown)
+    now = build.build_report(store_dir, tmp_path / "now", sections=("questionnaires",))
     for name in ("table3.csv", "means_by_bin.csv", "manifest.csv"):
         before = (report.out_dir / "tables" / name).read_bytes()
         assert (then.out_dir / "tables" / name).read_bytes() == before, name
@@ -597,29 +712,27 @@ def test_unknown_case_is_an_error_before_writing(fake_store: Path, tmp_path: Pat
 
 
 @pytest.mark.slow
-def test_case_files_are_linked_from_the_counterfactuals(fake_store: Path, tmp_path: Path) -> None:
-    def case_file(eid: str, folder: Path) -> Path:
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / (eid.replace("/", "_") + ".mcap")
-        path.write_text(eid)
-        return path
-
-    r = build.build_report(fake_store, tmp_path / "r", case_files=case_file)
-    text = r.index_html.read_text()
-    assert len(r.cases) == 3
-    for eid in r.cases:
+def test_case_files_are_linked_from_the_counterfactuals(
+    fake_store: Path, report: build.ReportResult, tmp_path: Path
+) -> None:
+    # `report` was built with _fake_store.case_file, which writes the case's id into its file
+    text = _section_html(report.index_html.read_text(), "counterfactuals")
+    assert len(report.cases) == 3
+    for eid in report.cases:
         name = eid.replace("/", "_") + ".mcap"
-        assert (r.out_dir / "mcap" / name).read_text() == eid
+        data = (report.out_dir / "mcap" / name).read_bytes()
+        assert data == _fake_store.CASE_FILE_BYTES + eid.encode()
         assert f'<a href="mcap/{name}">' in text
     # a rebuild without them replaces the set
-    r2 = build.build_report(fake_store, tmp_path / "r")
+    again = tmp_path / "r"
+    shutil.copytree(report.out_dir, again)
+    r2 = build.build_report(fake_store, again, sections=("counterfactuals",))
     assert not list((r2.out_dir / "mcap").glob("*.mcap"))
+    assert 'href="mcap/' not in r2.index_html.read_text()
 
 
-def test_report_progress_counts_every_step(
-    report: build.ReportResult, report_progress: list[tuple[str, int, int]]
-) -> None:
-    calls = report_progress  # those of the build of `report`
+def test_report_progress_counts_every_step(fake_report: _fake_store.FakeReport) -> None:
+    calls = fake_report.progress  # those of the build of `report`
     totals = {t for _, _, t in calls}
     assert len(totals) == 1
     (total,) = totals
