@@ -123,15 +123,14 @@ def check_sections(sections: Sequence[str] | None) -> tuple[str, ...]:
     :class:`ReportSectionError` naming the report's sections for a name that is none."""
     if sections is None:
         return SECTION_NAMES
-    if isinstance(sections, str):  # a bare name would be read letter by letter
-        sections = (sections,)
-    unknown = [s for s in sections if s not in SECTION_NAMES]
+    asked = [sections] if isinstance(sections, str) else list(sections)  # a str: one name
+    unknown = [s for s in asked if s not in SECTION_NAMES]
     if unknown:
         raise ReportSectionError(
             f"--section {', '.join(unknown)}: no such section of the report; "
             f"the sections are {', '.join(SECTION_NAMES)}"
         )
-    return tuple(s for s in SECTION_NAMES if s in set(sections))
+    return tuple(s for s in SECTION_NAMES if s in asked)
 
 
 def _renderer(anchor: str, cases: Sequence[str] | None) -> Callable[[Context], str]:
