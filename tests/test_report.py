@@ -49,19 +49,25 @@ def report(fake_report: _fake_store.FakeReport) -> build.ReportResult:
 
 #: Hostile subject ids: one that is HTML, and ones a spreadsheet would read as formulas.
 FORMULAS = ('=HYPERLINK("http://x","y")', "+SUM(1;2)", "-2+3", "@cmd", "\tx", "\ry")
+#: The sections that show a store's subject and episode ids, on the page, in summary.md or
+#: in their tables (Data, Fig. 11, EEG's agreement per subject, Replication's claims on the
+#: cases, Provenance's manifest of the logs); the others show counts, models and figures.
+#: Without replays the counterfactuals show none (their cases are those replayed).
+HOSTILE_SECTIONS = ("data", "replication", "fig11", "eeg", "provenance")
 
 
 @pytest.fixture(scope="module")
 def hostile(tmp_path_factory: pytest.TempPathFactory) -> build.ReportResult:
-    """The full report of a small fake store whose subject ids are :data:`XSS`, the
-    :data:`FORMULAS` and a negative number; its Fig. 11 cases are an episode of the HTML
-    subject and one of the first formula subject (so summary.md shows them too)."""
+    """The report (:data:`HOSTILE_SECTIONS`) of a small fake store whose subject ids are
+    :data:`XSS`, the :data:`FORMULAS` and a negative number; its Fig. 11 cases are an
+    episode of the HTML subject and one of the first formula subject (so summary.md shows
+    them too)."""
     root = tmp_path_factory.mktemp("hostile")
     ids = [XSS, *FORMULAS, "-5"]
     store = make_fake_store(root / "s", seed=5, subject_ids=ids, with_replays=False)
     episodes = Store(store).read("episodes")["episode_id"].to_list()
     cases = [sorted(e for e in episodes if e.startswith(sid))[0] for sid in (XSS, FORMULAS[0])]
-    return build.build_report(store, root / "out", cases=cases)
+    return build.build_report(store, root / "out", cases=cases, sections=HOSTILE_SECTIONS)
 
 
 def _valid_png(path: Path) -> bool:
@@ -531,7 +537,8 @@ def test_html_escaping(hostile: build.ReportResult) -> None:
     assert any(c.startswith(XSS) for c in r.cases)  # a Fig. 11 case: in summary.md too
     text = r.index_html.read_text()
     assert XSS not in text
-    assert html.escape(XSS) in text
+    for anchor in ("data", "replication", "fig11", "provenance"):  # each shows the id
+        assert html.escape(XSS) in _section_html(text, anchor), anchor
     assert "<script" not in text.lower()
     runs = r.episodes_html.read_text()  # the browser: a row per episode, its subject id
     assert XSS not in runs and html.escape(XSS) in runs
@@ -563,6 +570,10 @@ def test_csv_cells_that_start_like_formulas_are_neutralised(hostile: build.Repor
         shown = "'" + cell.replace("\r", "\n")  # a carriage return would split the row
         assert cell not in cells and shown in cells, cell
     assert "-5" in cells  # a number stays a number
+    for name in ("eeg_agreement", "fig11_cases", "manifest"):  # the other tables of ids
+        with (r.out_dir / "tables" / f"{name}.csv").open(newline="") as f:
+            cells = {c for row in csv.reader(f) for c in row}
+        assert any(c.startswith("'" + FORMULAS[0][:10]) for c in cells), name
     for path in r.tables:
         with path.open(newline="") as f:
             for row in csv.reader(f):
