@@ -362,6 +362,15 @@ def test_an_unknown_section_is_an_error_before_writing(fake_store: Path, tmp_pat
     assert (earlier / "tables" / "table3.csv").read_text() == "earlier"
 
 
+def test_the_sections_left_out_are_named_in_page_order() -> None:
+    assert build.left_out_text([]) == ""  # a full build says nothing
+    said = build.left_out_text(build.SECTIONS)  # sections=(): the header and episodes.html
+    assert said.startswith("Sections left out of this build (no section): Data (data); ")
+    assert "; Provenance (provenance). scpipe report without --section builds" in said
+    assert build.check_sections(()) == () and build.check_sections(None) == build.SECTION_NAMES
+    assert build.check_sections(["provenance", "data", "data"]) == ("data", "provenance")
+
+
 def test_scpipe_report_section_builds_the_sections_named(fake_store: Path, tmp_path: Path) -> None:
     runner = CliRunner()
     out = tmp_path / "r"
