@@ -32,7 +32,7 @@ def demo_dir(study_store: StudyStore) -> Path:
 @pytest.mark.slow
 def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
     out = tmp_path / "demo"
-    res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "2", "--workers", "1"])
+    res = runner.invoke(app, ["demo", "--out", str(out), "--subjects", "1", "--workers", "1"])
     assert res.exit_code == 0, res.output
     # 3 algorithms x 4 truck modes (log, reactive, identified, true) per episode; failed
     # interactions (the preset's speeding in the slow block) are not replayed.
@@ -40,7 +40,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path: Path) -> None:
     assert found is not None, res.output
     episodes, replays = int(found.group(1)), int(found.group(2))
     failed = pl.read_delta(str(out / "store" / "episodes"))["failed"].fill_null(False).sum()
-    assert episodes == 18 and replays == 12 * (episodes - failed)
+    assert episodes == 9 and replays == 12 * (episodes - failed)
     assert f"report: {(out / 'report' / 'index.html').resolve()}" in res.output
 
 

@@ -171,13 +171,16 @@ def test_grouped_replay_of_study_and_real_episodes_is_one_load(
     ingest([session, BENDPLATZ], tmp_path / "a")
     shutil.copytree(tmp_path / "a", tmp_path / "b")
     replay(tmp_path / "a")
-    groups = inputs.episode_groups(Store(tmp_path / "b"), (0, 1), 3)
+    # Groups of 6 of the 9 + 9 episodes: one of the study's, one across the boundary, one
+    # of the real data's (each group is a replay of its own: few groups keep the test short).
+    groups = inputs.episode_groups(Store(tmp_path / "b"), (0, 1), 6)
     real = set(Store(tmp_path / "b").read("crossings")["episode_id"].to_list())
     flat = [e for g in groups for e in g]
     assert [e in real for e in flat] == sorted(e in real for e in flat)  # study first
-    assert any(e in real for e in groups[0] + groups[-1]) and len(groups) > 4
-    monkeypatch.setattr(run, "group_episodes", lambda gb: 3)
-    monkeypatch.setattr(run, "LOAD_EPISODES", 2)
+    kinds = [{e in real for e in g} for g in groups]
+    assert kinds[0] == {False} and kinds[-1] == {True} and {False, True} in kinds
+    monkeypatch.setattr(run, "group_episodes", lambda gb: 6)
+    monkeypatch.setattr(run, "LOAD_EPISODES", 4)
     monkeypatch.setattr(run, "FLUSH_BYTES", 1)
     replay(tmp_path / "b")
     assert Store(tmp_path / "b").read("replays").equals(Store(tmp_path / "a").read("replays"))

@@ -297,16 +297,22 @@ def test_each_group_goes_to_the_store_before_the_next_is_loaded(
     store_dir: Path, replayed: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     whole = replayed
-    # No byte bound reached: the rows of a group wait for no other group's.
+    # No byte bound reached: the rows of a group wait for no other group's (one algorithm
+    # and truck mode: the groups are the same for every one).
     monkeypatch.setattr(run, "group_episodes", lambda gb: 5)
     monkeypatch.setattr(run, "FLUSH_BYTES", 2**40)
     grouped = _copy(store_dir, tmp_path / "b")
     before = Store(grouped).versions().get("replays", -1)
-    replay(grouped)
+    replay(grouped, algorithms=["rss"], hv_modes=["reactive"])
     history = delta.history(delta.join(str(grouped), "replays"))
     writes = [h for h in history if h["operation"] == "WRITE" and h["version"] > before]
     assert len(writes) == 4  # one append per group, none at the commit
-    assert Store(grouped).read("replays").equals(Store(whole).read("replays"))
+    ref = (
+        Store(whole)
+        .read("replays")
+        .filter(pl.col("algorithm") == "rss", pl.col("hv_mode") == "reactive")
+    )
+    assert Store(grouped).read("replays").equals(ref)
 
 
 def test_episode_groups_are_even_bounded_and_in_load_order(store_dir: Path) -> None:
@@ -359,11 +365,22 @@ def test_every_episode_is_in_exactly_one_shard(store_dir: Path) -> None:
 def test_the_shards_replays_are_the_one_shard_replay(
     store_dir: Path, replayed: Path, tmp_path: Path, n: int
 ) -> None:
+    # One algorithm against the reactive truck (its noise is seeded by episode, so a shard
+    # that drew another's streams would show): test_shards_and_workers_give_the_same_rows
+    # covers every algorithm and truck mode, for two shards.
     whole = replayed
     key = [*KEY, "av_replaces"]
-    ref = Store(whole).read("replays").sort(key)
+    ref = (
+        Store(whole)
+        .read("replays")
+        .filter(pl.col("algorithm") == "sc", pl.col("hv_mode") == "reactive")
+        .sort(key)
+    )
     sharded = _copy(store_dir, tmp_path / "b")
-    per_shard = [replay(sharded, shard=(i, n)).episodes for i in range(n)]
+    per_shard = [
+        replay(sharded, shard=(i, n), algorithms=["sc"], hv_modes=["reactive"]).episodes
+        for i in range(n)
+    ]
     got = Store(sharded)
     assert sorted(k for k in got.parts() if k.startswith("replay:")) == [
         f"replay:{i}/{n}" for i in range(n)
