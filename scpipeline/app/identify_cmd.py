@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from scpipeline.app import options, progress
-from scpipeline.app.options import ParamsOpt, StoreOpt, WorkersOpt
+from scpipeline.app.options import StoreOpt, StoreParamsOpt, WorkersOpt
 
 __all__ = ["identify"]
 
@@ -21,7 +21,7 @@ def identify(
     subject: Annotated[
         list[str] | None, typer.Option(help="Only this subject (repeat for more).")
     ] = None,
-    params: ParamsOpt = None,
+    params: StoreParamsOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Identify every subject's truck driver from its logged episodes into `driver_traits`.
@@ -33,8 +33,9 @@ def identify(
     from scpipeline.replay import identify as ident
     from scpipeline.store import StoreError
 
-    p = options.load_params(params)
     options.need_store(store)
+    # The store's recorded set (its study's population), as `scpipe replay` uses.
+    p = options.store_params(store, params).params
     try:
         summary = ident.identify(
             store,

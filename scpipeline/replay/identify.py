@@ -56,7 +56,7 @@ from scpipeline.contract.vocabulary import STOPPED_SPEED_MPS
 from scpipeline.core import driver as drv
 from scpipeline.core import geometry, rollout, types
 from scpipeline.core.params import Params
-from scpipeline.replay import drivers, inputs
+from scpipeline.replay import drivers, inputs, paramset
 from scpipeline.store import Store
 
 __all__ = [
@@ -712,13 +712,15 @@ def identify(
     store it in ``driver_traits`` (module docstring). Deterministic for a seed, whatever
     ``workers``. A subject with fewer than :data:`MIN_EPISODES` usable episodes is told
     (``say``) and gets no row (an earlier one is removed); ``ValueError`` if no subject
-    can be identified."""
+    can be identified. ``params``: the parameter set (default: the store's recorded set,
+    :func:`scpipeline.replay.paramset.choose`, as ``scpipe replay`` uses: the population's
+    ranges are the search's bounds and priors)."""
     import time
 
-    params = params or Params()
     settings = settings or Settings()
     store = Store(store_dir)
     snap = store.snapshot()
+    params = params or paramset.choose(snap).params
     t0 = time.perf_counter()
     episodes = inputs.load_episodes(snap, params)
     subs, skipped = _subjects(episodes, subjects)
