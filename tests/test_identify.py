@@ -14,6 +14,7 @@ tested for recovery.
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 from typing import Any
@@ -24,11 +25,12 @@ import pytest
 from typer.testing import CliRunner
 
 from scpipeline.app.cli import app
+from scpipeline.common import paramfile, studyparams
 from scpipeline.core.params import Params
 from scpipeline.ingest.pipeline import ingest
 from scpipeline.ingest.truth import PART as TRUTH_PART
 from scpipeline.ingest.truth import ingest_truth
-from scpipeline.replay import closedloop, identify, inputs, replay, run
+from scpipeline.replay import closedloop, identify, inputs, paramset, replay, run
 from scpipeline.report.sections import drivers
 from scpipeline.store import Store
 from scpipeline.synth import study
@@ -247,6 +249,24 @@ def test_a_truth_without_the_drivers_is_refused_naming_the_file_and_column(
     )
     assert res.exit_code == 2
     assert res.output.strip().splitlines()[-1].startswith(f"error: {old}: no column 'g_crit_s'")
+
+
+def test_identify_command_searches_within_the_store_recorded_parameters(
+    study_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Like `scpipe replay`, `scpipe identify` takes the store's recorded parameter set (a
+    study's population sets the search's bounds and priors), not the defaults. Here the
+    store is made to record a set whose assertiveness range is narrow."""
+    d = _copy(study_dir, tmp_path)
+    narrow = dataclasses.replace(P, driver=dataclasses.replace(P.driver, g_0_s=(0.6, 0.9)))
+    recorded = studyparams.Choice(narrow, "store", "parameters: the store's recorded set")
+    monkeypatch.setattr(paramset, "choose", lambda store, path=None: recorded)
+    res = runner.invoke(app, ["identify", "--store", str(d), "--subject", "S02"])
+    assert res.exit_code == 0, res.output
+    rows = Store(d).read("driver_traits").filter(pl.col("subject_id") == "S02")
+    assert rows.height == 9
+    assert (rows["params_hash"] == paramfile.params_hash(narrow)).all()
+    assert rows["g_0_s"].is_between(0.6, 0.9).all()
 
 
 def test_identify_command_exits_1_when_a_subject_is_skipped(

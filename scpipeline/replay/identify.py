@@ -15,9 +15,13 @@ that subject's logged episodes alone, in two stages:
    come from its Jacobian.
 2. **By simulation** (:func:`decision_fit`): the decision traits (``tau_detect``, ``rho``,
    ``g_crit``, ``g_0``). Each episode is replayed from spawn with the logged AV
-   (``FollowLog``) against the reactive truck, and the objective is the truck's speed error
-   from the log over the whole episode plus a penalty for each go/yield outcome (who enters
-   the conflict area first) not reproduced, plus the weak prior. Each subject's search is
+   (``FollowLog``) against the reactive truck, which, as in the closed-loop replays the
+   drivers are validated with (:mod:`scpipeline.replay.closedloop`), stays on its log until
+   switch-on while the driver perceives and decides, and drives from then on. The objective
+   is a simulated negative log-likelihood: the truck's speed error from the log from
+   switch-on, plus for each episode ``-log`` of the smoothed share of the replicates that
+   reproduce its logged go/yield outcome (who enters the conflict area first), plus the
+   weak prior. Each subject's search is
    ``scipy.optimize.differential_evolution`` (vectorised, deferred updating, seeded); the
    subjects run in lock-step, so that every generation of every subject is one batched
    rollout of the core. The driver's noise is common random numbers: every candidate of an
@@ -94,17 +98,19 @@ class Settings:
     ``replicates``: common-random-number streams per episode; ``popsize``, ``maxiter``,
     ``tol``: the differential evolution's (population ``popsize`` x 4 candidates);
     ``speed_sd_mps``: the speed error that costs as much as one effective observation;
-    ``outcome_weight``: the cost of a go/yield outcome not reproduced; ``keeping_sd``,
+    ``outcome_prior``: the pseudo-count added to the replicates that reproduce an episode's
+    go/yield outcome and to those that do not (0.5: Jeffreys'), so that the outcome's
+    likelihood is never 0; ``keeping_sd``,
     ``yield_sd``: the acceleration residuals' scales (m/s^2) of the trace fits;
     ``episode_delta_sd``: the prior sd of an episode's ``v_des`` about the subject's
     (relative; the plan's episode-to-episode variation, :mod:`scpipeline.synth.plan`)."""
 
-    replicates: int = 3
+    replicates: int = 6
     popsize: int = 8
     maxiter: int = 12
     tol: float = 0.01
     speed_sd_mps: float = 0.5
-    outcome_weight: float = 2.0
+    outcome_prior: float = 0.5
     keeping_sd: float = 0.15
     yield_sd: float = 0.05
     episode_delta_sd: float = 0.03
@@ -327,7 +333,10 @@ class _Evaluator:
         t_av = _entry_times(self.av_log, np.full(base.n, crossing.av_entry_s[0]), dt)
         self.go_log = t_hv < t_av
         # Correlated speed errors: an episode is worth its duration / (2 noise_tau) errors.
-        duration = self.hv_log.valid.sum(axis=1) * dt
+        self.lead = np.asarray(base.lead, dtype=np.int64)
+        # The speed error counts from switch-on: before it the truck is on its log.
+        self.after = np.arange(self.hv_log.valid.shape[1])[None, :] >= self.lead[:, None]
+        duration = (self.hv_log.valid & self.after).sum(axis=1) * dt
         self.n_eff = np.maximum(duration / (2 * params.driver.noise_tau_s), 1.0)
         d = params.driver
         traits = {t.column: t for t in drivers.TRAITS}
@@ -388,9 +397,17 @@ class _Evaluator:
             geometry.paper_crossing(n, p.scenario),
             start,
             av=types.FollowLog(av),
-            hv=types.ReactiveTruck(traits, self.seeds[rows, rep]),
+            hv=types.ReactiveTruck(
+                traits,
+                self.seeds[rows, rep],
+                follow=hv,
+                follow_steps=self.lead[rows],
+            ),
             params=p,
-            options=types.Options(record=False, hv_reference=hv),
+            options=types.Options(
+                record=False,
+                hv_reference=dataclasses.replace(hv, valid=hv.valid & self.after[rows]),
+            ),
         )
         assert r.facts is not None and r.hv_speed_sse is not None and r.hv_speed_steps is not None
         mse = r.hv_speed_sse / np.maximum(r.hv_speed_steps, 1)
@@ -399,12 +416,16 @@ class _Evaluator:
         return mse, t_hv < t_av
 
     def costs(self, ep: np.ndarray, mse: np.ndarray, go: np.ndarray) -> np.ndarray:
-        """Each row's cost (module docstring): the speed error in effective observations
-        plus the outcome penalty, averaged over the replicates."""
+        """Each row's cost (module docstring): the speed error in effective observations,
+        averaged over the replicates, plus the logged outcome's negative log-likelihood,
+        ``-log`` of the smoothed share of the replicates that reproduce it. A candidate
+        that reproduces the outcome in most streams so beats one that does in a few, and a
+        share of 0 costs ``log(replicates / outcome_prior + 2)``, not infinity."""
         s = self.settings
         speed = 0.5 * self.n_eff[ep][:, None] * mse / s.speed_sd_mps**2
-        wrong = go != self.go_log[ep][:, None]
-        return (speed + s.outcome_weight * wrong).mean(axis=1)
+        same = (go == self.go_log[ep][:, None]).sum(axis=1)
+        share = (same + s.outcome_prior) / (go.shape[1] + 2 * s.outcome_prior)
+        return speed.mean(axis=1) - np.log(share)
 
     def energies(self, requests: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """The objective of every candidate of every request (subject -> (S, 4))."""
