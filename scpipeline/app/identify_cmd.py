@@ -24,7 +24,8 @@ def identify(
     params: StoreParamsOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
-    """Identify every subject's truck driver from its logged episodes into `driver_traits`.
+    """Identify every subject's truck driver from its logged episodes into `driver_traits`,
+    with the store's recorded parameter set (--params laid over it).
 
     Exit status: 0 every subject identified; 1 some subjects skipped (too few usable
     episodes, each named on stderr); 2 refused (no store, an unknown subject, no subject
