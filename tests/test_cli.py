@@ -196,8 +196,12 @@ def test_whatif_one_episode_and_a_set(demo_dir: Path, tmp_path: Path) -> None:
 
 
 def test_report_command(demo_dir: Path, tmp_path: Path) -> None:
+    # One section (test_report_mcap_cases builds the whole report of this store).
     out = tmp_path / "rep"
-    res = runner.invoke(app, ["report", "--store", str(demo_dir / "store"), "--out", str(out)])
+    res = runner.invoke(
+        app,
+        ["report", "--store", str(demo_dir / "store"), "--out", str(out), "--section", "table3"],
+    )
     assert res.exit_code == 0, res.output
     assert (out / "index.html").exists() and (out / "tables" / "table3.csv").exists()
     res = runner.invoke(app, ["report", "--store", str(tmp_path / "none"), "--out", str(out)])

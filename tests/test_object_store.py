@@ -196,8 +196,10 @@ def test_every_command_runs_against_s3_as_on_a_folder(
     # log_txn names the write of the store's own log part a replay read: all else is equal
     assert_frame_equal(shared.drop("log_txn"), replays.drop("log_txn"))
     assert shared["log_txn"].null_count() == 0
-    # the report, now and as of the generation before the replays
-    for out_dir, extra in (("now", []), ("then", ["--as-of", str(before_replays)])):
+    # the report, now and as of the generation before the replays (its provenance: the
+    # versions it read)
+    then = ["--as-of", str(before_replays), "--section", "provenance"]
+    for out_dir, extra in (("now", []), ("then", then)):
         code, out, err = done(
             scpipe(
                 endpoint, "report", "--store", two_workers, "--out", str(tmp_path / out_dir), *extra

@@ -430,7 +430,7 @@ def test_a_log_ingested_again_leaves_its_replays_stale_until_replayed(tmp_path: 
     assert answer["replays"] == []
     assert [r["algorithm"] for r in answer["stale"]] == ["sc"]
     assert "needs a replay" in answer["stale"][0]["why"]
-    res = build.build_report(store, tmp_path / "report")
+    res = build.build_report(store, tmp_path / "report", sections=["counterfactuals"])
     gone = pl.read_csv(res.out_dir / "tables" / "excluded_replays.csv")
     n = Store(store).read("episodes").height
     assert gone.height == n and gone["why"].str.contains("needs a replay").all()
