@@ -114,6 +114,32 @@ def test_mcap_json_roundtrip(tmp_path: Path) -> None:
     assert dec.data["u_av"] == [1.0, 2.0, 3.0, 4.0]
 
 
+def test_mcap_chunk_with_known_channel_records_is_split_without_the_library(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Writers put the schema and channel records in the first chunk; those the summary
+    already holds change nothing, so that chunk is split by the fast path too, into the
+    same messages."""
+    from mcap.stream_reader import breakup_chunk
+
+    from scpipeline.ingest.readers import mcap as mcap_reader
+
+    p = tmp_path / "s.mcap"
+    written = write_json_mcap(p, n=30, chunk_size=200)
+    with open_log(p) as log:
+        assert [(m.topic, m.log_time_ns, m.data) for m in log.messages()] == written
+    by_library: list[Chunk] = []
+
+    def spy(chunk: Chunk, validate_crc: bool = False) -> list[Any]:
+        by_library.append(chunk)
+        return breakup_chunk(chunk, validate_crc)
+
+    monkeypatch.setattr(mcap_reader, "breakup_chunk", spy)
+    msgs, problems = _read_all(p)
+    assert [(m.topic, m.log_time_ns, m.data) for m in msgs] == written
+    assert problems == [] and by_library == []
+
+
 def test_mcap_topic_filter_and_order(tmp_path: Path) -> None:
     p = tmp_path / "s.mcap"
     write_json_mcap(p, n=30, chunk_size=200)  # many small chunks

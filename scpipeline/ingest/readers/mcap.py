@@ -151,18 +151,38 @@ _MESSAGE_HEADER = struct.Struct("<HIQ")  # channel id, sequence, log time (publi
 _MESSAGE_FIXED = 22  # channel id, sequence, log time, publish time
 
 
+def _known_record(
+    opcode: int, body: bytes, channels: dict[int, Channel], schemas: dict[int, Schema]
+) -> bool:
+    """Whether ``body`` is a complete, well-formed Channel (or Schema) record whose id is
+    already known: the mcap reading of the chunk would keep the known one
+    (``setdefault``), so the record changes nothing and the fast path may pass over it."""
+    stream = ReadDataStream(io.BytesIO(body))
+    try:
+        if opcode == Opcode.CHANNEL:
+            known = Channel.read(stream).id in channels
+        else:
+            known = Schema.read(stream).id in schemas
+    except Exception:
+        return False
+    return known and stream.count == len(body)
+
+
 def _fast_chunk_messages(
     chunk: Chunk,
     channels: dict[int, Channel],
+    schemas: dict[int, Schema],
     wanted: Collection[str] | None,
     keep: dict[int, bool],
 ) -> list[tuple[int, int, bytes]] | None:
     """(log_time, channel id, data) of the wanted messages of a plain chunk, in file order.
 
-    The common case only, with no side effect: a chunk holding anything else (channel or
-    schema records, a message on an unknown channel, a record cut short, a short message,
-    an undecompressable body, content that fails the chunk's CRC) gives None, and the caller
-    reads it through mcap (``breakup_chunk``), which handles and reports every such case.
+    The common case only, with no side effect: a chunk holding anything else (a channel or
+    schema record not already known from the summary, or not well formed, a message on an
+    unknown channel, a record cut short, a short message, an undecompressable body, content
+    that fails the chunk's CRC) gives None, and the caller reads it through mcap
+    (``breakup_chunk``), which handles and reports every such case. (Writers put the channel
+    and schema records in the first chunk: passing over known ones keeps it on this path.)
     """
     try:
         data = _inflate(chunk)
@@ -198,7 +218,7 @@ def _fast_chunk_messages(
                 ok = keep[cid] = wanted is None or ch.topic in wanted
             if ok:
                 append((log_time, cid, data[start + _MESSAGE_FIXED : off]))
-        elif opcode in special:
+        elif opcode in special and not _known_record(opcode, data[start:off], channels, schemas):
             return None
     return out
 
@@ -475,7 +495,7 @@ class McapLogReader(base.BaseReader):
                 self._bytes_read = min(self._size, done)
                 if chunk is None:
                     continue
-                fast = _fast_chunk_messages(chunk, channels, wanted, keep)
+                fast = _fast_chunk_messages(chunk, channels, schemas, wanted, keep)
                 if fast is not None:
                     pending += fast
                 else:
