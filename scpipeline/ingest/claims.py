@@ -142,12 +142,17 @@ def held(
 ) -> dict[str, str]:
     """``{episode_id: source}`` of the committed episodes among ``episode_ids``: now, or at
     ``_parts`` version ``version``; without a store (a dry run: nothing commits), what
-    ``ledger`` knows."""
+    ``ledger`` knows.
+
+    The read checks the table it reads (``episodes``) against the commit point, as every
+    read does; the others are not verified here (the run verified the whole store when it
+    opened it). Each commit is checked twice, and verifying every table each time reopened
+    them all at a new version and listed their files: a cost growing with the store."""
     if store is None or not episode_ids:
         return {e: ledger.episodes[e] for e in episode_ids if e in ledger.episodes}
     if version is not None and version < 0:
         return {}
-    snap = store.snapshot(version)
+    snap = store.snapshot(version, verify=False)
     df = snap.read("episodes", ["episode_id", "source"], episode_filter("episodes", episode_ids))
     if df.height == 0:
         return {}
