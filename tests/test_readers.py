@@ -207,6 +207,42 @@ def test_mcap_unknown_encoding_gives_one_problem_per_topic(tmp_path: Path) -> No
     assert "no decoder for encoding protobuf" in problems[0].reason
 
 
+def test_mcap_json_messages_read_as_json_loads_reads_them(tmp_path: Path) -> None:
+    """Whatever the bytes around or inside the object (whitespace, extra data, NaN, a lone
+    surrogate, a non-object), a json message gives json.loads's value, or its error."""
+    raws = [
+        b'{"stamp": 0.5, "x": [1, 2.5e3, null], "s": "\\u00e9"}',
+        b'{"stamp": 1.0}  \n',
+        b' \t{"stamp": 2.0}',
+        b'{"stamp": 3.0} {"stamp": 4.0}',
+        b'{"stamp": NaN, "y": -Infinity}',
+        b'{"s": "\\ud800"}',
+        '{"s": "\u00e9t\u00e9"}'.encode(),
+        b'{"stamp": 5.0',
+        b"[1, 2]",
+        b"7",
+        b"{}",
+    ]
+    p = _jsonmcap.write_raw_mcap(
+        tmp_path / "raw.mcap",
+        {"/x": ("X", "jsonschema", b"{}", "json")},
+        [("/x", i, raw) for i, raw in enumerate(raws)],
+    )
+    msgs, problems = _read_all(p)
+    expected, failed = [], []
+    for raw in raws:
+        try:
+            value = json.loads(raw)
+        except ValueError as exc:
+            failed.append(f"decode failed: {type(exc).__name__} {exc}")
+            continue
+        expected.append(value if isinstance(value, dict) else {"value": value})
+    assert [repr(m.data) for m in msgs] == [repr(v) for v in expected]
+    assert len(failed) == 2
+    assert sorted(pr.reason for pr in problems) == sorted(failed)
+    assert all(pr.location.endswith("topic /x (1 messages)") for pr in problems)
+
+
 def test_mcap_bad_ros2_schema_is_a_topic_problem(tmp_path: Path) -> None:
     cdr = b"\x00\x01\x00\x00"
     p = _jsonmcap.write_raw_mcap(

@@ -32,7 +32,7 @@ import json
 import operator
 import struct
 import zlib
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -166,6 +166,22 @@ def _known_record(
     except Exception:
         return False
     return known and stream.count == len(body)
+
+
+def _json_object(
+    raw: bytes, scan: Callable[[str, int], tuple[Any, int]], decode: Callable[[str], Any]
+) -> Any:
+    """What ``json.loads(raw)`` gives for a message starting ``{`` in UTF-8, as MCAP's json
+    encoding is, without finding the encoding first nor the whitespace around it: the C
+    scanner (``scan``, ``JSONDecoder.scan_once``) reads the object; only a message it does
+    not end (trailing whitespace, extra data, an error) goes through ``decode``
+    (``JSONDecoder.decode``), which gives json.loads's own value or error."""
+    text = raw.decode("utf-8", "surrogatepass")
+    try:
+        value, end = scan(text, 0)
+    except Exception:
+        return decode(text)
+    return value if end == len(text) else decode(text)
 
 
 def _fast_chunk_messages(
@@ -638,6 +654,7 @@ class McapLogReader(base.BaseReader):
         trouble: dict[tuple[str, str], int] = {}
         loads = json.loads
         decode_json = _JSON.decode
+        scan = _JSON.scan_once
         try:
             for log_time, cid, raw in source:
                 entry = decoders.get(cid)
@@ -648,12 +665,8 @@ class McapLogReader(base.BaseReader):
                 topic, dec = entry
                 if dec is loads:
                     try:
-                        # An object in UTF-8, as MCAP's json encoding is: what json.loads
-                        # does with it, without finding the encoding first.
                         plain = (
-                            decode_json(raw.decode("utf-8", "surrogatepass"))
-                            if raw[:1] == b"{"
-                            else loads(raw)
+                            _json_object(raw, scan, decode_json) if raw[:1] == b"{" else loads(raw)
                         )
                     except Exception as exc:
                         self._topic_trouble(trouble, topic, f"decode failed: {base.one_line(exc)}")
