@@ -4,7 +4,7 @@ readers of a :class:`~scpipeline.store.Store`.
 - *live* handles: each table at its latest version, brought up to date by reading only the
   newer commits; appends and ``_parts`` commits go through them;
 - *pinned* handles: a table opened at one version, which never moves (the version a
-  snapshot reads it at); the newest one of each table is kept for the next snapshot;
+  snapshot reads it at); the two newest of each table are kept for the next snapshots;
 - the records of ``_parts`` at the versions last read (a version never changes), so
   snapshots of an unchanged store do not read ``_parts`` again.
 
@@ -22,6 +22,10 @@ from scpipeline.store.errors import StoreError
 
 #: ``_parts`` versions whose records are kept (the latest and a few ``as_of`` ones).
 _RECORDS_KEPT: Final = 4
+#: Pinned handles kept per table (the newest versions): an ingest's claims check reads the
+#: state before each commit, which the check before that commit read as the latest
+#: (opening a table at a version reads its log).
+_PINNED_KEPT: Final = 2
 
 
 class Handles:
@@ -30,7 +34,7 @@ class Handles:
     def __init__(self, root: str) -> None:
         self.root = root
         self._live: dict[str, DeltaTable] = {}
-        self._pinned: dict[str, DeltaTable] = {}
+        self._pinned: dict[str, list[DeltaTable]] = {}  # newest version first
         self._records: dict[int, dict[str, parts.PartRecord]] = {}
         self._checked: set[tuple[str, int, int]] = set()
 
@@ -111,10 +115,19 @@ class Handles:
 
     def pinned(self, table: str, version: int) -> DeltaTable:
         """Data table ``table`` opened at ``version``, a handle that never moves."""
-        dt = self._pinned.get(table)
-        if dt is None or int(dt.version()) != version:
-            dt = self._pinned[table] = delta.open_table(self.uri(table), version)
+        for dt in self._pinned.get(table, ()):
+            if int(dt.version()) == version:
+                return dt
+        dt = delta.open_table(self.uri(table), version)
+        self._keep_pinned(table, dt)
         return dt
+
+    def _keep_pinned(self, table: str, dt: DeltaTable) -> None:
+        """Keep ``dt`` if it is among the newest versions of ``table`` opened."""
+        kept = self._pinned.setdefault(table, [])
+        kept.append(dt)
+        kept.sort(key=lambda d: -int(d.version()))
+        del kept[_PINNED_KEPT:]
 
     def pinned_latest(self, table: str) -> DeltaTable | None:
         """Data table ``table`` at its latest version, as a handle that never moves
@@ -123,7 +136,7 @@ class Handles:
         if table not in self._live and table not in self._pinned:
             dt = delta.open_latest(self.uri(table))
             if dt is not None:
-                self._pinned[table] = dt
+                self._keep_pinned(table, dt)
             return dt
         live = self.latest(table)
         return None if live is None else self.pinned(table, int(live.version()))
