@@ -160,6 +160,29 @@ def test_the_order_of_one_instant_is_the_documented_one(monkeypatch: pytest.Monk
     assert episodes.TIE_ORDER == ("/hv/geometry", "end", "done", "spawn", "switch_on")
 
 
+def test_a_late_message_is_taken_before_the_messages_of_the_log_time_it_came_in(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Messages of one log time without a rank keep their arrival order; one of an earlier
+    log time arriving among them (an out-of-order write) is taken first."""
+    cutter = EpisodeCutter("x")
+    seen: list[tuple[str, int]] = []
+    monkeypatch.setattr(cutter, "_step", lambda msg: seen.append((msg.topic, msg.log_time_ns)))
+    for msg in [
+        Message("/hv/state", 10, {}),
+        Message("/av/state", 10, {}),
+        Message("/hv/controls", 7, {}),
+        Message("/av/decision", 10, {}),
+        Message("/hv/state", 20, {}),
+        Message("/hv/controls", 20, {}),
+    ]:
+        assert list(cutter.feed(msg)) == []
+    first = [("/hv/controls", 7), ("/hv/state", 10), ("/av/state", 10), ("/av/decision", 10)]
+    assert seen == first  # the log time 20 is held until a later one, or the end
+    list(cutter.finish())
+    assert seen == [*first, ("/hv/state", 20), ("/hv/controls", 20)]
+
+
 # ------------------------------------------------------------------------ damage in an episode
 
 

@@ -304,10 +304,11 @@ class EpisodeCutter:
         self._last_done: float | None = None
         self._first_stamp: float | None = None
         self._last_stamp = 0.0
-        # the messages of the latest log time: (log time, rank, arrival, message)
-        self._group: list[tuple[int, int, int, Message]] = []
+        # the messages of the latest log time, in arrival order, and whether that may not
+        # be their order (a message of an earlier log time, or one with a rank)
+        self._group: list[Message] = []
         self._group_ns = -(2**63)
-        self._arrivals = 0
+        self._tied = False
 
     # ------------------------------------------------------------------ streaming
 
@@ -350,25 +351,34 @@ class EpisodeCutter:
         arrives, step through the held ones in :data:`TIE_ORDER`. What completes, in order."""
         ns = msg.log_time_ns
         out = None
-        if self._group and (ns > self._group_ns or len(self._group) >= _TIE_GROUP_MAX):
+        group = self._group
+        if group and (ns > self._group_ns or len(group) >= _TIE_GROUP_MAX):
             out = self._release()
+            group = self._group
         if ns > self._group_ns:
             self._group_ns = ns
+        elif ns < self._group_ns:
+            self._tied = True
         topic = msg.topic
-        rank = _rank(msg) if topic == "/episode/event" or topic == "/hv/geometry" else _OTHER_RANK
-        self._group.append((ns, rank, self._arrivals, msg))
-        self._arrivals += 1
+        if topic == "/episode/event" or topic == "/hv/geometry":
+            self._tied = True
+        group.append(msg)
         return out
 
     def _release(self) -> list[_Item] | None:
-        """Step through the held messages: by log time (a late one first), rank, arrival."""
+        """Step through the held messages: by log time (a late one first), rank, arrival.
+        Most groups hold only messages of one log time without a rank: their arrival order
+        is that order, and they are not sorted."""
         group, self._group = self._group, []
-        if len(group) > 1:
-            group.sort(key=_group_key)
+        if self._tied and len(group) > 1:
+            keyed = [(m.log_time_ns, _rank(m), i, m) for i, m in enumerate(group)]
+            keyed.sort(key=_group_key)
+            group = [k[3] for k in keyed]
+        self._tied = False
         out: list[_Item] | None = None
         step = self._step
-        for item in group:
-            done = step(item[3])
+        for msg in group:
+            done = step(msg)
             if done:
                 out = done if out is None else out + done
         return out
