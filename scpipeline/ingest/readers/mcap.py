@@ -33,6 +33,7 @@ import operator
 import struct
 import zlib
 from collections.abc import Callable, Collection, Iterator
+from json import scanner as json_scanner
 from pathlib import Path
 from typing import IO, Any
 
@@ -147,6 +148,9 @@ def _summary_crc_fails(f: IO[bytes], size: int) -> bool:
 
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
 _JSON = json.JSONDecoder()  # json.loads's own settings
+# Its scanner (``JSONDecoder.scan_once``); typeshed types the context as the scanner class,
+# of which a decoder is the documented duck type.
+_SCAN_JSON = json_scanner.make_scanner(_JSON)  # type: ignore[arg-type]
 _MESSAGE_HEADER = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
 _MESSAGE_FIXED = 22  # channel id, sequence, log time, publish time
 
@@ -654,7 +658,7 @@ class McapLogReader(base.BaseReader):
         trouble: dict[tuple[str, str], int] = {}
         loads = json.loads
         decode_json = _JSON.decode
-        scan = _JSON.scan_once
+        scan = _SCAN_JSON
         try:
             for log_time, cid, raw in source:
                 entry = decoders.get(cid)
