@@ -114,6 +114,32 @@ def test_mcap_json_roundtrip(tmp_path: Path) -> None:
     assert dec.data["u_av"] == [1.0, 2.0, 3.0, 4.0]
 
 
+def test_mcap_chunk_with_known_channel_records_is_split_without_the_library(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Writers put the schema and channel records in the first chunk; those the summary
+    already holds change nothing, so that chunk is split by the fast path too, into the
+    same messages."""
+    from mcap.stream_reader import breakup_chunk
+
+    from scpipeline.ingest.readers import mcap as mcap_reader
+
+    p = tmp_path / "s.mcap"
+    written = write_json_mcap(p, n=30, chunk_size=200)
+    with open_log(p) as log:
+        assert [(m.topic, m.log_time_ns, m.data) for m in log.messages()] == written
+    by_library: list[Chunk] = []
+
+    def spy(chunk: Chunk, validate_crc: bool = False) -> list[Any]:
+        by_library.append(chunk)
+        return breakup_chunk(chunk, validate_crc)
+
+    monkeypatch.setattr(mcap_reader, "breakup_chunk", spy)
+    msgs, problems = _read_all(p)
+    assert [(m.topic, m.log_time_ns, m.data) for m in msgs] == written
+    assert problems == [] and by_library == []
+
+
 def test_mcap_topic_filter_and_order(tmp_path: Path) -> None:
     p = tmp_path / "s.mcap"
     write_json_mcap(p, n=30, chunk_size=200)  # many small chunks
@@ -179,6 +205,42 @@ def test_mcap_unknown_encoding_gives_one_problem_per_topic(tmp_path: Path) -> No
     assert len(problems) == 1
     assert problems[0].location.endswith("topic /pb (4 messages)")
     assert "no decoder for encoding protobuf" in problems[0].reason
+
+
+def test_mcap_json_messages_read_as_json_loads_reads_them(tmp_path: Path) -> None:
+    """Whatever the bytes around or inside the object (whitespace, extra data, NaN, a lone
+    surrogate, a non-object), a json message gives json.loads's value, or its error."""
+    raws = [
+        b'{"stamp": 0.5, "x": [1, 2.5e3, null], "s": "\\u00e9"}',
+        b'{"stamp": 1.0}  \n',
+        b' \t{"stamp": 2.0}',
+        b'{"stamp": 3.0} {"stamp": 4.0}',
+        b'{"stamp": NaN, "y": -Infinity}',
+        b'{"s": "\\ud800"}',
+        '{"s": "\u00e9t\u00e9"}'.encode(),
+        b'{"stamp": 5.0',
+        b"[1, 2]",
+        b"7",
+        b"{}",
+    ]
+    p = _jsonmcap.write_raw_mcap(
+        tmp_path / "raw.mcap",
+        {"/x": ("X", "jsonschema", b"{}", "json")},
+        [("/x", i, raw) for i, raw in enumerate(raws)],
+    )
+    msgs, problems = _read_all(p)
+    expected, failed = [], []
+    for raw in raws:
+        try:
+            value = json.loads(raw)
+        except ValueError as exc:
+            failed.append(f"decode failed: {type(exc).__name__} {exc}")
+            continue
+        expected.append(value if isinstance(value, dict) else {"value": value})
+    assert [repr(m.data) for m in msgs] == [repr(v) for v in expected]
+    assert len(failed) == 2
+    assert sorted(pr.reason for pr in problems) == sorted(failed)
+    assert all(pr.location.endswith("topic /x (1 messages)") for pr in problems)
 
 
 def test_mcap_bad_ros2_schema_is_a_topic_problem(tmp_path: Path) -> None:

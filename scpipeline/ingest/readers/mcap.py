@@ -32,7 +32,8 @@ import json
 import operator
 import struct
 import zlib
-from collections.abc import Collection, Iterator
+from collections.abc import Callable, Collection, Iterator
+from json import scanner as json_scanner
 from pathlib import Path
 from typing import IO, Any
 
@@ -147,22 +148,61 @@ def _summary_crc_fails(f: IO[bytes], size: int) -> bool:
 
 _RECORD_HEADER = struct.Struct("<BQ")  # opcode, length
 _JSON = json.JSONDecoder()  # json.loads's own settings
+# Its scanner (``JSONDecoder.scan_once``); typeshed types the context as the scanner class,
+# of which a decoder is the documented duck type.
+_SCAN_JSON = json_scanner.make_scanner(_JSON)  # type: ignore[arg-type]
 _MESSAGE_HEADER = struct.Struct("<HIQ")  # channel id, sequence, log time (publish time follows)
 _MESSAGE_FIXED = 22  # channel id, sequence, log time, publish time
+
+
+def _known_record(
+    opcode: int, body: bytes, channels: dict[int, Channel], schemas: dict[int, Schema]
+) -> bool:
+    """Whether ``body`` is a complete, well-formed Channel (or Schema) record whose id is
+    already known: the mcap reading of the chunk would keep the known one
+    (``setdefault``), so the record changes nothing and the fast path may pass over it."""
+    stream = ReadDataStream(io.BytesIO(body))
+    try:
+        if opcode == Opcode.CHANNEL:
+            known = Channel.read(stream).id in channels
+        else:
+            known = Schema.read(stream).id in schemas
+    except Exception:
+        return False
+    return known and stream.count == len(body)
+
+
+def _json_object(
+    raw: bytes, scan: Callable[[str, int], tuple[Any, int]], decode: Callable[[str], Any]
+) -> Any:
+    """What ``json.loads(raw)`` gives for a message starting ``{`` in UTF-8, as MCAP's json
+    encoding is, without finding the encoding first nor the whitespace around it: the C
+    scanner (``scan``, ``JSONDecoder.scan_once``) reads the object; only a message it does
+    not end (trailing whitespace, extra data, an error) goes through ``decode``
+    (``JSONDecoder.decode``), which gives json.loads's own value or error."""
+    text = raw.decode("utf-8", "surrogatepass")
+    try:
+        value, end = scan(text, 0)
+    except Exception:
+        return decode(text)
+    return value if end == len(text) else decode(text)
 
 
 def _fast_chunk_messages(
     chunk: Chunk,
     channels: dict[int, Channel],
+    schemas: dict[int, Schema],
     wanted: Collection[str] | None,
     keep: dict[int, bool],
 ) -> list[tuple[int, int, bytes]] | None:
     """(log_time, channel id, data) of the wanted messages of a plain chunk, in file order.
 
-    The common case only, with no side effect: a chunk holding anything else (channel or
-    schema records, a message on an unknown channel, a record cut short, a short message,
-    an undecompressable body, content that fails the chunk's CRC) gives None, and the caller
-    reads it through mcap (``breakup_chunk``), which handles and reports every such case.
+    The common case only, with no side effect: a chunk holding anything else (a channel or
+    schema record not already known from the summary, or not well formed, a message on an
+    unknown channel, a record cut short, a short message, an undecompressable body, content
+    that fails the chunk's CRC) gives None, and the caller reads it through mcap
+    (``breakup_chunk``), which handles and reports every such case. (Writers put the channel
+    and schema records in the first chunk: passing over known ones keeps it on this path.)
     """
     try:
         data = _inflate(chunk)
@@ -198,7 +238,7 @@ def _fast_chunk_messages(
                 ok = keep[cid] = wanted is None or ch.topic in wanted
             if ok:
                 append((log_time, cid, data[start + _MESSAGE_FIXED : off]))
-        elif opcode in special:
+        elif opcode in special and not _known_record(opcode, data[start:off], channels, schemas):
             return None
     return out
 
@@ -475,7 +515,7 @@ class McapLogReader(base.BaseReader):
                 self._bytes_read = min(self._size, done)
                 if chunk is None:
                     continue
-                fast = _fast_chunk_messages(chunk, channels, wanted, keep)
+                fast = _fast_chunk_messages(chunk, channels, schemas, wanted, keep)
                 if fast is not None:
                     pending += fast
                 else:
@@ -618,6 +658,7 @@ class McapLogReader(base.BaseReader):
         trouble: dict[tuple[str, str], int] = {}
         loads = json.loads
         decode_json = _JSON.decode
+        scan = _SCAN_JSON
         try:
             for log_time, cid, raw in source:
                 entry = decoders.get(cid)
@@ -628,12 +669,8 @@ class McapLogReader(base.BaseReader):
                 topic, dec = entry
                 if dec is loads:
                     try:
-                        # An object in UTF-8, as MCAP's json encoding is: what json.loads
-                        # does with it, without finding the encoding first.
                         plain = (
-                            decode_json(raw.decode("utf-8", "surrogatepass"))
-                            if raw[:1] == b"{"
-                            else loads(raw)
+                            _json_object(raw, scan, decode_json) if raw[:1] == b"{" else loads(raw)
                         )
                     except Exception as exc:
                         self._topic_trouble(trouble, topic, f"decode failed: {base.one_line(exc)}")
