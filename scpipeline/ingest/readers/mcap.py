@@ -669,9 +669,9 @@ class McapLogReader(base.BaseReader):
                 topic, dec = entry
                 if dec is loads:
                     try:
-                        plain = (
-                            _json_object(raw, scan, decode_json) if raw[:1] == b"{" else loads(raw)
-                        )
+                        # "{" then a NUL is UTF-16 to json.loads: it decodes that one itself.
+                        utf8 = raw[:1] == b"{" and raw[1:2] != b"\x00"
+                        plain = _json_object(raw, scan, decode_json) if utf8 else loads(raw)
                     except Exception as exc:
                         self._topic_trouble(trouble, topic, f"decode failed: {base.one_line(exc)}")
                         continue
