@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+import _recordings as rec
 from _fake_store import make_fake_store
 
 from scpipeline.app.cli import app
@@ -163,3 +164,16 @@ def test_sim_loads_matplotlib_only_to_draw(tmp_path: Path) -> None:
     assert "scpipeline.explore.sim" in modules and not _heavy(modules), _heavy(modules)
     png = tmp_path / "fig11.png"
     assert "matplotlib" in _modules_after(["sim", "--plot", str(png)]) and png.is_file()
+
+
+def test_ingest_loads_the_eeg_filters_only_for_a_log_with_eeg(tmp_path: Path) -> None:
+    """scipy.signal (about a second to import) is loaded by the EEG band power, not by
+    every process that imports ingest."""
+    plan = rec.DEFAULT_PLAN[:1]
+    without = rec.write_session(rec.build_session(plan=plan, eeg=False), tmp_path / "a")
+    with_eeg = rec.write_session(rec.build_session("S02-1", "S02", plan), tmp_path / "b")
+    for log, eeg in ((without, False), (with_eeg, True)):
+        store = tmp_path / f"store-{eeg}"
+        modules = _modules_after(["ingest", str(log), "--store", str(store)])
+        assert "scpipeline.ingest.eeg" in modules and (store / "episodes").is_dir()  # it ran
+        assert ("scipy.signal" in modules) == eeg, log

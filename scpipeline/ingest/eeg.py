@@ -42,7 +42,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy import signal
 
 from scpipeline.contract import vocabulary
 
@@ -77,6 +76,10 @@ def _check_fs(fs: float) -> None:
 def _prefilter_sos(fs: float, line_hz: float | None) -> FloatArray:
     """Second-order sections of band-pass (or high-pass) and optional notch (read-only:
     designed once per rate, every record of a study shares them)."""
+    # scipy.signal is imported on first use (about 1 s): a process that imports this module
+    # but filters no EEG (a replay, a report, an ingest of logs without EEG) never pays it.
+    from scipy import signal
+
     nyq = fs / 2.0
     lo, hi = BANDPASS_HZ
     if lo >= nyq:
@@ -110,6 +113,8 @@ def preprocess(x: np.ndarray, fs: float, line_hz: float | None = 50.0) -> FloatA
         edges then carry filter transients (``band_power`` marks anything shorter than one
         window invalid anyway). An empty signal is returned as an empty copy.
     """
+    from scipy import signal  # on first use, as in _prefilter_sos
+
     _check_fs(fs)
     arr = _as_2d(x)
     if not np.all(np.isfinite(arr)):
@@ -268,6 +273,8 @@ def _clean_psds(
     frequencies (n_freqs,), the PSD averaged over each channel's clean segments
     (n_channels, n_freqs; NaN for a channel with none), the clean segments per channel and
     the segments in all. The segments of all cuts go through one periodogram."""
+    from scipy import signal  # on first use, as in _prefilter_sos
+
     # Same segment starts as scipy.signal.welch: 0, step, 2 step, ... while a full one fits.
     parts = [np.lib.stride_tricks.sliding_window_view(a, nperseg, axis=-1)[:, ::step] for a in cuts]
     segs = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=1)
