@@ -39,13 +39,21 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
+# With PYTHONDONTWRITEBYTECODE set (some images set it) nothing caches bytecode: each
+# pytest worker rewrites the asserts of every test module again (7-8 s of each worker's
+# start) and each of the suite's few hundred `scpipe` and pool processes compiles the
+# modules it imports. The tests run with Python's default, bytecode cached in __pycache__.
+# `--dist worksteal`: a worker that runs out of tests takes half of the other's queue, so a
+# long test late in one queue does not leave the other worker idle.
+PYTEST := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest -q -n 2 --dist worksteal
+
 unit: $(STAMP) $(UNIT_DEPS)
-	$(BIN)/python -m pytest -q -n 2
+	$(PYTEST)
 
 # The tests without the long end-to-end runs marked `slow` (pytest -m "not slow"), for a
 # quick check while editing; `make test` and `make unit` run every test.
 unit-fast: $(STAMP) $(UNIT_DEPS)
-	$(BIN)/python -m pytest -q -n 2 -m "not slow"
+	$(PYTEST) -m "not slow"
 
 test: lint typecheck unit
 

@@ -15,6 +15,7 @@ tested for recovery.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import shutil
 from pathlib import Path
 from typing import Any
@@ -256,11 +257,14 @@ def test_identify_command_searches_within_the_store_recorded_parameters(
 ) -> None:
     """Like `scpipe replay`, `scpipe identify` takes the store's recorded parameter set (a
     study's population sets the search's bounds and priors), not the defaults. Here the
-    store is made to record a set whose assertiveness range is narrow."""
+    store is made to record a set whose assertiveness range is narrow. What is tested is
+    where the search looks, not how well it finds: it runs one short generation."""
     d = _copy(study_dir, tmp_path)
     narrow = dataclasses.replace(P, driver=dataclasses.replace(P.driver, g_0_s=(0.6, 0.9)))
     recorded = studyparams.Choice(narrow, "store", "parameters: the store's recorded set")
     monkeypatch.setattr(paramset, "choose", lambda store, path=None: recorded)
+    short = functools.partial(identify.Settings, replicates=2, popsize=2, maxiter=1)
+    monkeypatch.setattr(identify, "Settings", short)
     res = runner.invoke(app, ["identify", "--store", str(d), "--subject", "S02"])
     assert res.exit_code == 0, res.output
     rows = Store(d).read("driver_traits").filter(pl.col("subject_id") == "S02")
