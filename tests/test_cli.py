@@ -300,9 +300,9 @@ def test_report_into_a_file_a_foreign_folder_or_with_an_unknown_case(
 @pytest.mark.slow
 def test_report_mcap_cases(demo_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "rep"
-    res = runner.invoke(
-        app, ["report", "--store", str(demo_dir / "store"), "--out", str(out), "--mcap-cases"]
-    )
+    # The cases are chosen as for a full build; the counterfactual section links their files.
+    args = ["--out", str(out), "--mcap-cases", "--section", "counterfactuals"]
+    res = runner.invoke(app, ["report", "--store", str(demo_dir / "store"), *args])
     assert res.exit_code == 0, res.output
     files = sorted((out / "mcap").glob("*.mcap"))
     # One file per case the report picks by outcome (an algorithm without a candidate of

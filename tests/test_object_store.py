@@ -198,8 +198,10 @@ def test_every_command_runs_against_s3_as_on_a_folder(
     assert shared["log_txn"].null_count() == 0
     # the report, now and as of the generation before the replays (its provenance: the
     # versions it read)
+    # (the sections that read the episodes and the replays: the rest draws what they read)
+    now = ["--section", "data", "--section", "counterfactuals"]
     then = ["--as-of", str(before_replays), "--section", "provenance"]
-    for out_dir, extra in (("now", []), ("then", then)):
+    for out_dir, extra in (("now", now), ("then", then)):
         code, out, err = done(
             scpipe(
                 endpoint, "report", "--store", two_workers, "--out", str(tmp_path / out_dir), *extra

@@ -170,7 +170,8 @@ def test_grouped_replay_of_study_and_real_episodes_is_one_load(
     session = study_store.files.recordings["mcap"][0]  # one subject's 9 episodes
     ingest([session, BENDPLATZ], tmp_path / "a")
     shutil.copytree(tmp_path / "a", tmp_path / "b")
-    replay(tmp_path / "a")
+    # One algorithm (against every truck mode): the grouping does not depend on it.
+    replay(tmp_path / "a", algorithms=("sc",))
     # Groups of 6 of the 9 + 9 episodes: one of the study's, one across the boundary, one
     # of the real data's (each group is a replay of its own: few groups keep the test short).
     groups = inputs.episode_groups(Store(tmp_path / "b"), (0, 1), 6)
@@ -182,5 +183,6 @@ def test_grouped_replay_of_study_and_real_episodes_is_one_load(
     monkeypatch.setattr(run, "group_episodes", lambda gb: 6)
     monkeypatch.setattr(run, "LOAD_EPISODES", 4)
     monkeypatch.setattr(run, "FLUSH_BYTES", 1)
-    replay(tmp_path / "b")
-    assert Store(tmp_path / "b").read("replays").equals(Store(tmp_path / "a").read("replays"))
+    replay(tmp_path / "b", algorithms=("sc",))
+    grouped, whole = Store(tmp_path / "b").read("replays"), Store(tmp_path / "a").read("replays")
+    assert grouped.equals(whole) and set(whole["episode_id"]) == set(flat)
