@@ -42,10 +42,9 @@ typecheck: $(STAMP)
 # With PYTHONDONTWRITEBYTECODE set (some images set it) nothing caches bytecode: each
 # pytest worker rewrites the asserts of every test module again (7-8 s of each worker's
 # start) and each of the suite's few hundred `scpipe` and pool processes compiles the
-# modules it imports. The tests run with Python's default, bytecode cached in __pycache__.
-# `--dist worksteal`: a worker that runs out of tests takes half of the other's queue, so a
-# long test late in one queue does not leave the other worker idle.
-PYTEST := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest -q -n 2 --dist worksteal
+# modules it imports. The tests run with Python's default, bytecode cached in __pycache__
+# (tests/conftest.py makes `-n 2` distribute by work stealing).
+PYTEST := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest -q -n 2
 
 unit: $(STAMP) $(UNIT_DEPS)
 	$(PYTEST)

@@ -275,7 +275,9 @@ def test_episode_groups_give_the_rows_of_one_load(
     store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     whole = _copy(store_dir, tmp_path / "a")
-    whole_summary = replay(whole, samples=True)
+    # One algorithm (against every truck mode): how the episodes are grouped, read and
+    # streamed does not depend on it (test_shards_and_workers_give_the_same_rows has all).
+    whole_summary = replay(whole, algorithms=["sc"], samples=True)
     ref = Store(whole)
     # Groups of 5 inputs, each read 2 episodes at a time, their rows streamed into the
     # part in small appends (several Delta appends before the commit).
@@ -284,7 +286,7 @@ def test_episode_groups_give_the_rows_of_one_load(
     monkeypatch.setattr(run, "FLUSH_BYTES", 1)  # every batch's rows at once
     grouped = _copy(store_dir, tmp_path / "b")
     before = Store(grouped).versions().get("replays", -1)
-    summary = replay(grouped, samples=True)
+    summary = replay(grouped, algorithms=["sc"], samples=True)
     assert len(inputs.episode_groups(Store(grouped), (0, 1), 5)) == 4  # 18 episodes
     assert Store(grouped).versions()["replays"] >= before + 4  # an append per group at least
     for table in ("replays", "replay_samples"):
