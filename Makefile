@@ -39,11 +39,11 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
-# With PYTHONDONTWRITEBYTECODE set (some images set it) nothing caches bytecode: each
-# pytest worker rewrites the asserts of every test module again (7-8 s of each worker's
-# start) and each of the suite's few hundred `scpipe` and pool processes compiles the
-# modules it imports. The tests run with Python's default, bytecode cached in __pycache__
-# (tests/conftest.py makes `-n 2` distribute by work stealing).
+# With PYTHONDONTWRITEBYTECODE set (some images set it) nothing caches bytecode, and each
+# pytest worker rewrites the asserts of every test module on every run (7-8 s of each
+# worker's start, measured). The tests run with Python's default, bytecode cached in
+# __pycache__, so a run after the first collects in half the time (tests/conftest.py makes
+# `-n 2` distribute by work stealing).
 PYTEST := env -u PYTHONDONTWRITEBYTECODE $(BIN)/python -m pytest -q -n 2
 
 unit: $(STAMP) $(UNIT_DEPS)
