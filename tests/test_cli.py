@@ -73,7 +73,7 @@ def test_a_store_knows_its_parameter_set(tmp_path: Path) -> None:
     for argv in (
         ["simulate", "--out", str(study_dir), "--subjects", "1", "--seed", "3"],
         ["ingest", str(study_dir), "--store", str(store)],
-        ["replay", "--store", str(store), "--hv", "log"],
+        ["replay", "--store", str(store), "--hv", "log", "--algorithms", "sc"],  # one is enough
     ):
         res = runner.invoke(app, argv)
         assert res.exit_code == 0, res.output
@@ -96,7 +96,7 @@ def test_a_store_knows_its_parameter_set(tmp_path: Path) -> None:
     assert res.exit_code == 2 and res.output.startswith("error: give --store or --population")
     copy = tmp_path / "store"
     shutil.copytree(store, copy)
-    res = runner.invoke(app, ["replay", "--store", str(copy), "--hv", "log"])
+    res = runner.invoke(app, ["replay", "--store", str(copy), "--hv", "log", "--algorithms", "sc"])
     assert res.exit_code == 0, res.output
     assert "the store's recorded set (population 'paper'" in res.output and phash in res.output
     key = ["episode_id", "algorithm", "hv_mode", "av_replaces"]
