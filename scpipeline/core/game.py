@@ -9,6 +9,7 @@ one decider (:func:`preset`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -60,7 +61,9 @@ def arrival_time(
     """
     dist = np.asarray(dist, dtype=float)
     v = np.asarray(v, dtype=float)
-    t, v_arr, _, _ = _motions(dist, v, np.asarray(a, dtype=float), horizon, v_max)
+    acc = _accel_terms(np.asarray(a, dtype=float))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t, v_arr, _, _ = _motions(dist, v, acc, horizon, v_max)
     return t, v_arr
 
 
@@ -69,62 +72,128 @@ def predicted_travel(
 ) -> np.ndarray:
     """Distance covered in ``tau`` s under the motion of :func:`arrival_time`."""
     v = np.asarray(v, dtype=float)
-    a = np.asarray(a, dtype=float)
-    t1, v1 = _phase1(v, a, horizon, v_max)
-    return _travel(v, a, t1, v1, tau)
+    acc = _accel_terms(np.asarray(a, dtype=float))
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        t1, v1 = _phase1(v, acc, horizon, v_max)
+    return _travel(v, acc.half, t1, v1, tau)
+
+
+#: The floating-point warnings the game's arithmetic meets by design, silenced (a
+#: decorator): divisions whose results np.where discards (a zero speed, a zero
+#: acceleration), inf - inf between two vehicles that never arrive, and a tiny |a| whose
+#: infinite time bound the horizon caps. Set once per game rather than around each
+#: expression (each setting costs about as much as a small array operation).
+_quiet = np.errstate(divide="ignore", invalid="ignore", over="ignore")
+
+
+class _Accel(NamedTuple):
+    """Accelerations ``a`` (m/s^2, any shape; the game's are (2, 2, 1) per vehicle and
+    strategy) with the terms of them the motion uses: where ``a > 0`` and ``a < 0``, the
+    divisors of the time bounds (``a`` or ``-a`` there, 1 elsewhere), ``a / 2``, ``2 a``
+    and where ``a <= 0``. The game's are computed once per parameter set
+    (:func:`_game_accel`), each term with the arithmetic it had inline."""
+
+    a: np.ndarray
+    pos: np.ndarray
+    neg: np.ndarray
+    pos_div: np.ndarray
+    neg_div: np.ndarray
+    half: np.ndarray
+    twice: np.ndarray
+    not_up: np.ndarray
+
+
+def _accel_terms(a: np.ndarray) -> _Accel:
+    pos, neg = a > 0, a < 0
+    return _Accel(
+        a=a,
+        pos=pos,
+        neg=neg,
+        pos_div=np.where(pos, a, 1.0),
+        neg_div=np.where(neg, -a, 1.0),
+        half=0.5 * a,
+        twice=2 * a,
+        not_up=a <= 0,
+    )
+
+
+@functools.lru_cache(maxsize=32)
+def _accel_table(av_yield: float, av_go: float, hv_yield: float, hv_go: float) -> _Accel:
+    """The game's accelerations (2, 2, 1) ``[vehicle, strategy]`` and their terms,
+    read-only (:func:`_game_accel`)."""
+    acc = np.empty((2, 2, 1))
+    acc[0, YIELD], acc[0, NOT_YIELD] = av_yield, av_go
+    acc[1, YIELD], acc[1, NOT_YIELD] = hv_yield, hv_go
+    terms = _accel_terms(acc)
+    for x in terms:
+        x.flags.writeable = False
+    return terms
+
+
+def _game_accel(game: GameParams) -> _Accel:
+    """The accelerations of the game's strategies and their terms (computed once)."""
+    return _accel_table(
+        game.av_yield_accel, game.av_go_accel, game.hv_yield_accel, game.hv_go_accel
+    )
+
+
+@functools.lru_cache(maxsize=32)
+def _lambda_hv(lambda_: float) -> np.ndarray:
+    """``lambda_HV`` where the HV yields, 0 where it does not, (1, 2, 1) ``[., n, .]``."""
+    out = np.array([0.0, lambda_])[None, :, None]
+    out.flags.writeable = False
+    return out
 
 
 def _phase1(
-    v: np.ndarray, a: np.ndarray, horizon: float, v_max: np.ndarray
+    v: np.ndarray, acc: _Accel, horizon: float, v_max: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """End time ``t1`` and speed ``v1`` of the constant-acceleration phase: the horizon, or
-    reaching ``v_max`` (a > 0) or a stop (a < 0), whichever comes first."""
-    pos, neg = a > 0, a < 0
-    # A tiny |a| gives an infinite time bound: the horizon caps it (no warning needed).
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        t_bound = np.where(
-            pos,
-            (v_max - v) / np.where(pos, a, 1.0),
-            np.where(neg, v / np.where(neg, -a, 1.0), np.inf),
-        )
-    t1 = np.clip(np.minimum(horizon, t_bound), 0.0, None)
-    return t1, np.maximum(v + a * t1, 0.0)
+    reaching ``v_max`` (a > 0) or a stop (a < 0), whichever comes first (under
+    :data:`_quiet`: a tiny |a| gives an infinite time bound, which the horizon caps)."""
+    t_bound = np.where(
+        acc.pos, (v_max - v) / acc.pos_div, np.where(acc.neg, v / acc.neg_div, np.inf)
+    )
+    # np.maximum(x, 0.0) is what np.clip(x, 0.0, None) computes.
+    t1 = np.maximum(np.minimum(horizon, t_bound), 0.0)
+    return t1, np.maximum(v + acc.a * t1, 0.0)
 
 
 def _motions(
-    dist: np.ndarray, v: np.ndarray, a: np.ndarray, horizon: float, v_max: np.ndarray
+    dist: np.ndarray, v: np.ndarray, acc: _Accel, horizon: float, v_max: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`arrival_time` with the phase-1 end ``t1`` and speed ``v1`` (for
-    :func:`_travel`), for any broadcastable shapes. The game calls it once for both
-    vehicles under both of their accelerations: ``dist``, ``v``, ``v_max`` (2, 1, B) per
-    vehicle (AV, HV), ``a`` (2, 2, 1) per vehicle and strategy, giving (2, 2, B) with the
-    batch as the contiguous last axis (one call instead of four: per-call overhead
-    dominates the game on sub-batches of a few thousand)."""
-    t1, v1 = _phase1(v, a, horizon, v_max)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        d1 = v * t1 + 0.5 * a * t1 * t1
-        # Arrival inside phase 1: the smallest root of v t + a t^2/2 = dist, in the form
-        # 2 dist / (v + sqrt(v^2 + 2 a dist)) that has no cancellation for small a.
-        disc = np.maximum(v * v + 2 * a * dist, 0.0)
-        den = v + np.sqrt(disc)
-        t_in = 2 * dist / np.where(den > 0, den, 1.0)
-        moving = v1 > STOPPED_SPEED_MPS
-        t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
+    :func:`_travel`), for any broadcastable shapes, under :data:`_quiet`. The game calls it
+    once for both vehicles under both of their accelerations: ``dist``, ``v``, ``v_max``
+    (2, 1, B) per vehicle (AV, HV), ``acc`` (2, 2, 1) per vehicle and strategy, giving
+    (2, 2, B) with the batch as the contiguous last axis (one call instead of four:
+    per-call overhead dominates the game on sub-batches of a few thousand)."""
+    t1, v1 = _phase1(v, acc, horizon, v_max)
+    d1 = v * t1 + acc.half * t1 * t1
+    # Arrival inside phase 1: the smallest root of v t + a t^2/2 = dist, in the form
+    # 2 dist / (v + sqrt(v^2 + 2 a dist)) that has no cancellation for small a.
+    disc = np.maximum(v * v + acc.twice * dist, 0.0)
+    den = v + np.sqrt(disc)
+    t_in = 2 * dist / np.where(den > 0, den, 1.0)
+    moving = v1 > STOPPED_SPEED_MPS
+    t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
     t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
+    # In place on the fresh arrays, the values np.where would select.
     inside = dist <= 0
-    t = np.where(inside, 0.0, t)
-    t = np.where((dist > 0) & (v <= STOPPED_SPEED_MPS) & (a <= 0), np.inf, t)
-    v_arr = np.where(np.isfinite(t), np.maximum(v + a * np.minimum(t, t1), 0.0), 0.0)
-    v_arr = np.where(inside, v, v_arr)
+    np.copyto(t, 0.0, where=inside)
+    np.copyto(t, np.inf, where=(dist > 0) & (v <= STOPPED_SPEED_MPS) & acc.not_up)
+    v_arr = np.maximum(v + acc.a * np.minimum(t, t1), 0.0)
+    np.copyto(v_arr, 0.0, where=~np.isfinite(t))
+    np.copyto(v_arr, v, where=inside)
     return t, v_arr, t1, v1
 
 
 def _travel(
-    v: np.ndarray, a: np.ndarray, t1: np.ndarray, v1: np.ndarray, tau: np.ndarray
+    v: np.ndarray, half_a: np.ndarray, t1: np.ndarray, v1: np.ndarray, tau: np.ndarray
 ) -> np.ndarray:
-    """:func:`predicted_travel` from the phase-1 end ``t1`` and speed ``v1``."""
+    """:func:`predicted_travel` from ``a / 2`` and the phase-1 end ``t1`` and speed ``v1``."""
     ta = np.minimum(tau, t1)
-    d = v * ta + 0.5 * a * ta * ta
+    d = v * ta + half_a * ta * ta
     return d + v1 * np.maximum(tau - t1, 0.0)
 
 
@@ -134,9 +203,17 @@ def safety_utility(dt: np.ndarray, dt_rsk: np.ndarray, dt_saf: np.ndarray) -> np
     dt_rsk = np.asarray(dt_rsk, dtype=float)
     dt_saf = np.asarray(dt_saf, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        low = dt / dt_rsk - 1.0
-        mid = (dt - dt_rsk) / (dt_saf - dt_rsk)
-    return np.where(dt <= dt_rsk, low, np.where(dt < dt_saf, mid, 1.0))
+        return _safety(dt, dt_rsk, dt_saf)
+
+
+def _safety(dt: np.ndarray, dt_rsk: np.ndarray, dt_saf: np.ndarray) -> np.ndarray:
+    """:func:`safety_utility` of float arrays, with the caller's error state (a zero
+    ``dt_rsk`` divides by zero in a discarded branch)."""
+    low = dt / dt_rsk - 1.0
+    mid = (dt - dt_rsk) / (dt_saf - dt_rsk)
+    u = np.where(dt < dt_saf, mid, 1.0)  # a fresh array of the full shape
+    np.copyto(u, low, where=dt <= dt_rsk)
+    return u
 
 
 def efficiency_utility(t: np.ndarray, t_eff: np.ndarray, form: str = "intended") -> np.ndarray:
@@ -149,13 +226,20 @@ def efficiency_utility(t: np.ndarray, t_eff: np.ndarray, form: str = "intended")
     t = np.asarray(t, dtype=float)
     t_eff = np.asarray(t_eff, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        rel = (t - t_eff) / t_eff
+        return _efficiency(t, t_eff, form)
+
+
+def _efficiency(t: np.ndarray, t_eff: np.ndarray, form: str) -> np.ndarray:
+    """:func:`efficiency_utility` of float arrays, with the caller's error state (a zero
+    ``t_eff`` divides by zero in a discarded branch)."""
+    rel = (t - t_eff) / t_eff
     if form == "paper":
         return np.where(t <= t_eff, np.where(t_eff > 0, 1.0 - rel, 1.0), 1.0)
     if form != "intended":
         raise ValueError(f"unknown efficiency form {form!r}")
-    late = np.where(np.isinf(t), -1.0, np.maximum(-1.0, 1.0 - rel))
-    return np.where(t <= t_eff, 1.0, np.where(t_eff > 0, late, 1.0))
+    u = np.where(np.isinf(t), -1.0, np.maximum(-1.0, 1.0 - rel))  # fresh, the full shape
+    np.copyto(u, 1.0, where=(t <= t_eff) | ~(t_eff > 0))
+    return u
 
 
 def hv_safety_utility(u_s: np.ndarray, f: np.ndarray, form: str = "blend") -> np.ndarray:
@@ -244,7 +328,7 @@ class _Motion(NamedTuple):
     (NOT_YIELD = 0, YIELD = 1); ``dist``, ``speed``, ``vmax`` (2, 1, B) per vehicle; the
     arrival time and speed, the end and speed of the constant-acceleration phase (2, 2, B)."""
 
-    acc: np.ndarray
+    acc: _Accel
     dist: np.ndarray
     speed: np.ndarray
     vmax: np.ndarray
@@ -255,14 +339,21 @@ class _Motion(NamedTuple):
 
 
 def _motion(inp: GameInputs, game: GameParams) -> _Motion:
-    acc = np.empty((2, 2, 1))
-    acc[0, YIELD], acc[0, NOT_YIELD] = game.av_yield_accel, game.av_go_accel
-    acc[1, YIELD], acc[1, NOT_YIELD] = game.hv_yield_accel, game.hv_go_accel
-    dist = np.stack([inp.av_dist, inp.hv_dist])[:, None, :]
-    speed = np.stack([inp.av_speed, inp.hv_speed])[:, None, :]
-    vmax = np.stack([inp.av_vmax, inp.hv_vmax])[:, None, :]
+    acc = _game_accel(game)
+    dist = _pair(inp.av_dist, inp.hv_dist)
+    speed = _pair(inp.av_speed, inp.hv_speed)
+    vmax = _pair(inp.av_vmax, inp.hv_vmax)
     t_arr, v_arr, t1, v1 = _motions(dist, speed, acc, game.horizon_s, vmax)
     return _Motion(acc, dist, speed, vmax, t_arr, v_arr, t1, v1)
+
+
+def _pair(av: np.ndarray, hv: np.ndarray) -> np.ndarray:
+    """The AV's and the HV's values (B,) as (2, 1, B) (``np.stack`` costs several times
+    more on small batches)."""
+    av, hv = np.asarray(av), np.asarray(hv)
+    out = np.empty((2, 1, av.shape[0]), dtype=np.result_type(av, hv))
+    out[0, 0], out[1, 0] = av, hv
+    return out
 
 
 def _profile_visibility(
@@ -285,10 +376,12 @@ def _profile_visibility(
     assert visibility is not None
     ta, th = m.t_arr[0][:, None], m.t_arr[1][None]
     first = np.minimum(ta, th)
-    tau = np.minimum(np.where(np.isfinite(first), first, game.t_vis_s), game.t_vis_s)
-    acc, t1, v1 = m.acc, m.t1, m.v1
-    av_pred = m.dist[0] - _travel(m.speed[0], acc[0][:, None], t1[0][:, None], v1[0][:, None], tau)
-    hv_pred = m.dist[1] - _travel(m.speed[1], acc[1][None], t1[1][None], v1[1][None], tau)
+    # min(first, t_vis) where first is finite, else t_vis (= min(t_vis, t_vis)).
+    tau = np.minimum(first, game.t_vis_s)
+    np.copyto(tau, game.t_vis_s, where=~np.isfinite(first))
+    half, t1, v1 = m.acc.half, m.t1, m.v1
+    av_pred = m.dist[0] - _travel(m.speed[0], half[0][:, None], t1[0][:, None], v1[0][:, None], tau)
+    hv_pred = m.dist[1] - _travel(m.speed[1], half[1][None], t1[1][None], v1[1][None], tau)
     return visibility(av_pred.reshape(4, b), hv_pred.reshape(4, b)).reshape(2, 2, b)
 
 
@@ -301,19 +394,20 @@ def _profile_safety(inp: GameInputs, m: _Motion, game: GameParams) -> np.ndarray
     av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
     hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
     av_leads = ta <= th
-    with np.errstate(invalid="ignore"):
-        dt = np.abs(ta - th)
+    dt = np.abs(ta - th)  # nan (inf - inf) where neither arrives: inf
     both_never = np.isinf(ta) & np.isinf(th)
-    dt = np.where(np.isnan(dt), np.inf, dt)
+    np.copyto(dt, np.inf, where=np.isnan(dt))
     v_arr = m.v_arr
     v_lead = np.maximum(np.where(av_leads, v_arr[0][:, None], v_arr[1][None]), game.v_lead_floor)
     rem = np.where(av_leads, av_rem, hv_rem)
     dt_rsk = rem / v_lead
     dt_saf = (rem + game.d_safe) / v_lead
-    u_s = safety_utility(dt, dt_rsk, dt_saf)
-    return np.where(both_never | no_conflict, 1.0, u_s)
+    u_s = _safety(dt, dt_rsk, dt_saf)
+    np.copyto(u_s, 1.0, where=both_never | no_conflict)
+    return u_s
 
 
+@_quiet
 def _utility_cells(
     inp: GameInputs,
     game: GameParams,
@@ -334,11 +428,10 @@ def _utility_cells(
     (broadcasting the AV's per-``m`` and the HV's per-``n`` quantities, the batch as the
     contiguous last axis), with element by element the arithmetic of one profile at a
     time: efficiency (docs/model.md section 4.4), the F used (4.5), safety (4.3), then
-    the social terms and the utilities (4.6, 4.7)."""
+    the social terms and the utilities (4.6, 4.7). Under :data:`_quiet` throughout."""
     m = _motion(inp, game)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        teff = np.maximum(m.dist, 0.0) / m.vmax  # (2, 1, B): t_eff = L / v_max per vehicle
-    u_t = efficiency_utility(m.t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
+    teff = np.maximum(m.dist, 0.0) / m.vmax  # (2, 1, B): t_eff = L / v_max per vehicle
+    u_t = _efficiency(m.t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
     f = _profile_visibility(m, game, use_visibility, visibility, f_now)
     u_s = _profile_safety(inp, m, game)
     # Per profile (m, n): the AV's quantities of strategy m, the HV's of strategy n.
@@ -346,7 +439,7 @@ def _utility_cells(
     u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
     u_t_av = u_t[0][:, None]
     u_altr = f * u_t_av
-    lam_hv = np.array([0.0, game.lambda_])[None, :, None]  # lambda_HV where the HV yields
+    lam_hv = _lambda_hv(game.lambda_)  # lambda_HV where the HV yields
     uh = game.alpha * u_s_hv + game.beta * u_t[1][None] + lam_hv * u_altr
     ua = (1 - game.lambda_) * (
         game.alpha * u_s + game.beta * u_t_av + game.gamma * u_sf_av
@@ -389,7 +482,7 @@ def _solve_cells(
     # (m, n) is an equilibrium when neither player gains by deviating alone.
     is_ne = (u_av >= u_av[::-1]) & (u_hv >= u_hv[:, ::-1])
     n_pure = is_ne.sum(axis=(0, 1), dtype=np.intp)
-    best_found = is_ne.any(axis=(0, 1))
+    best_found = n_pure > 0
     # Lexicographic (U_AV, U_HV) maximum over the equilibria (no NaN: an equilibrium's
     # utilities compared >= with others), the first in the order above on exact ties.
     best_ua = np.where(is_ne, u_av, -np.inf).max(axis=(0, 1))
@@ -400,6 +493,8 @@ def _solve_cells(
     # is true: an equilibrium's utilities are not NaN).
     m_yield = top[YIELD, YIELD] | top[YIELD, NOT_YIELD]
     n_yield = np.where(m_yield, top[YIELD, YIELD], top[NOT_YIELD, YIELD])
+    if np.count_nonzero(best_found) == best_found.size:  # usual: no mixed equilibrium used
+        return m_yield, n_yield, n_pure
     # Mixed equilibrium where no pure one exists.
     with np.errstate(divide="ignore", invalid="ignore"):
         den_p = u_hv[1, 1] - u_hv[0, 1] - u_hv[1, 0] + u_hv[0, 0]
