@@ -28,7 +28,8 @@ def av_step(
     A stopped vehicle does not reverse: its acceleration is held at >= 0.
     """
     gain = 1.0 - np.exp(-dt / av.tau_s)
-    a_new = np.clip(a + (a_cmd - a) * gain, av.accel_min, av.accel_max)
+    # The method: np.clip's own ufunc, without its dispatch (a step's dearest operation).
+    a_new = (a + (a_cmd - a) * gain).clip(av.accel_min, av.accel_max)
     v_new = np.maximum(v + a_new * dt, 0.0)
     a_new = np.where(v_new <= 0.0, np.maximum(a_new, 0.0), a_new)
     return a_new, v_new
@@ -45,8 +46,15 @@ def integrate(
 def constant_speed_arrival(dist: np.ndarray, v: np.ndarray) -> np.ndarray:
     """``L / v``: 0 once inside, ``inf`` when stopped short of the area."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(v > STOPPED_SPEED_MPS, np.maximum(dist, 0.0) / v, np.inf)
-    return np.where(dist <= 0, 0.0, t)
+        return _arrival(dist, v)
+
+
+def _arrival(dist: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """:func:`constant_speed_arrival` with the caller's error state (a zero speed divides
+    by zero in a discarded branch)."""
+    t = np.where(v > STOPPED_SPEED_MPS, np.maximum(dist, 0.0) / v, np.inf)  # fresh, full shape
+    np.copyto(t, 0.0, where=dist <= 0)
+    return t
 
 
 def aeb_trigger(
@@ -69,10 +77,10 @@ def aeb_trigger_gap(
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`aeb_trigger` and the gap ``|t_AV - t_HV|`` of the constant-speed arrival
     times it compares (nan where both are infinite)."""
-    t_av = constant_speed_arrival(av_dist, av_speed)
-    t_hv = constant_speed_arrival(hv_dist, hv_speed)
-    with np.errstate(invalid="ignore"):
-        gap = np.abs(t_av - t_hv)
+    with np.errstate(divide="ignore", invalid="ignore"):  # once: it runs at every step
+        t_av = _arrival(av_dist, av_speed)
+        t_hv = _arrival(hv_dist, hv_speed)
+        gap = np.abs(t_av - t_hv)  # inf - inf: nan
         close = gap < aeb.tta_threshold_s
     return (np.minimum(t_av, t_hv) <= aeb.horizon_s) & close, gap
 

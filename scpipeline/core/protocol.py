@@ -246,8 +246,10 @@ def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
     live = ~state.done
     # 1. The state at k (and F on the driver's perception steps); switch-on.
     newly_on = live & ~state.switched & (state.hv_dist <= p.scenario.switch_on_distance_m)
-    switched = state.switched | newly_on
-    k_switch = np.where(newly_on, k, state.k_switch)
+    switched, k_switch = state.switched, state.k_switch
+    if np.count_nonzero(newly_on):  # (the state's arrays are never written in place)
+        switched = switched | newly_on
+        k_switch = np.where(newly_on, k, k_switch)
     perceive = isinstance(config.hv, types.ReactiveTruck) and k % config.perception_every == 0
     vis = _visibility_now(state, p) if perceive else None
     av_cleared = state.av_s >= state.av_clear_s  # crossing.av_cleared, threshold computed once
@@ -299,10 +301,15 @@ def _applied(
     if p.av.commit_inside:
         # Inside the conflict area the AV clears it: stopping in the other's path is
         # never the safer choice (AEB, below, still overrides).
-        applied = np.where((state.av_dist <= 0) & ~av_cleared, np.maximum(applied, 0.0), applied)
-    applied = np.where(aeb_on, dynamics.aeb_command(state.av_v, p.aeb), applied)
-    shown = np.where(aeb_on, DEC_AEB, np.where(switched, code, DEC_NONE)).astype(np.int8)
-    return applied, shown
+        inside = (state.av_dist <= 0) & ~av_cleared
+        if np.count_nonzero(inside):
+            applied = np.where(inside, np.maximum(applied, 0.0), applied)
+    shown = np.where(switched, code, DEC_NONE)
+    # Where AEB is engaged (seldom: skipped where it is nowhere, the same values).
+    if np.count_nonzero(aeb_on):
+        applied = np.where(aeb_on, dynamics.aeb_command(state.av_v, p.aeb), applied)
+        shown = np.where(aeb_on, DEC_AEB, shown)
+    return applied, shown.astype(np.int8)
 
 
 def _aeb(state: State, on: np.ndarray, k: int, params: Params) -> tuple[np.ndarray, np.ndarray]:
@@ -323,7 +330,7 @@ def _aeb(state: State, on: np.ndarray, k: int, params: Params) -> tuple[np.ndarr
     aeb_on = state.aeb_on | (on & ~state.ended & trigger & predictive)
     aeb_on &= ~(state.ended & predictive)
     ending = on & at_end & (state.k_end == k)
-    if ending.any():
+    if np.count_nonzero(ending):
         tta = dynamics.tta_at_end(
             state.av_dist, state.av_v, state.hv_dist, state.hv_v, params.metrics.full_stop_speed
         )
@@ -390,7 +397,7 @@ def _decision(
     cmd, code, memories = state.cmd, state.code, list(state.memory)
     for g, (decider, settled) in enumerate(config.groups):
         due = dec_now & (state.group == g)
-        if not due.any():
+        if not np.count_nonzero(due):
             continue
         part = state.evolve(cmd=cmd, code=code, memory=memories[g])
         out = _decide(part, due, vis, av_cleared, hv_cleared, decider, settled, config)
@@ -416,7 +423,7 @@ def _decide(
     idx = np.flatnonzero(dec_now)
     if idx.size and settled is not None:
         clear = av_cleared[idx] | hv_cleared[idx]
-        if clear.any():
+        if np.count_nonzero(clear):
             done_idx = idx[clear]
             cmd = _put(cmd, done_idx, settled(state.av_v[done_idx], state.av_vmax[done_idx]))
             code = _put(code, done_idx, DEC_GO)
@@ -470,12 +477,18 @@ class _SubBatch:
 
     def visibility(self, av_dist: np.ndarray, hv_dist: np.ndarray) -> np.ndarray:
         """F at these distances, (b,) or (K, b) for the b deciding episodes."""
-        sub, p = self.crossing, self.params
+        c, p, pick = self.state.crossing, self.params, self.pick
+        if c.axis_starts is not None:
+            # The paper's layout, shared by every episode: the arc lengths from the
+            # deciding episodes' own values, without taking their crossing.
+            av_s, hv_s = pick(c.av_entry_s) - av_dist, pick(c.hv_entry_s) - hv_dist
+            l_front = None if c.hv_l_front is None else pick(c.hv_l_front)
+            # The deciding episodes' blind zones along the last axis, as the arc lengths.
+            fast = visibility.observe_paper(c, av_s, hv_s, p.cab, p.visibility, l_front)
+            if fast is not None:  # element-wise: any shape, the batch as the last axis
+                return fast[0]
+        sub = self.crossing
         av_s, hv_s = sub.av_entry_s - av_dist, sub.hv_entry_s - hv_dist
-        # The deciding episodes' blind zones along the last axis, as the arc lengths.
-        fast = visibility.observe_paper(sub, av_s, hv_s, p.cab, p.visibility, sub.hv_l_front)
-        if fast is not None:  # element-wise: any shape, the batch as the last axis
-            return fast[0]
         if av_dist.ndim == 2:  # on_paths takes (b, K)
             return visibility.on_paths(sub, av_s.T, hv_s.T, p.cab, p.visibility)[0].T
         return visibility.on_paths(sub, av_s, hv_s, p.cab, p.visibility)[0]
@@ -522,7 +535,7 @@ def advance(state: State, command: Command, k: int, config: Config) -> State:
     for out in (hv_out, av_out):
         if out is not None:
             exhausted = exhausted | (live & out)
-    if state.done.any():
+    if np.count_nonzero(state.done):
         # Done episodes are frozen: their old values go back into the new arrays (each made
         # afresh this step, or the old array itself for the constant-speed truck's speed).
         frozen = np.flatnonzero(state.done)
@@ -545,9 +558,15 @@ def advance(state: State, command: Command, k: int, config: Config) -> State:
     av_dist, hv_dist = crossing.av_distance(av_s), crossing.hv_distance(hv_s)
     reached = (av_dist <= 0) | (hv_dist <= 0)
     newly_end = live & ~state.ended & reached & ~exhausted
-    ended = state.ended | newly_end
-    k_end = np.where(newly_end, k + 1, state.k_end)
-    finish = live & ((ended & (k + 1 - k_end >= config.post_steps)) | exhausted)
+    # Only where something happens (the state's arrays are never written in place).
+    ended, k_end, done, k_done = state.ended, state.k_end, state.done, state.k_done
+    if np.count_nonzero(newly_end):
+        ended = ended | newly_end
+        k_end = np.where(newly_end, k + 1, k_end)
+    if np.count_nonzero(ended) or np.count_nonzero(exhausted):
+        finish = live & ((ended & (k + 1 - k_end >= config.post_steps)) | exhausted)
+        done = done | finish
+        k_done = np.where(finish, np.where(exhausted, k, k + 1), k_done)
     return state.evolve(
         av_s=av_s,
         av_v=av_v,
@@ -559,8 +578,8 @@ def advance(state: State, command: Command, k: int, config: Config) -> State:
         hv_dist=hv_dist,
         ended=ended,
         k_end=k_end,
-        done=state.done | finish,
-        k_done=np.where(finish, np.where(exhausted, k, k + 1), state.k_done),
+        done=done,
+        k_done=k_done,
         exhausted=exhausted,
         driver=driver,
         av_hist=av_hist,
@@ -599,7 +618,7 @@ def _hv_update(
             hv_a = np.where(hv_v <= 0, np.maximum(a_new, 0.0), a_new)
             if follow is not None and state.follow_steps is not None:
                 on_log = k + 1 <= state.follow_steps
-                if on_log.any():
+                if np.count_nonzero(on_log):
                     s, v, a, _ = _from_log(follow, k + 1, state.rows)
                     hv_s, hv_v, hv_a = (
                         np.where(on_log, x, y) for x, y in ((s, hv_s), (v, hv_v), (a, hv_a))

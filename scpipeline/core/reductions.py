@@ -381,7 +381,7 @@ class Online:
         vmax = f.hv_v_max_until_end
         np.maximum(vmax, np.where(until, row.hv_v, -np.inf), out=vmax)
         self._collisions(row, c)
-        if inter.any():
+        if np.count_nonzero(inter):
             self._interaction(row, inter, c, p)
         self.prev = (row.av_s, row.hv_s, row.av_a, inter)
         self.j = j + 1
@@ -401,7 +401,7 @@ class Online:
                 store[:] = x
             return
         for pairs, at in ((init, row.k_switch == j), (end, row.k_end == j)):
-            if at.any():
+            if np.count_nonzero(at):
                 idx = np.flatnonzero(at)
                 for store, x in pairs:
                     store[idx] = x[idx]
@@ -415,7 +415,7 @@ class Online:
         for i, (s, thr) in enumerate(zip(positions, self.thresholds, strict=True)):
             found = self.found[i]
             new = (s >= thr) & row.valid & ~found
-            if not new.any():
+            if not np.count_nonzero(new):
                 continue
             found |= new
             m = np.flatnonzero(new)
@@ -436,7 +436,7 @@ class Online:
         near = row.valid & (av_s >= av_lo) & (av_s <= av_hi) & (hv_s >= hv_lo) & (hv_s <= hv_hi)
         collision = self.facts.collision
         near &= ~collision
-        if near.any():
+        if np.count_nonzero(near):
             b = np.flatnonzero(near)
             over = _overlap(c, av_s[b], hv_s[b], b)
             collision[b[over]] = True
@@ -467,7 +467,7 @@ class Online:
         prev = self.prev
         if prev is not None:
             pair = inter & prev[3]
-            if pair.any():
+            if np.count_nonzero(pair):
                 jerk = np.abs(row.av_a - prev[2]) / self.dt
                 np.maximum(f.jerk_max, np.where(pair, jerk, 0.0), out=f.jerk_max)
                 f.jerk_any[...] |= pair
@@ -475,13 +475,13 @@ class Online:
     def _visibility(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
         """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``: on
         the whole batch, or (below :data:`SUBSET_SHARE` of it) on those episodes only."""
-        acc = self.facts
-        if inter.all():
+        acc, n_inter = self.facts, np.count_nonzero(inter)
+        if n_inter == inter.size:
             f, hidden = _visibility_at(row, c, p, None)
             acc.hidden_steps[...] += hidden
             np.minimum(acc.f_min, f, out=acc.f_min)
             np.add(acc.f_sum, f, out=acc.f_sum)
-        elif np.count_nonzero(inter) >= SUBSET_SHARE * inter.size:
+        elif n_inter >= SUBSET_SHARE * inter.size:
             f, hidden = _visibility_at(row, c, p, None)
             acc.hidden_steps[...] += inter & hidden
             np.minimum(acc.f_min, np.where(inter, f, np.inf), out=acc.f_min)

@@ -287,7 +287,7 @@ def _loop(
         if k == max_steps - 1:
             break
         state = protocol.advance(state, command, k, config)
-        if state.done.all():
+        if np.count_nonzero(state.done) == state.done.size:
             row = recording.final_row(state, command, k + 1)
             state = recording.record(state, row, k + 1, recorder, config)
             n_rec += 1

@@ -395,6 +395,12 @@ def initial_memory(n: int) -> RSSMemory:
 Flag = bool | BoolArray
 
 
+def _some(flag: Flag) -> bool:
+    """Whether a reading holds for any situation (``np.any`` costs several times more on a
+    Python bool or a small array)."""
+    return flag if isinstance(flag, bool) else bool(np.count_nonzero(flag))
+
+
 def first_arrival_priority(
     av_dist: ArrayLike, av_speed: ArrayLike, hv_dist: ArrayLike, hv_speed: ArrayLike, fixed: str
 ) -> tuple[BoolArray, BoolArray]:
@@ -421,7 +427,7 @@ def _step_priorities(
     """Who has the right of way at this check: the fixed ``prio``, or where ``first`` (the
     ``first_arrival`` reading) the first to arrive (:func:`first_arrival_priority`)."""
     fixed_av, fixed_hv = _priorities(prio)
-    if not np.any(first):
+    if not _some(first):
         return fixed_av, fixed_hv
     arrival_av, arrival_hv = first_arrival_priority(av_dist, av_speed, hv_dist, hv_speed, prio)
     if first is True:
@@ -506,7 +512,7 @@ def step(
         brake_when_dangerous = brake_when_dangerous | per_step
     must_brake = ~res.is_safe & brake_when_dangerous
     waiting = memory.waiting
-    if np.any(wait):
+    if _some(wait):
         waiting = _waiting(wait, waiting, must_brake, av_speed, res)
         must_brake = must_brake | waiting
 

@@ -85,10 +85,16 @@ def probability(
     vis = params or VisibilityParams()
     theta = np.asarray(theta_deg, dtype=float)
     outside = (theta <= -180.0) | (theta > 180.0)
-    if outside.any():  # any real bearing into (-180, 180]; the usual range stays untouched
+    if np.count_nonzero(outside):  # any real bearing into (-180, 180]; the usual range stays
         turned = np.remainder(theta, 360.0)  # exact, in [0, 360)
         turned = np.where(turned > 180.0, turned - 360.0, turned)
         theta = np.where(outside, turned, theta)
+    return _probability(theta, vis)
+
+
+def _probability(theta: np.ndarray, vis: VisibilityParams) -> np.ndarray:
+    """:func:`probability` of bearings (float array) already in (-180, 180] (or NaN), as
+    :func:`bearing_deg` gives them."""
     total: np.ndarray | None = None
     half_max = vis.a_max_deg / 2
     width = vis.a_max_deg - vis.a_c_deg
@@ -97,8 +103,10 @@ def probability(
         if omega == 0:
             continue
         d = np.abs(theta - mu)
-        wrap = d > 180.0
-        if wrap.any():  # wrapped angular distance; the (slow) remainder only where needed
+        # |theta| <= 180, so d can exceed 180 only about a head angle other than 0.
+        wrap = d > 180.0 if mu != 0 else None
+        if wrap is not None and np.count_nonzero(wrap):
+            # The wrapped angular distance; the (slow) remainder only where needed.
             d = np.where(wrap, d, d)  # a copy, of the shape of theta
             r = d[wrap] % 360.0
             d[wrap] = np.minimum(r, 360.0 - r)
@@ -139,7 +147,7 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
     theta = np.arctan2(-dv, du) * _RAD2DEG
     # atan2(-0.0, negative) is -180; the bearing's range is (-180, 180].
     low = theta <= -180.0
-    if low.any():
+    if np.count_nonzero(low):
         theta = np.where(low, theta + 360.0, theta)
     return theta
 
@@ -172,8 +180,10 @@ def observe_paper(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """:func:`observe` at AV/HV arc lengths of any (same) shape on the paper's layout
     (:func:`paper_truck_frame`), element by element; None where that layout does not
-    apply (the caller then takes the general path). ``l_front``: the blind zone's front
-    extent, broadcast against the arc lengths (None: the cab's)."""
+    apply (the caller then takes the general path). The layout is every episode's: the
+    arc lengths may be of any episodes of ``crossing``, or a selection of them.
+    ``l_front``: the blind zone's front extent, broadcast against the arc lengths (None:
+    the cab's)."""
     uv = paper_truck_frame(crossing, av_s, hv_s, cab)
     return None if uv is None else observe_truck_frame(uv[0], uv[1], cab, vis, l_front)
 
@@ -262,7 +272,7 @@ def observe_truck_frame(
     (``l_front``: the blind zone's front extent, broadcast against ``u``; None: the cab's)."""
     theta = bearing_deg(u, v, cab)
     hidden = in_blind_zone(u, v, cab, l_front)
-    f = probability(theta, vis)
+    f = _probability(theta, vis)
     np.copyto(f, 0.0, where=hidden)  # F = 0 in the blind zone
     return f, theta, hidden
 
