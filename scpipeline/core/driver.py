@@ -85,13 +85,18 @@ _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
 _KEY = np.uint64(0xD1B54A32D192ED03)
 _TO_UNIT = 2.0**-53
+# The shifts and masks as uint64 scalars made once (each np.uint64(...) costs a call).
+_S11, _S27, _S30, _S31, _S32 = (np.uint64(k) for k in (11, 27, 30, 31, 32))
+_LOW32 = np.uint64(0xFFFFFFFF)
+_F32_UNIT = np.float32(2.0**-32)
+_F32_TWO_PI = np.float32(2.0 * np.pi)
 
 
 def _mix64(z: np.ndarray) -> np.ndarray:
     """The SplitMix64 finaliser on uint64 arrays (wrapping arithmetic)."""
-    z = (z ^ (z >> np.uint64(30))) * _MIX1
-    z = (z ^ (z >> np.uint64(27))) * _MIX2
-    return z ^ (z >> np.uint64(31))
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
 
 
 @dataclass(frozen=True)
@@ -128,15 +133,15 @@ class EpisodeNoise:
     def normal(self, k: int) -> np.ndarray:
         """Standard normals (B,) for step ``k``."""
         z = self._bits(2 * int(k) + 1)
-        u1 = ((z >> np.uint64(32)).astype(np.float64) + 1.0) * 2.0**-32
-        u2 = (z & np.uint64(0xFFFFFFFF)).astype(np.float32) * np.float32(2.0**-32)
-        angle = np.float32(2.0 * np.pi) * u2
+        u1 = ((z >> _S32).astype(np.float64) + 1.0) * 2.0**-32
+        u2 = (z & _LOW32).astype(np.float32) * _F32_UNIT
+        angle = _F32_TWO_PI * u2
         return np.sqrt(-2.0 * np.log(u1)) * np.cos(angle).astype(np.float64)
 
     def uniform(self, k: int) -> np.ndarray:
         """Uniforms in [0, 1) (B,) for step ``k`` (independent of the normals: each step's
         two streams are separate counters, so either can be drawn alone)."""
-        return (self._bits(2 * int(k) + 2) >> np.uint64(11)).astype(np.float64) * _TO_UNIT
+        return (self._bits(2 * int(k) + 2) >> _S11).astype(np.float64) * _TO_UNIT
 
 
 @dataclass(frozen=True)
@@ -177,7 +182,8 @@ def speed_keeping(
     run-up acceleration ``a_run`` (B,) when given (docs/model.md section 8, acceleration
     bound), m/s^2."""
     upper = driver.accel_max if a_run is None else np.minimum(driver.accel_max, a_run)
-    return np.clip(driver.k_v * (v_des - v) + noise, driver.accel_min, upper)
+    # The method: np.clip's own ufunc, without its dispatch.
+    return (driver.k_v * (v_des - v) + noise).clip(driver.accel_min, upper)
 
 
 def ou_update(noise: np.ndarray, normal: np.ndarray, dt: float, driver: DriverParams) -> np.ndarray:

@@ -298,12 +298,13 @@ class Online:
     """
 
     dt: float = field(metadata=batch.SHARED)
-    #: Arc lengths of the events (AV entry, HV entry, AV clear, HV clear), m.
-    thresholds: tuple[np.ndarray, ...]
+    #: Arc lengths of the events (AV entry, HV entry, AV clear, HV clear), m, (4, B): the
+    #: four tested in one operation per step.
+    thresholds: np.ndarray = field(metadata=batch.axis(1))
     #: Arc-length ranges in which the footprints can touch (:func:`_near_bounds`), m.
     near: tuple[np.ndarray, ...]
-    #: Whether each event has happened.
-    found: tuple[np.ndarray, ...]
+    #: Whether each event has happened (4, B).
+    found: np.ndarray = field(metadata=batch.axis(1))
     #: The last go/yield value of the interaction (-1: none yet).
     last_dec: np.ndarray
     #: The reductions so far (the state at switch-on and at the end: that of step 0 until
@@ -324,14 +325,11 @@ class Online:
 
         return Online(
             dt=dt,
-            thresholds=(
-                c.av_entry_s,
-                c.hv_entry_s,
-                c.av_exit_s + c.av_length,
-                c.hv_exit_s + c.hv_length,
+            thresholds=np.stack(
+                [c.av_entry_s, c.hv_entry_s, c.av_exit_s + c.av_length, c.hv_exit_s + c.hv_length]
             ),
             near=_near_bounds(c),
-            found=tuple(full(False, bool) for _ in range(4)),
+            found=np.zeros((4, n), dtype=bool),
             last_dec=full(-1, np.int8),
             facts=Facts(
                 init_hv_v=full(np.nan),
@@ -378,11 +376,18 @@ class Online:
         inter = until & (row.k_switch >= 0)
         self._event_times(row, j)
         f.aeb_any[...] |= row.aeb & row.valid
+        # Selections by a mask true everywhere are left out (the same values).
         vmax = f.hv_v_max_until_end
-        np.maximum(vmax, np.where(until, row.hv_v, -np.inf), out=vmax)
+        hv_v = (
+            row.hv_v
+            if np.count_nonzero(until) == until.size
+            else np.where(until, row.hv_v, -np.inf)
+        )
+        np.maximum(vmax, hv_v, out=vmax)
         self._collisions(row, c)
-        if np.count_nonzero(inter):
-            self._interaction(row, inter, c, p)
+        n_inter = np.count_nonzero(inter)
+        if n_inter:
+            self._interaction(row, inter, n_inter, c, p)
         self.prev = (row.av_s, row.hv_s, row.av_a, inter)
         self.j = j + 1
 
@@ -411,14 +416,17 @@ class Online:
         interpolated within the step."""
         prev, f = self.prev, self.facts
         positions = (row.av_s, row.hv_s, row.av_s, row.hv_s)
+        at = np.empty(self.found.shape)  # the position each threshold is tested against
+        at[0::2], at[1::2] = row.av_s, row.hv_s
+        news = (at >= self.thresholds) & row.valid & ~self.found
+        if not np.count_nonzero(news):
+            return
+        self.found |= news
         times = (f.t_enter_av, f.t_enter_hv, f.t_clear_av, f.t_clear_hv)
-        for i, (s, thr) in enumerate(zip(positions, self.thresholds, strict=True)):
-            found = self.found[i]
-            new = (s >= thr) & row.valid & ~found
-            if not np.count_nonzero(new):
-                continue
-            found |= new
+        for i, (s, thr, new) in enumerate(zip(positions, self.thresholds, news, strict=True)):
             m = np.flatnonzero(new)
+            if not m.size:
+                continue
             if prev is None:
                 times[i][m] = 0.0
             else:
@@ -433,7 +441,10 @@ class Online:
         not yet known to have collided."""
         av_s, hv_s = row.av_s, row.hv_s
         av_lo, av_hi, hv_lo, hv_hi = self.near
-        near = row.valid & (av_s >= av_lo) & (av_s <= av_hi) & (hv_s >= hv_lo) & (hv_s <= hv_hi)
+        near = (av_s >= av_lo) & (av_s <= av_hi)
+        if not np.count_nonzero(near):  # the AV is seldom near the area: no more tests
+            return
+        near &= row.valid & (hv_s >= hv_lo) & (hv_s <= hv_hi)
         collision = self.facts.collision
         near &= ~collision
         if np.count_nonzero(near):
@@ -441,29 +452,34 @@ class Online:
             over = _overlap(c, av_s[b], hv_s[b], b)
             collision[b[over]] = True
 
-    def _interaction(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
-        """The reductions over the interaction steps ``inter``: time advantage, visibility,
-        decision switches, decelerations and jerk."""
-        f = self.facts
+    def _interaction(
+        self, row: Row, inter: np.ndarray, n_inter: int, c: Crossing, p: Params
+    ) -> None:
+        """The reductions over the interaction steps ``inter`` (``n_inter`` of them): time
+        advantage, visibility, decision switches, decelerations and jerk."""
+        f, every = self.facts, n_inter == inter.size
         if row.arrival_gap is None:
             ta, use = _time_advantage(row.av_dist, row.av_v, row.hv_dist, row.hv_v)
         else:
             gap = row.arrival_gap
             ta, use = gap, (row.av_dist > 0) & (row.hv_dist > 0) & np.isfinite(gap)
-        use &= inter
+        if not every:  # (a mask true everywhere selects the same values)
+            use &= inter
         np.minimum(f.min_ta, np.where(use, ta, np.inf), out=f.min_ta)
         f.min_ta_any[...] |= use
 
         f.inter_steps[...] += inter
-        self._visibility(row, inter, c, p)
+        self._visibility(row, inter, n_inter, c, p)
 
         d = row.decision
-        use = inter & ((d == DEC_GO) | (d == DEC_YIELD))
+        use = (d == DEC_GO) | (d == DEC_YIELD)
+        if not every:
+            use &= inter
         f.switches[...] += use & (self.last_dec >= 0) & (d != self.last_dec)
         self.last_dec = np.where(use, d, self.last_dec)
 
-        np.maximum(f.av_neg_a_max, np.where(inter, -row.av_a, -np.inf), out=f.av_neg_a_max)
-        np.maximum(f.hv_neg_a_max, np.where(inter, -row.hv_a, -np.inf), out=f.hv_neg_a_max)
+        for acc, a in ((f.av_neg_a_max, row.av_a), (f.hv_neg_a_max, row.hv_a)):
+            np.maximum(acc, -a if every else np.where(inter, -a, -np.inf), out=acc)
         prev = self.prev
         if prev is not None:
             pair = inter & prev[3]
@@ -472,10 +488,13 @@ class Online:
                 np.maximum(f.jerk_max, np.where(pair, jerk, 0.0), out=f.jerk_max)
                 f.jerk_any[...] |= pair
 
-    def _visibility(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
-        """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``: on
-        the whole batch, or (below :data:`SUBSET_SHARE` of it) on those episodes only."""
-        acc, n_inter = self.facts, np.count_nonzero(inter)
+    def _visibility(
+        self, row: Row, inter: np.ndarray, n_inter: int, c: Crossing, p: Params
+    ) -> None:
+        """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``
+        (``n_inter`` of them): on the whole batch, or (below :data:`SUBSET_SHARE` of it) on
+        those episodes only."""
+        acc = self.facts
         if n_inter == inter.size:
             f, hidden = _visibility_at(row, c, p, None)
             acc.hidden_steps[...] += hidden

@@ -9,6 +9,8 @@ Truck frame: ``u`` forward from the front bumper plane, ``v`` to the left of the
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from scpipeline.core.geometry import Crossing
@@ -94,30 +96,45 @@ def probability(
 
 def _probability(theta: np.ndarray, vis: VisibilityParams) -> np.ndarray:
     """:func:`probability` of bearings (float array) already in (-180, 180] (or NaN), as
-    :func:`bearing_deg` gives them."""
-    total: np.ndarray | None = None
-    half_max = vis.a_max_deg / 2
+    :func:`bearing_deg` gives them. The head angles of non-zero attention are evaluated
+    together, along a new first axis (one operation each instead of one per head angle),
+    and summed in their order, each element with the arithmetic of one head angle."""
+    omega, mu = _heads(vis.omega, vis.mu_deg, theta.ndim)
+    if omega is None:
+        return np.zeros_like(theta)
+    d = np.abs(theta - mu)
+    wrap = d > 180.0
+    if np.count_nonzero(wrap):  # the wrapped angular distance; the (slow) remainder only there
+        r = d[wrap] % 360.0
+        d[wrap] = np.minimum(r, 360.0 - r)
+    # z <= 0 within A_c/2 of the head angle, where xi * p_min ** 0 is exactly xi; beyond
+    # A_max/2 the factor (d <= A_max/2) is 0 (the same values as a two-way where).
     width = vis.a_max_deg - vis.a_c_deg
-    log_p = np.log(vis.p_min)
-    for omega, mu in zip(vis.omega, vis.mu_deg, strict=True):
-        if omega == 0:
-            continue
-        d = np.abs(theta - mu)
-        # |theta| <= 180, so d can exceed 180 only about a head angle other than 0.
-        wrap = d > 180.0 if mu != 0 else None
-        if wrap is not None and np.count_nonzero(wrap):
-            # The wrapped angular distance; the (slow) remainder only where needed.
-            d = np.where(wrap, d, d)  # a copy, of the shape of theta
-            r = d[wrap] % 360.0
-            d[wrap] = np.minimum(r, 360.0 - r)
-        # z <= 0 within A_c/2 of the head angle, where xi * p_min ** 0 is exactly xi; beyond
-        # A_max/2 the factor (d <= A_max/2) is 0 (the same values as a two-way where).
-        z = np.maximum((2 * d - vis.a_c_deg) / width, 0.0)
-        f = vis.xi * np.exp(log_p * z * z)  # xi * p_min ** z^2, Eq. 4
-        f *= d <= half_max
-        # The first term starts the sum (0 + x == x: every term is >= 0, no -0.0).
-        total = omega * f if total is None else total + omega * f
-    return np.zeros_like(theta) if total is None else np.asarray(total)
+    z = np.maximum((2 * d - vis.a_c_deg) / width, 0.0)
+    f = vis.xi * np.exp(np.log(vis.p_min) * z * z)  # xi * p_min ** z^2, Eq. 4
+    f *= d <= vis.a_max_deg / 2
+    terms = omega * f
+    # The first term starts the sum (0 + x == x: every term is >= 0, no -0.0).
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return np.asarray(total)
+
+
+@functools.lru_cache(maxsize=32)
+def _heads(
+    omega: tuple[float, ...], mu: tuple[float, ...], ndim: int
+) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+    """The attention probabilities and head angles (deg) with ``omega != 0``, shaped
+    (K, 1, ...) against bearings of ``ndim`` dimensions (read-only); None if there are none."""
+    kept = [(w, m) for w, m in zip(omega, mu, strict=True) if w != 0]
+    if not kept:
+        return None, None
+    shape = (len(kept),) + (1,) * ndim
+    out = tuple(np.array(x, dtype=float).reshape(shape) for x in zip(*kept, strict=True))
+    for x in out:
+        x.flags.writeable = False
+    return out[0], out[1]
 
 
 def truck_frame(
