@@ -385,7 +385,7 @@ class Online:
         )
         np.maximum(vmax, hv_v, out=vmax)
         self._collisions(row, c)
-        n_inter = np.count_nonzero(inter)
+        n_inter = int(np.count_nonzero(inter))
         if n_inter:
             self._interaction(row, inter, n_inter, c, p)
         self.prev = (row.av_s, row.hv_s, row.av_a, inter)
