@@ -59,6 +59,15 @@ def _f(x: ArrayLike) -> FloatArray:
     return np.asarray(x, dtype=np.float64)
 
 
+def _broadcast(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``np.broadcast_arrays`` of numpy arrays: the arrays themselves when their shapes
+    already agree (as np.broadcast_arrays returns them then, at a fraction of its cost)."""
+    shape = arrays[0].shape
+    if all(a.shape == shape for a in arrays):
+        return arrays
+    return tuple(np.broadcast_arrays(*arrays))
+
+
 def stated_braking_distance(v: ArrayLike, rho: float, a: float, b: float) -> FloatArray:
     """RSS stated braking distance (arXiv 1708.06374, definition 1 as used in defs. 16-18).
 
@@ -79,9 +88,10 @@ def _time_braking(d: FloatArray, v: FloatArray, decel: float, tol_m: float) -> F
     strict ``stop > d``, so a vehicle that stops within 1 mm of the bound counts as stopping
     first (checked against ad-rss' calculateTimeToCoverDistance).
     """
-    stop = v**2 / (2.0 * decel)
+    v2 = v**2  # (once: the same value twice)
+    stop = v2 / (2.0 * decel)
     stops_first = stop - d < tol_m
-    disc = np.maximum(v**2 - 2.0 * decel * d, 0.0)
+    disc = np.maximum(v2 - 2.0 * decel * d, 0.0)
     t = (v - np.sqrt(disc)) / decel
     t = np.where(d <= 0.0, 0.0, t)
     return np.where(stops_first & (d > 0.0), np.inf, t)
@@ -96,16 +106,24 @@ def time_to_reach(
     before covering ``d``, i.e. unless the distance it needs to stop exceeds ``d`` by at least
     ``tol_m`` (a vehicle that stops at the entry never reaches it). ``d <= 0`` gives 0.
     """
-    d_arr, v_arr = np.broadcast_arrays(_f(d), _f(v))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return _reach(_f(d), _f(v), rho, a, b, tol_m)
+
+
+def _reach(
+    d: FloatArray, v: FloatArray, rho: float, a: float, b: float, tol_m: float
+) -> FloatArray:
+    """:func:`time_to_reach` of float arrays, with the caller's error state (a zero speed
+    divides by zero in a discarded branch)."""
+    d_arr, v_arr = _broadcast(d, v)
     dd = np.maximum(d_arr, 0.0)
     s_rho = v_arr * rho + 0.5 * a * rho**2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # Phase 1: v t + a t^2 / 2 = d within the response time.
-        if a > 0.0:
-            t1 = (np.sqrt(v_arr**2 + 2.0 * a * dd) - v_arr) / a
-        else:
-            t1 = np.where(v_arr > 0.0, dd / v_arr, np.inf)
-        t2 = rho + _time_braking(dd - s_rho, v_arr + a * rho, b, tol_m)
+    # Phase 1: v t + a t^2 / 2 = d within the response time.
+    if a > 0.0:
+        t1 = (np.sqrt(v_arr**2 + 2.0 * a * dd) - v_arr) / a
+    else:
+        t1 = np.where(v_arr > 0.0, dd / v_arr, np.inf)
+    t2 = rho + _time_braking(dd - s_rho, v_arr + a * rho, b, tol_m)
     t = np.where(dd <= s_rho, t1, t2)
     return np.asarray(np.where(dd <= 0.0, 0.0, t), dtype=np.float64)
 
@@ -117,9 +135,14 @@ def time_to_leave(d: ArrayLike, v: ArrayLike, big_b: float, tol_m: float = 1e-3)
     forever), i.e. unless ``v^2 / (2B)`` exceeds ``d`` by at least ``tol_m``. ``d <= 0``
     (cleared) gives 0 (ad-rss returns ``2v/B`` there, a quirk; cleared pairs are NotChecked).
     """
-    d_arr, v_arr = np.broadcast_arrays(_f(d), _f(v))
     with np.errstate(invalid="ignore"):
-        return _time_braking(np.maximum(d_arr, 0.0), v_arr, big_b, tol_m)
+        return _leave(_f(d), _f(v), big_b, tol_m)
+
+
+def _leave(d: FloatArray, v: FloatArray, big_b: float, tol_m: float) -> FloatArray:
+    """:func:`time_to_leave` of float arrays, with the caller's error state."""
+    d_arr, v_arr = _broadcast(d, v)
+    return _time_braking(np.maximum(d_arr, 0.0), v_arr, big_b, tol_m)
 
 
 @dataclass(frozen=True)
@@ -223,7 +246,7 @@ def _check(
     av_length, hv_length, av_conflict_length, hv_conflict_length = dims
     av = [_f(x) for x in (av_dist, av_speed, av_length, av_conflict_length)]
     hv = [_f(x) for x in (hv_dist, hv_speed, hv_length, hv_conflict_length)]
-    x_av, v_av, l_av, c_av, x_hv, v_hv, l_hv, c_hv = np.broadcast_arrays(*av, *hv)
+    x_av, v_av, l_av, c_av, x_hv, v_hv, l_hv, c_hv = _broadcast(*av, *hv)
     d_enter_av, d_leave_av = _extent(x_av, c_av, l_av)
     d_enter_hv, d_leave_hv = _extent(x_hv, c_hv, l_hv)
     checked = (d_leave_av > 0.0) & (d_leave_hv > 0.0)
@@ -239,11 +262,16 @@ def _check(
     t_reach_av, t_reach_hv, t_leave_av, t_leave_hv = times
     rule3 = _no_time_overlap(*times, p)
 
-    code = np.select(
-        [~checked, rule1, rule2, rule3],
-        [NOT_CHECKED, NON_PRIO_ABLE_TO_BREAK, SAFE_LONGITUDINAL_DISTANCE, NO_TIME_OVERLAP],
-        default=DANGEROUS,
-    ).astype(np.int64)
+    # np.select's first rule that holds: written last to first (np.select costs several
+    # times more on small batches).
+    code = np.full(checked.shape, DANGEROUS, dtype=np.int64)
+    for holds, rule in (
+        (rule3, NO_TIME_OVERLAP),
+        (rule2, SAFE_LONGITUDINAL_DISTANCE),
+        (rule1, NON_PRIO_ABLE_TO_BREAK),
+        (~checked, NOT_CHECKED),
+    ):
+        np.copyto(code, rule, where=holds)
     return RSSCheck(
         is_safe=code != DANGEROUS,
         rule=_RULE_NAME_ARRAY[code],
@@ -340,12 +368,13 @@ def _times(
     """For rule 3 (NoTimeOverlap), the time intervals in the conflict area:
     ``(t_reach_av, t_reach_hv, t_leave_av, t_leave_hv)``."""
     tol_m = p.tolerance_m
-    return (
-        time_to_reach(d_enter_av, v_av, p.rho_av, p.a_av, p.b_av, tol_m),
-        time_to_reach(d_enter_hv, v_hv, p.rho_hv, p.a_hv, p.b_hv, tol_m),
-        time_to_leave(d_leave_av, v_av, p.B_av, tol_m),
-        time_to_leave(d_leave_hv, v_hv, p.B_hv, tol_m),
-    )
+    with np.errstate(divide="ignore", invalid="ignore"):  # once for the four
+        return (
+            _reach(d_enter_av, v_av, p.rho_av, p.a_av, p.b_av, tol_m),
+            _reach(d_enter_hv, v_hv, p.rho_hv, p.a_hv, p.b_hv, tol_m),
+            _leave(d_leave_av, v_av, p.B_av, tol_m),
+            _leave(d_leave_hv, v_hv, p.B_hv, tol_m),
+        )
 
 
 def _no_time_overlap(
@@ -494,22 +523,17 @@ def step(
     av_prio, hv_prio = _step_priorities(prio, first, av_dist, av_speed, hv_dist, hv_speed)
     dims = (av_length, hv_length, av_conflict_length, hv_conflict_length)
     res = _check(av_dist, av_speed, hv_dist, hv_speed, av_prio, hv_prio, p, dims)
-    last, last_front = np.broadcast_arrays(
-        memory.last_safe_rule, memory.av_in_front_at_last_safe, res.rule_code
+    last, last_front = _broadcast(
+        np.asarray(memory.last_safe_rule),
+        np.asarray(memory.av_in_front_at_last_safe),
+        res.rule_code,
     )[:2]
-    if isinstance(av_prio, np.ndarray):
-        others_go = ~np.broadcast_to(av_prio, last.shape)
-    else:
-        others_go = np.full(last.shape, not av_prio)
-    brake_when_dangerous = np.select(
-        [last == NON_PRIO_ABLE_TO_BREAK, last == SAFE_LONGITUDINAL_DISTANCE],
-        [others_go, ~res.av_in_front],
-        default=True,
-    )
     if per_step is True:
         brake_when_dangerous = np.ones(last.shape, dtype=np.bool_)
-    elif per_step is not False:
-        brake_when_dangerous = brake_when_dangerous | per_step
+    else:
+        brake_when_dangerous = _blame(last, av_prio, res)
+        if per_step is not False:
+            brake_when_dangerous = brake_when_dangerous | per_step
     must_brake = ~res.is_safe & brake_when_dangerous
     waiting = memory.waiting
     if _some(wait):
@@ -525,6 +549,21 @@ def step(
     return new_memory, res, np.asarray(must_brake, dtype=np.bool_)
 
 
+def _blame(last: IntArray, av_prio: Priority, res: RSSCheck) -> BoolArray:
+    """Whether the AV brakes in a dangerous situation under the blame-time response, from
+    the rule ``last`` that held at the last safe step (:func:`step`)."""
+    if isinstance(av_prio, np.ndarray):
+        others_go = ~np.broadcast_to(av_prio, last.shape)
+    else:
+        others_go = np.full(last.shape, not av_prio)
+    # np.select of the two rules (default True) as nested np.where (the same values).
+    return np.where(
+        last == NON_PRIO_ABLE_TO_BREAK,
+        others_go,
+        np.where(last == SAFE_LONGITUDINAL_DISTANCE, ~res.av_in_front, True),
+    )
+
+
 def decide(
     must_brake: ArrayLike, av_speed: ArrayLike, v_max: ArrayLike, params: RSSParams | None = None
 ) -> FloatArray:
@@ -536,9 +575,7 @@ def decide(
     yield, so a free AV never brakes here.
     """
     p = params or RSSParams()
-    brake, v, vmax = np.broadcast_arrays(
-        np.asarray(must_brake, dtype=np.bool_), _f(av_speed), _f(v_max)
-    )
+    brake, v, vmax = _broadcast(np.asarray(must_brake, dtype=np.bool_), _f(av_speed), _f(v_max))
     braking = np.where(v <= STOPPED_SPEED_MPS, 0.0, p.brake_accel)
     going = np.where(v >= vmax, 0.0, p.go_accel)
     return np.asarray(np.where(brake, braking, going), dtype=np.float64)
