@@ -300,6 +300,8 @@ def acceleration(
     never below ``-hard_decel``."""
     a_run = traits.a_run if driver.run_up_bound else None
     keep = speed_keeping(hv_speed, traits.v_des, noise, driver, a_run)
+    if not np.count_nonzero(decision == YIELD):  # nobody yields (usual): the same values
+        return np.maximum(keep, -driver.hard_decel)
     stop_dist = np.maximum(hv_dist - driver.stop_margin_m, driver.min_stop_distance_m)
     floor = np.where(hv_speed > STOPPED_SPEED_MPS, traits.b_yield, 0.0)
     need = np.maximum(floor, hv_speed**2 / (2 * stop_dist))

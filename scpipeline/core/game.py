@@ -103,6 +103,14 @@ class _Accel(NamedTuple):
     not_up: np.ndarray
 
 
+#: Up to this many episodes the game's per-vehicle arrays are (2, 2, B) in full (inputs
+#: repeated per strategy, accelerations per episode) rather than broadcast from (2, 1, B)
+#: and (2, 2, 1): on small batches a broadcasting operation costs about three times one
+#: on arrays of the same shape; beyond, the repeated arrays cost more memory traffic than
+#: they save. Element by element the arithmetic is the same.
+FULL_UP_TO = 256
+
+
 def _accel_terms(a: np.ndarray) -> _Accel:
     pos, neg = a > 0, a < 0
     return _Accel(
@@ -117,23 +125,30 @@ def _accel_terms(a: np.ndarray) -> _Accel:
     )
 
 
-@functools.lru_cache(maxsize=32)
-def _accel_table(av_yield: float, av_go: float, hv_yield: float, hv_go: float) -> _Accel:
-    """The game's accelerations (2, 2, 1) ``[vehicle, strategy]`` and their terms,
-    read-only (:func:`_game_accel`)."""
+@functools.lru_cache(maxsize=64)
+def _accel_table(av_yield: float, av_go: float, hv_yield: float, hv_go: float, b: int) -> _Accel:
+    """The game's accelerations ``[vehicle, strategy]`` and their terms, (2, 2, 1), or
+    (2, 2, b) repeated for ``b`` episodes (``b > 0``), read-only (:func:`_game_accel`)."""
     acc = np.empty((2, 2, 1))
     acc[0, YIELD], acc[0, NOT_YIELD] = av_yield, av_go
     acc[1, YIELD], acc[1, NOT_YIELD] = hv_yield, hv_go
     terms = _accel_terms(acc)
+    if b > 0:
+        terms = _Accel(*(np.ascontiguousarray(np.broadcast_to(x, (2, 2, b))) for x in terms))
     for x in terms:
         x.flags.writeable = False
     return terms
 
 
-def _game_accel(game: GameParams) -> _Accel:
-    """The accelerations of the game's strategies and their terms (computed once)."""
+def _game_accel(game: GameParams, b: int) -> _Accel:
+    """The accelerations of the game's strategies and their terms (computed once per
+    parameter set and batch size), for a game of ``b`` episodes (:data:`FULL_UP_TO`)."""
     return _accel_table(
-        game.av_yield_accel, game.av_go_accel, game.hv_yield_accel, game.hv_go_accel
+        game.av_yield_accel,
+        game.av_go_accel,
+        game.hv_yield_accel,
+        game.hv_go_accel,
+        b if 0 < b <= FULL_UP_TO else 0,
     )
 
 
@@ -165,9 +180,10 @@ def _motions(
     """:func:`arrival_time` with the phase-1 end ``t1`` and speed ``v1`` (for
     :func:`_travel`), for any broadcastable shapes, under :data:`_quiet`. The game calls it
     once for both vehicles under both of their accelerations: ``dist``, ``v``, ``v_max``
-    (2, 1, B) per vehicle (AV, HV), ``acc`` (2, 2, 1) per vehicle and strategy, giving
-    (2, 2, B) with the batch as the contiguous last axis (one call instead of four:
-    per-call overhead dominates the game on sub-batches of a few thousand)."""
+    (2, 1, B) per vehicle (AV, HV), ``acc`` (2, 2, 1) per vehicle and strategy (or all
+    (2, 2, B), :data:`FULL_UP_TO`), giving (2, 2, B) with the batch as the contiguous last
+    axis (one call instead of four: per-call overhead dominates the game on sub-batches
+    of a few thousand)."""
     t1, v1 = _phase1(v, acc, horizon, v_max)
     d1 = v * t1 + acc.half * t1 * t1
     # Arrival inside phase 1: the smallest root of v t + a t^2/2 = dist, in the form
@@ -325,8 +341,9 @@ _TACIT = np.array([[0.0, 1.0], [1.0, 0.0]])[:, :, None]
 class _Motion(NamedTuple):
     """The predicted motion of both vehicles under both of their strategies
     (docs/model.md section 4.2): ``acc`` (2, 2, 1) per vehicle (AV, HV) and strategy
-    (NOT_YIELD = 0, YIELD = 1); ``dist``, ``speed``, ``vmax`` (2, 1, B) per vehicle; the
-    arrival time and speed, the end and speed of the constant-acceleration phase (2, 2, B)."""
+    (NOT_YIELD = 0, YIELD = 1); ``dist``, ``speed``, ``vmax`` (2, 1, B) per vehicle (the
+    four (2, 2, B), repeated, up to :data:`FULL_UP_TO` episodes); the arrival time and
+    speed, the end and speed of the constant-acceleration phase (2, 2, B)."""
 
     acc: _Accel
     dist: np.ndarray
@@ -339,20 +356,22 @@ class _Motion(NamedTuple):
 
 
 def _motion(inp: GameInputs, game: GameParams) -> _Motion:
-    acc = _game_accel(game)
-    dist = _pair(inp.av_dist, inp.hv_dist)
-    speed = _pair(inp.av_speed, inp.hv_speed)
-    vmax = _pair(inp.av_vmax, inp.hv_vmax)
+    b = len(inp.av_dist)
+    full = 0 < b <= FULL_UP_TO
+    acc = _game_accel(game, b)
+    dist = _pair(inp.av_dist, inp.hv_dist, full)
+    speed = _pair(inp.av_speed, inp.hv_speed, full)
+    vmax = _pair(inp.av_vmax, inp.hv_vmax, full)
     t_arr, v_arr, t1, v1 = _motions(dist, speed, acc, game.horizon_s, vmax)
     return _Motion(acc, dist, speed, vmax, t_arr, v_arr, t1, v1)
 
 
-def _pair(av: np.ndarray, hv: np.ndarray) -> np.ndarray:
-    """The AV's and the HV's values (B,) as (2, 1, B) (``np.stack`` costs several times
-    more on small batches)."""
+def _pair(av: np.ndarray, hv: np.ndarray, full: bool) -> np.ndarray:
+    """The AV's and the HV's values (B,) as (2, 1, B), or (2, 2, B) repeated per strategy
+    (``full``, :data:`FULL_UP_TO`); ``np.stack`` costs several times more on small batches."""
     av, hv = np.asarray(av), np.asarray(hv)
-    out = np.empty((2, 1, av.shape[0]), dtype=np.result_type(av, hv))
-    out[0, 0], out[1, 0] = av, hv
+    out = np.empty((2, 2 if full else 1, av.shape[0]), dtype=np.result_type(av, hv))
+    out[0], out[1] = av, hv
     return out
 
 
@@ -380,8 +399,11 @@ def _profile_visibility(
     tau = np.minimum(first, game.t_vis_s)
     np.copyto(tau, game.t_vis_s, where=~np.isfinite(first))
     half, t1, v1 = m.acc.half, m.t1, m.v1
-    av_pred = m.dist[0] - _travel(m.speed[0], half[0][:, None], t1[0][:, None], v1[0][:, None], tau)
-    hv_pred = m.dist[1] - _travel(m.speed[1], half[1][None], t1[1][None], v1[1][None], tau)
+    # The AV's quantities along the profiles' first axis (its strategy m), the HV's along
+    # the second (n).
+    av, hv = (slice(None), None), (None,)
+    av_pred = m.dist[0][av] - _travel(m.speed[0][av], half[0][av], t1[0][av], v1[0][av], tau)
+    hv_pred = m.dist[1][hv] - _travel(m.speed[1][hv], half[1][hv], t1[1][hv], v1[1][hv], tau)
     return visibility(av_pred.reshape(4, b), hv_pred.reshape(4, b)).reshape(2, 2, b)
 
 
@@ -430,7 +452,7 @@ def _utility_cells(
     time: efficiency (docs/model.md section 4.4), the F used (4.5), safety (4.3), then
     the social terms and the utilities (4.6, 4.7). Under :data:`_quiet` throughout."""
     m = _motion(inp, game)
-    teff = np.maximum(m.dist, 0.0) / m.vmax  # (2, 1, B): t_eff = L / v_max per vehicle
+    teff = np.maximum(m.dist, 0.0) / m.vmax  # t_eff = L / v_max per vehicle
     u_t = _efficiency(m.t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
     f = _profile_visibility(m, game, use_visibility, visibility, f_now)
     u_s = _profile_safety(inp, m, game)
