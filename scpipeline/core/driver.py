@@ -262,9 +262,9 @@ def evaluate(
     each) need the gap-acceptance result: it is computed on that sub-batch only, with the
     same element-wise arithmetic, and scattered into copies of the memory."""
     count, pending, decision = mem.pending_count, mem.pending, mem.decision
-    ev = np.flatnonzero(due)
-    if not ev.size:
+    if not np.count_nonzero(due):  # most steps (counting costs less than indexing)
         return pending, count, decision, next_eval
+    ev = np.flatnonzero(due)
     hv_dist, hv_speed, av_dist, av_speed, av_accel = (x[ev] for x in situation)
     result = gap_decision(
         hv_dist, hv_speed, av_dist, av_speed, av_accel, traits.g_crit[ev], traits.g_0[ev], driver

@@ -420,6 +420,8 @@ def _decide(
     episodes are not decided. The others decide as one sub-batch (episodes switch on at
     different steps)."""
     cmd, code, memory = state.cmd, state.code, state.memory
+    if not np.count_nonzero(dec_now):  # most steps (counting costs less than indexing)
+        return _Decided(cmd, code, memory, _NO_EPISODES, None, None)
     idx = np.flatnonzero(dec_now)
     if idx.size and settled is not None:
         clear = av_cleared[idx] | hv_cleared[idx]

@@ -47,6 +47,14 @@ def blind_zone(cab: CabParams | None = None) -> tuple[float, float, float]:
     return l_left, l_right, l_front
 
 
+def _same_shape(u: np.ndarray, v: np.ndarray, l_front: np.ndarray | None) -> bool:
+    """Whether the points' result has the shape of ``v`` (``u``, ``v`` and ``l_front``
+    broadcast to it)."""
+    if not isinstance(u, np.ndarray) or not isinstance(v, np.ndarray) or u.shape != v.shape:
+        return False
+    return l_front is None or np.broadcast_shapes(v.shape, np.shape(l_front)) == v.shape
+
+
 def in_blind_zone(
     u: np.ndarray,
     v: np.ndarray,
@@ -68,6 +76,8 @@ def in_blind_zone(
     # front band's lateral range (L_left, L_right > 0), and beside the cab they are the
     # part outside the cab's width (same booleans, fewer array operations).
     across = (v >= -(half + l_right)) & (v <= half + l_left)
+    if not np.count_nonzero(across) and _same_shape(u, v, l_front):
+        return across  # usual away from the truck: nowhere in the lateral range
     ahead = (u >= 0) & (u <= front)
     beside = (u >= -cab.cab_length) & (u < 0) & ((v >= half) | (v <= -half))
     return across & (ahead | beside)
