@@ -194,13 +194,19 @@ def _motions(
     moving = v1 > STOPPED_SPEED_MPS
     t_cruise = t1 + (dist - d1) / np.where(moving, v1, 1.0)
     t = np.where(d1 >= dist, t_in, np.where(moving, t_cruise, np.inf))
-    # In place on the fresh arrays, the values np.where would select.
+    # In place on the fresh arrays, the values np.where would select (skipped where they
+    # select nothing: a vehicle inside the area, or stopped, is the exception).
     inside = dist <= 0
-    np.copyto(t, 0.0, where=inside)
-    np.copyto(t, np.inf, where=(dist > 0) & (v <= STOPPED_SPEED_MPS) & acc.not_up)
+    any_inside = bool(np.count_nonzero(inside))
+    if any_inside:
+        np.copyto(t, 0.0, where=inside)
+    stopped = v <= STOPPED_SPEED_MPS
+    if np.count_nonzero(stopped):
+        np.copyto(t, np.inf, where=(dist > 0) & stopped & acc.not_up)
     v_arr = np.maximum(v + acc.a * np.minimum(t, t1), 0.0)
     np.copyto(v_arr, 0.0, where=~np.isfinite(t))
-    np.copyto(v_arr, v, where=inside)
+    if any_inside:
+        np.copyto(v_arr, v, where=inside)
     return t, v_arr, t1, v1
 
 
