@@ -381,8 +381,44 @@ def _pair(av: np.ndarray, hv: np.ndarray, full: bool) -> np.ndarray:
     return out
 
 
+class _Side(NamedTuple):
+    """One vehicle's quantities per profile ``[m, n]`` (:func:`_sides`): its arrival time
+    and speed, efficiency utility, and for the predicted visibility its speed, distance,
+    ``a / 2`` and the end and speed of its constant-acceleration phase."""
+
+    t_arr: np.ndarray
+    v_arr: np.ndarray
+    u_t: np.ndarray
+    speed: np.ndarray | None = None
+    dist: np.ndarray | None = None
+    half: np.ndarray | None = None
+    t1: np.ndarray | None = None
+    v1: np.ndarray | None = None
+
+
+def _sides(per_vehicle: tuple[np.ndarray, ...], repeat: bool) -> tuple[_Side, _Side]:
+    """Per-vehicle quantities (2, 2, B) ``[vehicle, strategy]`` (in the order of
+    :class:`_Side`) per profile ``[m, n]``: the AV's along m (its strategy), the HV's along
+    n. With ``repeat``, repeated into (2, 2, B) arrays up to :data:`FULL_UP_TO` episodes
+    (the profile arithmetic then has no broadcasting operations: worth the copies with the
+    predicted visibility's many operations), else broadcasting views."""
+    b = per_vehicle[0].shape[2]
+    if not repeat or b > FULL_UP_TO:
+        av = [x[0][:, None] for x in per_vehicle]
+        hv = [x[1][None] for x in per_vehicle]
+        return _Side(*av), _Side(*hv)
+    stack = np.empty((len(per_vehicle), 2, 2, b), dtype=np.result_type(*per_vehicle))
+    for i, x in enumerate(per_vehicle):
+        stack[i] = x
+    av_rep, hv_rep = np.empty_like(stack), np.empty_like(stack)
+    av_rep[...] = stack[:, 0, :, None, :]
+    hv_rep[...] = stack[:, 1, None, :, :]
+    return _Side(*av_rep), _Side(*hv_rep)
+
+
 def _profile_visibility(
-    m: _Motion,
+    av: _Side,
+    hv: _Side,
     game: GameParams,
     use_visibility: bool,
     visibility: VisibilityFn | None,
@@ -390,34 +426,35 @@ def _profile_visibility(
 ) -> np.ndarray:
     """The F the game uses (docs/model.md section 4.5): 1 without the visibility model,
     F now (``visibility_at="current"``), or F at each profile's predicted positions
-    (2, 2, B), ``t_vis_s`` ahead at most."""
-    b = m.dist.shape[2]
-    predicted = use_visibility and game.visibility_at != "current" and visibility is not None
-    if not use_visibility:
-        return np.ones(b)
-    if not predicted:
-        return f_now if f_now is not None else np.ones(b)
+    (2, 2, B), ``t_vis_s`` ahead at most (``av``, ``hv``: the vehicles per profile, with
+    their motion's terms)."""
+    b = av.t_arr.shape[-1]
+    if not _predicted(game, use_visibility, visibility):
+        return f_now if use_visibility and f_now is not None else np.ones(b)
     # F at the predicted positions of the four profiles, in one (4, B) call.
     assert visibility is not None
-    ta, th = m.t_arr[0][:, None], m.t_arr[1][None]
-    first = np.minimum(ta, th)
+    first = np.minimum(av.t_arr, hv.t_arr)
     # min(first, t_vis) where first is finite, else t_vis (= min(t_vis, t_vis)).
     tau = np.minimum(first, game.t_vis_s)
     np.copyto(tau, game.t_vis_s, where=~np.isfinite(first))
-    half, t1, v1 = m.acc.half, m.t1, m.v1
-    # The AV's quantities along the profiles' first axis (its strategy m), the HV's along
-    # the second (n).
-    av, hv = (slice(None), None), (None,)
-    av_pred = m.dist[0][av] - _travel(m.speed[0][av], half[0][av], t1[0][av], v1[0][av], tau)
-    hv_pred = m.dist[1][hv] - _travel(m.speed[1][hv], half[1][hv], t1[1][hv], v1[1][hv], tau)
-    return visibility(av_pred.reshape(4, b), hv_pred.reshape(4, b)).reshape(2, 2, b)
+    pred = []
+    for v in (av, hv):
+        assert v.dist is not None and v.speed is not None and v.half is not None
+        assert v.t1 is not None and v.v1 is not None
+        pred.append((v.dist - _travel(v.speed, v.half, v.t1, v.v1, tau)).reshape(4, b))
+    return visibility(pred[0], pred[1]).reshape(2, 2, b)
 
 
-def _profile_safety(inp: GameInputs, m: _Motion, game: GameParams) -> np.ndarray:
+def _predicted(game: GameParams, use_visibility: bool, visibility: VisibilityFn | None) -> bool:
+    """Whether the game evaluates F at the profiles' predicted positions."""
+    return use_visibility and game.visibility_at != "current" and visibility is not None
+
+
+def _profile_safety(inp: GameInputs, av: _Side, hv: _Side, game: GameParams) -> np.ndarray:
     """``u_s`` per profile (2, 2, B) (docs/model.md section 4.3, Eqs. 7-8): from the gap of
     the arrival times and the leader's time to clear the area; 1 when neither arrives or
     no conflict is left (a vehicle has cleared the area)."""
-    ta, th = m.t_arr[0][:, None], m.t_arr[1][None]
+    ta, th = av.t_arr, hv.t_arr
     no_conflict = inp.av_cleared | inp.hv_cleared
     av_rem = _remaining(inp.av_dist, inp.av_conflict, inp.av_length)
     hv_rem = _remaining(inp.hv_dist, inp.hv_conflict, inp.hv_length)
@@ -425,8 +462,7 @@ def _profile_safety(inp: GameInputs, m: _Motion, game: GameParams) -> np.ndarray
     dt = np.abs(ta - th)  # nan (inf - inf) where neither arrives: inf
     both_never = np.isinf(ta) & np.isinf(th)
     np.copyto(dt, np.inf, where=np.isnan(dt))
-    v_arr = m.v_arr
-    v_lead = np.maximum(np.where(av_leads, v_arr[0][:, None], v_arr[1][None]), game.v_lead_floor)
+    v_lead = np.maximum(np.where(av_leads, av.v_arr, hv.v_arr), game.v_lead_floor)
     rem = np.where(av_leads, av_rem, hv_rem)
     dt_rsk = rem / v_lead
     dt_saf = (rem + game.d_safe) / v_lead
@@ -453,22 +489,28 @@ def _utility_cells(
     :func:`_solve_cells`). ``full=False``: those only (the (B, 2, 2) matrices are None).
 
     All four profiles are computed at once on (2, 2, B) arrays indexed ``[m, n]``
-    (broadcasting the AV's per-``m`` and the HV's per-``n`` quantities, the batch as the
-    contiguous last axis), with element by element the arithmetic of one profile at a
-    time: efficiency (docs/model.md section 4.4), the F used (4.5), safety (4.3), then
-    the social terms and the utilities (4.6, 4.7). Under :data:`_quiet` throughout."""
+    (the AV's per-``m`` and the HV's per-``n`` quantities broadcast or repeated,
+    :func:`_sides`; the batch as the contiguous last axis), with element by element the
+    arithmetic of one profile at a time: efficiency (docs/model.md section 4.4), the F used
+    (4.5), safety (4.3), then the social terms and the utilities (4.6, 4.7). Under
+    :data:`_quiet` throughout."""
     m = _motion(inp, game)
     teff = np.maximum(m.dist, 0.0) / m.vmax  # t_eff = L / v_max per vehicle
     u_t = _efficiency(m.t_arr, teff, game.efficiency_form)  # (2, 2, B) [vehicle, s]
-    f = _profile_visibility(m, game, use_visibility, visibility, f_now)
-    u_s = _profile_safety(inp, m, game)
     # Per profile (m, n): the AV's quantities of strategy m, the HV's of strategy n.
+    per_vehicle: tuple[np.ndarray, ...] = (m.t_arr, m.v_arr, u_t)
+    predicted = _predicted(game, use_visibility, visibility)
+    if predicted:
+        per_vehicle += (m.speed, m.dist, m.acc.half, m.t1, m.v1)
+    av, hv = _sides(per_vehicle, repeat=predicted)
+    f = _profile_visibility(av, hv, game, use_visibility, visibility, f_now)
+    u_s = _profile_safety(inp, av, hv, game)
     u_sf_av = f * _TACIT
     u_s_hv = hv_safety_utility(u_s, f, game.hv_safety_form)
-    u_t_av = u_t[0][:, None]
+    u_t_av = av.u_t
     u_altr = f * u_t_av
     lam_hv = _lambda_hv(game.lambda_)  # lambda_HV where the HV yields
-    uh = game.alpha * u_s_hv + game.beta * u_t[1][None] + lam_hv * u_altr
+    uh = game.alpha * u_s_hv + game.beta * hv.u_t + lam_hv * u_altr
     ua = (1 - game.lambda_) * (
         game.alpha * u_s + game.beta * u_t_av + game.gamma * u_sf_av
     ) + game.lambda_ * uh
