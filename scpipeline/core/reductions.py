@@ -129,9 +129,9 @@ def observe_rows(
     return f, hidden
 
 
-#: Below this share of interaction episodes in a step, :class:`Online` evaluates the
-#: visibility on those episodes only (gathers), else on the whole batch.
-SUBSET_SHARE = 0.6
+#: Steps whose F :class:`Online` evaluates together (those the rollout gave no F for):
+#: one evaluation on the block's interaction points instead of one per step.
+VIS_BLOCK = 16
 
 
 def _reduce_rows(
@@ -314,6 +314,18 @@ class Online:
     prev: tuple[np.ndarray, ...] | None = None
     #: The number of steps accumulated.
     j: int = field(default=0, metadata=batch.SHARED)
+    #: The interaction steps whose F is not accumulated yet (:meth:`_flush`), the first
+    #: ``n_pending`` rows of (VIS_BLOCK, B) blocks: the arc lengths (AV, HV), the
+    #: interaction flags, and F and the blind-zone flags where the rollout gave them
+    #: (``given``, per row); the episodes' crossing and the parameters to evaluate the
+    #: others with.
+    pending: tuple[np.ndarray, ...] = field(default=(), metadata=batch.axis(1))
+    given: np.ndarray = field(
+        default_factory=lambda: np.zeros(VIS_BLOCK, dtype=bool), metadata=batch.SHARED
+    )
+    n_pending: int = field(default=0, metadata=batch.SHARED)
+    crossing: Crossing | None = None
+    params: Params | None = field(default=None, metadata=batch.SHARED)
 
     @staticmethod
     def start(c: Crossing, dt: float) -> Online:
@@ -324,6 +336,13 @@ class Online:
             return np.full(n, value, dtype=dtype)
 
         return Online(
+            pending=(
+                np.empty((VIS_BLOCK, n)),
+                np.empty((VIS_BLOCK, n)),
+                np.zeros((VIS_BLOCK, n), dtype=bool),
+                np.empty((VIS_BLOCK, n)),
+                np.zeros((VIS_BLOCK, n), dtype=bool),
+            ),
             dt=dt,
             thresholds=np.stack(
                 [c.av_entry_s, c.hv_entry_s, c.av_exit_s + c.av_length, c.hv_exit_s + c.hv_length]
@@ -492,42 +511,48 @@ class Online:
         self, row: Row, inter: np.ndarray, n_inter: int, c: Crossing, p: Params
     ) -> None:
         """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``
-        (``n_inter`` of them): on the whole batch, or (below :data:`SUBSET_SHARE` of it) on
-        those episodes only."""
-        acc = self.facts
-        if n_inter == inter.size:
-            f, hidden = _visibility_at(row, c, p, None)
-            acc.hidden_steps[...] += hidden
-            np.minimum(acc.f_min, f, out=acc.f_min)
-            np.add(acc.f_sum, f, out=acc.f_sum)
-        elif n_inter >= SUBSET_SHARE * inter.size:
-            f, hidden = _visibility_at(row, c, p, None)
-            acc.hidden_steps[...] += inter & hidden
-            np.minimum(acc.f_min, np.where(inter, f, np.inf), out=acc.f_min)
-            np.add(acc.f_sum, np.where(inter, f, 0.0), out=acc.f_sum)
+        (``n_inter`` of them, at least one): the step joins the pending block, with its F
+        if the rollout computed it (``row.visibility``), else its arc lengths; a full block
+        is accumulated (:meth:`_flush`)."""
+        av_s, hv_s, flags, f_now, hidden_now = self.pending
+        i = self.n_pending
+        flags[i] = inter
+        if row.visibility is None:
+            av_s[i], hv_s[i] = row.av_s, row.hv_s
         else:
-            b = np.flatnonzero(inter)
-            f, hidden = _visibility_at(row, c, p, b)
-            acc.hidden_steps[b] += hidden
-            acc.f_min[b] = np.minimum(acc.f_min[b], f)
-            acc.f_sum[b] = acc.f_sum[b] + f
+            f_now[i], _, hidden_now[i] = row.visibility
+        self.given[i] = row.visibility is not None
+        self.n_pending, self.crossing, self.params = i + 1, c, p
+        if i + 1 == VIS_BLOCK:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Accumulate the pending steps' F: evaluated at their interaction points not
+        given F, at once (:func:`observe_rows`, element by element the arithmetic of one
+        step's evaluation); then the blind-zone steps and minimum over the block, and the
+        sum step by step in step order (as one step at a time: adding 0 where a step is
+        not an interaction step changes no bit, the sum being a sum of F >= 0)."""
+        n = self.n_pending
+        if not n:
+            return
+        assert self.crossing is not None and self.params is not None
+        av_s, hv_s, flags, f_now, hidden_now = (x[:n] for x in self.pending)
+        todo = flags & ~self.given[:n, None]
+        if np.count_nonzero(todo):
+            steps, rows = np.nonzero(todo)  # row-major: step by step
+            f_now[steps, rows], hidden_now[steps, rows] = observe_rows(
+                self.crossing, av_s[todo], hv_s[todo], rows, self.params
+            )
+        acc = self.facts
+        np.add(acc.hidden_steps, (flags & hidden_now).sum(axis=0), out=acc.hidden_steps)
+        np.minimum(acc.f_min, np.where(flags, f_now, np.inf).min(axis=0), out=acc.f_min)
+        for step_f in np.where(flags, f_now, 0.0):
+            np.add(acc.f_sum, step_f, out=acc.f_sum)
+        self.n_pending = 0
 
     def result(self) -> Facts:
         """The facts of the steps accumulated so far (at least one): the accumulators
         themselves, which further updates would change."""
         assert self.j > 0
+        self._flush()
         return self.facts
-
-
-def _visibility_at(
-    row: Row, c: Crossing, p: Params, rows: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(F, in_blind_zone)`` of a recorded step for the episodes ``rows`` (None: all):
-    from ``row.visibility`` if the rollout computed it for the whole batch."""
-    if row.visibility is not None:
-        f, _, hidden = row.visibility
-        return (f, hidden) if rows is None else (f[rows], hidden[rows])
-    if rows is None:
-        f, _, hidden = visibility.on_paths(c, row.av_s, row.hv_s, p.cab, p.visibility)
-        return f, hidden
-    return observe_rows(c, row.av_s[rows], row.hv_s[rows], rows, p)
