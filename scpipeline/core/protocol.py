@@ -215,10 +215,10 @@ class Command(NamedTuple):
     command applied (m/s^2); ``shown``: the decision code shown (int8, ``DEC_AEB`` while
     AEB is engaged); ``arrival_gap``: ``|t_AV - t_HV|`` of AEB's constant-speed arrival
     times; ``visibility``: ``(F, theta, in_blind_zone)`` at the present positions if the
-    step computed it (the reactive driver's perception steps); ``av_cleared``: the AV has
-    cleared the conflict area. ``dec_now``: decision step of the episode; ``deciding``:
-    the indices of the episodes whose decider ran, ``decision`` its answer and
-    ``f_decided`` the F they saw (None: not computed).
+    step computed it (the reactive driver's perception steps while a driver is unaware);
+    ``av_cleared``: the AV has cleared the conflict area. ``dec_now``: decision step of
+    the episode; ``deciding``: the indices of the episodes whose decider ran,
+    ``decision`` its answer and ``f_decided`` the F they saw (None: not computed).
     """
 
     live: np.ndarray
@@ -251,6 +251,9 @@ def decide(state: State, k: int, config: Config) -> tuple[State, Command]:
         switched = switched | newly_on
         k_switch = np.where(newly_on, k, k_switch)
     perceive = isinstance(config.hv, types.ReactiveTruck) and k % config.perception_every == 0
+    if perceive and state.driver is not None:
+        # Once every driver is aware, perception changes nothing: F is not needed now.
+        perceive = int(np.count_nonzero(state.driver.aware)) < state.n
     vis = _visibility_now(state, p) if perceive else None
     av_cleared = state.av_s >= state.av_clear_s  # crossing.av_cleared, threshold computed once
     hv_cleared = state.hv_s >= state.hv_clear_s
