@@ -49,7 +49,7 @@ def _crossing_time(
     km1 = np.maximum(k - 1, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where((k > 0) & (x0 > x1), x0 / (x0 - x1), 1.0)
-    t = np.where(k > 0, (km1 + np.clip(frac, 0, 1)) * dt, 0.0)
+    t = np.where(k > 0, (km1 + frac.clip(0, 1)) * dt, 0.0)  # np.clip's ufunc, less dispatch
     return np.where(first, t, np.nan)
 
 
