@@ -49,7 +49,7 @@ def _crossing_time(
     km1 = np.maximum(k - 1, 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where((k > 0) & (x0 > x1), x0 / (x0 - x1), 1.0)
-    t = np.where(k > 0, (km1 + np.clip(frac, 0, 1)) * dt, 0.0)
+    t = np.where(k > 0, (km1 + frac.clip(0, 1)) * dt, 0.0)  # np.clip's ufunc, less dispatch
     return np.where(first, t, np.nan)
 
 
@@ -129,9 +129,9 @@ def observe_rows(
     return f, hidden
 
 
-#: Below this share of interaction episodes in a step, :class:`Online` evaluates the
-#: visibility on those episodes only (gathers), else on the whole batch.
-SUBSET_SHARE = 0.6
+#: Steps whose F :class:`Online` evaluates together (those the rollout gave no F for):
+#: one evaluation on the block's interaction points instead of one per step.
+VIS_BLOCK = 16
 
 
 def _reduce_rows(
@@ -298,12 +298,13 @@ class Online:
     """
 
     dt: float = field(metadata=batch.SHARED)
-    #: Arc lengths of the events (AV entry, HV entry, AV clear, HV clear), m.
-    thresholds: tuple[np.ndarray, ...]
+    #: Arc lengths of the events (AV entry, HV entry, AV clear, HV clear), m, (4, B): the
+    #: four tested in one operation per step.
+    thresholds: np.ndarray = field(metadata=batch.axis(1))
     #: Arc-length ranges in which the footprints can touch (:func:`_near_bounds`), m.
     near: tuple[np.ndarray, ...]
-    #: Whether each event has happened.
-    found: tuple[np.ndarray, ...]
+    #: Whether each event has happened (4, B).
+    found: np.ndarray = field(metadata=batch.axis(1))
     #: The last go/yield value of the interaction (-1: none yet).
     last_dec: np.ndarray
     #: The reductions so far (the state at switch-on and at the end: that of step 0 until
@@ -313,6 +314,18 @@ class Online:
     prev: tuple[np.ndarray, ...] | None = None
     #: The number of steps accumulated.
     j: int = field(default=0, metadata=batch.SHARED)
+    #: The interaction steps whose F is not accumulated yet (:meth:`_flush`), the first
+    #: ``n_pending`` rows of (VIS_BLOCK, B) blocks: the arc lengths (AV, HV), the
+    #: interaction flags, and F and the blind-zone flags where the rollout gave them
+    #: (``given``, per row); the episodes' crossing and the parameters to evaluate the
+    #: others with.
+    pending: tuple[np.ndarray, ...] = field(default=(), metadata=batch.axis(1))
+    given: np.ndarray = field(
+        default_factory=lambda: np.zeros(VIS_BLOCK, dtype=bool), metadata=batch.SHARED
+    )
+    n_pending: int = field(default=0, metadata=batch.SHARED)
+    crossing: Crossing | None = None
+    params: Params | None = field(default=None, metadata=batch.SHARED)
 
     @staticmethod
     def start(c: Crossing, dt: float) -> Online:
@@ -323,15 +336,19 @@ class Online:
             return np.full(n, value, dtype=dtype)
 
         return Online(
+            pending=(
+                np.empty((VIS_BLOCK, n)),
+                np.empty((VIS_BLOCK, n)),
+                np.zeros((VIS_BLOCK, n), dtype=bool),
+                np.empty((VIS_BLOCK, n)),
+                np.zeros((VIS_BLOCK, n), dtype=bool),
+            ),
             dt=dt,
-            thresholds=(
-                c.av_entry_s,
-                c.hv_entry_s,
-                c.av_exit_s + c.av_length,
-                c.hv_exit_s + c.hv_length,
+            thresholds=np.stack(
+                [c.av_entry_s, c.hv_entry_s, c.av_exit_s + c.av_length, c.hv_exit_s + c.hv_length]
             ),
             near=_near_bounds(c),
-            found=tuple(full(False, bool) for _ in range(4)),
+            found=np.zeros((4, n), dtype=bool),
             last_dec=full(-1, np.int8),
             facts=Facts(
                 init_hv_v=full(np.nan),
@@ -378,11 +395,18 @@ class Online:
         inter = until & (row.k_switch >= 0)
         self._event_times(row, j)
         f.aeb_any[...] |= row.aeb & row.valid
+        # Selections by a mask true everywhere are left out (the same values).
         vmax = f.hv_v_max_until_end
-        np.maximum(vmax, np.where(until, row.hv_v, -np.inf), out=vmax)
+        hv_v = (
+            row.hv_v
+            if np.count_nonzero(until) == until.size
+            else np.where(until, row.hv_v, -np.inf)
+        )
+        np.maximum(vmax, hv_v, out=vmax)
         self._collisions(row, c)
-        if inter.any():
-            self._interaction(row, inter, c, p)
+        n_inter = int(np.count_nonzero(inter))
+        if n_inter:
+            self._interaction(row, inter, n_inter, c, p)
         self.prev = (row.av_s, row.hv_s, row.av_a, inter)
         self.j = j + 1
 
@@ -401,7 +425,7 @@ class Online:
                 store[:] = x
             return
         for pairs, at in ((init, row.k_switch == j), (end, row.k_end == j)):
-            if at.any():
+            if np.count_nonzero(at):
                 idx = np.flatnonzero(at)
                 for store, x in pairs:
                     store[idx] = x[idx]
@@ -411,14 +435,17 @@ class Online:
         interpolated within the step."""
         prev, f = self.prev, self.facts
         positions = (row.av_s, row.hv_s, row.av_s, row.hv_s)
+        at = np.empty(self.found.shape)  # the position each threshold is tested against
+        at[0::2], at[1::2] = row.av_s, row.hv_s
+        news = (at >= self.thresholds) & row.valid & ~self.found
+        if not np.count_nonzero(news):
+            return
+        self.found |= news
         times = (f.t_enter_av, f.t_enter_hv, f.t_clear_av, f.t_clear_hv)
-        for i, (s, thr) in enumerate(zip(positions, self.thresholds, strict=True)):
-            found = self.found[i]
-            new = (s >= thr) & row.valid & ~found
-            if not new.any():
-                continue
-            found |= new
+        for i, (s, thr, new) in enumerate(zip(positions, self.thresholds, news, strict=True)):
             m = np.flatnonzero(new)
+            if not m.size:
+                continue
             if prev is None:
                 times[i][m] = 0.0
             else:
@@ -433,82 +460,99 @@ class Online:
         not yet known to have collided."""
         av_s, hv_s = row.av_s, row.hv_s
         av_lo, av_hi, hv_lo, hv_hi = self.near
-        near = row.valid & (av_s >= av_lo) & (av_s <= av_hi) & (hv_s >= hv_lo) & (hv_s <= hv_hi)
+        near = (av_s >= av_lo) & (av_s <= av_hi)
+        if not np.count_nonzero(near):  # the AV is seldom near the area: no more tests
+            return
+        near &= row.valid & (hv_s >= hv_lo) & (hv_s <= hv_hi)
         collision = self.facts.collision
         near &= ~collision
-        if near.any():
+        if np.count_nonzero(near):
             b = np.flatnonzero(near)
             over = _overlap(c, av_s[b], hv_s[b], b)
             collision[b[over]] = True
 
-    def _interaction(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
-        """The reductions over the interaction steps ``inter``: time advantage, visibility,
-        decision switches, decelerations and jerk."""
-        f = self.facts
+    def _interaction(
+        self, row: Row, inter: np.ndarray, n_inter: int, c: Crossing, p: Params
+    ) -> None:
+        """The reductions over the interaction steps ``inter`` (``n_inter`` of them): time
+        advantage, visibility, decision switches, decelerations and jerk."""
+        f, every = self.facts, n_inter == inter.size
         if row.arrival_gap is None:
             ta, use = _time_advantage(row.av_dist, row.av_v, row.hv_dist, row.hv_v)
         else:
             gap = row.arrival_gap
             ta, use = gap, (row.av_dist > 0) & (row.hv_dist > 0) & np.isfinite(gap)
-        use &= inter
+        if not every:  # (a mask true everywhere selects the same values)
+            use &= inter
         np.minimum(f.min_ta, np.where(use, ta, np.inf), out=f.min_ta)
         f.min_ta_any[...] |= use
 
         f.inter_steps[...] += inter
-        self._visibility(row, inter, c, p)
+        self._visibility(row, inter, n_inter, c, p)
 
         d = row.decision
-        use = inter & ((d == DEC_GO) | (d == DEC_YIELD))
+        use = (d == DEC_GO) | (d == DEC_YIELD)
+        if not every:
+            use &= inter
         f.switches[...] += use & (self.last_dec >= 0) & (d != self.last_dec)
         self.last_dec = np.where(use, d, self.last_dec)
 
-        np.maximum(f.av_neg_a_max, np.where(inter, -row.av_a, -np.inf), out=f.av_neg_a_max)
-        np.maximum(f.hv_neg_a_max, np.where(inter, -row.hv_a, -np.inf), out=f.hv_neg_a_max)
+        for acc, a in ((f.av_neg_a_max, row.av_a), (f.hv_neg_a_max, row.hv_a)):
+            np.maximum(acc, -a if every else np.where(inter, -a, -np.inf), out=acc)
         prev = self.prev
         if prev is not None:
             pair = inter & prev[3]
-            if pair.any():
+            if np.count_nonzero(pair):
                 jerk = np.abs(row.av_a - prev[2]) / self.dt
                 np.maximum(f.jerk_max, np.where(pair, jerk, 0.0), out=f.jerk_max)
                 f.jerk_any[...] |= pair
 
-    def _visibility(self, row: Row, inter: np.ndarray, c: Crossing, p: Params) -> None:
-        """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``: on
-        the whole batch, or (below :data:`SUBSET_SHARE` of it) on those episodes only."""
-        acc = self.facts
-        if inter.all():
-            f, hidden = _visibility_at(row, c, p, None)
-            acc.hidden_steps[...] += hidden
-            np.minimum(acc.f_min, f, out=acc.f_min)
-            np.add(acc.f_sum, f, out=acc.f_sum)
-        elif np.count_nonzero(inter) >= SUBSET_SHARE * inter.size:
-            f, hidden = _visibility_at(row, c, p, None)
-            acc.hidden_steps[...] += inter & hidden
-            np.minimum(acc.f_min, np.where(inter, f, np.inf), out=acc.f_min)
-            np.add(acc.f_sum, np.where(inter, f, 0.0), out=acc.f_sum)
+    def _visibility(
+        self, row: Row, inter: np.ndarray, n_inter: int, c: Crossing, p: Params
+    ) -> None:
+        """Blind-zone steps, minimum and sum of F over the interaction steps ``inter``
+        (``n_inter`` of them, at least one): the step joins the pending block, with its F
+        if the rollout computed it (``row.visibility``), else its arc lengths; a full block
+        is accumulated (:meth:`_flush`)."""
+        av_s, hv_s, flags, f_now, hidden_now = self.pending
+        i = self.n_pending
+        flags[i] = inter
+        if row.visibility is None:
+            av_s[i], hv_s[i] = row.av_s, row.hv_s
         else:
-            b = np.flatnonzero(inter)
-            f, hidden = _visibility_at(row, c, p, b)
-            acc.hidden_steps[b] += hidden
-            acc.f_min[b] = np.minimum(acc.f_min[b], f)
-            acc.f_sum[b] = acc.f_sum[b] + f
+            f_now[i], _, hidden_now[i] = row.visibility
+        self.given[i] = row.visibility is not None
+        self.n_pending, self.crossing, self.params = i + 1, c, p
+        if i + 1 == VIS_BLOCK:
+            self._flush()
+
+    def _flush(self) -> None:
+        """Accumulate the pending steps' F: evaluated at their interaction points not
+        given F, at once (:func:`observe_rows`, element by element the arithmetic of one
+        step's evaluation); then the blind-zone steps and minimum over the block, and the
+        sum step by step in step order (as one step at a time: adding 0 where a step is
+        not an interaction step changes no bit, the sum being a sum of F >= 0)."""
+        n = self.n_pending
+        if not n:
+            return
+        assert self.crossing is not None and self.params is not None
+        av_s, hv_s, flags, f_now, hidden_now = (x[:n] for x in self.pending)
+        todo = flags & ~self.given[:n, None]
+        if np.count_nonzero(todo):
+            steps, rows = np.nonzero(todo)  # row-major: step by step
+            f_now[steps, rows], hidden_now[steps, rows] = observe_rows(
+                self.crossing, av_s[todo], hv_s[todo], rows, self.params
+            )
+        acc = self.facts
+        np.add(acc.hidden_steps, (flags & hidden_now).sum(axis=0), out=acc.hidden_steps)
+        np.minimum(acc.f_min, np.where(flags, f_now, np.inf).min(axis=0), out=acc.f_min)
+        for step_f in np.where(flags, f_now, 0.0):
+            np.add(acc.f_sum, step_f, out=acc.f_sum)
+        self.n_pending = 0
 
     def result(self) -> Facts:
         """The facts of the steps accumulated so far (at least one): the accumulators
         themselves, which further updates would change."""
         assert self.j > 0
+        self._flush()
         return self.facts
-
-
-def _visibility_at(
-    row: Row, c: Crossing, p: Params, rows: np.ndarray | None
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(F, in_blind_zone)`` of a recorded step for the episodes ``rows`` (None: all):
-    from ``row.visibility`` if the rollout computed it for the whole batch."""
-    if row.visibility is not None:
-        f, _, hidden = row.visibility
-        return (f, hidden) if rows is None else (f[rows], hidden[rows])
-    if rows is None:
-        f, _, hidden = visibility.on_paths(c, row.av_s, row.hv_s, p.cab, p.visibility)
-        return f, hidden
-    return observe_rows(c, row.av_s[rows], row.hv_s[rows], rows, p)

@@ -9,6 +9,8 @@ Truck frame: ``u`` forward from the front bumper plane, ``v`` to the left of the
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from scpipeline.core.geometry import Crossing
@@ -45,6 +47,14 @@ def blind_zone(cab: CabParams | None = None) -> tuple[float, float, float]:
     return l_left, l_right, l_front
 
 
+def _same_shape(u: np.ndarray, v: np.ndarray, l_front: np.ndarray | None) -> bool:
+    """Whether the points' result has the shape of ``v`` (``u``, ``v`` and ``l_front``
+    broadcast to it)."""
+    if not isinstance(u, np.ndarray) or not isinstance(v, np.ndarray) or u.shape != v.shape:
+        return False
+    return l_front is None or np.broadcast_shapes(v.shape, np.shape(l_front)) == v.shape
+
+
 def in_blind_zone(
     u: np.ndarray,
     v: np.ndarray,
@@ -66,6 +76,8 @@ def in_blind_zone(
     # front band's lateral range (L_left, L_right > 0), and beside the cab they are the
     # part outside the cab's width (same booleans, fewer array operations).
     across = (v >= -(half + l_right)) & (v <= half + l_left)
+    if not np.count_nonzero(across) and _same_shape(u, v, l_front):
+        return across  # usual away from the truck: nowhere in the lateral range
     ahead = (u >= 0) & (u <= front)
     beside = (u >= -cab.cab_length) & (u < 0) & ((v >= half) | (v <= -half))
     return across & (ahead | beside)
@@ -85,31 +97,54 @@ def probability(
     vis = params or VisibilityParams()
     theta = np.asarray(theta_deg, dtype=float)
     outside = (theta <= -180.0) | (theta > 180.0)
-    if outside.any():  # any real bearing into (-180, 180]; the usual range stays untouched
+    if np.count_nonzero(outside):  # any real bearing into (-180, 180]; the usual range stays
         turned = np.remainder(theta, 360.0)  # exact, in [0, 360)
         turned = np.where(turned > 180.0, turned - 360.0, turned)
         theta = np.where(outside, turned, theta)
-    total: np.ndarray | None = None
-    half_max = vis.a_max_deg / 2
+    return _probability(theta, vis)
+
+
+def _probability(theta: np.ndarray, vis: VisibilityParams) -> np.ndarray:
+    """:func:`probability` of bearings (float array) already in (-180, 180] (or NaN), as
+    :func:`bearing_deg` gives them. The head angles of non-zero attention are evaluated
+    together, along a new first axis (one operation each instead of one per head angle),
+    and summed in their order, each element with the arithmetic of one head angle."""
+    omega, mu = _heads(vis.omega, vis.mu_deg, theta.ndim)
+    if omega is None:
+        return np.zeros_like(theta)
+    d = np.abs(theta - mu)
+    wrap = d > 180.0
+    if np.count_nonzero(wrap):  # the wrapped angular distance; the (slow) remainder only there
+        r = d[wrap] % 360.0
+        d[wrap] = np.minimum(r, 360.0 - r)
+    # z <= 0 within A_c/2 of the head angle, where xi * p_min ** 0 is exactly xi; beyond
+    # A_max/2 the factor (d <= A_max/2) is 0 (the same values as a two-way where).
     width = vis.a_max_deg - vis.a_c_deg
-    log_p = np.log(vis.p_min)
-    for omega, mu in zip(vis.omega, vis.mu_deg, strict=True):
-        if omega == 0:
-            continue
-        d = np.abs(theta - mu)
-        wrap = d > 180.0
-        if wrap.any():  # wrapped angular distance; the (slow) remainder only where needed
-            d = np.where(wrap, d, d)  # a copy, of the shape of theta
-            r = d[wrap] % 360.0
-            d[wrap] = np.minimum(r, 360.0 - r)
-        # z <= 0 within A_c/2 of the head angle, where xi * p_min ** 0 is exactly xi; beyond
-        # A_max/2 the factor (d <= A_max/2) is 0 (the same values as a two-way where).
-        z = np.maximum((2 * d - vis.a_c_deg) / width, 0.0)
-        f = vis.xi * np.exp(log_p * z * z)  # xi * p_min ** z^2, Eq. 4
-        f *= d <= half_max
-        # The first term starts the sum (0 + x == x: every term is >= 0, no -0.0).
-        total = omega * f if total is None else total + omega * f
-    return np.zeros_like(theta) if total is None else np.asarray(total)
+    z = np.maximum((2 * d - vis.a_c_deg) / width, 0.0)
+    f = vis.xi * np.exp(np.log(vis.p_min) * z * z)  # xi * p_min ** z^2, Eq. 4
+    f *= d <= vis.a_max_deg / 2
+    terms = omega * f
+    # The first term starts the sum (0 + x == x: every term is >= 0, no -0.0).
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    return np.asarray(total)
+
+
+@functools.lru_cache(maxsize=32)
+def _heads(
+    omega: tuple[float, ...], mu: tuple[float, ...], ndim: int
+) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+    """The attention probabilities and head angles (deg) with ``omega != 0``, shaped
+    (K, 1, ...) against bearings of ``ndim`` dimensions (read-only); None if there are none."""
+    kept = [(w, m) for w, m in zip(omega, mu, strict=True) if w != 0]
+    if not kept:
+        return None, None
+    shape = (len(kept),) + (1,) * ndim
+    out = tuple(np.array(x, dtype=float).reshape(shape) for x in zip(*kept, strict=True))
+    for x in out:
+        x.flags.writeable = False
+    return out[0], out[1]
 
 
 def truck_frame(
@@ -139,7 +174,7 @@ def bearing_deg(u: np.ndarray, v: np.ndarray, cab: CabParams | None = None) -> n
     theta = np.arctan2(-dv, du) * _RAD2DEG
     # atan2(-0.0, negative) is -180; the bearing's range is (-180, 180].
     low = theta <= -180.0
-    if low.any():
+    if np.count_nonzero(low):
         theta = np.where(low, theta + 360.0, theta)
     return theta
 
@@ -172,8 +207,10 @@ def observe_paper(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """:func:`observe` at AV/HV arc lengths of any (same) shape on the paper's layout
     (:func:`paper_truck_frame`), element by element; None where that layout does not
-    apply (the caller then takes the general path). ``l_front``: the blind zone's front
-    extent, broadcast against the arc lengths (None: the cab's)."""
+    apply (the caller then takes the general path). The layout is every episode's: the
+    arc lengths may be of any episodes of ``crossing``, or a selection of them.
+    ``l_front``: the blind zone's front extent, broadcast against the arc lengths (None:
+    the cab's)."""
     uv = paper_truck_frame(crossing, av_s, hv_s, cab)
     return None if uv is None else observe_truck_frame(uv[0], uv[1], cab, vis, l_front)
 
@@ -262,7 +299,7 @@ def observe_truck_frame(
     (``l_front``: the blind zone's front extent, broadcast against ``u``; None: the cab's)."""
     theta = bearing_deg(u, v, cab)
     hidden = in_blind_zone(u, v, cab, l_front)
-    f = probability(theta, vis)
+    f = _probability(theta, vis)
     np.copyto(f, 0.0, where=hidden)  # F = 0 in the blind zone
     return f, theta, hidden
 
