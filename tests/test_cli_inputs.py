@@ -166,14 +166,11 @@ def test_sim_loads_matplotlib_only_to_draw(tmp_path: Path) -> None:
     assert "matplotlib" in _modules_after(["sim", "--plot", str(png)]) and png.is_file()
 
 
-def test_ingest_loads_the_eeg_filters_only_for_a_log_with_eeg(tmp_path: Path) -> None:
-    """scipy.signal (about a second to import) is loaded by the EEG band power, not by
-    every process that imports ingest."""
-    plan = rec.DEFAULT_PLAN[:1]
-    without = rec.write_session(rec.build_session(plan=plan, eeg=False), tmp_path / "a")
-    with_eeg = rec.write_session(rec.build_session("S02-1", "S02", plan), tmp_path / "b")
-    for log, eeg in ((without, False), (with_eeg, True)):
-        store = tmp_path / f"store-{eeg}"
-        modules = _modules_after(["ingest", str(log), "--store", str(store)])
-        assert "scpipeline.ingest.eeg" in modules and (store / "episodes").is_dir()  # it ran
-        assert ("scipy.signal" in modules) == eeg, log
+def test_ingest_of_a_log_without_eeg_loads_no_eeg_filters(tmp_path: Path) -> None:
+    """scipy.signal (about a second to import) is loaded by the EEG band power when a log
+    has EEG (tests/test_eeg.py, tests/test_ingest.py), not by every process that imports
+    ingest."""
+    log = rec.write_session(rec.build_session(plan=rec.DEFAULT_PLAN[:1], eeg=False), tmp_path)
+    modules = _modules_after(["ingest", str(log), "--store", str(tmp_path / "store")])
+    assert "scpipeline.ingest.eeg" in modules and (tmp_path / "store" / "episodes").is_dir()
+    assert "scipy.signal" not in modules
