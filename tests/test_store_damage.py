@@ -316,3 +316,28 @@ def test_rust_panic_reports_are_taken_out_of_stderr_and_nothing_else() -> None:
     )
     assert errors.without_panics(text) == b"a line of ours\nanother line\n"
     assert errors.without_panics(b"thread 'x' is fine\n") == b"thread 'x' is fine\n"
+
+
+def test_a_panic_report_cut_between_two_drains_is_taken_out_of_both() -> None:
+    """A thread may still be writing its report (the backtrace takes a while) when the
+    scratch file is drained, e.g. dropped at a failed write: its rest, in the next drain,
+    is not forwarded, and what follows the report is."""
+    from scpipeline.store import errors
+
+    report = [
+        b"\n",
+        b"thread 'tokio-rt-worker' panicked at src/buffered.rs:369:41:\n",
+        b"Already shut down\n",
+        b"stack backtrace:\n",
+        b"   0: rust_begin_unwind\n",
+        b"note: Some details are omitted, run with `RUST_BACKTRACE=full` for a verbose"
+        b" backtrace.\n",
+    ]
+    after = b"ingest: files 1/1 in 0:02\n"
+    for cut in range(2, len(report)):  # (cut before the panicked-at line: a report to come)
+        for forward_first in (False, True):
+            f = errors.PanicFilter()
+            first = f.feed(b"before\n" + b"".join(report[:cut]), forward=forward_first)
+            second = f.feed(b"".join(report[cut:]) + after)
+            assert first == (b"before\n" if forward_first else b""), cut
+            assert second == after, (cut, second)

@@ -64,21 +64,34 @@ def library_errors() -> tuple[type[Exception], ...]:
 _PANIC: Final = re.compile(rb"^thread '[^']*'( \(\d+\))? panicked at ")
 
 
+class PanicFilter:
+    """Takes Rust's panic reports out of what was written to stderr, fed in pieces: each
+    report from its ``thread '...' panicked at`` line to its closing ``note: ...`` line (or
+    the end). A report can be cut between two pieces (a thread still writing its backtrace
+    when the scratch file is drained), so whether a piece ends inside a report is kept for
+    the next piece, also for a piece whose text is dropped (:meth:`feed` with ``forward``
+    false)."""
+
+    def __init__(self) -> None:
+        self.inside = False
+
+    def feed(self, text: bytes, *, forward: bool = True) -> bytes:
+        out: list[bytes] = []
+        for line in text.splitlines(keepends=True):
+            if _PANIC.match(line):
+                self.inside = True
+                if out and out[-1] == b"\n":  # Rust starts a report with an empty line
+                    out.pop()
+            elif not self.inside:
+                out.append(line)
+            elif line.startswith(b"note: "):
+                self.inside = False
+        return b"".join(out) if forward else b""
+
+
 def without_panics(text: bytes) -> bytes:
-    """``text`` (what was written to stderr) without Rust's panic reports: each from its
-    ``thread '...' panicked at`` line to its closing ``note: ...`` line (or the end)."""
-    out: list[bytes] = []
-    skipping = False
-    for line in text.splitlines(keepends=True):
-        if _PANIC.match(line):
-            skipping = True
-            if out and out[-1] == b"\n":  # Rust starts a report with an empty line
-                out.pop()
-        elif not skipping:
-            out.append(line)
-        elif line.startswith(b"note: "):
-            skipping = False
-    return b"".join(out)
+    """``text`` (what was written to stderr) without Rust's panic reports (:class:`PanicFilter`)."""
+    return PanicFilter().feed(text)
 
 
 class _Stderr:
@@ -91,7 +104,9 @@ class _Stderr:
     error is reported as one line). A full disk's upload tasks may panic a moment after the
     failed call has returned: after such a failure fd 2 stays on the scratch file for the
     rest of the process, written back (without panic reports) at every later block's end
-    and at exit. Nested and concurrent blocks share one redirection.
+    and at exit; a report still being written when the scratch file is drained is taken
+    out of the next drain too (:class:`PanicFilter`). Nested and concurrent blocks share
+    one redirection.
     """
 
     def __init__(self) -> None:
@@ -101,6 +116,7 @@ class _Stderr:
         self._scratch: Any = None
         self._pid = -1
         self._sticky = False
+        self._filter = PanicFilter()
 
     def _enter(self) -> None:
         with self._lock:
@@ -125,6 +141,7 @@ class _Stderr:
                 os.close(self._saved)
         self._depth, self._saved, self._sticky = 0, -1, False
         self._scratch, self._pid = tempfile.TemporaryFile(), os.getpid()
+        self._filter = PanicFilter()
 
     def _exit(self, failure: BaseException | None) -> None:
         with self._lock:
@@ -149,7 +166,7 @@ class _Stderr:
             sys.stderr.flush()
         scratch = self._scratch
         scratch.seek(0)
-        text = without_panics(scratch.read()) if forward else b""
+        text = self._filter.feed(scratch.read(), forward=forward)
         scratch.seek(0)
         scratch.truncate()
         if text:
