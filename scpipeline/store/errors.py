@@ -180,11 +180,14 @@ class _Stderr:
         os.close(saved)
 
     def release(self) -> None:
-        """Write back what is left and give fd 2 back (at exit, after a full disk)."""
+        """Write back what is left and give fd 2 back (at exit, after a full disk); a
+        thread still writing a panic report keeps writing it to the scratch file, which
+        nobody reads (fd 2 stays there for what is left of the process)."""
         with self._lock:
             if self._saved >= 0 and self._pid == os.getpid():
                 self._drain(forward=True)
-                self._restore()
+                if not self._filter.inside:
+                    self._restore()
 
     @contextlib.contextmanager
     def contained(self) -> Iterator[None]:
