@@ -341,3 +341,9 @@ def test_a_panic_report_cut_between_two_drains_is_taken_out_of_both() -> None:
             second = f.feed(b"".join(report[cut:]) + after)
             assert first == (b"before\n" if forward_first else b""), cut
             assert second == after, (cut, second)
+    # A report without a note (Rust's after its first panic) hides nothing written later.
+    f = errors.PanicFilter()
+    assert f.feed(b"thread 'x' panicked at src/x.rs:1:2:\n") == b""
+    assert f.feed(b"boom\n") == b""
+    assert f.feed(b"ingest: files 2/2\n") == b"ingest: files 2/2\n"
+    assert f.feed(b"one more line\n") == b"one more line\n"

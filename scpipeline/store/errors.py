@@ -64,28 +64,56 @@ def library_errors() -> tuple[type[Exception], ...]:
 _PANIC: Final = re.compile(rb"^thread '[^']*'( \(\d+\))? panicked at ")
 
 
+#: The lines of a panic report's backtrace and its closing note (Rust's std format).
+_TRACE: Final = re.compile(rb"^(stack backtrace:$|note: |\s+\d+: |\s+at )")
+
+
 class PanicFilter:
     """Takes Rust's panic reports out of what was written to stderr, fed in pieces: each
     report from its ``thread '...' panicked at`` line to its closing ``note: ...`` line (or
-    the end). A report can be cut between two pieces (a thread still writing its backtrace
-    when the scratch file is drained), so whether a piece ends inside a report is kept for
-    the next piece, also for a piece whose text is dropped (:meth:`feed` with ``forward``
-    false)."""
+    the piece's end).
+
+    A report can be cut between two pieces (a thread still writing its backtrace when the
+    scratch file is drained), so a piece that ends inside a report leaves the next piece to
+    begin with that report's rest: its message line if the piece ended on the report's first
+    line, then backtrace lines up to the note. The first other line ends the report (a
+    report without a note, as Rust writes after its first panic, cannot hide what the
+    process writes later). This also holds after a piece whose text is dropped
+    (:meth:`feed` with ``forward`` false)."""
 
     def __init__(self) -> None:
-        self.inside = False
+        self.inside = False  # in a report (within a piece)
+        self._rest: str | None = None  # "message" or "trace": a report cut at a piece's end
+
+    @property
+    def cut(self) -> bool:
+        """Whether the last piece ended inside a report."""
+        return self._rest is not None
 
     def feed(self, text: bytes, *, forward: bool = True) -> bytes:
         out: list[bytes] = []
+        head = False  # the last line was a report's first
         for line in text.splitlines(keepends=True):
+            head = False
+            if self._rest == "message":
+                self._rest = "trace"
+                continue
+            if self._rest == "trace":
+                self._rest = None
+                if _TRACE.match(line):
+                    self.inside = not line.startswith(b"note: ")
+                    continue
             if _PANIC.match(line):
-                self.inside = True
+                self.inside = head = True
                 if out and out[-1] == b"\n":  # Rust starts a report with an empty line
                     out.pop()
             elif not self.inside:
                 out.append(line)
             elif line.startswith(b"note: "):
                 self.inside = False
+        if self.inside:
+            self._rest = "message" if head else "trace"
+            self.inside = False
         return b"".join(out) if forward else b""
 
 
@@ -139,8 +167,12 @@ class _Stderr:
             with contextlib.suppress(OSError):
                 os.dup2(self._saved, 2)
                 os.close(self._saved)
+        if self._scratch is not None:  # the parent's: this process's copy of it is closed
+            with contextlib.suppress(OSError):
+                self._scratch.close()
         self._depth, self._saved, self._sticky = 0, -1, False
         self._scratch, self._pid = tempfile.TemporaryFile(), os.getpid()
+        atexit.register(self._scratch.close)  # closed at exit, not left to the collector
         self._filter = PanicFilter()
 
     def _exit(self, failure: BaseException | None) -> None:
@@ -186,7 +218,7 @@ class _Stderr:
         with self._lock:
             if self._saved >= 0 and self._pid == os.getpid():
                 self._drain(forward=True)
-                if not self._filter.inside:
+                if not self._filter.cut:
                     self._restore()
 
     @contextlib.contextmanager
