@@ -100,8 +100,13 @@ def test_identification_never_reads_the_truth_and_a_subject_is_its_own(
     study_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The same subject identified alone, from a store whose truth is gone and with every
-    read of the truth refused, gets the same row as with the other subjects beside it."""
+    read of the truth refused, gets the same row as with the other subjects beside it.
+    (A short search, both times: what is tested is what a subject's search reads and
+    draws, not how far it goes; the recovery test above runs the full one.)"""
+    short = identify.Settings(replicates=2, popsize=2, maxiter=1)
     d = _copy(study_dir, tmp_path)
+    identify.identify(d, params=P, settings=short)
+    beside = Store(d).read("driver_traits").filter(pl.col("subject_id") == "S02")
     store = Store(d)
     assert "driver_truth" in store.tables()
     store.remove_part(TRUTH_PART)
@@ -113,9 +118,8 @@ def test_identification_never_reads_the_truth_and_a_subject_is_its_own(
         return real_read(source, *args, **kwargs)  # type: ignore[arg-type]
 
     monkeypatch.setattr(pl, "read_parquet", no_truth)
-    identify.identify(d, params=P, subjects=["S02"])
+    identify.identify(d, params=P, subjects=["S02"], settings=short)
     alone = Store(d).read("driver_traits").filter(pl.col("subject_id") == "S02")
-    beside = Store(study_dir / "store").read("driver_traits").filter(pl.col("subject_id") == "S02")
     assert alone.height == 9
     assert alone.sort("episode_id").equals(beside.sort("episode_id"))
 
