@@ -1,7 +1,8 @@
 """Fixtures shared by the test modules.
 
-Each test process (a pytest-xdist worker, or the one process without ``-n``) builds the
-shared data once, under its own ``tmp_path_factory`` folder:
+The shared data is built once per run, by the first test process (a pytest-xdist worker,
+or the one process without ``-n``) that asks for it, under the run's base folder; the
+other workers wait for it and use that folder (``_built_once``):
 
 - ``study_store``: a small study (2 subjects, seed 5, MCAP, default parameters) simulated,
   ingested with its questionnaires, and replayed under every algorithm and HV mode
@@ -21,9 +22,13 @@ never fails by chance), without deadlines, example database or the timing health
 
 from __future__ import annotations
 
+import fcntl
+import os
+import pickle
 import shutil
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TypeVar
 
 import pytest
 from _fake_store import make_fake_store
@@ -49,6 +54,34 @@ def _share(name: str, root: Path) -> None:
     _LISTINGS[name] = listing(root)
 
 
+T = TypeVar("T")
+
+
+def _built_once(factory: pytest.TempPathFactory, name: str, build: Callable[[Path], T]) -> T:
+    """``build(folder)``, run once per test run: the worker that asks first builds into
+    ``<run's base folder>/<name>`` holding ``<name>.lock`` and leaves the value beside it
+    (pickled); a worker asking later (or meanwhile: it waits for the lock) takes that value.
+    Without xdist the process's own temporary folder is used. A failed build leaves
+    nothing, so the next worker to ask builds (and fails) on its own."""
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return build(factory.mktemp(name))
+    base = factory.getbasetemp().parent  # the run's, shared by its workers
+    root, value = base / name, base / f"{name}.pickle"
+    with open(base / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if value.exists():
+            result: T = pickle.loads(value.read_bytes())
+            return result
+        try:
+            root.mkdir()
+            result = build(root)
+        except BaseException:
+            shutil.rmtree(root, ignore_errors=True)
+            raise
+        value.write_bytes(pickle.dumps(result))
+        return result
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_cmdline_main(config: pytest.Config) -> None:
     """``-n N`` without ``--dist``: work stealing, so that a worker out of tests takes half
@@ -58,10 +91,7 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
         config.option.dist = "worksteal"
 
 
-@pytest.fixture(scope="session")
-def study_store(tmp_path_factory: pytest.TempPathFactory) -> StudyStore:
-    """The shared study (about 10 s on an idle machine): 18 episodes, 108 replays."""
-    root = tmp_path_factory.mktemp("shared-study")
+def _build_study_store(root: Path) -> StudyStore:
     files = study.simulate_study(
         root / "study", n_subjects=STUDY_SUBJECTS, seed=STUDY_SEED, formats=("mcap",)
     )
@@ -70,15 +100,21 @@ def study_store(tmp_path_factory: pytest.TempPathFactory) -> StudyStore:
     )
     assert summary.exit_code == 0, summary.problems
     shutil.copytree(root / "ingested", root / "store")
-    shared = StudyStore(root, files, summary, replay(root / "store"))
-    _share("study_store", root)
+    return StudyStore(root, files, summary, replay(root / "store"))
+
+
+@pytest.fixture(scope="session")
+def study_store(tmp_path_factory: pytest.TempPathFactory) -> StudyStore:
+    """The shared study (about 10 s on an idle machine): 18 episodes, 108 replays."""
+    shared = _built_once(tmp_path_factory, "shared-study", _build_study_store)
+    _share("study_store", shared.root)
     return shared
 
 
 @pytest.fixture(scope="session")
 def fake_store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The report tests' fake store (24 subjects, seed 0, replays, EEG and a quarantine)."""
-    root = make_fake_store(tmp_path_factory.mktemp("shared-fake") / "fake")
+    root = _built_once(tmp_path_factory, "shared-fake", lambda d: make_fake_store(d / "fake"))
     _share("fake_store", root)
     return root
 
@@ -114,7 +150,10 @@ def fake_report(
     """The full report of ``fake_store`` (every section; stand-in MCAP files of its Fig. 11
     cases, ``_fake_store.case_file``) and its build's progress calls: read-only, as the
     stores are (a test that rebuilds it builds into a folder of its own)."""
-    out = tmp_path_factory.mktemp("shared-report") / "report"
-    shared = _fake_store.build_fake_report(fake_store, out)
+    shared = _built_once(
+        tmp_path_factory,
+        "shared-report",
+        lambda d: _fake_store.build_fake_report(fake_store, d / "report"),
+    )
     _share("fake_report", shared.result.out_dir)
     return shared
