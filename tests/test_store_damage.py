@@ -321,7 +321,7 @@ def test_rust_panic_reports_are_taken_out_of_stderr_and_nothing_else() -> None:
 def test_a_panic_report_cut_between_two_drains_is_taken_out_of_both() -> None:
     """A thread may still be writing its report (the backtrace takes a while) when the
     scratch file is drained, e.g. dropped at a failed write: its rest, in the next drain,
-    is not forwarded, and what follows the report is."""
+    is not forwarded, and what follows the report is, wherever the report was cut."""
     from scpipeline.store import errors
 
     report = [
@@ -334,11 +334,14 @@ def test_a_panic_report_cut_between_two_drains_is_taken_out_of_both() -> None:
         b" backtrace.\n",
     ]
     after = b"ingest: files 1/1 in 0:02\n"
-    for cut in range(2, len(report)):  # (cut before the panicked-at line: a report to come)
+    text = b"".join(report)
+    start = len(b"before\n" + report[0])  # cut before the panicked-at line: a report to come
+    for cut in range(start + 1, len(b"before\n" + text)):  # at every byte of the report
         for forward_first in (False, True):
             f = errors.PanicFilter()
-            first = f.feed(b"before\n" + b"".join(report[:cut]), forward=forward_first)
-            second = f.feed(b"".join(report[cut:]) + after)
+            whole = b"before\n" + text + after
+            first = f.feed(whole[:cut], forward=forward_first)
+            second = f.feed(whole[cut:])
             assert first == (b"before\n" if forward_first else b""), cut
             assert second == after, (cut, second)
     # A report without a note (Rust's after its first panic) hides nothing written later.
@@ -347,3 +350,12 @@ def test_a_panic_report_cut_between_two_drains_is_taken_out_of_both() -> None:
     assert f.feed(b"boom\n") == b""
     assert f.feed(b"ingest: files 2/2\n") == b"ingest: files 2/2\n"
     assert f.feed(b"one more line\n") == b"one more line\n"
+    # At the last drain, a line held because it might have begun a report is written out
+    # when it did not; a report's first line, still being written, is not.
+    f = errors.PanicFilter()
+    assert f.feed(b"done\nthr") == b"done\n"
+    assert f.cut and f.end() == b"thr"
+    assert not f.cut
+    f = errors.PanicFilter()
+    assert f.feed(b"done\n\nthread 'x' panicked at src/x") == b"done\n"
+    assert f.end() == b"" and f.cut

@@ -68,6 +68,11 @@ _PANIC: Final = re.compile(rb"^thread '[^']*'( \(\d+\))? panicked at ")
 _TRACE: Final = re.compile(rb"^(stack backtrace:$|note: |\s+\d+: |\s+at )")
 
 
+def _may_begin_a_report(part: bytes) -> bool:
+    """Whether a line's first part (the rest still being written) may be a report's first."""
+    return part.startswith(b"thread '") or b"thread '".startswith(part)
+
+
 class PanicFilter:
     """Takes Rust's panic reports out of what was written to stderr, fed in pieces: each
     report from its ``thread '...' panicked at`` line to its closing ``note: ...`` line (or
@@ -76,7 +81,8 @@ class PanicFilter:
     A report can be cut between two pieces (a thread still writing its backtrace when the
     scratch file is drained), so a piece that ends inside a report leaves the next piece to
     begin with that report's rest: its message line if the piece ended on the report's first
-    line, then backtrace lines up to the note. The first other line ends the report (a
+    line, then backtrace lines up to the note; a line cut in its middle that is, or may
+    begin, a report's waits for the next piece. The first other line ends the report (a
     report without a note, as Rust writes after its first panic, cannot hide what the
     process writes later). This also holds after a piece whose text is dropped
     (:meth:`feed` with ``forward`` false)."""
@@ -84,16 +90,28 @@ class PanicFilter:
     def __init__(self) -> None:
         self.inside = False  # in a report (within a piece)
         self._rest: str | None = None  # "message" or "trace": a report cut at a piece's end
+        self._held = b""  # a report's line cut in the middle
 
     @property
     def cut(self) -> bool:
         """Whether the last piece ended inside a report."""
-        return self._rest is not None
+        return self._rest is not None or self._held != b""
 
     def feed(self, text: bytes, *, forward: bool = True) -> bytes:
         out: list[bytes] = []
         head = False  # the last line was a report's first
-        for line in text.splitlines(keepends=True):
+        lines = (self._held + text).splitlines(keepends=True)
+        self._held = b""
+        for i, line in enumerate(lines):
+            if (
+                i == len(lines) - 1
+                and not line.endswith((b"\n", b"\r"))
+                and (self.inside or self._rest is not None or _may_begin_a_report(line))
+            ):
+                self._held = line  # still being written, a report's: taken with the next piece
+                if not self.inside and out and out[-1] == b"\n":  # with the empty line before
+                    self._held = out.pop() + line
+                break
             head = False
             if self._rest == "message":
                 self._rest = "trace"
@@ -115,6 +133,14 @@ class PanicFilter:
             self._rest = "message" if head else "trace"
             self.inside = False
         return b"".join(out) if forward else b""
+
+    def end(self) -> bytes:
+        """At the last drain: a held line that did not become a report's, to be forwarded."""
+        held, self._held = self._held, b""
+        if self._rest is not None or _PANIC.match(held.lstrip(b"\n")):
+            self._held = held
+            return b""
+        return held
 
 
 def without_panics(text: bytes) -> bytes:
@@ -218,6 +244,8 @@ class _Stderr:
         with self._lock:
             if self._saved >= 0 and self._pid == os.getpid():
                 self._drain(forward=True)
+                with contextlib.suppress(OSError):
+                    os.write(self._saved, self._filter.end())
                 if not self._filter.cut:
                     self._restore()
 
