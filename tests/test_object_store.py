@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -35,14 +36,46 @@ AWS = {
 }
 
 
+def _conditional_writes_made_atomic() -> Any:
+    """Make moto's conditional writes (``If-None-Match: *``, ``If-Match``) atomic, as S3's
+    are; returns what undoes it.
+
+    Concurrent writers of one Delta table rely on the put-if-absent of the next log entry
+    (docs/store.md, Object storage). moto's threaded server checks the condition and then
+    writes, in two steps, so two requests served at once can both pass the check and the
+    second overwrites the first's commit (measured under load: 3 of 200 rounds of four
+    concurrent put-if-absent of one key had two successes; none with this lock). The
+    lock serialises the conditional requests only: the endpoint then keeps the contract a
+    real S3 service keeps."""
+    from moto.s3.responses import S3Response
+
+    lock = threading.Lock()
+    saved = {name: getattr(S3Response, name) for name in ("put_object", "_key_response_post")}
+
+    def serialised(method: Any) -> Any:
+        def call(self: Any, *args: Any, **kwargs: Any) -> Any:
+            if self.headers.get("If-None-Match") or self.headers.get("If-Match"):
+                with lock:
+                    return method(self, *args, **kwargs)
+            return method(self, *args, **kwargs)
+
+        return call
+
+    for name, method in saved.items():
+        setattr(S3Response, name, serialised(method))
+    return lambda: [setattr(S3Response, name, method) for name, method in saved.items()]
+
+
 class Endpoint:
     """moto's S3 server in a thread of this process: its buckets live in this process's
-    memory, so the server can stop and start again on its port with them intact."""
+    memory, so the server can stop and start again on its port with them intact; its
+    conditional writes are atomic (:func:`_conditional_writes_made_atomic`)."""
 
     def __init__(self) -> None:
         from moto.server import ThreadedMotoServer
 
         logging.getLogger("werkzeug").setLevel(logging.WARNING)  # a line per request
+        self.undo = _conditional_writes_made_atomic()
 
         self._make = lambda port: ThreadedMotoServer(ip_address="127.0.0.1", port=port)
         self._server = self._make(0)
@@ -88,6 +121,7 @@ def endpoint() -> Iterator[Endpoint]:
         pytest.skip(f"moto's S3 server cannot start here: {type(exc).__name__}: {exc}")
     yield server
     server.stop()
+    server.undo()
 
 
 @pytest.fixture
@@ -136,6 +170,51 @@ def done(proc: subprocess.Popen[str]) -> tuple[int, str, str]:
 def content(store: str | Path, table: str, key: list[str]) -> pl.DataFrame:
     """A table's rows in a fixed order (parts may differ, e.g. two shards against one)."""
     return Store(store).read(table).sort(key)
+
+
+def _race(clients: list[Any], bucket: str, key: str) -> tuple[list[int], list[str]]:
+    """Each client puts ``key`` if absent, all at once: who won, and the others' error codes."""
+    from botocore.exceptions import ClientError
+
+    won: list[int] = []
+    refused: list[str] = []
+    start = threading.Barrier(len(clients))
+
+    def put(i: int) -> None:
+        start.wait()
+        try:
+            clients[i].put_object(Bucket=bucket, Key=key, Body=b"%d" % i, IfNoneMatch="*")
+            won.append(i)
+        except ClientError as exc:
+            refused.append(str(exc.response["Error"]["Code"]))
+
+    threads = [threading.Thread(target=put, args=(i,)) for i in range(len(clients))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return won, refused
+
+
+def test_the_endpoint_keeps_put_if_absent_under_concurrent_writers(endpoint: Endpoint) -> None:
+    """What concurrent Delta writers rely on: of writers racing to create one key, exactly one
+    succeeds, the others are told the precondition failed, and the key holds the winner's."""
+    import boto3
+    from botocore.config import Config
+
+    endpoint.start()
+    bucket = endpoint.bucket("put-if-absent")
+    once = Config(retries={"max_attempts": 1})
+    clients = [
+        boto3.client("s3", endpoint_url=endpoint.url, config=once, **_boto(endpoint.env))
+        for _ in range(4)
+    ]
+    for round_ in range(40):
+        key = f"_delta_log/{round_:020d}.json"
+        won, refused = _race(clients, bucket, key)
+        assert len(won) == 1 and refused == ["PreconditionFailed"] * 3, (round_, won, refused)
+        body = clients[0].get_object(Bucket=bucket, Key=key)["Body"].read()
+        assert body == b"%d" % won[0]
 
 
 def test_a_store_on_s3_round_trips(s3: str) -> None:
