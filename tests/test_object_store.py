@@ -61,9 +61,13 @@ def _conditional_writes_made_atomic() -> Any:
 
         return call
 
+    def undo() -> None:
+        for name, method in saved.items():
+            setattr(S3Response, name, method)
+
     for name, method in saved.items():
         setattr(S3Response, name, serialised(method))
-    return lambda: [setattr(S3Response, name, method) for name, method in saved.items()]
+    return undo
 
 
 class Endpoint:

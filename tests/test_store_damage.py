@@ -356,6 +356,7 @@ def test_a_panic_report_cut_between_two_drains_is_taken_out_of_both() -> None:
     assert f.feed(b"done\nthr") == b"done\n"
     assert f.cut and f.end() == b"thr"
     assert not f.cut
-    f = errors.PanicFilter()
-    assert f.feed(b"done\n\nthread 'x' panicked at src/x") == b"done\n"
-    assert f.end() == b"" and f.cut
+    for first_line in (b"thread 'x' panicked at src/x", b"thread 'tokio-rt-worker' pan"):
+        f = errors.PanicFilter()
+        assert f.feed(b"done\n\n" + first_line) == b"done\n"
+        assert f.end() == b"" and f.cut

@@ -88,7 +88,6 @@ class PanicFilter:
     (:meth:`feed` with ``forward`` false)."""
 
     def __init__(self) -> None:
-        self.inside = False  # in a report (within a piece)
         self._rest: str | None = None  # "message" or "trace": a report cut at a piece's end
         self._held = b""  # a report's line cut in the middle
 
@@ -99,6 +98,7 @@ class PanicFilter:
 
     def feed(self, text: bytes, *, forward: bool = True) -> bytes:
         out: list[bytes] = []
+        inside = False  # in a report (begun in this piece or carried on from the last)
         head = False  # the last line was a report's first
         lines = (self._held + text).splitlines(keepends=True)
         self._held = b""
@@ -106,10 +106,10 @@ class PanicFilter:
             if (
                 i == len(lines) - 1
                 and not line.endswith((b"\n", b"\r"))
-                and (self.inside or self._rest is not None or _may_begin_a_report(line))
+                and (inside or self._rest is not None or _may_begin_a_report(line))
             ):
                 self._held = line  # still being written, a report's: taken with the next piece
-                if not self.inside and out and out[-1] == b"\n":  # with the empty line before
+                if not inside and out and out[-1] == b"\n":  # with the empty line before
                     self._held = out.pop() + line
                 break
             head = False
@@ -119,25 +119,25 @@ class PanicFilter:
             if self._rest == "trace":
                 self._rest = None
                 if _TRACE.match(line):
-                    self.inside = not line.startswith(b"note: ")
+                    inside = not line.startswith(b"note: ")
                     continue
             if _PANIC.match(line):
-                self.inside = head = True
+                inside = head = True
                 if out and out[-1] == b"\n":  # Rust starts a report with an empty line
                     out.pop()
-            elif not self.inside:
+            elif not inside:
                 out.append(line)
             elif line.startswith(b"note: "):
-                self.inside = False
-        if self.inside:
+                inside = False
+        if inside:
             self._rest = "message" if head else "trace"
-            self.inside = False
         return b"".join(out) if forward else b""
 
     def end(self) -> bytes:
-        """At the last drain: a held line that did not become a report's, to be forwarded."""
+        """At the last drain: a held line that is not the start of a report's first line
+        (``thread '...``), to be forwarded; a report's stays held (:attr:`cut`)."""
         held, self._held = self._held, b""
-        if self._rest is not None or _PANIC.match(held.lstrip(b"\n")):
+        if self._rest is not None or held.lstrip(b"\n").startswith(b"thread '"):
             self._held = held
             return b""
         return held
