@@ -61,6 +61,8 @@ def library_errors() -> tuple[type[Exception], ...]:
     )
 
 
+#: What a panic report's first line begins with; ``_PANIC`` matches that line's whole start.
+_FIRST: Final = b"thread '"
 _PANIC: Final = re.compile(rb"^thread '[^']*'( \(\d+\))? panicked at ")
 
 
@@ -70,7 +72,7 @@ _TRACE: Final = re.compile(rb"^(stack backtrace:$|note: |\s+\d+: |\s+at )")
 
 def _may_begin_a_report(part: bytes) -> bool:
     """Whether a line's first part (the rest still being written) may be a report's first."""
-    return part.startswith(b"thread '") or b"thread '".startswith(part)
+    return part.startswith(_FIRST) or _FIRST.startswith(part)
 
 
 class PanicFilter:
@@ -137,7 +139,7 @@ class PanicFilter:
         """At the last drain: a held line that is not the start of a report's first line
         (``thread '...``), to be forwarded; a report's stays held (:attr:`cut`)."""
         held, self._held = self._held, b""
-        if self._rest is not None or held.lstrip(b"\n").startswith(b"thread '"):
+        if self._rest is not None or held.lstrip(b"\n").startswith(_FIRST):
             self._held = held
             return b""
         return held
