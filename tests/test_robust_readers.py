@@ -383,12 +383,25 @@ def test_a_small_chunk_declaring_a_thousandfold_size_is_left_out(tmp_path: Path)
     assert f"from {len(data):,} bytes, more than 1,000 times as many" in problem.reason
 
 
+#: Runs the command of its arguments (its stderr discarded) and writes the command's peak
+#: RSS in KiB (``ru_maxrss``) to stderr, exiting with the command's status. The command is
+#: started from this small process because ``ru_maxrss`` carries the starting process's
+#: size over ``exec``: started from the test process, which may hold a gigabyte after the
+#: tests it ran before, the figure was that process's, not the command's.
+_PEAK_RSS = """
+import os, subprocess, sys
+proc = subprocess.Popen(sys.argv[1:], stderr=subprocess.DEVNULL)
+_pid, status, usage = os.wait4(proc.pid, 0)
+sys.stderr.write(str(usage.ru_maxrss))
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
 def test_ingest_of_a_decompression_bomb_is_one_line_in_bounded_memory(
     tmp_path: Path, bomb: tuple[bytes, int]
 ) -> None:
     """``scpipe ingest`` of the 46 kB file: exit status 1, one problem line naming the
     chunk, and a peak memory far below the 1.5 GB the chunk declares."""
-    import os
     import subprocess
     import sys
 
@@ -396,13 +409,13 @@ def test_ingest_of_a_decompression_bomb_is_one_line_in_bounded_memory(
     path = _jsonmcap.write_one_chunk_mcap(tmp_path / "bomb.mcap", data, size)
     cmd = [sys.executable, "-m", "scpipeline.app.cli", "ingest", str(path)]
     cmd += ["--store", str(tmp_path / "store")]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    assert proc.stdout is not None
-    out = proc.stdout.read()
-    _pid, status, usage = os.wait4(proc.pid, 0)
-    assert os.waitstatus_to_exitcode(status) == 1, out
+    done = subprocess.run(
+        [sys.executable, "-c", _PEAK_RSS, *cmd], capture_output=True, text=True, check=False
+    )
+    out = done.stdout
+    assert done.returncode == 1, out
     lines = out.splitlines()
     assert lines[0].startswith(f"ingested  {path}: 0 episodes")
     problems = [ln for ln in lines[1:] if ln.startswith(f"{path}: ")]
     assert len(problems) == 1 and "more than the limit" in problems[0], out
-    assert usage.ru_maxrss * 1024 < 1_000_000_000  # KiB on Linux
+    assert int(done.stderr) * 1024 < 1_000_000_000  # KiB on Linux
