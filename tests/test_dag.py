@@ -3,7 +3,9 @@
 Airflow is an optional extra (``pip install -r requirements-airflow.lock``; ``make test`` does
 it unless SCPIPE_SKIP_AIRFLOW is set). Its environment must be set before the first
 ``import airflow``: a temporary AIRFLOW_HOME (SQLite metadata DB), no example DAGs, our DAG
-folder.
+folder. Airflow is imported by the first test that needs it, not when the module is
+collected: importing it takes about 5 s, which every test process paid, and one runs these
+tests.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 from _shared import StudyStore
@@ -37,16 +39,19 @@ os.environ["SCPIPE_HOME"] = str(_HOME / "scpipe")
 os.environ["SCPIPE_SHARDS"] = "2"
 os.environ["SCPIPE_MIN_AGE_S"] = "0"
 
-pytest.importorskip(
-    "airflow",
-    reason="apache-airflow is the optional extra 'airflow' (pip install -r "
-    "requirements-airflow.lock; make test installs it unless SCPIPE_SKIP_AIRFLOW is set)",
-)
-
-from airflow.models import DagBag  # noqa: E402
+if TYPE_CHECKING:
+    from airflow.models import DagBag
 
 
 def _dagbag() -> DagBag:
+    """The DAG folder parsed (the test is skipped where Airflow is not installed)."""
+    pytest.importorskip(
+        "airflow",
+        reason="apache-airflow is the optional extra 'airflow' (pip install -r "
+        "requirements-airflow.lock; make test installs it unless SCPIPE_SKIP_AIRFLOW is set)",
+    )
+    from airflow.models import DagBag
+
     bag = DagBag(dag_folder=str(DAGS))
     assert bag.import_errors == {}
     return bag
