@@ -17,7 +17,8 @@ Hypothesis runs derandomised (the same examples on every run, so a run is reprod
 never fails by chance), without deadlines, example database or the timing health check
 (they depend on the machine's load and on earlier runs): its "ci" profile.
 ``--hypothesis-profile=default`` draws new examples on each run. ``-n N`` without
-``--dist`` distributes the tests by work stealing.
+``--dist`` distributes the tests by work stealing, and the modules that hold a test marked
+``slow`` run first (``pytest_collection_modifyitems``).
 """
 
 from __future__ import annotations
@@ -89,6 +90,17 @@ def pytest_cmdline_main(config: pytest.Config) -> None:
     while the other waits (xdist's default, ``load``, keeps what it sent to a worker)."""
     if config.getoption("numprocesses", None) and config.getoption("dist", "no") == "no":
         config.option.dist = "worksteal"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The modules that hold a test marked ``slow`` first, each module's tests together and
+    in their order. Work stealing splits the list in two, runs each half from its front and
+    gives an idle worker the back of the other's queue: with the long tests at the front
+    and stolen tests taken from the back, what is left to share at the end is short tests.
+    In file order, a run could end with one worker on a module of long tests while the
+    other had nothing left (41 s in one run; docs/performance.md, "The test suite")."""
+    slow = {item.path for item in items if item.get_closest_marker("slow") is not None}
+    items.sort(key=lambda item: item.path not in slow)  # stable
 
 
 def _build_study_store(root: Path) -> StudyStore:
