@@ -1,8 +1,15 @@
-"""Outcomes across worker processes (scpipeline.common.parallel) equal one in-process batch."""
+"""Worker processes (scpipeline.common.parallel): outcomes across them equal one in-process
+batch; a worker has its maker's environment and the modules its maker had imported."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from scpipeline.common import parallel
 from scpipeline.core import metrics, scenario, types
@@ -34,3 +41,55 @@ def test_outcomes_in_two_processes_equal_one_batch() -> None:
                 same = (a == b).all() if a.dtype == object else np.array_equal(a, b, equal_nan=True)
                 assert same and np.array_equal(ref.valid[name], got.valid[name]), (av, name)
             assert (ref.speed_bin == got.speed_bin).all()
+
+
+def _worker_env(name: str) -> str | None:
+    return os.environ.get(name)
+
+
+def test_a_worker_has_the_environment_of_the_process_that_made_its_pool(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The fork server is running after the first pool; a variable set afterwards reaches
+    # the workers of the next pool (they are forked from the server, not from here).
+    with parallel.process_pool(1) as pool:
+        assert pool.submit(_worker_env, "SCPIPE_TEST_POOL_ENV").result() is None
+    monkeypatch.setenv("SCPIPE_TEST_POOL_ENV", "set after the server started")
+    monkeypatch.delenv("HOME", raising=False)
+    with parallel.process_pool(1) as pool:
+        assert pool.submit(_worker_env, "SCPIPE_TEST_POOL_ENV").result() == (
+            "set after the server started"
+        )
+        assert pool.submit(_worker_env, "HOME").result() is None
+
+
+_PRELOAD_PROBE = """\
+import sys
+
+from scpipeline.common import parallel
+
+
+def loaded() -> list[str]:
+    return sorted(m for m in sys.modules if m.startswith("scpipeline."))
+
+
+if __name__ == "__main__":
+    # Imported here, not at the top: a worker that ran this file (as multiprocessing does
+    # with the main module) would not have it; one forked from the fork server does.
+    import scpipeline.report.tables3  # noqa: F401
+
+    with parallel.process_pool(2) as pool:
+        print("\\n".join(pool.submit(loaded).result()))
+"""
+
+
+def test_workers_start_with_the_modules_their_process_had_imported(tmp_path: Path) -> None:
+    probe = tmp_path / "probe.py"
+    probe.write_text(_PRELOAD_PROBE)
+    run = subprocess.run(
+        [sys.executable, str(probe)], capture_output=True, text=True, cwd=tmp_path, check=False
+    )
+    assert run.returncode == 0, run.stderr
+    loaded = run.stdout.split()
+    assert "scpipeline.report.tables3" in loaded
+    assert "scpipeline.common.parallel" in loaded

@@ -1,16 +1,24 @@
 """Worker processes: the pool behind ``--workers``, and batched outcomes across processes.
 
-Workers are started with the ``spawn`` method, never ``fork``: the parent has usually
-started polars' (and Arrow's) thread pools by then, and a child forked while one of those
-threads holds a lock can hang for ever. Spawned workers import what they need afresh
-(about a second each), so a pool pays off for jobs of several seconds, or when it is kept
-for many batches (pass it to :func:`outcomes`).
+Workers are never forked from the process that asks for them: by then it has usually
+started polars' (and Arrow's) thread pools, and a child forked while one of those threads
+holds a lock can hang for ever. They are forked from a *fork server* instead
+(``multiprocessing``'s ``forkserver`` method): a fresh, single-threaded process started on
+the first pool a process makes, which imports this project's modules the process has
+imported (:func:`process_pool`) and runs nothing else. A worker then starts in a few
+milliseconds with those modules loaded, where a spawned one imported them afresh (about
+two seconds each: numpy, polars, scipy, ...), and a process that makes many pools (a test
+worker, ``scpipe demo``) pays for the imports once. A worker takes the environment of the
+process that made its pool, as a spawned one did (the fork server's is that of the
+moment it started), its working folder and ``sys.path``.
 """
 
 from __future__ import annotations
 
 import itertools
 import multiprocessing
+import os
+import sys
 from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -24,8 +32,31 @@ __all__ = ["outcomes", "process_pool"]
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
-    """A pool of ``workers`` spawned processes."""
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+    """A pool of ``workers`` processes forked from this process's fork server (module
+    docstring). The server, started with the first pool, preloads the modules of this
+    project imported so far (and whatever they import); a worker imports any other module
+    it needs itself."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(_preload())  # read when the server starts, once
+    return ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=context,
+        initializer=_adopt_environment,
+        initargs=(dict(os.environ),),
+    )
+
+
+def _preload() -> list[str]:
+    """The modules of this project imported by this process, sorted (a module run as
+    ``__main__`` is imported by each worker itself, as ``multiprocessing`` does)."""
+    return sorted(n for n in list(sys.modules) if n == "scpipeline" or n.startswith("scpipeline."))
+
+
+def _adopt_environment(environment: dict[str, str]) -> None:
+    """Make a worker's environment that of the process that made its pool."""
+    if dict(os.environ) != environment:
+        os.environ.clear()
+        os.environ.update(environment)
 
 
 @dataclass(frozen=True)
@@ -68,7 +99,7 @@ def outcomes(
     pool: Executor | None = None,
 ) -> metrics.Outcomes:
     """The outcome metrics of an outcomes-only rollout of the batch, in ``workers``
-    contiguous blocks of episodes run in ``pool`` (a spawned pool of ``workers`` if None;
+    contiguous blocks of episodes run in ``pool`` (a new :func:`process_pool` if None;
     in this process if ``workers`` is 1).
 
     Each episode's result depends on that episode only, so the values are those of one
