@@ -70,22 +70,45 @@ def _conditional_writes_made_atomic() -> Any:
     return undo
 
 
+class _S3Server:
+    """moto's S3 application served by werkzeug's threaded server in a thread of this
+    process, on ``port`` of 127.0.0.1 (0: a free one). moto's own threaded server serves
+    every AWS service and finds the one a request is for by listing moto's package folder
+    and matching the host against each service's URLs, per request: about a quarter of
+    the server's time in these tests (profiled); only S3 is asked for here."""
+
+    def __init__(self, app: Any, port: int) -> None:
+        from moto.moto_server.werkzeug_app import MotoRequestHandler
+        from werkzeug.serving import make_server
+
+        self._server = make_server(
+            "127.0.0.1", port, app, threaded=True, request_handler=MotoRequestHandler
+        )
+        self.port = int(self._server.server_address[1])
+        self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._server.shutdown()
+        self._server.server_close()  # the port is free to start again on
+        self._thread.join()
+
+
 class Endpoint:
-    """moto's S3 server in a thread of this process: its buckets live in this process's
-    memory, so the server can stop and start again on its port with them intact; its
-    conditional writes are atomic (:func:`_conditional_writes_made_atomic`)."""
+    """moto's S3 server in a thread of this process (:class:`_S3Server`): its buckets
+    live in this process's memory, so the server can stop and start again on its port with
+    them intact; its conditional writes are atomic (:func:`_conditional_writes_made_atomic`)."""
 
     def __init__(self) -> None:
-        from moto.server import ThreadedMotoServer
+        from moto.moto_server.werkzeug_app import create_backend_app
 
         logging.getLogger("werkzeug").setLevel(logging.WARNING)  # a line per request
         self.undo = _conditional_writes_made_atomic()
 
-        self._make = lambda port: ThreadedMotoServer(ip_address="127.0.0.1", port=port)
-        self._server = self._make(0)
-        self._server.start()
-        host, self.port = self._server.get_host_and_port()
-        self.url = f"http://{host}:{self.port}"
+        self._app = create_backend_app("s3")
+        self._server = _S3Server(self._app, 0)
+        self.port = self._server.port
+        self.url = f"http://127.0.0.1:{self.port}"
         self.env = {**AWS, "AWS_ENDPOINT_URL": self.url}
         self.running = True
 
@@ -96,8 +119,7 @@ class Endpoint:
 
     def start(self) -> None:
         if not self.running:
-            self._server = self._make(self.port)
-            self._server.start()
+            self._server = _S3Server(self._app, self.port)
             self.running = True
 
     def bucket(self, name: str) -> str:
