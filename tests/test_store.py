@@ -1210,3 +1210,27 @@ def test_cli_migrate_and_errors(tmp_path: Path) -> None:
     res = runner.invoke(store_cli.app, ["migrate", str(tmp_path / "nope"), str(tmp_path / "x")])
     assert res.exit_code == 2 and "not a store of the old layout" in res.output
     assert not (tmp_path / "x").exists()
+
+
+def test_a_process_that_writes_and_reads_the_store_does_not_load_pandas(tmp_path: Path) -> None:
+    # The store and the tables' contract are imported by every command and every writer
+    # process; pandas (about half a second to import) is loaded by the code that uses it.
+    probe = (
+        "import sys\n"
+        "import polars as pl\n"
+        "from scpipeline.contract import questionnaire, tables\n"
+        "from scpipeline.store import Store\n"
+        "store = Store.create(sys.argv[1])\n"
+        "empty = pl.DataFrame(schema=tables.table('subjects').columns)\n"
+        "store.write_part('p', {'subjects': empty}, {'path': 'p'})\n"
+        "assert store.read('subjects').height == 0 and questionnaire.ITEMS\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pandas'))\n"
+    )
+    run = subprocess.run(
+        [sys.executable, "-c", probe, str(tmp_path / "st")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"

@@ -8,10 +8,12 @@ the report analyses them; none defines them again.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
-from typing import Final
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 #: The 8 items, scored 0-10, in the questionnaire's order (q1 ... q8).
 ITEMS: Final = (
@@ -84,6 +86,8 @@ def derive_group(df: pd.DataFrame, thresholds: GroupThresholds = DEFAULT_THRESHO
     A row is A if any of the four conditions of :class:`GroupThresholds` holds; a missing
     score meets no condition. Raises ``KeyError`` naming any missing score column.
     """
+    import pandas as pd  # here, not at import: every store user reads this module's columns
+
     t = thresholds
     missing = [c for c in SELF_ASSESSMENT_COLUMNS if c not in df.columns]
     if missing:
