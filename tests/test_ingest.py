@@ -660,3 +660,17 @@ def test_mapping_errors_name_the_key(doc: dict[str, Any], key: str) -> None:
         parse_mapping(doc, source="m.toml")
     assert info.value.key == key
     assert str(info.value).startswith(f"m.toml: {key}: ")
+
+
+def test_the_ingest_of_logs_does_not_load_the_csv_readers() -> None:
+    # pandas (about half a second to import) and the CSV readers are imported when a CSV
+    # is ingested; an ingest of logs, the common case, never needs them.
+    probe = (
+        "import sys\n"
+        "import scpipeline.ingest.pipeline\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pandas'"
+        " or m == 'scpipeline.ingest.questionnaires'))\n"
+    )
+    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip() == "[]"
