@@ -3,6 +3,7 @@ batch; a worker has its maker's environment and the modules its maker had import
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -70,20 +71,24 @@ from scpipeline.common import parallel
 
 
 def loaded() -> list[str]:
-    return sorted(m for m in sys.modules if m.startswith("scpipeline."))
+    return sorted(sys.modules)
 
 
 if __name__ == "__main__":
     # Imported here, not at the top: a worker that ran this file (as multiprocessing does
-    # with the main module) would not have it; one forked from the fork server does.
-    import scpipeline.report.tables3  # noqa: F401
+    # with the main module) would not have them; one forked from the fork server has those
+    # the server may preload (the core's), and not the others (the store: polars).
+    import scpipeline.core.rss  # noqa: F401
+    import scpipeline.store  # noqa: F401
 
     with parallel.process_pool(2) as pool:
         print("\\n".join(pool.submit(loaded).result()))
 """
 
 
-def test_workers_start_with_the_modules_their_process_had_imported(tmp_path: Path) -> None:
+def test_workers_start_with_the_core_their_process_had_imported_and_without_polars(
+    tmp_path: Path,
+) -> None:
     probe = tmp_path / "probe.py"
     probe.write_text(_PRELOAD_PROBE)
     run = subprocess.run(
@@ -91,5 +96,49 @@ def test_workers_start_with_the_modules_their_process_had_imported(tmp_path: Pat
     )
     assert run.returncode == 0, run.stderr
     loaded = run.stdout.split()
-    assert "scpipeline.report.tables3" in loaded
-    assert "scpipeline.common.parallel" in loaded
+    assert "scpipeline.core.rss" in loaded and "scpipeline.common.parallel" in loaded
+    assert "scpipeline.store" not in loaded and "polars" not in loaded
+
+
+_EVERYTHING = """\
+import importlib, json, pkgutil, sys
+import scpipeline
+for m in pkgutil.walk_packages(scpipeline.__path__, "scpipeline."):
+    try:
+        importlib.import_module(m.name)
+    except ImportError:  # an optional extra (Airflow)
+        pass
+from scpipeline.common import parallel
+print(json.dumps(parallel.server_preload()))
+"""
+
+_SERVER = """\
+import json, os, sys
+for name in json.loads(sys.argv[1]):
+    __import__(name)
+threads = [open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task")]
+libraries = [m for m in ("polars", "pyarrow", "deltalake", "pandas") if m in sys.modules]
+print(json.dumps({"threads": threads, "libraries": libraries}))
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads threads from /proc")
+def test_what_a_fork_server_imports_starts_no_thread_of_polars_arrow_or_jemalloc() -> None:
+    # What the server of a process that imported every module of the project would
+    # import, imported in a fresh process: none of the libraries that start threads at
+    # import, and none of their threads (numpy's and scipy's OpenBLAS threads are named
+    # after the process).
+    run = subprocess.run(
+        [sys.executable, "-c", _EVERYTHING], capture_output=True, text=True, check=True
+    )
+    preload = json.loads(run.stdout.strip().splitlines()[-1])
+    assert "numpy" in preload and "scpipeline.core.rollout" in preload
+    server = subprocess.run(
+        [sys.executable, "-c", _SERVER, json.dumps(preload)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    seen = json.loads(server.stdout.strip().splitlines()[-1])
+    assert seen["libraries"] == []
+    assert not any("jemalloc" in t or "polars" in t for t in seen["threads"]), seen["threads"]

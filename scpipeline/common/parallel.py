@@ -3,14 +3,18 @@
 Workers are never forked from the process that asks for them: by then it has usually
 started polars' (and Arrow's) thread pools, and a child forked while one of those threads
 holds a lock can hang for ever. They are forked from a *fork server* instead
-(``multiprocessing``'s ``forkserver`` method): a fresh, single-threaded process started on
-the first pool a process makes, which imports this project's modules the process has
-imported (:func:`process_pool`) and runs nothing else. A worker then starts in a few
-milliseconds with those modules loaded, where a spawned one imported them afresh (about
-two seconds each: numpy, polars, scipy, ...), and a process that makes many pools (a test
-worker, ``scpipe demo``) pays for the imports once. A worker takes the environment of the
-process that made its pool, as a spawned one did (the fork server's is that of the
-moment it started), its working folder and ``sys.path``.
+(``multiprocessing``'s ``forkserver`` method): a fresh process started with the first pool
+a process makes, which imports the modules of :data:`PRELOAD` that the process has
+imported (:func:`process_pool`) and runs nothing else. Those are the libraries and rooms
+whose import starts no thread a fork could catch holding a lock: numpy and scipy (their
+OpenBLAS threads are stopped around a fork), the core and this module. polars is not
+among them: it starts threads of its own when it is imported (a cleaner of spilled files,
+jemalloc's), and so do pyarrow and deltalake (pandas imports pyarrow); a worker imports
+them, and the modules that use them, itself. A rollout worker (the fit, calibration,
+identification, :func:`outcomes`) then starts with what it needs loaded, where a spawned
+one imported numpy, scipy and the core afresh in every pool. A worker takes the
+environment of the process that made its pool, as a spawned one did (the fork server's is
+that of the moment it started), its working folder and ``sys.path``.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import os
 import sys
 from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Final
 
 import numpy as np
 
@@ -28,16 +33,30 @@ from scpipeline.core import batch, metrics, rollout, types
 from scpipeline.core.geometry import Crossing
 from scpipeline.core.params import Params
 
-__all__ = ["outcomes", "process_pool"]
+__all__ = ["PRELOAD", "outcomes", "process_pool", "server_preload"]
+
+
+#: What a fork server may import (module docstring): these modules, and the modules of
+#: these rooms of the project, when the process that starts it has imported them.
+PRELOAD: Final = (
+    "numpy",
+    "scipy.fft",
+    "scipy.optimize",
+    "scipy.signal",
+    "scipy.special",
+    "scipy.stats",
+    "scpipeline.common.parallel",
+)
+_PRELOAD_ROOMS: Final = ("scpipeline.core.",)
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
     """A pool of ``workers`` processes forked from this process's fork server (module
-    docstring). The server, started with the first pool, preloads the modules of this
-    project imported so far (and whatever they import); a worker imports any other module
-    it needs itself."""
+    docstring). The server, started with the first pool, imports the modules of
+    :data:`PRELOAD` imported so far (and what they import); a worker imports any other
+    module it needs itself."""
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(_preload())  # read when the server starts, once
+    context.set_forkserver_preload(server_preload())  # read when the server starts, once
     return ProcessPoolExecutor(
         max_workers=workers,
         mp_context=context,
@@ -46,10 +65,11 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     )
 
 
-def _preload() -> list[str]:
-    """The modules of this project imported by this process, sorted (a module run as
-    ``__main__`` is imported by each worker itself, as ``multiprocessing`` does)."""
-    return sorted(n for n in list(sys.modules) if n == "scpipeline" or n.startswith("scpipeline."))
+def server_preload() -> list[str]:
+    """What a fork server started now would import: the modules of :data:`PRELOAD` and
+    of its rooms that this process has imported, sorted."""
+    loaded = list(sys.modules)
+    return sorted(n for n in loaded if n in PRELOAD or n.startswith(_PRELOAD_ROOMS))
 
 
 def _adopt_environment(environment: dict[str, str]) -> None:
