@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 from scpipeline.ingest.pipeline import IngestSummary
@@ -60,3 +63,14 @@ def listing(root: Path) -> list[tuple[str, int, int]]:
             st = p.stat()
             out.append((p.relative_to(root).as_posix(), st.st_size, st.st_mtime_ns))
     return sorted(out)
+
+
+def modules_loaded_by(code: str, *args: str) -> set[str]:
+    """The modules loaded once ``code`` (with ``args`` as ``sys.argv[1:]``) has run in a
+    fresh interpreter (it must succeed)."""
+    tail = "\nimport json as _json, sys as _sys\nprint(_json.dumps(sorted(_sys.modules)))\n"
+    run = subprocess.run(
+        [sys.executable, "-c", code + tail, *args], capture_output=True, text=True, check=False
+    )
+    assert run.returncode == 0, run.stderr
+    return set(json.loads(run.stdout.strip().splitlines()[-1]))

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pytest
+from _shared import modules_loaded_by
 
 from scpipeline.contract import outcomes, questionnaire, tables
 from scpipeline.ingest.mapping import MappingError, load_mapping, parse_mapping
@@ -665,12 +666,7 @@ def test_mapping_errors_name_the_key(doc: dict[str, Any], key: str) -> None:
 def test_the_ingest_of_logs_does_not_load_the_csv_readers() -> None:
     # pandas (about half a second to import) and the CSV readers are imported when a CSV
     # is ingested; an ingest of logs, the common case, never needs them.
-    probe = (
-        "import sys\n"
-        "import scpipeline.ingest.pipeline\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pandas'"
-        " or m == 'scpipeline.ingest.questionnaires'))\n"
-    )
-    run = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False)
-    assert run.returncode == 0, run.stderr
-    assert run.stdout.strip() == "[]"
+    loaded = modules_loaded_by("import scpipeline.ingest.pipeline")
+    assert "scpipeline.ingest.pipeline" in loaded
+    assert not {m for m in loaded if m.split(".")[0] == "pandas"}
+    assert "scpipeline.ingest.questionnaires" not in loaded

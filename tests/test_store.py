@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 import pytest
+from _shared import modules_loaded_by
 from polars.testing import assert_frame_equal
 from typer.testing import CliRunner
 
@@ -1224,13 +1225,7 @@ def test_a_process_that_writes_and_reads_the_store_does_not_load_pandas(tmp_path
         "empty = pl.DataFrame(schema=tables.table('subjects').columns)\n"
         "store.write_part('p', {'subjects': empty}, {'path': 'p'})\n"
         "assert store.read('subjects').height == 0 and questionnaire.ITEMS\n"
-        "print(sorted(m for m in sys.modules if m.split('.')[0] == 'pandas'))\n"
     )
-    run = subprocess.run(
-        [sys.executable, "-c", probe, str(tmp_path / "st")],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert run.returncode == 0, run.stderr
-    assert run.stdout.strip() == "[]"
+    loaded = modules_loaded_by(probe, str(tmp_path / "st"))
+    assert "scpipeline.store" in loaded
+    assert not {m for m in loaded if m.split(".")[0] == "pandas"}
