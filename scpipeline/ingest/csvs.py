@@ -15,23 +15,19 @@ import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import pandas as pd
 import polars as pl
 
 from scpipeline.contract import tables
-from scpipeline.ingest import claims, decoding, sources, summary
+from scpipeline.ingest import claims, decoding, questionnaires, sources, summary
 from scpipeline.ingest.claims import Ledger
 from scpipeline.ingest.config import Config
 from scpipeline.ingest.decoding import Decoded
 from scpipeline.ingest.readers import Problem
 from scpipeline.ingest.summary import FileReport
 from scpipeline.store import PartWriter, Store
-
-if TYPE_CHECKING:
-    import pandas as pd
-
-    from scpipeline.ingest import questionnaires
 
 __all__ = ["Target", "ingest_csv"]
 
@@ -67,10 +63,6 @@ def ingest_csv(cfg: Config, target: Target, path: Path, kind: str) -> FileReport
 
 
 def _ingest(cfg: Config, target: Target, path: Path, kind: str, report: FileReport) -> FileReport:
-    # The CSV readers (and pandas, which they read with) are imported when a CSV is
-    # ingested: an ingest of logs alone never pays their import.
-    from scpipeline.ingest import questionnaires
-
     ledger = target.ledger
     sha, size = sources.sha256(path)
     report.size = size
@@ -158,8 +150,6 @@ def _ratings(
 ) -> tuple[pl.DataFrame, list[questionnaires.CsvProblem], str]:
     """The ratings' rows, problems and the hash of what they were checked against;
     subjects must be in the subjects table (subjects.csv), without one in the episodes."""
-    from scpipeline.ingest import questionnaires  # as in _ingest
-
     subjects = ledger.subjects_table or ledger.subjects
     known_s = sorted(subjects) if subjects else None
     known_e = sorted(ledger.episodes) if ledger.episodes else None
@@ -191,8 +181,6 @@ def _csv_problem(cp: questionnaires.CsvProblem) -> Problem:
 def _csv_frame(df: pd.DataFrame, table: tables.Table) -> pl.DataFrame:
     """The table's rows of ``df``; the file's other columns go to ``extra``, as a JSON object
     of their text (empty cells left out; null when none has a value)."""
-    import pandas as pd  # as in _ingest
-
     known = [c for c in table.names if c != tables.EXTRA_COLUMN]
     others = [c for c in df.columns if c not in known]
     rows = []

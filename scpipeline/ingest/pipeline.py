@@ -50,13 +50,14 @@ refused (see :func:`_settle`).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from scpipeline.core.params import Params
-from scpipeline.ingest import claims, config, csvs, episodes, logs, sources, summary
+from scpipeline.ingest import claims, config, episodes, logs, sources, summary
 from scpipeline.ingest.claims import Ledger, Refused
 from scpipeline.ingest.config import INGEST_VERSION, MAX_PROBLEMS, Config, IngestError
 from scpipeline.ingest.decoding import Decoded, Job
@@ -173,7 +174,7 @@ def _ingest_all(
     done = 0
     uri = run.writable.uri if run.writable is not None else None
     jobs = [Job(run.config, uri, run.parts.get(f"log:{q}"), q in named, q) for q in found]
-    target = csvs.Target(run.store, run.writable, run.summary.store, run.parts, run.ledger)
+    ingest_csv = _csv_ingest(run) if csv_files else None
     decoded: Iterator[Decoded]
     if workers > 1 and len(jobs) > 1:
         decoded = logs.decode_parallel(jobs, workers)
@@ -185,7 +186,8 @@ def _ingest_all(
         if i < len(found):
             report = _settle(run, src, next(decoded))
         else:
-            report = csvs.ingest_csv(run.config, target, src, csv_files[i - len(found)][1])
+            assert ingest_csv is not None
+            report = ingest_csv(src, csv_files[i - len(found)][1])
         run.summary.files.append(report)
         done += sizes[i]
         if progress is not None:
@@ -195,6 +197,16 @@ def _ingest_all(
                 )
             )
     return run.summary
+
+
+def _csv_ingest(run: _Run) -> Callable[[Path, str], FileReport]:
+    """The run's ingest of one questionnaire CSV. The CSV ingest (its readers, and pandas,
+    which they read with) is imported here, when the run has a CSV: an ingest of logs alone
+    never pays its import."""
+    from scpipeline.ingest import csvs
+
+    target = csvs.Target(run.store, run.writable, run.summary.store, run.parts, run.ledger)
+    return functools.partial(csvs.ingest_csv, run.config, target)
 
 
 def _settle(run: _Run, path: Path, decoded: Decoded) -> FileReport:
