@@ -299,6 +299,43 @@ def test_a_full_disk_under_scpipe_ingest_is_one_line_on_stderr(tmp_path: Path) -
     assert {e["path"] for e in Store(store).parts().values() if "path" in e} == {str(first)}
 
 
+_EXITS_AFTER_A_FULL_DISK = """
+import atexit, errno, os, sys
+from scpipeline.store import errors
+
+# Registered before the failure, so run after the store's own exit handler: a Rust thread
+# that begins its panic report while the process exits, after the last drain.
+atexit.register(os.write, 2, b"\\nthread 'tokio-runtime-worker' (7) panicked at "
+                b"src/buffered.rs:369:41:\\nAlready shut down\\nnote: run with "
+                b"`RUST_BACKTRACE=1` environment variable to display a backtrace\\n")
+os.write(2, b"before\\n")
+try:
+    with errors.translated("writing part 'x'"):
+        os.write(2, b"from the failed write\\n")
+        raise OSError(errno.ENOSPC, "No space left on device")
+except errors.StoreError as exc:
+    print(exc, file=sys.stderr)
+"""
+
+
+def test_a_panic_report_begun_while_the_process_exits_never_reaches_stderr() -> None:
+    """After a full disk, delta-rs's upload threads may panic at any moment until the
+    process has gone, also after the store wrote back its scratch file at exit: fd 2 is
+    not put back on the terminal then, where the report (or its rest) would land."""
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).parents[1])}
+    done = subprocess.run(
+        [sys.executable, "-c", _EXITS_AFTER_A_FULL_DISK],
+        env=env,
+        capture_output=True,
+        check=False,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == (
+        b"before\nwriting part 'x': no space left on device (or the file size limit was reached)\n"
+    )
+
+
 def test_rust_panic_reports_are_taken_out_of_stderr_and_nothing_else() -> None:
     from scpipeline.store import errors
 

@@ -158,11 +158,12 @@ class _Stderr:
     Python. Inside :meth:`contained` fd 2 goes to a scratch file, which is written back to
     stderr without the panic reports when the work succeeds, and dropped when it fails (its
     error is reported as one line). A full disk's upload tasks may panic a moment after the
-    failed call has returned: after such a failure fd 2 stays on the scratch file for the
-    rest of the process, written back (without panic reports) at every later block's end
-    and at exit; a report still being written when the scratch file is drained is taken
-    out of the next drain too (:class:`PanicFilter`). Nested and concurrent blocks share
-    one redirection.
+    failed call has returned, or while the process exits: after such a failure fd 2 stays
+    on the scratch file for the rest of the process, written back (without panic reports)
+    at every later block's end and at exit (:meth:`release`; what is written after that is
+    dropped); a report still being written when the scratch file is drained is taken out
+    of the next drain too (:class:`PanicFilter`). Nested and concurrent blocks share one
+    redirection.
     """
 
     def __init__(self) -> None:
@@ -240,16 +241,16 @@ class _Stderr:
         os.close(saved)
 
     def release(self) -> None:
-        """Write back what is left and give fd 2 back (at exit, after a full disk); a
-        thread still writing a panic report keeps writing it to the scratch file, which
-        nobody reads (fd 2 stays there for what is left of the process)."""
+        """Write back what is left (at exit, after a full disk). fd 2 is not given back:
+        delta-rs's upload threads may still panic while the process exits, and Rust writes
+        a report in several pieces, so a report begun a moment after the last drain would
+        reach the terminal from the piece written after fd 2 was put back on. What is
+        written to fd 2 after this goes to the scratch file, which nobody reads."""
         with self._lock:
             if self._saved >= 0 and self._pid == os.getpid():
                 self._drain(forward=True)
                 with contextlib.suppress(OSError):
                     os.write(self._saved, self._filter.end())
-                if not self._filter.cut:
-                    self._restore()
 
     @contextlib.contextmanager
     def contained(self) -> Iterator[None]:
