@@ -100,6 +100,45 @@ def test_workers_start_with_the_core_their_process_had_imported_and_without_pola
     assert "scpipeline.store" not in loaded and "polars" not in loaded
 
 
+_ASKED_PROBE = """\
+import sys
+
+from scpipeline.common import parallel
+
+
+def has_signal() -> bool:
+    return "scipy.signal" in sys.modules
+
+
+if __name__ == "__main__":
+    with parallel.process_pool(1, preload=sys.argv[1:]) as pool:
+        print(pool.submit(has_signal).result())
+"""
+
+
+def test_a_pool_may_ask_its_server_for_a_module_its_process_has_not_imported(
+    tmp_path: Path,
+) -> None:
+    probe = tmp_path / "probe.py"
+    probe.write_text(_ASKED_PROBE)
+
+    def worker_has_signal(*preload: str) -> str:
+        run = subprocess.run(
+            [sys.executable, str(probe), *preload],
+            capture_output=True,
+            text=True,
+            cwd=tmp_path,
+            check=False,
+        )
+        assert run.returncode == 0, run.stderr
+        return run.stdout.strip()
+
+    assert worker_has_signal("scipy.signal") == "True"
+    assert worker_has_signal() == "False"
+    with pytest.raises(ValueError, match=r"fork server may import: \['polars'\]"):
+        parallel.process_pool(1, preload=["polars", "numpy"])
+
+
 _EVERYTHING = """\
 import importlib, json, pkgutil, sys
 import scpipeline

@@ -23,6 +23,7 @@ import itertools
 import multiprocessing
 import os
 import sys
+from collections.abc import Iterable
 from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Final
@@ -50,13 +51,19 @@ PRELOAD: Final = (
 _PRELOAD_ROOMS: Final = ("scpipeline.core.",)
 
 
-def process_pool(workers: int) -> ProcessPoolExecutor:
+def process_pool(workers: int, *, preload: Iterable[str] = ()) -> ProcessPoolExecutor:
     """A pool of ``workers`` processes forked from this process's fork server (module
     docstring). The server, started with the first pool, imports the modules of
-    :data:`PRELOAD` imported so far (and what they import); a worker imports any other
-    module it needs itself."""
+    :data:`PRELOAD` imported so far (and what they import), and those of ``preload``
+    (modules of :data:`PRELOAD` the pool's tasks will need, which this process has not
+    imported: the server imports them once instead of every worker); a worker imports any
+    other module it needs itself. A server already running keeps what it has."""
+    wanted = set(preload)
+    if not wanted <= set(PRELOAD):
+        raise ValueError(f"not a module a fork server may import: {sorted(wanted - set(PRELOAD))}")
     context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(server_preload())  # read when the server starts, once
+    # Read when the server starts, once.
+    context.set_forkserver_preload(sorted(wanted.union(server_preload())))
     return ProcessPoolExecutor(
         max_workers=workers,
         mp_context=context,
