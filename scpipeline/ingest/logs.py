@@ -73,10 +73,10 @@ def decode(job: Job, store: Store | None = None) -> Decoded:
 
 
 def decode_parallel(jobs: list[Job], workers: int) -> Iterator[Decoded]:
-    """The recordings decoded by ``workers`` processes, in input order (lazily). The EEG's
-    filters (:mod:`scpipeline.ingest.eeg`) are imported by the fork server, once, where
-    every worker imported scipy.signal (about 1 s of CPU each; a run without EEG pays it
-    once, in the server)."""
+    """The recordings decoded by ``workers`` processes, in input order (lazily).
+    ``scipy.signal``, which the EEG's filters use (:mod:`scpipeline.ingest.eeg`), is
+    imported by the fork server, once, where every worker imported it (about 1 s of CPU
+    each; a run without EEG pays it once, in the server)."""
     with parallel.process_pool(min(workers, len(jobs)), preload=("scipy.signal",)) as pool:
         yield from pool.map(decode, jobs)
 
