@@ -711,6 +711,46 @@ def test_fidelity_histogram_is_not_floored(tmp_path: Path) -> None:
     assert "1 exactly 0 m" in ax.get_title() and "4 replays" in ax.get_title()
 
 
+def test_a_laid_out_figure_is_drawn_once_per_format_with_matplotlibs_own_bytes() -> None:
+    import io
+
+    import matplotlib as mpl
+    from matplotlib.figure import Figure
+
+    from scpipeline.viz import style
+
+    def drawn() -> Figure:
+        with style.figure(4, 3) as fig:
+            ax = fig.subplots()
+            ax.plot([0, 1, 2], [3, 1, 2], label="a")
+            ax.set_title("a title")
+            ax.legend(loc="best")
+            fig.tight_layout()
+            return fig
+
+    fig = drawn()
+    draws = 0
+    real = Figure.draw
+
+    def counted(self: Figure, renderer: Any) -> None:
+        nonlocal draws
+        draws += 1
+        real(self, renderer)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(Figure, "draw", counted)
+        mine = style.render(fig)
+    assert draws == 2  # one PNG, one SVG: no draw with rendering disabled before each
+    # matplotlib's own savefig of the same figure, its placeholder engine kept
+    theirs = drawn()
+    assert theirs.get_layout_engine() is not None
+    png, svg = io.BytesIO(), io.BytesIO()
+    with mpl.rc_context(style.RC):
+        theirs.savefig(png, format="png", dpi=style.DPI, metadata={"Software": None})
+        theirs.savefig(svg, format="svg", metadata={"Date": None, "Creator": None})
+    assert mine.png == png.getvalue() and mine.svg == svg.getvalue()
+
+
 def test_report_refuses_a_file_and_a_foreign_folder(fake_store: Path, tmp_path: Path) -> None:
     f = tmp_path / "README.md"
     f.write_text("mine")

@@ -21,6 +21,7 @@ matplotlib.use("Agg")
 import matplotlib as mpl
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.layout_engine import PlaceHolderLayoutEngine
 
 from scpipeline.contract import vocabulary
 
@@ -57,6 +58,9 @@ RC: Final[dict[str, Any]] = {
     "svg.hashsalt": "scpipeline",
     "axes.unicode_minus": False,
     "text.usetex": False,
+    # No layout engine but the one a figure asks for (fig.tight_layout(), once: _laid_out).
+    "figure.autolayout": False,
+    "figure.constrained_layout.use": False,
 }
 #: The colour of each algorithm, everywhere the tool draws one.
 COLORS: Final = {"sc": "#1b9e77", "rss": "#7570b3", "nosc": "#d95f02"}
@@ -84,10 +88,20 @@ def figure(w: float, h: float) -> Iterator[Figure]:
         yield fig
 
 
+def _laid_out(fig: Figure) -> None:
+    """Drop the placeholder engine ``fig.tight_layout()`` leaves behind. The layout is done
+    and the placeholder lays out nothing, but savefig draws a figure that has any engine
+    once with rendering disabled before it draws it: a third of a report figure's time,
+    for the same bytes (docs/performance.md, "The report")."""
+    if isinstance(fig.get_layout_engine(), PlaceHolderLayoutEngine):
+        fig.set_layout_engine(None)  # None, not "none": that is the placeholder
+
+
 def to_png(fig: Figure) -> bytes:
     """Deterministic PNG bytes of ``fig`` (no Software tag, fixed DPI)."""
     buf = io.BytesIO()
     with mpl.rc_context(cast(Any, RC)):
+        _laid_out(fig)
         fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
     return buf.getvalue()
 
@@ -105,6 +119,7 @@ def render(fig: Figure) -> Drawing:
     """``fig`` as PNG and SVG (:class:`Drawing`)."""
     buf = io.BytesIO()
     with mpl.rc_context(cast(Any, RC)):
+        _laid_out(fig)
         fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
     return Drawing(png=to_png(fig), svg=buf.getvalue())
 
@@ -119,5 +134,7 @@ def pyplot() -> ModuleType:
 def save_png(fig: Any, path: Path) -> None:
     """Save a pyplot figure deterministically (no software/date metadata in the PNG)."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    with mpl.rc_context(cast(Any, RC)):
+        _laid_out(fig)
     fig.savefig(path, dpi=DPI, metadata={"Software": None})
     pyplot().close(fig)
