@@ -21,11 +21,15 @@ import polars as pl
 
 
 def _normalised(df: pl.DataFrame, prefix: str) -> pl.DataFrame:
-    """String columns with the demo folder's absolute path replaced by ``<OUT>``."""
+    """String columns with the demo folder's absolute path replaced by ``<OUT>``, and the
+    store writes a row names (``*_txn``: a write's time and a random id, new in every run)
+    by their order (``txn-0`` the earliest)."""
+    strings = [c for c, t in df.schema.items() if t == pl.String]
+    df = df.with_columns(pl.col(c).str.replace_all(prefix, "<OUT>", literal=True) for c in strings)
     return df.with_columns(
-        pl.col(c).str.replace_all(prefix, "<OUT>", literal=True)
-        for c, t in df.schema.items()
-        if t == pl.String
+        ("txn-" + (pl.col(c).rank("dense") - 1).cast(pl.String)).alias(c)
+        for c in strings
+        if c.endswith("_txn")
     )
 
 

@@ -296,6 +296,14 @@ class Outcomes:
     valid: dict[str, np.ndarray]
     speed_bin: np.ndarray
 
+    def take(self, idx: np.ndarray | slice) -> Outcomes:
+        """The outcomes of the episodes ``idx``."""
+        return Outcomes(
+            values={k: v[idx] for k, v in self.values.items()},
+            valid={k: v[idx] for k, v in self.valid.items()},
+            speed_bin=self.speed_bin[idx],
+        )
+
     def row(self, i: int) -> dict[str, object]:
         """One episode's outcomes as plain Python values (invalid values become None)."""
         out: dict[str, object] = {}

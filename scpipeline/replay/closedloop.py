@@ -76,14 +76,14 @@ def missing_reasons(inp: inputs.LoggedEpisodes, hv_mode: str, reasons: np.ndarra
 
 def replay(
     inp: inputs.LoggedEpisodes,
-    algorithm: str,
+    av: types.Decide | types.DecideEach,
     hv_mode: str,
     seeds: np.ndarray,
     setting: tuple[geometry.Crossing, Params],
     record: bool,
 ) -> tuple[types.Rollout, metrics.Outcomes, geometry.Crossing]:
-    """``algorithm`` against the driver of ``hv_mode`` (seeds (B,)), from spawn (module
-    docstring); the outcomes, and the rollout from each episode's switch-on."""
+    """The AV deciding by ``av`` against the driver of ``hv_mode`` (seeds (B,)), from spawn
+    (module docstring); the outcomes, and the rollout from each episode's switch-on."""
     crossing, params = setting
     av_log, hv_log = inp.spawn_logs
     start = types.Start(
@@ -110,7 +110,7 @@ def replay(
     r = rollout.rollout(
         crossing,
         start,
-        av=types.Decide(algorithm),
+        av=av,
         hv=truck,
         params=params,
         options=types.Options(record=record, hv_reference=reference),

@@ -21,7 +21,7 @@ from scpipeline import __version__
 from scpipeline.common import paramfile
 from scpipeline.common.parallel import process_pool
 from scpipeline.contract import vocabulary
-from scpipeline.core import geometry, metrics, realdata, rollout, types
+from scpipeline.core import batch, geometry, metrics, realdata, rollout, types
 from scpipeline.core.params import Params
 from scpipeline.replay import batching, closedloop, inputs, paramset, rows
 from scpipeline.store import PartWriter, Snapshot, Store
@@ -33,6 +33,7 @@ __all__ = [
     "batch_setting",
     "replay",
     "replay_batch",
+    "replay_each",
 ]
 
 REACTIVE_TRAITS = "v_des = mean logged truck speed spawn->switch-on; other traits mid-range"
@@ -57,6 +58,12 @@ EPISODE_MB = 0.25
 #: The fewest episodes a group holds (below it the per-group reads and appends dominate).
 MIN_GROUP_EPISODES = 50
 LOAD_EPISODES = 300
+
+#: The most episodes x algorithms :func:`replay_each` runs in one rollout. A small batch's
+#: step costs numpy's fixed cost per call, paid once for all the algorithms; a large one's
+#: is arithmetic, the same either way, and its logs would be held once per algorithm
+#: (docs/performance.md, "Replay").
+EACH_MAX_EPISODES = 1024
 
 #: The fewest rows of one table a batch hands to the writer at a time.
 MIN_SLICE_ROWS = 4096
@@ -153,10 +160,43 @@ def replay_batch(
     ``extend_s``: how far past its log the logged truck continues (default
     :data:`EXTEND_S`; ``LoggedEpisodes.truck``).
     """
-    crossing, params = setting if setting is not None else batch_setting(inp, params)
+    setting = setting if setting is not None else batch_setting(inp, params)
+    return _rollout(inp, types.Decide(algorithm), hv_mode, setting, record, extend_s)
+
+
+def replay_each(
+    inp: inputs.LoggedEpisodes,
+    algorithms: Sequence[str],
+    hv_mode: str,
+    params: Params,
+    *,
+    extend_s: float | None = None,
+) -> list[tuple[types.Rollout, metrics.Outcomes]]:
+    """Outcomes-only replays (``record=False``) of each of ``algorithms`` against ``inp``,
+    in one rollout of the episodes once per algorithm (``types.DecideEach``): each one's
+    rollout and outcomes are those :func:`replay_batch` gives it, bit for bit (the reactive
+    driver's seed is its episode's, whatever the batch)."""
+    n, k = inp.n, len(algorithms)
+    every = inp.take(np.tile(np.arange(n), k))
+    av = types.DecideEach(np.repeat(np.asarray(algorithms), n))
+    r, out, _ = _rollout(every, av, hv_mode, batch_setting(every, params), False, extend_s)
+    parts = [slice(i * n, (i + 1) * n) for i in range(k)]
+    return [(batch.take(r, rows), out.take(rows)) for rows in parts]
+
+
+def _rollout(
+    inp: inputs.LoggedEpisodes,
+    av: types.Decide | types.DecideEach,
+    hv_mode: str,
+    setting: tuple[geometry.Crossing, Params],
+    record: bool,
+    extend_s: float | None,
+) -> tuple[types.Rollout, metrics.Outcomes, geometry.Crossing]:
+    """:func:`replay_batch` with the AV's policy given."""
+    crossing, params = setting
     if hv_mode in closedloop.DRIVER_MODES:
         seeds = np.array([_seed(e) for e in inp.episode_id], dtype=np.int64)
-        return closedloop.replay(inp, algorithm, hv_mode, seeds, (crossing, params), record)
+        return closedloop.replay(inp, av, hv_mode, seeds, setting, record)
     logged_av, logged_hv = inp.logs
     start = types.Start(
         av_s=logged_av.s[:, 0],
@@ -174,9 +214,7 @@ def replay_batch(
         options = types.Options(record=record, av_reference=logged_av)
     else:
         raise ValueError(f"unknown hv mode {hv_mode!r} (expected log or reactive)")
-    r = rollout.rollout(
-        crossing, start, av=types.Decide(algorithm), hv=hv, params=params, options=options
-    )
+    r = rollout.rollout(crossing, start, av=av, hv=hv, params=params, options=options)
     return r, metrics.compute(r, crossing, params, inp.speed_limit_kmh), crossing
 
 
@@ -194,6 +232,7 @@ def _replay_chunk(
     first runs), each row's ``_pos`` its episode's position in the whole inputs
     (``positions``)."""
     episodes, algorithms, hv_modes, params, samples, extend_s, positions = args
+    job = (params, samples, extend_s)
     phash = paramfile.params_hash(params)
     frames = []
     sample_frames = []
@@ -202,24 +241,47 @@ def _replay_chunk(
     subs = [episodes if idx.size == episodes.n else episodes.take(idx) for idx in groups]
     settings = [batch_setting(sub, params) for sub in subs]
     seconds: dict[str, float] = {}
-    for alg in algorithms:
-        for mode in hv_modes:
-            t0 = time.perf_counter()
-            for idx, sub, setting in zip(groups, subs, settings, strict=True):
-                r, out, crossing = replay_batch(
-                    sub, alg, mode, params, record=samples, setting=setting, extend_s=extend_s
-                )
-                pos = positions[idx]
-                table = pl.DataFrame(rows.replays(sub, alg, mode, r, out, crossing, phash))
+    for mode in hv_modes:
+        for idx, sub, setting in zip(groups, subs, settings, strict=True):
+            pos = positions[idx]
+            for alg, r, out, spent in _group_replays(sub, algorithms, mode, job, setting):
+                key = f"{alg}/{mode}"
+                seconds[key] = seconds.get(key, 0.0) + spent
+                table = pl.DataFrame(rows.replays(sub, alg, mode, r, out, setting[0], phash))
                 frames.append(table.with_columns(_pos=pl.Series(pos, dtype=pl.Int64)))
                 if samples:
-                    steps = rows.replay_samples(sub, alg, mode, r, crossing, setting[1])
+                    steps = rows.replay_samples(sub, alg, mode, r, setting[0], setting[1])
                     at = pos[np.nonzero(r.valid)[0]]
                     sample_frames.append(steps.with_columns(_pos=pl.Series(at, dtype=pl.Int64)))
-            seconds[f"{alg}/{mode}"] = time.perf_counter() - t0
     table = pl.concat(frames, how="vertical_relaxed")
     steps_table = pl.concat(sample_frames, how="vertical_relaxed") if samples else None
     return table, steps_table, seconds
+
+
+def _group_replays(
+    sub: inputs.LoggedEpisodes,
+    algorithms: Sequence[str],
+    mode: str,
+    job: tuple[Params, bool, float],
+    setting: tuple[geometry.Crossing, Params],
+) -> Iterator[tuple[str, types.Rollout, metrics.Outcomes, float]]:
+    """Each algorithm's replays of one group of a batch against ``mode``: ``(algorithm,
+    rollout, outcomes, seconds)``. Outcomes only (no ``samples``) of a small batch: all
+    algorithms in one rollout (:func:`replay_each`), its time counted in equal shares."""
+    params, samples, extend_s = job
+    if not samples and len(algorithms) > 1 and sub.n * len(algorithms) <= EACH_MAX_EPISODES:
+        t0 = time.perf_counter()
+        each = replay_each(sub, algorithms, mode, params, extend_s=extend_s)
+        share = (time.perf_counter() - t0) / len(algorithms)
+        for alg, (r, out) in zip(algorithms, each, strict=True):
+            yield alg, r, out, share
+        return
+    for alg in algorithms:
+        t0 = time.perf_counter()
+        r, out, _ = replay_batch(
+            sub, alg, mode, params, record=samples, setting=setting, extend_s=extend_s
+        )
+        yield alg, r, out, time.perf_counter() - t0
 
 
 def _warm() -> None:
