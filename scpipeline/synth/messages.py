@@ -262,8 +262,10 @@ def _hv(
         {
             "stamp": t,
             "steering": float(rng.normal(0.0, 0.01)),
-            "throttle": float(np.clip(a / d.accel_max, 0.0, 1.0)) if a > 0 else 0.0,
-            "brake": float(np.clip(-a / d.hard_decel, 0.0, 1.0)) if a < 0 else 0.0,
+            # min/max of Python floats: np.clip's values, without its cost per call (a
+            # session's dearest line, called at every step)
+            "throttle": min(max(float(a) / d.accel_max, 0.0), 1.0) if a > 0 else 0.0,
+            "brake": min(max(-float(a) / d.hard_decel, 0.0), 1.0) if a < 0 else 0.0,
         },
     )
 
