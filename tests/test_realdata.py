@@ -105,6 +105,22 @@ def test_replay_both_modes_and_roles(real_store: Path) -> None:
 
 
 @needs_bendplatz
+def test_each_algorithm_on_its_own_replays_the_real_crossings_as_all_in_one_rollout(
+    real_store: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # real_store's small batches ran every algorithm in one rollout (run.replay_each)
+    monkeypatch.setattr(run, "EACH_MAX_EPISODES", 0)
+    alone = tmp_path / "store"
+    ingest([BENDPLATZ], alone)
+    replay(alone)
+    key = ["episode_id", "algorithm", "hv_mode", "av_replaces"]
+    a = Store(alone).read("replays").drop("log_txn").sort(key)
+    b = Store(real_store).read("replays").drop("log_txn").sort(key)
+    assert a.height == b.height > 0
+    assert a.equals(b, null_equal=True)
+
+
+@needs_bendplatz
 def test_whatif_answers_for_a_pair(real_store: Path) -> None:
     ans = episode_whatif(real_store, f"{S}141520_T-1599/10099-10096")
     assert ans["logged"]["algorithm"] == "human"
