@@ -259,22 +259,22 @@ def _damaged_session() -> rec.Session:
     return sess
 
 
-@pytest.mark.parametrize("batch", [2, 64])
-def test_batched_derivation_gives_the_rows_of_one_episode_at_a_time(
-    tmp_path: Path, batch: int
-) -> None:
-    """A recording's episodes derived in batches (the default: all of a file at once) give
-    the store and summary of deriving them one at a time, damaged episodes included."""
+def test_batched_derivation_gives_the_rows_of_one_episode_at_a_time(tmp_path: Path) -> None:
+    """A recording's episodes derived in batches (of 2, and of 64, the default: here all of
+    the file's at once) give the store and summary of deriving them one at a time, damaged
+    episodes included."""
     path = rec.write_session(_damaged_session(), tmp_path / "rec")
     one = ingest([path], tmp_path / "one", batch=1)
-    many = ingest([path], tmp_path / "many", batch=batch)
     assert one.exit_code == 1 and one.episodes == 5 and one.quarantined == 2, one.lines()
-    assert {**one.as_dict(), "store": ""} == {**many.as_dict(), "store": ""}
-    a, b = _tables(tmp_path / "one"), _tables(tmp_path / "many")
-    assert a.keys() == b.keys()
-    for table, df in a.items():
-        keys = [c for c, t in df.schema.items() if t != pl.List]
-        assert df.sort(keys).equals(b[table].sort(keys), null_equal=True), table
+    a = _tables(tmp_path / "one")
+    for batch in (2, 64):
+        many = ingest([path], tmp_path / f"many-{batch}", batch=batch)
+        assert {**one.as_dict(), "store": ""} == {**many.as_dict(), "store": ""}, batch
+        b = _tables(tmp_path / f"many-{batch}")
+        assert a.keys() == b.keys()
+        for table, df in a.items():
+            keys = [c for c, t in df.schema.items() if t != pl.List]
+            assert df.sort(keys).equals(b[table].sort(keys), null_equal=True), (batch, table)
 
 
 def test_truncated_file_keeps_complete_episodes(
