@@ -14,7 +14,9 @@ in its own process: wall time and peak RSS):
 (a) the command: one ``replay(store)`` over every algorithm and HV mode, as ``scpipe
     replay`` runs (the logs are read once for all six), for each ``--workers``; its wall
     time is shared out among the algorithm x HV mode pairs in proportion to the time each
-    spent in its chunks (``ReplaySummary.seconds``), giving each pair's replays/s;
+    spent in its chunks (``ReplaySummary.seconds``), giving each pair's replays/s (a small
+    batch runs every algorithm in one rollout, ``run.replay_each``, whose time counts in
+    equal shares: its algorithms' rates are then alike by construction);
 (b) with ``--per-call``: ``replay(store, algorithms=(a,), hv_modes=(m,))`` alone per pair,
     end to end (each call reads the logs again), with the time split by wrapping
     ``load_episodes``, ``rollout.rollout``, ``metrics.compute``, ``rows.replays`` and

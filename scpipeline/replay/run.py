@@ -95,7 +95,8 @@ class ReplaySummary:
     #: Replays that ran on the logged truck's constant-speed extension (``extrapolated_s``).
     extrapolated: int = 0
     #: Time spent in each "algorithm/mode" (rollouts, metrics and rows, summed over the
-    #: chunks, in whichever process ran them), s; for benchmarks, not in :meth:`to_dict`
+    #: chunks, in whichever process ran them; a rollout of every algorithm at once,
+    #: ``replay_each``, counted in equal shares), s; for benchmarks, not in :meth:`to_dict`
     #: (whose output is the same for the same inputs).
     seconds: dict[str, float] = dataclasses.field(default_factory=dict)
 
@@ -173,9 +174,10 @@ def replay_each(
     extend_s: float | None = None,
 ) -> list[tuple[types.Rollout, metrics.Outcomes]]:
     """Outcomes-only replays (``record=False``) of each of ``algorithms`` against ``inp``,
-    in one rollout of the episodes once per algorithm (``types.DecideEach``): each one's
-    rollout and outcomes are those :func:`replay_batch` gives it, bit for bit (the reactive
-    driver's seed is its episode's, whatever the batch)."""
+    in one rollout of the episodes once per algorithm (``types.DecideEach``; its crossing and
+    parameters :func:`batch_setting`'s for those rows): each one's rollout and outcomes are
+    those :func:`replay_batch` gives it, bit for bit (the reactive driver's seed is its
+    episode's, whatever the batch)."""
     n, k = inp.n, len(algorithms)
     every = inp.take(np.tile(np.arange(n), k))
     av = types.DecideEach(np.repeat(np.asarray(algorithms), n))
@@ -245,14 +247,15 @@ def _replay_chunk(
         for idx, sub, setting in zip(groups, subs, settings, strict=True):
             pos = positions[idx]
             for alg, r, out, spent in _group_replays(sub, algorithms, mode, job, setting):
-                key = f"{alg}/{mode}"
-                seconds[key] = seconds.get(key, 0.0) + spent
+                t0 = time.perf_counter()
                 table = pl.DataFrame(rows.replays(sub, alg, mode, r, out, setting[0], phash))
                 frames.append(table.with_columns(_pos=pl.Series(pos, dtype=pl.Int64)))
                 if samples:
                     steps = rows.replay_samples(sub, alg, mode, r, setting[0], setting[1])
                     at = pos[np.nonzero(r.valid)[0]]
                     sample_frames.append(steps.with_columns(_pos=pl.Series(at, dtype=pl.Int64)))
+                key = f"{alg}/{mode}"
+                seconds[key] = seconds.get(key, 0.0) + spent + time.perf_counter() - t0
     table = pl.concat(frames, how="vertical_relaxed")
     steps_table = pl.concat(sample_frames, how="vertical_relaxed") if samples else None
     return table, steps_table, seconds
