@@ -264,8 +264,8 @@ def _hv(
             "steering": float(rng.normal(0.0, 0.01)),
             # min/max of Python floats: np.clip's values, without its cost per call (a
             # session's dearest line, called at every step)
-            "throttle": min(max(float(a) / d.accel_max, 0.0), 1.0) if a > 0 else 0.0,
-            "brake": min(max(-float(a) / d.hard_decel, 0.0), 1.0) if a < 0 else 0.0,
+            "throttle": min(max(float(a) / float(d.accel_max), 0.0), 1.0) if a > 0 else 0.0,
+            "brake": min(max(-float(a) / float(d.hard_decel), 0.0), 1.0) if a < 0 else 0.0,
         },
     )
 
