@@ -22,14 +22,19 @@ import polars as pl
 
 def _normalised(df: pl.DataFrame, prefix: str) -> pl.DataFrame:
     """String columns with the demo folder's absolute path replaced by ``<OUT>``, and the
-    store writes a row names (``*_txn``: a write's time and a random id, new in every run)
-    by their order (``txn-0`` the earliest)."""
+    store writes that rows name (``*_txn``: a write's time and a random id, new in every
+    run) named by the first of the rows that carry each (the least of their other string
+    columns): the same in every run, one name per write."""
     strings = [c for c, t in df.schema.items() if t == pl.String]
     df = df.with_columns(pl.col(c).str.replace_all(prefix, "<OUT>", literal=True) for c in strings)
+    txns = [c for c in strings if c.endswith("_txn")]
+    others = [pl.col(c).fill_null("") for c in strings if c not in txns]
+    if not txns or not others:
+        return df
+    row = pl.concat_str(others, separator="|")
     return df.with_columns(
-        ("txn-" + (pl.col(c).rank("dense") - 1).cast(pl.String)).alias(c)
-        for c in strings
-        if c.endswith("_txn")
+        pl.when(pl.col(c).is_null()).then(None).otherwise("txn@" + row.min().over(c)).alias(c)
+        for c in txns
     )
 
 
