@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from scpipeline.ingest.pipeline import IngestSummary
 from scpipeline.replay import ReplaySummary
 from scpipeline.synth.study import StudyFiles
@@ -53,6 +55,22 @@ class StoreCopy:
         dst = self.tmp_path / name
         shutil.copytree(src, dst)
         return dst
+
+
+def arrays(x: object, name: str = "") -> dict[str, np.ndarray]:
+    """Every array of a per-episode value (nested dataclasses and tuples flattened), by
+    path."""
+    if isinstance(x, np.ndarray):
+        return {name: x}
+    if isinstance(x, tuple):
+        return {k: v for i, y in enumerate(x) for k, v in arrays(y, f"{name}[{i}]").items()}
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return {
+            k: v
+            for f in dataclasses.fields(x)
+            for k, v in arrays(getattr(x, f.name), f"{name}.{f.name}").items()
+        }
+    return {}
 
 
 def listing(root: Path) -> list[tuple[str, int, int]]:

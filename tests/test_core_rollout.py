@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 import pytest
+from _shared import arrays
 from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
@@ -461,21 +462,6 @@ def test_trajectory_take_keeps_each_episodes_rows() -> None:
     assert log.take(slice(1, 2)).s.tolist() == [s[1].tolist()]
 
 
-def _arrays(x: object, name: str = "") -> dict[str, np.ndarray]:
-    """Every array of a state (nested dataclasses and tuples flattened), by path."""
-    if isinstance(x, np.ndarray):
-        return {name: x}
-    if isinstance(x, tuple):
-        return {k: v for i, y in enumerate(x) for k, v in _arrays(y, f"{name}[{i}]").items()}
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return {
-            k: v
-            for f in dataclasses.fields(x)
-            for k, v in _arrays(getattr(x, f.name), f"{name}.{f.name}").items()
-        }
-    return {}
-
-
 @pytest.mark.parametrize("algorithm,hv_mode", [("sc", "reactive"), ("rss", "constant")])
 def test_a_protocol_step_leaves_its_state_as_it_was(algorithm: str, hv_mode: str) -> None:
     """protocol.step returns a new state and changes nothing of the one it is given (done
@@ -485,12 +471,12 @@ def test_a_protocol_step_leaves_its_state_as_it_was(algorithm: str, hv_mode: str
     state = ro.initial_state(crossing, start, config)
     k = 0
     while not state.done.all():
-        before = copy.deepcopy(_arrays(state))
+        before = copy.deepcopy(arrays(state))
         new = protocol.step(state, k, config)
-        for name, a in _arrays(state).items():
+        for name, a in arrays(state).items():
             np.testing.assert_array_equal(a, before[name], err_msg=name)
-        again = _arrays(protocol.step(state, k, config))
-        for name, a in _arrays(new).items():
+        again = arrays(protocol.step(state, k, config))
+        for name, a in arrays(new).items():
             np.testing.assert_array_equal(a, again[name], err_msg=name)
         state, k = new, k + 1
     assert 0 < state.k_done.min() < state.k_done.max()  # some steps with done episodes

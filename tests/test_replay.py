@@ -3,18 +3,18 @@ outcomes-only path and ``replay_samples``, on a small simulated and ingested stu
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import os
 import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import polars as pl
 import pytest
-from _shared import StudyStore
+from _shared import StudyStore, arrays
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -151,20 +151,10 @@ def test_outcomes_only_replays_equal_recorded_replays(store_dir: Path) -> None:
                 assert r1.av_deviation_m is None
 
 
-def _rollout_arrays(r: object, prefix: str = "") -> dict[str, np.ndarray]:
-    """Every array of a rollout and of its nested per-episode values, by name."""
-    out: dict[str, np.ndarray] = {}
-    for f in dataclasses.fields(r):  # type: ignore[arg-type]
-        value = getattr(r, f.name)
-        if isinstance(value, np.ndarray):
-            out[prefix + f.name] = value
-        elif dataclasses.is_dataclass(value):
-            out.update(_rollout_arrays(value, f"{prefix}{f.name}."))
-    return out
-
-
-@pytest.mark.parametrize("mode", ["log", "reactive"])
+@pytest.mark.parametrize("mode", ["log", "reactive", "true"])
 def test_every_algorithm_in_one_rollout_equals_its_own_replays(store_dir: Path, mode: str) -> None:
+    # ("true": the store holds no true drivers, so each episode's falls back to the
+    # reactive traits, per episode)
     inp = load_episodes(Store(store_dir), P, (0, 1))
     algorithms = ("sc", "nosc", "rss")
     together = run.replay_each(inp, algorithms, mode, P)
@@ -172,7 +162,7 @@ def test_every_algorithm_in_one_rollout_equals_its_own_replays(store_dir: Path, 
     for alg, (r, out) in zip(algorithms, together, strict=True):
         alone, o_alone, _ = replay_batch(inp, alg, mode, P, record=False)
         assert r.k_switch.shape == (inp.n,)
-        mine, theirs = _rollout_arrays(r), _rollout_arrays(alone)
+        mine, theirs = arrays(r), arrays(alone)
         assert sorted(mine) == sorted(theirs)
         for name, a in mine.items():
             assert np.array_equal(a, theirs[name], equal_nan=a.dtype.kind == "f"), (alg, name)
@@ -180,20 +170,30 @@ def test_every_algorithm_in_one_rollout_equals_its_own_replays(store_dir: Path, 
             a, b = np.asarray(out.values[name]), np.asarray(o_alone.values[name])
             same = (a == b).all() if a.dtype == object else np.array_equal(a, b, equal_nan=True)
             assert same and np.array_equal(out.valid[name], o_alone.valid[name]), (alg, name)
+        assert (out.speed_bin == o_alone.speed_bin).all()
 
 
 def test_a_replay_with_each_algorithm_on_its_own_stores_the_same_rows(
-    study_store: StudyStore, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    store_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # The shared store was replayed with its batches' algorithms in one rollout each.
+    calls: list[int] = []
+    each = run.replay_each
+
+    def counted(inp: LoggedEpisodes, *args: Any, **kwargs: Any) -> Any:
+        calls.append(inp.n)
+        return each(inp, *args, **kwargs)
+
+    monkeypatch.setattr(run, "replay_each", counted)
+    together = replay(_copy(store_dir, tmp_path / "together"))
+    assert calls  # the default: a small batch's algorithms in one rollout
+    calls.clear()
     monkeypatch.setattr(run, "EACH_MAX_EPISODES", 0)
-    d = _copy(study_store.ingested, tmp_path)
-    summary = replay(d)
-    assert summary.replays == study_store.replay_summary.replays
-    alone = Store(d).read("replays").sort(KEY)
-    together = Store(study_store.replayed).read("replays").sort(KEY)
-    assert alone.height == together.height > 0
-    assert alone.equals(together, null_equal=True)
+    alone = replay(_copy(store_dir, tmp_path / "alone"))
+    assert not calls and alone.replays == together.replays > 0
+    a = Store(tmp_path / "alone" / "store").read("replays").sort(KEY)
+    b = Store(tmp_path / "together" / "store").read("replays").sort(KEY)
+    assert a.height == b.height == alone.replays
+    assert a.equals(b, null_equal=True)
 
 
 def test_samples_hold_every_valid_step_of_every_replay(store_dir: Path, tmp_path: Path) -> None:
